@@ -1,0 +1,126 @@
+//! `avery infer`: the whole split pipeline on one image, in one process.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context};
+use avery_model::{AveryModel, ModelConfig};
+use candle_core::Device;
+use clap::{Args, ValueEnum};
+
+/// Flags of `avery infer`.
+#[derive(Args)]
+pub struct InferArgs {
+    /// Input frame (PNG or JPEG).
+    #[arg(long)]
+    image: PathBuf,
+    /// The operator's prompt.
+    #[arg(long)]
+    prompt: String,
+    /// Weights (safetensors). Default: the shipped built-in weights.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Run with seeded random weights instead (to check the plumbing; answers are meaningless).
+    #[arg(long, conflicts_with = "weights")]
+    random_weights: bool,
+    /// Model configuration.
+    #[arg(long, default_value = "avery-tiny")]
+    config: String,
+    /// Insight tier (bottleneck) to run the split with.
+    #[arg(long, default_value = "high_accuracy")]
+    tier: String,
+    /// Override the model's own Context/Insight reading of the prompt.
+    #[arg(long)]
+    intent: Option<Intent>,
+    /// Where to write the mask overlay (Insight requests).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Intent level of a prompt.
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
+enum Intent {
+    Context,
+    Insight,
+}
+
+fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
+    let config = ModelConfig::by_name(&args.config)
+        .with_context(|| format!("unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)", args.config))?;
+    if args.random_weights {
+        tracing::warn!("running with seeded random weights: answers and masks are meaningless");
+        let vars = avery_model::weights::SeededVarMap::new(0);
+        return Ok(AveryModel::new(&config, vars.builder(device))?);
+    }
+    let path = match &args.weights {
+        Some(p) => p.clone(),
+        None => avery_model::default_weights_path(&config.name),
+    };
+    if !path.exists() {
+        bail!(
+            "no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline",
+            path.display()
+        );
+    }
+    Ok(AveryModel::load(&config, &[path], device)?)
+}
+
+/// Runs `avery infer`.
+pub fn run(args: InferArgs) -> anyhow::Result<()> {
+    if args.prompt.trim().is_empty() {
+        bail!("--prompt is empty: say what you want to know or see");
+    }
+    let frame = image::open(&args.image).with_context(|| format!("reading {}", args.image.display()))?.to_rgb8();
+    let device = Device::Cpu;
+    let model = load_model(&args, &device)?;
+    model.bottleneck(&args.tier)?;
+
+    let context = model.context_features(&frame)?;
+    let answer = model.answer(&args.prompt, &context)?;
+    let insight = match args.intent {
+        Some(i) => i == Intent::Insight,
+        None => answer.decoded.wants_mask,
+    };
+    if !insight {
+        if args.json {
+            println!("{}", serde_json::json!({"intent": "context", "text": answer.text, "insight_probability": answer.decoded.insight_probability}));
+        } else {
+            println!("{}", answer.text);
+        }
+        return Ok(());
+    }
+    let out = args.out.as_ref().context("this is an Insight request (a mask): pass --out FILE.png")?;
+    let latent = model.insight_head(&frame, &args.tier)?;
+    let wire_bytes = latent.wire_len();
+    let embedding = model.insight_tail(&latent, &args.tier)?;
+    let (mask, reply) = model.segment(&args.prompt, &context, &embedding)?;
+    let overlay = overlay(&frame, &mask);
+    overlay.save(out).with_context(|| format!("writing {}", out.display()))?;
+    let pixels = mask.mask.iter().filter(|&&m| m != 0).count();
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "intent": "insight", "text": reply.text, "tier": args.tier, "payload_bytes": wire_bytes,
+                "mask_pixels": pixels, "mask_width": mask.width, "mask_height": mask.height,
+                "predicted_iou": mask.predicted_iou, "out": out,
+            })
+        );
+    } else {
+        println!("{} ({} mask pixels, tier {}, {} bytes on the link) -> {}", reply.text, pixels, args.tier, wire_bytes, out.display());
+    }
+    Ok(())
+}
+
+/// The frame at mask resolution with the mask tinted red.
+fn overlay(frame: &image::RgbImage, mask: &avery_model::MaskPrediction) -> image::RgbImage {
+    let mut img = image::imageops::resize(frame, mask.width as u32, mask.height as u32, image::imageops::FilterType::Triangle);
+    for (i, p) in img.pixels_mut().enumerate() {
+        if mask.mask[i] != 0 {
+            p.0 = [((p.0[0] as u16 + 255 * 2) / 3) as u8, (p.0[1] as u16 / 3) as u8, (p.0[2] as u16 / 3) as u8];
+        }
+    }
+    img
+}

@@ -1,0 +1,51 @@
+//! `avery`: the one command-line entry point of AVERY mesh. Flags and glue only; the work is
+//! done by the library crates.
+
+mod bench;
+mod data;
+mod infer;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "avery", version, about = "AVERY mesh: intent-driven split VLM for disaster-response drones")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Synthetic flood scenes (flood-synth).
+    Data {
+        #[command(subcommand)]
+        command: data::DataCommand,
+    },
+    /// Run the split model on one image: a mask overlay for an Insight request, a text answer for a Context question.
+    Infer(infer::InferArgs),
+    /// Benchmarks (ratios measured in one run; not tests).
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Data { command } => data::run(command),
+        Command::Infer(args) => infer::run(args),
+        Command::Bench { command } => bench::run(command),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

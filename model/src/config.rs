@@ -1,0 +1,309 @@
+//! Model configurations: the built-in `avery-tiny` and the full-size SAM / CLIP shapes.
+//!
+//! Every size in the model comes from here; nothing else in the crate hard-codes a dimension.
+
+use serde::{Deserialize, Serialize};
+
+/// SAM-style ViT image encoder (the Insight stream's backbone).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageEncoderConfig {
+    /// Square input side in pixels.
+    pub img_size: usize,
+    /// Patch side in pixels.
+    pub patch_size: usize,
+    /// Token width `C` (the channels of the activation sent at the split).
+    pub embed_dim: usize,
+    /// Number of transformer blocks.
+    pub depth: usize,
+    /// Attention heads per block.
+    pub num_heads: usize,
+    /// MLP hidden width as a multiple of `embed_dim`.
+    pub mlp_ratio: usize,
+    /// Channels of the image embedding after the neck.
+    pub out_chans: usize,
+    /// Window side of windowed-attention blocks (in tokens).
+    pub window_size: usize,
+    /// Blocks with global attention; the others are windowed.
+    pub global_attn_indexes: Vec<usize>,
+    /// Decomposed relative position embeddings in attention (SAM: yes).
+    pub use_rel_pos: bool,
+}
+
+impl ImageEncoderConfig {
+    /// Tokens per side: `img_size / patch_size`.
+    pub fn grid(&self) -> usize {
+        self.img_size / self.patch_size
+    }
+
+    /// SAM ViT-B (`sam_vit_b_01ec64`): 12 blocks of width 768 at 1024x1024.
+    pub fn sam_vit_b() -> Self {
+        Self::sam(768, 12, 12, vec![2, 5, 8, 11])
+    }
+
+    /// SAM ViT-L: 24 blocks of width 1024.
+    pub fn sam_vit_l() -> Self {
+        Self::sam(1024, 24, 16, vec![5, 11, 17, 23])
+    }
+
+    /// SAM ViT-H: 32 blocks of width 1280.
+    pub fn sam_vit_h() -> Self {
+        Self::sam(1280, 32, 16, vec![7, 15, 23, 31])
+    }
+
+    fn sam(embed_dim: usize, depth: usize, num_heads: usize, global: Vec<usize>) -> Self {
+        Self {
+            img_size: 1024,
+            patch_size: 16,
+            embed_dim,
+            depth,
+            num_heads,
+            mlp_ratio: 4,
+            out_chans: 256,
+            window_size: 14,
+            global_attn_indexes: global,
+            use_rel_pos: true,
+        }
+    }
+
+    /// The built-in encoder: 128x128 frames, 16x16 tokens of width 96, 4 blocks.
+    pub fn avery_tiny() -> Self {
+        Self {
+            img_size: 128,
+            patch_size: 8,
+            embed_dim: 96,
+            depth: 4,
+            num_heads: 4,
+            mlp_ratio: 4,
+            out_chans: 64,
+            window_size: 8,
+            global_attn_indexes: vec![1, 3],
+            use_rel_pos: true,
+        }
+    }
+}
+
+/// CLIP-style ViT context encoder (the Context stream).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ContextEncoderConfig {
+    /// Square input side of the low-resolution view.
+    pub image_size: usize,
+    /// Patch side in pixels.
+    pub patch_size: usize,
+    /// Token width.
+    pub embed_dim: usize,
+    /// Transformer layers.
+    pub num_layers: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// MLP hidden width.
+    pub intermediate_size: usize,
+    /// Width of the pooled embedding after `visual_projection`.
+    pub projection_dim: usize,
+}
+
+impl ContextEncoderConfig {
+    /// Tokens including the class token.
+    pub fn num_tokens(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2) + 1
+    }
+
+    /// OpenAI CLIP ViT-L/14 at 224x224 (LISA's vision tower).
+    pub fn clip_vit_l14() -> Self {
+        Self {
+            image_size: 224,
+            patch_size: 14,
+            embed_dim: 1024,
+            num_layers: 24,
+            num_heads: 16,
+            intermediate_size: 4096,
+            projection_dim: 768,
+        }
+    }
+
+    /// The built-in context encoder: a 64x64 view, 8x8 patches, width 64.
+    pub fn avery_tiny() -> Self {
+        Self {
+            image_size: 64,
+            patch_size: 8,
+            embed_dim: 64,
+            num_layers: 3,
+            num_heads: 4,
+            intermediate_size: 256,
+            projection_dim: 64,
+        }
+    }
+}
+
+/// Which implementation runs the context encoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ContextBackend {
+    /// This crate's trainable layers (the built-in model).
+    Own,
+    /// candle-transformers' `ClipVisionTransformer` (full-size checkpoints, inference only).
+    CandleTransformers,
+}
+
+/// Prompt tokenizer and text encoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TextConfig {
+    /// Longest prompt in tokens (longer prompts are cut, with a warning).
+    pub max_len: usize,
+    /// Token width.
+    pub dim: usize,
+    /// Transformer layers.
+    pub num_layers: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// Buckets for words outside the vocabulary (hashed).
+    pub oov_buckets: usize,
+}
+
+/// The fusion transformer that plays the multimodal LLM's role.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReasonerConfig {
+    /// Token width.
+    pub dim: usize,
+    /// Transformer layers.
+    pub num_layers: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+}
+
+/// SAM-style mask decoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MaskDecoderConfig {
+    /// Two-way transformer depth.
+    pub depth: usize,
+    /// Attention heads.
+    pub num_heads: usize,
+    /// MLP hidden width in the two-way transformer.
+    pub mlp_dim: usize,
+    /// Mask tokens (SAM: 4 = 1 + 3 multimask; LISA uses the first).
+    pub num_mask_tokens: usize,
+}
+
+/// Bottleneck tiers: one learned bottleneck per compression ratio, at one split block.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TierConfig {
+    /// Operator-facing tier name (e.g. `high_accuracy`).
+    pub name: String,
+    /// Compression ratio `r`: the bottleneck keeps `round(r * C)` channels.
+    pub ratio: f64,
+}
+
+/// A whole model: every part and the split it runs with.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Configuration name, e.g. `avery-tiny`.
+    pub name: String,
+    /// Insight encoder.
+    pub image: ImageEncoderConfig,
+    /// Context encoder.
+    pub context: ContextEncoderConfig,
+    /// Which implementation runs the context encoder.
+    pub context_backend: ContextBackend,
+    /// Prompt side.
+    pub text: TextConfig,
+    /// Reasoner.
+    pub reasoner: ReasonerConfig,
+    /// Mask decoder.
+    pub decoder: MaskDecoderConfig,
+    /// Block after which the drone splits the Insight encoder (the paper: 1).
+    pub split_block: usize,
+    /// Insight tiers, best fidelity first.
+    pub tiers: Vec<TierConfig>,
+}
+
+/// The paper's three tiers: r = 0.25, 0.10, 0.05.
+pub fn paper_tiers() -> Vec<TierConfig> {
+    [("high_accuracy", 0.25), ("balanced", 0.10), ("high_throughput", 0.05)]
+        .into_iter()
+        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio })
+        .collect()
+}
+
+impl ModelConfig {
+    /// The built-in model, small enough to train on two CPU cores.
+    pub fn avery_tiny() -> Self {
+        Self {
+            name: "avery-tiny".into(),
+            image: ImageEncoderConfig::avery_tiny(),
+            context: ContextEncoderConfig::avery_tiny(),
+            context_backend: ContextBackend::Own,
+            text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
+            reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1 },
+            split_block: 1,
+            tiers: paper_tiers(),
+        }
+    }
+
+    /// LISA-7B's vision side: SAM ViT-H image encoder and CLIP ViT-L/14 (reasoner untrained).
+    pub fn lisa_vit_h() -> Self {
+        Self::full("sam-vit-h+clip-vit-l14", ImageEncoderConfig::sam_vit_h())
+    }
+
+    /// SAM ViT-B image encoder and CLIP ViT-L/14 (reasoner untrained).
+    pub fn sam_vit_b() -> Self {
+        Self::full("sam-vit-b+clip-vit-l14", ImageEncoderConfig::sam_vit_b())
+    }
+
+    fn full(name: &str, image: ImageEncoderConfig) -> Self {
+        Self {
+            name: name.into(),
+            image,
+            context: ContextEncoderConfig::clip_vit_l14(),
+            context_backend: ContextBackend::CandleTransformers,
+            text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
+            reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4 },
+            split_block: 1,
+            tiers: paper_tiers(),
+        }
+    }
+
+    /// Looks a preset up by name (`avery-tiny`, `sam-vit-b`, `sam-vit-h`).
+    pub fn by_name(name: &str) -> Option<Self> {
+        match name {
+            "avery-tiny" => Some(Self::avery_tiny()),
+            "sam-vit-b" | "sam-vit-b+clip-vit-l14" => Some(Self::sam_vit_b()),
+            "sam-vit-h" | "lisa-vit-h" | "sam-vit-h+clip-vit-l14" => Some(Self::lisa_vit_h()),
+            _ => None,
+        }
+    }
+
+    /// Checks the invariants the layers rely on.
+    pub fn validate(&self) -> crate::Result<()> {
+        let err = |m: String| Err(crate::Error::Config(m));
+        let im = &self.image;
+        if im.patch_size == 0 || im.img_size % im.patch_size != 0 {
+            return err(format!("img_size {} is not a multiple of patch_size {}", im.img_size, im.patch_size));
+        }
+        if im.embed_dim % im.num_heads != 0 {
+            return err(format!("embed_dim {} not divisible by {} heads", im.embed_dim, im.num_heads));
+        }
+        if im.global_attn_indexes.iter().any(|&i| i >= im.depth) {
+            return err(format!("global_attn_indexes {:?} beyond depth {}", im.global_attn_indexes, im.depth));
+        }
+        if self.split_block > im.depth {
+            return err(format!("split_block {} > depth {}", self.split_block, im.depth));
+        }
+        let cx = &self.context;
+        if cx.image_size % cx.patch_size != 0 || cx.embed_dim % cx.num_heads != 0 {
+            return err("context encoder sizes are inconsistent".into());
+        }
+        if self.reasoner.dim % self.reasoner.num_heads != 0 || self.text.dim % self.text.num_heads != 0 {
+            return err("reasoner/text width not divisible by heads".into());
+        }
+        if im.out_chans % self.decoder.num_heads != 0 || im.out_chans % 8 != 0 {
+            return err("decoder width must divide by heads and by 8".into());
+        }
+        for t in &self.tiers {
+            if !(t.ratio > 0.0 && t.ratio <= 1.0) {
+                return err(format!("tier {} has ratio {} outside (0, 1]", t.name, t.ratio));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,42 @@
+//! The split LISA-style vision-language model of AVERY mesh, in candle.
+//!
+//! Drone side: [`ImageEncoder::head`] to the split block, a tier's [`Bottleneck`] encoder and
+//! 8-bit [`QuantizedLatent`] codes (Insight stream), and the [`ContextEncoder`] (Context stream).
+//! Server side: the bottleneck decoder, [`ImageEncoder::tail`], the prompt side, the
+//! [`Reasoner`] and the [`MaskDecoder`]. [`metrics`] scores masks and answers as LISA does.
+//! No file or network I/O happens here except reading and writing weights files in [`weights`].
+
+mod attention;
+mod bottleneck;
+mod clip;
+mod config;
+mod decoder;
+mod error;
+pub mod losses;
+pub mod metrics;
+mod model;
+mod nn;
+mod preprocess;
+mod reasoner;
+mod sam;
+mod text;
+pub mod weights;
+
+pub use bottleneck::{bottleneck_prefix, fake_quantize, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES};
+pub use clip::{ContextEncoder, ContextFeatures};
+pub use config::{
+    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, ReasonerConfig, TextConfig,
+    TierConfig,
+};
+pub use decoder::MaskDecoder;
+pub use error::{Error, Result};
+pub use model::{AveryModel, MaskPrediction, TextAnswer};
+pub use preprocess::{clip_pixels, sam_pixels};
+pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};
+pub use sam::ImageEncoder;
+pub use text::{TextEncoder, TokenBatch, Tokenizer};
+
+/// Where the shipped weights of a configuration live (`model/weights/<name>.safetensors`).
+pub fn default_weights_path(config_name: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights").join(format!("{config_name}.safetensors"))
+}

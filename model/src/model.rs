@@ -1,0 +1,210 @@
+//! The whole model and its split: what runs on the drone and what runs on the server.
+
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_nn::VarBuilder;
+use image::RgbImage;
+
+use crate::bottleneck::{bottleneck_prefix, Bottleneck, QuantizedLatent};
+use crate::clip::{ContextEncoder, ContextFeatures};
+use crate::config::{ModelConfig, TierConfig};
+use crate::decoder::MaskDecoder;
+use crate::preprocess;
+use crate::reasoner::{decode_answers, Decoded, Reasoner, ReasonerOutput};
+use crate::sam::ImageEncoder;
+use crate::text::{TextEncoder, Tokenizer};
+use crate::weights;
+use crate::{Error, Result};
+
+/// A predicted mask at the input resolution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MaskPrediction {
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+    /// Row-major 0/1 mask (`logit > 0`).
+    pub mask: Vec<u8>,
+    /// The decoder's own estimate of the mask's IoU.
+    pub predicted_iou: f32,
+}
+
+/// A text answer with the structure it was rendered from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextAnswer {
+    /// The sentence for the operator.
+    pub text: String,
+    /// The heads' decoded output.
+    pub decoded: Decoded,
+}
+
+/// The LISA-style model: Insight encoder, Context encoder, prompt side, reasoner, mask decoder,
+/// and one bottleneck per tier at `config.split_block`.
+#[derive(Debug, Clone)]
+pub struct AveryModel {
+    config: ModelConfig,
+    device: Device,
+    image_encoder: ImageEncoder,
+    context_encoder: ContextEncoder,
+    tokenizer: Tokenizer,
+    text_encoder: TextEncoder,
+    reasoner: Reasoner,
+    decoder: MaskDecoder,
+    bottlenecks: Vec<(TierConfig, Bottleneck)>,
+}
+
+impl AveryModel {
+    /// Builds every part from one `VarBuilder` rooted at the checkpoint: `image_encoder.*`,
+    /// `prompt_encoder.*`, `mask_decoder.*` (SAM names), `vision_model.*` and `visual_projection.*`
+    /// (CLIP names), `text.*`, `reasoner.*`, `bottleneck.k{K}.r{R}.*`.
+    pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        config.validate()?;
+        let device = vb.device().clone();
+        let image_encoder = ImageEncoder::new(&config.image, vb.pp("image_encoder"))?;
+        let context_encoder = ContextEncoder::new(&config.context, config.context_backend, vb.clone())?;
+        let tokenizer = Tokenizer::new(&config.text);
+        let text_encoder = TextEncoder::new(&config.text, tokenizer.vocab_size(), vb.pp("text"))?;
+        let dim = config.image.out_chans;
+        let reasoner = Reasoner::new(&config.reasoner, config.text.dim, config.context.embed_dim, config.context.projection_dim, dim, vb.pp("reasoner"))?;
+        let decoder = MaskDecoder::new(&config.decoder, dim, vb.clone())?;
+        let bottlenecks = config
+            .tiers
+            .iter()
+            .map(|t| {
+                let b = Bottleneck::new(t.ratio, config.image.embed_dim, vb.pp(bottleneck_prefix(config.split_block, t.ratio)))?;
+                Ok((t.clone(), b))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { config: config.clone(), device, image_encoder, context_encoder, tokenizer, text_encoder, reasoner, decoder, bottlenecks })
+    }
+
+    /// Loads a model from safetensors files (several files are merged, e.g. official SAM + CLIP
+    /// + ours). Every tensor the configuration needs must be present with its shape.
+    pub fn load(config: &ModelConfig, paths: &[PathBuf], device: &Device) -> Result<Self> {
+        let tensors = weights::read_checkpoints(paths, device)?;
+        weights::check_against(&Self::manifest(config)?, &tensors)?;
+        Self::new(config, weights::builder_from(tensors, device))
+    }
+
+    /// Every tensor name and shape the configuration needs.
+    pub fn manifest(config: &ModelConfig) -> Result<std::collections::BTreeMap<String, Vec<usize>>> {
+        weights::manifest(|vb| Self::new(config, vb))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The device tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The Insight encoder.
+    pub fn image_encoder(&self) -> &ImageEncoder {
+        &self.image_encoder
+    }
+
+    /// The Context encoder.
+    pub fn context_encoder(&self) -> &ContextEncoder {
+        &self.context_encoder
+    }
+
+    /// The prompt tokenizer.
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tokenizer
+    }
+
+    /// The reasoner.
+    pub fn reasoner(&self) -> &Reasoner {
+        &self.reasoner
+    }
+
+    /// The bottleneck of a tier, by name.
+    pub fn bottleneck(&self, tier: &str) -> Result<&Bottleneck> {
+        self.bottlenecks.iter().find(|(t, _)| t.name == tier).map(|(_, b)| b).ok_or_else(|| {
+            let known: Vec<&str> = self.bottlenecks.iter().map(|(t, _)| t.name.as_str()).collect();
+            Error::UnknownTier(tier.to_string(), known.join(", "))
+        })
+    }
+
+    /// Insight encoder input for a frame.
+    pub fn insight_pixels(&self, frame: &RgbImage) -> Result<Tensor> {
+        Ok(preprocess::sam_pixels(frame, self.config.image.img_size, &self.device)?)
+    }
+
+    /// Context encoder input for a frame (its low-resolution view).
+    pub fn context_pixels(&self, frame: &RgbImage) -> Result<Tensor> {
+        Ok(preprocess::clip_pixels(frame, self.config.context.image_size, &self.device)?)
+    }
+
+    // ---- drone side ----
+
+    /// Context stream: CLIP features of a frame.
+    pub fn context_features(&self, frame: &RgbImage) -> Result<ContextFeatures> {
+        self.context_encoder.forward(&self.context_pixels(frame)?)
+    }
+
+    /// Insight stream, drone side: head to `split_block`, the tier's bottleneck encoder, 8-bit codes.
+    pub fn insight_head(&self, frame: &RgbImage, tier: &str) -> Result<QuantizedLatent> {
+        let bottleneck = self.bottleneck(tier)?;
+        let act = self.image_encoder.head(&self.insight_pixels(frame)?, self.config.split_block)?;
+        QuantizedLatent::quantize(&bottleneck.encode(&act)?)
+    }
+
+    // ---- server side ----
+
+    /// Insight stream, server side: dequantize, bottleneck decoder, rest of the encoder.
+    /// Returns the `[1, out_chans, g, g]` image embedding.
+    pub fn insight_tail(&self, latent: &QuantizedLatent, tier: &str) -> Result<Tensor> {
+        let bottleneck = self.bottleneck(tier)?;
+        let (g, _, _) = self.image_encoder.activation_shape();
+        if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
+            return Err(Error::BadShape {
+                what: "insight latent",
+                expected: format!("{}x{g}x{g}", bottleneck.channels()),
+                got: format!("{}x{}x{}", latent.channels, latent.height, latent.width),
+            });
+        }
+        let act = bottleneck.decode(&latent.dequantize(&self.device)?)?;
+        self.image_encoder.tail(&act, self.config.split_block)
+    }
+
+    /// Runs the prompt side and the reasoner over a batch's CLIP features.
+    pub fn reason(&self, prompts: &[&str], context: &ContextFeatures) -> Result<ReasonerOutput> {
+        let batch = self.tokenizer.batch(prompts, &self.device)?;
+        let text = self.text_encoder.forward(&batch)?;
+        Ok(self.reasoner.forward(&text, &batch.mask, &context.tokens, &context.pooled)?)
+    }
+
+    /// A Context-level answer: the sentence rendered from the heads' predictions.
+    pub fn answer(&self, prompt: &str, context: &ContextFeatures) -> Result<TextAnswer> {
+        let out = self.reason(&[prompt], context)?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
+            .pop()
+            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        Ok(TextAnswer { text: decoded.answer.render(), decoded })
+    }
+
+    /// Mask logits `[B, S, S]` (S = input side) from image embeddings and `<SEG>` embeddings.
+    pub fn mask_logits(&self, image_embedding: &Tensor, seg_embedding: &Tensor) -> Result<(Tensor, Tensor)> {
+        let s = self.config.image.img_size;
+        Ok(self.decoder.forward(image_embedding, seg_embedding, s, s)?)
+    }
+
+    /// An Insight-level answer: the mask for `prompt` over an image embedding, and the text reply.
+    pub fn segment(&self, prompt: &str, context: &ContextFeatures, image_embedding: &Tensor) -> Result<(MaskPrediction, TextAnswer)> {
+        let out = self.reason(&[prompt], context)?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
+            .pop()
+            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        let (logits, iou) = self.mask_logits(image_embedding, &out.seg_embedding)?;
+        let s = self.config.image.img_size;
+        let mask = logits.i(0)?.gt(0.0)?.to_dtype(DType::U8)?.flatten_all()?.to_vec1::<u8>()?;
+        let predicted_iou = iou.i(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
+        let text = format!("Highlighted: {}.", decoded.answer.query.subject.phrase(true, decoded.answer.query.roof_colour));
+        Ok((MaskPrediction { width: s, height: s, mask, predicted_iou }, TextAnswer { text, decoded }))
+    }
+}
