@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use anyhow::Context;
-use avery_model::weights::SeededVarMap;
+use avery_model::weights::seeded_inference;
 use avery_model::{ContextEncoder, ImageEncoder, ModelConfig};
 use candle_core::{Device, Tensor};
 use clap::Subcommand;
@@ -62,10 +62,9 @@ fn time<T>(f: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<f64> {
 
 fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<SplitRow> {
     let cfg = ModelConfig::by_name(name).with_context(|| format!("unknown config {name:?}"))?;
-    let vars = SeededVarMap::new(7);
-    let vb = vars.builder(device);
-    let encoder = ImageEncoder::new(&cfg.image, vb.pp("image_encoder"))?;
-    let context = ContextEncoder::new(&cfg.context, cfg.context_backend, vb.clone())?;
+    let (encoder, context) = seeded_inference(7, device, |vb| {
+        Ok((ImageEncoder::new(&cfg.image, vb.pp("image_encoder"))?, ContextEncoder::new(&cfg.context, cfg.context_backend, vb)?))
+    })?;
     let s = cfg.image.img_size;
     let pixels = Tensor::randn(0f32, 1f32, (1, 3, s, s), device)?;
     let cs = cfg.context.image_size;

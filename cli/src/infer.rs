@@ -51,8 +51,7 @@ fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
         .with_context(|| format!("unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)", args.config))?;
     if args.random_weights {
         tracing::warn!("running with seeded random weights: answers and masks are meaningless");
-        let vars = avery_model::weights::SeededVarMap::new(0);
-        return Ok(AveryModel::new(&config, vars.builder(device))?);
+        return Ok(avery_model::weights::seeded_inference(0, device, |vb| AveryModel::new(&config, vb))?);
     }
     let path = match &args.weights {
         Some(p) => p.clone(),

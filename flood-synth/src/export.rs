@@ -1,33 +1,4 @@
 //! Export of a split in the LISA ReasonSeg layout (the only module that does I/O).
-//!
-//! For scene `s` and each of its insight requests `r` the export writes the image
-//! `{s:06}_{r:02}.jpg` (JPEG quality 95; the same picture for every request of a scene) and
-//! `{s:06}_{r:02}.json`:
-//!
-//! ```json
-//! {"text": ["highlight the boats", "..."], "is_sentence": true,
-//!  "shapes": [{"label": "target", "labels": ["target"], "shape_type": "polygon",
-//!              "points": [[x, y], ...], "group_id": 0, "flags": {}}],
-//!  "image_height": 128, "image_width": 128}
-//! ```
-//!
-//! `text` holds the request's prompt first, then up to two paraphrases. `shapes` has one
-//! `"target"` polygon per matching, unambiguous instance and one `"ignore"` polygon per
-//! ambiguous instance (`labels` repeats `label`; `group_id` is the request index). Points are in
-//! continuous pixel coordinates (`x * width`, `y * height`; pixel `(i, j)` covers
-//! `[i, i+1) x [j, j+1)`), inside `[0, width] x [0, height]`.
-//!
-//! The polygons are the instance *outlines*: a roof's polygon also covers the people standing on
-//! it. Readers that fill the polygons (as LISA does, ignore polygons last by area) therefore get
-//! the occluders inside the target; the in-memory [`InsightRequest::target`] has occlusion
-//! removed. LISA fills with OpenCV, which treats integer coordinates as pixel centres, so its
-//! masks can differ from [`rasterize_polygon`](crate::rasterize_polygon) by up to half a pixel at
-//! the boundary.
-//!
-//! `context.jsonl` has one line per context question: `{"image", "question", "answer",
-//! "answer_struct", "scene", "seed"}` (`answer` is [`ContextAnswer::render`], `answer_struct` the
-//! [`ContextAnswer`]); `split.json` records `{"split", "count", "base_seed", "width", "height",
-//! "generator_version"}`.
 
 use std::fs;
 use std::io::Write;
@@ -108,7 +79,36 @@ fn shapes_json(scene: &Scene, req: &InsightRequest, group: usize) -> Vec<serde_j
 }
 
 /// Writes `count` scenes of `split` (seeds [`scene_seed`]`(split, base_seed, i)`) in the
-/// ReasonSeg layout into `dir` (created if missing); see the module docs for the files.
+/// ReasonSeg layout into `dir` (created if missing). Fails on an invalid size or an I/O error.
+///
+/// For scene `s` and each of its insight requests `r` the export writes the image
+/// `{s:06}_{r:02}.jpg` (JPEG quality 95; the same picture for every request of a scene) and
+/// `{s:06}_{r:02}.json`:
+///
+/// ```json
+/// {"text": ["highlight the boats", "..."], "is_sentence": true,
+///  "shapes": [{"label": "target", "labels": ["target"], "shape_type": "polygon",
+///              "points": [[x, y], ...], "group_id": 0, "flags": {}}],
+///  "image_height": 128, "image_width": 128}
+/// ```
+///
+/// `text` holds the request's prompt first, then up to two paraphrases. `shapes` has one
+/// `"target"` polygon per matching, unambiguous instance and one `"ignore"` polygon per
+/// ambiguous instance (`labels` repeats `label`; `group_id` is the request index). Points are in
+/// continuous pixel coordinates (`x * width`, `y * height`; pixel `(i, j)` covers
+/// `[i, i+1) x [j, j+1)`), inside `[0, width] x [0, height]`.
+///
+/// The polygons are the instance *outlines*: a roof's polygon also covers the people standing on
+/// it. Readers that fill the polygons (LISA fills them largest first, so smaller shapes win where
+/// they overlap) therefore get the occluders inside the target; the in-memory
+/// [`InsightRequest::target`] has occlusion removed. LISA fills with OpenCV, which treats integer coordinates as pixel centres, so its
+/// masks can differ from [`rasterize_polygon`](crate::rasterize_polygon) by up to half a pixel at
+/// the boundary.
+///
+/// `context.jsonl` has one line per context question: `{"image", "question", "answer",
+/// "answer_struct", "scene", "seed"}` (`answer` is [`ContextAnswer::render`], `answer_struct` the
+/// [`ContextAnswer`]); `split.json` records `{"split", "count", "base_seed", "width", "height",
+/// "generator_version"}`.
 pub fn export_reasonseg(
     dir: &Path,
     split: Split,

@@ -182,6 +182,22 @@ impl Gen {
         None
     }
 
+    /// A random vertex of the main water outline away from the frame border (on the shore).
+    fn shore_point(&mut self) -> Option<Pt> {
+        let edge: Vec<Pt> = self
+            .waters
+            .first()?
+            .iter()
+            .copied()
+            .filter(|p| p.iter().all(|v| (0.05..=0.95).contains(v)))
+            .collect();
+        if edge.is_empty() {
+            None
+        } else {
+            Some(edge[self.below(edge.len())])
+        }
+    }
+
     /// A star-shaped blob around `centre` whose clipped area is about `target`.
     fn blob(&mut self, centre: Pt, target: f32, n: usize) -> Vec<Pt> {
         let terms: Vec<(f32, f32, f32)> = (2..=6)
@@ -366,15 +382,17 @@ impl Gen {
                     self.u(-0.8, 0.8)
                 };
                 // Flooded buildings are sampled around the water's edge.
-                let c = if want_flooded && !relaxed {
-                    let k = self.below(self.waters[0].len());
-                    let p = self.waters[0][k];
-                    [
+                let shore = if want_flooded && !relaxed {
+                    self.shore_point()
+                } else {
+                    None
+                };
+                let c = match shore {
+                    Some(p) => [
                         (p[0] + self.u(-0.1, 0.1)).clamp(0.08, 0.92),
                         (p[1] + self.u(-0.1, 0.1)).clamp(0.08, 0.92),
-                    ]
-                } else {
-                    self.point(0.08)
+                    ],
+                    None => self.point(0.08),
                 };
                 let frame = Frame::new(c, half, angle);
                 let r_in = half[0].min(half[1]);
@@ -442,20 +460,10 @@ impl Gen {
                             (c, a + flip + self.u(-0.1, 0.1))
                         })
                     }
-                    (false, VehicleKind::EdgeLand) => {
-                        let edge: Vec<Pt> = self.waters[0]
-                            .iter()
-                            .copied()
-                            .filter(|p| p.iter().all(|v| (0.05..=0.95).contains(v)))
-                            .collect();
-                        if edge.is_empty() {
-                            None
-                        } else {
-                            let p = edge[self.below(edge.len())];
-                            let c = [p[0] + self.u(-0.03, 0.03), p[1] + self.u(-0.03, 0.03)];
-                            Some((c, self.u(0.0, PI)))
-                        }
-                    }
+                    (false, VehicleKind::EdgeLand) => self.shore_point().map(|p| {
+                        let c = [p[0] + self.u(-0.03, 0.03), p[1] + self.u(-0.03, 0.03)];
+                        (c, self.u(0.0, PI))
+                    }),
                     _ => Some((self.point(0.06), self.u(0.0, PI))),
                 };
                 let Some((c, angle)) = placed else { continue };

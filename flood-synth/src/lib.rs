@@ -13,8 +13,16 @@
 //! * [`ContextQuestion`]s: a prompt and a structured [`ContextAnswer`] (presence, count, where,
 //!   which roof, sector summary) that renders to the sentence an operator reads.
 //!
-//! [`export_reasonseg`] writes a split in the LISA ReasonSeg layout. Everything is deterministic:
-//! the same seed and configuration give identical bytes.
+//! [`export_reasonseg`] writes a split in the LISA ReasonSeg layout; [`scene_seed`] gives the
+//! disjoint per-split seeds and [`vocabulary`] every word the generator can write.
+//!
+//! # Determinism
+//! Everything is drawn from `ChaCha8Rng` streams derived from the scene seed (layout, photometry,
+//! insight requests, context questions are separate streams); no global RNG, no hash-map order.
+//! The same seed and configuration give identical bytes on one platform and toolchain
+//! (`sin`/`cos` come from the platform's libm, so bit-identity across platforms is not
+//! promised). The layout, instances, attributes, prompts and answers depend on the seed only;
+//! the output size changes only the pixels.
 //!
 //! # Coordinates
 //! Normalized coordinates are `[x, y]` in `[0, 1]`, `x` to the right, `y` down (north is up).

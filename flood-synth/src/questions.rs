@@ -1,29 +1,5 @@
 //! Insight requests (prompt + target mask) and context questions (prompt + structured answer),
 //! drawn deterministically from a scene's seed.
-//!
-//! # Ignore masks
-//! Every query predicate has a strict and a lenient version around its exact threshold; an
-//! instance of the query's category whose strict and lenient answers differ is *ambiguous* and
-//! its mask goes into [`InsightRequest::ignore`] (whether or not it is in the target). The bands:
-//!
-//! * partially submerged: submerged fraction within ±0.05 of
-//!   [`PARTIAL_SUBMERSION_THRESHOLD`](crate::PARTIAL_SUBMERSION_THRESHOLD) (0.15..0.25); people
-//!   whose "near a submerged vehicle" status depends on such a vehicle or whose centroid is
-//!   within ±0.015 of [`NEAR_VEHICLE_DISTANCE`](crate::NEAR_VEHICLE_DISTANCE);
-//! * accessible by road: dry-road fraction in 0.02..0.10 (exact threshold 0.05);
-//! * flooded buildings: water fraction of the footprint in 0.02..0.10 (exact 0.05);
-//! * on a roof: the person's disc straddles a roof edge (between 15% and 85% of it over a
-//!   building);
-//! * in the water / on a road: the disc's open-water fraction in 0.25..0.75, resp. dry-road
-//!   fraction in 0.2..0.5, or the person straddles a roof edge;
-//! * region: the instance's centroid within 0.02 (normalized) of the quadrant's inner boundary
-//!   lines `x = 0.5` / `y = 0.5`.
-//!
-//! Fractions are measured on the analysis grid ([`ANALYSIS_RESOLUTION`](crate::ANALYSIS_RESOLUTION)),
-//! so ignore sets do not depend on the output resolution. The generator avoids placing ambiguous
-//! objects, so ignore masks are usually empty except for region queries.
-//! Context questions are drawn only among queries without ambiguous instances (except
-//! which-roof and summary questions).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -42,6 +18,30 @@ const CONTEXT_STREAM: u64 = 0x0043_4f4e_5445_5854;
 const PARAPHRASE_STREAM: u64 = 0x5041_5241;
 
 /// A ReasonSeg-style segmentation request.
+///
+/// # Ignore masks
+/// Every query predicate has a strict and a lenient version around its exact threshold; an
+/// instance of the query's category whose strict and lenient answers differ is *ambiguous* and
+/// its mask goes into [`InsightRequest::ignore`] (whether or not it is in the target). The bands:
+///
+/// * partially submerged: submerged fraction within ±0.05 of
+///   [`PARTIAL_SUBMERSION_THRESHOLD`](crate::PARTIAL_SUBMERSION_THRESHOLD) (0.15..0.25); people
+///   whose "near a submerged vehicle" status depends on such a vehicle or whose centroid is
+///   within ±0.015 of [`NEAR_VEHICLE_DISTANCE`](crate::NEAR_VEHICLE_DISTANCE);
+/// * accessible by road: dry-road fraction in 0.02..0.10 (exact threshold 0.05);
+/// * flooded buildings: water fraction of the footprint in 0.02..0.10 (exact 0.05);
+/// * on a roof: the person's disc straddles a roof edge (between 15% and 85% of it over a
+///   building);
+/// * in the water / on a road: the disc's open-water fraction in 0.25..0.75, resp. dry-road
+///   fraction in 0.2..0.5, or the person straddles a roof edge;
+/// * region: the instance's centroid within 0.02 (normalized) of the quadrant's inner boundary
+///   lines `x = 0.5` / `y = 0.5`.
+///
+/// Fractions are measured on the analysis grid ([`ANALYSIS_RESOLUTION`](crate::ANALYSIS_RESOLUTION)),
+/// so ignore sets do not depend on the output resolution. The generator avoids placing ambiguous
+/// objects, so ignore masks are usually empty except for region queries.
+/// Context questions are drawn only among queries without ambiguous instances (except
+/// which-roof and summary questions).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct InsightRequest {
     /// The operator's instruction.
@@ -52,7 +52,7 @@ pub struct InsightRequest {
     /// (occlusion removed, see [`Scene::instance_mask`]). May be all zeros.
     pub target: Vec<u8>,
     /// `width * height` row-major 0/1: pixels of ambiguous instances, to exclude from scoring
-    /// (see the module docs for the rule). Often all zeros.
+    /// (see the rule above). Often all zeros.
     pub ignore: Vec<u8>,
 }
 
@@ -399,7 +399,7 @@ impl Scene {
         }
     }
 
-    /// Indices of instances ambiguous for `query` (the ignore rule of the module docs).
+    /// Ids of the instances ambiguous for `query` (the rule documented on [`InsightRequest`]).
     pub fn ambiguous_instances(&self, query: &Query) -> Vec<u32> {
         let analysis = Analysis::new(&self.instances);
         (0..self.instances.len())

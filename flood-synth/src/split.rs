@@ -73,9 +73,9 @@ pub(crate) fn stream_seed(seed: u64, stream: u64) -> u64 {
     mix64(seed ^ mix64(stream))
 }
 
-/// Seed of scene `index` of `split` for `base_seed`: `mix(tag << 62 | index) ^ mix(base))`-style,
-/// a bijection of `(split, index)` for a fixed base, so seeds of different splits or indices
-/// never collide (for indices below 2^62; higher bits of `index` are dropped).
+/// Seed of scene `index` of `split` for `base_seed`: `splitmix64((tag << 62 | index) ^
+/// splitmix64(base ^ C))`, a bijection of `(split, index)` for a fixed base, so seeds of different
+/// splits or indices never collide (for indices below 2^62; higher bits of `index` are dropped).
 pub fn scene_seed(split: Split, base_seed: u64, index: u64) -> u64 {
     let key = (split.tag() << 62) | (index & ((1u64 << 62) - 1));
     mix64(key ^ mix64(base_seed ^ 0xF100_D5EE_D000_0000))

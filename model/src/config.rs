@@ -277,10 +277,10 @@ impl ModelConfig {
     pub fn validate(&self) -> crate::Result<()> {
         let err = |m: String| Err(crate::Error::Config(m));
         let im = &self.image;
-        if im.patch_size == 0 || im.img_size % im.patch_size != 0 {
-            return err(format!("img_size {} is not a multiple of patch_size {}", im.img_size, im.patch_size));
+        if im.patch_size == 0 || im.window_size == 0 || !im.img_size.is_multiple_of(im.patch_size) {
+            return err(format!("img_size {} must be a multiple of a non-zero patch_size {} (window_size {} > 0)", im.img_size, im.patch_size, im.window_size));
         }
-        if im.embed_dim % im.num_heads != 0 {
+        if !im.embed_dim.is_multiple_of(im.num_heads) {
             return err(format!("embed_dim {} not divisible by {} heads", im.embed_dim, im.num_heads));
         }
         if im.global_attn_indexes.iter().any(|&i| i >= im.depth) {
@@ -290,13 +290,13 @@ impl ModelConfig {
             return err(format!("split_block {} > depth {}", self.split_block, im.depth));
         }
         let cx = &self.context;
-        if cx.image_size % cx.patch_size != 0 || cx.embed_dim % cx.num_heads != 0 {
+        if !cx.image_size.is_multiple_of(cx.patch_size) || !cx.embed_dim.is_multiple_of(cx.num_heads) {
             return err("context encoder sizes are inconsistent".into());
         }
-        if self.reasoner.dim % self.reasoner.num_heads != 0 || self.text.dim % self.text.num_heads != 0 {
+        if !self.reasoner.dim.is_multiple_of(self.reasoner.num_heads) || !self.text.dim.is_multiple_of(self.text.num_heads) {
             return err("reasoner/text width not divisible by heads".into());
         }
-        if im.out_chans % self.decoder.num_heads != 0 || im.out_chans % 8 != 0 {
+        if !im.out_chans.is_multiple_of(self.decoder.num_heads) || !im.out_chans.is_multiple_of(8) {
             return err("decoder width must divide by heads and by 8".into());
         }
         for t in &self.tiers {

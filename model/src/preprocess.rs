@@ -8,7 +8,7 @@ const SAM_MEAN: [f32; 3] = [123.675, 116.28, 103.53];
 const SAM_STD: [f32; 3] = [58.395, 57.12, 57.375];
 /// CLIP's pixel mean and std on the 0..1 scale.
 const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
-const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
+const CLIP_STD: [f32; 3] = [0.268_629_5, 0.261_302_6, 0.275_777_1];
 
 fn to_tensor(img: &RgbImage, size: usize, mean: [f32; 3], std: [f32; 3], scale: f32, device: &Device) -> candle_core::Result<Tensor> {
     let resized;

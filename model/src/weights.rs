@@ -70,10 +70,27 @@ impl SeededVarMap {
         &self.map
     }
 
-    /// A builder that creates missing variables in this map.
+    /// A builder that creates missing variables in this map (for training: results track gradients).
     pub fn builder(&self, device: &Device) -> VarBuilder<'static> {
         VarBuilder::from_backend(Box::new(self.clone()), DType::F32, device.clone())
     }
+
+    /// A builder over detached copies of the variables created so far. Inference must use
+    /// this (or loaded weights): results computed from `Var`s keep the whole graph alive, which
+    /// at SAM scale is gigabytes per forward pass.
+    pub fn frozen(&self, device: &Device) -> Result<VarBuilder<'static>> {
+        let data = self.map.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
+        let tensors = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+        Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
+    }
+}
+
+/// Builds `T` with seeded random weights that do not track gradients (benchmarks, plumbing
+/// checks): once to create the variables, once over their frozen copies.
+pub fn seeded_inference<T>(seed: u64, device: &Device, build: impl Fn(VarBuilder<'static>) -> Result<T>) -> Result<T> {
+    let vars = SeededVarMap::new(seed);
+    build(vars.builder(device))?;
+    build(vars.frozen(device)?)
 }
 
 impl SimpleBackend for SeededVarMap {

@@ -92,7 +92,7 @@ fn sam_vit_b_loads_from_a_file_with_official_names_at_real_shapes() {
     let path = dir.path().join("sam_vit_b_image_encoder.safetensors");
     weights::write_random_checkpoint(&expected, &path, 5, DType::F16).unwrap();
 
-    let tensors = weights::read_checkpoints(&[path.clone()], &dev).unwrap();
+    let tensors = weights::read_checkpoints(std::slice::from_ref(&path), &dev).unwrap();
     weights::check_against(&expected, &tensors).unwrap();
     let pos = tensors["image_encoder.pos_embed"].to_dtype(DType::F32).unwrap();
     let enc = ImageEncoder::new(&cfg, weights::builder_from(tensors.clone(), &dev).pp("image_encoder")).unwrap();

@@ -13,7 +13,8 @@ fn frame() -> image::RgbImage {
 
 fn tiny(seed: u64) -> (AveryModel, SeededVarMap) {
     let vars = SeededVarMap::new(seed);
-    let model = AveryModel::new(&ModelConfig::avery_tiny(), vars.builder(&Device::Cpu)).unwrap();
+    AveryModel::new(&ModelConfig::avery_tiny(), vars.builder(&Device::Cpu)).unwrap();
+    let model = AveryModel::new(&ModelConfig::avery_tiny(), vars.frozen(&Device::Cpu).unwrap()).unwrap();
     (model, vars)
 }
 
@@ -74,7 +75,7 @@ fn weights_round_trip_through_safetensors() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("avery-tiny.safetensors");
     weights::save(vars.varmap(), &path, DType::F32).unwrap();
-    let loaded = AveryModel::load(&ModelConfig::avery_tiny(), &[path.clone()], &Device::Cpu).unwrap();
+    let loaded = AveryModel::load(&ModelConfig::avery_tiny(), std::slice::from_ref(&path), &Device::Cpu).unwrap();
     let img = frame();
     let x = model.insight_pixels(&img).unwrap();
     let e1 = model.image_encoder().forward(&x).unwrap();

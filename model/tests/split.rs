@@ -1,6 +1,6 @@
 //! The split is exact: for every block k, tail(head(x, k), k) equals the unsplit encoder.
 
-use avery_model::weights::SeededVarMap;
+use avery_model::weights::{seeded_inference, SeededVarMap};
 use avery_model::{ImageEncoder, ImageEncoderConfig};
 use candle_core::{Device, Tensor};
 
@@ -14,8 +14,7 @@ fn max_abs(a: &Tensor) -> f32 {
 
 fn check_every_split(cfg: &ImageEncoderConfig, seed: u64, batch: usize) {
     let dev = Device::Cpu;
-    let vars = SeededVarMap::new(seed);
-    let enc = ImageEncoder::new(cfg, vars.builder(&dev).pp("image_encoder")).unwrap();
+    let enc = seeded_inference(seed, &dev, |vb| ImageEncoder::new(cfg, vb.pp("image_encoder"))).unwrap();
     let s = cfg.img_size;
     let x = Tensor::randn(0f32, 1f32, (batch, 3, s, s), &dev).unwrap();
     let full = enc.forward(&x).unwrap();
