@@ -16,11 +16,16 @@ pub struct InferArgs {
     /// The operator's prompt.
     #[arg(long)]
     prompt: String,
-    /// Weights (safetensors). Default: the shipped built-in weights.
+    /// Weights (safetensors); repeat to merge files (e.g. an official SAM file and a CLIP file).
+    /// Default: the shipped built-in weights.
     #[arg(long)]
-    weights: Option<PathBuf>,
+    weights: Vec<PathBuf>,
+    /// Fill tensors the weights lack (e.g. the reasoner next to official SAM/CLIP files) with
+    /// seeded random values instead of refusing; the filled parts are listed.
+    #[arg(long)]
+    allow_missing: bool,
     /// Run with seeded random weights instead (to check the plumbing; answers are meaningless).
-    #[arg(long, conflicts_with = "weights")]
+    #[arg(long, conflicts_with_all = ["weights", "allow_missing"])]
     random_weights: bool,
     /// Model configuration.
     #[arg(long, default_value = "avery-tiny")]
@@ -53,17 +58,23 @@ fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
         tracing::warn!("running with seeded random weights: answers and masks are meaningless");
         return Ok(avery_model::weights::seeded_inference(0, device, |vb| AveryModel::new(&config, vb))?);
     }
-    let path = match &args.weights {
-        Some(p) => p.clone(),
-        None => avery_model::default_weights_path(&config.name),
-    };
-    if !path.exists() {
+    let paths = if args.weights.is_empty() { vec![avery_model::default_weights_path(&config.name)] } else { args.weights.clone() };
+    if let Some(p) = paths.iter().find(|p| !p.exists()) {
         bail!(
             "no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline",
-            path.display()
+            p.display()
         );
     }
-    Ok(AveryModel::load(&config, &[path], device)?)
+    if args.allow_missing {
+        let (model, filled) = AveryModel::load_partial(&config, &paths, device, 0)?;
+        if !filled.is_empty() {
+            let mut parts: Vec<&str> = filled.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+            parts.dedup();
+            tracing::warn!(tensors = filled.len(), parts = ?parts, "not in the weights: filled with seeded random values (untrained)");
+        }
+        return Ok(model);
+    }
+    Ok(AveryModel::load(&config, &paths, device)?)
 }
 
 /// Runs `avery infer`.

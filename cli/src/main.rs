@@ -3,7 +3,9 @@
 
 mod bench;
 mod data;
+mod eval;
 mod infer;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -23,6 +25,10 @@ enum Command {
     },
     /// Run the split model on one image: a mask overlay for an Insight request, a text answer for a Context question.
     Infer(infer::InferArgs),
+    /// Score weights on a slice of a flood-synth split (gIoU, cIoU, Average IoU, answer accuracy).
+    Eval(eval::EvalArgs),
+    /// Train the built-in model on flood-synth (seeded, resumable).
+    Train(train::TrainArgs),
     /// Benchmarks (ratios measured in one run; not tests).
     Bench {
         #[command(subcommand)]
@@ -40,6 +46,8 @@ fn main() -> std::process::ExitCode {
     let result = match cli.command {
         Command::Data { command } => data::run(command),
         Command::Infer(args) => infer::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Train(args) => train::run(args),
         Command::Bench { command } => bench::run(command),
     };
     match result {

@@ -28,7 +28,7 @@ pub struct ContextFeatures {
 
 #[derive(Debug, Clone)]
 struct OwnClip {
-    patch_embedding: candle_nn::Conv2d,
+    patch_embedding: nn::PatchEmbed,
     class_embedding: Tensor,
     position_embedding: Tensor,
     pre_layrnorm: LayerNorm,
@@ -39,9 +39,7 @@ struct OwnClip {
 impl OwnClip {
     fn new(cfg: &ContextEncoderConfig, vb: VarBuilder) -> Result<Self> {
         let emb = vb.pp("embeddings");
-        let conv = candle_nn::Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
-        let patch_embedding =
-            candle_nn::conv2d_no_bias(3, cfg.embed_dim, cfg.patch_size, conv, emb.pp("patch_embedding"))?;
+        let patch_embedding = nn::PatchEmbed::new(3, cfg.embed_dim, cfg.patch_size, false, emb.pp("patch_embedding"))?;
         let class_embedding = emb.get_with_hints(cfg.embed_dim, "class_embedding", nn::EMBED_INIT)?;
         let position_embedding = emb
             .pp("position_embedding")
@@ -70,7 +68,7 @@ impl OwnClip {
 
     fn forward(&self, pixels: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let b = pixels.dim(0)?;
-        let patches = self.patch_embedding.forward(pixels)?.flatten_from(2)?.transpose(1, 2)?;
+        let patches = self.patch_embedding.forward(pixels)?.flatten(1, 2)?;
         let d = patches.dim(2)?;
         let cls = self.class_embedding.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
         let xs = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;

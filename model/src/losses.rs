@@ -60,18 +60,19 @@ fn nll(log_probs: &Tensor, target: &Tensor) -> candle_core::Result<Tensor> {
     log_probs.contiguous()?.gather(&target.contiguous()?.unsqueeze(1)?, 1)?.squeeze(1)?.neg()
 }
 
-/// Cross-entropy over every categorical head plus BCE over the bit heads. Parse heads and the
-/// intent head are trained on every prompt; value heads only on Context questions.
+/// Cross-entropy over every categorical head plus BCE over the bit heads. The intent head and
+/// the subject/colour/region parse heads are trained on every prompt; the question kind and the
+/// value heads only on Context questions (`has_answer`).
 pub fn answer_loss(layout: &AnswerLayout, logits: &Tensor, t: &AnswerTargets) -> candle_core::Result<Tensor> {
     let r = layout.ranges();
     let ls = |range: (usize, usize)| crate::reasoner::head_log_softmax(logits, range);
     let mut total = nll(&ls(r.intent)?, &t.intent)?.mean_all()?;
-    for (i, range) in [r.kind, r.subject, r.colour, r.region].into_iter().enumerate() {
+    for (i, range) in [(1, r.subject), (2, r.colour), (3, r.region)] {
         total = (total + nll(&ls(range)?, &t.parse.narrow(1, i, 1)?.squeeze(1)?)?.mean_all()?)?;
     }
     let mask = &t.has_answer;
     let denom = (mask.sum_all()? + 1e-8)?;
-    let mut value = nll(&ls(r.count)?, &t.count)?;
+    let mut value = (nll(&ls(r.kind)?, &t.parse.narrow(1, 0, 1)?.squeeze(1)?)? + nll(&ls(r.count)?, &t.count)?)?;
     let per = layout.count;
     for i in 0..t.summary.dim(1)? {
         let range = (r.summary.0 + i * per, per);

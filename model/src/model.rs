@@ -87,6 +87,13 @@ impl AveryModel {
         Self::new(config, weights::builder_from(tensors, device))
     }
 
+    /// Loads what the files have (e.g. official SAM and CLIP checkpoints) and fills the parts
+    /// they lack with seeded random values, returning the filled names so callers can say so.
+    pub fn load_partial(config: &ModelConfig, paths: &[PathBuf], device: &Device, seed: u64) -> Result<(Self, Vec<String>)> {
+        let tensors = weights::read_checkpoints(paths, device)?;
+        weights::build_with_fallback(tensors, seed, device, |vb| Self::new(config, vb))
+    }
+
     /// Every tensor name and shape the configuration needs.
     pub fn manifest(config: &ModelConfig) -> Result<std::collections::BTreeMap<String, Vec<usize>>> {
         weights::manifest(|vb| Self::new(config, vb))

@@ -64,8 +64,46 @@ impl Module for LayerNorm2d {
 }
 
 /// Numerically stable softmax over the last dimension, with a backward pass.
+///
+/// One fused pass forward and `y * (g - sum(g * y))` backward: the composed softmax's backward
+/// is ten times slower and dominated training time.
 pub fn softmax_last(xs: &Tensor) -> candle_core::Result<Tensor> {
-    candle_nn::ops::softmax(xs, D::Minus1)
+    if xs.dtype() != DType::F32 {
+        return candle_nn::ops::softmax(xs, D::Minus1);
+    }
+    xs.contiguous()?.apply_op1(SoftmaxLast)
+}
+
+struct SoftmaxLast;
+
+impl candle_core::CustomOp1 for SoftmaxLast {
+    fn name(&self) -> &'static str {
+        "avery-softmax-last"
+    }
+
+    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let src = storage.as_slice::<f32>()?;
+        let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("softmax input must be contiguous".into()))?;
+        let src = &src[start..end];
+        let dim = *layout.dims().last().unwrap_or(&1);
+        let mut dst = vec![0f32; src.len()];
+        for (row, out) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let mut sum = 0f32;
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o = (v - max).exp();
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            out.iter_mut().for_each(|o| *o *= inv);
+        }
+        Ok((candle_core::CpuStorage::F32(dst), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        let dot = (grad_res * res)?.sum_keepdim(D::Minus1)?;
+        Ok(Some((res * grad_res.broadcast_sub(&dot)?)?))
+    }
 }
 
 /// CLIP's `quick_gelu`: `x * sigmoid(1.702 x)`.
@@ -203,4 +241,89 @@ pub fn key_padding_bias(mask: &Tensor) -> candle_core::Result<Tensor> {
     let (b, l) = mask.dims2()?;
     let m = mask.to_dtype(DType::F32)?;
     ((m - 1.0)? * 1e9)?.reshape((b, 1, 1, l))
+}
+
+/// A patch embedding: a conv whose kernel equals its stride, computed as unfold + matmul.
+/// Same weights (`weight [C, 3, p, p]`, optional `bias [C]`) and same result as the conv, but its
+/// backward pass is a matmul (candle's strided-conv backward is very slow on CPU).
+#[derive(Debug, Clone)]
+pub struct PatchEmbed {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    patch: usize,
+}
+
+impl PatchEmbed {
+    /// `in_ch -> out_ch` over `patch x patch` patches; `bias` as in the checkpoint.
+    pub fn new(in_ch: usize, out_ch: usize, patch: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+        let fan_in = (in_ch * patch * patch) as f64;
+        let bound = 1.0 / fan_in.sqrt();
+        let weight = vb.get_with_hints((out_ch, in_ch, patch, patch), "weight", Init::Uniform { lo: -bound, up: bound })?;
+        let bias = if bias { Some(vb.get_with_hints(out_ch, "bias", Init::Uniform { lo: -bound, up: bound })?) } else { None };
+        Ok(Self { weight, bias, patch })
+    }
+
+    /// `[B, C_in, H, W]` -> `[B, H/p, W/p, C_out]` (channels last).
+    pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, c, h, w) = xs.dims4()?;
+        let p = self.patch;
+        let (gh, gw) = (h / p, w / p);
+        let out = self.weight.dim(0)?;
+        let patches = xs
+            .reshape((b, c, gh, p, gw, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b * gh * gw, c * p * p))?;
+        let w = self.weight.reshape((out, c * p * p))?;
+        let mut y = patches.matmul(&w.t()?)?;
+        if let Some(bias) = &self.bias {
+            y = y.broadcast_add(bias)?;
+        }
+        y.reshape((b, gh, gw, out))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    }
+
+    #[test]
+    fn fused_softmax_matches_the_composed_one_forward_and_backward() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0f32, 3f32, (3, 5, 7), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1f32, (3, 5, 7), &dev).unwrap();
+        let ours = softmax_last(x.as_tensor()).unwrap();
+        let reference = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
+        assert!(max_diff(&ours, &reference) < 1e-6);
+        let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (reference * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
+    }
+
+    #[test]
+    fn patch_embed_equals_the_strided_conv() {
+        let dev = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
+        let pe = PatchEmbed::new(3, 6, 4, true, vb.pp("p")).unwrap();
+        let x = Tensor::randn(0f32, 1f32, (2, 3, 8, 12), &dev).unwrap();
+        let conv = candle_nn::Conv2d::new(pe.weight.clone(), pe.bias.clone(), candle_nn::Conv2dConfig { stride: 4, ..Default::default() });
+        let want = conv.forward(&x).unwrap().permute((0, 2, 3, 1)).unwrap();
+        assert!(max_diff(&pe.forward(&x).unwrap(), &want) < 1e-5);
+    }
+
+    #[test]
+    fn bilinear_resize_keeps_constants_and_matches_align_corners_false() {
+        let dev = Device::Cpu;
+        let c = Tensor::ones((1, 2, 4, 4), DType::F32, &dev).unwrap();
+        let r = resize_bilinear(&c, 8, 6).unwrap();
+        assert_eq!(r.dims(), &[1, 2, 8, 6]);
+        assert!(max_diff(&r, &Tensor::ones((1, 2, 8, 6), DType::F32, &dev).unwrap()) < 1e-6);
+        // 2 -> 4 with align_corners=False: [a, b] -> [a, 0.75a + 0.25b, 0.25a + 0.75b, b].
+        let m = interpolation_matrix(2, 4, &dev).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(m, vec![vec![1.0, 0.0], vec![0.75, 0.25], vec![0.25, 0.75], vec![0.0, 1.0]]);
+    }
 }

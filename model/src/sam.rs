@@ -107,7 +107,8 @@ fn add_decomposed_rel_pos(
         .reshape((h, b * w, dim))?
         .matmul(&r_h.transpose(1, 2)?.contiguous()?)?
         .reshape((h, b, w, h))?
-        .permute((1, 0, 2, 3))?;
+        .permute((1, 0, 2, 3))?
+        .contiguous()?;
     // einsum("bhwc,wkc->bhwk"), batched over the column index w.
     let rel_w = r_q
         .permute((2, 0, 1, 3))?
@@ -115,11 +116,26 @@ fn add_decomposed_rel_pos(
         .reshape((w, b * h, dim))?
         .matmul(&r_w.transpose(1, 2)?.contiguous()?)?
         .reshape((w, b, h, w))?
-        .permute((1, 2, 0, 3))?;
-    attn.reshape((b, h, w, h, w))?
-        .broadcast_add(&rel_h.unsqueeze(4)?)?
-        .broadcast_add(&rel_w.unsqueeze(3)?)?
-        .reshape((b, h * w, h * w))
+        .permute((1, 2, 0, 3))?
+        .contiguous()?;
+    // attn[b, q, (kh, kw)] += rel_h[b, q, kh] + rel_w[b, q, kw], written as matmuls with 0/1
+    // expansion matrices: exact, and its backward is a matmul rather than a broadcast reduction.
+    let (eh, ew) = expansion_matrices(h, w, q.device())?;
+    let bias = (rel_h.reshape((b, h * w, h))?.broadcast_matmul(&eh)? + rel_w.reshape((b, h * w, w))?.broadcast_matmul(&ew)?)?;
+    attn + bias
+}
+
+/// `E_h [h, h*w]` with `E_h[i, i*w + j] = 1` and `E_w [w, h*w]` with `E_w[j, i*w + j] = 1`.
+fn expansion_matrices(h: usize, w: usize, device: &candle_core::Device) -> candle_core::Result<(Tensor, Tensor)> {
+    let mut eh = vec![0f32; h * h * w];
+    let mut ew = vec![0f32; w * h * w];
+    for i in 0..h {
+        for j in 0..w {
+            eh[i * h * w + i * w + j] = 1.0;
+            ew[j * h * w + i * w + j] = 1.0;
+        }
+    }
+    Ok((Tensor::from_vec(eh, (h, h * w), device)?, Tensor::from_vec(ew, (w, h * w), device)?))
 }
 
 #[derive(Debug, Clone)]
@@ -206,7 +222,7 @@ fn window_unpartition(
 #[derive(Debug, Clone)]
 pub struct ImageEncoder {
     cfg: ImageEncoderConfig,
-    patch_embed: candle_nn::Conv2d,
+    patch_embed: nn::PatchEmbed,
     pos_embed: Tensor,
     blocks: Vec<Block>,
     neck_conv1: candle_nn::Conv2d,
@@ -218,8 +234,7 @@ pub struct ImageEncoder {
 impl ImageEncoder {
     /// Builds the encoder from `vb` (official SAM names relative to it).
     pub fn new(cfg: &ImageEncoderConfig, vb: VarBuilder) -> Result<Self> {
-        let conv = candle_nn::Conv2dConfig { stride: cfg.patch_size, ..Default::default() };
-        let patch_embed = candle_nn::conv2d(3, cfg.embed_dim, cfg.patch_size, conv, vb.pp("patch_embed").pp("proj"))?;
+        let patch_embed = nn::PatchEmbed::new(3, cfg.embed_dim, cfg.patch_size, true, vb.pp("patch_embed").pp("proj"))?;
         let g = cfg.grid();
         let pos_embed = vb.get_with_hints((1, g, g, cfg.embed_dim), "pos_embed", nn::EMBED_INIT)?;
         let blocks = (0..cfg.depth)
@@ -273,7 +288,7 @@ impl ImageEncoder {
     }
 
     fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
-        self.patch_embed.forward(pixels)?.permute((0, 2, 3, 1))?.broadcast_add(&self.pos_embed)
+        self.patch_embed.forward(pixels)?.broadcast_add(&self.pos_embed)
     }
 
     fn neck(&self, xs: &Tensor) -> candle_core::Result<Tensor> {

@@ -188,6 +188,53 @@ pub fn check_against(expected: &BTreeMap<String, Vec<usize>>, tensors: &HashMap<
     Err(Error::Config(format!("checkpoint does not match the configuration ({n} problems): {}", problems.join("; "))))
 }
 
+/// Loaded tensors first; anything missing gets seeded random values (plain tensors) and its
+/// name recorded. For running official SAM + CLIP checkpoints with parts that have no public
+/// weights (reasoner, text encoder, bottlenecks).
+#[derive(Clone)]
+struct Fallback {
+    tensors: Arc<HashMap<String, Tensor>>,
+    seed: u64,
+    missing: Arc<Mutex<Vec<String>>>,
+}
+
+impl SimpleBackend for Fallback {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if let Some(t) = self.tensors.get(name) {
+            if t.shape() != &s {
+                candle_core::bail!("{name}: shape {:?} in the checkpoint, expected {s:?}", t.dims());
+            }
+            return t.to_dtype(dtype)?.to_device(dev);
+        }
+        if let Ok(mut m) = self.missing.lock() {
+            m.push(name.to_string());
+        }
+        Tensor::from_vec(seeded_values(h, &s, self.seed, name), s, dev)?.to_dtype(dtype)
+    }
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.tensors.get(name).ok_or_else(|| candle_core::Error::CannotFindTensor { path: name.to_string() })?.to_dtype(dtype)?.to_device(dev)
+    }
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+}
+
+/// Builds `T` from loaded tensors, filling whatever they lack with seeded random values.
+/// Returns the names that were filled (empty when the checkpoint was complete).
+pub fn build_with_fallback<T>(
+    tensors: HashMap<String, Tensor>,
+    seed: u64,
+    device: &Device,
+    build: impl FnOnce(VarBuilder<'static>) -> Result<T>,
+) -> Result<(T, Vec<String>)> {
+    let backend = Fallback { tensors: Arc::new(tensors), seed, missing: Arc::default() };
+    let vb = VarBuilder::from_backend(Box::new(backend.clone()), DType::F32, device.clone());
+    let built = build(vb)?;
+    let mut missing = backend.missing.lock().map_err(|_| Error::Config("lock poisoned".into()))?.clone();
+    missing.sort();
+    Ok((built, missing))
+}
+
 /// A strict `VarBuilder` over loaded tensors (converted to f32).
 pub fn builder_from(tensors: HashMap<String, Tensor>, device: &Device) -> VarBuilder<'static> {
     VarBuilder::from_tensors(tensors, DType::F32, device)

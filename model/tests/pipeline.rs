@@ -95,3 +95,28 @@ fn weights_round_trip_through_safetensors() {
     assert!(err.contains("image_encoder.blocks.4"), "{err}");
     let _ = Tensor::zeros(1, DType::F32, &Device::Cpu);
 }
+
+#[test]
+fn partial_checkpoints_load_with_the_rest_filled_and_named() {
+    // As with official SAM + CLIP files: the encoders are present, the reasoner is not.
+    let (model, vars) = tiny(13);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("encoders.safetensors");
+    let data = vars.varmap().data().lock().unwrap();
+    let encoders: std::collections::HashMap<String, Tensor> = data
+        .iter()
+        .filter(|(k, _)| k.starts_with("image_encoder.") || k.starts_with("vision_model.") || k.starts_with("visual_projection."))
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    drop(data);
+    candle_core::safetensors::save(&encoders, &path).unwrap();
+    assert!(AveryModel::load(&ModelConfig::avery_tiny(), std::slice::from_ref(&path), &Device::Cpu).is_err());
+    let (partial, filled) = AveryModel::load_partial(&ModelConfig::avery_tiny(), &[path], &Device::Cpu, 0).unwrap();
+    assert!(!filled.is_empty());
+    assert!(filled.iter().any(|n| n.starts_with("reasoner.")));
+    assert!(filled.iter().all(|n| !encoders.contains_key(n)), "a present tensor was refilled");
+    let x = model.insight_pixels(&frame()).unwrap();
+    let a = model.image_encoder().forward(&x).unwrap();
+    let b = partial.image_encoder().forward(&x).unwrap();
+    assert_eq!((a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+}

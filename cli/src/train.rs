@@ -1,0 +1,115 @@
+//! `avery train`: trains the built-in model (seeded, resumable) with progress bars.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use avery_model::ModelConfig;
+use avery_train::{Progress, TrainConfig};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Flags of `avery train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Run folder: checkpoints, final weights and the report (resumes if it holds a checkpoint).
+    #[arg(long, default_value = "target/avery-train")]
+    out: PathBuf,
+    /// Model configuration.
+    #[arg(long, default_value = "avery-tiny")]
+    config: String,
+    /// Seed of initialisation and data.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Scenes per batch.
+    #[arg(long, default_value_t = TrainConfig::default().batch)]
+    batch: usize,
+    /// Stage-0 (end-to-end) steps.
+    #[arg(long, default_value_t = TrainConfig::default().stage0_steps)]
+    stage0_steps: u64,
+    /// Bottleneck distillation steps per tier.
+    #[arg(long, default_value_t = TrainConfig::default().distill_steps)]
+    distill_steps: u64,
+    /// Bottleneck-decoder fine-tuning steps per tier.
+    #[arg(long, default_value_t = TrainConfig::default().finetune_steps)]
+    finetune_steps: u64,
+    /// Peak learning rate of stage 0.
+    #[arg(long, default_value_t = TrainConfig::default().lr)]
+    lr: f64,
+    /// Validation scenes scored at the end.
+    #[arg(long, default_value_t = TrainConfig::default().eval_scenes)]
+    eval_scenes: usize,
+    /// Print the final report as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+struct Bars {
+    bar: std::cell::RefCell<Option<ProgressBar>>,
+    smoothed: std::cell::Cell<f32>,
+}
+
+impl Progress for Bars {
+    fn phase(&self, name: &str, done: u64, total: u64) {
+        let bar = ProgressBar::new(total).with_position(done).with_message(name.to_string());
+        bar.set_style(
+            ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {prefix}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar())
+                .progress_chars("=> "),
+        );
+        tracing::info!(phase = name, done, total, "phase");
+        self.smoothed.set(f32::NAN);
+        *self.bar.borrow_mut() = Some(bar);
+    }
+    fn step(&self, loss: f32) {
+        let s = self.smoothed.get();
+        let s = if s.is_nan() { loss } else { 0.95 * s + 0.05 * loss };
+        self.smoothed.set(s);
+        if let Some(bar) = self.bar.borrow().as_ref() {
+            bar.set_prefix(format!("loss {s:.4}"));
+            bar.inc(1);
+            if bar.position() % 100 == 0 {
+                tracing::info!(step = bar.position(), loss = s, "training");
+            }
+        }
+    }
+    fn finish_phase(&self) {
+        if let Some(bar) = self.bar.borrow_mut().take() {
+            bar.finish();
+        }
+    }
+}
+
+/// Runs `avery train`.
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let model = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?}", args.config))?;
+    if args.batch == 0 {
+        anyhow::bail!("--batch must be at least 1");
+    }
+    let cfg = TrainConfig {
+        seed: args.seed,
+        batch: args.batch,
+        stage0_steps: args.stage0_steps,
+        distill_steps: args.distill_steps,
+        finetune_steps: args.finetune_steps,
+        lr: args.lr,
+        eval_scenes: args.eval_scenes,
+        ..TrainConfig::default()
+    };
+    let bars = Bars { bar: Default::default(), smoothed: std::cell::Cell::new(f32::NAN) };
+    let report = avery_train::train(&model, &cfg, &args.out, &bars)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        let e = &report.eval;
+        println!("weights: {}", report.weights.display());
+        println!(
+            "val ({} scenes): uncompressed Average IoU {:.4} (gIoU {:.4}, cIoU {:.4}); answer accuracy {:.4} over {}; intent accuracy {:.4}",
+            e.scenes, e.uncompressed.avg_iou, e.uncompressed.giou, e.uncompressed.ciou, e.answer_accuracy, e.answer_questions, e.intent_accuracy
+        );
+        for t in &e.tiers {
+            println!("  {:<16} r={:.2} Average IoU {:.4}, {:.0} B per latent", t.name, t.ratio, t.scores.avg_iou, t.latent_bytes_mean);
+        }
+        println!("{:.0} s", report.seconds);
+    }
+    Ok(())
+}

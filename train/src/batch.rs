@@ -1,0 +1,125 @@
+//! Training batches drawn from flood-synth's train split: one Insight request and one Context
+//! question per scene, as tensors.
+
+use avery_model::losses::AnswerTargets;
+use avery_model::{clip_pixels, sam_pixels, ModelConfig};
+use candle_core::{DType, Device, Tensor};
+use flood_synth::{scene_seed, ContextAnswer, Query, Scene, SceneConfig, Split};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// One batch of `B` scenes: `B` Insight rows then `B` Context rows of prompts.
+pub struct Batch {
+    /// `[B, 3, S, S]` Insight encoder input.
+    pub pixels: Tensor,
+    /// `[B, 3, s, s]` Context encoder input.
+    pub context_pixels: Tensor,
+    /// `2B` prompts: Insight requests first, then Context questions.
+    pub prompts: Vec<String>,
+    /// `[B, S, S]` 0/1 targets of the Insight requests.
+    pub targets: Tensor,
+    /// `[B, S, S]` 1 where a pixel is scored.
+    pub valid: Tensor,
+    /// Answer-head targets for the `2B` prompts.
+    pub answers: AnswerTargets,
+}
+
+fn colour_class(q: &Query) -> u32 {
+    q.roof_colour.map_or(0, |c| c.index() as u32 + 1)
+}
+
+fn region_class(q: &Query) -> u32 {
+    q.region.map_or(0, |r| r.index() as u32 + 1)
+}
+
+struct Rows {
+    intent: Vec<u32>,
+    parse: Vec<u32>,
+    count: Vec<u32>,
+    bits: Vec<f32>,
+    summary: Vec<u32>,
+    has_answer: Vec<f32>,
+}
+
+impl Rows {
+    fn new() -> Self {
+        Self { intent: vec![], parse: vec![], count: vec![], bits: vec![], summary: vec![], has_answer: vec![] }
+    }
+
+    fn push(&mut self, insight: bool, query: &Query, answer: Option<&ContextAnswer>) {
+        self.intent.push(insight as u32);
+        let kind = answer.map_or(0, |a| a.kind.index() as u32);
+        self.parse.extend([kind, query.subject.index() as u32, colour_class(query), region_class(query)]);
+        match answer {
+            Some(a) => {
+                self.count.push(a.count as u32);
+                self.bits.extend(a.quadrants.iter().chain(&a.roof_colours).map(|&b| b as u8 as f32));
+                self.summary.extend(a.summary.iter().map(|&c| c as u32));
+                self.has_answer.push(1.0);
+            }
+            None => {
+                self.count.push(0);
+                self.bits.extend([0.0; 9]);
+                self.summary.extend([0; 4]);
+                self.has_answer.push(0.0);
+            }
+        }
+    }
+
+    fn tensors(self, device: &Device) -> candle_core::Result<AnswerTargets> {
+        let n = self.intent.len();
+        Ok(AnswerTargets {
+            intent: Tensor::from_vec(self.intent, n, device)?,
+            parse: Tensor::from_vec(self.parse, (n, 4), device)?,
+            count: Tensor::from_vec(self.count, n, device)?,
+            bits: Tensor::from_vec(self.bits, (n, 9), device)?,
+            summary: Tensor::from_vec(self.summary, (n, 4), device)?,
+            has_answer: Tensor::from_vec(self.has_answer, n, device)?,
+        })
+    }
+}
+
+/// Draws batch number `step` deterministically from the train split of `base_seed`.
+pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step: u64, batch: usize, device: &Device) -> candle_core::Result<Batch> {
+    let s = model.image.img_size;
+    let scene_cfg = SceneConfig { width: s as u32, height: s as u32 };
+    let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let (mut pixels, mut context_pixels, mut targets, mut valid) = (vec![], vec![], vec![], vec![]);
+    let (mut insight_prompts, mut context_prompts) = (vec![], vec![]);
+    let (mut insight_rows, mut context_rows) = (Rows::new(), Rows::new());
+    let mut index = step.wrapping_mul(batch as u64);
+    while pixels.len() < batch {
+        let scene = Scene::generate(scene_seed(Split::Train, base_seed, index % train_scenes.max(1)), &scene_cfg);
+        index += 1;
+        let (requests, questions) = (scene.insight_requests(), scene.context_questions());
+        if requests.is_empty() || questions.is_empty() {
+            continue;
+        }
+        let r = &requests[rng.random_range(0..requests.len())];
+        let q = &questions[rng.random_range(0..questions.len())];
+        pixels.push(sam_pixels(&scene.image, s, device)?);
+        context_pixels.push(clip_pixels(&scene.image, model.context.image_size, device)?);
+        targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
+        valid.push(Tensor::from_vec(r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
+        insight_prompts.push(r.prompt.clone());
+        context_prompts.push(q.prompt.clone());
+        insight_rows.push(true, &r.query, None);
+        context_rows.push(false, &q.answer.query, Some(&q.answer));
+    }
+    let mut rows = insight_rows;
+    rows.intent.extend(context_rows.intent);
+    rows.parse.extend(context_rows.parse);
+    rows.count.extend(context_rows.count);
+    rows.bits.extend(context_rows.bits);
+    rows.summary.extend(context_rows.summary);
+    rows.has_answer.extend(context_rows.has_answer);
+    insight_prompts.extend(context_prompts);
+    Ok(Batch {
+        pixels: Tensor::cat(&pixels, 0)?,
+        context_pixels: Tensor::cat(&context_pixels, 0)?,
+        prompts: insight_prompts,
+        targets: Tensor::cat(&targets, 0)?.to_dtype(DType::F32)?,
+        valid: Tensor::cat(&valid, 0)?,
+        answers: rows.tensors(device)?,
+    })
+}

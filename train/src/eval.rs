@@ -1,0 +1,150 @@
+//! Evaluation on flood-synth's validation split, scored as LISA does: the numbers that go in the
+//! model card and, later, the LUT.
+
+use avery_model::metrics::{AnswerMeter, SegmentationMeter};
+use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantizedLatent};
+use candle_core::{DType, IndexOp, Tensor};
+use flood_synth::{scene_seed, Scene, SceneConfig, Split};
+use serde::{Deserialize, Serialize};
+
+/// gIoU, cIoU and their mean over a set of Insight requests.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SegScores {
+    /// Mean per-sample IoU.
+    pub giou: f64,
+    /// Cumulative IoU.
+    pub ciou: f64,
+    /// Mean of the two (the paper's accuracy figure).
+    pub avg_iou: f64,
+    /// Requests scored.
+    pub samples: u64,
+}
+
+impl From<&SegmentationMeter> for SegScores {
+    fn from(m: &SegmentationMeter) -> Self {
+        Self { giou: m.giou(), ciou: m.ciou(), avg_iou: m.average_iou(), samples: m.samples() }
+    }
+}
+
+/// One tier's scores and the size of what it sends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TierScores {
+    /// Tier name.
+    pub name: String,
+    /// Compression ratio.
+    pub ratio: f64,
+    /// Mask quality through this tier's bottleneck.
+    pub scores: SegScores,
+    /// Mean bytes of the quantized latent on the wire.
+    pub latent_bytes_mean: f64,
+    /// Largest.
+    pub latent_bytes_max: usize,
+}
+
+/// Everything measured on a validation slice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Split and slice.
+    pub split: Split,
+    /// Base seed of the split.
+    pub base_seed: u64,
+    /// Scenes evaluated (indices `0..scenes`).
+    pub scenes: usize,
+    /// Masks from the uncompressed split activation.
+    pub uncompressed: SegScores,
+    /// Masks through each tier.
+    pub tiers: Vec<TierScores>,
+    /// Context answers right on their key facts.
+    pub answer_accuracy: f64,
+    /// Context questions scored.
+    pub answer_questions: u64,
+    /// Prompts whose Context/Insight level the model read right.
+    pub intent_accuracy: f64,
+}
+
+fn repeat_rows(t: &Tensor, n: usize) -> candle_core::Result<Tensor> {
+    let mut dims = t.dims().to_vec();
+    dims[0] = n;
+    t.broadcast_as(dims)?.contiguous()
+}
+
+fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
+    let n = seg.dim(0)?;
+    let (logits, _) = model.mask_logits(&repeat_rows(embedding, n)?, seg)?;
+    let bin = logits.gt(0.0)?.to_dtype(DType::U8)?;
+    (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
+}
+
+/// Scores `model` on scenes `0..scenes` of `split` (all their requests and questions).
+pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize, with_tiers: bool) -> avery_model::Result<EvalReport> {
+    let cfg = model.config();
+    let s = cfg.image.img_size as u32;
+    let k = cfg.split_block;
+    let tiers: Vec<_> = if with_tiers { cfg.tiers.clone() } else { vec![] };
+    let mut full = SegmentationMeter::new();
+    let mut per_tier: Vec<(SegmentationMeter, u64, usize, u64)> = tiers.iter().map(|_| (SegmentationMeter::new(), 0, 0, 0)).collect();
+    let mut answers = AnswerMeter::new();
+    let (mut intent_ok, mut intent_total) = (0u64, 0u64);
+    for index in 0..scenes as u64 {
+        let scene = Scene::generate(scene_seed(split, base_seed, index), &SceneConfig { width: s, height: s });
+        let ctx = model.context_features(&scene.image)?;
+        let requests = scene.insight_requests();
+        let questions = scene.context_questions();
+        let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
+            Ok(ContextFeatures { pooled: repeat_rows(&ctx.pooled, n)?, tokens: repeat_rows(&ctx.tokens, n)? })
+        };
+        if !questions.is_empty() {
+            let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
+            let out = model.reason(&prompts, &repeat(prompts.len())?)?;
+            for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &out.answer_logits)?) {
+                answers.push(&d.answer, &q.answer);
+                intent_ok += (!d.wants_mask) as u64;
+                intent_total += 1;
+            }
+        }
+        if requests.is_empty() {
+            continue;
+        }
+        let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
+        let out = model.reason(&prompts, &repeat(prompts.len())?)?;
+        for d in decode_answers(&model.reasoner().layout(), &out.answer_logits)? {
+            intent_ok += d.wants_mask as u64;
+            intent_total += 1;
+        }
+        let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+        let embedding = model.image_encoder().tail(&act, k)?;
+        for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+            full.push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+        }
+        for (t, (meter, bytes, max, latents)) in tiers.iter().zip(per_tier.iter_mut()) {
+            let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
+            *bytes += latent.wire_len() as u64;
+            *latents += 1;
+            *max = (*max).max(latent.wire_len());
+            let embedding = model.insight_tail(&latent, &t.name)?;
+            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+                meter.push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+            }
+        }
+    }
+    Ok(EvalReport {
+        split,
+        base_seed,
+        scenes,
+        uncompressed: (&full).into(),
+        tiers: tiers
+            .iter()
+            .zip(per_tier)
+            .map(|(t, (m, bytes, max, latents))| TierScores {
+                name: t.name.clone(),
+                ratio: t.ratio,
+                scores: (&m).into(),
+                latent_bytes_mean: bytes as f64 / latents.max(1) as f64,
+                latent_bytes_max: max,
+            })
+            .collect(),
+        answer_accuracy: answers.accuracy(),
+        answer_questions: answers.total(),
+        intent_accuracy: if intent_total == 0 { 0.0 } else { intent_ok as f64 / intent_total as f64 },
+    })
+}

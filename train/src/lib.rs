@@ -1,0 +1,354 @@
+//! Trains the built-in model on flood-synth, seeded and resumable, on CPU.
+//!
+//! Phases run in order and each is checkpointed: stage 0 trains everything but the bottlenecks
+//! end to end (LISA's mask loss plus the answer loss); then, per tier (BottleFit), the tier's
+//! bottleneck is distilled with the rest frozen (MSE to the uncompressed split activation and
+//! to the image embedding the unsplit tail gives), and its decoder is fine-tuned on the task loss
+//! with the bottleneck encoder and the rest frozen. The tail stays shared by every tier.
+
+mod batch;
+mod eval;
+mod optim;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use avery_model::losses::{answer_loss, mask_loss};
+use avery_model::weights::{self, SeededVarMap};
+use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ContextFeatures, ModelConfig};
+use candle_core::{DType, Device, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+pub use batch::{train_batch, Batch};
+pub use eval::{evaluate, EvalReport, SegScores, TierScores};
+pub use optim::{learning_rate, AdamW};
+
+/// Errors of training.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The model failed.
+    #[error(transparent)]
+    Model(#[from] avery_model::Error),
+    /// A tensor op failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    /// Reading or writing the run folder failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A checkpoint belongs to another configuration.
+    #[error("cannot resume from {0}: it was written with a different training configuration (delete it or use the same flags)")]
+    Mismatch(PathBuf),
+    /// The loss stopped being a number.
+    #[error("loss became {loss} at phase {phase} step {step}: lower the learning rate")]
+    Diverged {
+        /// Phase name.
+        phase: String,
+        /// Step.
+        step: u64,
+        /// The value.
+        loss: f32,
+    },
+}
+
+/// Result of training.
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Hyper-parameters of a run. Part of the checkpoint: a resumed run must use the same.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Seed of initialisation and data order; also the train split's base seed.
+    pub seed: u64,
+    /// Scenes per batch.
+    pub batch: usize,
+    /// Stage-0 steps.
+    pub stage0_steps: u64,
+    /// Bottleneck distillation steps per tier.
+    pub distill_steps: u64,
+    /// Bottleneck-decoder fine-tuning steps per tier.
+    pub finetune_steps: u64,
+    /// Peak learning rate of stage 0.
+    pub lr: f64,
+    /// Peak learning rate of stage 1.
+    pub lr_bottleneck: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Warm-up steps of each phase (at most a tenth of it).
+    pub warmup: u64,
+    /// Size of the train split (scenes `0..train_scenes`).
+    pub train_scenes: u64,
+    /// Checkpoint every this many steps.
+    pub checkpoint_every: u64,
+    /// Validation scenes scored at the end.
+    pub eval_scenes: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            batch: 8,
+            stage0_steps: 3000,
+            distill_steps: 300,
+            finetune_steps: 200,
+            lr: 1e-3,
+            lr_bottleneck: 1e-3,
+            weight_decay: 0.01,
+            warmup: 100,
+            train_scenes: 50_000,
+            checkpoint_every: 250,
+            eval_scenes: 200,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Phase {
+    Stage0,
+    Distill(usize),
+    Finetune(usize),
+}
+
+impl Phase {
+    fn name(&self, cfg: &ModelConfig) -> String {
+        match self {
+            Phase::Stage0 => "stage0".into(),
+            Phase::Distill(t) => format!("distill-{}", cfg.tiers[*t].name),
+            Phase::Finetune(t) => format!("finetune-{}", cfg.tiers[*t].name),
+        }
+    }
+}
+
+fn phases(model: &ModelConfig) -> Vec<Phase> {
+    let mut p = vec![Phase::Stage0];
+    for t in 0..model.tiers.len() {
+        p.push(Phase::Distill(t));
+        p.push(Phase::Finetune(t));
+    }
+    p
+}
+
+/// Where a run stands; written next to the checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunState {
+    config: TrainConfig,
+    model: ModelConfig,
+    phase: usize,
+    step: u64,
+    optimizer_t: u64,
+    losses: Vec<(String, u64, f32)>,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// The hyper-parameters.
+    pub config: TrainConfig,
+    /// Final weights (f16 safetensors).
+    pub weights: PathBuf,
+    /// Scores of the final weights, as saved, on the validation slice.
+    pub eval: EvalReport,
+    /// Wall-clock seconds of this invocation.
+    pub seconds: f64,
+    /// Mean loss of the last 50 steps of each phase.
+    pub final_losses: Vec<(String, f32)>,
+}
+
+fn io<T>(path: &Path, r: std::io::Result<T>) -> Result<T> {
+    r.map_err(|source| Error::Io { path: path.to_path_buf(), source })
+}
+
+fn vars_where(vars: &SeededVarMap, keep: impl Fn(&str) -> bool) -> Vec<(String, Var)> {
+    let data = vars.varmap().data().lock().expect("var map lock");
+    let mut v: Vec<(String, Var)> = data.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(String, Var)> {
+    match phase {
+        Phase::Stage0 => vars_where(vars, |k| !k.starts_with("bottleneck.")),
+        Phase::Distill(t) => {
+            let p = format!("{}.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
+            vars_where(vars, |k| k.starts_with(&p))
+        }
+        Phase::Finetune(t) => {
+            let p = format!("{}.decoder.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
+            vars_where(vars, |k| k.starts_with(&p))
+        }
+    }
+}
+
+fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    (a - b)?.sqr()?.mean_all()
+}
+
+/// The loss of one batch in one phase.
+fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor> {
+    let cfg = model.config();
+    let k = cfg.split_block;
+    let enc = model.image_encoder();
+    let b = batch.pixels.dim(0)?;
+    let act = enc.head(&batch.pixels, k)?;
+    match phase {
+        Phase::Stage0 => {
+            let ctx = model.context_encoder().forward(&batch.context_pixels)?;
+            let both = ContextFeatures { pooled: Tensor::cat(&[&ctx.pooled, &ctx.pooled], 0)?, tokens: Tensor::cat(&[&ctx.tokens, &ctx.tokens], 0)? };
+            let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
+            let out = model.reason(&prompts, &both)?;
+            let embedding = enc.tail(&act, k)?;
+            let seg = out.seg_embedding.narrow(0, 0, b)?;
+            let (logits, iou_pred) = model.mask_logits(&embedding, &seg)?;
+            let mask = mask_loss(&logits, &batch.targets, &batch.valid)?;
+            let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
+            let iou_loss = mse(&iou_pred, &iou)?;
+            let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
+            Ok(((mask + answers)? + iou_loss)?)
+        }
+        Phase::Distill(t) => {
+            let bn = model.bottleneck(&cfg.tiers[*t].name)?;
+            let act = act.detach();
+            let teacher = enc.tail(&act, k)?.detach();
+            let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
+            let student = enc.tail(&restored, k)?;
+            Ok((mse(&restored, &act)? + mse(&student, &teacher)?)?)
+        }
+        Phase::Finetune(t) => {
+            let bn = model.bottleneck(&cfg.tiers[*t].name)?;
+            let ctx = model.context_encoder().forward(&batch.context_pixels)?;
+            let prompts: Vec<&str> = batch.prompts[..b].iter().map(String::as_str).collect();
+            let out = model.reason(&prompts, &ctx)?;
+            let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
+            let embedding = enc.tail(&bn.decode(&latent)?, k)?;
+            let (logits, _) = model.mask_logits(&embedding, &out.seg_embedding.detach())?;
+            Ok(mask_loss(&logits, &batch.targets, &batch.valid)?)
+        }
+    }
+}
+
+/// IoU of thresholded predictions per sample (the decoder's IoU head learns to predict it).
+fn soft_iou(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<Tensor> {
+    let pred = (logits.gt(0.0)?.to_dtype(DType::F32)? * valid)?.flatten_from(1)?;
+    let t = (targets * valid)?.flatten_from(1)?;
+    let inter = (&pred * &t)?.sum(1)?;
+    let union = ((&pred + &t)?.clamp(0.0, 1.0))?.sum(1)?;
+    let empty = union.eq(0.0)?.to_dtype(DType::F32)?;
+    (inter / (union + 1e-5)?)? + empty
+}
+
+/// Observes training; the CLI draws progress bars with it.
+pub trait Progress {
+    /// A phase starts (`done` steps already taken of `total`).
+    fn phase(&self, name: &str, done: u64, total: u64);
+    /// A step finished with this loss.
+    fn step(&self, loss: f32);
+    /// The current phase ended.
+    fn finish_phase(&self);
+}
+
+/// A silent observer.
+pub struct NoProgress;
+impl Progress for NoProgress {
+    fn phase(&self, _: &str, _: u64, _: u64) {}
+    fn step(&self, _: f32) {}
+    fn finish_phase(&self) {}
+}
+
+/// Runs (or resumes) training in `dir`; writes `checkpoint.safetensors`, `optimizer.safetensors`,
+/// `state.json` while it runs and `<model>.safetensors` (f16) plus `train-report.json` at the end.
+pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress) -> Result<TrainReport> {
+    let started = Instant::now();
+    io(dir, std::fs::create_dir_all(dir))?;
+    let device = Device::Cpu;
+    let vars = SeededVarMap::new(cfg.seed);
+    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    let state_path = dir.join("state.json");
+    let ckpt_path = dir.join("checkpoint.safetensors");
+    let optim_path = dir.join("optimizer.safetensors");
+    let mut state = if state_path.exists() {
+        let text = io(&state_path, std::fs::read_to_string(&state_path))?;
+        let state: RunState = serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
+        if &state.config != cfg || &state.model != model_cfg {
+            return Err(Error::Mismatch(state_path));
+        }
+        let mut varmap = vars.varmap().clone();
+        varmap.load(&ckpt_path)?;
+        tracing::info!(phase = state.phase, step = state.step, "resuming");
+        state
+    } else {
+        RunState { config: cfg.clone(), model: model_cfg.clone(), phase: 0, step: 0, optimizer_t: 0, losses: vec![] }
+    };
+    let all = phases(model_cfg);
+    while state.phase < all.len() {
+        let phase = &all[state.phase];
+        let name = phase.name(model_cfg);
+        let (total, peak) = match phase {
+            Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
+            Phase::Distill(_) => (cfg.distill_steps, cfg.lr_bottleneck),
+            Phase::Finetune(_) => (cfg.finetune_steps, cfg.lr_bottleneck * 0.3),
+        };
+        let mut opt = AdamW::new(phase_vars(&vars, model_cfg, phase), cfg.weight_decay)?;
+        if state.step > 0 && optim_path.exists() {
+            let saved = candle_core::safetensors::load(&optim_path, &device)?;
+            opt.load_state(&saved, state.optimizer_t);
+        }
+        progress.phase(&name, state.step, total);
+        let warmup = cfg.warmup.min(total / 10).max(1);
+        while state.step < total {
+            let global = state.phase as u64 * 1_000_000 + state.step;
+            let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, &device)?;
+            let loss = phase_loss(&model, phase, &batch)?;
+            let value = loss.to_scalar::<f32>()?;
+            if !value.is_finite() {
+                return Err(Error::Diverged { phase: name, step: state.step, loss: value });
+            }
+            let grads = loss.backward()?;
+            opt.step(&grads, learning_rate(state.step, total, warmup, peak), 1.0)?;
+            state.step += 1;
+            state.losses.push((name.clone(), state.step, value));
+            progress.step(value);
+            if state.step % cfg.checkpoint_every == 0 || state.step == total {
+                state.optimizer_t = opt.t;
+                checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+            }
+        }
+        progress.finish_phase();
+        state.phase += 1;
+        state.step = 0;
+        state.optimizer_t = 0;
+        checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+    }
+    let weights_path = dir.join(format!("{}.safetensors", model_cfg.name));
+    weights::save(vars.varmap(), &weights_path, DType::F16)?;
+    // Score the weights exactly as shipped (f16), not the f32 training copy.
+    let shipped = AveryModel::load(model_cfg, std::slice::from_ref(&weights_path), &device)?;
+    let eval = evaluate(&shipped, flood_synth::Split::Val, 0, cfg.eval_scenes, true)?;
+    let final_losses = all
+        .iter()
+        .map(|p| {
+            let n = p.name(model_cfg);
+            let tail: Vec<f32> = state.losses.iter().filter(|(k, _, _)| *k == n).rev().take(50).map(|l| l.2).collect();
+            (n, tail.iter().sum::<f32>() / tail.len().max(1) as f32)
+        })
+        .collect();
+    let report = TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses };
+    let report_path = dir.join("train-report.json");
+    io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
+    Ok(report)
+}
+
+fn checkpoint(vars: &SeededVarMap, opt: &AdamW, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
+    // Write to temporary names and rename, so an interrupted write never corrupts a checkpoint.
+    let tmp = |p: &Path| p.with_extension("tmp");
+    vars.varmap().save(tmp(ckpt))?;
+    candle_core::safetensors::save(&opt.state(), tmp(optim))?;
+    io(state_path, std::fs::write(tmp(state_path), serde_json::to_string(state).unwrap_or_default()))?;
+    for p in [ckpt, optim, state_path] {
+        io(p, std::fs::rename(tmp(p), p))?;
+    }
+    Ok(())
+}
