@@ -1,0 +1,170 @@
+//! The versioned envelope and strict, bounded decoding.
+
+use serde::{Deserialize, Serialize};
+
+use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry};
+use crate::{keys, Error};
+
+/// Version of the envelope and of every message layout in it.
+pub const VERSION: u16 = 1;
+
+/// Anything that travels on the mesh.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Message {
+    /// An operator intent.
+    Intent(Intent),
+    /// A Context packet.
+    Context(ContextPacket),
+    /// An Insight packet.
+    Insight(InsightPacket),
+    /// An answer.
+    Answer(Answer),
+    /// Telemetry.
+    Telemetry(Telemetry),
+}
+
+#[derive(Serialize, Deserialize)]
+struct Envelope<M> {
+    version: u16,
+    message: M,
+}
+
+/// Encodes a message in the current envelope.
+pub fn encode(message: &Message) -> Result<Vec<u8>, Error> {
+    let bytes = postcard::to_stdvec(&Envelope { version: VERSION, message }).map_err(|e| Error::Encode(e.to_string()))?;
+    if bytes.len() > crate::MAX_MESSAGE_BYTES {
+        return Err(Error::TooLarge { what: "message", limit: crate::MAX_MESSAGE_BYTES });
+    }
+    Ok(bytes)
+}
+
+/// Decodes and validates a message: size cap first, then version, then layout, then content.
+pub fn decode(bytes: &[u8]) -> Result<Message, Error> {
+    if bytes.len() > crate::MAX_MESSAGE_BYTES {
+        return Err(Error::TooLarge { what: "message", limit: crate::MAX_MESSAGE_BYTES });
+    }
+    let (version, _) = postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
+    if version != VERSION {
+        return Err(Error::Version { got: version, expected: VERSION });
+    }
+    let envelope: Envelope<Message> = postcard::from_bytes(bytes).map_err(|e| Error::Decode(e.to_string()))?;
+    validate(&envelope.message)?;
+    Ok(envelope.message)
+}
+
+/// Decompresses a zstd frame that must hold exactly `expected` bytes (never more is allocated).
+pub fn decompress_exact(frame: &[u8], expected: usize) -> Result<Vec<u8>, Error> {
+    let out = zstd::bulk::decompress(frame, expected).map_err(|e| Error::Compression(e.to_string()))?;
+    if out.len() != expected {
+        return Err(Error::Shape(format!("{} bytes after decompression, expected {expected}", out.len())));
+    }
+    Ok(out)
+}
+
+/// Decompresses a zstd frame of at most `limit` bytes.
+pub fn decompress_bounded(frame: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
+    zstd::bulk::decompress(frame, limit).map_err(|e| Error::Compression(format!("{e} (limit {limit} bytes)")))
+}
+
+fn check_features(f: &ContextFeatures) -> Result<(), Error> {
+    if f.pooled.shape.len() != 1 || f.tokens.shape.len() != 2 {
+        return Err(Error::Shape(format!("context features: pooled {:?}, tokens {:?}", f.pooled.shape, f.tokens.shape)));
+    }
+    f.pooled.len()?;
+    f.tokens.len()?;
+    Ok(())
+}
+
+fn check_preview(p: &Option<Vec<u8>>) -> Result<(), Error> {
+    match p {
+        Some(p) if p.len() > crate::MAX_PREVIEW_BYTES => Err(Error::TooLarge { what: "preview", limit: crate::MAX_PREVIEW_BYTES }),
+        _ => Ok(()),
+    }
+}
+
+fn check_text(what: &'static str, s: &str) -> Result<(), Error> {
+    if s.len() > crate::MAX_TEXT_BYTES {
+        return Err(Error::TooLarge { what, limit: crate::MAX_TEXT_BYTES });
+    }
+    Ok(())
+}
+
+fn validate(m: &Message) -> Result<(), Error> {
+    match m {
+        Message::Intent(i) => {
+            keys::check_id("intent", &i.id)?;
+            i.target.check()?;
+            check_text("prompt", &i.prompt)?;
+            if i.prompt.trim().is_empty() {
+                return Err(Error::Content("empty prompt".into()));
+            }
+            if !(i.min_rate_pps.is_finite() && i.min_rate_pps >= 0.0) {
+                return Err(Error::Content(format!("min_rate_pps {} must be a finite number >= 0", i.min_rate_pps)));
+            }
+            if let Some(q) = i.min_fidelity {
+                if !(0.0..=1.0).contains(&q) {
+                    return Err(Error::Content(format!("min_fidelity {q} must be in [0, 1]")));
+                }
+            }
+        }
+        Message::Context(c) => {
+            keys::check_id("uav", &c.uav)?;
+            if let Some(id) = &c.intent_id {
+                keys::check_id("intent", id)?;
+            }
+            check_features(&c.features)?;
+            check_preview(&c.preview_jpeg)?;
+        }
+        Message::Insight(p) => {
+            keys::check_id("uav", &p.uav)?;
+            keys::check_id("intent", &p.intent_id)?;
+            keys::check_id("tier", &p.tier)?;
+            check_features(&p.features)?;
+            check_preview(&p.preview_jpeg)?;
+            if p.latent_q8_zstd.is_empty() {
+                return Err(Error::Content("empty latent".into()));
+            }
+        }
+        Message::Answer(a) => {
+            keys::check_id("answer", &a.id)?;
+            keys::check_id("uav", &a.uav)?;
+            keys::check_id("intent", &a.intent_id)?;
+            keys::check_id("worker", &a.worker)?;
+            match &a.body {
+                AnswerBody::Text(t) => check_text("answer text", t)?,
+                AnswerBody::Mask { text, mask } => {
+                    check_text("answer text", text)?;
+                    mask.decode()?;
+                }
+            }
+        }
+        Message::Telemetry(t) => {
+            keys::check_id("uav", &t.uav)?;
+            keys::check_id("group", &t.group)?;
+        }
+    }
+    Ok(())
+}
+
+impl InsightPacket {
+    /// The latent's `Q8` bytes, decompressed with the size cap.
+    pub fn latent_bytes(&self) -> Result<Vec<u8>, Error> {
+        decompress_bounded(&self.latent_q8_zstd, crate::MAX_LATENT_BYTES)
+    }
+
+    /// Compresses `Q8` bytes for [`Self::latent_q8_zstd`].
+    pub fn compress_latent(q8: &[u8]) -> Result<Vec<u8>, Error> {
+        if q8.len() > crate::MAX_LATENT_BYTES {
+            return Err(Error::TooLarge { what: "latent", limit: crate::MAX_LATENT_BYTES });
+        }
+        zstd::bulk::compress(q8, 3).map_err(|e| Error::Compression(e.to_string()))
+    }
+}
+
+/// A decoded Answer's mask pixels (convenience for consumers).
+pub fn answer_mask(a: &Answer) -> Option<Result<Vec<u8>, Error>> {
+    match &a.body {
+        AnswerBody::Mask { mask, .. } => Some(mask.decode()),
+        AnswerBody::Text(_) => None,
+    }
+}

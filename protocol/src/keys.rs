@@ -1,0 +1,154 @@
+//! The key space of the mesh: the only place a key expression is spelled.
+//!
+//! ```text
+//! avery/v1/uav/{uav}/context           Context packets (drone -> workers)
+//! avery/v1/uav/{uav}/insight           Insight packets (drone -> workers)
+//! avery/v1/uav/{uav}/telemetry         telemetry, about once a second
+//! avery/v1/intent/fleet                intents for every drone
+//! avery/v1/intent/group/{group}        intents for one group
+//! avery/v1/intent/uav/{uav}            intents for one drone
+//! avery/v1/answer/{uav}/{intent}       answers (text or mask)
+//! avery/v1/alive/uav/{uav}             liveliness tokens of drones
+//! avery/v1/alive/worker/{worker}       liveliness tokens of workers
+//! ```
+//! A drone subscribes to the three intent keys that name it, so the routers, not the sender,
+//! fan an intent out to one drone, a group or the fleet.
+
+use crate::Error;
+
+/// Root of every key.
+pub const ROOT: &str = "avery/v1";
+
+/// Checks a drone, group, worker or intent id: 1–64 of `[A-Za-z0-9_-]`, so it is one key
+/// chunk with no wildcard or separator in it.
+pub fn check_id(what: &'static str, id: &str) -> Result<(), Error> {
+    let ok = !id.is_empty() && id.len() <= 64 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::BadId { what, id: id.chars().take(80).collect() })
+    }
+}
+
+/// `avery/v1/uav/{uav}/context`.
+pub fn context(uav: &str) -> String {
+    format!("{ROOT}/uav/{uav}/context")
+}
+
+/// `avery/v1/uav/{uav}/insight`.
+pub fn insight(uav: &str) -> String {
+    format!("{ROOT}/uav/{uav}/insight")
+}
+
+/// `avery/v1/uav/{uav}/telemetry`.
+pub fn telemetry(uav: &str) -> String {
+    format!("{ROOT}/uav/{uav}/telemetry")
+}
+
+/// Every drone's Context stream.
+pub const ALL_CONTEXT: &str = "avery/v1/uav/*/context";
+/// Every drone's Insight stream.
+pub const ALL_INSIGHT: &str = "avery/v1/uav/*/insight";
+/// Every drone's telemetry.
+pub const ALL_TELEMETRY: &str = "avery/v1/uav/*/telemetry";
+/// Intents for the whole fleet.
+pub const INTENT_FLEET: &str = "avery/v1/intent/fleet";
+/// Every intent, whatever it addresses (for the dashboard's log).
+pub const ALL_INTENTS: &str = "avery/v1/intent/**";
+/// Every answer.
+pub const ALL_ANSWERS: &str = "avery/v1/answer/**";
+/// Liveliness of every drone.
+pub const ALL_ALIVE_UAVS: &str = "avery/v1/alive/uav/*";
+/// Liveliness of every worker.
+pub const ALL_ALIVE_WORKERS: &str = "avery/v1/alive/worker/*";
+
+/// `avery/v1/intent/group/{group}`.
+pub fn intent_group(group: &str) -> String {
+    format!("{ROOT}/intent/group/{group}")
+}
+
+/// `avery/v1/intent/uav/{uav}`.
+pub fn intent_uav(uav: &str) -> String {
+    format!("{ROOT}/intent/uav/{uav}")
+}
+
+/// `avery/v1/answer/{uav}/{intent}`.
+pub fn answer(uav: &str, intent: &str) -> String {
+    format!("{ROOT}/answer/{uav}/{intent}")
+}
+
+/// `avery/v1/alive/uav/{uav}`.
+pub fn alive_uav(uav: &str) -> String {
+    format!("{ROOT}/alive/uav/{uav}")
+}
+
+/// `avery/v1/alive/worker/{worker}`.
+pub fn alive_worker(worker: &str) -> String {
+    format!("{ROOT}/alive/worker/{worker}")
+}
+
+/// The last chunk of a key (the id in `alive/...` and `uav/{id}/...` keys), if it is a valid id.
+pub fn id_after(key: &str, prefix: &str) -> Option<String> {
+    let rest = key.strip_prefix(prefix)?.strip_prefix('/')?;
+    let id = rest.split('/').next()?;
+    check_id("id", id).ok()?;
+    Some(id.to_string())
+}
+
+/// Who an intent is for.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Target {
+    /// Every drone.
+    Fleet,
+    /// The drones of one group.
+    Group(String),
+    /// One drone.
+    Uav(String),
+}
+
+impl Target {
+    /// Parses `"fleet"`, `"group:<name>"` or `"uav:<id>"`.
+    pub fn parse(s: &str) -> Result<Self, Error> {
+        let t = match s.split_once(':') {
+            None if s == "fleet" => Target::Fleet,
+            Some(("group", g)) => Target::Group(g.to_string()),
+            Some(("uav", u)) => Target::Uav(u.to_string()),
+            _ => return Err(Error::BadTarget(s.chars().take(80).collect())),
+        };
+        t.check()?;
+        Ok(t)
+    }
+
+    /// Checks the ids inside.
+    pub fn check(&self) -> Result<(), Error> {
+        match self {
+            Target::Fleet => Ok(()),
+            Target::Group(g) => check_id("group", g),
+            Target::Uav(u) => check_id("uav", u),
+        }
+    }
+
+    /// The key an intent for this target is published on.
+    pub fn key(&self) -> String {
+        match self {
+            Target::Fleet => INTENT_FLEET.to_string(),
+            Target::Group(g) => intent_group(g),
+            Target::Uav(u) => intent_uav(u),
+        }
+    }
+}
+
+impl std::fmt::Display for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Target::Fleet => f.write_str("fleet"),
+            Target::Group(g) => write!(f, "group:{g}"),
+            Target::Uav(u) => write!(f, "uav:{u}"),
+        }
+    }
+}
+
+/// The intent keys a drone subscribes to.
+pub fn intent_subscriptions(uav: &str, group: &str) -> [String; 3] {
+    [INTENT_FLEET.to_string(), intent_group(group), intent_uav(uav)]
+}

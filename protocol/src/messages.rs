@@ -1,0 +1,165 @@
+//! Every message of the mesh. Field names are part of the wire contract (postcard encodes by
+//! position: append fields only with a new envelope version).
+
+use serde::{Deserialize, Serialize};
+
+use crate::keys::Target;
+use crate::tensor::{F16Tensor, MaskRle};
+
+/// Operator intent level (the paper's Context-level / Insight-level).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Level {
+    /// A text answer suffices.
+    Context,
+    /// Precise spatial grounding (a mask) is needed.
+    Insight,
+}
+
+/// Mission goal (Algorithm 1's Select phase).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Goal {
+    /// Highest-fidelity feasible tier.
+    PrioritizeAccuracy,
+    /// Highest-throughput feasible tier.
+    PrioritizeThroughput,
+}
+
+/// An operator's request, fanned out by the routers to its target.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Intent {
+    /// Unique id (a key chunk).
+    pub id: String,
+    /// Who it is for.
+    pub target: Target,
+    /// The operator's words.
+    pub prompt: String,
+    /// Context or Insight level (classified, or the operator's override).
+    pub level: Level,
+    /// Mission goal.
+    pub goal: Goal,
+    /// Minimum update rate `F_I`, packets per second.
+    pub min_rate_pps: f32,
+    /// Minimum fidelity `Q_I` (Average IoU in `[0, 1]`), Insight only.
+    pub min_fidelity: Option<f32>,
+    /// When the operator sent it, ms since the Unix epoch.
+    pub issued_at_ms: u64,
+}
+
+/// CLIP-style features of one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ContextFeatures {
+    /// `[projection_dim]` pooled embedding.
+    pub pooled: F16Tensor,
+    /// `[tokens, width]` last hidden states.
+    pub tokens: F16Tensor,
+}
+
+/// Context stream: what a drone sends often.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ContextPacket {
+    /// Sending drone.
+    pub uav: String,
+    /// Frame counter of that drone.
+    pub frame_id: u64,
+    /// Capture time, ms since the Unix epoch.
+    pub captured_at_ms: u64,
+    /// The intent being answered, if any (Context intents).
+    pub intent_id: Option<String>,
+    /// CLIP features.
+    pub features: ContextFeatures,
+    /// Optional small JPEG of the frame (at most [`crate::MAX_PREVIEW_BYTES`]).
+    pub preview_jpeg: Option<Vec<u8>>,
+    /// Edge compute time for this packet, ms.
+    pub edge_ms: f32,
+}
+
+/// Insight stream: compressed split activation plus CLIP features.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InsightPacket {
+    /// Sending drone.
+    pub uav: String,
+    /// Frame counter of that drone.
+    pub frame_id: u64,
+    /// Capture time, ms since the Unix epoch.
+    pub captured_at_ms: u64,
+    /// The Insight intent this answers.
+    pub intent_id: String,
+    /// Tier name (e.g. `high_accuracy`).
+    pub tier: String,
+    /// Block after which the encoder was split.
+    pub split_block: u16,
+    /// The quantized bottleneck latent in the model's `Q8` layout, zstd-compressed.
+    pub latent_q8_zstd: Vec<u8>,
+    /// CLIP features of the same frame.
+    pub features: ContextFeatures,
+    /// Optional small JPEG of the frame.
+    pub preview_jpeg: Option<Vec<u8>>,
+    /// Edge compute time for this packet, ms.
+    pub edge_ms: f32,
+}
+
+/// What an answer carries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum AnswerBody {
+    /// A sentence.
+    Text(String),
+    /// A mask (and the model's short reply).
+    Mask {
+        /// The sentence that goes with it.
+        text: String,
+        /// The mask, losslessly.
+        mask: MaskRle,
+    },
+}
+
+/// A worker's answer to one packet.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Answer {
+    /// Unique id.
+    pub id: String,
+    /// Drone whose packet this answers.
+    pub uav: String,
+    /// Intent answered.
+    pub intent_id: String,
+    /// Frame answered.
+    pub frame_id: u64,
+    /// Worker that answered.
+    pub worker: String,
+    /// Tier of the Insight packet (None for Context).
+    pub tier: Option<String>,
+    /// Text or mask.
+    pub body: AnswerBody,
+    /// Capture time of the frame, ms since the Unix epoch.
+    pub captured_at_ms: u64,
+    /// When the answer was made, ms since the Unix epoch.
+    pub answered_at_ms: u64,
+    /// Server compute time, ms.
+    pub server_ms: f32,
+}
+
+/// A drone's state, about once a second.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Telemetry {
+    /// Drone.
+    pub uav: String,
+    /// Group.
+    pub group: String,
+    /// When, ms since the Unix epoch.
+    pub at_ms: u64,
+    /// Estimated uplink bandwidth, Mbps.
+    pub bandwidth_mbps: f32,
+    /// Active stream.
+    pub stream: Level,
+    /// Active Insight tier, if any.
+    pub tier: Option<String>,
+    /// True when an Insight intent is active but no tier is feasible.
+    pub no_feasible_tier: bool,
+    /// Achieved packets per second over the last second.
+    pub pps: f32,
+    /// Median edge compute time, ms.
+    pub edge_ms: f32,
+    /// Packets waiting for the link.
+    pub queue_depth: u32,
+    /// Active intent, if any.
+    pub intent_id: Option<String>,
+}

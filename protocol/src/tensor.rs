@@ -1,0 +1,104 @@
+//! Tensor and mask payloads: f16 values zstd-compressed, masks run-length encoded.
+
+use serde::{Deserialize, Serialize};
+
+use crate::Error;
+
+/// A small f32 tensor sent as little-endian f16, zstd-compressed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct F16Tensor {
+    /// Dimensions.
+    pub shape: Vec<u32>,
+    /// zstd frame of `2 * prod(shape)` bytes.
+    pub zstd: Vec<u8>,
+}
+
+impl F16Tensor {
+    /// Encodes `values` of `shape` (lengths must agree).
+    pub fn encode(shape: &[usize], values: &[f32]) -> Result<Self, Error> {
+        let n: usize = shape.iter().product();
+        if n != values.len() {
+            return Err(Error::Shape(format!("{} values for shape {shape:?}", values.len())));
+        }
+        let mut raw = Vec::with_capacity(2 * n);
+        for v in values {
+            raw.extend_from_slice(&half::f16::from_f32(*v).to_le_bytes());
+        }
+        let zstd = zstd::bulk::compress(&raw, 3).map_err(|e| Error::Compression(e.to_string()))?;
+        Ok(Self { shape: shape.iter().map(|&d| d as u32).collect(), zstd })
+    }
+
+    /// Elements the shape implies, or an error if it overflows the cap.
+    pub fn len(&self) -> Result<usize, Error> {
+        let mut n: usize = 1;
+        for &d in &self.shape {
+            n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
+                what: "tensor",
+                limit: crate::MAX_TENSOR_ELEMENTS,
+            })?;
+        }
+        Ok(n)
+    }
+
+    /// Whether the tensor has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len().map(|n| n == 0).unwrap_or(true)
+    }
+
+    /// Decodes to f32, with the decompressed size bounded by the shape.
+    pub fn decode(&self) -> Result<Vec<f32>, Error> {
+        let n = self.len()?;
+        let raw = crate::codec::decompress_exact(&self.zstd, 2 * n)?;
+        Ok(raw.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect())
+    }
+}
+
+/// A 0/1 mask as alternating run lengths, starting with a run of zeros (possibly empty).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MaskRle {
+    /// Columns.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// Run lengths, row-major; they sum to `width * height`.
+    pub runs: Vec<u32>,
+}
+
+impl MaskRle {
+    /// Encodes a row-major mask (non-zero is foreground).
+    pub fn encode(width: u32, height: u32, mask: &[u8]) -> Result<Self, Error> {
+        if mask.len() != width as usize * height as usize {
+            return Err(Error::Shape(format!("{} pixels for a {width}x{height} mask", mask.len())));
+        }
+        let mut runs = Vec::new();
+        let mut current = false;
+        let mut run = 0u32;
+        for &m in mask {
+            if (m != 0) != current {
+                runs.push(run);
+                run = 0;
+                current = !current;
+            }
+            run += 1;
+        }
+        runs.push(run);
+        Ok(Self { width, height, runs })
+    }
+
+    /// Decodes, checking that the runs cover the mask exactly.
+    pub fn decode(&self) -> Result<Vec<u8>, Error> {
+        let n = self.width as usize * self.height as usize;
+        if n > crate::MAX_TENSOR_ELEMENTS {
+            return Err(Error::TooLarge { what: "mask", limit: crate::MAX_TENSOR_ELEMENTS });
+        }
+        let total: u64 = self.runs.iter().map(|&r| r as u64).sum();
+        if total != n as u64 {
+            return Err(Error::Shape(format!("mask runs cover {total} pixels, expected {n}")));
+        }
+        let mut out = Vec::with_capacity(n);
+        for (i, &r) in self.runs.iter().enumerate() {
+            out.extend(std::iter::repeat_n((i % 2) as u8, r as usize));
+        }
+        Ok(out)
+    }
+}

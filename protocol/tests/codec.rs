@@ -1,0 +1,178 @@
+//! Round trips of every message, and strict refusal of malformed input.
+
+use avery_protocol::*;
+
+fn features() -> ContextFeatures {
+    let tokens: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
+    ContextFeatures {
+        pooled: F16Tensor::encode(&[64], &tokens[..64]).unwrap(),
+        tokens: F16Tensor::encode(&[65, 64], &tokens).unwrap(),
+    }
+}
+
+fn intent() -> Intent {
+    Intent {
+        id: "i-1".into(),
+        target: Target::parse("group:north").unwrap(),
+        prompt: "highlight the people on the grey roof".into(),
+        level: Level::Insight,
+        goal: Goal::PrioritizeAccuracy,
+        min_rate_pps: 0.5,
+        min_fidelity: Some(0.7),
+        issued_at_ms: 1,
+    }
+}
+
+fn insight() -> InsightPacket {
+    let q8: Vec<u8> = (0..6272u32).map(|i| (i % 251) as u8).collect();
+    InsightPacket {
+        uav: "uav-1".into(),
+        frame_id: 7,
+        captured_at_ms: 2,
+        intent_id: "i-1".into(),
+        tier: "high_accuracy".into(),
+        split_block: 1,
+        latent_q8_zstd: InsightPacket::compress_latent(&q8).unwrap(),
+        features: features(),
+        preview_jpeg: Some(vec![0xff; 100]),
+        edge_ms: 3.5,
+    }
+}
+
+#[test]
+fn every_message_round_trips() {
+    let mask: Vec<u8> = (0..128 * 128).map(|i| ((i / 7) % 3 == 0) as u8).collect();
+    let messages = vec![
+        Message::Intent(intent()),
+        Message::Context(ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }),
+        Message::Insight(insight()),
+        Message::Answer(Answer {
+            id: "a-1".into(),
+            uav: "uav-1".into(),
+            intent_id: "i-1".into(),
+            frame_id: 7,
+            worker: "w-1".into(),
+            tier: Some("balanced".into()),
+            body: AnswerBody::Mask { text: "Highlighted: people.".into(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
+            captured_at_ms: 2,
+            answered_at_ms: 9,
+            server_ms: 12.0,
+        }),
+        Message::Telemetry(Telemetry {
+            uav: "uav-1".into(),
+            group: "north".into(),
+            at_ms: 3,
+            bandwidth_mbps: 12.5,
+            stream: Level::Insight,
+            tier: Some("balanced".into()),
+            no_feasible_tier: false,
+            pps: 0.7,
+            edge_ms: 9.0,
+            queue_depth: 1,
+            intent_id: Some("i-1".into()),
+        }),
+    ];
+    for m in messages {
+        let bytes = encode(&m).unwrap();
+        assert_eq!(decode(&bytes).unwrap(), m);
+    }
+    let Message::Answer(a) = decode(&encode(&Message::Answer(Answer {
+        id: "a".into(), uav: "u".into(), intent_id: "i".into(), frame_id: 0, worker: "w".into(), tier: None,
+        body: AnswerBody::Mask { text: String::new(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
+        captured_at_ms: 0, answered_at_ms: 0, server_ms: 0.0,
+    })).unwrap()).unwrap() else { panic!() };
+    assert_eq!(answer_mask(&a).unwrap().unwrap(), mask);
+}
+
+#[test]
+fn f16_features_and_latents_survive() {
+    let f = features();
+    let back = f.tokens.decode().unwrap();
+    assert_eq!(back.len(), 65 * 64);
+    assert!((back[100] - (1.0f32).sin()).abs() < 1e-3);
+    let p = insight();
+    let q8 = p.latent_bytes().unwrap();
+    assert_eq!(q8.len(), 6272);
+    assert_eq!(q8[300], (300 % 251) as u8);
+}
+
+#[test]
+fn garbage_truncation_and_wrong_versions_are_typed_errors() {
+    let good = encode(&Message::Insight(insight())).unwrap();
+    for n in 0..good.len().min(400) {
+        assert!(decode(&good[..n]).is_err(), "prefix {n} decoded");
+    }
+    let mut rng = 0x1234_5678u64;
+    for _ in 0..2000 {
+        let len = (rng % 300) as usize;
+        let bytes: Vec<u8> = (0..len).map(|_| {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng as u8
+        }).collect();
+        let _ = decode(&bytes); // must not panic
+    }
+    let mut v2 = good.clone();
+    v2[0] = 2;
+    assert!(matches!(decode(&v2), Err(Error::Version { got: 2, expected: 1 })));
+    assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
+}
+
+#[test]
+fn a_zstd_bomb_is_refused_without_allocating_it() {
+    let huge = vec![0u8; 64 << 20]; // compresses to a few KB
+    let frame = zstd::bulk::compress(&huge, 19).unwrap();
+    assert!(frame.len() < 1 << 20);
+    let p = InsightPacket { latent_q8_zstd: frame.clone(), ..insight() };
+    let bytes = encode(&Message::Insight(p)).unwrap();
+    let Message::Insight(p) = decode(&bytes).unwrap() else { panic!() };
+    assert!(matches!(p.latent_bytes(), Err(Error::Compression(_))));
+    let t = F16Tensor { shape: vec![65, 64], zstd: frame };
+    assert!(t.decode().is_err());
+    let t = F16Tensor { shape: vec![u32::MAX, u32::MAX], zstd: vec![] };
+    assert!(matches!(t.decode(), Err(Error::TooLarge { .. })));
+}
+
+#[test]
+fn bad_content_is_refused() {
+    let bad_id = Intent { id: "a/b".into(), ..intent() };
+    assert!(matches!(decode(&encode(&Message::Intent(bad_id)).unwrap()), Err(Error::BadId { .. })));
+    let wildcard = Intent { target: Target::Uav("*".into()), ..intent() };
+    assert!(decode(&encode(&Message::Intent(wildcard)).unwrap()).is_err());
+    let empty = Intent { prompt: "  ".into(), ..intent() };
+    assert!(matches!(decode(&encode(&Message::Intent(empty)).unwrap()), Err(Error::Content(_))));
+    let nan = Intent { min_rate_pps: f32::NAN, ..intent() };
+    assert!(decode(&encode(&Message::Intent(nan)).unwrap()).is_err());
+    let big_preview = InsightPacket { preview_jpeg: Some(vec![0; MAX_PREVIEW_BYTES + 1]), ..insight() };
+    assert!(matches!(decode(&encode(&Message::Insight(big_preview)).unwrap()), Err(Error::TooLarge { what: "preview", .. })));
+    let bad_shape = InsightPacket { features: ContextFeatures { pooled: F16Tensor::encode(&[2, 2], &[0.0; 4]).unwrap(), ..features() }, ..insight() };
+    assert!(matches!(decode(&encode(&Message::Insight(bad_shape)).unwrap()), Err(Error::Shape(_))));
+    let runs = MaskRle { width: 4, height: 4, runs: vec![3, 3] };
+    assert!(runs.decode().is_err());
+    assert!(F16Tensor::encode(&[3], &[1.0, 2.0]).is_err());
+}
+
+#[test]
+fn targets_and_keys() {
+    assert_eq!(Target::parse("fleet").unwrap().key(), "avery/v1/intent/fleet");
+    assert_eq!(Target::parse("group:north").unwrap().key(), "avery/v1/intent/group/north");
+    assert_eq!(Target::parse("uav:uav-3").unwrap().key(), "avery/v1/intent/uav/uav-3");
+    for bad in ["", "fleet:x", "uav:", "group:a/b", "drone:1", "uav:**"] {
+        assert!(Target::parse(bad).is_err(), "{bad:?}");
+    }
+    assert_eq!(Target::parse("group:north").unwrap().to_string(), "group:north");
+    assert_eq!(keys::intent_subscriptions("uav-1", "north"), ["avery/v1/intent/fleet".to_string(), "avery/v1/intent/group/north".into(), "avery/v1/intent/uav/uav-1".into()]);
+    assert_eq!(keys::id_after("avery/v1/alive/worker/w-2", "avery/v1/alive/worker").as_deref(), Some("w-2"));
+    assert_eq!(keys::id_after("avery/v1/uav/u-1/insight", "avery/v1/uav").as_deref(), Some("u-1"));
+    assert_eq!(keys::id_after("elsewhere/x", "avery/v1/uav"), None);
+}
+
+#[test]
+fn mask_rle_edge_cases() {
+    for mask in [vec![0u8; 16], vec![1u8; 16], { let mut m = vec![0u8; 16]; m[15] = 1; m }, { let mut m = vec![1u8; 16]; m[0] = 0; m }] {
+        let r = MaskRle::encode(4, 4, &mask).unwrap();
+        assert_eq!(r.decode().unwrap(), mask);
+    }
+    assert!(MaskRle::encode(4, 4, &[0; 15]).is_err());
+}
