@@ -2,9 +2,11 @@
 //! done by the library crates.
 
 mod bench;
+mod controller;
 mod data;
 mod eval;
 mod infer;
+mod intent;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -29,6 +31,16 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Train the built-in model on flood-synth (seeded, resumable).
     Train(train::TrainArgs),
+    /// The onboard controller (Algorithm 1).
+    Controller {
+        #[command(subcommand)]
+        command: controller::ControllerCommand,
+    },
+    /// Operator intent gating.
+    Intent {
+        #[command(subcommand)]
+        command: intent::IntentCommand,
+    },
     /// Benchmarks (ratios measured in one run; not tests).
     Bench {
         #[command(subcommand)]
@@ -48,6 +60,8 @@ fn main() -> std::process::ExitCode {
         Command::Infer(args) => infer::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Train(args) => train::run(args),
+        Command::Intent { command } => intent::run(command),
+        Command::Controller { command } => controller::run(command),
         Command::Bench { command } => bench::run(command),
     };
     match result {

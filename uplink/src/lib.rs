@@ -1,0 +1,39 @@
+//! The drone's uplink when there is no radio: a bandwidth [`Trace`] (CSV `t_s,bandwidth_mbps`),
+//! a [`Link`] whose rate follows it (a token bucket refilled at the trace's rate, time- and
+//! bandwidth-scaled), an [`Estimator`] that infers the bandwidth from the drone's own
+//! transmissions (harmonic mean of recent samples, as robust video-streaming controllers do),
+//! and [`replay`], which drives the controller through a trace in simulated time.
+
+mod estimator;
+mod link;
+mod replay;
+mod trace;
+
+pub use estimator::Estimator;
+pub use link::Link;
+pub use replay::{replay, BandwidthMode, ReplayConfig, ReplayReport, ReplaySecond, ReplayTotals};
+pub use trace::Trace;
+
+/// Why a trace or replay could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A line of the CSV is wrong.
+    #[error("trace line {line}: {message}")]
+    Trace {
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// The file could not be read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A setting out of range.
+    #[error("{0}")]
+    Config(String),
+}
