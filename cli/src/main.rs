@@ -7,6 +7,7 @@ mod data;
 mod eval;
 mod infer;
 mod intent;
+mod lut;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -31,6 +32,11 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Train the built-in model on flood-synth (seeded, resumable).
     Train(train::TrainArgs),
+    /// The System Lookup Table of Insight tiers.
+    Lut {
+        #[command(subcommand)]
+        command: lut::LutCommand,
+    },
     /// The onboard controller (Algorithm 1).
     Controller {
         #[command(subcommand)]
@@ -62,6 +68,7 @@ fn main() -> std::process::ExitCode {
         Command::Train(args) => train::run(args),
         Command::Intent { command } => intent::run(command),
         Command::Controller { command } => controller::run(command),
+        Command::Lut { command } => lut::run(command),
         Command::Bench { command } => bench::run(command),
     };
     match result {

@@ -45,6 +45,9 @@ pub struct Lut {
     pub command: Option<String>,
     /// Commit that produced it.
     pub commit: Option<String>,
+    /// Validation scenes `0..n` the accuracies were measured on, if measured here.
+    #[serde(default)]
+    pub val_scenes: Option<u64>,
     /// Mean bytes of one Context packet, if measured.
     pub context_payload_bytes: Option<f64>,
     /// The tiers.
@@ -95,6 +98,18 @@ impl Lut {
     /// The paper's LISA-7B table, shipped as `lut/paper-lisa7b.json`.
     pub fn paper_lisa7b() -> Self {
         Self::from_json(include_str!("../paper-lisa7b.json")).expect("the shipped paper LUT is valid")
+    }
+
+    /// Where the LUT for a model lives in the repository (`lut/<model>.json`): the one the agent
+    /// loads by default.
+    pub fn default_path(model: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("{model}.json"))
+    }
+
+    /// Writes the LUT as pretty JSON.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), Error> {
+        let text = serde_json::to_string_pretty(self)?;
+        std::fs::write(path, text + "\n").map_err(|source| Error::Io { path: path.to_path_buf(), source })
     }
 
     /// Refuses a LUT measured on another model.

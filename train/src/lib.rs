@@ -9,6 +9,7 @@
 mod batch;
 mod eval;
 mod optim;
+mod profile;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -22,6 +23,7 @@ use serde::{Deserialize, Serialize};
 pub use batch::{train_batch, Batch};
 pub use eval::{evaluate, EvalReport, SegScores, TierScores};
 pub use optim::{learning_rate, AdamW};
+pub use profile::profile_lut;
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]

@@ -35,7 +35,8 @@ pub struct ReplayConfig {
     pub bandwidth_scale: f64,
     /// Samples in the estimator's window.
     pub estimator_window: usize,
-    /// Context packets per second sent alongside (they keep the estimate fresh when no tier fits).
+    /// Context packets per second sent alongside (they keep the estimate fresh when no tier fits);
+    /// while Insight runs they are thinned to at most a tenth of the sensed bandwidth.
     pub context_pps: f64,
 }
 
@@ -132,6 +133,10 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         // Send back to back within this second: Insight packets of the tier, interleaved with
         // the Context stream.
         let row = tier.as_ref().and_then(|n| lut.tier(n));
+        let context_interval = match (row, sensed) {
+            (Some(_), Some(b)) if b > 0.0 => (1.0 / cfg.context_pps).max(context_bytes * 8.0 / (0.1 * b * 1e6)),
+            _ => 1.0 / cfg.context_pps,
+        };
         let mut now = t0.max(link.busy_until());
         let mut guard = 0;
         while now < t0 + 1.0 && guard < 100_000 {
@@ -139,7 +144,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             if next_context <= now && cfg.context_pps > 0.0 {
                 let (st, done) = link.send(context_bytes as usize, now);
                 estimator.record(context_bytes as usize, done - st);
-                next_context = st + 1.0 / cfg.context_pps;
+                next_context = st + context_interval;
                 now = done;
                 continue;
             }
