@@ -45,6 +45,9 @@ pub enum Error {
     /// A checkpoint belongs to another configuration.
     #[error("cannot resume from {0}: it was written with a different training configuration (delete it or use the same flags)")]
     Mismatch(PathBuf),
+    /// A bounded run stopped before the end (resume it to finish).
+    #[error("training stopped before the end; run it again to resume")]
+    Stopped,
     /// The loss stopped being a number.
     #[error("loss became {loss} at phase {phase} step {step}: lower the learning rate")]
     Diverged {
@@ -263,6 +266,13 @@ impl Progress for NoProgress {
 /// Runs (or resumes) training in `dir`; writes `checkpoint.safetensors`, `optimizer.safetensors`,
 /// `state.json` while it runs and `<model>.safetensors` (f16) plus `train-report.json` at the end.
 pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress) -> Result<TrainReport> {
+    train_for(model_cfg, cfg, dir, progress, None)?.ok_or(Error::Stopped)
+}
+
+/// Like [`train`], but stops (checkpointed) after `max_steps` steps of this call; `None` when it
+/// stopped before the end. Rerunning resumes exactly where it stopped.
+pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress, max_steps: Option<u64>) -> Result<Option<TrainReport>> {
+    let mut budget = max_steps.unwrap_or(u64::MAX);
     let started = Instant::now();
     io(dir, std::fs::create_dir_all(dir))?;
     let device = Device::Cpu;
@@ -301,6 +311,13 @@ pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);
         while state.step < total {
+            if budget == 0 {
+                state.optimizer_t = opt.t;
+                checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+                progress.finish_phase();
+                return Ok(None);
+            }
+            budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
             let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, &device)?;
             let loss = phase_loss(&model, phase, &batch)?;
@@ -340,7 +357,7 @@ pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &
     let report = TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses };
     let report_path = dir.join("train-report.json");
     io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
-    Ok(report)
+    Ok(Some(report))
 }
 
 fn checkpoint(vars: &SeededVarMap, opt: &AdamW, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
