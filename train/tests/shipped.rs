@@ -1,0 +1,33 @@
+//! The shipped weights give the numbers their model card and the LUT state: recomputed here on
+//! the card's fixed validation slice, so no number in the repository can drift from the code.
+
+use avery_lut::Lut;
+use avery_model::{default_weights_path, AveryModel, ModelConfig};
+use avery_train::{evaluate, EvalReport};
+use candle_core::Device;
+use flood_synth::Split;
+
+#[test]
+fn shipped_weights_match_their_card_and_the_lut() {
+    let card: serde_json::Value = serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
+    let slice: EvalReport = serde_json::from_value(card["verify_slice"].clone()).unwrap();
+    let cfg = ModelConfig::avery_tiny();
+    let model = AveryModel::load(&cfg, &[default_weights_path(&cfg.name)], &Device::Cpu).unwrap();
+    let now = evaluate(&model, Split::Val, slice.base_seed, slice.scenes, true).unwrap();
+    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() <= 0.01, "{what}: card {a:.4}, recomputed {b:.4}");
+    close(slice.uncompressed.avg_iou, now.uncompressed.avg_iou, "uncompressed Average IoU");
+    close(slice.answer_accuracy, now.answer_accuracy, "answer accuracy");
+    for (c, n) in slice.tiers.iter().zip(&now.tiers) {
+        assert_eq!(c.name, n.name);
+        close(c.scores.avg_iou, n.scores.avg_iou, &c.name);
+    }
+    // The LUT the agent loads is this model's, and its accuracies are the card's full evaluation.
+    let lut = Lut::load(&Lut::default_path(&cfg.name)).unwrap();
+    lut.check_model(&cfg.name).unwrap();
+    let full: EvalReport = serde_json::from_value(card["eval"].clone()).unwrap();
+    assert_eq!(Some(full.scenes as u64), lut.val_scenes);
+    for (row, t) in lut.tiers.iter().zip(&full.tiers) {
+        assert_eq!(row.name, t.name);
+        close(row.avg_iou, t.scores.avg_iou, &format!("LUT {}", row.name));
+    }
+}
