@@ -72,9 +72,8 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
         Some(p) => Lut::load(&p)?,
         None => Lut::paper_lisa7b(),
     };
-    let largest = lut.tiers.iter().map(|t| t.payload_bytes_mean).fold(0.0, f64::max);
     let bandwidth_scale = if bandwidth_scale == "auto" {
-        largest / 2.92e6
+        lut.paper_bandwidth_scale()
     } else {
         bandwidth_scale.parse::<f64>().with_context(|| format!("--bandwidth-scale {bandwidth_scale:?} is not a number or `auto`"))?
     };

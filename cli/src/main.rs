@@ -8,6 +8,7 @@ mod eval;
 mod infer;
 mod intent;
 mod lut;
+mod mesh;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -47,6 +48,16 @@ enum Command {
         #[command(subcommand)]
         command: intent::IntentCommand,
     },
+    /// The whole mesh on this machine: embedded router, three drones, two workers, the dashboard.
+    Demo(mesh::DemoArgs),
+    /// A UAV agent (one per drone).
+    Agent(mesh::AgentArgs),
+    /// A stateless tail worker (start as many as you like).
+    Worker(mesh::WorkerArgs),
+    /// The operator dashboard (web page and JSON API).
+    Dashboard(mesh::DashboardArgs),
+    /// An embedded Zenoh router from a router-config/ file.
+    Router(mesh::RouterArgs),
     /// Benchmarks (ratios measured in one run; not tests).
     Bench {
         #[command(subcommand)]
@@ -56,7 +67,7 @@ enum Command {
 
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
@@ -70,6 +81,11 @@ fn main() -> std::process::ExitCode {
         Command::Controller { command } => controller::run(command),
         Command::Lut { command } => lut::run(command),
         Command::Bench { command } => bench::run(command),
+        Command::Demo(args) => mesh::demo(args),
+        Command::Agent(args) => mesh::agent(args),
+        Command::Worker(args) => mesh::worker(args),
+        Command::Dashboard(args) => mesh::dashboard(args),
+        Command::Router(args) => mesh::router(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -142,6 +142,15 @@ impl Lut {
         Ok(())
     }
 
+    /// The bandwidth scale that puts this LUT's feasibility boundaries where the paper's are:
+    /// its largest tier over LISA-7B's High Accuracy (2.92 MB), so a trace in the paper's units
+    /// drives a model with smaller packets.
+    pub fn paper_bandwidth_scale(&self) -> f64 {
+        let largest = self.tiers.iter().map(|t| t.payload_bytes_mean).fold(0.0, f64::max);
+        let paper = Self::paper_lisa7b().tiers.iter().map(|t| t.payload_bytes_mean).fold(0.0, f64::max);
+        largest / paper
+    }
+
     /// A tier by name.
     pub fn tier(&self, name: &str) -> Option<&TierRow> {
         self.tiers.iter().find(|t| t.name == name)

@@ -57,6 +57,7 @@ pub fn insight_packet(
     frame_id: u64,
     captured_at_ms: u64,
     intent_id: &str,
+    prompt: &str,
     tier: &str,
     latent: &QuantizedLatent,
     features: &ContextFeatures,
@@ -67,6 +68,7 @@ pub fn insight_packet(
         frame_id,
         captured_at_ms,
         intent_id: intent_id.to_string(),
+        prompt: prompt.to_string(),
         tier: tier.to_string(),
         split_block: model.config().split_block as u16,
         latent_q8_zstd: InsightPacket::compress_latent(&latent.to_bytes())?,
@@ -76,13 +78,21 @@ pub fn insight_packet(
     })
 }
 
-/// A Context packet (drone side).
-pub fn context_packet(uav: &str, frame_id: u64, captured_at_ms: u64, intent_id: Option<&str>, features: &ContextFeatures, edge_ms: f32) -> Result<ContextPacket, Error> {
+/// A Context packet (drone side); `question` is `(intent id, prompt)` when it carries one.
+pub fn context_packet(
+    uav: &str,
+    frame_id: u64,
+    captured_at_ms: u64,
+    question: Option<(&str, &str)>,
+    features: &ContextFeatures,
+    edge_ms: f32,
+) -> Result<ContextPacket, Error> {
     Ok(ContextPacket {
         uav: uav.to_string(),
         frame_id,
         captured_at_ms,
-        intent_id: intent_id.map(str::to_string),
+        intent_id: question.map(|(id, _)| id.to_string()),
+        prompt: question.map(|(_, p)| p.to_string()),
         features: features_to_wire(features)?,
         preview_jpeg: None,
         edge_ms,

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry};
+use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
 use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it.
@@ -21,6 +21,8 @@ pub enum Message {
     Answer(Answer),
     /// Telemetry.
     Telemetry(Telemetry),
+    /// A worker's load.
+    WorkerStatus(WorkerStatus),
 }
 
 #[derive(Serialize, Deserialize)]
@@ -106,11 +108,19 @@ fn validate(m: &Message) -> Result<(), Error> {
                     return Err(Error::Content(format!("min_fidelity {q} must be in [0, 1]")));
                 }
             }
+            if let Some(d) = i.duration_s {
+                if !(d.is_finite() && d > 0.0) {
+                    return Err(Error::Content(format!("duration_s {d} must be a finite number > 0")));
+                }
+            }
         }
         Message::Context(c) => {
             keys::check_id("uav", &c.uav)?;
             if let Some(id) = &c.intent_id {
                 keys::check_id("intent", id)?;
+            }
+            if let Some(p) = &c.prompt {
+                check_text("prompt", p)?;
             }
             check_features(&c.features)?;
             check_preview(&c.preview_jpeg)?;
@@ -119,6 +129,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             keys::check_id("uav", &p.uav)?;
             keys::check_id("intent", &p.intent_id)?;
             keys::check_id("tier", &p.tier)?;
+            check_text("prompt", &p.prompt)?;
             check_features(&p.features)?;
             check_preview(&p.preview_jpeg)?;
             if p.latent_q8_zstd.is_empty() {
@@ -130,6 +141,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             keys::check_id("uav", &a.uav)?;
             keys::check_id("intent", &a.intent_id)?;
             keys::check_id("worker", &a.worker)?;
+            check_preview(&a.preview_jpeg)?;
             match &a.body {
                 AnswerBody::Text(t) => check_text("answer text", t)?,
                 AnswerBody::Mask { text, mask } => {
@@ -142,6 +154,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             keys::check_id("uav", &t.uav)?;
             keys::check_id("group", &t.group)?;
         }
+        Message::WorkerStatus(w) => keys::check_id("worker", &w.worker)?,
     }
     Ok(())
 }

@@ -1,9 +1,11 @@
 //! The key space of the mesh: the only place a key expression is spelled.
 //!
 //! ```text
-//! avery/v1/uav/{uav}/context           Context packets (drone -> workers)
-//! avery/v1/uav/{uav}/insight           Insight packets (drone -> workers)
+//! avery/v1/uav/{uav}/context           standing Context packets (previews; no question)
+//! avery/v1/uav/{uav}/context/{worker}  Context packets that carry a question, for one worker
+//! avery/v1/uav/{uav}/insight/{worker}  Insight packets, for one worker
 //! avery/v1/uav/{uav}/telemetry         telemetry, about once a second
+//! avery/v1/worker/{worker}/status      a worker's load, about once a second
 //! avery/v1/intent/fleet                intents for every drone
 //! avery/v1/intent/group/{group}        intents for one group
 //! avery/v1/intent/uav/{uav}            intents for one drone
@@ -12,7 +14,9 @@
 //! avery/v1/alive/worker/{worker}       liveliness tokens of workers
 //! ```
 //! A drone subscribes to the three intent keys that name it, so the routers, not the sender,
-//! fan an intent out to one drone, a group or the fleet.
+//! fan an intent out to one drone, a group or the fleet. Work is addressed: the drone picks one
+//! live worker (from the `alive/worker/*` liveliness tokens) and puts the packet on that
+//! worker's chunk, so exactly one worker gets it (see ARCHITECTURE.md, "Dispatch").
 
 use crate::Error;
 
@@ -35,9 +39,36 @@ pub fn context(uav: &str) -> String {
     format!("{ROOT}/uav/{uav}/context")
 }
 
-/// `avery/v1/uav/{uav}/insight`.
-pub fn insight(uav: &str) -> String {
-    format!("{ROOT}/uav/{uav}/insight")
+/// `avery/v1/uav/{uav}/context/{worker}`: a Context packet with a question, for one worker.
+pub fn context_work(uav: &str, worker: &str) -> String {
+    format!("{ROOT}/uav/{uav}/context/{worker}")
+}
+
+/// `avery/v1/uav/{uav}/insight/{worker}`: an Insight packet for one worker.
+pub fn insight_work(uav: &str, worker: &str) -> String {
+    format!("{ROOT}/uav/{uav}/insight/{worker}")
+}
+
+/// What a worker subscribes to: every drone's packets addressed to it.
+pub fn work_for(worker: &str) -> [String; 2] {
+    [format!("{ROOT}/uav/*/context/{worker}"), format!("{ROOT}/uav/*/insight/{worker}")]
+}
+
+/// `avery/v1/worker/{worker}/status`.
+pub fn worker_status(worker: &str) -> String {
+    format!("{ROOT}/worker/{worker}/status")
+}
+
+/// Every worker's status.
+pub const ALL_WORKER_STATUS: &str = "avery/v1/worker/*/status";
+/// Every Context packet (standing and addressed), for observers such as the dashboard.
+pub const ALL_CONTEXT_ANY: &str = "avery/v1/uav/*/context/**";
+/// Every Insight packet, for observers.
+pub const ALL_INSIGHT_ANY: &str = "avery/v1/uav/*/insight/*";
+
+/// `avery/v1/answer/{uav}/*`: the answers to one drone's packets.
+pub fn answers_of(uav: &str) -> String {
+    format!("{ROOT}/answer/{uav}/*")
 }
 
 /// `avery/v1/uav/{uav}/telemetry`.
@@ -45,10 +76,8 @@ pub fn telemetry(uav: &str) -> String {
     format!("{ROOT}/uav/{uav}/telemetry")
 }
 
-/// Every drone's Context stream.
+/// Every drone's standing Context stream.
 pub const ALL_CONTEXT: &str = "avery/v1/uav/*/context";
-/// Every drone's Insight stream.
-pub const ALL_INSIGHT: &str = "avery/v1/uav/*/insight";
 /// Every drone's telemetry.
 pub const ALL_TELEMETRY: &str = "avery/v1/uav/*/telemetry";
 /// Intents for the whole fleet.

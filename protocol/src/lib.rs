@@ -10,7 +10,7 @@ mod tensor;
 
 pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION};
 pub use keys::Target;
-pub use messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level, Telemetry};
+pub use messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level, Telemetry, WorkerStatus};
 pub use tensor::{F16Tensor, MaskRle};
 
 /// Largest encoded message accepted (a ViT-H High Accuracy latent is ~2.7 MB).

@@ -43,6 +43,8 @@ pub struct Intent {
     pub min_fidelity: Option<f32>,
     /// When the operator sent it, ms since the Unix epoch.
     pub issued_at_ms: u64,
+    /// Insight intents: stream for this long, then stop (None: until replaced).
+    pub duration_s: Option<f32>,
 }
 
 /// CLIP-style features of one frame.
@@ -65,6 +67,8 @@ pub struct ContextPacket {
     pub captured_at_ms: u64,
     /// The intent being answered, if any (Context intents).
     pub intent_id: Option<String>,
+    /// That intent's prompt, so workers need no state.
+    pub prompt: Option<String>,
     /// CLIP features.
     pub features: ContextFeatures,
     /// Optional small JPEG of the frame (at most [`crate::MAX_PREVIEW_BYTES`]).
@@ -84,6 +88,8 @@ pub struct InsightPacket {
     pub captured_at_ms: u64,
     /// The Insight intent this answers.
     pub intent_id: String,
+    /// That intent's prompt, so workers need no state.
+    pub prompt: String,
     /// Tier name (e.g. `high_accuracy`).
     pub tier: String,
     /// Block after which the encoder was split.
@@ -135,6 +141,8 @@ pub struct Answer {
     pub answered_at_ms: u64,
     /// Server compute time, ms.
     pub server_ms: f32,
+    /// The answered frame's preview, passed on from the packet (so a mask can be drawn over it).
+    pub preview_jpeg: Option<Vec<u8>>,
 }
 
 /// A drone's state, about once a second.
@@ -162,4 +170,33 @@ pub struct Telemetry {
     pub queue_depth: u32,
     /// Active intent, if any.
     pub intent_id: Option<String>,
+    /// The link model's own rate (what an oracle would sense), Mbps, after the bandwidth scale.
+    pub link_mbps: Option<f32>,
+    /// Bandwidth the smallest admissible tier would need, when none is feasible.
+    pub needed_mbps: Option<f32>,
+    /// Live workers this drone dispatches to.
+    pub workers: u32,
+    /// Packets sent and not answered yet.
+    pub unanswered: u32,
+    /// Packets handed to another worker because theirs left.
+    pub redispatched: u64,
+}
+
+/// A tail worker's load, about once a second.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerStatus {
+    /// Worker.
+    pub worker: String,
+    /// When, ms since the Unix epoch.
+    pub at_ms: u64,
+    /// Packets answered since start.
+    pub processed: u64,
+    /// Malformed or unusable packets refused since start.
+    pub malformed: u64,
+    /// Packets waiting to be processed.
+    pub queue_depth: u32,
+    /// Fraction of the last second spent computing, in `[0, 1]`.
+    pub busy: f32,
+    /// Median server compute time over recent packets, ms.
+    pub server_ms: f32,
 }

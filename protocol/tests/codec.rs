@@ -20,6 +20,7 @@ fn intent() -> Intent {
         min_rate_pps: 0.5,
         min_fidelity: Some(0.7),
         issued_at_ms: 1,
+        duration_s: Some(30.0),
     }
 }
 
@@ -30,6 +31,7 @@ fn insight() -> InsightPacket {
         frame_id: 7,
         captured_at_ms: 2,
         intent_id: "i-1".into(),
+        prompt: "highlight the people".into(),
         tier: "high_accuracy".into(),
         split_block: 1,
         latent_q8_zstd: InsightPacket::compress_latent(&q8).unwrap(),
@@ -44,7 +46,7 @@ fn every_message_round_trips() {
     let mask: Vec<u8> = (0..128 * 128).map(|i| ((i / 7) % 3 == 0) as u8).collect();
     let messages = vec![
         Message::Intent(intent()),
-        Message::Context(ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }),
+        Message::Context(ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, prompt: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }),
         Message::Insight(insight()),
         Message::Answer(Answer {
             id: "a-1".into(),
@@ -57,6 +59,7 @@ fn every_message_round_trips() {
             captured_at_ms: 2,
             answered_at_ms: 9,
             server_ms: 12.0,
+            preview_jpeg: Some(vec![1, 2, 3]),
         }),
         Message::Telemetry(Telemetry {
             uav: "uav-1".into(),
@@ -70,7 +73,13 @@ fn every_message_round_trips() {
             edge_ms: 9.0,
             queue_depth: 1,
             intent_id: Some("i-1".into()),
+            link_mbps: Some(13.0),
+            needed_mbps: None,
+            workers: 2,
+            unanswered: 1,
+            redispatched: 0,
         }),
+        Message::WorkerStatus(WorkerStatus { worker: "w-1".into(), at_ms: 4, processed: 10, malformed: 1, queue_depth: 0, busy: 0.25, server_ms: 31.0 }),
     ];
     for m in messages {
         let bytes = encode(&m).unwrap();
@@ -79,7 +88,7 @@ fn every_message_round_trips() {
     let Message::Answer(a) = decode(&encode(&Message::Answer(Answer {
         id: "a".into(), uav: "u".into(), intent_id: "i".into(), frame_id: 0, worker: "w".into(), tier: None,
         body: AnswerBody::Mask { text: String::new(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
-        captured_at_ms: 0, answered_at_ms: 0, server_ms: 0.0,
+        captured_at_ms: 0, answered_at_ms: 0, server_ms: 0.0, preview_jpeg: None,
     })).unwrap()).unwrap() else { panic!() };
     assert_eq!(answer_mask(&a).unwrap().unwrap(), mask);
 }

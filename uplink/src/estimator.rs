@@ -8,17 +8,25 @@ use std::collections::VecDeque;
 #[derive(Debug, Clone)]
 pub struct Estimator {
     window: usize,
-    samples: VecDeque<f64>,
+    max_age_s: f64,
+    samples: VecDeque<(f64, f64)>,
 }
 
 impl Estimator {
     /// Keeps the last `window` samples (at least one).
     pub fn new(window: usize) -> Self {
-        Self { window: window.max(1), samples: VecDeque::new() }
+        Self { window: window.max(1), max_age_s: f64::INFINITY, samples: VecDeque::new() }
     }
 
-    /// Records `bytes` sent in `seconds`; ignores empty or instant transfers.
-    pub fn record(&mut self, bytes: usize, seconds: f64) {
+    /// Also forgets samples older than `seconds` (the newest one is always kept), so a drone
+    /// whose packets are seconds apart follows a change within a few packets.
+    pub fn with_max_age(mut self, seconds: f64) -> Self {
+        self.max_age_s = seconds;
+        self
+    }
+
+    /// Records `bytes` sent in `seconds`, finished at time `at` (for the age limit).
+    pub fn record_at(&mut self, bytes: usize, seconds: f64, at: f64) {
         if bytes == 0 || !(seconds.is_finite() && seconds > 0.0) {
             return;
         }
@@ -26,7 +34,16 @@ impl Estimator {
         if self.samples.len() == self.window {
             self.samples.pop_front();
         }
-        self.samples.push_back(mbps);
+        self.samples.push_back((at, mbps));
+        while self.samples.len() > 1 && self.samples.front().is_some_and(|&(t, _)| t < at - self.max_age_s) {
+            self.samples.pop_front();
+        }
+    }
+
+    /// Records `bytes` sent in `seconds`; ignores empty or instant transfers.
+    pub fn record(&mut self, bytes: usize, seconds: f64) {
+        let at = self.samples.back().map_or(0.0, |&(t, _)| t);
+        self.record_at(bytes, seconds, at);
     }
 
     /// The estimate in Mbps, or `None` before any sample.
@@ -34,7 +51,7 @@ impl Estimator {
         if self.samples.is_empty() {
             return None;
         }
-        let inv: f64 = self.samples.iter().map(|s| 1.0 / s).sum();
+        let inv: f64 = self.samples.iter().map(|(_, s)| 1.0 / s).sum();
         Some(self.samples.len() as f64 / inv)
     }
 }
@@ -57,5 +74,16 @@ mod tests {
         e.record(0, 1.0);
         e.record(10, 0.0);
         assert!((e.estimate_mbps().unwrap() - 16.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn old_samples_age_out() {
+        let mut e = Estimator::new(5).with_max_age(3.0);
+        e.record_at(1_000_000, 0.5, 0.0); // 16 Mbps
+        e.record_at(1_000_000, 0.5, 1.0);
+        e.record_at(1_000_000, 1.0, 5.0); // 8 Mbps; the two 16s are older than 3 s
+        assert!((e.estimate_mbps().unwrap() - 8.0).abs() < 1e-9);
+        e.record_at(1_000_000, 1.0, 100.0);
+        assert!((e.estimate_mbps().unwrap() - 8.0).abs() < 1e-9, "the newest sample is always kept");
     }
 }

@@ -11,6 +11,7 @@ pub struct Link {
     time_scale: f64,
     bandwidth_scale: f64,
     busy_until: f64,
+    repeat: bool,
 }
 
 impl Link {
@@ -20,12 +21,37 @@ impl Link {
         if !(time_scale.is_finite() && time_scale > 0.0 && bandwidth_scale.is_finite() && bandwidth_scale > 0.0) {
             return Err(crate::Error::Config(format!("time scale {time_scale} and bandwidth scale {bandwidth_scale} must be positive")));
         }
-        Ok(Self { trace, time_scale, bandwidth_scale, busy_until: 0.0 })
+        Ok(Self { trace, time_scale, bandwidth_scale, busy_until: 0.0, repeat: false })
+    }
+
+    /// Plays the trace again from the start when it ends (a drone flies longer than its trace).
+    pub fn repeating(mut self) -> Self {
+        self.repeat = true;
+        self
+    }
+
+    /// Trace time `t` folded into the trace when repeating, and the offset that was removed.
+    fn fold(&self, t: f64) -> (f64, f64) {
+        let period = self.trace.duration_s();
+        if self.repeat && t.is_finite() && period > 0.0 && t >= period {
+            let offset = (t / period).floor() * period;
+            (t - offset, offset)
+        } else {
+            (t, 0.0)
+        }
+    }
+
+    /// The trace segment holding trace time `t`: its rate and where it ends (trace time).
+    fn segment(&self, t: f64) -> (f64, f64) {
+        let (local, offset) = self.fold(t);
+        let (mbps, end) = self.trace.segment(local);
+        let end = if self.repeat { end.min(self.trace.duration_s()) } else { end };
+        (mbps, end + offset)
     }
 
     /// Rate at wall time `t`, Mbps (already scaled): what an oracle would read.
     pub fn rate_mbps(&self, t: f64) -> f64 {
-        self.trace.at(t * self.time_scale) * self.bandwidth_scale
+        self.trace.at(self.fold(t * self.time_scale).0) * self.bandwidth_scale
     }
 
     /// How long the trace lasts in wall time.
@@ -41,7 +67,7 @@ impl Link {
         let mut bits = bytes as f64 * 8.0;
         let mut t = start;
         while bits > 0.0 {
-            let (mbps, end_trace) = self.trace.segment(t * self.time_scale);
+            let (mbps, end_trace) = self.segment(t * self.time_scale);
             let end = end_trace / self.time_scale;
             let rate = mbps * self.bandwidth_scale * 1e6;
             if rate <= 0.0 {
@@ -103,6 +129,18 @@ mod tests {
         let (_, d) = l.send(1_000_000, 0.0);
         assert!((d - 2.0).abs() < 1e-9, "{d}");
         assert!(Link::new(Trace::constant(8.0, 1.0), 0.0, 1.0).is_err());
+    }
+
+    #[test]
+    fn a_repeating_link_plays_the_trace_again() {
+        let mut l = Link::new(Trace::from_per_second(&[8.0, 16.0]), 1.0, 1.0).unwrap().repeating();
+        assert_eq!(l.rate_mbps(2.5), 8.0);
+        assert_eq!(l.rate_mbps(3.5), 16.0);
+        // 1 MB from t = 1.5: 0.5 s at 16 Mbps (1 MB) ends at 2.0 exactly.
+        let (_, d) = l.send(1_000_000, 1.5);
+        assert!((d - 2.0).abs() < 1e-9, "{d}");
+        let (_, d) = l.send(1_000_000, 2.0); // 8 Mbps again
+        assert!((d - 3.0).abs() < 1e-9, "{d}");
     }
 
     #[test]

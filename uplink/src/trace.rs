@@ -67,6 +67,32 @@ impl Trace {
         Self { end: samples.len() as f64, samples }
     }
 
+    /// A built-in trace in the paper's 8–20 Mbps envelope: a seeded, smooth random walk at
+    /// one sample per second (for the demo when no trace file is given).
+    pub fn envelope(seed: u64, duration_s: u32) -> Self {
+        let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
+        let mut next = || {
+            // splitmix64: deterministic on every platform.
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut b, mut v) = (14.0f64, 0.0f64);
+        let samples: Vec<f64> = (0..duration_s.max(1))
+            .map(|_| {
+                v = 0.85 * v + (next() - 0.5) * 1.2;
+                b = (b + v).clamp(8.0, 20.0);
+                if b <= 8.0 || b >= 20.0 {
+                    v = -v * 0.5;
+                }
+                (b * 1000.0).round() / 1000.0
+            })
+            .collect();
+        Self::from_per_second(&samples)
+    }
+
     /// How long the trace lasts: the last sample is held for one sample period.
     pub fn duration_s(&self) -> f64 {
         self.end

@@ -1,0 +1,271 @@
+//! The JSON API (and the page's route). Bad input gets a 4xx whose message says what to fix,
+//! and nothing is published.
+
+use std::convert::Infallible;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+
+use avery_protocol::{AnswerBody, Goal, Intent, Level, Message, Target};
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Path, Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Deserialize;
+use serde_json::{json, Value};
+use tokio_stream::wrappers::BroadcastStream;
+use tokio_stream::{Stream, StreamExt};
+
+use crate::state::{level, SentIntent};
+use crate::Dashboard;
+
+/// An API error: a status and a message for the operator or integrator.
+pub struct ApiError(StatusCode, String);
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (self.0, Json(json!({"error": self.1}))).into_response()
+    }
+}
+
+fn bad(msg: impl Into<String>) -> ApiError {
+    ApiError(StatusCode::BAD_REQUEST, msg.into())
+}
+
+/// Every route.
+pub fn router(dash: Arc<Dashboard>) -> Router {
+    Router::new()
+        .route("/", get(|| async { Html(crate::page::INDEX_HTML) }))
+        .route("/api/intents", post(post_intent).get(list_intents))
+        .route("/api/fleet", get(fleet))
+        .route("/api/uavs/{id}", get(uav))
+        .route("/api/answers", get(answers))
+        .route("/api/answers/{id}/mask.png", get(mask_png))
+        .route("/api/answers/{id}/overlay.png", get(overlay_png))
+        .route("/api/answers/{id}/preview.jpg", get(preview_jpg))
+        .route("/api/events", get(events))
+        .fallback(|| async { ApiError(StatusCode::NOT_FOUND, "no such route; see /api/fleet, /api/answers, /api/intents, /api/events".into()) })
+        .with_state(dash)
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+enum LevelArg {
+    Context,
+    Insight,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(rename_all = "lowercase")]
+enum GoalArg {
+    Accuracy,
+    Throughput,
+}
+
+/// The body of `POST /api/intents`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IntentRequest {
+    /// `"fleet"`, `"group:<name>"` or `"uav:<id>"`.
+    target: String,
+    /// The operator's words.
+    prompt: String,
+    /// Override of the detected level.
+    #[serde(default, alias = "intent")]
+    level: Option<LevelArg>,
+    /// Mission goal (default accuracy).
+    #[serde(default)]
+    goal: Option<GoalArg>,
+    /// Minimum update rate `F_I` (default 0.5 for Insight, as in the paper).
+    #[serde(default, alias = "min_rate")]
+    min_rate_pps: Option<f32>,
+    /// Minimum fidelity `Q_I` in `[0, 1]`.
+    #[serde(default)]
+    min_fidelity: Option<f32>,
+    /// Insight: stream for this long (seconds), then stop.
+    #[serde(default)]
+    duration_s: Option<f32>,
+}
+
+static NEXT_INTENT: AtomicU64 = AtomicU64::new(1);
+
+async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRequest>, JsonRejection>) -> Result<Json<Value>, ApiError> {
+    let Json(req) = body.map_err(|r| ApiError(r.status(), format!("{}: send JSON like {{\"target\": \"fleet\", \"prompt\": \"are there people on the roofs?\"}}", r.body_text())))?;
+    let target = Target::parse(req.target.trim()).map_err(|e| bad(e.to_string()))?;
+    let prompt = req.prompt.trim().to_string();
+    if prompt.is_empty() {
+        return Err(bad("prompt is empty: say what you want to know or see"));
+    }
+    if prompt.len() > avery_protocol::MAX_TEXT_BYTES {
+        return Err(ApiError(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is {} bytes; keep it under {}", prompt.len(), avery_protocol::MAX_TEXT_BYTES)));
+    }
+    if let Some(r) = req.min_rate_pps {
+        if !(r.is_finite() && (0.0..=1000.0).contains(&r)) {
+            return Err(bad(format!("min_rate_pps {r} must be between 0 and 1000 packets per second")));
+        }
+    }
+    if let Some(q) = req.min_fidelity {
+        if !(0.0..=1.0).contains(&q) {
+            return Err(bad(format!("min_fidelity {q} must be in [0, 1] (an Average IoU)")));
+        }
+    }
+    if let Some(s) = req.duration_s {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(bad(format!("duration_s {s} must be a number of seconds > 0")));
+        }
+    }
+    {
+        let s = d.state.lock().expect("state lock");
+        let known = match &target {
+            Target::Fleet => true,
+            Target::Uav(u) => s.uavs.contains_key(u),
+            Target::Group(g) => s.uavs.values().any(|u| &u.group == g),
+        };
+        if !known {
+            let uavs: Vec<&str> = s.uavs.keys().map(String::as_str).collect();
+            let mut groups: Vec<&str> = s.uavs.values().map(|u| u.group.as_str()).filter(|g| !g.is_empty()).collect();
+            groups.sort();
+            groups.dedup();
+            return Err(ApiError(StatusCode::NOT_FOUND, format!("unknown target {target}: drones {uavs:?}, groups {groups:?}")));
+        }
+    }
+    let detected = avery_intent::classify(&prompt).level;
+    let level_used = match req.level {
+        Some(LevelArg::Context) => Level::Context,
+        Some(LevelArg::Insight) => Level::Insight,
+        None => detected,
+    };
+    let issued_at_ms = avery_mesh::now_ms();
+    let id = format!("i{:x}-{}", issued_at_ms, NEXT_INTENT.fetch_add(1, Ordering::Relaxed));
+    let intent = Intent {
+        id: id.clone(),
+        target: target.clone(),
+        prompt: prompt.clone(),
+        level: level_used,
+        goal: match req.goal.unwrap_or(GoalArg::Accuracy) {
+            GoalArg::Accuracy => Goal::PrioritizeAccuracy,
+            GoalArg::Throughput => Goal::PrioritizeThroughput,
+        },
+        min_rate_pps: req.min_rate_pps.unwrap_or(if level_used == Level::Insight { 0.5 } else { 0.0 }),
+        min_fidelity: req.min_fidelity,
+        issued_at_ms,
+        duration_s: req.duration_s,
+    };
+    let bytes = avery_protocol::encode(&Message::Intent(intent)).map_err(|e| bad(e.to_string()))?;
+    let key = target.key();
+    avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent)
+        .await
+        .map_err(|e| ApiError(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")))?;
+    let ev = d.state.lock().expect("state lock").sent(SentIntent { id: id.clone(), target: target.to_string(), prompt, level: level(level_used), issued_at: issued_at_ms });
+    let _ = d.events.send(ev);
+    Ok(Json(json!({
+        "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),
+        "target": target.to_string(), "key": key, "issued_at": issued_at_ms,
+    })))
+}
+
+async fn list_intents(State(d): State<Arc<Dashboard>>) -> Json<Value> {
+    let s = d.state.lock().expect("state lock");
+    Json(json!({"intents": s.intents.iter().rev().collect::<Vec<_>>()}))
+}
+
+async fn fleet(State(d): State<Arc<Dashboard>>) -> Json<Value> {
+    let s = d.state.lock().expect("state lock");
+    Json(json!({
+        "uavs": s.uavs.values().collect::<Vec<_>>(),
+        "workers": s.workers.values().collect::<Vec<_>>(),
+        "answers_total": s.answers.len(),
+        "malformed_messages": d.malformed.load(Ordering::Relaxed),
+    }))
+}
+
+async fn uav(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Json<Value>, ApiError> {
+    let s = d.state.lock().expect("state lock");
+    let u = s.uavs.get(&id).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("no drone {id:?} is known")))?;
+    let mut v = serde_json::to_value(u).unwrap_or(Value::Null);
+    v["history"] = Value::Array(u.history());
+    let answers: Vec<Value> = s.answers.iter().rev().filter(|a| a.answer.uav == id).take(20).map(|a| a.to_json()).collect();
+    v["answers"] = Value::Array(answers);
+    Ok(Json(v))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AnswerQuery {
+    uav: Option<String>,
+    intent: Option<String>,
+    since: Option<u64>,
+    limit: Option<usize>,
+}
+
+async fn answers(State(d): State<Arc<Dashboard>>, q: Result<Query<AnswerQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
+    let Query(q) = q.map_err(|r| bad(format!("{}: use ?uav=ID&intent=ID&since=MS&limit=N", r.body_text())))?;
+    let limit = q.limit.unwrap_or(100).min(crate::state::MAX_ANSWERS);
+    let s = d.state.lock().expect("state lock");
+    let list: Vec<Value> = s
+        .answers
+        .iter()
+        .rev()
+        .filter(|a| q.uav.as_ref().is_none_or(|u| &a.answer.uav == u))
+        .filter(|a| q.intent.as_ref().is_none_or(|i| &a.answer.intent_id == i))
+        .filter(|a| q.since.is_none_or(|t| a.answer.answered_at_ms >= t))
+        .take(limit)
+        .map(|a| a.to_json())
+        .collect();
+    Ok(Json(json!({"answers": list})))
+}
+
+fn find_answer<T>(d: &Dashboard, id: &str, f: impl FnOnce(&avery_protocol::Answer) -> Option<T>) -> Result<T, ApiError> {
+    let s = d.state.lock().expect("state lock");
+    let a = s.answers.iter().rev().find(|a| a.answer.id == id).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("no answer {id:?}")))?;
+    f(&a.answer).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image")))
+}
+
+fn mask_of(a: &avery_protocol::Answer) -> Option<(u32, u32, Vec<u8>)> {
+    match &a.body {
+        AnswerBody::Mask { mask, .. } => mask.decode().ok().map(|m| (mask.width, mask.height, m)),
+        AnswerBody::Text(_) => None,
+    }
+}
+
+fn png(img: image::DynamicImage) -> Result<Response, ApiError> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], out.into_inner()).into_response())
+}
+
+async fn mask_png(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let (w, h, m) = find_answer(&d, &id, mask_of)?;
+    let pixels: Vec<u8> = m.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+    let img = image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| ApiError(StatusCode::INTERNAL_SERVER_ERROR, "mask size".into()))?;
+    png(image::DynamicImage::ImageLuma8(img))
+}
+
+async fn overlay_png(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let ((w, h, m), preview) = find_answer(&d, &id, |a| Some((mask_of(a)?, a.preview_jpeg.clone())))?;
+    let mut base = match preview.and_then(|p| image::load_from_memory(&p).ok()) {
+        Some(img) => image::imageops::resize(&img.to_rgb8(), w, h, image::imageops::FilterType::Triangle),
+        None => image::RgbImage::from_pixel(w, h, image::Rgb([40, 40, 40])),
+    };
+    for (i, p) in base.pixels_mut().enumerate() {
+        if m.get(i).is_some_and(|&v| v != 0) {
+            p.0 = [((p.0[0] as u16 + 255 * 2) / 3) as u8, (p.0[1] as u16 / 3) as u8, (p.0[2] as u16 / 3) as u8];
+        }
+    }
+    png(image::DynamicImage::ImageRgb8(base))
+}
+
+async fn preview_jpg(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let jpeg = find_answer(&d, &id, |a| a.preview_jpeg.clone())?;
+    Ok(([(header::CONTENT_TYPE, "image/jpeg"), (header::CACHE_CONTROL, "max-age=3600")], jpeg).into_response())
+}
+
+async fn events(State(d): State<Arc<Dashboard>>) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+    let stream = BroadcastStream::new(d.subscribe()).filter_map(|r| {
+        let e = r.ok()?;
+        Some(Ok(SseEvent::default().event(e.kind).data(e.data.to_string())))
+    });
+    Sse::new(stream).keep_alive(KeepAlive::default())
+}

@@ -1,0 +1,287 @@
+//! What the dashboard knows of the mesh, built only from what the mesh publishes: liveliness
+//! tokens (who is online), telemetry, worker status and answers. Bounded everywhere.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use avery_protocol::{Answer, AnswerBody, Level, Telemetry, WorkerStatus};
+use serde::Serialize;
+use serde_json::{json, Value};
+
+/// Answers kept for `/api/answers`.
+pub const MAX_ANSWERS: usize = 2000;
+/// Telemetry samples kept per drone (the timeline).
+pub const HISTORY: usize = 600;
+
+/// One drone as the API shows it.
+#[derive(Debug, Clone, Serialize)]
+pub struct UavView {
+    /// Drone id.
+    pub id: String,
+    /// Its group (from telemetry; empty until the first sample).
+    pub group: String,
+    /// Whether its liveliness token is up.
+    pub online: bool,
+    /// `"context"` or `"insight"`.
+    pub stream: &'static str,
+    /// Active Insight tier.
+    pub tier: Option<String>,
+    /// The drone's bandwidth estimate, Mbps.
+    pub bandwidth_mbps: f32,
+    /// The link model's rate, Mbps.
+    pub link_mbps: Option<f32>,
+    /// Achieved packets per second.
+    pub pps: f32,
+    /// Median edge compute time, ms.
+    pub edge_ms: f32,
+    /// Packets waiting for the link.
+    pub queue_depth: u32,
+    /// An Insight intent is active but no tier is feasible.
+    pub no_feasible_tier: bool,
+    /// Bandwidth the smallest admissible tier would need.
+    pub needed_mbps: Option<f32>,
+    /// Active Insight intent.
+    pub intent_id: Option<String>,
+    /// Packets sent and not answered.
+    pub unanswered: u32,
+    /// Last telemetry, ms since the epoch.
+    pub last_telemetry_ms: Option<u64>,
+    /// The newest answer to this drone.
+    pub last_answer: Option<Value>,
+    #[serde(skip)]
+    history: VecDeque<Telemetry>,
+}
+
+impl UavView {
+    fn new(id: &str) -> Self {
+        Self {
+            id: id.to_string(),
+            group: String::new(),
+            online: false,
+            stream: "context",
+            tier: None,
+            bandwidth_mbps: 0.0,
+            link_mbps: None,
+            pps: 0.0,
+            edge_ms: 0.0,
+            queue_depth: 0,
+            no_feasible_tier: false,
+            needed_mbps: None,
+            intent_id: None,
+            unanswered: 0,
+            last_telemetry_ms: None,
+            last_answer: None,
+            history: VecDeque::new(),
+        }
+    }
+
+    /// The timeline: `{t_ms, bandwidth_mbps, link_mbps, tier, pps}` per telemetry sample.
+    pub fn history(&self) -> Vec<Value> {
+        self.history
+            .iter()
+            .map(|t| json!({"t_ms": t.at_ms, "bandwidth_mbps": t.bandwidth_mbps, "link_mbps": t.link_mbps, "tier": t.tier, "pps": t.pps, "stream": level(t.stream)}))
+            .collect()
+    }
+}
+
+/// One worker as the API shows it.
+#[derive(Debug, Clone, Serialize)]
+pub struct WorkerView {
+    /// Worker id.
+    pub id: String,
+    /// Whether its liveliness token is up.
+    pub online: bool,
+    /// Packets answered.
+    pub processed: u64,
+    /// Packets refused.
+    pub malformed: u64,
+    /// Packets waiting.
+    pub queue_depth: u32,
+    /// Fraction of the last second spent computing.
+    pub busy: f32,
+    /// Median server time, ms.
+    pub server_ms: f32,
+    /// Last status, ms since the epoch.
+    pub last_status_ms: Option<u64>,
+}
+
+impl WorkerView {
+    fn new(id: &str) -> Self {
+        Self { id: id.to_string(), online: false, processed: 0, malformed: 0, queue_depth: 0, busy: 0.0, server_ms: 0.0, last_status_ms: None }
+    }
+}
+
+/// An answer as stored.
+#[derive(Debug, Clone)]
+pub struct StoredAnswer {
+    /// The answer.
+    pub answer: Answer,
+    /// When the dashboard received it.
+    pub received_at_ms: u64,
+}
+
+impl StoredAnswer {
+    /// The API's JSON of this answer.
+    pub fn to_json(&self) -> Value {
+        let a = &self.answer;
+        let (kind, text) = match &a.body {
+            AnswerBody::Text(t) => ("text", t.clone()),
+            AnswerBody::Mask { text, .. } => ("mask", text.clone()),
+        };
+        let mask_url = (kind == "mask").then(|| format!("/api/answers/{}/mask.png", a.id));
+        let (mask_width, mask_height, mask_pixels) = match &a.body {
+            AnswerBody::Mask { mask, .. } => {
+                let on = mask.decode().map(|m| m.iter().filter(|&&v| v != 0).count()).unwrap_or(0);
+                (Some(mask.width), Some(mask.height), Some(on))
+            }
+            AnswerBody::Text(_) => (None, None, None),
+        };
+        json!({
+            "id": a.id, "uav": a.uav, "intent_id": a.intent_id, "kind": kind, "text": text, "mask_url": mask_url,
+            "preview_url": a.preview_jpeg.as_ref().map(|_| format!("/api/answers/{}/preview.jpg", a.id)),
+            "overlay_url": (kind == "mask").then(|| format!("/api/answers/{}/overlay.png", a.id)),
+            "created_at": a.answered_at_ms, "captured_at": a.captured_at_ms, "received_at": self.received_at_ms,
+            "latency_ms": a.answered_at_ms.saturating_sub(a.captured_at_ms),
+            "frame_id": a.frame_id, "worker": a.worker, "tier": a.tier, "server_ms": a.server_ms,
+            "mask_width": mask_width, "mask_height": mask_height, "mask_pixels": mask_pixels,
+        })
+    }
+}
+
+/// An intent the operator sent through this dashboard.
+#[derive(Debug, Clone, Serialize)]
+pub struct SentIntent {
+    /// Id.
+    pub id: String,
+    /// Target as text.
+    pub target: String,
+    /// Prompt.
+    pub prompt: String,
+    /// `"context"` or `"insight"`.
+    pub level: &'static str,
+    /// When, ms since the epoch.
+    pub issued_at: u64,
+}
+
+/// The dashboard's whole view.
+#[derive(Debug, Default)]
+pub struct FleetState {
+    /// Drones by id.
+    pub uavs: BTreeMap<String, UavView>,
+    /// Workers by id.
+    pub workers: BTreeMap<String, WorkerView>,
+    /// Answers, oldest first.
+    pub answers: VecDeque<StoredAnswer>,
+    /// Intents sent, oldest first (bounded).
+    pub intents: VecDeque<SentIntent>,
+    /// Duplicate answers dropped (a packet re-sent after a worker left).
+    pub duplicate_answers: u64,
+}
+
+/// A change worth telling the page about (SSE).
+#[derive(Debug, Clone, Serialize)]
+pub struct Event {
+    /// `telemetry`, `answer`, `tier_switch`, `no_feasible_tier`, `uav_online`, `uav_offline`,
+    /// `worker_joined`, `worker_left`, `worker_status`, `intent`.
+    pub kind: &'static str,
+    /// The payload.
+    pub data: Value,
+}
+
+pub(crate) fn level(l: Level) -> &'static str {
+    match l {
+        Level::Context => "context",
+        Level::Insight => "insight",
+    }
+}
+
+impl FleetState {
+    /// A drone's token appeared or went away.
+    pub fn uav_alive(&mut self, id: &str, online: bool) -> Event {
+        self.uavs.entry(id.to_string()).or_insert_with(|| UavView::new(id)).online = online;
+        Event { kind: if online { "uav_online" } else { "uav_offline" }, data: json!({"uav": id}) }
+    }
+
+    /// A worker's token appeared or went away.
+    pub fn worker_alive(&mut self, id: &str, online: bool) -> Event {
+        self.workers.entry(id.to_string()).or_insert_with(|| WorkerView::new(id)).online = online;
+        Event { kind: if online { "worker_joined" } else { "worker_left" }, data: json!({"worker": id}) }
+    }
+
+    /// A telemetry sample; also reports tier switches and feasibility changes.
+    pub fn telemetry(&mut self, t: Telemetry) -> Vec<Event> {
+        let u = self.uavs.entry(t.uav.clone()).or_insert_with(|| UavView::new(&t.uav));
+        let mut events = Vec::new();
+        if u.last_telemetry_ms.is_some() && u.tier != t.tier && t.tier.is_some() {
+            events.push(Event { kind: "tier_switch", data: json!({"uav": t.uav, "from": u.tier, "to": t.tier, "bandwidth_mbps": t.bandwidth_mbps}) });
+        }
+        if t.no_feasible_tier && !u.no_feasible_tier {
+            events.push(Event {
+                kind: "no_feasible_tier",
+                data: json!({"uav": t.uav, "intent_id": t.intent_id, "bandwidth_mbps": t.bandwidth_mbps, "needed_mbps": t.needed_mbps}),
+            });
+        }
+        u.group = t.group.clone();
+        u.stream = level(t.stream);
+        u.tier = t.tier.clone();
+        u.bandwidth_mbps = t.bandwidth_mbps;
+        u.link_mbps = t.link_mbps;
+        u.pps = t.pps;
+        u.edge_ms = t.edge_ms;
+        u.queue_depth = t.queue_depth;
+        u.no_feasible_tier = t.no_feasible_tier;
+        u.needed_mbps = t.needed_mbps;
+        u.intent_id = t.intent_id.clone();
+        u.unanswered = t.unanswered;
+        u.last_telemetry_ms = Some(t.at_ms);
+        let data = json!({
+            "uav": t.uav, "group": t.group, "stream": level(t.stream), "tier": t.tier, "bandwidth_mbps": t.bandwidth_mbps,
+            "link_mbps": t.link_mbps, "pps": t.pps, "edge_ms": t.edge_ms, "queue_depth": t.queue_depth,
+            "no_feasible_tier": t.no_feasible_tier, "t_ms": t.at_ms,
+        });
+        if u.history.len() == HISTORY {
+            u.history.pop_front();
+        }
+        u.history.push_back(t);
+        events.push(Event { kind: "telemetry", data });
+        events
+    }
+
+    /// A worker's status.
+    pub fn worker_status(&mut self, s: WorkerStatus) -> Event {
+        let w = self.workers.entry(s.worker.clone()).or_insert_with(|| WorkerView::new(&s.worker));
+        w.processed = s.processed;
+        w.malformed = s.malformed;
+        w.queue_depth = s.queue_depth;
+        w.busy = s.busy;
+        w.server_ms = s.server_ms;
+        w.last_status_ms = Some(s.at_ms);
+        Event { kind: "worker_status", data: serde_json::to_value(&*w).unwrap_or(Value::Null) }
+    }
+
+    /// An answer; `None` for a duplicate of one already stored.
+    pub fn answer(&mut self, a: Answer, now_ms: u64) -> Option<Event> {
+        if self.answers.iter().rev().take(256).any(|s| s.answer.id == a.id) {
+            self.duplicate_answers += 1;
+            return None;
+        }
+        let stored = StoredAnswer { answer: a, received_at_ms: now_ms };
+        let json = stored.to_json();
+        let u = self.uavs.entry(stored.answer.uav.clone()).or_insert_with(|| UavView::new(&stored.answer.uav));
+        u.last_answer = Some(json.clone());
+        if self.answers.len() == MAX_ANSWERS {
+            self.answers.pop_front();
+        }
+        self.answers.push_back(stored);
+        Some(Event { kind: "answer", data: json })
+    }
+
+    /// Remembers an intent sent from here.
+    pub fn sent(&mut self, i: SentIntent) -> Event {
+        let data = serde_json::to_value(&i).unwrap_or(Value::Null);
+        if self.intents.len() == 500 {
+            self.intents.pop_front();
+        }
+        self.intents.push_back(i);
+        Event { kind: "intent", data }
+    }
+}

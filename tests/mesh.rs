@@ -1,0 +1,460 @@
+//! End to end over loopback TCP through the embedded router: real agents, workers and the
+//! dashboard, each with its own Zenoh client session, exactly as `avery demo` runs them.
+
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use avery_agent::{AgentConfig, FrameSource, LinkConfig};
+use avery_e2e::{init_logs, iou, lut, model, serial, wait_until, Mesh, Observer};
+use avery_mesh::Stream;
+use avery_protocol::{keys, AnswerBody, Goal, InsightPacket, Intent, Level, Message, Target};
+use avery_uplink::{BandwidthMode, Trace};
+use flood_synth::{scene_seed, Scene, SceneConfig, Split};
+
+const T: Duration = Duration::from_secs(60);
+
+/// A drone on a constant link (in the paper's units, scaled to this model).
+fn drone(id: &str, group: &str, mbps: f64) -> AgentConfig {
+    let lut = lut();
+    let link = LinkConfig { trace: Trace::constant(mbps, 3600.0), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
+    let mut cfg = AgentConfig::new(id, group, FrameSource::Synthetic { split: Split::Val, seed: 0, first: 0 }, link);
+    cfg.preview_px = 0;
+    cfg
+}
+
+fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
+    Intent {
+        id: id.into(),
+        target,
+        prompt: prompt.into(),
+        level,
+        goal: Goal::PrioritizeAccuracy,
+        min_rate_pps: if level == Level::Insight { 0.5 } else { 0.0 },
+        min_fidelity: None,
+        issued_at_ms: avery_mesh::now_ms(),
+        duration_s: None,
+    }
+}
+
+fn publish(obs: &Observer, i: &Intent) {
+    let bytes = avery_protocol::encode(&Message::Intent(i.clone())).unwrap();
+    avery_mesh::put(obs.session(), &i.target.key(), bytes, Stream::Intent).unwrap();
+}
+
+fn alive(obs: &Observer, key: &str, n: usize) -> bool {
+    use avery_mesh::zenoh::Wait;
+    wait_until(T, || obs.session().liveliness().get(key).wait().map(|r| std::iter::from_fn(|| r.recv().ok()).count() >= n).unwrap_or(false))
+}
+
+#[test]
+fn a_context_question_gets_text_and_an_insight_request_a_mask_identical_to_one_process() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let agent = avery_agent::spawn(drone("uav-a", "north", 16.0), mesh.client(), model(), lut()).unwrap();
+    assert!(alive(&obs, "avery/v1/alive/**", 2), "agent and worker tokens");
+
+    publish(&obs, &intent("q-1", Target::Uav("uav-a".into()), "How many people are on the roofs?", Level::Context));
+    assert!(wait_until(T, || obs.answers().iter().any(|a| a.intent_id == "q-1")), "no text answer");
+    let text = obs.answers().into_iter().find(|a| a.intent_id == "q-1").unwrap();
+    match &text.body {
+        AnswerBody::Text(t) => assert!(!t.trim().is_empty()),
+        other => panic!("a Context question got {other:?}"),
+    }
+    assert_eq!((text.uav.as_str(), text.worker.as_str(), text.tier.as_deref()), ("uav-a", "w-1", None));
+
+    // A request the shipped weights answer with a sizeable mask, so the comparison means something.
+    let prompt = "Outline all the roofs";
+    publish(&obs, &intent("m-1", Target::Uav("uav-a".into()), prompt, Level::Insight));
+    assert!(wait_until(T, || obs.answers().iter().filter(|a| a.intent_id == "m-1").count() >= 3), "no mask answers");
+    agent.stop();
+    worker.stop();
+
+    // The same frames, tiers and prompt through the model in this process, without the mesh.
+    let m = model();
+    let size = m.config().image.img_size as u32;
+    let packets: BTreeMap<u64, InsightPacket> = obs
+        .insight
+        .lock()
+        .unwrap()
+        .iter()
+        .filter_map(|(_, b)| match avery_protocol::decode(b) {
+            Ok(Message::Insight(p)) => Some((p.frame_id, p)),
+            _ => None,
+        })
+        .collect();
+    let (mut checked, mut pixels) = (0, 0);
+    for a in obs.answers().into_iter().filter(|a| a.intent_id == "m-1") {
+        let AnswerBody::Mask { mask, .. } = &a.body else { panic!("an Insight request got {:?}", a.body) };
+        let mesh_mask = mask.decode().unwrap();
+        let p = &packets[&a.frame_id];
+        assert_eq!(a.tier.as_deref(), Some(p.tier.as_str()));
+        let frame = Scene::generate(scene_seed(Split::Val, 0, a.frame_id), &SceneConfig { width: size, height: size }).image;
+        let latent = m.insight_head(&frame, &p.tier).unwrap();
+        assert_eq!(latent.to_bytes(), p.latent_bytes().unwrap(), "the drone's latent is the model's head output, bit for bit");
+        let features = m.context_features(&frame).unwrap();
+        let embedding = m.insight_tail(&latent, &p.tier).unwrap();
+        let (local, _) = m.segment(prompt, &features, &embedding).unwrap();
+        let score = iou(&local.mask, &mesh_mask);
+        eprintln!("frame {} tier {}: IoU mesh vs one process {score:.4} ({} / {} pixels)", a.frame_id, p.tier, local.mask.iter().filter(|&&v| v != 0).count(), mesh_mask.iter().filter(|&&v| v != 0).count());
+        assert!(score >= 0.99, "frame {}: IoU {score}", a.frame_id);
+        checked += 1;
+        pixels += mesh_mask.iter().filter(|&&v| v != 0).count();
+    }
+    assert!(checked >= 3);
+    assert!(pixels >= 100 * checked, "masks too small to compare: {pixels} pixels over {checked} frames");
+}
+
+#[test]
+fn intents_reach_exactly_the_drones_they_address() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let drones = [("uav-n1", "north"), ("uav-n2", "north"), ("uav-s1", "south"), ("uav-s2", "south")];
+    let agents: Vec<_> = drones.iter().map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client(), model(), lut()).unwrap()).collect();
+    assert!(alive(&obs, "avery/v1/alive/uav/*", 4));
+
+    let cases = [
+        ("to-one", Target::Uav("uav-s1".into()), vec!["uav-s1"]),
+        ("to-group", Target::Group("north".into()), vec!["uav-n1", "uav-n2"]),
+        ("to-fleet", Target::Fleet, vec!["uav-n1", "uav-n2", "uav-s1", "uav-s2"]),
+        ("to-nobody", Target::Group("east".into()), vec![]),
+    ];
+    for (id, target, _) in &cases {
+        publish(&obs, &intent(id, target.clone(), "Is the road to the hospital flooded?", Level::Context));
+    }
+    assert!(wait_until(T, || obs.answers().iter().filter(|a| a.intent_id == "to-fleet").count() >= 4));
+    std::thread::sleep(Duration::from_secs(2)); // let any stray answer arrive
+    for (id, _, expected) in &cases {
+        let mut got: Vec<String> = obs.answers().into_iter().filter(|a| a.intent_id == *id).map(|a| a.uav).collect();
+        got.sort();
+        assert_eq!(got, *expected, "answers to {id}");
+    }
+    let per_agent: Vec<u64> = agents.iter().map(|a| a.stats().intents.load(std::sync::atomic::Ordering::Relaxed)).collect();
+    assert_eq!(per_agent, vec![2, 2, 2, 1], "intents received by n1, n2, s1, s2");
+    for a in agents {
+        a.stop();
+    }
+    worker.stop();
+}
+
+#[test]
+fn with_two_workers_every_packet_is_answered_exactly_once_and_a_new_worker_takes_load() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    let w1 = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let w2 = avery_worker::spawn("w-2", mesh.client(), model()).unwrap();
+    // A fast link: several Insight packets per second.
+    let mut cfg = drone("uav-a", "north", 200.0);
+    cfg.max_insight_pps = 8.0;
+    let agent = avery_agent::spawn(cfg, mesh.client(), model(), lut()).unwrap();
+    assert!(alive(&obs, "avery/v1/alive/**", 3));
+    publish(&obs, &intent("m-1", Target::Fleet, "Highlight the boats", Level::Insight));
+    assert!(wait_until(T, || obs.answers().len() >= 12), "only {} answers", obs.answers().len());
+    let w3 = avery_worker::spawn("w-3", mesh.client(), model()).unwrap();
+    let before = obs.answers().len();
+    assert!(wait_until(T, || obs.answers().iter().filter(|a| a.worker == "w-3").count() >= 2), "the new worker got no load");
+    assert!(obs.answers().len() > before);
+    agent.stop();
+    // Let in-flight packets finish, then count.
+    std::thread::sleep(Duration::from_secs(3));
+    let sent: Vec<(String, u64)> = obs
+        .insight
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, b)| match avery_protocol::decode(b) {
+            Ok(Message::Insight(p)) => (k.rsplit('/').next().unwrap().to_string(), p.frame_id),
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    let answers = obs.answers();
+    let mut per_frame: BTreeMap<u64, Vec<String>> = BTreeMap::new();
+    for a in &answers {
+        per_frame.entry(a.frame_id).or_default().push(a.worker.clone());
+    }
+    for (worker, frame) in &sent {
+        assert_eq!(per_frame.get(frame).map(Vec::as_slice), Some(std::slice::from_ref(worker)), "frame {frame} sent to {worker}");
+    }
+    assert_eq!(per_frame.len(), sent.len(), "every answer answers a sent packet");
+    let mut load: BTreeMap<&str, usize> = BTreeMap::new();
+    for a in &answers {
+        *load.entry(a.worker.as_str()).or_default() += 1;
+    }
+    eprintln!("load per worker: {load:?} over {} packets", sent.len());
+    assert!(load.len() == 3 && load.values().all(|&n| n >= 2), "{load:?}");
+    for w in [w1, w2, w3] {
+        w.stop();
+    }
+}
+
+#[test]
+fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    // The paper's units: 16 Mbps (above 11.68), then 10 (below), then 16; played 2x faster.
+    let mut per_second = vec![16.0; 24];
+    per_second.extend(vec![10.0; 24]);
+    per_second.extend(vec![16.0; 24]);
+    let lut = lut();
+    for mode in [BandwidthMode::Oracle, BandwidthMode::Estimated] {
+        let mut cfg = drone(&format!("uav-{}", if mode == BandwidthMode::Oracle { "o" } else { "e" }), "north", 0.0);
+        cfg.link = LinkConfig { trace: Trace::from_per_second(&per_second), time_scale: 2.0, bandwidth_scale: lut.paper_bandwidth_scale() };
+        cfg.bandwidth = mode;
+        let id = cfg.id.clone();
+        let agent = avery_agent::spawn(cfg, mesh.client(), model(), lut.clone()).unwrap();
+        // The token is declared after the subscriptions: once the router has it, they are in place.
+        assert!(alive(&obs, &keys::alive_uav(&id), 1));
+        publish(&obs, &intent(&format!("m-{id}"), Target::Uav(id.clone()), "Highlight the people on the roofs", Level::Insight));
+        std::thread::sleep(Duration::from_secs(36));
+        agent.stop();
+        let tiers: Vec<(f32, Option<String>)> =
+            obs.telemetry.lock().unwrap().iter().filter(|t| t.uav == id && t.intent_id.is_some()).map(|t| (t.link_mbps.unwrap_or(0.0), t.tier.clone())).collect();
+        // Collapse runs: the sequence of tiers the drone went through.
+        let mut runs: Vec<String> = Vec::new();
+        for (_, t) in &tiers {
+            let t = t.clone().unwrap_or_else(|| "none".into());
+            if runs.last() != Some(&t) {
+                runs.push(t);
+            }
+        }
+        eprintln!("{mode:?}: {runs:?}");
+        let pos = |name: &str, from: usize| runs.iter().skip(from).position(|r| r == name).map(|p| p + from);
+        let ha = pos("high_accuracy", 0).unwrap_or_else(|| panic!("{mode:?}: never high_accuracy: {runs:?}"));
+        let bal = pos("balanced", ha).unwrap_or_else(|| panic!("{mode:?}: never balanced below 11.68 Mbps: {runs:?}"));
+        assert!(pos("high_accuracy", bal).is_some(), "{mode:?}: no return to high_accuracy: {runs:?}");
+        // While the link was below the line, the drone was in balanced (after the estimate caught up).
+        let scale = lut.paper_bandwidth_scale() as f32;
+        let low: Vec<&Option<String>> = tiers.iter().filter(|(l, _)| (*l / scale - 10.0).abs() < 0.01).map(|(_, t)| t).collect();
+        let in_balanced = low.iter().filter(|t| t.as_deref() == Some("balanced")).count();
+        eprintln!("{mode:?}: balanced in {in_balanced} of {} seconds below the line", low.len());
+        assert!(in_balanced * 2 >= low.len(), "{mode:?}: balanced {in_balanced} of {} low seconds", low.len());
+    }
+    worker.stop();
+}
+
+#[test]
+fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    assert!(alive(&obs, "avery/v1/alive/worker/w-1", 1));
+
+    // A valid Insight packet, built as a drone would.
+    let m = model();
+    let size = m.config().image.img_size as u32;
+    let frame = Scene::generate(scene_seed(Split::Val, 0, 3), &SceneConfig { width: size, height: size }).image;
+    let latent = m.insight_head(&frame, "balanced").unwrap();
+    let features = m.context_features(&frame).unwrap();
+    let good = avery_packets::insight_packet(&m, "uav-x", 1, 0, "i-1", "highlight the boats", "balanced", &latent, &features, 0.0).unwrap();
+    let encode = |p: &InsightPacket| avery_protocol::encode(&Message::Insight(p.clone())).unwrap();
+    let good_bytes = encode(&good);
+
+    let bomb = InsightPacket { latent_q8_zstd: zstd::bulk::compress(&vec![0u8; 64 << 20], 19).unwrap(), frame_id: 2, ..good.clone() };
+    let mut wrong_features = good.clone();
+    wrong_features.features.tokens = avery_protocol::F16Tensor::encode(&[3, 64], &[0.0; 192]).unwrap();
+    wrong_features.frame_id = 3;
+    let wrong_tier = InsightPacket { tier: "ultra".into(), frame_id: 4, ..good.clone() };
+    let wrong_latent = InsightPacket { latent_q8_zstd: InsightPacket::compress_latent(&m.insight_head(&frame, "high_accuracy").unwrap().to_bytes()).unwrap(), frame_id: 5, ..good.clone() };
+    let mut rng_bytes = vec![0u8; 4096];
+    let mut x = 0x2545_F491_4F6C_DD1Du64;
+    for b in rng_bytes.iter_mut() {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *b = x as u8;
+    }
+    let bad: Vec<Vec<u8>> = vec![
+        rng_bytes,
+        good_bytes[..good_bytes.len() / 2].to_vec(),
+        vec![],
+        encode(&bomb),
+        encode(&wrong_features),
+        encode(&wrong_tier),
+        encode(&wrong_latent),
+        avery_protocol::encode(&Message::Intent(intent("x", Target::Fleet, "hi", Level::Context))).unwrap(),
+    ];
+    let key = keys::insight_work("uav-x", "w-1");
+    for b in &bad {
+        avery_mesh::put(obs.session(), &key, b.clone(), Stream::Insight).unwrap();
+    }
+    // A packet whose key names another drone than the packet does.
+    avery_mesh::put(obs.session(), &keys::insight_work("uav-y", "w-1"), good_bytes.clone(), Stream::Insight).unwrap();
+    avery_mesh::put(obs.session(), &key, good_bytes, Stream::Insight).unwrap();
+    assert!(wait_until(T, || obs.answers().iter().any(|a| a.uav == "uav-x" && a.frame_id == 1)), "the valid packet after the garbage was not answered");
+    let refused = worker.stats().malformed.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(refused, bad.len() as u64 + 1, "every bad packet counted");
+    assert_eq!(worker.stats().processed.load(std::sync::atomic::Ordering::Relaxed), 1);
+    assert_eq!(obs.answers().len(), 1, "no answer for a bad packet");
+    worker.stop();
+}
+
+#[test]
+fn processes_start_in_any_order_and_survive_a_router_restart() {
+    let _s = serial();
+    init_logs();
+    let mut mesh = Mesh::unstarted();
+    // The agent and the worker come up before the router does.
+    let client = mesh.client();
+    let agent = std::thread::spawn(move || avery_agent::spawn(drone("uav-a", "north", 16.0), client, model(), lut()).unwrap());
+    let client = mesh.client();
+    let worker = std::thread::spawn(move || avery_worker::spawn("w-1", client, model()).unwrap());
+    std::thread::sleep(Duration::from_secs(1));
+    mesh.restart();
+    let (agent, worker) = (agent.join().unwrap(), worker.join().unwrap());
+    let obs = Observer::new(&mesh);
+    assert!(alive(&obs, "avery/v1/alive/**", 2));
+    publish(&obs, &intent("q-1", Target::Fleet, "Any people on the roofs?", Level::Context));
+    assert!(wait_until(T, || obs.answers().iter().any(|a| a.intent_id == "q-1")));
+
+    mesh.stop_router();
+    drop(obs);
+    std::thread::sleep(Duration::from_secs(1));
+    mesh.restart();
+    let obs = Observer::new(&mesh);
+    assert!(alive(&obs, "avery/v1/alive/**", 2), "agent and worker reconnected");
+    publish(&obs, &intent("q-2", Target::Fleet, "Any people on the roofs?", Level::Context));
+    assert!(wait_until(T, || obs.answers().iter().any(|a| a.intent_id == "q-2")), "no answer after the restart");
+    agent.stop();
+    worker.stop();
+}
+
+fn dashboard(mesh: &Mesh, rt: &tokio::runtime::Runtime) -> (Arc<avery_dashboard::Dashboard>, SocketAddr) {
+    let config = mesh.client();
+    rt.block_on(async move {
+        let session = avery_mesh::zenoh::open(config).await.unwrap();
+        let dash = avery_dashboard::Dashboard::start(session).await.unwrap();
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        tokio::spawn(avery_dashboard::serve(dash.clone(), "127.0.0.1:0".parse().unwrap(), Some(tx), std::future::pending()));
+        (dash, rx.await.unwrap())
+    })
+}
+
+#[test]
+fn the_dashboard_api_fans_intents_out_and_refuses_bad_input() {
+    use avery_dashboard::client::{get, post_json, request};
+    use serde_json::json;
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (_dash, addr) = dashboard(&mesh, &rt);
+    let obs = Observer::new(&mesh);
+    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let agents: Vec<_> = [("uav-1", "north"), ("uav-2", "north"), ("uav-3", "south")]
+        .iter()
+        .map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client(), model(), lut()).unwrap())
+        .collect();
+    assert!(wait_until(T, || {
+        let f = get(addr, "/api/fleet").unwrap().json();
+        f["uavs"].as_array().is_some_and(|u| u.len() == 3 && u.iter().all(|u| u["online"] == true && u["group"] != ""))
+            && f["workers"].as_array().is_some_and(|w| w.iter().any(|w| w["id"] == "w-1" && w["online"] == true))
+    }));
+
+    // Every bad input: a 4xx with a message, and nothing published.
+    let before = obs.answers().len();
+    let bad = [
+        (json!({"target": "fleet", "prompt": "   "}), 400),
+        (json!({"target": "fleet", "prompt": "x".repeat(5000)}), 413),
+        (json!({"target": "uav:nope", "prompt": "any people?"}), 404),
+        (json!({"target": "group:east", "prompt": "any people?"}), 404),
+        (json!({"target": "moon", "prompt": "any people?"}), 400),
+        (json!({"target": "fleet", "prompt": 42}), 422),
+        (json!({"target": "fleet", "prompt": "any people?", "level": "loud"}), 422),
+        (json!({"target": "fleet", "prompt": "any people?", "min_rate_pps": -1}), 400),
+        (json!({"target": "fleet", "prompt": "any people?", "min_fidelity": 2}), 400),
+        (json!({"prompt": "any people?"}), 422),
+    ];
+    for (body, status) in &bad {
+        let r = post_json(addr, "/api/intents", body).unwrap();
+        assert_eq!(r.status, *status, "{body} -> {}", String::from_utf8_lossy(&r.body));
+        assert!(r.json()["error"].as_str().is_some_and(|m| m.len() > 10), "{body}: a message that says what to fix");
+    }
+    let r = request(addr, "POST", "/api/intents", Some("application/json"), b"{\"target\": \"fleet\", ").unwrap();
+    assert_eq!(r.status, 400);
+    let r = request(addr, "POST", "/api/intents", None, b"{}").unwrap();
+    assert_eq!(r.status, 415);
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(obs.answers().len(), before, "a refused intent published nothing");
+    assert!(agents.iter().all(|a| a.stats().intents.load(std::sync::atomic::Ordering::Relaxed) == 0));
+
+    // One drone, a group, the fleet; a Context question and an Insight request.
+    let sse = std::thread::spawn(move || {
+        let mut kinds = BTreeMap::<String, usize>::new();
+        avery_dashboard::client::sse(addr, "/api/events", Duration::from_secs(50), |kind, _| {
+            *kinds.entry(kind.to_string()).or_default() += 1;
+            kinds.get("answer").copied().unwrap_or(0) < 6
+        })
+        .unwrap();
+        kinds
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    let mut ids = Vec::new();
+    for (target, prompt, level, n) in [
+        ("uav:uav-3", "How many boats are there?", "context", 1),
+        ("group:north", "Is anyone on the red roof?", "context", 2),
+        ("fleet", "Highlight the people on the roofs", "insight", 3),
+    ] {
+        let r = post_json(addr, "/api/intents", &json!({"target": target, "prompt": prompt, "min_rate_pps": 0.5, "duration_s": 20})).unwrap();
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        let v = r.json();
+        assert_eq!(v["level"], level, "{prompt}");
+        ids.push((v["id"].as_str().unwrap().to_string(), n, level));
+    }
+    for (id, n, level) in &ids {
+        assert!(
+            wait_until(T, || get(addr, &format!("/api/answers?intent={id}")).unwrap().json()["answers"].as_array().is_some_and(|a| {
+                let mut uavs: Vec<&str> = a.iter().filter_map(|x| x["uav"].as_str()).collect();
+                uavs.sort();
+                uavs.dedup();
+                uavs.len() >= *n
+            })),
+            "answers to {id}"
+        );
+        let answers = get(addr, &format!("/api/answers?intent={id}")).unwrap().json();
+        for a in answers["answers"].as_array().unwrap() {
+            for field in ["id", "uav", "intent_id", "kind", "text", "mask_url", "created_at"] {
+                assert!(a.get(field).is_some(), "{field} in {a}");
+            }
+            let kind = if *level == "insight" { "mask" } else { "text" };
+            assert_eq!(a["kind"], kind);
+            if kind == "mask" {
+                let png = get(addr, a["mask_url"].as_str().unwrap()).unwrap();
+                assert_eq!((png.status, png.content_type.as_deref()), (200, Some("image/png")));
+                assert_eq!(&png.body[1..4], b"PNG");
+            }
+        }
+        let mut uavs: Vec<String> = answers["answers"].as_array().unwrap().iter().map(|a| a["uav"].as_str().unwrap().to_string()).collect();
+        uavs.sort();
+        uavs.dedup();
+        let expected: Vec<&str> = match *n {
+            1 => vec!["uav-3"],
+            2 => vec!["uav-1", "uav-2"],
+            _ => vec!["uav-1", "uav-2", "uav-3"],
+        };
+        assert_eq!(uavs, expected, "{id}");
+    }
+    let kinds = sse.join().unwrap();
+    assert!(kinds.get("answer").copied().unwrap_or(0) >= 6 && kinds.contains_key("telemetry"), "SSE saw {kinds:?}");
+    let one = get(addr, "/api/uavs/uav-1").unwrap().json();
+    assert!(one["history"].as_array().is_some_and(|h| !h.is_empty()) && one["answers"].as_array().is_some_and(|a| !a.is_empty()), "{one}");
+    assert_eq!(get(addr, "/api/uavs/nope").unwrap().status, 404);
+    for a in agents {
+        a.stop();
+    }
+    worker.stop();
+    rt.shutdown_background();
+}

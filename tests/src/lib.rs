@@ -1,0 +1,191 @@
+//! Shared harness of the end-to-end tests: an embedded router on a free loopback port, the
+//! shipped model loaded once, and an observer session that records what crosses the mesh.
+
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+use avery_lut::Lut;
+use avery_mesh::zenoh::{Session, Wait};
+use avery_model::{AveryModel, ModelConfig};
+use avery_protocol::{keys, Answer, Message, Telemetry};
+
+/// The tests share two cores: run them one at a time so timings mean something.
+pub fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Logs to the test output (`RUST_LOG=info cargo test` to see them).
+pub fn init_logs() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,zenoh=error".into()))
+        .with_test_writer()
+        .try_init();
+}
+
+/// The shipped avery-tiny model, loaded once per test binary.
+pub fn model() -> Arc<AveryModel> {
+    static MODEL: OnceLock<Arc<AveryModel>> = OnceLock::new();
+    MODEL
+        .get_or_init(|| {
+            let cfg = ModelConfig::avery_tiny();
+            Arc::new(AveryModel::load(&cfg, &[avery_model::default_weights_path(&cfg.name)], &candle_core::Device::Cpu).expect("shipped weights load"))
+        })
+        .clone()
+}
+
+/// The measured LUT of the shipped model.
+pub fn lut() -> Lut {
+    Lut::load(&Lut::default_path("avery-tiny")).expect("shipped LUT loads")
+}
+
+/// An embedded router on a free loopback port.
+pub struct Mesh {
+    /// `tcp/127.0.0.1:PORT`.
+    pub endpoint: String,
+    router: Option<avery_mesh::Router>,
+}
+
+impl Mesh {
+    /// Starts the router.
+    pub fn start() -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port"));
+        let mut m = Self { endpoint, router: None };
+        m.restart();
+        m
+    }
+
+    /// A mesh whose router is not started yet.
+    pub fn unstarted() -> Self {
+        Self { endpoint: format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port")), router: None }
+    }
+
+    /// (Re)starts the router on the same endpoint.
+    pub fn restart(&mut self) {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            match avery_mesh::Router::start(avery_mesh::router_config(&self.endpoint).expect("router config")) {
+                Ok(r) => {
+                    self.router = Some(r);
+                    return;
+                }
+                Err(e) if Instant::now() < deadline => {
+                    eprintln!("router not up yet: {e}");
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                Err(e) => panic!("router: {e}"),
+            }
+        }
+    }
+
+    /// Stops the router (clients keep retrying).
+    pub fn stop_router(&mut self) {
+        if let Some(r) = self.router.take() {
+            r.close().expect("router closes");
+        }
+    }
+
+    /// A client configuration for this router.
+    pub fn client(&self) -> avery_mesh::zenoh::Config {
+        avery_mesh::client_config(std::slice::from_ref(&self.endpoint)).expect("client config")
+    }
+}
+
+impl Drop for Mesh {
+    fn drop(&mut self) {
+        self.stop_router();
+    }
+}
+
+/// Records answers, telemetry and the work packets seen on the mesh.
+pub struct Observer {
+    session: Session,
+    /// Every answer, in arrival order.
+    pub answers: Arc<Mutex<Vec<Answer>>>,
+    /// Every telemetry sample.
+    pub telemetry: Arc<Mutex<Vec<Telemetry>>>,
+    /// Every Insight work packet: (key, bytes).
+    pub insight: Arc<Mutex<Vec<(String, Vec<u8>)>>>,
+    _subs: Vec<Box<dyn std::any::Any>>,
+}
+
+impl Observer {
+    /// Subscribes through its own session.
+    pub fn new(mesh: &Mesh) -> Self {
+        let session = avery_mesh::open(mesh.client()).expect("observer session");
+        let answers = Arc::new(Mutex::new(Vec::new()));
+        let telemetry = Arc::new(Mutex::new(Vec::new()));
+        let insight = Arc::new(Mutex::new(Vec::new()));
+        let mut subs: Vec<Box<dyn std::any::Any>> = Vec::new();
+        let a = answers.clone();
+        subs.push(Box::new(
+            session
+                .declare_subscriber(keys::ALL_ANSWERS)
+                .callback(move |s| {
+                    if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
+                        a.lock().unwrap().push(x);
+                    }
+                })
+                .wait()
+                .unwrap(),
+        ));
+        let t = telemetry.clone();
+        subs.push(Box::new(
+            session
+                .declare_subscriber(keys::ALL_TELEMETRY)
+                .callback(move |s| {
+                    if let Ok(Message::Telemetry(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
+                        t.lock().unwrap().push(x);
+                    }
+                })
+                .wait()
+                .unwrap(),
+        ));
+        let i = insight.clone();
+        subs.push(Box::new(
+            session
+                .declare_subscriber(keys::ALL_INSIGHT_ANY)
+                .callback(move |s| i.lock().unwrap().push((s.key_expr().to_string(), s.payload().to_bytes().into_owned())))
+                .wait()
+                .unwrap(),
+        ));
+        Self { session, answers, telemetry, insight, _subs: subs }
+    }
+
+    /// The observer's session (to publish from a test).
+    pub fn session(&self) -> &Session {
+        &self.session
+    }
+
+    /// Answers so far.
+    pub fn answers(&self) -> Vec<Answer> {
+        self.answers.lock().unwrap().clone()
+    }
+}
+
+/// Polls `f` every 50 ms until it holds or `timeout` passes.
+pub fn wait_until(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if f() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    f()
+}
+
+/// Intersection over union of two 0/1 masks (1 when both are empty).
+pub fn iou(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len(), "mask sizes differ");
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (&x, &y) in a.iter().zip(b) {
+        inter += (x != 0 && y != 0) as usize;
+        union += (x != 0 || y != 0) as usize;
+    }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    }
+}
