@@ -62,6 +62,24 @@ const INSIGHT_CUES: &[(&str, f32)] = &[
     ("perimeter", 2.0),
     ("contour", 2.5),
     ("polygon", 3.0),
+    // Added after scoring blind4 (its errors, generalised; blind5 measures the result).
+    ("hilite", 3.0),
+    ("hilight", 3.0),
+    ("point to", 2.5),
+    ("point it out", 2.5),
+    ("point them out", 2.5),
+    ("drawn", 2.0),
+    ("on the picture", 2.0),
+    ("on the frame", 2.0),
+    ("in the frame", 1.5),
+    ("on screen", 1.5),
+    ("in the image", 1.0),
+    ("see which", 2.0),
+    ("separate", 2.0),
+    ("box", 2.5),
+    ("delimit", 3.0),
+    ("tag", 2.0),
+    ("flag", 2.0),
 ];
 
 /// Phrases that ask for words.
@@ -96,7 +114,21 @@ const CONTEXT_CUES: &[(&str, f32)] = &[
     ("just", 1.0),
     ("only", 0.5),
     ("rough", 1.5),
+    ("numbers", 2.0),
+    ("breakdown", 2.0),
+    ("totals", 2.0),
+    ("located", 2.0),
+    ("a list", 2.0),
+    ("visible", 1.5),
+    ("still", 0.5),
 ];
+
+/// The mask verbs themselves: when one is asked for and not negated, a mask is wanted even if
+/// the operator also asks for a count ("count the people and highlight them").
+const EXPLICIT_INSIGHT: &[&str] = &["highlight", "hilite", "hilight", "segment", "mask", "outline", "delineate", "delimit", "pinpoint", "overlay", "colour in", "color in"];
+
+/// What negates a cue from after it ("highlighting not needed").
+const POST_NEGATORS: &[&[&str]] = &[&["not", "needed"], &["not", "necessary"], &["unnecessary"], &["not", "required"], &["isnt", "needed"], &["isnt", "necessary"], &["not", "wanted"]];
 
 /// Words that negate a following Insight cue.
 const NEGATORS: &[&str] = &["no", "not", "without", "never", "skip", "nor", "neither", "forget"];
@@ -105,7 +137,7 @@ const NEGATORS: &[&str] = &["no", "not", "without", "never", "skip", "nor", "nei
 const DETERMINERS: &[&str] = &["the", "a", "an", "that", "this", "x", "those", "these"];
 
 /// Cue words that are also common nouns.
-const NOUN_LIKE: &[&str] = &["mark", "trace", "outline", "circle", "shade", "layer"];
+const NOUN_LIKE: &[&str] = &["mark", "trace", "circle", "shade", "layer", "box", "tag", "flag"];
 
 /// Inflections a cue word may carry ("highlighting", "outlined", "draws").
 const SUFFIXES: &[&str] = &["", "s", "es", "ed", "d", "ing", "ation", "ion", "er", "ly"];
@@ -155,7 +187,13 @@ fn find(tokens: &[String], cue: &str) -> Vec<usize> {
 }
 
 fn negated(tokens: &[String], clauses: &[usize], at: usize) -> bool {
-    (at.saturating_sub(4)..at)
+    let after = POST_NEGATORS.iter().any(|neg| {
+        (at + 1..(at + 4).min(tokens.len())).any(|i| {
+            neg.iter().enumerate().all(|(j, w)| tokens.get(i + j).is_some_and(|t| t == w && clauses[i + j] == clauses[at]))
+        })
+    });
+    after
+        || (at.saturating_sub(4)..at)
         .filter(|&i| clauses[i] == clauses[at])
         .any(|i| NEGATORS.contains(&tokens[i].as_str()) || (tokens[i].ends_with("nt") && tokens[i].len() > 3 && NT_WORDS.contains(&tokens[i].as_str())))
 }
@@ -168,6 +206,7 @@ pub fn classify(prompt: &str) -> Classification {
     let (tokens, clauses) = words(prompt);
     let (mut insight, mut context) = (0f32, 0f32);
     let mut cues: Vec<(usize, String)> = Vec::new();
+    let mut explicit = false;
     for (cue, w) in INSIGHT_CUES {
         for at in find(&tokens, cue) {
             let noun = NOUN_LIKE.contains(cue) && at > 0 && clauses[at - 1] == clauses[at] && DETERMINERS.contains(&tokens[at - 1].as_str());
@@ -179,6 +218,7 @@ pub fn classify(prompt: &str) -> Classification {
                 cues.push((at, format!("!{cue}")));
             } else {
                 insight += w;
+                explicit |= EXPLICIT_INSIGHT.contains(cue);
                 cues.push((at, (*cue).to_string()));
             }
         }
@@ -196,7 +236,7 @@ pub fn classify(prompt: &str) -> Classification {
         }
     }
     cues.sort();
-    let level = if insight > context { Level::Insight } else { Level::Context };
+    let level = if explicit || insight > context { Level::Insight } else { Level::Context };
     Classification { level, insight_score: insight, context_score: context, cues: cues.into_iter().map(|c| c.1).collect() }
 }
 

@@ -32,11 +32,14 @@ fn accuracy(set: &[(Level, String)]) -> (f64, Vec<String>) {
 /// Labelled disaster-response prompt sets (floods, earthquakes, wildfires, ...). `held_out`
 /// was written before the cue lists; `blind` and `blind2` were written by authors who never saw
 /// the classifier, scored once (first pass: 90% each), and then used to extend the cues, so
-/// they are no longer unseen. `blind3` was written the same way and never used for tuning.
+/// they are no longer unseen. `blind3` (first pass 94%) and `blind4` (first pass 91.5%, 200
+/// prompts) likewise. `blind5` was written the same way and never used for tuning.
 const SETS: &[(&str, &str)] = &[
     ("held_out", include_str!("data/held_out.tsv")),
     ("blind", include_str!("data/blind.tsv")),
     ("blind2", include_str!("data/blind2.tsv")),
+    ("blind3", include_str!("data/blind3.tsv")),
+    ("blind4", include_str!("data/blind4.tsv")),
 ];
 
 #[test]
@@ -49,15 +52,15 @@ fn labelled_disaster_prompts() {
     }
 }
 
-/// The never-tuned set: scored once as it arrived (94 of 100). Kept as a regression guard; the
-/// target for unseen prompts is 95%, not yet met. Tuning on it would make it seen: write a new
-/// blind set first.
+/// The never-tuned set (200 prompts, 100 per level, by an author who never saw the classifier
+/// or the other sets): scored once as it arrived, 195 of 200 (97.5%). Tuning on it would make it
+/// seen: write a new blind set first.
 #[test]
 fn never_tuned_prompts() {
-    let set = labelled(include_str!("data/blind3.tsv"));
-    assert_eq!(set.len(), 100);
+    let set = labelled(include_str!("data/blind5.tsv"));
+    assert_eq!(set.len(), 200);
     let (acc, wrong) = accuracy(&set);
-    assert!(acc >= 0.93, "accuracy {acc:.3} on the never-tuned set; wrong: {wrong:#?}");
+    assert!(acc >= 0.95, "accuracy {acc:.3} on the never-tuned set; wrong: {wrong:#?}");
 }
 
 #[test]
