@@ -26,6 +26,21 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Server-Sent Events the dashboard sustains with a simulated fleet streaming telemetry.
+    Dashboard {
+        /// Simulated drones.
+        #[arg(long, default_value_t = 50)]
+        uavs: usize,
+        /// Telemetry rate per drone, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        hz: f64,
+        /// Seconds measured.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Serialize)]
@@ -102,6 +117,7 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 /// Runs a bench subcommand.
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
+        BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -131,4 +147,55 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// A router, the dashboard and `uavs` simulated drones at `hz`; an SSE client counts what the
+/// dashboard delivers against what the fleet offered, in the same window.
+fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(uavs > 0 && seconds > 0.0 && seconds <= 600.0, "--uavs must be > 0 and --seconds in (0, 600]");
+    let endpoint = format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port()?);
+    let router = avery_mesh::Router::start(avery_mesh::router_config(&endpoint)?)?;
+    let client = || avery_mesh::client_config(std::slice::from_ref(&endpoint));
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let config = client()?;
+    let addr = rt.block_on(async move {
+        let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let dash = avery_dashboard::Dashboard::start(session).await?;
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        tokio::spawn(avery_dashboard::serve(dash, "127.0.0.1:0".parse()?, Some(tx), std::future::pending()));
+        anyhow::Ok(rx.await?)
+    })?;
+    let sim = avery_agent::sim::spawn_fleet(uavs, "sim", hz, client()?)?;
+    std::thread::sleep(std::time::Duration::from_secs(1)); // warm-up: tokens and first samples
+    let started = Instant::now();
+    let mut per_second: Vec<u64> = vec![0; seconds.ceil() as usize + 1];
+    let seen = avery_dashboard::client::sse(addr, "/api/events", std::time::Duration::from_secs_f64(seconds), |kind, _| {
+        if kind == "telemetry" {
+            let s = started.elapsed().as_secs() as usize;
+            if let Some(c) = per_second.get_mut(s) {
+                *c += 1;
+            }
+        }
+        true
+    })?;
+    let elapsed = started.elapsed().as_secs_f64();
+    let published = sim.stop();
+    rt.shutdown_background();
+    router.close()?;
+    let full: Vec<u64> = per_second[..(elapsed.floor() as usize).min(per_second.len())].to_vec();
+    let mut sorted = full.clone();
+    sorted.sort_unstable();
+    let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0) as f64;
+    let offered = uavs as f64 * hz;
+    let report = serde_json::json!({
+        "uavs": uavs, "hz": hz, "seconds": elapsed, "offered_events_per_s": offered,
+        "sse_events": seen, "sse_telemetry_per_s_median": median, "delivered_over_offered": median / offered,
+        "telemetry_published": published, "per_second": full,
+    });
+    if json {
+        println!("{report}");
+    } else {
+        println!("{uavs} drones x {hz} Hz = {offered} telemetry/s offered; the dashboard's SSE stream delivered a median {median} per second ({:.3} of offered) over {elapsed:.1} s", median / offered);
+    }
+    Ok(())
 }

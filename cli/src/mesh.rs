@@ -209,6 +209,12 @@ pub struct DemoArgs {
     /// Tail workers.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// Extra telemetry-only simulated drones (dashboard load; no camera or model).
+    #[arg(long, default_value_t = 0)]
+    sim_uavs: usize,
+    /// Telemetry rate of each simulated drone, Hz.
+    #[arg(long, default_value_t = 1.0)]
+    sim_hz: f64,
     #[command(flatten)]
     model: ModelArgs,
     #[command(flatten)]
@@ -355,6 +361,12 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         agents.push(avery_agent::spawn(cfg, client()?, model.clone(), lut.clone())?);
     }
     println!("{} drones (groups north, south), {} workers, model {}", args.uavs, args.workers, model.config().name);
+    let sim = if args.sim_uavs > 0 {
+        println!("{} simulated telemetry-only drones at {} Hz", args.sim_uavs, args.sim_hz);
+        Some(avery_agent::sim::spawn_fleet(args.sim_uavs, "sim", args.sim_hz, client()?)?)
+    } else {
+        None
+    };
 
     let rt = runtime()?;
     let (tx, rx) = tokio::sync::oneshot::channel();
@@ -392,7 +404,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
 
     // Wait until the drones are online and have a worker, then ask.
     let deadline = Instant::now() + Duration::from_secs(30);
-    while Instant::now() < deadline && dash.with_state(|s| s.uavs.values().filter(|u| u.online).count() < args.uavs || s.workers.values().filter(|w| w.online).count() < args.workers) {
+    while Instant::now() < deadline && dash.with_state(|s| s.uavs.values().filter(|u| u.online).count() < args.uavs + args.sim_uavs || s.workers.values().filter(|w| w.online).count() < args.workers) {
         std::thread::sleep(Duration::from_millis(100));
     }
     let post = |body: serde_json::Value| -> anyhow::Result<()> {
@@ -413,6 +425,9 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     }
     for w in workers {
         w.stop();
+    }
+    if let Some(sim) = sim {
+        sim.stop();
     }
     let _ = rt.block_on(server);
     let (answers, uavs) = dash.with_state(|s| (s.answers.len(), s.uavs.len()));

@@ -39,6 +39,7 @@ pub fn router(dash: Arc<Dashboard>) -> Router {
     Router::new()
         .route("/", get(|| async { Html(crate::page::INDEX_HTML) }))
         .route("/api/intents", post(post_intent).get(list_intents))
+        .route("/api/classify", get(classify))
         .route("/api/fleet", get(fleet))
         .route("/api/uavs/{id}", get(uav))
         .route("/api/answers", get(answers))
@@ -164,6 +165,21 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
         "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),
         "target": target.to_string(), "key": key, "issued_at": issued_at_ms,
     })))
+}
+
+#[derive(Debug, Deserialize)]
+struct ClassifyQuery {
+    prompt: String,
+}
+
+/// The level the composer shows before sending (nothing is published).
+async fn classify(q: Result<Query<ClassifyQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
+    let Query(q) = q.map_err(|r| bad(format!("{}: use ?prompt=TEXT", r.body_text())))?;
+    if q.prompt.len() > avery_protocol::MAX_TEXT_BYTES {
+        return Err(ApiError(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES)));
+    }
+    let c = avery_intent::classify(&q.prompt);
+    Ok(Json(json!({"level": level(c.level), "cues": c.cues, "insight_score": c.insight_score, "context_score": c.context_score})))
 }
 
 async fn list_intents(State(d): State<Arc<Dashboard>>) -> Json<Value> {

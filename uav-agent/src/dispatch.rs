@@ -122,7 +122,8 @@ impl Dispatcher {
             return Vec::new();
         }
         let orphans: Vec<u64> = self.pending.iter().filter(|(_, (_, w))| w.as_deref() == Some(worker)).map(|(&f, _)| f).collect();
-        for f in orphans {
+        // Oldest first, ahead of anything that was already waiting.
+        for &f in orphans.iter().rev() {
             if let Some(entry) = self.pending.get_mut(&f) {
                 entry.1 = None;
             }

@@ -10,6 +10,7 @@
 
 mod camera;
 mod dispatch;
+pub mod sim;
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};

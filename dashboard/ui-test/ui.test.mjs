@@ -1,0 +1,78 @@
+// Headless Chromium against a running `avery demo`: load the page, type a prompt, send it to the
+// fleet, and see the text answer and the mask appear; then measure render time under the load of
+// the demo's simulated drones. Screenshots and a JSON report go to $UI_OUT.
+//
+//   node ui.test.mjs http://127.0.0.1:PORT
+import { chromium } from "playwright-core";
+import { mkdirSync, writeFileSync } from "node:fs";
+
+const url = process.argv[2];
+const out = process.env.UI_OUT || "/tmp/avery-ui";
+const sims = Number(process.env.SIM_UAVS || "0");
+mkdirSync(out, { recursive: true });
+const fail = (msg) => { console.error("ui test: FAIL: " + msg); process.exit(1); };
+
+const browser = await chromium.launch({ executablePath: process.env.CHROMIUM || "/usr/bin/chromium", args: ["--no-sandbox", "--disable-gpu"] });
+try {
+  const page = await browser.newPage({ viewport: { width: 1400, height: 950 } });
+  const errors = [];
+  page.on("pageerror", (e) => errors.push(String(e)));
+  const t0 = Date.now();
+  await page.goto(url, { waitUntil: "load" });
+  const loadMs = Date.now() - t0;
+  // The fleet is live: the three real drones' cards, online.
+  await page.waitForFunction(() => ["uav-1", "uav-2", "uav-3"].every((id) => document.querySelector(`#card-${id} .dot.on`)), null, { timeout: 60000 });
+  await page.screenshot({ path: `${out}/01-fleet.png` });
+
+  // A Context question to the fleet: detected as context before sending.
+  await page.keyboard.press("/");
+  await page.keyboard.type("How many people are on the roofs?");
+  await page.waitForFunction(() => document.querySelector("#detected").textContent.startsWith("context"), null, { timeout: 5000 });
+  await page.selectOption("#target", "fleet");
+  await page.keyboard.press("Control+Enter");
+  await page.waitForFunction(() => /^sent /.test(document.querySelector("#send-status").textContent), null, { timeout: 10000 });
+  const textIntent = (await page.textContent("#send-status")).split(" ")[1];
+  await page.waitForSelector(`.answer.text[data-intent="${textIntent}"]`, { timeout: 60000 });
+
+  // An Insight request to the fleet: detected as insight, answered with masks drawn over frames.
+  await page.fill("#prompt", "Outline all the roofs");
+  await page.waitForFunction(() => document.querySelector("#detected").textContent.startsWith("insight"), null, { timeout: 5000 });
+  await page.click("#send");
+  await page.waitForFunction(() => /^sent /.test(document.querySelector("#send-status").textContent) && !document.querySelector("#send-status").textContent.includes(window.__lastText), null, { timeout: 10000 }).catch(() => {});
+  const maskIntent = (await page.textContent("#send-status")).split(" ")[1];
+  if (maskIntent === textIntent) fail("the Insight request was not sent");
+  await page.waitForSelector(`.answer.mask[data-intent="${maskIntent}"] img`, { timeout: 90000 });
+  await page.waitForFunction((id) => { const img = document.querySelector(`.answer.mask[data-intent="${id}"] img`); return img && img.complete && img.naturalWidth > 0; }, maskIntent, { timeout: 30000 });
+
+  // The one-click override: a context-looking prompt sent as insight.
+  await page.fill("#prompt", "Is the bridge still standing?");
+  await page.waitForFunction(() => document.querySelector("#detected").textContent.startsWith("context"), null, { timeout: 5000 });
+  await page.click("#override");
+  if (!(await page.textContent("#detected")).startsWith("insight")) fail("the override did not switch the level");
+  await page.click("#override");
+
+  // Bad input: an empty prompt gets a message, nothing is sent.
+  await page.fill("#prompt", "   ");
+  await page.click("#send");
+  await page.waitForFunction(() => document.querySelector("#send-status").classList.contains("error"), null, { timeout: 5000 });
+
+  // Render time under load: the page's own measurements over 10 s.
+  await page.evaluate(() => { window.__avery.renderMs = []; window.__avery.events = 0; window.__avery.renders = 0; });
+  const start = Date.now();
+  await page.waitForTimeout(10000);
+  const m = await page.evaluate(() => ({ ...window.__avery, cards: document.querySelectorAll(".card").length }));
+  const secs = (Date.now() - start) / 1000;
+  const sorted = [...m.renderMs].sort((a, b) => a - b);
+  const q = (p) => sorted.length ? sorted[Math.min(sorted.length - 1, Math.floor(p * sorted.length))] : null;
+  const report = { url, load_ms: loadMs, cards: m.cards, simulated_uavs: sims, sse_events_per_s: m.events / secs, renders_per_s: m.renders / secs, render_ms_median: q(0.5), render_ms_p95: q(0.95), render_ms_max: sorted.at(-1) ?? null, page_errors: errors };
+  await page.screenshot({ path: `${out}/02-answers.png` });
+  await page.locator(`.answer.mask[data-intent="${maskIntent}"]`).first().screenshot({ path: `${out}/03-mask-answer.png` });
+  writeFileSync(`${out}/report.json`, JSON.stringify(report, null, 2));
+  console.log(JSON.stringify(report));
+  if (errors.length) fail("page errors: " + errors.join("; "));
+  if (m.cards < 3 + sims) fail(`${m.cards} cards for ${3 + sims} drones`);
+  if (report.render_ms_p95 != null && report.render_ms_p95 > 50) fail(`render p95 ${report.render_ms_p95} ms`);
+  console.log(`ui test: ok (screenshots in ${out})`);
+} finally {
+  await browser.close();
+}
