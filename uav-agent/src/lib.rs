@@ -346,6 +346,9 @@ fn uplink_loop(
     }
 }
 
+/// Context questions waiting for a frame, at most.
+const MAX_QUESTIONS: usize = 32;
+
 struct ActiveInsight {
     intent: Intent,
     until_s: Option<f64>,
@@ -361,7 +364,7 @@ struct Control {
     clock: Instant,
     estimator: Estimator,
     dispatcher: Dispatcher,
-    question: Option<Intent>,
+    questions: VecDeque<Intent>,
     insight: Option<ActiveInsight>,
     decision: Option<Decision>,
     tier: Option<String>,
@@ -386,7 +389,7 @@ impl Control {
             clock,
             estimator,
             dispatcher: Dispatcher::new(16),
-            question: None,
+            questions: VecDeque::new(),
             insight: None,
             decision: None,
             tier: None,
@@ -431,7 +434,14 @@ impl Control {
                 stats.intents.fetch_add(1, Ordering::Relaxed);
                 tracing::info!(uav = %self.cfg.id, intent = %i.id, level = ?i.level, prompt = %i.prompt, "intent");
                 match i.level {
-                    Level::Context => self.question = Some(*i),
+                    Level::Context => {
+                        // Each question gets its own answer; a burst of them waits in line.
+                        if self.questions.len() == MAX_QUESTIONS {
+                            let old = self.questions.pop_front().expect("full");
+                            tracing::warn!(uav = %self.cfg.id, intent = %old.id, "too many questions waiting: dropped the oldest");
+                        }
+                        self.questions.push_back(*i);
+                    }
                     Level::Insight => {
                         let until_s = i.duration_s.map(|d| self.now() + d as f64);
                         self.insight = Some(ActiveInsight { intent: *i, until_s });
@@ -545,8 +555,8 @@ impl Control {
         self.decision = decision;
 
         // A question rides on the next Context frame, addressed to a worker.
-        if self.question.is_some() && queued.load(Ordering::SeqCst) < 2 {
-            let q = self.question.take().expect("checked");
+        if !self.questions.is_empty() && queued.load(Ordering::SeqCst) < 2 {
+            let q = self.questions.pop_front().expect("checked");
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
