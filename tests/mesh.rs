@@ -367,6 +367,7 @@ fn the_dashboard_api_fans_intents_out_and_refuses_bad_input() {
     assert_eq!(get(addr, "/api/classify?prompt=highlight%20the%20boats").unwrap().json()["level"], "insight");
     assert_eq!(get(addr, "/api/classify?prompt=how%20many%20boats%3F").unwrap().json()["level"], "context");
     assert!(String::from_utf8_lossy(&get(addr, "/").unwrap().body).contains("intent-form"), "the page is served");
+    assert_eq!(get(addr, "/api/openapi.json").unwrap().json()["openapi"], "3.0.3");
 
     // Every bad input: a 4xx with a message, and nothing published.
     let before = obs.answers().len();

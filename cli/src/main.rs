@@ -9,6 +9,7 @@ mod infer;
 mod intent;
 mod lut;
 mod mesh;
+mod report;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -58,6 +59,11 @@ enum Command {
     Dashboard(mesh::DashboardArgs),
     /// An embedded Zenoh router from a router-config/ file.
     Router(mesh::RouterArgs),
+    /// Reports reproducing the paper's characterization on our model.
+    Report {
+        #[command(subcommand)]
+        command: report::ReportCommand,
+    },
     /// Benchmarks (ratios measured in one run; not tests).
     Bench {
         #[command(subcommand)]
@@ -81,6 +87,7 @@ fn main() -> std::process::ExitCode {
         Command::Controller { command } => controller::run(command),
         Command::Lut { command } => lut::run(command),
         Command::Bench { command } => bench::run(command),
+        Command::Report { command } => report::run(command),
         Command::Demo(args) => mesh::demo(args),
         Command::Agent(args) => mesh::agent(args),
         Command::Worker(args) => mesh::worker(args),

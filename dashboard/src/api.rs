@@ -47,6 +47,7 @@ pub fn router(dash: Arc<Dashboard>) -> Router {
         .route("/api/answers/{id}/overlay.png", get(overlay_png))
         .route("/api/answers/{id}/preview.jpg", get(preview_jpg))
         .route("/api/events", get(events))
+        .route("/api/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], crate::page::OPENAPI_JSON) }))
         .fallback(|| async { ApiError(StatusCode::NOT_FOUND, "no such route; see /api/fleet, /api/answers, /api/intents, /api/events".into()) })
         .with_state(dash)
 }

@@ -10,6 +10,7 @@ mod batch;
 mod eval;
 mod optim;
 mod profile;
+mod report;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -24,6 +25,7 @@ pub use batch::{train_batch, Batch};
 pub use eval::{evaluate, EvalReport, SegScores, TierScores};
 pub use optim::{learning_rate, AdamW};
 pub use profile::profile_lut;
+pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, EdgeCost, EqualBytesRow};
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,163 @@
+//! `avery report static`: the paper's static characterization on our own model, as CSV, JSON
+//! and SVG plots.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use avery_model::{AveryModel, ModelConfig};
+use candle_core::Device;
+use clap::Subcommand;
+use plotters::prelude::*;
+
+/// Subcommands of `avery report`.
+#[derive(Subcommand)]
+pub enum ReportCommand {
+    /// Equal-bytes raw-image baseline and Context vs Insight edge cost (CSV, JSON, SVG).
+    Static {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Validation scenes `0..N` for the accuracy comparisons.
+        #[arg(long, default_value_t = 50)]
+        scenes: usize,
+        /// Timed repeats for the edge cost.
+        #[arg(long, default_value_t = 30)]
+        repeats: usize,
+        /// Weights (default: the shipped built-in weights).
+        #[arg(long)]
+        weights: Option<PathBuf>,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Runs `avery report`.
+pub fn run(command: ReportCommand) -> anyhow::Result<()> {
+    let ReportCommand::Static { out, scenes, repeats, weights, json } = command;
+    anyhow::ensure!(scenes > 0 && repeats > 0, "--scenes and --repeats must be at least 1");
+    let config = ModelConfig::avery_tiny();
+    let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&config.name));
+    anyhow::ensure!(path.exists(), "no weights at {}", path.display());
+    let model = AveryModel::load(&config, &[path], &Device::Cpu)?;
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+
+    let bar = indicatif::ProgressBar::new_spinner().with_message(format!("equal-bytes baseline on {scenes} val scenes"));
+    bar.enable_steady_tick(std::time::Duration::from_millis(200));
+    let rows = avery_train::equal_bytes_baseline(&model, scenes)?;
+    bar.set_message(format!("edge cost, {repeats} repeats"));
+    let edge = avery_train::edge_cost(&model, repeats)?;
+    bar.finish_and_clear();
+
+    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points\n");
+    for r in &rows {
+        writeln!(
+            csv,
+            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2}",
+            r.tier, r.ratio, r.budget_bytes, r.bottleneck.avg_iou, r.bottleneck.giou, r.bottleneck.ciou, r.raw_jpeg.avg_iou, r.raw_jpeg.giou, r.raw_jpeg.ciou, r.jpeg_bytes_mean, r.jpeg_quality_mean, r.jpeg_side_mean, r.margin_points
+        )?;
+    }
+    write(&out.join("equal-bytes.csv"), &csv)?;
+    let mut ecsv = String::from("packet,edge_ms_median\ncontext,");
+    writeln!(ecsv, "{:.3}", edge.context_ms)?;
+    for (t, ms) in &edge.insight_ms {
+        writeln!(ecsv, "insight-{t},{ms:.3}")?;
+    }
+    write(&out.join("edge-cost.csv"), &ecsv)?;
+    plot_equal_bytes(&out.join("equal-bytes.svg"), &rows)?;
+    plot_edge(&out.join("edge-cost.svg"), &edge)?;
+    let report = serde_json::json!({
+        "model": config.name, "scenes": scenes, "equal_bytes": rows, "edge_cost": edge,
+        "files": ["equal-bytes.csv", "equal-bytes.svg", "edge-cost.csv", "edge-cost.svg", "report.json"],
+        "not_yet": "split-point sweep (a bottleneck trained at every block k)",
+    });
+    write(&out.join("report.json"), &serde_json::to_string_pretty(&report)?)?;
+    if json {
+        println!("{report}");
+    } else {
+        for r in &rows {
+            println!(
+                "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points",
+                r.tier, r.budget_bytes, r.bottleneck.avg_iou, r.jpeg_quality_mean, r.jpeg_side_mean, r.jpeg_bytes_mean, r.raw_jpeg.avg_iou, r.margin_points
+            );
+        }
+        println!("edge: Context {:.2} ms, Insight ({}) {:.2} ms: Insight/Context = {:.2}", edge.context_ms, edge.insight_ms[0].0, edge.insight_ms[0].1, edge.insight_over_context);
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+fn plot_err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("plot: {e}")
+}
+
+fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let n = rows.len() as f64;
+    let top = rows.iter().flat_map(|r| [r.bottleneck.avg_iou, r.raw_jpeg.avg_iou]).fold(0.05, f64::max) * 1.2;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Average IoU at equal bytes: bottleneck tier vs raw JPEG", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..n, 0.0..top)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(rows.len())
+        .x_label_formatter(&|x| rows.get(x.floor() as usize).map(|r| format!("{} ({:.0} B)", r.tier, r.budget_bytes)).unwrap_or_default())
+        .y_desc("Average IoU")
+        .draw()
+        .map_err(plot_err)?;
+    let blue = RGBColor(10, 88, 202);
+    let grey = RGBColor(150, 150, 150);
+    chart
+        .draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.48, r.bottleneck.avg_iou)], blue.filled())))
+        .map_err(plot_err)?
+        .label("bottleneck (split@1)")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], blue.filled()));
+    chart
+        .draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.52, 0.0), (i as f64 + 0.85, r.raw_jpeg.avg_iou)], grey.filled())))
+        .map_err(plot_err)?
+        .label("raw JPEG, unsplit model")
+        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], grey.filled()));
+    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+fn plot_edge(path: &Path, edge: &avery_train::EdgeCost) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 380)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let mut bars: Vec<(String, f64)> = vec![("context".into(), edge.context_ms)];
+    bars.extend(edge.insight_ms.iter().map(|(t, ms)| (format!("insight {t}"), *ms)));
+    let top = bars.iter().map(|b| b.1).fold(0.1, f64::max) * 1.2;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Edge compute per packet (median ms)", ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0.0..bars.len() as f64, 0.0..top)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(bars.len())
+        .x_label_formatter(&|x| bars.get(x.floor() as usize).map(|b| b.0.clone()).unwrap_or_default())
+        .y_desc("ms")
+        .draw()
+        .map_err(plot_err)?;
+    let colour = RGBColor(106, 27, 154);
+    chart
+        .draw_series(bars.iter().enumerate().map(|(i, b)| Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, b.1)], colour.filled())))
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}

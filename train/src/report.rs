@@ -1,0 +1,222 @@
+//! The paper's static characterization (Section 5.2), measured on our own model: the
+//! raw-image-compression baseline at equal bytes, and the edge cost of Context against Insight.
+
+use std::time::Instant;
+
+use avery_model::metrics::SegmentationMeter;
+use avery_model::{AveryModel, ContextFeatures, QuantizedLatent};
+use candle_core::{DType, IndexOp, Tensor};
+use flood_synth::{scene_seed, Scene, SceneConfig, Split};
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::SegScores;
+
+/// One row of the equal-bytes comparison.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EqualBytesRow {
+    /// Tier whose budget this is.
+    pub tier: String,
+    /// Its compression ratio.
+    pub ratio: f64,
+    /// Budget: the tier's mean latent bytes.
+    pub budget_bytes: f64,
+    /// The tier's own masks.
+    pub bottleneck: SegScores,
+    /// The frame as a JPEG within the budget (best quality that fits, downscaled when needed),
+    /// decoded on the server and run through the unsplit model.
+    pub raw_jpeg: SegScores,
+    /// Mean JPEG bytes actually used.
+    pub jpeg_bytes_mean: f64,
+    /// Mean JPEG quality used.
+    pub jpeg_quality_mean: f64,
+    /// Mean side of the JPEG (px) before upscaling back.
+    pub jpeg_side_mean: f64,
+    /// `bottleneck.avg_iou - raw_jpeg.avg_iou`, in points of Average IoU.
+    pub margin_points: f64,
+}
+
+/// The largest-quality JPEG of `frame` whose size is at most `budget` bytes, trying smaller
+/// sides when even the lowest quality does not fit. Returns the decoded frame at full size.
+pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, u8, u32)> {
+    let (w, h) = frame.dimensions();
+    let mut side = w.max(h);
+    while side >= 8 {
+        let small = if side == w.max(h) { frame.clone() } else { image::imageops::resize(frame, side * w / w.max(h), side * h / w.max(h), image::imageops::FilterType::Triangle) };
+        for quality in (5..=95u8).rev().step_by(5) {
+            let mut out = Vec::new();
+            let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
+            if small.write_with_encoder(enc).is_err() {
+                return None;
+            }
+            if out.len() <= budget {
+                let decoded = image::load_from_memory(&out).ok()?.to_rgb8();
+                let back = image::imageops::resize(&decoded, w, h, image::imageops::FilterType::Triangle);
+                return Some((back, out.len(), quality, side));
+            }
+        }
+        side /= 2;
+    }
+    None
+}
+
+fn repeat(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeatures> {
+    let rep = |t: &Tensor| -> candle_core::Result<Tensor> {
+        let mut dims = t.dims().to_vec();
+        dims[0] = n;
+        t.broadcast_as(dims)?.contiguous()
+    };
+    Ok(ContextFeatures { pooled: rep(&ctx.pooled)?, tokens: rep(&ctx.tokens)? })
+}
+
+fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
+    let n = seg.dim(0)?;
+    let mut dims = embedding.dims().to_vec();
+    dims[0] = n;
+    let (logits, _) = model.mask_logits(&embedding.broadcast_as(dims)?.contiguous()?, seg)?;
+    let bin = logits.gt(0.0)?.to_dtype(DType::U8)?;
+    (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
+}
+
+fn err(e: impl std::fmt::Display) -> avery_model::Error {
+    avery_model::Error::Config(e.to_string())
+}
+
+/// For every tier: its masks against the raw frame JPEG-compressed to the same bytes as its
+/// latent, on val scenes `0..scenes`. Both sides score the same requests with the same prompts.
+pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::Result<Vec<EqualBytesRow>> {
+    let cfg = model.config();
+    let s = cfg.image.img_size as u32;
+    let k = cfg.split_block;
+    struct Acc {
+        tier: SegmentationMeter,
+        jpeg: SegmentationMeter,
+        latent_bytes: f64,
+        jpeg_bytes: f64,
+        quality: f64,
+        side: f64,
+        n: f64,
+    }
+    let mut acc: Vec<Acc> = cfg
+        .tiers
+        .iter()
+        .map(|_| Acc { tier: SegmentationMeter::new(), jpeg: SegmentationMeter::new(), latent_bytes: 0.0, jpeg_bytes: 0.0, quality: 0.0, side: 0.0, n: 0.0 })
+        .collect();
+    for index in 0..scenes as u64 {
+        let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
+        let requests = scene.insight_requests();
+        if requests.is_empty() {
+            continue;
+        }
+        let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
+        let ctx = model.context_features(&scene.image)?;
+        let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
+        let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+        for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
+            let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
+            let bytes = latent.wire_len();
+            let embedding = model.insight_tail(&latent, &t.name)?;
+            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+                a.tier.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            }
+            // The raw frame in the same bytes; the server has only the JPEG, so both encoders
+            // (Insight and Context) see the decoded frame.
+            let (frame, jpeg_bytes, quality, side) = jpeg_within(&scene.image, bytes).ok_or_else(|| err(format!("no JPEG fits in {bytes} bytes")))?;
+            let jctx = model.context_features(&frame)?;
+            let jout = model.reason(&prompts, &repeat(&jctx, prompts.len())?)?;
+            let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
+            let jemb = model.image_encoder().tail(&jact, k)?;
+            for (r, m) in requests.iter().zip(masks(model, &jemb, &jout.seg_embedding)?) {
+                a.jpeg.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            }
+            a.latent_bytes += bytes as f64;
+            a.jpeg_bytes += jpeg_bytes as f64;
+            a.quality += quality as f64;
+            a.side += side as f64;
+            a.n += 1.0;
+        }
+    }
+    Ok(cfg
+        .tiers
+        .iter()
+        .zip(acc)
+        .map(|(t, a)| {
+            let n = a.n.max(1.0);
+            let (b, j): (SegScores, SegScores) = ((&a.tier).into(), (&a.jpeg).into());
+            EqualBytesRow {
+                tier: t.name.clone(),
+                ratio: t.ratio,
+                budget_bytes: a.latent_bytes / n,
+                margin_points: (b.avg_iou - j.avg_iou) * 100.0,
+                bottleneck: b,
+                raw_jpeg: j,
+                jpeg_bytes_mean: a.jpeg_bytes / n,
+                jpeg_quality_mean: a.quality / n,
+                jpeg_side_mean: a.side / n,
+            }
+        })
+        .collect())
+}
+
+/// Edge (drone) compute per packet, medians of interleaved repeats.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EdgeCost {
+    /// Context packet: the Context encoder.
+    pub context_ms: f64,
+    /// Insight packet at each tier: the Context encoder (its features ride along), the image
+    /// encoder's head up to the split, the bottleneck and quantization.
+    pub insight_ms: Vec<(String, f64)>,
+    /// `insight_ms[first] / context_ms` (the paper: Context is 6.4x cheaper on the drone).
+    pub insight_over_context: f64,
+    /// Repeats per side.
+    pub repeats: usize,
+}
+
+/// Times the drone's work for a Context packet and for an Insight packet of each tier.
+pub fn edge_cost(model: &AveryModel, repeats: usize) -> avery_model::Result<EdgeCost> {
+    let s = model.config().image.img_size as u32;
+    let frames: Vec<RgbImage> = (0..repeats.max(1) as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
+    let tiers: Vec<String> = model.config().tiers.iter().map(|t| t.name.clone()).collect();
+    let (mut ctx, mut ins): (Vec<f64>, Vec<Vec<f64>>) = (Vec::new(), vec![Vec::new(); tiers.len()]);
+    // One warm-up, then interleave so machine noise hits every side alike.
+    model.context_features(&frames[0])?;
+    model.insight_head(&frames[0], &tiers[0])?;
+    for f in &frames {
+        let t = Instant::now();
+        model.context_features(f)?;
+        ctx.push(t.elapsed().as_secs_f64() * 1e3);
+        for (tier, v) in tiers.iter().zip(ins.iter_mut()) {
+            let t = Instant::now();
+            model.context_features(f)?;
+            model.insight_head(f, tier)?;
+            v.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let context_ms = median(&mut ctx);
+    let insight_ms: Vec<(String, f64)> = tiers.into_iter().zip(ins.iter_mut().map(median)).collect();
+    Ok(EdgeCost { context_ms, insight_over_context: insight_ms[0].1 / context_ms.max(1e-9), insight_ms, repeats: frames.len() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jpeg_within_respects_the_budget_and_keeps_the_size() {
+        let frame = Scene::generate(scene_seed(Split::Val, 0, 0), &SceneConfig { width: 128, height: 128 }).image;
+        let mut last = usize::MAX;
+        for budget in [20_000, 6000, 2500, 1200, 900] {
+            let (img, bytes, quality, side) = jpeg_within(&frame, budget).expect("some JPEG fits");
+            assert!(bytes <= budget, "{bytes} > {budget}");
+            assert_eq!(img.dimensions(), (128, 128));
+            assert!(bytes <= last);
+            assert!((5..=95).contains(&quality) && side <= 128);
+            last = bytes;
+        }
+        assert!(jpeg_within(&frame, 10).is_none(), "nothing fits in 10 bytes");
+    }
+}
