@@ -38,6 +38,10 @@ pub struct TrainArgs {
     /// Validation scenes scored at the end.
     #[arg(long, default_value_t = TrainConfig::default().eval_scenes)]
     eval_scenes: usize,
+    /// Insight requests and Context questions drawn from each scene of a batch (the encoders run
+    /// once per scene).
+    #[arg(long, default_value_t = TrainConfig::default().per_scene)]
+    per_scene: usize,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -82,8 +86,8 @@ impl Progress for Bars {
 /// Runs `avery train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let model = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?}", args.config))?;
-    if args.batch == 0 {
-        anyhow::bail!("--batch must be at least 1");
+    if args.batch == 0 || args.per_scene == 0 {
+        anyhow::bail!("--batch and --per-scene must be at least 1");
     }
     let cfg = TrainConfig {
         seed: args.seed,
@@ -93,6 +97,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         finetune_steps: args.finetune_steps,
         lr: args.lr,
         eval_scenes: args.eval_scenes,
+        per_scene: args.per_scene,
         ..TrainConfig::default()
     };
     let bars = Bars { bar: Default::default(), smoothed: std::cell::Cell::new(f32::NAN) };

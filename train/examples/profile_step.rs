@@ -11,7 +11,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = ModelConfig::avery_tiny();
     let vars = SeededVarMap::new(0);
     let model = AveryModel::new(&cfg, vars.builder(&dev))?;
-    let batch = avery_train::train_batch(&cfg, 0, 1000, 0, 8, &dev)?;
+    let batch = avery_train::train_batch(&cfg, 0, 1000, 0, 8, 1, &dev)?;
     let enc = model.image_encoder();
     for _ in 0..3 {
         let t = Instant::now();
@@ -24,7 +24,7 @@ fn main() -> anyhow::Result<()> {
         let t_bwd_enc = t2.elapsed();
         let t = Instant::now();
         let ctx = model.context_encoder().forward(&batch.context_pixels)?;
-        let both = avery_model::ContextFeatures { pooled: Tensor::cat(&[&ctx.pooled, &ctx.pooled], 0)?, tokens: Tensor::cat(&[&ctx.tokens, &ctx.tokens], 0)? };
+        let both = avery_model::ContextFeatures { pooled: ctx.pooled.index_select(&batch.prompt_scene, 0)?, tokens: ctx.tokens.index_select(&batch.prompt_scene, 0)? };
         let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
         let out = model.reason(&prompts, &both)?;
         let t_fwd_reason = t.elapsed();

@@ -1,5 +1,6 @@
-//! Training batches drawn from flood-synth's train split: one Insight request and one Context
-//! question per scene, as tensors.
+//! Training batches drawn from flood-synth's train split: up to `per_scene` Insight requests and
+//! Context questions per scene, as tensors. The image encoders run once per scene; every request
+//! of a scene reuses its embedding, so mask supervision grows for the cost of the light decoder.
 
 use avery_model::losses::AnswerTargets;
 use avery_model::{clip_pixels, sam_pixels, ModelConfig};
@@ -8,19 +9,25 @@ use flood_synth::{scene_seed, ContextAnswer, Query, Scene, SceneConfig, Split};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// One batch of `B` scenes: `B` Insight rows then `B` Context rows of prompts.
+/// One batch of `B` scenes with `R` Insight requests and `Q` Context questions drawn from them.
 pub struct Batch {
     /// `[B, 3, S, S]` Insight encoder input.
     pub pixels: Tensor,
     /// `[B, 3, s, s]` Context encoder input.
     pub context_pixels: Tensor,
-    /// `2B` prompts: Insight requests first, then Context questions.
+    /// `R + Q` prompts: Insight requests first, then Context questions.
     pub prompts: Vec<String>,
-    /// `[B, S, S]` 0/1 targets of the Insight requests.
+    /// `[R]` (u32) the scene of each Insight request.
+    pub request_scene: Tensor,
+    /// `[R + Q]` (u32) the scene of each prompt.
+    pub prompt_scene: Tensor,
+    /// `R`.
+    pub requests: usize,
+    /// `[R, S, S]` 0/1 targets of the Insight requests.
     pub targets: Tensor,
-    /// `[B, S, S]` 1 where a pixel is scored.
+    /// `[R, S, S]` 1 where a pixel is scored.
     pub valid: Tensor,
-    /// Answer-head targets for the `2B` prompts.
+    /// Answer-head targets for the `R + Q` prompts.
     pub answers: AnswerTargets,
 }
 
@@ -79,14 +86,17 @@ impl Rows {
     }
 }
 
-/// Draws batch number `step` deterministically from the train split of `base_seed`.
-pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step: u64, batch: usize, device: &Device) -> candle_core::Result<Batch> {
+/// Draws batch number `step` deterministically from the train split of `base_seed`, with up to
+/// `per_scene` requests and questions of each scene (drawn without replacement).
+pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step: u64, batch: usize, per_scene: usize, device: &Device) -> candle_core::Result<Batch> {
     let s = model.image.img_size;
     let scene_cfg = SceneConfig { width: s as u32, height: s as u32 };
     let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let (mut pixels, mut context_pixels, mut targets, mut valid) = (vec![], vec![], vec![], vec![]);
     let (mut insight_prompts, mut context_prompts) = (vec![], vec![]);
     let (mut insight_rows, mut context_rows) = (Rows::new(), Rows::new());
+    let (mut request_scene, mut question_scene) = (vec![], vec![]);
+    let per_scene = per_scene.max(1);
     let mut index = step.wrapping_mul(batch as u64);
     while pixels.len() < batch {
         let scene = Scene::generate(scene_seed(Split::Train, base_seed, index % train_scenes.max(1)), &scene_cfg);
@@ -95,17 +105,27 @@ pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step:
         if requests.is_empty() || questions.is_empty() {
             continue;
         }
-        let r = &requests[rng.random_range(0..requests.len())];
-        let q = &questions[rng.random_range(0..questions.len())];
+        let scene_row = pixels.len() as u32;
         pixels.push(sam_pixels(&scene.image, s, device)?);
         context_pixels.push(clip_pixels(&scene.image, model.context.image_size, device)?);
-        targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
-        valid.push(Tensor::from_vec(r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
-        insight_prompts.push(r.prompt.clone());
-        context_prompts.push(q.prompt.clone());
-        insight_rows.push(true, &r.query, None);
-        context_rows.push(false, &q.answer.query, Some(&q.answer));
+        for i in pick(&mut rng, requests.len(), per_scene) {
+            let r = &requests[i];
+            targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
+            valid.push(Tensor::from_vec(r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
+            insight_prompts.push(r.prompt.clone());
+            insight_rows.push(true, &r.query, None);
+            request_scene.push(scene_row);
+        }
+        for i in pick(&mut rng, questions.len(), per_scene) {
+            let q = &questions[i];
+            context_prompts.push(q.prompt.clone());
+            context_rows.push(false, &q.answer.query, Some(&q.answer));
+            question_scene.push(scene_row);
+        }
     }
+    let requests = insight_prompts.len();
+    let mut prompt_scene = request_scene.clone();
+    prompt_scene.extend(question_scene);
     let mut rows = insight_rows;
     rows.intent.extend(context_rows.intent);
     rows.parse.extend(context_rows.parse);
@@ -118,8 +138,22 @@ pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step:
         pixels: Tensor::cat(&pixels, 0)?,
         context_pixels: Tensor::cat(&context_pixels, 0)?,
         prompts: insight_prompts,
+        request_scene: Tensor::from_vec(request_scene, requests, device)?,
+        prompt_scene: Tensor::new(prompt_scene.as_slice(), device)?,
+        requests,
         targets: Tensor::cat(&targets, 0)?.to_dtype(DType::F32)?,
         valid: Tensor::cat(&valid, 0)?,
         answers: rows.tensors(device)?,
     })
+}
+
+/// `k` distinct indices of `0..n` in random order (all of them when `k >= n`).
+fn pick(rng: &mut ChaCha8Rng, n: usize, k: usize) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..n).collect();
+    for i in 0..k.min(n) {
+        let j = rng.random_range(i..n);
+        idx.swap(i, j);
+    }
+    idx.truncate(k.min(n));
+    idx
 }

@@ -92,6 +92,13 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Validation scenes scored at the end.
     pub eval_scenes: usize,
+    /// Insight requests and Context questions drawn from each scene of a batch.
+    #[serde(default = "one")]
+    pub per_scene: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
@@ -109,6 +116,7 @@ impl Default for TrainConfig {
             train_scenes: 50_000,
             checkpoint_every: 250,
             eval_scenes: 200,
+            per_scene: 1,
         }
     }
 }
@@ -199,16 +207,20 @@ fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor
     let cfg = model.config();
     let k = cfg.split_block;
     let enc = model.image_encoder();
-    let b = batch.pixels.dim(0)?;
+    let r = batch.requests;
     let act = enc.head(&batch.pixels, k)?;
+    // Each prompt row sees its own scene's features.
+    let gather = |ctx: &ContextFeatures, rows: &Tensor| -> candle_core::Result<ContextFeatures> {
+        Ok(ContextFeatures { pooled: ctx.pooled.index_select(rows, 0)?, tokens: ctx.tokens.index_select(rows, 0)? })
+    };
     match phase {
         Phase::Stage0 => {
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
-            let both = ContextFeatures { pooled: Tensor::cat(&[&ctx.pooled, &ctx.pooled], 0)?, tokens: Tensor::cat(&[&ctx.tokens, &ctx.tokens], 0)? };
+            let per_prompt = gather(&ctx, &batch.prompt_scene)?;
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
-            let out = model.reason(&prompts, &both)?;
-            let embedding = enc.tail(&act, k)?;
-            let seg = out.seg_embedding.narrow(0, 0, b)?;
+            let out = model.reason(&prompts, &per_prompt)?;
+            let embedding = enc.tail(&act, k)?.index_select(&batch.request_scene, 0)?;
+            let seg = out.seg_embedding.narrow(0, 0, r)?;
             let (logits, iou_pred) = model.mask_logits(&embedding, &seg)?;
             let mask = mask_loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
@@ -227,10 +239,10 @@ fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor
         Phase::Finetune(t) => {
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
-            let prompts: Vec<&str> = batch.prompts[..b].iter().map(String::as_str).collect();
-            let out = model.reason(&prompts, &ctx)?;
+            let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
+            let out = model.reason(&prompts, &gather(&ctx, &batch.request_scene)?)?;
             let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
-            let embedding = enc.tail(&bn.decode(&latent)?, k)?;
+            let embedding = enc.tail(&bn.decode(&latent)?, k)?.index_select(&batch.request_scene, 0)?;
             let (logits, _) = model.mask_logits(&embedding, &out.seg_embedding.detach())?;
             Ok(mask_loss(&logits, &batch.targets, &batch.valid)?)
         }
@@ -321,7 +333,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             }
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
-            let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, &device)?;
+            let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, cfg.per_scene, &device)?;
             let loss = phase_loss(&model, phase, &batch)?;
             let value = loss.to_scalar::<f32>()?;
             if !value.is_finite() {
