@@ -162,7 +162,7 @@ pub struct Telemetry {
     pub tier: Option<String>,
     /// True when an Insight intent is active but no tier is feasible.
     pub no_feasible_tier: bool,
-    /// Achieved packets per second over the last second.
+    /// Achieved packets per second (averaged over the last 4 s).
     pub pps: f32,
     /// Median edge compute time, ms.
     pub edge_ms: f32,

@@ -87,3 +87,38 @@ pub fn preview_jpeg(frame: &RgbImage, px: u32, limit: usize) -> Option<Vec<u8>> 
     }
     None
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_is_read_in_name_order_looped_and_resized() {
+        let dir = tempfile::tempdir().unwrap();
+        for (name, shade) in [("b.png", 200u8), ("a.jpg", 10)] {
+            image::RgbImage::from_pixel(40, 30, image::Rgb([shade; 3])).save(dir.path().join(name)).unwrap();
+        }
+        std::fs::write(dir.path().join("notes.txt"), "not a frame").unwrap();
+        let mut cam = Camera::new(FrameSource::Folder(dir.path().to_path_buf()), 16).unwrap();
+        let shades: Vec<(u64, u8)> = (0..3).map(|_| cam.capture().map(|(i, f)| (i, f.get_pixel(8, 8).0[0])).unwrap()).collect();
+        assert_eq!(shades.iter().map(|s| s.0).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert!(shades[0].1 < 50 && shades[1].1 > 150 && shades[2].1 < 50, "{shades:?}");
+        assert_eq!(cam.capture().unwrap().1.dimensions(), (16, 16));
+    }
+
+    #[test]
+    fn an_empty_or_missing_folder_is_a_clear_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = Camera::new(FrameSource::Folder(dir.path().to_path_buf()), 16).err().unwrap();
+        assert!(e.to_string().contains("no .png"), "{e}");
+        assert!(Camera::new(FrameSource::Folder(dir.path().join("nope")), 16).is_err());
+    }
+
+    #[test]
+    fn previews_fit_the_limit() {
+        let frame = Scene::generate(1, &SceneConfig { width: 128, height: 128 }).image;
+        let p = preview_jpeg(&frame, 64, 8 << 10).unwrap();
+        assert!(p.len() <= 8 << 10 && image::load_from_memory(&p).unwrap().width() == 64);
+        assert!(preview_jpeg(&frame, 64, 10).is_none());
+    }
+}

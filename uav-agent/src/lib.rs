@@ -346,6 +346,9 @@ fn uplink_loop(
     }
 }
 
+/// Achieved packets per second are averaged over this many seconds.
+const PPS_WINDOW_S: f64 = 4.0;
+
 /// Context questions waiting for a frame, at most.
 const MAX_QUESTIONS: usize = 32;
 
@@ -527,7 +530,7 @@ impl Control {
 
     fn step(&mut self, session: &Session, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats) -> Result<(), Error> {
         let now = self.now();
-        while self.delivered.front().is_some_and(|&(t, _)| t < now - 1.0) {
+        while self.delivered.front().is_some_and(|&(t, _)| t < now - PPS_WINDOW_S) {
             self.delivered.pop_front();
         }
         if self.insight.as_ref().is_some_and(|a| a.until_s.is_some_and(|u| now >= u)) {
@@ -660,7 +663,9 @@ impl Control {
     fn telemetry(&self, now: f64, queued: &AtomicUsize, stats: &AgentStats) -> Telemetry {
         let insight = matches!(self.decision, Some(Decision::Insight { .. }));
         let kind = if insight { Kind::Insight } else { Kind::Context };
-        let pps = self.delivered.iter().filter(|(_, k)| *k == kind).count() as f32;
+        // Over a few seconds: at ~0.5 packets/s a one-second count would read 0, 1, 0, 1.
+        let window = PPS_WINDOW_S.min(now).max(1.0);
+        let pps = (self.delivered.iter().filter(|(_, k)| *k == kind).count() as f64 / window) as f32;
         let mut edge: Vec<f32> = self.edge_ms.iter().copied().collect();
         edge.sort_by(f32::total_cmp);
         let needed = match &self.decision {
