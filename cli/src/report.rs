@@ -24,6 +24,12 @@ pub enum ReportCommand {
         /// Timed repeats for the edge cost.
         #[arg(long, default_value_t = 30)]
         repeats: usize,
+        /// Distillation steps of each split point's bottleneck in the sweep (0 skips the sweep).
+        #[arg(long, default_value_t = 80)]
+        sweep_steps: u64,
+        /// Validation scenes scored at each split point.
+        #[arg(long, default_value_t = 20)]
+        sweep_scenes: usize,
         /// Weights (default: the shipped built-in weights).
         #[arg(long)]
         weights: Option<PathBuf>,
@@ -35,7 +41,7 @@ pub enum ReportCommand {
 
 /// Runs `avery report`.
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
-    let ReportCommand::Static { out, scenes, repeats, weights, json } = command;
+    let ReportCommand::Static { out, scenes, repeats, sweep_steps, sweep_scenes, weights, json } = command;
     anyhow::ensure!(scenes > 0 && repeats > 0, "--scenes and --repeats must be at least 1");
     let config = ModelConfig::avery_tiny();
     let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&config.name));
@@ -49,6 +55,28 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     bar.set_message(format!("edge cost, {repeats} repeats"));
     let edge = avery_train::edge_cost(&model, repeats)?;
     bar.finish_and_clear();
+    let ratio = config.tiers.iter().find(|t| t.name == "balanced").map_or(0.1, |t| t.ratio);
+    let sweep = if sweep_steps > 0 {
+        anyhow::ensure!(sweep_scenes > 0, "--sweep-scenes must be at least 1");
+        let bar = indicatif::ProgressBar::new(sweep_steps * config.image.depth as u64);
+        bar.set_style(indicatif::ProgressStyle::with_template("split sweep {msg} [{bar:30}] {pos}/{len} eta {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        let rows = avery_train::split_sweep(&model, ratio, sweep_steps, sweep_scenes, 0, |k, _| {
+            bar.set_message(format!("k={k}"));
+            bar.inc(1);
+        })?;
+        bar.finish_and_clear();
+        rows
+    } else {
+        Vec::new()
+    };
+    let mut scsv = String::from("k,edge_ms,edge_fraction,avg_iou,giou,ciou,latent_bytes_mean,final_distill_loss\n");
+    for r in &sweep {
+        writeln!(scsv, "{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5}", r.k, r.edge_ms, r.edge_fraction, r.scores.avg_iou, r.scores.giou, r.scores.ciou, r.latent_bytes_mean, r.final_loss)?;
+    }
+    if !sweep.is_empty() {
+        write(&out.join("split-sweep.csv"), &scsv)?;
+        plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
+    }
 
     let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points\n");
     for r in &rows {
@@ -69,8 +97,8 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     plot_edge(&out.join("edge-cost.svg"), &edge)?;
     let report = serde_json::json!({
         "model": config.name, "scenes": scenes, "equal_bytes": rows, "edge_cost": edge,
-        "files": ["equal-bytes.csv", "equal-bytes.svg", "edge-cost.csv", "edge-cost.svg", "report.json"],
-        "not_yet": "split-point sweep (a bottleneck trained at every block k)",
+        "split_sweep": {"ratio": ratio, "distill_steps": sweep_steps, "scenes": sweep_scenes, "rows": sweep},
+        "files": ["equal-bytes.csv", "equal-bytes.svg", "edge-cost.csv", "edge-cost.svg", "split-sweep.csv", "split-sweep.svg", "report.json"],
     });
     write(&out.join("report.json"), &serde_json::to_string_pretty(&report)?)?;
     if json {
@@ -81,6 +109,9 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
                 "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points",
                 r.tier, r.budget_bytes, r.bottleneck.avg_iou, r.jpeg_quality_mean, r.jpeg_side_mean, r.jpeg_bytes_mean, r.raw_jpeg.avg_iou, r.margin_points
             );
+        }
+        for r in &sweep {
+            println!("split@{}: edge {:.2} ms ({:.0}% of the encoder), Average IoU {:.4}, latent {:.0} B", r.k, r.edge_ms, r.edge_fraction * 100.0, r.scores.avg_iou, r.latent_bytes_mean);
         }
         println!("edge: Context {:.2} ms, Insight ({}) {:.2} ms: Insight/Context = {:.2}", edge.context_ms, edge.insight_ms[0].0, edge.insight_ms[0].1, edge.insight_over_context);
         println!("wrote {}", out.display());
@@ -158,6 +189,40 @@ fn plot_edge(path: &Path, edge: &avery_train::EdgeCost) -> anyhow::Result<()> {
     chart
         .draw_series(bars.iter().enumerate().map(|(i, b)| Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, b.1)], colour.filled())))
         .map_err(plot_err)?;
+    root.present().map_err(plot_err)?;
+    Ok(())
+}
+
+fn plot_sweep(path: &Path, rows: &[avery_train::SplitRow], ratio: f64) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(plot_err)?;
+    let kmax = rows.iter().map(|r| r.k).max().unwrap_or(1) as f64;
+    let top = rows.iter().map(|r| r.scores.avg_iou).fold(0.05, f64::max) * 1.2;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("Split point sweep (bottleneck r = {ratio})"), ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .right_y_label_area_size(50)
+        .build_cartesian_2d(0.5..kmax + 0.5, 0.0..top)
+        .map_err(plot_err)?
+        .set_secondary_coord(0.5..kmax + 0.5, 0.0..rows.iter().map(|r| r.edge_fraction * 1.1).fold(1.05, f64::max));
+    chart.configure_mesh().x_desc("encoder blocks on the drone (k)").y_desc("Average IoU").x_labels(rows.len()).draw().map_err(plot_err)?;
+    chart.configure_secondary_axes().y_desc("edge compute / full encoder").draw().map_err(plot_err)?;
+    let blue = RGBColor(10, 88, 202);
+    let orange = RGBColor(239, 108, 0);
+    chart
+        .draw_series(LineSeries::new(rows.iter().map(|r| (r.k as f64, r.scores.avg_iou)), blue.stroke_width(2)))
+        .map_err(plot_err)?
+        .label("Average IoU")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], blue.stroke_width(2)));
+    chart.draw_series(rows.iter().map(|r| Circle::new((r.k as f64, r.scores.avg_iou), 4, blue.filled()))).map_err(plot_err)?;
+    chart
+        .draw_secondary_series(LineSeries::new(rows.iter().map(|r| (r.k as f64, r.edge_fraction)), orange.stroke_width(2)))
+        .map_err(plot_err)?
+        .label("edge compute fraction")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], orange.stroke_width(2)));
+    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }

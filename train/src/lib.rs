@@ -25,7 +25,7 @@ pub use batch::{train_batch, Batch};
 pub use eval::{evaluate, EvalReport, SegScores, TierScores};
 pub use optim::{learning_rate, AdamW};
 pub use profile::profile_lut;
-pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, EdgeCost, EqualBytesRow};
+pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]

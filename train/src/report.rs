@@ -201,6 +201,100 @@ pub fn edge_cost(model: &AveryModel, repeats: usize) -> avery_model::Result<Edge
     Ok(EdgeCost { context_ms, insight_over_context: insight_ms[0].1 / context_ms.max(1e-9), insight_ms, repeats: frames.len() })
 }
 
+/// One split point of the sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SplitRow {
+    /// Encoder blocks run on the drone.
+    pub k: usize,
+    /// Median drone time: the head up to block `k`, the bottleneck and quantization.
+    pub edge_ms: f64,
+    /// That time over the whole encoder's.
+    pub edge_fraction: f64,
+    /// Masks through a bottleneck trained (distillation only) at block `k`.
+    pub scores: SegScores,
+    /// Mean latent bytes.
+    pub latent_bytes_mean: f64,
+    /// Mean distillation loss over the last 20 steps.
+    pub final_loss: f64,
+}
+
+/// The paper's split-point sweep: for every `k` in `1..=depth`, a fresh bottleneck at `ratio`
+/// is distilled at block `k` for `steps` steps (MSE to the activation and to the unsplit
+/// embedding, quantizer in the loop; the rest of the model frozen), then scored on val scenes
+/// `0..scenes`, with the drone's compute measured. Every split gets the same recipe.
+pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, seed: u64, mut progress: impl FnMut(usize, u64)) -> avery_model::Result<Vec<SplitRow>> {
+    use avery_model::{fake_quantize, Bottleneck};
+    let cfg = model.config();
+    let dev = model.device().clone();
+    let enc = model.image_encoder();
+    let s = cfg.image.img_size as u32;
+    let frames: Vec<RgbImage> = (0..scenes as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
+    let full_ms = {
+        let px = model.insight_pixels(&frames[0])?;
+        let mut t: Vec<f64> = (0..5)
+            .map(|_| {
+                let st = Instant::now();
+                enc.head(&px, cfg.image.depth).map(|_| st.elapsed().as_secs_f64() * 1e3)
+            })
+            .collect::<avery_model::Result<_>>()?;
+        t.sort_by(f64::total_cmp);
+        t[2]
+    };
+    let mut rows = Vec::new();
+    for k in 1..=cfg.image.depth {
+        let vars = avery_model::weights::SeededVarMap::new(seed ^ (k as u64).wrapping_mul(0x9e37_79b9));
+        let bn = Bottleneck::new(ratio, cfg.image.embed_dim, vars.builder(&dev).pp(format!("sweep{k}")))?;
+        let all: Vec<(String, candle_core::Var)> = vars.varmap().data().lock().expect("var map").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+        let mut opt = crate::AdamW::new(all, 0.0)?;
+        let mut losses = Vec::new();
+        for step in 0..steps {
+            let batch = crate::train_batch(cfg, seed, 50_000, step, 4, 1, &dev)?;
+            let act = enc.head(&batch.pixels, k)?.detach();
+            let teacher = enc.tail(&act, k)?.detach();
+            let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
+            let student = enc.tail(&restored, k)?;
+            let loss = ((&restored - &act)?.sqr()?.mean_all()? + (&student - &teacher)?.sqr()?.mean_all()?)?;
+            losses.push(loss.to_scalar::<f32>()? as f64);
+            let grads = loss.backward()?;
+            opt.step(&grads, crate::learning_rate(step, steps, (steps / 10).max(1), 1e-3), 1.0)?;
+            progress(k, step + 1);
+        }
+        let mut meter = SegmentationMeter::new();
+        let (mut bytes, mut edge) = (0f64, Vec::new());
+        for (index, frame) in frames.iter().enumerate() {
+            let scene = Scene::generate(scene_seed(Split::Val, 0, index as u64), &SceneConfig { width: s, height: s });
+            let px = model.insight_pixels(frame)?;
+            let st = Instant::now();
+            let latent = QuantizedLatent::quantize(&bn.encode(&enc.head(&px, k)?)?)?;
+            edge.push(st.elapsed().as_secs_f64() * 1e3);
+            bytes += latent.wire_len() as f64;
+            let requests = scene.insight_requests();
+            if requests.is_empty() {
+                continue;
+            }
+            let embedding = enc.tail(&bn.decode(&latent.dequantize(&dev)?)?, k)?;
+            let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
+            let ctx = model.context_features(frame)?;
+            let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
+            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+                meter.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            }
+        }
+        edge.sort_by(f64::total_cmp);
+        let tail = &losses[losses.len().saturating_sub(20)..];
+        let edge_ms = edge[edge.len() / 2];
+        rows.push(SplitRow {
+            k,
+            edge_ms,
+            edge_fraction: edge_ms / full_ms.max(1e-9),
+            scores: (&meter).into(),
+            latent_bytes_mean: bytes / frames.len().max(1) as f64,
+            final_loss: tail.iter().sum::<f64>() / tail.len().max(1) as f64,
+        });
+    }
+    Ok(rows)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
