@@ -221,7 +221,8 @@ pub struct SplitRow {
 /// The paper's split-point sweep: for every `k` in `1..=depth`, a fresh bottleneck at `ratio`
 /// is distilled at block `k` for `steps` steps (MSE to the activation and to the unsplit
 /// embedding, quantizer in the loop; the rest of the model frozen), then scored on val scenes
-/// `0..scenes`, with the drone's compute measured. Every split gets the same recipe.
+/// `0..scenes`, with the drone's compute measured (all splits and the whole encoder timed
+/// interleaved, medians). Every split gets the same recipe.
 pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, seed: u64, mut progress: impl FnMut(usize, u64)) -> avery_model::Result<Vec<SplitRow>> {
     use avery_model::{fake_quantize, Bottleneck};
     let cfg = model.config();
@@ -229,18 +230,7 @@ pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, se
     let enc = model.image_encoder();
     let s = cfg.image.img_size as u32;
     let frames: Vec<RgbImage> = (0..scenes as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
-    let full_ms = {
-        let px = model.insight_pixels(&frames[0])?;
-        let mut t: Vec<f64> = (0..5)
-            .map(|_| {
-                let st = Instant::now();
-                enc.head(&px, cfg.image.depth).map(|_| st.elapsed().as_secs_f64() * 1e3)
-            })
-            .collect::<avery_model::Result<_>>()?;
-        t.sort_by(f64::total_cmp);
-        t[2]
-    };
-    let mut rows = Vec::new();
+    let mut trained = Vec::new();
     for k in 1..=cfg.image.depth {
         let vars = avery_model::weights::SeededVarMap::new(seed ^ (k as u64).wrapping_mul(0x9e37_79b9));
         let bn = Bottleneck::new(ratio, cfg.image.embed_dim, vars.builder(&dev).pp(format!("sweep{k}")))?;
@@ -259,14 +249,38 @@ pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, se
             opt.step(&grads, crate::learning_rate(step, steps, (steps / 10).max(1), 1e-3), 1.0)?;
             progress(k, step + 1);
         }
+        trained.push((k, bn, losses, vars));
+    }
+    // Drone time: every split and the whole encoder timed interleaved on the same frames, so
+    // machine noise hits them alike; medians.
+    let pixels: Vec<Tensor> = frames.iter().map(|f| model.insight_pixels(f)).collect::<avery_model::Result<_>>()?;
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); trained.len() + 1];
+    enc.head(&pixels[0], cfg.image.depth)?;
+    for px in &pixels {
+        for (i, (k, bn, _, _)) in trained.iter().enumerate() {
+            let st = Instant::now();
+            QuantizedLatent::quantize(&bn.encode(&enc.head(px, *k)?)?)?;
+            times[i].push(st.elapsed().as_secs_f64() * 1e3);
+        }
+        let st = Instant::now();
+        enc.head(px, cfg.image.depth)?;
+        times[trained.len()].push(st.elapsed().as_secs_f64() * 1e3);
+    }
+    let medians: Vec<f64> = times
+        .iter_mut()
+        .map(|v| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        })
+        .collect();
+    let full_ms = medians[trained.len()];
+    let mut rows = Vec::new();
+    for (i, (k, bn, losses, _vars)) in trained.into_iter().enumerate() {
         let mut meter = SegmentationMeter::new();
-        let (mut bytes, mut edge) = (0f64, Vec::new());
+        let mut bytes = 0f64;
         for (index, frame) in frames.iter().enumerate() {
             let scene = Scene::generate(scene_seed(Split::Val, 0, index as u64), &SceneConfig { width: s, height: s });
-            let px = model.insight_pixels(frame)?;
-            let st = Instant::now();
-            let latent = QuantizedLatent::quantize(&bn.encode(&enc.head(&px, k)?)?)?;
-            edge.push(st.elapsed().as_secs_f64() * 1e3);
+            let latent = QuantizedLatent::quantize(&bn.encode(&enc.head(&pixels[index], k)?)?)?;
             bytes += latent.wire_len() as f64;
             let requests = scene.insight_requests();
             if requests.is_empty() {
@@ -280,9 +294,8 @@ pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, se
                 meter.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
         }
-        edge.sort_by(f64::total_cmp);
         let tail = &losses[losses.len().saturating_sub(20)..];
-        let edge_ms = edge[edge.len() / 2];
+        let edge_ms = medians[i];
         rows.push(SplitRow {
             k,
             edge_ms,
