@@ -78,12 +78,12 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
     }
 
-    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points\n");
+    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes\n");
     for r in &rows {
         writeln!(
             csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2}",
-            r.tier, r.ratio, r.budget_bytes, r.bottleneck.avg_iou, r.bottleneck.giou, r.bottleneck.ciou, r.raw_jpeg.avg_iou, r.raw_jpeg.giou, r.raw_jpeg.ciou, r.jpeg_bytes_mean, r.jpeg_quality_mean, r.jpeg_side_mean, r.margin_points
+            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1}",
+            r.tier, r.ratio, r.budget_bytes, r.bottleneck.avg_iou, r.bottleneck.giou, r.bottleneck.ciou, r.raw_jpeg.avg_iou, r.raw_jpeg.giou, r.raw_jpeg.ciou, r.jpeg_bytes_mean, r.jpeg_quality_mean, r.jpeg_side_mean, r.margin_points, r.margin_percent, r.latent_q8_bytes
         )?;
     }
     write(&out.join("equal-bytes.csv"), &csv)?;
@@ -106,8 +106,8 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     } else {
         for r in &rows {
             println!(
-                "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points",
-                r.tier, r.budget_bytes, r.bottleneck.avg_iou, r.jpeg_quality_mean, r.jpeg_side_mean, r.jpeg_bytes_mean, r.raw_jpeg.avg_iou, r.margin_points
+                "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points ({:+.1}%)",
+                r.tier, r.budget_bytes, r.bottleneck.avg_iou, r.jpeg_quality_mean, r.jpeg_side_mean, r.jpeg_bytes_mean, r.raw_jpeg.avg_iou, r.margin_points, r.margin_percent
             );
         }
         for r in &sweep {

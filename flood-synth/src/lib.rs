@@ -31,6 +31,7 @@
 //! [`rasterize_polygon`]. A non-square output stretches the same normalized layout.
 
 mod analysis;
+mod dense;
 mod error;
 mod export;
 mod geometry;
@@ -42,6 +43,7 @@ mod scene;
 mod split;
 mod text;
 
+pub use dense::{dense_queries, DENSE_CHANNELS};
 pub use error::Error;
 pub use export::{export_reasonseg, ExportSummary, GENERATOR_VERSION};
 pub use geometry::{point_in_polygon, rasterize_polygon};

@@ -120,11 +120,12 @@ impl ContextEncoderConfig {
         }
     }
 
-    /// The built-in context encoder: a 64x64 view, 8x8 patches, width 64.
+    /// The built-in context encoder: the 128x128 frame in 16x16 patches (64 tokens, as a 64 px
+    /// view in 8 px patches would give, but small objects keep their pixels), width 64.
     pub fn avery_tiny() -> Self {
         Self {
-            image_size: 64,
-            patch_size: 8,
+            image_size: 128,
+            patch_size: 16,
             embed_dim: 64,
             num_layers: 3,
             num_heads: 4,
@@ -181,6 +182,17 @@ pub struct MaskDecoderConfig {
     pub mlp_dim: usize,
     /// Mask tokens (SAM: 4 = 1 + 3 multimask; LISA uses the first).
     pub num_mask_tokens: usize,
+    /// Channels after the first and second upscaling (SAM: width/4 and width/8). Masks are a
+    /// combination of the second's channels, so a narrow decoder needs more than width/8.
+    #[serde(default)]
+    pub upscale_channels: Option<(usize, usize)>,
+}
+
+impl MaskDecoderConfig {
+    /// Channels after each upscaling step for a decoder of width `dim`.
+    pub fn upscale(&self, dim: usize) -> (usize, usize) {
+        self.upscale_channels.unwrap_or((dim / 4, dim / 8))
+    }
 }
 
 /// Bottleneck tiers: one learned bottleneck per compression ratio, at one split block.
@@ -233,7 +245,7 @@ impl ModelConfig {
             context_backend: ContextBackend::Own,
             text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
             reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4 },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)) },
             split_block: 1,
             tiers: paper_tiers(),
         }
@@ -257,7 +269,7 @@ impl ModelConfig {
             context_backend: ContextBackend::CandleTransformers,
             text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
             reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8 },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None },
             split_block: 1,
             tiers: paper_tiers(),
         }

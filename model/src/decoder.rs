@@ -99,8 +99,9 @@ impl MaskDecoder {
             .map(|i| TwoWayBlock::new(dim, cfg, i == 0, tr.pp("layers").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         let up = candle_nn::ConvTranspose2dConfig { stride: 2, ..Default::default() };
+        let (up1, up2) = cfg.upscale(dim);
         let hypernetworks = (0..cfg.num_mask_tokens)
-            .map(|i| Mlp::new(dim, dim, dim / 8, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
+            .map(|i| Mlp::new(dim, dim, up2, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             gaussian,
@@ -110,9 +111,9 @@ impl MaskDecoder {
             layers,
             final_attn_token_to_image: Attention::new(dim, dim / 2, cfg.num_heads, tr.pp("final_attn_token_to_image"))?,
             norm_final_attn: LayerNorm::new(dim, 1e-5, tr.pp("norm_final_attn"))?,
-            upscale_conv1: candle_nn::conv_transpose2d(dim, dim / 4, 2, up, md.pp("output_upscaling").pp("0"))?,
-            upscale_norm: LayerNorm2d::new(dim / 4, 1e-6, md.pp("output_upscaling").pp("1"))?,
-            upscale_conv2: candle_nn::conv_transpose2d(dim / 4, dim / 8, 2, up, md.pp("output_upscaling").pp("3"))?,
+            upscale_conv1: candle_nn::conv_transpose2d(dim, up1, 2, up, md.pp("output_upscaling").pp("0"))?,
+            upscale_norm: LayerNorm2d::new(up1, 1e-6, md.pp("output_upscaling").pp("1"))?,
+            upscale_conv2: candle_nn::conv_transpose2d(up1, up2, 2, up, md.pp("output_upscaling").pp("3"))?,
             hypernetworks,
             iou_prediction_head: Mlp::new(dim, dim, cfg.num_mask_tokens, 3, false, md.pp("iou_prediction_head"))?,
             dim,
@@ -161,7 +162,7 @@ impl MaskDecoder {
         let src = keys.transpose(1, 2)?.reshape((b, c, h, w))?;
         let up = self.upscale_conv1.forward(&src)?;
         let up = self.upscale_norm.forward(&up)?.gelu_erf()?;
-        let up = self.upscale_conv2.forward(&up)?.gelu_erf()?; // [B, c/8, 4h, 4w]
+        let up = self.upscale_conv2.forward(&up)?.gelu_erf()?; // [B, up2, 4h, 4w]
         let (_, c8, uh, uw) = up.dims4()?;
         let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, c/8]
         let masks = hyper.unsqueeze(1)?.matmul(&up.reshape((b, c8, uh * uw))?)?.reshape((b, 1, uh, uw))?;

@@ -106,6 +106,63 @@ pub struct ReasonerOutput {
     pub seg_embedding: Tensor,
 }
 
+/// Counting heads of the readout: each scores every image token for the question (sigmoid,
+/// not softmax, so the scores add up to a count instead of averaging out).
+const COUNT_HEADS: usize = 8;
+const COUNT_HEAD_DIM: usize = 16;
+/// Per head: the sum over the whole view and over each quadrant.
+const COUNT_FEATURES: usize = COUNT_HEADS * 5;
+
+/// A counting readout: attention softmax normalises, so a transformer state alone counts
+/// poorly; summing per-token sigmoid relevance (as VQA counting modules do) gives the answer
+/// heads counts over the view and each quadrant directly.
+#[derive(Debug, Clone)]
+struct Counter {
+    query: candle_nn::Linear,
+    key: candle_nn::Linear,
+    fc1: candle_nn::Linear,
+    fc2: candle_nn::Linear,
+}
+
+impl Counter {
+    fn new(d: usize, out: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let inner = COUNT_HEADS * COUNT_HEAD_DIM;
+        Ok(Self {
+            query: nn::linear(d, inner, true, vb.pp("query"))?,
+            key: nn::linear(d, inner, true, vb.pp("key"))?,
+            fc1: nn::linear(COUNT_FEATURES, 4 * COUNT_FEATURES, true, vb.pp("fc1"))?,
+            fc2: nn::linear(4 * COUNT_FEATURES, out, true, vb.pp("fc2"))?,
+        })
+    }
+
+    /// `question: [B, d]`, `patches: [B, P, d]` (a square grid, row-major) to `[B, out]` logits.
+    fn forward(&self, question: &Tensor, patches: &Tensor) -> candle_core::Result<Tensor> {
+        let (b, p, _) = patches.dims3()?;
+        let (h, dh) = (COUNT_HEADS, COUNT_HEAD_DIM);
+        let q = nn::apply_linear(&self.query, question)?.reshape((b, h, 1, dh))?;
+        let k = nn::apply_linear(&self.key, patches)?.reshape((b, p, h, dh))?.transpose(1, 2)?.contiguous()?;
+        // Offset so that at initialisation few cells count (sums start near zero, not at P/2).
+        let scores = ((q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())? - 4.0)?;
+        let relevance = candle_nn::ops::sigmoid(&scores)?.reshape((b * h, p))?;
+        let total = relevance.sum_keepdim(1)?;
+        let quadrants = relevance.matmul(&quadrant_matrix(p, question.device())?)?;
+        let features = (Tensor::cat(&[&total, &quadrants], 1)?.reshape((b, COUNT_FEATURES))? * 0.25)?;
+        nn::apply_linear(&self.fc2, &nn::apply_linear(&self.fc1, &features)?.gelu_erf()?)
+    }
+}
+
+/// `[P, 4]` 0/1: which quadrant (in `Quadrant::index` order) each cell of a square grid lies in.
+fn quadrant_matrix(p: usize, device: &candle_core::Device) -> candle_core::Result<Tensor> {
+    let g = (p as f64).sqrt().round() as usize;
+    let mut m = vec![0f32; p * 4];
+    for i in 0..p {
+        let (x, y) = ((i % g.max(1)) as f32 + 0.5, (i / g.max(1)) as f32 + 0.5);
+        let q = Quadrant::of_point(x / g.max(1) as f32, y / g.max(1) as f32);
+        m[i * 4 + q.index()] = 1.0;
+    }
+    Tensor::from_vec(m, (p, 4), device)
+}
+
 /// The fusion transformer.
 #[derive(Debug, Clone)]
 pub struct Reasoner {
@@ -118,6 +175,7 @@ pub struct Reasoner {
     layers: Vec<EncoderLayer>,
     norm: LayerNorm,
     answer_head: candle_nn::Linear,
+    counter: Counter,
     seg_fc1: candle_nn::Linear,
     seg_fc2: candle_nn::Linear,
     layout: AnswerLayout,
@@ -142,6 +200,7 @@ impl Reasoner {
             layers,
             norm: LayerNorm::new(d, 1e-5, vb.pp("norm"))?,
             answer_head: nn::linear(d, layout.total(), true, vb.pp("answer_head"))?,
+            counter: Counter::new(d, layout.total(), vb.pp("counter"))?,
             seg_fc1: nn::linear(d, d, true, vb.pp("text_hidden_fcs").pp("0"))?,
             seg_fc2: nn::linear(d, decoder_dim, true, vb.pp("text_hidden_fcs").pp("2"))?,
             layout,
@@ -176,7 +235,9 @@ impl Reasoner {
         let xs = self.norm.forward(&xs)?;
         let ans = xs.i((.., 0, ..))?;
         let seg = xs.i((.., 1, ..))?;
-        let answer_logits = nn::apply_linear(&self.answer_head, &ans)?;
+        // The image's patch tokens are the last n - 1 (after its class token).
+        let patches = xs.narrow(1, xs.dim(1)? - (n - 1), n - 1)?;
+        let answer_logits = (nn::apply_linear(&self.answer_head, &ans)? + self.counter.forward(&ans, &patches)?)?;
         let seg_embedding = nn::apply_linear(&self.seg_fc2, &nn::apply_linear(&self.seg_fc1, &seg)?.relu()?)?;
         Ok(ReasonerOutput { answer_logits, seg_embedding })
     }

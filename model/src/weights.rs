@@ -242,9 +242,14 @@ pub fn builder_from(tensors: HashMap<String, Tensor>, device: &Device) -> VarBui
 
 /// Writes variables to a safetensors file, in `dtype` (f16 halves the file; f32 keeps it exact).
 pub fn save(vars: &VarMap, path: &Path, dtype: DType) -> Result<()> {
+    save_where(vars, path, dtype, |_| true)
+}
+
+/// Like [`save`], but only the variables whose name passes `keep` (training-only heads stay out).
+pub fn save_where(vars: &VarMap, path: &Path, dtype: DType, keep: impl Fn(&str) -> bool) -> Result<()> {
     let data = vars.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
     let mut tensors = HashMap::with_capacity(data.len());
-    for (name, var) in data.iter() {
+    for (name, var) in data.iter().filter(|(name, _)| keep(name)) {
         tensors.insert(name.clone(), var.as_tensor().to_dtype(dtype)?);
     }
     candle_core::safetensors::save(&tensors, path).map_err(|e| match e {

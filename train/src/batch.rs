@@ -5,7 +5,7 @@
 use avery_model::losses::AnswerTargets;
 use avery_model::{clip_pixels, sam_pixels, ModelConfig};
 use candle_core::{DType, Device, Tensor};
-use flood_synth::{scene_seed, ContextAnswer, Query, Scene, SceneConfig, Split};
+use flood_synth::{scene_seed, ContextAnswer, Query, Scene, SceneConfig, Split, DENSE_CHANNELS};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -29,6 +29,28 @@ pub struct Batch {
     pub valid: Tensor,
     /// Answer-head targets for the `R + Q` prompts.
     pub answers: AnswerTargets,
+    /// `[B, DENSE_CHANNELS, d, d]` soft labels of every subject (the auxiliary Insight head).
+    pub dense: Tensor,
+    /// `[B, DENSE_CHANNELS, g*g]` per Context cell (the auxiliary Context head).
+    pub cells: Tensor,
+}
+
+/// `[C, S, S]` 0/1 labels average-pooled to `[C, d, d]` (`S` a multiple of `d`).
+fn pool_labels(labels: &[u8], s: usize, d: usize) -> Vec<f32> {
+    let f = (s / d).max(1);
+    let c = labels.len() / (s * s);
+    let mut out = vec![0f32; c * d * d];
+    let scale = 1.0 / (f * f) as f32;
+    for ch in 0..c {
+        for y in 0..s.min(d * f) {
+            for x in 0..s.min(d * f) {
+                if labels[ch * s * s + y * s + x] != 0 {
+                    out[ch * d * d + (y / f) * d + x / f] += scale;
+                }
+            }
+        }
+    }
+    out
 }
 
 fn colour_class(q: &Query) -> u32 {
@@ -94,6 +116,9 @@ pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step:
     let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let (mut pixels, mut context_pixels, mut targets, mut valid) = (vec![], vec![], vec![], vec![]);
     let (mut insight_prompts, mut context_prompts) = (vec![], vec![]);
+    let (mut dense, mut cells) = (vec![], vec![]);
+    let dense_side = crate::aux::AuxHeads::dense_side(model);
+    let grid = model.context.image_size / model.context.patch_size;
     let (mut insight_rows, mut context_rows) = (Rows::new(), Rows::new());
     let (mut request_scene, mut question_scene) = (vec![], vec![]);
     let per_scene = per_scene.max(1);
@@ -108,6 +133,8 @@ pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step:
         let scene_row = pixels.len() as u32;
         pixels.push(sam_pixels(&scene.image, s, device)?);
         context_pixels.push(clip_pixels(&scene.image, model.context.image_size, device)?);
+        dense.extend(pool_labels(&scene.dense_labels(), s, dense_side));
+        cells.extend(scene.cell_labels(grid));
         for i in pick(&mut rng, requests.len(), per_scene) {
             let r = &requests[i];
             targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
@@ -144,6 +171,8 @@ pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step:
         targets: Tensor::cat(&targets, 0)?.to_dtype(DType::F32)?,
         valid: Tensor::cat(&valid, 0)?,
         answers: rows.tensors(device)?,
+        dense: Tensor::from_vec(dense, (batch, DENSE_CHANNELS, dense_side, dense_side), device)?,
+        cells: Tensor::from_vec(cells, (batch, DENSE_CHANNELS, grid * grid), device)?,
     })
 }
 

@@ -4,7 +4,7 @@
 use avery_model::metrics::{AnswerMeter, SegmentationMeter};
 use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantizedLatent};
 use candle_core::{DType, IndexOp, Tensor};
-use flood_synth::{scene_seed, Scene, SceneConfig, Split};
+use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
 use serde::{Deserialize, Serialize};
 
 /// gIoU, cIoU and their mean over a set of Insight requests.
@@ -60,6 +60,32 @@ pub struct EvalReport {
     pub answer_questions: u64,
     /// Prompts whose Context/Insight level the model read right.
     pub intent_accuracy: f64,
+    /// Uncompressed masks per request subject (where the model is weak).
+    #[serde(default)]
+    pub by_subject: Vec<SubjectScores>,
+    /// Answer accuracy per question kind.
+    #[serde(default)]
+    pub answers_by_kind: Vec<KindAccuracy>,
+}
+
+/// Mask scores of one subject's requests.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubjectScores {
+    /// Subject name (`flood_synth::SubjectKind::name`).
+    pub subject: String,
+    /// Its scores (uncompressed split).
+    pub scores: SegScores,
+}
+
+/// Answer accuracy of one question kind.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KindAccuracy {
+    /// Question kind name.
+    pub kind: String,
+    /// Fraction right on the key facts.
+    pub accuracy: f64,
+    /// Questions of this kind.
+    pub questions: u64,
 }
 
 fn repeat_rows(t: &Tensor, n: usize) -> candle_core::Result<Tensor> {
@@ -84,6 +110,8 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
     let mut full = SegmentationMeter::new();
     let mut per_tier: Vec<(SegmentationMeter, u64, usize, u64)> = tiers.iter().map(|_| (SegmentationMeter::new(), 0, 0, 0)).collect();
     let mut answers = AnswerMeter::new();
+    let mut by_kind: Vec<AnswerMeter> = QuestionKind::ALL.iter().map(|_| AnswerMeter::new()).collect();
+    let mut by_subject: Vec<SegmentationMeter> = SubjectKind::ALL.iter().map(|_| SegmentationMeter::new()).collect();
     let (mut intent_ok, mut intent_total) = (0u64, 0u64);
     for index in 0..scenes as u64 {
         let scene = Scene::generate(scene_seed(split, base_seed, index), &SceneConfig { width: s, height: s });
@@ -98,6 +126,7 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
             let out = model.reason(&prompts, &repeat(prompts.len())?)?;
             for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &out.answer_logits)?) {
                 answers.push(&d.answer, &q.answer);
+                by_kind[q.answer.kind.index()].push(&d.answer, &q.answer);
                 intent_ok += (!d.wants_mask) as u64;
                 intent_total += 1;
             }
@@ -115,6 +144,7 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
         let embedding = model.image_encoder().tail(&act, k)?;
         for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
             full.push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+            by_subject[r.query.subject.index()].push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
         }
         for (t, (meter, bytes, max, latents)) in tiers.iter().zip(per_tier.iter_mut()) {
             let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
@@ -146,5 +176,17 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
         answer_accuracy: answers.accuracy(),
         answer_questions: answers.total(),
         intent_accuracy: if intent_total == 0 { 0.0 } else { intent_ok as f64 / intent_total as f64 },
+        by_subject: SubjectKind::ALL
+            .iter()
+            .zip(&by_subject)
+            .filter(|(_, m)| m.samples() > 0)
+            .map(|(s, m)| SubjectScores { subject: s.name().to_string(), scores: m.into() })
+            .collect(),
+        answers_by_kind: QuestionKind::ALL
+            .iter()
+            .zip(&by_kind)
+            .filter(|(_, m)| m.total() > 0)
+            .map(|(k, m)| KindAccuracy { kind: k.name().to_string(), accuracy: m.accuracy(), questions: m.total() })
+            .collect(),
     })
 }

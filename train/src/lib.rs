@@ -6,6 +6,7 @@
 //! to the image embedding the unsplit tail gives), and its decoder is fine-tuned on the task loss
 //! with the bottleneck encoder and the rest frozen. The tail stays shared by every tier.
 
+mod aux;
 mod batch;
 mod eval;
 mod optim;
@@ -21,8 +22,9 @@ use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ContextFeatures,
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
+pub use aux::{AuxHeads, AUX_PREFIX};
 pub use batch::{train_batch, Batch};
-pub use eval::{evaluate, EvalReport, SegScores, TierScores};
+pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
 pub use optim::{learning_rate, AdamW};
 pub use profile::profile_lut;
 pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
@@ -203,7 +205,7 @@ fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// The loss of one batch in one phase.
-fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor> {
+fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) -> Result<Tensor> {
     let cfg = model.config();
     let k = cfg.split_block;
     let enc = model.image_encoder();
@@ -219,14 +221,17 @@ fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor
             let per_prompt = gather(&ctx, &batch.prompt_scene)?;
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
             let out = model.reason(&prompts, &per_prompt)?;
-            let embedding = enc.tail(&act, k)?.index_select(&batch.request_scene, 0)?;
+            let full = enc.tail(&act, k)?;
+            let dense = aux.insight_loss(&full, &batch.dense)?;
+            let cells = aux.context_loss(&ctx.tokens, &batch.cells)?;
+            let embedding = full.index_select(&batch.request_scene, 0)?;
             let seg = out.seg_embedding.narrow(0, 0, r)?;
             let (logits, iou_pred) = model.mask_logits(&embedding, &seg)?;
             let mask = mask_loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             let iou_loss = mse(&iou_pred, &iou)?;
             let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
-            Ok(((mask + answers)? + iou_loss)?)
+            Ok(((((mask + answers)? + iou_loss)? + dense)? + cells)?)
         }
         Phase::Distill(t) => {
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
@@ -242,9 +247,11 @@ fn phase_loss(model: &AveryModel, phase: &Phase, batch: &Batch) -> Result<Tensor
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
             let out = model.reason(&prompts, &gather(&ctx, &batch.request_scene)?)?;
             let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
-            let embedding = enc.tail(&bn.decode(&latent)?, k)?.index_select(&batch.request_scene, 0)?;
+            let full = enc.tail(&bn.decode(&latent)?, k)?;
+            let dense = aux.insight_loss(&full, &batch.dense)?;
+            let embedding = full.index_select(&batch.request_scene, 0)?;
             let (logits, _) = model.mask_logits(&embedding, &out.seg_embedding.detach())?;
-            Ok(mask_loss(&logits, &batch.targets, &batch.valid)?)
+            Ok((mask_loss(&logits, &batch.targets, &batch.valid)? + dense)?)
         }
     }
 }
@@ -292,6 +299,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     let device = Device::Cpu;
     let vars = SeededVarMap::new(cfg.seed);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let state_path = dir.join("state.json");
     let ckpt_path = dir.join("checkpoint.safetensors");
     let optim_path = dir.join("optimizer.safetensors");
@@ -334,7 +342,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
             let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, cfg.per_scene, &device)?;
-            let loss = phase_loss(&model, phase, &batch)?;
+            let loss = phase_loss(&model, &aux, phase, &batch)?;
             let value = loss.to_scalar::<f32>()?;
             if !value.is_finite() {
                 return Err(Error::Diverged { phase: name, step: state.step, loss: value });
@@ -356,7 +364,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
     }
     let weights_path = dir.join(format!("{}.safetensors", model_cfg.name));
-    weights::save(vars.varmap(), &weights_path, DType::F16)?;
+    weights::save_where(vars.varmap(), &weights_path, DType::F16, |name| !name.starts_with(AUX_PREFIX))?;
     // Score the weights exactly as shipped (f16), not the f32 training copy.
     let shipped = AveryModel::load(model_cfg, std::slice::from_ref(&weights_path), &device)?;
     let eval = evaluate(&shipped, flood_synth::Split::Val, 0, cfg.eval_scenes, true)?;

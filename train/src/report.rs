@@ -19,8 +19,10 @@ pub struct EqualBytesRow {
     pub tier: String,
     /// Its compression ratio.
     pub ratio: f64,
-    /// Budget: the tier's mean latent bytes.
+    /// Budget: the tier's mean latent bytes on the wire (Q8, zstd-compressed, as sent).
     pub budget_bytes: f64,
+    /// The tier's mean Q8 bytes before zstd.
+    pub latent_q8_bytes: f64,
     /// The tier's own masks.
     pub bottleneck: SegScores,
     /// The frame as a JPEG within the budget (best quality that fits, downscaled when needed),
@@ -34,6 +36,8 @@ pub struct EqualBytesRow {
     pub jpeg_side_mean: f64,
     /// `bottleneck.avg_iou - raw_jpeg.avg_iou`, in points of Average IoU.
     pub margin_points: f64,
+    /// `bottleneck.avg_iou / raw_jpeg.avg_iou - 1`, in percent (how the paper states its +11.2%).
+    pub margin_percent: f64,
 }
 
 /// The largest-quality JPEG of `frame` whose size is at most `budget` bytes, trying smaller
@@ -92,6 +96,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         tier: SegmentationMeter,
         jpeg: SegmentationMeter,
         latent_bytes: f64,
+        q8_bytes: f64,
         jpeg_bytes: f64,
         quality: f64,
         side: f64,
@@ -100,7 +105,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
     let mut acc: Vec<Acc> = cfg
         .tiers
         .iter()
-        .map(|_| Acc { tier: SegmentationMeter::new(), jpeg: SegmentationMeter::new(), latent_bytes: 0.0, jpeg_bytes: 0.0, quality: 0.0, side: 0.0, n: 0.0 })
+        .map(|_| Acc { tier: SegmentationMeter::new(), jpeg: SegmentationMeter::new(), latent_bytes: 0.0, q8_bytes: 0.0, jpeg_bytes: 0.0, quality: 0.0, side: 0.0, n: 0.0 })
         .collect();
     for index in 0..scenes as u64 {
         let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
@@ -114,7 +119,10 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
             let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
-            let bytes = latent.wire_len();
+            // The budget is what the protocol sends: the Q8 bytes, zstd-compressed (JPEG is
+            // entropy-coded too).
+            let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| err(e.to_string()))?.len();
+            a.q8_bytes += latent.wire_len() as f64;
             let embedding = model.insight_tail(&latent, &t.name)?;
             for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
                 a.tier.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
@@ -147,7 +155,9 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 tier: t.name.clone(),
                 ratio: t.ratio,
                 budget_bytes: a.latent_bytes / n,
+                latent_q8_bytes: a.q8_bytes / n,
                 margin_points: (b.avg_iou - j.avg_iou) * 100.0,
+                margin_percent: if j.avg_iou > 0.0 { (b.avg_iou / j.avg_iou - 1.0) * 100.0 } else { f64::NAN },
                 bottleneck: b,
                 raw_jpeg: j,
                 jpeg_bytes_mean: a.jpeg_bytes / n,
