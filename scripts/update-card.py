@@ -2,14 +2,17 @@
 """Regenerates the model card (model/weights/avery-tiny.card.json and README.md) from a finished
 training run, so that no number in the card is typed in.
 
-usage: scripts/update-card.py RUN_DIR SLICE_JSON "COMMAND" VERSION [FULL_EVAL_JSON]
+usage: scripts/update-card.py RUN_DIR SLICE_JSON "COMMAND" VERSION [FULL_EVAL_JSON [PRIOR_SECONDS "PRIOR_NOTE"]]
   RUN_DIR     the `avery train --out` folder (its train-report.json)
   SLICE_JSON  `avery eval --scenes 20 --json` of the shipped weights (the verification slice)
   COMMAND     the exact training command
   VERSION     a label such as v2
-  FULL_EVAL_JSON  optional: `avery eval --scenes N --json` of the shipped weights on the run's own
-              evaluation slice, for the per-subject and per-kind breakdowns (its headline numbers
-              must equal the run's)
+  FULL_EVAL_JSON  optional: `avery eval --scenes N --json` of the shipped weights, with the
+              per-subject and per-kind breakdowns; it becomes the card's evaluation (on the run's
+              slice its numbers must equal the run's; a larger slice, as the LUT uses, is allowed)
+  PRIOR_SECONDS, PRIOR_NOTE  optional: when RUN_DIR resumed an earlier invocation of the same
+              command, the seconds that invocation spent and what it was; they are added to the
+              run's time and stated in the card
 
 The previous card's evaluation moves to `history`, so earlier runs stay on record.
 """
@@ -22,12 +25,17 @@ card_path = "model/weights/avery-tiny.card.json"
 old = json.load(open(card_path))
 sl = json.load(open(slice_path))
 cfg = rep["config"]
+prior_seconds = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0
+prior_note = sys.argv[7] if len(sys.argv) > 7 else ""
+total_seconds = rep["seconds"] + prior_seconds
 e = rep["eval"]
 if len(sys.argv) > 5:
     full = json.load(open(sys.argv[5]))
-    assert full["scenes"] == e["scenes"], "full eval is on another slice"
-    assert abs(full["uncompressed"]["avg_iou"] - e["uncompressed"]["avg_iou"]) < 1e-9, "full eval disagrees with the run"
-    assert abs(full["answer_accuracy"] - e["answer_accuracy"]) < 1e-9, "full eval disagrees with the run"
+    if full["scenes"] == e["scenes"]:
+        assert abs(full["uncompressed"]["avg_iou"] - e["uncompressed"]["avg_iou"]) < 1e-9, "full eval disagrees with the run"
+        assert abs(full["answer_accuracy"] - e["answer_accuracy"]) < 1e-9, "full eval disagrees with the run"
+    else:
+        assert full["scenes"] > e["scenes"], "the card's evaluation must not be smaller than the run's"
     e = full
 u = e["uncompressed"]
 target_iou, target_answers = 0.75, 0.85
@@ -67,13 +75,15 @@ card = {
     "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine",
-        "stage1": "per tier: distill the bottleneck (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune its decoder on the mask loss + the dense image loss",
+        "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation, distill it (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune its decoder on the mask loss + the dense image loss",
     },
     "command": cmd,
     "train_config": cfg,
-    "train_seconds": rep["seconds"],
+    "train_seconds": total_seconds,
+    "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds, "prior_note": prior_note},
     "final_losses": rep["final_losses"],
     "eval": e,
+    "train_report_eval": rep["eval"],
     "verify_slice": sl,
     "verify_command": old.get("verify_command", "cargo run --release --bin avery -- eval --scenes 20 --json"),
     "history": history,
@@ -96,6 +106,7 @@ status = (
     if met
     else f"**Status: still below the targets** (Average IoU >= {target_iou}, answer accuracy >= {target_answers})."
 )
+timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width
@@ -117,12 +128,13 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   the bottlenecks; LISA's mask loss (2*BCE + 0.5*Dice, stable BCE), the answer-head loss, an IoU-head
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
   all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine.
-- Stage 1 per tier: {cfg['distill_steps']} steps distilling the bottleneck (MSE to the split activation and to the
+- Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
+  kept channels (`train/src/pca.rs`), then {cfg['distill_steps']} steps distill it (MSE to the split activation and to the
   unsplit image embedding, 8-bit quantizer in the loop with a straight-through gradient), then
   {cfg['finetune_steps']} steps fine-tuning its decoder on the mask loss and the dense loss with everything else
   frozen. The tail is shared.
 
-Command ({rep['seconds'] / 60:.0f} min on this 2-core machine):
+Command ({total_seconds / 60:.1f} min on this 2-core machine{timing_note}):
 
 ```
 {cmd}
@@ -136,13 +148,13 @@ Command ({rep['seconds'] / 60:.0f} min on this 2-core machine):
 
 Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
 """ + breakdown(e) + f"""
-## Earlier runs (from the previous cards)
+## Earlier runs (from the previous cards; each scored on its own card's slice)
 
 | run | time | Average IoU | tiers | answer accuracy |
 |---|---|---|---|---|
-""" + "\n".join(hist_rows + ["| v0 | 65 min | 0.2295 | 0.2196 / 0.2107 / 0.1984 | 0.4253 |"]) + """
+""" + "\n".join(hist_rows + ["| v0 | 65 min | 0.2295 | 0.2196 / 0.2107 / 0.1984 | 0.4253 |"]) + f"""
 
-Re-check: `cargo run --release --bin avery -- eval --scenes 100` and `... lut verify`.
+Re-check: `cargo run --release --bin avery -- eval --scenes {e['scenes']}` and `... lut verify`.
 """
 open("model/weights/README.md", "w").write(md)
 print("card updated:", u["avg_iou"], [t["scores"]["avg_iou"] for t in e["tiers"]], e["answer_accuracy"])

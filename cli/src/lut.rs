@@ -19,8 +19,9 @@ pub enum LutCommand {
         /// Model configuration.
         #[arg(long, default_value = "avery-tiny")]
         config: String,
-        /// Validation scenes `0..N`.
-        #[arg(long, default_value_t = 100)]
+        /// Validation scenes `0..N` (100 left the order of tiers within a point of each other to
+        /// noise; 300 resolves it).
+        #[arg(long, default_value_t = 300)]
         scenes: usize,
         /// Output (default: `lut/<model>.json`, the one the agent loads).
         #[arg(long)]

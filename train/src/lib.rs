@@ -10,6 +10,7 @@ mod aux;
 mod batch;
 mod eval;
 mod optim;
+mod pca;
 mod profile;
 mod report;
 
@@ -26,6 +27,7 @@ pub use aux::{AuxHeads, AUX_PREFIX};
 pub use batch::{train_batch, Batch};
 pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
 pub use optim::{learning_rate, AdamW};
+pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
 pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
 
@@ -329,6 +331,14 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         if state.step > 0 && optim_path.exists() {
             let saved = candle_core::safetensors::load(&optim_path, &device)?;
             opt.load_state(&saved, state.optimizer_t);
+        }
+        if let (Phase::Distill(t), 0) = (phase, state.step) {
+            // A fresh bottleneck starts as the PCA projection (not on resume: the checkpoint has it).
+            let tier = &model_cfg.tiers[*t];
+            let prefix = format!("{}.", bottleneck_prefix(model_cfg.split_block, tier.ratio));
+            let kept = avery_model::kept_channels(tier.ratio, model_cfg.image.embed_dim);
+            let variance = pca_init(&model, vars.varmap(), &prefix, model_cfg.split_block, kept, cfg.seed)?;
+            tracing::info!(tier = %tier.name, kept, variance, "bottleneck initialised from PCA");
         }
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);

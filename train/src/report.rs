@@ -244,6 +244,8 @@ pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, se
     for k in 1..=cfg.image.depth {
         let vars = avery_model::weights::SeededVarMap::new(seed ^ (k as u64).wrapping_mul(0x9e37_79b9));
         let bn = Bottleneck::new(ratio, cfg.image.embed_dim, vars.builder(&dev).pp(format!("sweep{k}")))?;
+        // The training recipe: start from the PCA projection of this split's activation.
+        crate::pca_init(model, vars.varmap(), &format!("sweep{k}."), k, bn.channels(), seed).map_err(|e| avery_model::Error::Config(e.to_string()))?;
         let all: Vec<(String, candle_core::Var)> = vars.varmap().data().lock().expect("var map").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
         let mut opt = crate::AdamW::new(all, 0.0)?;
         let mut losses = Vec::new();

@@ -1,0 +1,82 @@
+//! Probes stage 1 (one tier's bottleneck) on top of the shipped weights: distill from a random
+//! or a PCA initialisation for a given number of steps and learning rate, then score the tier on
+//! the first val scenes. For choosing the stage-1 recipe without rerunning stage 0.
+//!
+//! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [SCENES]`
+use avery_model::weights::{self, SeededVarMap};
+use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
+use candle_core::{DType, Device, Tensor};
+
+fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    (a - b)?.sqr()?.mean_all()
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let tier = args.get(1).cloned().unwrap_or_else(|| "balanced".into());
+    let steps: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
+    let lr: f64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1e-3);
+    let pca = args.iter().any(|a| a == "pca");
+    let scenes: usize = args.iter().skip(4).find_map(|s| s.parse().ok()).unwrap_or(30);
+    let dev = Device::Cpu;
+    let cfg = ModelConfig::avery_tiny();
+    let vars = SeededVarMap::new(0);
+    let model = AveryModel::new(&cfg, vars.builder(&dev))?;
+    let ratio = cfg.tiers.iter().find(|t| t.name == tier).ok_or_else(|| anyhow::anyhow!("no tier {tier}"))?.ratio;
+    let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, ratio));
+    let shipped = candle_core::safetensors::load("model/weights/avery-tiny.safetensors", &dev)?;
+    let set = |name: &str, t: &Tensor| -> anyhow::Result<()> {
+        let data = vars.varmap().data().lock().expect("lock");
+        let var = data.get(name).ok_or_else(|| anyhow::anyhow!("no var {name}"))?;
+        var.set(&t.to_dtype(DType::F32)?.reshape(var.shape())?)?;
+        Ok(())
+    };
+    for (name, t) in &shipped {
+        if !name.starts_with("bottleneck.") {
+            set(name, t)?;
+        }
+    }
+    let k = cfg.split_block;
+    let enc = model.image_encoder();
+    let bn = model.bottleneck(&tier)?;
+    let c = cfg.image.embed_dim;
+    let kept = bn.channels();
+    if pca {
+        let variance = avery_train::pca_init(&model, vars.varmap(), &prefix, k, kept, 0)?;
+        println!("PCA: top {kept} of {c} components keep {:.1}% of the variance", variance * 100.0);
+    }
+    let params: Vec<(String, candle_core::Var)> = {
+        let data = vars.varmap().data().lock().expect("lock");
+        let mut v: Vec<_> = data.iter().filter(|(n, _)| n.starts_with(&prefix)).map(|(n, v)| (n.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let mut opt = avery_train::AdamW::new(params, 0.01)?;
+    let started = std::time::Instant::now();
+    let mut last = vec![];
+    for step in 0..steps {
+        let b = avery_train::train_batch(&cfg, 0, 50_000, 1_000_000 + step, 8, 1, &dev)?;
+        let act = enc.head(&b.pixels, k)?.detach();
+        let teacher = enc.tail(&act, k)?.detach();
+        let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
+        let student = enc.tail(&restored, k)?;
+        let loss = (mse(&restored, &act)? + mse(&student, &teacher)?)?;
+        let value = loss.to_scalar::<f32>()?;
+        if step == 0 || step + 1 == steps {
+            println!("step {step}: distill loss {value:.4}");
+        }
+        last.push(value);
+        let grads = loss.backward()?;
+        opt.step(&grads, avery_train::learning_rate(step, steps, (steps / 10).max(1), lr), 1.0)?;
+    }
+    let tail: Vec<f32> = last.iter().rev().take(10).copied().collect();
+    println!("{steps} steps in {:.0} s; last-10 mean loss {:.4}", started.elapsed().as_secs_f64(), tail.iter().sum::<f32>() / tail.len().max(1) as f32);
+    let dir = tempfile::tempdir()?;
+    let path = dir.path().join("probe.safetensors");
+    weights::save_where(vars.varmap(), &path, DType::F32, |n| !n.starts_with(avery_train::AUX_PREFIX))?;
+    let trained = AveryModel::load(&cfg, &[path], &dev)?;
+    let report = avery_train::evaluate(&trained, flood_synth::Split::Val, 0, scenes, true)?;
+    let t = report.tiers.iter().find(|t| t.name == tier).ok_or_else(|| anyhow::anyhow!("tier missing"))?;
+    println!("{tier}: {scenes} val scenes: tier Average IoU {:.4} (uncompressed {:.4}){}", t.scores.avg_iou, report.uncompressed.avg_iou, if pca { ", PCA init" } else { "" });
+    Ok(())
+}
