@@ -99,7 +99,7 @@ impl EncoderLayer {
         let h = nn::apply_linear(&self.fc1, &self.layer_norm2.forward(&xs)?)?;
         let h = match self.activation {
             Activation::QuickGelu => nn::quick_gelu(&h)?,
-            Activation::Gelu => h.gelu_erf()?,
+            Activation::Gelu => nn::gelu(&h)?,
         };
         &xs + nn::apply_linear(&self.fc2, &h)?
     }

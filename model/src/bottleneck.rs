@@ -66,7 +66,7 @@ impl Bottleneck {
             return Err(Error::BadShape { what: "bottleneck input", expected: format!("[B, H, W, {}]", self.full_channels), got: format!("{:?}", act.dims()) });
         }
         let xs = act.permute((0, 3, 1, 2))?.contiguous()?;
-        Ok(self.enc2.forward(&self.enc1.forward(&xs)?.gelu_erf()?)?)
+        Ok(self.enc2.forward(&crate::nn::gelu(&self.enc1.forward(&xs)?)?)?)
     }
 
     /// Server side, after dequantization: `[B, c, H, W]` -> `[B, H, W, C]`.
@@ -75,7 +75,7 @@ impl Bottleneck {
         if c != self.channels {
             return Err(Error::BadShape { what: "bottleneck latent", expected: format!("[B, {}, H, W]", self.channels), got: format!("{:?}", latent.dims()) });
         }
-        let xs = self.dec2.forward(&self.dec1.forward(latent)?.gelu_erf()?)?;
+        let xs = self.dec2.forward(&crate::nn::gelu(&self.dec1.forward(latent)?)?)?;
         Ok(xs.permute((0, 2, 3, 1))?.contiguous()?)
     }
 }

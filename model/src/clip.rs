@@ -71,7 +71,7 @@ impl OwnClip {
         let patches = self.patch_embedding.forward(pixels)?.flatten(1, 2)?;
         let d = patches.dim(2)?;
         let cls = self.class_embedding.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
-        let xs = Tensor::cat(&[&cls, &patches], 1)?.broadcast_add(&self.position_embedding.unsqueeze(0)?)?;
+        let xs = nn::add_rows(&Tensor::cat(&[&cls, &patches], 1)?, &self.position_embedding)?;
         let mut xs = self.pre_layrnorm.forward(&xs)?;
         for layer in &self.layers {
             xs = layer.forward(&xs, None)?;

@@ -161,8 +161,8 @@ impl MaskDecoder {
         let mask_out = queries.i((.., 1, ..))?; // first mask token
         let src = keys.transpose(1, 2)?.reshape((b, c, h, w))?;
         let up = self.upscale_conv1.forward(&src)?;
-        let up = self.upscale_norm.forward(&up)?.gelu_erf()?;
-        let up = self.upscale_conv2.forward(&up)?.gelu_erf()?; // [B, up2, 4h, 4w]
+        let up = nn::gelu(&self.upscale_norm.forward(&up)?)?;
+        let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B, up2, 4h, 4w]
         let (_, c8, uh, uw) = up.dims4()?;
         let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, c/8]
         let masks = hyper.unsqueeze(1)?.matmul(&up.reshape((b, c8, uh * uw))?)?.reshape((b, 1, uh, uw))?;

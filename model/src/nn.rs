@@ -25,11 +25,176 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let mean = xs.mean_keepdim(D::Minus1)?;
-        let centred = xs.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        normed.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        if xs.dtype() != DType::F32 || self.weight.dtype() != DType::F32 {
+            return layer_norm_composed(xs, &self.weight, &self.bias, self.eps);
+        }
+        xs.contiguous()?.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, FusedLayerNorm { eps: self.eps as f32 })
+    }
+}
+
+fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> candle_core::Result<Tensor> {
+    let mean = xs.mean_keepdim(D::Minus1)?;
+    let centred = xs.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?;
+    normed.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+fn contiguous_f32<'a>(storage: &'a candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<&'a [f32]> {
+    let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op input must be contiguous".into()))?;
+    Ok(&storage.as_slice::<f32>()?[start..end])
+}
+
+/// Layer norm over the last dimension in one pass per row, with a hand-written backward.
+///
+/// The composed version's backward reduces the weight and bias gradients over leading
+/// dimensions, which candle does with a divmod per element: a fifth of a training step.
+struct FusedLayerNorm {
+    eps: f32,
+}
+
+/// Per-row mean and `1 / sqrt(var + eps)`.
+fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl candle_core::CustomOp3 for FusedLayerNorm {
+    fn name(&self) -> &'static str {
+        "avery-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (x, w, b) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let dim = w.len();
+        if dim == 0 || x.len() % dim != 0 || b.len() != dim || l1.dims().last() != Some(&dim) {
+            candle_core::bail!("layer norm: input {:?} against weight {dim}", l1.dims());
+        }
+        let mut out = vec![0f32; x.len()];
+        for (row, o) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
+            let (mean, inv) = row_stats(row, self.eps);
+            for i in 0..dim {
+                o[i] = (row[i] - mean) * inv * w[i] + b[i];
+            }
+        }
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dim = w.elem_count();
+        let packed = x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &grad.contiguous()?, &LayerNormGrad { eps: self.eps })?;
+        let n = x.elem_count();
+        let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, n, dim)?.reshape(w.shape())?;
+        let db = packed.narrow(0, n + dim, dim)?.reshape(w.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// The gradients of [`FusedLayerNorm`] packed as `[dx (all of x), dw, db]`.
+struct LayerNormGrad {
+    eps: f32,
+}
+
+impl candle_core::CustomOp3 for LayerNormGrad {
+    fn name(&self) -> &'static str {
+        "avery-layer-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (x, w, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let dim = w.len();
+        if dim == 0 || x.len() % dim != 0 || g.len() != x.len() {
+            candle_core::bail!("layer norm grad: input {:?}, grad {:?}, weight {dim}", l1.dims(), l3.dims());
+        }
+        let n = x.len();
+        let mut out = vec![0f32; n + 2 * dim];
+        let (dx, rest) = out.split_at_mut(n);
+        let (dw, db) = rest.split_at_mut(dim);
+        let mut xhat = vec![0f32; dim];
+        let mut gw = vec![0f32; dim];
+        for ((row, grow), dxrow) in x.chunks_exact(dim).zip(g.chunks_exact(dim)).zip(dx.chunks_exact_mut(dim)) {
+            let (mean, inv) = row_stats(row, self.eps);
+            let (mut mean_gw, mut mean_gwx) = (0f32, 0f32);
+            for i in 0..dim {
+                xhat[i] = (row[i] - mean) * inv;
+                gw[i] = grow[i] * w[i];
+                mean_gw += gw[i];
+                mean_gwx += gw[i] * xhat[i];
+                dw[i] += grow[i] * xhat[i];
+                db[i] += grow[i];
+            }
+            mean_gw /= dim as f32;
+            mean_gwx /= dim as f32;
+            for i in 0..dim {
+                dxrow[i] = inv * (gw[i] - mean_gw - xhat[i] * mean_gwx);
+            }
+        }
+        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(n + 2 * dim)))
+    }
+}
+
+/// `xs + row`, with `row` repeated over the leading dimensions of `xs` (its shape, less leading
+/// ones, is a suffix of `xs`'s): biases and position embeddings. Its backward sums the gradient
+/// with one matmul instead of candle's divmod-per-element broadcast reduction.
+pub fn add_rows(xs: &Tensor, row: &Tensor) -> candle_core::Result<Tensor> {
+    let row_dims: Vec<usize> = row.dims().iter().copied().skip_while(|&d| d == 1).collect();
+    let fits = xs.dims().ends_with(&row_dims) && row.elem_count() > 0;
+    if !fits || xs.dtype() != DType::F32 || row.dtype() != DType::F32 {
+        return xs.broadcast_add(row);
+    }
+    xs.contiguous()?.apply_op2(&row.contiguous()?, AddRows)
+}
+
+struct AddRows;
+
+impl candle_core::CustomOp2 for AddRows {
+    fn name(&self) -> &'static str {
+        "avery-add-rows"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (x, r) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
+        if r.is_empty() || x.len() % r.len() != 0 {
+            candle_core::bail!("add_rows: {:?} + {:?}", l1.dims(), l2.dims());
+        }
+        let mut out = x.to_vec();
+        for o in out.chunks_exact_mut(r.len()) {
+            o.iter_mut().zip(r).for_each(|(o, &v)| *o += v);
+        }
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, xs: &Tensor, row: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let k = row.elem_count();
+        let m = xs.elem_count() / k;
+        let ones = Tensor::ones((1, m), DType::F32, grad.device())?;
+        let drow = ones.matmul(&grad.contiguous()?.reshape((m, k))?)?.reshape(row.shape())?;
+        Ok((Some(grad.clone()), Some(drow)))
     }
 }
 
@@ -52,14 +217,10 @@ impl LayerNorm2d {
 
 impl Module for LayerNorm2d {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let c = self.weight.dim(0)?;
-        let mean = xs.mean_keepdim(1)?;
-        let centred = xs.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(1)?;
-        let normed = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        normed
-            .broadcast_mul(&self.weight.reshape((1, c, 1, 1))?)?
-            .broadcast_add(&self.bias.reshape((1, c, 1, 1))?)
+        // Channels last, then the fused row-wise norm.
+        let last = xs.permute((0, 2, 3, 1))?;
+        let ln = LayerNorm { weight: self.weight.clone(), bias: self.bias.clone(), eps: self.eps };
+        ln.forward(&last)?.permute((0, 3, 1, 2))?.contiguous()
     }
 }
 
@@ -106,6 +267,76 @@ impl candle_core::CustomOp1 for SoftmaxLast {
     }
 }
 
+/// Exact (erf) GELU, as SAM uses, with a fused backward.
+///
+/// candle's `gelu_erf` calls libm's `erf` forward and again backward; this uses an erf within
+/// 1.5e-7 (Abramowitz & Stegun 7.1.26) and one pass each way.
+pub fn gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
+    if xs.dtype() != DType::F32 {
+        return xs.gelu_erf();
+    }
+    xs.contiguous()?.apply_op1(Gelu)
+}
+
+fn erf(x: f32) -> f32 {
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * z);
+    let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_7 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let y = 1.0 - poly * (-z * z).exp();
+    y.copysign(x)
+}
+
+struct Gelu;
+
+impl candle_core::CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "avery-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let x = contiguous_f32(storage, layout)?;
+        let out = x.iter().map(|&v| 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2))).collect();
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &GeluGrad)?))
+    }
+}
+
+/// `grad * d gelu(x) / dx = grad * (Φ(x) + x φ(x))`.
+struct GeluGrad;
+
+impl candle_core::CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "avery-gelu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (x, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
+        if x.len() != g.len() {
+            candle_core::bail!("gelu grad: {:?} against {:?}", l1.dims(), l2.dims());
+        }
+        const INV_SQRT_2PI: f32 = 0.398_942_28;
+        let out = x
+            .iter()
+            .zip(g)
+            .map(|(&v, &g)| {
+                let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+                let pdf = INV_SQRT_2PI * (-0.5 * v * v).exp();
+                g * (cdf + v * pdf)
+            })
+            .collect();
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
 /// CLIP's `quick_gelu`: `x * sigmoid(1.702 x)`.
 pub fn quick_gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
     xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?
@@ -125,7 +356,10 @@ pub fn apply_linear(layer: &candle_nn::Linear, xs: &Tensor) -> candle_core::Resu
     let dims = xs.dims().to_vec();
     let last = *dims.last().unwrap_or(&1);
     let flat = xs.reshape(((), last))?;
-    let out = layer.forward(&flat)?;
+    let mut out = flat.matmul(&layer.weight().t()?)?;
+    if let Some(bias) = layer.bias() {
+        out = add_rows(&out, bias)?;
+    }
     let mut out_dims = dims;
     if let Some(l) = out_dims.last_mut() {
         *l = out.dim(1)?;
@@ -152,7 +386,7 @@ impl MlpBlock {
 
 impl Module for MlpBlock {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let h = apply_linear(&self.lin1, xs)?.gelu_erf()?;
+        let h = gelu(&apply_linear(&self.lin1, xs)?)?;
         apply_linear(&self.lin2, &h)
     }
 }
@@ -277,7 +511,7 @@ impl PatchEmbed {
         let w = self.weight.reshape((out, c * p * p))?;
         let mut y = patches.matmul(&w.t()?)?;
         if let Some(bias) = &self.bias {
-            y = y.broadcast_add(bias)?;
+            y = add_rows(&y, bias)?;
         }
         y.reshape((b, gh, gw, out))
     }
@@ -301,6 +535,58 @@ mod tests {
         assert!(max_diff(&ours, &reference) < 1e-6);
         let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (reference * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
+    }
+
+    #[test]
+    fn fused_layer_norm_matches_the_composed_one_forward_and_backward() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0.5f32, 2f32, (3, 4, 7), &dev).unwrap();
+        let w = candle_core::Var::randn(1f32, 0.5f32, 7, &dev).unwrap();
+        let b = candle_core::Var::randn(0f32, 0.5f32, 7, &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1f32, (3, 4, 7), &dev).unwrap();
+        let ln = LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone(), eps: 1e-5 };
+        let ours = ln.forward(x.as_tensor()).unwrap();
+        let reference = layer_norm_composed(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        assert!(max_diff(&ours, &reference) < 1e-5);
+        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+            assert!(max_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4);
+        }
+    }
+
+    #[test]
+    fn add_rows_matches_broadcast_add_forward_and_backward() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0f32, 1f32, (2, 3, 4, 5), &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1f32, (2, 3, 4, 5), &dev).unwrap();
+        for shape in [vec![5], vec![4, 5], vec![1, 4, 5], vec![3, 4, 5]] {
+            let r = candle_core::Var::randn(0f32, 1f32, shape.as_slice(), &dev).unwrap();
+            let ours = add_rows(x.as_tensor(), r.as_tensor()).unwrap();
+            let reference = x.as_tensor().broadcast_add(r.as_tensor()).unwrap();
+            assert!(max_diff(&ours, &reference) < 1e-6);
+            let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            for v in [x.as_tensor(), r.as_tensor()] {
+                assert!(max_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-5);
+            }
+        }
+        // Not a suffix: falls back to candle's broadcast.
+        let col = Tensor::ones((2, 3, 4, 1), DType::F32, &dev).unwrap();
+        assert_eq!(add_rows(x.as_tensor(), &col).unwrap().dims(), &[2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn fused_gelu_matches_candles_forward_and_backward() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0f32, 3f32, (4, 50), &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1f32, (4, 50), &dev).unwrap();
+        let ours = gelu(x.as_tensor()).unwrap();
+        let reference = x.as_tensor().gelu_erf().unwrap();
+        assert!(max_diff(&ours, &reference) < 1e-5);
+        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
     }
 

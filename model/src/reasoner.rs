@@ -147,7 +147,7 @@ impl Counter {
         let total = relevance.sum_keepdim(1)?;
         let quadrants = relevance.matmul(&quadrant_matrix(p, question.device())?)?;
         let features = (Tensor::cat(&[&total, &quadrants], 1)?.reshape((b, COUNT_FEATURES))? * 0.25)?;
-        nn::apply_linear(&self.fc2, &nn::apply_linear(&self.fc1, &features)?.gelu_erf()?)
+        nn::apply_linear(&self.fc2, &nn::gelu(&nn::apply_linear(&self.fc1, &features)?)?)
     }
 }
 
@@ -218,10 +218,10 @@ impl Reasoner {
         let (b, _, _) = text.dims3()?;
         let (_, n, _) = vision.dims3()?;
         let d = self.queries.dim(1)?;
-        let typed = |xs: Tensor, t: usize| xs.broadcast_add(&self.type_embedding.i(t)?.reshape((1, 1, d))?);
+        let typed = |xs: Tensor, t: usize| nn::add_rows(&xs, &self.type_embedding.i(t)?.reshape((1, 1, d))?);
         let queries = typed(self.queries.unsqueeze(0)?.broadcast_as((b, 2, d))?.contiguous()?, 0)?;
         let text = typed(nn::apply_linear(&self.text_proj, text)?, 1)?;
-        let vision = nn::apply_linear(&self.mm_proj1, vision)?.gelu_erf()?;
+        let vision = nn::gelu(&nn::apply_linear(&self.mm_proj1, vision)?)?;
         let vision = typed(nn::apply_linear(&self.mm_proj2, &vision)?, 2)?;
         let global = typed(nn::apply_linear(&self.pooled_proj, pooled)?.unsqueeze(1)?, 3)?;
         let xs = Tensor::cat(&[&queries, &text, &global, &vision], 1)?;

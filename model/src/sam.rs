@@ -288,7 +288,7 @@ impl ImageEncoder {
     }
 
     fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
-        self.patch_embed.forward(pixels)?.broadcast_add(&self.pos_embed)
+        nn::add_rows(&self.patch_embed.forward(pixels)?, &self.pos_embed)
     }
 
     fn neck(&self, xs: &Tensor) -> candle_core::Result<Tensor> {

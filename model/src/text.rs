@@ -136,7 +136,7 @@ impl TextEncoder {
         use candle_core::Module;
         let (_, l) = batch.ids.dims2()?;
         let xs = self.token_embedding.forward(&batch.ids)?;
-        let mut xs = xs.broadcast_add(&self.position_embedding.narrow(0, 0, l)?.unsqueeze(0)?)?;
+        let mut xs = nn::add_rows(&xs, &self.position_embedding.narrow(0, 0, l)?)?;
         let bias = nn::key_padding_bias(&batch.mask)?.to_dtype(DType::F32)?;
         for layer in &self.layers {
             xs = layer.forward(&xs, Some(&bias))?;

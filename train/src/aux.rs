@@ -47,7 +47,7 @@ impl AuxHeads {
         let (b, _, g, _) = embedding.dims4()?;
         let (c, s) = (DENSE_CHANNELS, DENSE_SUB);
         let tokens = embedding.permute((0, 2, 3, 1))?.reshape((b * g * g, ()))?;
-        let hidden = self.insight_fc1.forward(&tokens)?.gelu_erf()?;
+        let hidden = avery_model::gelu(&self.insight_fc1.forward(&tokens)?)?;
         let logits = self.insight_fc2.forward(&hidden)?.reshape((b, g, g, c, s, s))?;
         let logits = logits.permute((0, 3, 1, 4, 2, 5))?.reshape((b * c, g * s, g * s))?;
         let labels = labels.reshape((b * c, g * s, g * s))?;
