@@ -26,6 +26,16 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Forward + backward time of the model's fused training ops against candle's composed ones,
+    /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster).
+    TrainOps {
+        /// Timed repeats per side.
+        #[arg(long, default_value_t = 21)]
+        repeats: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Server-Sent Events the dashboard sustains with a simulated fleet streaming telemetry.
     Dashboard {
         /// Simulated drones.
@@ -118,6 +128,7 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
+        BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -196,6 +207,76 @@ fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Re
         println!("{report}");
     } else {
         println!("{uavs} drones x {hz} Hz = {offered} telemetry/s offered; the dashboard's SSE stream delivered a median {median} per second ({:.3} of offered) over {elapsed:.1} s", median / offered);
+    }
+    Ok(())
+}
+
+#[derive(Serialize)]
+struct OpRow {
+    op: &'static str,
+    shape: Vec<usize>,
+    fused_seconds: f64,
+    composed_seconds: f64,
+    speedup: f64,
+}
+
+/// Median forward + backward time of `fused` and `composed` on the same input, interleaved.
+fn time_op(
+    op: &'static str,
+    x: &candle_core::Var,
+    repeats: usize,
+    fused: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+    composed: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
+) -> anyhow::Result<OpRow> {
+    let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>| -> anyhow::Result<f64> {
+        time(|| Ok(f(x.as_tensor())?.sqr()?.sum_all()?.backward()?))
+    };
+    run(&fused)?;
+    run(&composed)?;
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for _ in 0..repeats {
+        a.push(run(&fused)?);
+        b.push(run(&composed)?);
+    }
+    let (a, b) = (median(a), median(b));
+    Ok(OpRow { op, shape: x.dims().to_vec(), fused_seconds: a, composed_seconds: b, speedup: b / a })
+}
+
+fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
+    if repeats == 0 {
+        anyhow::bail!("--repeats must be at least 1");
+    }
+    let dev = Device::Cpu;
+    // avery-tiny's encoder at batch 8: 16x16 tokens of width 96, MLP width 384.
+    let tokens = candle_core::Var::randn(0f32, 1f32, (8, 16, 16, 96), &dev)?;
+    let hidden = candle_core::Var::randn(0f32, 1f32, (2048, 384), &dev)?;
+    let gamma = candle_core::Var::ones(96, candle_core::DType::F32, &dev)?;
+    let beta = candle_core::Var::zeros(96, candle_core::DType::F32, &dev)?;
+    let bias = candle_core::Var::randn(0f32, 1f32, 384, &dev)?;
+    let rows = vec![
+        time_op(
+            "layer_norm",
+            &tokens,
+            repeats,
+            |x| avery_model::layer_norm(x, &gamma, &beta, 1e-6),
+            |x| candle_nn::ops::layer_norm_slow(x, &gamma, &beta, 1e-6),
+        )?,
+        time_op("bias_add", &hidden, repeats, |x| avery_model::add_rows(x, &bias), |x| x.broadcast_add(&bias))?,
+        time_op("gelu", &hidden, repeats, avery_model::gelu, |x| x.gelu_erf())?,
+    ];
+    if json {
+        println!("{}", serde_json::json!({
+            "benchmark": "train-ops",
+            "note": "forward + backward, medians of interleaved repeats on this machine's CPU",
+            "ops": rows,
+        }));
+    } else {
+        for r in &rows {
+            println!(
+                "{:<11} {:?}: fused {:.5}s, composed {:.5}s, speedup {:.2}x ({} repeats)",
+                r.op, r.shape, r.fused_seconds, r.composed_seconds, r.speedup, repeats
+            );
+        }
     }
     Ok(())
 }

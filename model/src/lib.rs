@@ -30,7 +30,7 @@ pub use config::{
 };
 pub use decoder::MaskDecoder;
 pub use error::{Error, Result};
-pub use nn::{add_rows, gelu};
+pub use nn::{add_rows, gelu, layer_norm};
 pub use model::{AveryModel, MaskPrediction, TextAnswer};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};

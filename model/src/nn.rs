@@ -32,6 +32,11 @@ impl Module for LayerNorm {
     }
 }
 
+/// Layer norm over the last dimension with the fused op (f32) and its backward.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> candle_core::Result<Tensor> {
+    LayerNorm { weight: weight.clone(), bias: bias.clone(), eps }.forward(xs)
+}
+
 fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> candle_core::Result<Tensor> {
     let mean = xs.mean_keepdim(D::Minus1)?;
     let centred = xs.broadcast_sub(&mean)?;
