@@ -1,7 +1,10 @@
 //! Small differentiable layers shared by every part of the model.
 //!
 //! candle's fused `layer_norm`, `softmax_last_dim` and SAM's CPU rel-pos op have no backward
-//! pass, so every layer the project trains is built from these composed ops instead.
+//! pass, and its composed ops are slow to differentiate on CPU (a broadcast's gradient is reduced
+//! with a divmod per element). So the hot layers here are custom ops with hand-written backward
+//! passes (layer norm, softmax, GELU, row-broadcast add), each tested against candle's composed
+//! version, with the composed ops as the fallback off CPU f32.
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -25,7 +28,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        if xs.dtype() != DType::F32 || self.weight.dtype() != DType::F32 {
+        if !fused_ok(xs) || !fused_ok(&self.weight) {
             return layer_norm_composed(xs, &self.weight, &self.bias, self.eps);
         }
         xs.contiguous()?.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, FusedLayerNorm { eps: self.eps as f32 })
@@ -43,6 +46,11 @@ fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) ->
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
     let normed = centred.broadcast_div(&(var + eps)?.sqrt()?)?;
     normed.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+/// The fused ops below have CPU f32 kernels only; anything else takes candle's composed ops.
+fn fused_ok(t: &Tensor) -> bool {
+    t.dtype() == DType::F32 && t.device().is_cpu()
 }
 
 fn contiguous_f32<'a>(storage: &'a candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<&'a [f32]> {
@@ -163,7 +171,7 @@ impl candle_core::CustomOp3 for LayerNormGrad {
 pub fn add_rows(xs: &Tensor, row: &Tensor) -> candle_core::Result<Tensor> {
     let row_dims: Vec<usize> = row.dims().iter().copied().skip_while(|&d| d == 1).collect();
     let fits = xs.dims().ends_with(&row_dims) && row.elem_count() > 0;
-    if !fits || xs.dtype() != DType::F32 || row.dtype() != DType::F32 {
+    if !fits || !fused_ok(xs) || !fused_ok(row) {
         return xs.broadcast_add(row);
     }
     xs.contiguous()?.apply_op2(&row.contiguous()?, AddRows)
@@ -234,7 +242,7 @@ impl Module for LayerNorm2d {
 /// One fused pass forward and `y * (g - sum(g * y))` backward: the composed softmax's backward
 /// is ten times slower and dominated training time.
 pub fn softmax_last(xs: &Tensor) -> candle_core::Result<Tensor> {
-    if xs.dtype() != DType::F32 {
+    if !fused_ok(xs) {
         return candle_nn::ops::softmax(xs, D::Minus1);
     }
     xs.contiguous()?.apply_op1(SoftmaxLast)
@@ -277,7 +285,7 @@ impl candle_core::CustomOp1 for SoftmaxLast {
 /// candle's `gelu_erf` calls libm's `erf` forward and again backward; this uses an erf within
 /// 1.5e-7 (Abramowitz & Stegun 7.1.26) and one pass each way.
 pub fn gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
-    if xs.dtype() != DType::F32 {
+    if !fused_ok(xs) {
         return xs.gelu_erf();
     }
     xs.contiguous()?.apply_op1(Gelu)
