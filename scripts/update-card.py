@@ -124,7 +124,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
 {card['data']}. Scored on val scenes 0..{e['scenes']} (base seed 0).
 
 ## Recipe
-- Stage 0 ({cfg['stage0_steps']} steps, batch {cfg['batch']}, up to {cfg.get('per_scene', 1)} requests and questions per scene): everything but
+- Stage 0 ({cfg['stage0_steps']} steps, batch {cfg['batch']} in {cfg.get('shards', 1)} parallel shard(s) whose gradients are averaged, up to {cfg.get('per_scene', 1)} requests and questions per scene): everything but
   the bottlenecks; LISA's mask loss (2*BCE + 0.5*Dice, stable BCE), the answer-head loss, an IoU-head
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
   all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine.

@@ -36,6 +36,19 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A stage-0 training step (forward + backward, batch 8) split into `--shards` parallel
+    /// shards against the same batch unsharded, on seeded random weights.
+    TrainStep {
+        /// Shards of the sharded side.
+        #[arg(long, default_value_t = 2)]
+        shards: usize,
+        /// Timed repeats per side.
+        #[arg(long, default_value_t = 9)]
+        repeats: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Server-Sent Events the dashboard sustains with a simulated fleet streaming telemetry.
     Dashboard {
         /// Simulated drones.
@@ -129,6 +142,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
+        BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -240,6 +254,37 @@ fn time_op(
     }
     let (a, b) = (median(a), median(b));
     Ok(OpRow { op, shape: x.dims().to_vec(), fused_seconds: a, composed_seconds: b, speedup: b / a })
+}
+
+fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+    let base = avery_train::TrainConfig { per_scene: 3, shards: 1, ..avery_train::TrainConfig::default() };
+    if repeats == 0 || shards == 0 || base.batch % shards != 0 {
+        anyhow::bail!("--repeats must be at least 1 and --shards must divide the batch ({})", base.batch);
+    }
+    let sharded = avery_train::TrainConfig { shards, ..base.clone() };
+    let seconds = avery_train::time_stage0_steps(&avery_model::ModelConfig::avery_tiny(), &[base.clone(), sharded], repeats)?;
+    let (one, many) = (median(seconds[0].clone()), median(seconds[1].clone()));
+    let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
+    if json {
+        println!("{}", serde_json::json!({
+            "benchmark": "train-step",
+            "note": "stage-0 forward + backward, batch 8, 3 requests per scene; medians of interleaved repeats on this machine's CPU",
+            "batch": base.batch,
+            "shards": shards,
+            "rayon_num_threads": threads,
+            "unsharded_seconds": one,
+            "sharded_seconds": many,
+            "speedup": one / many,
+            "repeats": repeats,
+        }));
+    } else {
+        println!(
+            "stage-0 step, batch {}: unsharded {one:.3}s, {shards} shards {many:.3}s, speedup {:.2}x ({repeats} repeats, RAYON_NUM_THREADS={threads})",
+            base.batch,
+            one / many
+        );
+    }
+    Ok(())
 }
 
 fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {

@@ -71,6 +71,17 @@ enum Command {
     },
 }
 
+/// Training and evaluation parallelise over shards and scenes (`avery_train`'s `parallel`), so
+/// each candle kernel should run on one thread: split across rayon, this model's small matrix
+/// products lose more to fork/join than they gain (a stage-0 step in two shards: 0.72 s with one
+/// thread per kernel, 1.33 s without). Candle reads its gemm thread count from
+/// `RAYON_NUM_THREADS` on every product; set it before any thread exists, unless the user did.
+fn one_thread_per_kernel() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+}
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
@@ -78,6 +89,9 @@ fn main() -> std::process::ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
+    if matches!(cli.command, Command::Train(_) | Command::Eval(_) | Command::Bench { command: bench::BenchCommand::TrainStep { .. } }) {
+        one_thread_per_kernel();
+    }
     let result = match cli.command {
         Command::Data { command } => data::run(command),
         Command::Infer(args) => infer::run(args),

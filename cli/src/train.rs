@@ -42,6 +42,10 @@ pub struct TrainArgs {
     /// once per scene).
     #[arg(long, default_value_t = TrainConfig::default().per_scene)]
     per_scene: usize,
+    /// Shards of a batch trained in parallel, their gradients averaged (part of the recipe: a
+    /// run's numbers depend on it, not on the number of cores).
+    #[arg(long, default_value_t = TrainConfig::default().shards)]
+    shards: usize,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -86,8 +90,11 @@ impl Progress for Bars {
 /// Runs `avery train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let model = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?}", args.config))?;
-    if args.batch == 0 || args.per_scene == 0 {
-        anyhow::bail!("--batch and --per-scene must be at least 1");
+    if args.batch == 0 || args.per_scene == 0 || args.shards == 0 {
+        anyhow::bail!("--batch, --per-scene and --shards must be at least 1");
+    }
+    if args.batch % args.shards != 0 {
+        anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
     let cfg = TrainConfig {
         seed: args.seed,
@@ -98,6 +105,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         lr: args.lr,
         eval_scenes: args.eval_scenes,
         per_scene: args.per_scene,
+        shards: args.shards,
         ..TrainConfig::default()
     };
     let bars = Bars { bar: Default::default(), smoothed: std::cell::Cell::new(f32::NAN) };

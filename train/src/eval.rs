@@ -1,10 +1,10 @@
 //! Evaluation on flood-synth's validation split, scored as LISA does: the numbers that go in the
 //! model card and, later, the LUT.
 
-use avery_model::metrics::{AnswerMeter, SegmentationMeter};
+use avery_model::metrics::{AnswerMeter, Overlap, SegmentationMeter};
 use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantizedLatent};
 use candle_core::{DType, IndexOp, Tensor};
-use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
+use flood_synth::{scene_seed, ContextAnswer, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
 use serde::{Deserialize, Serialize};
 
 /// gIoU, cIoU and their mean over a set of Insight requests.
@@ -101,59 +101,97 @@ fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::R
     (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
 }
 
-/// Scores `model` on scenes `0..scenes` of `split` (all their requests and questions).
+/// What one scene contributes to an [`EvalReport`], kept per sample so that scenes can be
+/// scored in parallel and still be summed in scene order (the report is bit-identical to a
+/// sequential run).
+struct SceneScores {
+    /// (question kind, predicted, truth) per Context question.
+    answers: Vec<(usize, ContextAnswer, ContextAnswer)>,
+    intent_ok: u64,
+    intent_total: u64,
+    /// (subject, overlap) per Insight request, uncompressed.
+    full: Vec<(usize, Overlap)>,
+    /// Per tier: overlaps of the requests and the latent's wire bytes.
+    tiers: Vec<(Vec<Overlap>, usize)>,
+}
+
+fn overlap(m: &[u8], r: &flood_synth::InsightRequest) -> avery_model::Result<Overlap> {
+    Overlap::of(m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))
+}
+
+fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConfig]) -> avery_model::Result<SceneScores> {
+    let k = model.config().split_block;
+    let ctx = model.context_features(&scene.image)?;
+    let requests = scene.insight_requests();
+    let questions = scene.context_questions();
+    let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
+        Ok(ContextFeatures { pooled: repeat_rows(&ctx.pooled, n)?, tokens: repeat_rows(&ctx.tokens, n)? })
+    };
+    let mut out = SceneScores { answers: vec![], intent_ok: 0, intent_total: 0, full: vec![], tiers: vec![] };
+    if !questions.is_empty() {
+        let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
+        let reasoned = model.reason(&prompts, &repeat(prompts.len())?)?;
+        for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &reasoned.answer_logits)?) {
+            out.intent_ok += (!d.wants_mask) as u64;
+            out.intent_total += 1;
+            out.answers.push((q.answer.kind.index(), d.answer, q.answer.clone()));
+        }
+    }
+    if requests.is_empty() {
+        return Ok(out);
+    }
+    let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
+    let reasoned = model.reason(&prompts, &repeat(prompts.len())?)?;
+    for d in decode_answers(&model.reasoner().layout(), &reasoned.answer_logits)? {
+        out.intent_ok += d.wants_mask as u64;
+        out.intent_total += 1;
+    }
+    let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+    let embedding = model.image_encoder().tail(&act, k)?;
+    for (r, m) in requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?) {
+        out.full.push((r.query.subject.index(), overlap(&m, r)?));
+    }
+    for t in tiers {
+        let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
+        let embedding = model.insight_tail(&latent, &t.name)?;
+        let overlaps = requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?).map(|(r, m)| overlap(&m, r)).collect::<avery_model::Result<_>>()?;
+        out.tiers.push((overlaps, latent.wire_len()));
+    }
+    Ok(out)
+}
+
+/// Scores `model` on scenes `0..scenes` of `split` (all their requests and questions), scenes in
+/// parallel.
 pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize, with_tiers: bool) -> avery_model::Result<EvalReport> {
     let cfg = model.config();
     let s = cfg.image.img_size as u32;
-    let k = cfg.split_block;
     let tiers: Vec<_> = if with_tiers { cfg.tiers.clone() } else { vec![] };
+    let scored = crate::parallel::map(scenes, crate::parallel::cores(), |index| {
+        score_scene(model, &Scene::generate(scene_seed(split, base_seed, index as u64), &SceneConfig { width: s, height: s }), &tiers)
+    })?;
     let mut full = SegmentationMeter::new();
     let mut per_tier: Vec<(SegmentationMeter, u64, usize, u64)> = tiers.iter().map(|_| (SegmentationMeter::new(), 0, 0, 0)).collect();
     let mut answers = AnswerMeter::new();
     let mut by_kind: Vec<AnswerMeter> = QuestionKind::ALL.iter().map(|_| AnswerMeter::new()).collect();
     let mut by_subject: Vec<SegmentationMeter> = SubjectKind::ALL.iter().map(|_| SegmentationMeter::new()).collect();
     let (mut intent_ok, mut intent_total) = (0u64, 0u64);
-    for index in 0..scenes as u64 {
-        let scene = Scene::generate(scene_seed(split, base_seed, index), &SceneConfig { width: s, height: s });
-        let ctx = model.context_features(&scene.image)?;
-        let requests = scene.insight_requests();
-        let questions = scene.context_questions();
-        let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
-            Ok(ContextFeatures { pooled: repeat_rows(&ctx.pooled, n)?, tokens: repeat_rows(&ctx.tokens, n)? })
-        };
-        if !questions.is_empty() {
-            let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
-            let out = model.reason(&prompts, &repeat(prompts.len())?)?;
-            for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &out.answer_logits)?) {
-                answers.push(&d.answer, &q.answer);
-                by_kind[q.answer.kind.index()].push(&d.answer, &q.answer);
-                intent_ok += (!d.wants_mask) as u64;
-                intent_total += 1;
-            }
+    for scene in scored {
+        for (kind, predicted, truth) in &scene.answers {
+            answers.push(predicted, truth);
+            by_kind[*kind].push(predicted, truth);
         }
-        if requests.is_empty() {
-            continue;
+        intent_ok += scene.intent_ok;
+        intent_total += scene.intent_total;
+        for (subject, o) in scene.full {
+            full.push_overlap(o);
+            by_subject[subject].push_overlap(o);
         }
-        let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
-        let out = model.reason(&prompts, &repeat(prompts.len())?)?;
-        for d in decode_answers(&model.reasoner().layout(), &out.answer_logits)? {
-            intent_ok += d.wants_mask as u64;
-            intent_total += 1;
-        }
-        let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
-        let embedding = model.image_encoder().tail(&act, k)?;
-        for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
-            full.push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
-            by_subject[r.query.subject.index()].push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
-        }
-        for (t, (meter, bytes, max, latents)) in tiers.iter().zip(per_tier.iter_mut()) {
-            let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
-            *bytes += latent.wire_len() as u64;
+        for ((overlaps, wire), (meter, bytes, max, latents)) in scene.tiers.into_iter().zip(per_tier.iter_mut()) {
+            *bytes += wire as u64;
             *latents += 1;
-            *max = (*max).max(latent.wire_len());
-            let embedding = model.insight_tail(&latent, &t.name)?;
-            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
-                meter.push(&m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+            *max = (*max).max(wire);
+            for o in overlaps {
+                meter.push_overlap(o);
             }
         }
     }

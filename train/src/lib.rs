@@ -10,6 +10,7 @@ mod aux;
 mod batch;
 mod eval;
 mod optim;
+mod parallel;
 mod pca;
 mod profile;
 mod report;
@@ -99,6 +100,10 @@ pub struct TrainConfig {
     /// Insight requests and Context questions drawn from each scene of a batch.
     #[serde(default = "one")]
     pub per_scene: usize,
+    /// Each batch is split into this many equal shards whose forward and backward passes run in
+    /// parallel (candle runs most CPU ops on one thread); their gradients are averaged.
+    #[serde(default = "one")]
+    pub shards: usize,
 }
 
 fn one() -> usize {
@@ -121,6 +126,7 @@ impl Default for TrainConfig {
             checkpoint_every: 250,
             eval_scenes: 200,
             per_scene: 1,
+            shards: 2,
         }
     }
 }
@@ -258,6 +264,80 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
     }
 }
 
+/// Loss and gradients of batch `global`, as the mean over `cfg.shards` shards of `batch / shards`
+/// scenes each, run in parallel. Shard `i` of batch `g` is batch `g * shards + i` of the smaller
+/// size, so the shards cover the scenes one unsharded batch would (the train split is walked in
+/// order). Each shard runs on its own thread (see [`parallel`]).
+fn sharded_step(
+    model: &AveryModel,
+    aux: &AuxHeads,
+    phase: &Phase,
+    trainable: &[(String, Var)],
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    global: u64,
+    device: &Device,
+) -> Result<(f32, candle_core::backprop::GradStore)> {
+    let shards = cfg.shards.clamp(1, cfg.batch.max(1));
+    let size = (cfg.batch / shards).max(1);
+    let shard = |i: usize| -> Result<(f32, candle_core::backprop::GradStore)> {
+        let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
+        let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
+        let loss = phase_loss(model, aux, phase, &batch)?;
+        Ok((loss.to_scalar::<f32>()?, loss.backward()?))
+    };
+    let mut results = parallel::map(shards, shards, shard)?.into_iter();
+    let (mut value, mut grads) = results.next().expect("at least one shard");
+    if shards == 1 {
+        return Ok((value, grads));
+    }
+    let others: Vec<_> = results.collect();
+    let scale = 1.0 / shards as f64;
+    for (_, var) in trainable {
+        let var = var.as_tensor();
+        let mut sum = grads.get(var).cloned();
+        for (_, g) in &others {
+            if let Some(g) = g.get(var) {
+                sum = Some(match sum {
+                    Some(s) => (s + g)?,
+                    None => g.clone(),
+                });
+            }
+        }
+        if let Some(sum) = sum {
+            grads.insert(var, (sum * scale)?);
+        }
+    }
+    for (v, _) in &others {
+        value += v;
+    }
+    Ok((value / shards as f32, grads))
+}
+
+/// Seconds of one stage-0 forward + backward pass (no optimiser step) for each configuration in
+/// `cfgs`, `repeats` times, interleaved so that a noisy machine slows every configuration alike.
+/// One seeded model is shared by all; batch `r` of repeat `r` is the same for every configuration.
+pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats: usize) -> Result<Vec<Vec<f64>>> {
+    let device = Device::Cpu;
+    let vars = SeededVarMap::new(0);
+    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
+    let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
+    let mut seconds = vec![Vec::with_capacity(repeats); cfgs.len()];
+    // One untimed pass each: first-touch allocations and thread start-up.
+    for cfg in cfgs {
+        sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
+    }
+    for r in 0..repeats as u64 {
+        for (cfg, out) in cfgs.iter().zip(seconds.iter_mut()) {
+            let t = Instant::now();
+            sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+            out.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(seconds)
+}
+
 /// IoU of thresholded predictions per sample (the decoder's IoU head learns to predict it).
 fn soft_iou(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<Tensor> {
     let pred = (logits.gt(0.0)?.to_dtype(DType::F32)? * valid)?.flatten_from(1)?;
@@ -327,7 +407,8 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             Phase::Distill(_) => (cfg.distill_steps, cfg.lr_bottleneck),
             Phase::Finetune(_) => (cfg.finetune_steps, cfg.lr_bottleneck * 0.3),
         };
-        let mut opt = AdamW::new(phase_vars(&vars, model_cfg, phase), cfg.weight_decay)?;
+        let trainable = phase_vars(&vars, model_cfg, phase);
+        let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;
         if state.step > 0 && optim_path.exists() {
             let saved = candle_core::safetensors::load(&optim_path, &device)?;
             opt.load_state(&saved, state.optimizer_t);
@@ -351,13 +432,10 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             }
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
-            let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, global, cfg.batch, cfg.per_scene, &device)?;
-            let loss = phase_loss(&model, &aux, phase, &batch)?;
-            let value = loss.to_scalar::<f32>()?;
+            let (value, grads) = sharded_step(&model, &aux, phase, &trainable, model_cfg, cfg, global, &device)?;
             if !value.is_finite() {
                 return Err(Error::Diverged { phase: name, step: state.step, loss: value });
             }
-            let grads = loss.backward()?;
             opt.step(&grads, learning_rate(state.step, total, warmup, peak), 1.0)?;
             state.step += 1;
             state.losses.push((name.clone(), state.step, value));
@@ -402,4 +480,35 @@ fn checkpoint(vars: &SeededVarMap, opt: &AdamW, state: &RunState, ckpt: &Path, o
         io(p, std::fs::rename(tmp(p), p))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sharded_gradients_are_the_mean_of_the_shards() {
+        let model_cfg = ModelConfig::avery_tiny();
+        let device = Device::Cpu;
+        let vars = SeededVarMap::new(0);
+        let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
+        let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        let trainable = phase_vars(&vars, &model_cfg, &Phase::Stage0);
+        let sharded = TrainConfig { batch: 2, shards: 2, train_scenes: 16, ..TrainConfig::default() };
+        let single = TrainConfig { batch: 1, shards: 1, ..sharded.clone() };
+        let (loss, grads) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &sharded, 3, &device).unwrap();
+        let (l0, g0) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &single, 6, &device).unwrap();
+        let (l1, g1) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &single, 7, &device).unwrap();
+        assert!((loss - (l0 + l1) / 2.0).abs() < 1e-5, "{loss} against {l0} and {l1}");
+        assert_ne!(l0, l1, "the two shards must be different batches");
+        let mut compared = 0;
+        for (name, var) in &trainable {
+            let (Some(g), Some(a), Some(b)) = (grads.get(var), g0.get(var), g1.get(var)) else { continue };
+            let mean = ((a + b).unwrap() * 0.5).unwrap();
+            let d = (g - mean).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(d < 1e-5, "{name} differs by {d}");
+            compared += 1;
+        }
+        assert!(compared > trainable.len() / 2, "only {compared} of {} gradients compared", trainable.len());
+    }
 }
