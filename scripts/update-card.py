@@ -88,6 +88,9 @@ card = {
     "verify_command": old.get("verify_command", "cargo run --release --bin avery -- eval --scenes 20 --json"),
     "history": history,
 }
+# The issue also bounds each tier's loss against the uncompressed split at 5 points.
+tier_losses = [(t["name"], (u["avg_iou"] - t["scores"]["avg_iou"]) * 100) for t in e["tiers"]]
+card["tier_loss_points"] = {name: round(loss, 2) for name, loss in tier_losses}
 json.dump(card, open(card_path, "w"), indent=2)
 
 rows = [f"| uncompressed split | 1.0 | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
@@ -106,6 +109,10 @@ status = (
     if met
     else f"**Status: still below the targets** (Average IoU >= {target_iou}, answer accuracy >= {target_answers})."
 )
+over = [f"{name} loses {loss:.1f}" for name, loss in tier_losses if loss > 5.0]
+if over:
+    status += " Tiers over the 5-point loss limit against uncompressed: " + ", ".join(over) + " points."
+
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
