@@ -75,7 +75,7 @@ card = {
     "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine",
-        "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation, distill it (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune its decoder on the mask loss + the dense image loss",
+        "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
     },
     "command": cmd,
     "train_config": cfg,
@@ -117,9 +117,10 @@ timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seco
 md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width
-96, split@1), CLIP-style context encoder (the 128 px frame in 16 px patches, 3 layers of width 64),
-word-level text encoder, fusion reasoner with a counting readout, SAM-style mask decoder (16
-upscaled channels), and one learned bottleneck per tier (r = 0.25 / 0.10 / 0.05). Shipped as f16
+96, split@1), CLIP-style context encoder (the 128 px frame through a convolutional stem to one token
+per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner with a counting
+readout, SAM-style mask decoder (16 upscaled channels), and one learned bottleneck per tier
+(r = 0.25 / 0.10 / 0.05), each with its own copy of the first tail block. Shipped as f16
 safetensors (`avery-tiny.safetensors`). Every number below was produced by the commands shown
 (this file is written by `scripts/update-card.py` from the run's `train-report.json`) and is
 re-checked by `cargo test -p avery-train --test shipped` and `avery lut verify`.
@@ -136,10 +137,11 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
   all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine.
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
-  kept channels (`train/src/pca.rs`), then {cfg['distill_steps']} steps distill it (MSE to the split activation and to the
-  unsplit image embedding, 8-bit quantizer in the loop with a straight-through gradient), then
-  {cfg['finetune_steps']} steps fine-tuning its decoder on the mask loss and the dense loss with everything else
-  frozen. The tail is shared.
+  kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
+  {cfg['distill_steps']} steps distill both (MSE to the split activation and to the unsplit image embedding,
+  8-bit quantizer in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
+  {cfg['finetune_steps']} steps fine-tune the decoder and the tail block on the mask loss and the dense loss with
+  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.
 
 Command ({total_seconds / 60:.1f} min on this 2-core machine{timing_note}):
 

@@ -35,6 +35,9 @@ pub struct TrainArgs {
     /// Peak learning rate of stage 0.
     #[arg(long, default_value_t = TrainConfig::default().lr)]
     lr: f64,
+    /// Peak learning rate of stage 1 (distillation; fine-tuning uses 0.3 times it).
+    #[arg(long, default_value_t = TrainConfig::default().lr_bottleneck)]
+    lr_bottleneck: f64,
     /// Validation scenes scored at the end.
     #[arg(long, default_value_t = TrainConfig::default().eval_scenes)]
     eval_scenes: usize,
@@ -103,6 +106,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         distill_steps: args.distill_steps,
         finetune_steps: args.finetune_steps,
         lr: args.lr,
+        lr_bottleneck: args.lr_bottleneck,
         eval_scenes: args.eval_scenes,
         per_scene: args.per_scene,
         shards: args.shards,

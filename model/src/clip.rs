@@ -28,6 +28,7 @@ pub struct ContextFeatures {
 
 #[derive(Debug, Clone)]
 struct OwnClip {
+    stem: Vec<candle_nn::Conv2d>,
     patch_embedding: nn::PatchEmbed,
     class_embedding: Tensor,
     position_embedding: Tensor,
@@ -38,8 +39,18 @@ struct OwnClip {
 
 impl OwnClip {
     fn new(cfg: &ContextEncoderConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.stem_patch() == 0 {
+            return Err(Error::Config(format!("context patch_size {} cannot be halved by {} stem convolutions", cfg.patch_size, cfg.stem_channels.len())));
+        }
         let emb = vb.pp("embeddings");
-        let patch_embedding = nn::PatchEmbed::new(3, cfg.embed_dim, cfg.patch_size, false, emb.pp("patch_embedding"))?;
+        let conv = candle_nn::Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let mut stem = Vec::with_capacity(cfg.stem_channels.len());
+        let mut channels = 3;
+        for (i, &out) in cfg.stem_channels.iter().enumerate() {
+            stem.push(candle_nn::conv2d(channels, out, 3, conv, emb.pp("stem").pp(i))?);
+            channels = out;
+        }
+        let patch_embedding = nn::PatchEmbed::new(channels, cfg.embed_dim, cfg.stem_patch(), false, emb.pp("patch_embedding"))?;
         let class_embedding = emb.get_with_hints(cfg.embed_dim, "class_embedding", nn::EMBED_INIT)?;
         let position_embedding = emb
             .pp("position_embedding")
@@ -57,6 +68,7 @@ impl OwnClip {
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
+            stem,
             patch_embedding,
             class_embedding,
             position_embedding,
@@ -68,7 +80,11 @@ impl OwnClip {
 
     fn forward(&self, pixels: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let b = pixels.dim(0)?;
-        let patches = self.patch_embedding.forward(pixels)?.flatten(1, 2)?;
+        let mut xs = pixels.clone();
+        for conv in &self.stem {
+            xs = nn::gelu(&conv.forward(&xs)?)?;
+        }
+        let patches = self.patch_embedding.forward(&xs)?.flatten(1, 2)?;
         let d = patches.dim(2)?;
         let cls = self.class_embedding.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
         let xs = nn::add_rows(&Tensor::cat(&[&cls, &patches], 1)?, &self.position_embedding)?;
@@ -101,6 +117,9 @@ impl ContextEncoder {
         let vision = vb.pp("vision_model");
         let backend = match backend {
             ContextBackend::Own => Backend::Own(OwnClip::new(cfg, vision)?),
+            ContextBackend::CandleTransformers if !cfg.stem_channels.is_empty() => {
+                return Err(Error::Config("candle-transformers' CLIP has no convolutional stem; use stem_channels = [] with it".into()))
+            }
             ContextBackend::CandleTransformers => {
                 let c = ClipVisionConfig {
                     embed_dim: cfg.embed_dim,

@@ -99,9 +99,25 @@ pub struct ContextEncoderConfig {
     pub intermediate_size: usize,
     /// Width of the pooled embedding after `visual_projection`.
     pub projection_dim: usize,
+    /// Output channels of 3x3 stride-2 convolutions run before the patch embedding, which then
+    /// patchifies their map in `patch_size / 2^len` patches (empty: CLIP's plain patchify).
+    /// Small objects survive a non-linear, overlapping stem better than one linear projection
+    /// of a 16 px patch.
+    #[serde(default)]
+    pub stem_channels: Vec<usize>,
 }
 
 impl ContextEncoderConfig {
+    /// Patch side of the patch embedding over the stem's output.
+    /// 0 when the stem has more halvings than the patch side allows.
+    pub fn stem_patch(&self) -> usize {
+        let halvings = self.stem_channels.len() as u32;
+        match self.patch_size.checked_shr(halvings) {
+            Some(p) if p > 0 && p.checked_shl(halvings) == Some(self.patch_size) => p,
+            _ => 0,
+        }
+    }
+
     /// Tokens including the class token.
     pub fn num_tokens(&self) -> usize {
         (self.image_size / self.patch_size).pow(2) + 1
@@ -117,6 +133,7 @@ impl ContextEncoderConfig {
             num_heads: 16,
             intermediate_size: 4096,
             projection_dim: 768,
+            stem_channels: vec![],
         }
     }
 
@@ -131,6 +148,7 @@ impl ContextEncoderConfig {
             num_heads: 4,
             intermediate_size: 256,
             projection_dim: 64,
+            stem_channels: vec![16, 32, 64],
         }
     }
 }
@@ -304,6 +322,9 @@ impl ModelConfig {
         let cx = &self.context;
         if !cx.image_size.is_multiple_of(cx.patch_size) || !cx.embed_dim.is_multiple_of(cx.num_heads) {
             return err("context encoder sizes are inconsistent".into());
+        }
+        if cx.stem_patch() == 0 {
+            return err(format!("context patch_size {} is not a multiple of 2^{} (one halving per stem convolution)", cx.patch_size, cx.stem_channels.len()));
         }
         if !self.reasoner.dim.is_multiple_of(self.reasoner.num_heads) || !self.text.dim.is_multiple_of(self.text.num_heads) {
             return err("reasoner/text width not divisible by heads".into());

@@ -12,7 +12,7 @@ use crate::config::{ModelConfig, TierConfig};
 use crate::decoder::MaskDecoder;
 use crate::preprocess;
 use crate::reasoner::{decode_answers, Decoded, Reasoner, ReasonerOutput};
-use crate::sam::ImageEncoder;
+use crate::sam::{ImageEncoder, TierBlock};
 use crate::text::{TextEncoder, Tokenizer};
 use crate::weights;
 use crate::{Error, Result};
@@ -51,13 +51,23 @@ pub struct AveryModel {
     text_encoder: TextEncoder,
     reasoner: Reasoner,
     decoder: MaskDecoder,
-    bottlenecks: Vec<(TierConfig, Bottleneck)>,
+    tiers: Vec<Tier>,
+}
+
+/// A tier's server- and drone-side parts.
+#[derive(Debug, Clone)]
+struct Tier {
+    config: TierConfig,
+    bottleneck: Bottleneck,
+    /// The tier's copy of the first tail block (`<prefix>.decoder.block.*`).
+    block: Option<TierBlock>,
 }
 
 impl AveryModel {
     /// Builds every part from one `VarBuilder` rooted at the checkpoint: `image_encoder.*`,
     /// `prompt_encoder.*`, `mask_decoder.*` (SAM names), `vision_model.*` and `visual_projection.*`
-    /// (CLIP names), `text.*`, `reasoner.*`, `bottleneck.k{K}.r{R}.*`.
+    /// (CLIP names), `text.*`, `reasoner.*`, `bottleneck.k{K}.r{R}.*` (each tier's bottleneck
+    /// and, under `.decoder.block.*`, its own copy of the first tail block).
     pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         config.validate()?;
         let device = vb.device().clone();
@@ -68,15 +78,17 @@ impl AveryModel {
         let dim = config.image.out_chans;
         let reasoner = Reasoner::new(&config.reasoner, config.text.dim, config.context.embed_dim, config.context.projection_dim, dim, vb.pp("reasoner"))?;
         let decoder = MaskDecoder::new(&config.decoder, dim, vb.clone())?;
-        let bottlenecks = config
+        let tiers = config
             .tiers
             .iter()
             .map(|t| {
-                let b = Bottleneck::new(t.ratio, config.image.embed_dim, vb.pp(bottleneck_prefix(config.split_block, t.ratio)))?;
-                Ok((t.clone(), b))
+                let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
+                let bottleneck = Bottleneck::new(t.ratio, config.image.embed_dim, vb.clone())?;
+                let block = image_encoder.tier_block(config.split_block, vb.pp("decoder").pp("block"))?;
+                Ok(Tier { config: t.clone(), bottleneck, block })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { config: config.clone(), device, image_encoder, context_encoder, tokenizer, text_encoder, reasoner, decoder, bottlenecks })
+        Ok(Self { config: config.clone(), device, image_encoder, context_encoder, tokenizer, text_encoder, reasoner, decoder, tiers })
     }
 
     /// Loads a model from safetensors files (several files are merged, e.g. official SAM + CLIP
@@ -131,10 +143,20 @@ impl AveryModel {
 
     /// The bottleneck of a tier, by name.
     pub fn bottleneck(&self, tier: &str) -> Result<&Bottleneck> {
-        self.bottlenecks.iter().find(|(t, _)| t.name == tier).map(|(_, b)| b).ok_or_else(|| {
-            let known: Vec<&str> = self.bottlenecks.iter().map(|(t, _)| t.name.as_str()).collect();
+        Ok(&self.tier(tier)?.bottleneck)
+    }
+
+    fn tier(&self, tier: &str) -> Result<&Tier> {
+        self.tiers.iter().find(|t| t.config.name == tier).ok_or_else(|| {
+            let known: Vec<&str> = self.tiers.iter().map(|t| t.config.name.as_str()).collect();
             Error::UnknownTier(tier.to_string(), known.join(", "))
         })
+    }
+
+    /// Server side of a tier after its bottleneck decoder: the tier's own first tail block, the
+    /// shared blocks after it and the neck. `restored: [B, H, W, C]` to the image embedding.
+    pub fn tier_tail(&self, restored: &Tensor, tier: &str) -> Result<Tensor> {
+        self.image_encoder.tail_through(self.tier(tier)?.block.as_ref(), restored, self.config.split_block)
     }
 
     /// Insight encoder input for a frame.
@@ -176,7 +198,7 @@ impl AveryModel {
             });
         }
         let act = bottleneck.decode(&latent.dequantize(&self.device)?)?;
-        self.image_encoder.tail(&act, self.config.split_block)
+        self.tier_tail(&act, tier)
     }
 
     /// Runs the prompt side and the reasoner over a batch's CLIP features.

@@ -218,6 +218,12 @@ fn window_unpartition(
     xs.contiguous()
 }
 
+/// A tier's own copy of the first tail block: the server runs it in place of the shared block
+/// `k` on activations restored from that tier's bottleneck, so each tier's tail can adapt to
+/// what its bottleneck loses (the shared blocks after it stay shared).
+#[derive(Debug, Clone)]
+pub struct TierBlock(Block);
+
 /// The Insight encoder. `head(x, k)` runs on the drone, `tail(a, k)` on the server.
 #[derive(Debug, Clone)]
 pub struct ImageEncoder {
@@ -326,6 +332,28 @@ impl ImageEncoder {
         self.check_k(k)?;
         let mut xs = act.clone();
         for block in &self.blocks[k..] {
+            xs = block.forward(&xs)?;
+        }
+        Ok(self.neck(&xs)?)
+    }
+
+    /// A [`TierBlock`] for split `k` under `vb` (block `k`'s names relative to it); `None` when
+    /// `k` is the last block's end and no tail block is left to adapt.
+    pub fn tier_block(&self, k: usize, vb: VarBuilder) -> Result<Option<TierBlock>> {
+        self.check_k(k)?;
+        if k == self.cfg.depth {
+            return Ok(None);
+        }
+        Ok(Some(TierBlock(Block::new(&self.cfg, k, vb)?)))
+    }
+
+    /// Like [`Self::tail`], with `first` (when given) in place of block `k`.
+    pub fn tail_through(&self, first: Option<&TierBlock>, act: &Tensor, k: usize) -> Result<Tensor> {
+        let Some(TierBlock(first)) = first else { return self.tail(act, k) };
+        self.check_activation(act)?;
+        self.check_k(k)?;
+        let mut xs = first.forward(act)?;
+        for block in &self.blocks[k + 1..] {
             xs = block.forward(&xs)?;
         }
         Ok(self.neck(&xs)?)

@@ -1,8 +1,13 @@
 //! Probes stage 1 (one tier's bottleneck) on top of the shipped weights: distill from a random
-//! or a PCA initialisation for a given number of steps and learning rate, then score the tier on
-//! the first val scenes. For choosing the stage-1 recipe without rerunning stage 0.
+//! or a PCA initialisation for a given number of steps and learning rate, optionally fine-tune
+//! the decoder on the mask loss, then score the tier on the first val scenes. For choosing the
+//! stage-1 recipe without rerunning stage 0. The tier's own tail block starts as a copy of the
+//! shared one and is trained only with `block` (frozen, it computes exactly the shared block).
+//! The fine-tune has no dense auxiliary loss (the shipped weights carry no auxiliary heads), so
+//! compare probes with probes, not with the card.
 //!
-//! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [SCENES]`
+//! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [block]
+//! [finetune=N] [embed=W] [SCENES]` (`embed` weighs the distillation's image-embedding term)
 use avery_model::weights::{self, SeededVarMap};
 use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor};
@@ -17,14 +22,20 @@ fn main() -> anyhow::Result<()> {
     let steps: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(100);
     let lr: f64 = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(1e-3);
     let pca = args.iter().any(|a| a == "pca");
+    let train_block = args.iter().any(|a| a == "block");
+    let embed_weight: f64 = args.iter().find_map(|a| a.strip_prefix("embed=")).and_then(|s| s.parse().ok()).unwrap_or(1.0);
+    let finetune: u64 = args.iter().find_map(|a| a.strip_prefix("finetune=")).and_then(|s| s.parse().ok()).unwrap_or(0);
     let scenes: usize = args.iter().skip(4).find_map(|s| s.parse().ok()).unwrap_or(30);
     let dev = Device::Cpu;
-    let cfg = ModelConfig::avery_tiny();
+    let shipped = candle_core::safetensors::load("model/weights/avery-tiny.safetensors", &dev)?;
+    let mut cfg = ModelConfig::avery_tiny();
+    if !shipped.contains_key("vision_model.embeddings.stem.0.weight") {
+        cfg.context.stem_channels.clear(); // weights from before the Context stem
+    }
     let vars = SeededVarMap::new(0);
     let model = AveryModel::new(&cfg, vars.builder(&dev))?;
     let ratio = cfg.tiers.iter().find(|t| t.name == tier).ok_or_else(|| anyhow::anyhow!("no tier {tier}"))?.ratio;
     let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, ratio));
-    let shipped = candle_core::safetensors::load("model/weights/avery-tiny.safetensors", &dev)?;
     let set = |name: &str, t: &Tensor| -> anyhow::Result<()> {
         let data = vars.varmap().data().lock().expect("lock");
         let var = data.get(name).ok_or_else(|| anyhow::anyhow!("no var {name}"))?;
@@ -45,12 +56,16 @@ fn main() -> anyhow::Result<()> {
         let variance = avery_train::pca_init(&model, vars.varmap(), &prefix, k, kept, 0)?;
         println!("PCA: top {kept} of {c} components keep {:.1}% of the variance", variance * 100.0);
     }
-    let params: Vec<(String, candle_core::Var)> = {
+    let copied = avery_train::copy_tail_block(vars.varmap(), &prefix, k)?;
+    println!("tail block: {copied} tensors copied from the shared block, {}", if train_block { "trained" } else { "frozen" });
+    let block = format!("{prefix}decoder.block.");
+    let select = |keep: &dyn Fn(&str) -> bool| -> Vec<(String, candle_core::Var)> {
         let data = vars.varmap().data().lock().expect("lock");
-        let mut v: Vec<_> = data.iter().filter(|(n, _)| n.starts_with(&prefix)).map(|(n, v)| (n.clone(), v.clone())).collect();
+        let mut v: Vec<_> = data.iter().filter(|(n, _)| keep(n) && (train_block || !n.starts_with(&block))).map(|(n, v)| (n.clone(), v.clone())).collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     };
+    let params = select(&|n| n.starts_with(&prefix));
     let mut opt = avery_train::AdamW::new(params, 0.01)?;
     let started = std::time::Instant::now();
     let mut last = vec![];
@@ -59,8 +74,8 @@ fn main() -> anyhow::Result<()> {
         let act = enc.head(&b.pixels, k)?.detach();
         let teacher = enc.tail(&act, k)?.detach();
         let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
-        let student = enc.tail(&restored, k)?;
-        let loss = (mse(&restored, &act)? + mse(&student, &teacher)?)?;
+        let student = model.tier_tail(&restored, &tier)?;
+        let loss = (mse(&restored, &act)? + (mse(&student, &teacher)? * embed_weight)?)?;
         let value = loss.to_scalar::<f32>()?;
         if step == 0 || step + 1 == steps {
             println!("step {step}: distill loss {value:.4}");
@@ -71,6 +86,28 @@ fn main() -> anyhow::Result<()> {
     }
     let tail: Vec<f32> = last.iter().rev().take(10).copied().collect();
     println!("{steps} steps in {:.0} s; last-10 mean loss {:.4}", started.elapsed().as_secs_f64(), tail.iter().sum::<f32>() / tail.len().max(1) as f32);
+    let decoder = format!("{prefix}decoder.");
+    let mut opt = avery_train::AdamW::new(select(&|n| n.starts_with(&decoder)), 0.01)?;
+    let mut last = vec![];
+    for step in 0..finetune {
+        let b = avery_train::train_batch(&cfg, 0, 50_000, 2_000_000 + step, 8, 3, &dev)?;
+        let act = enc.head(&b.pixels, k)?.detach();
+        let ctx = model.context_encoder().forward(&b.context_pixels)?;
+        let ctx = avery_model::ContextFeatures { pooled: ctx.pooled.index_select(&b.request_scene, 0)?, tokens: ctx.tokens.index_select(&b.request_scene, 0)? };
+        let prompts: Vec<&str> = b.prompts[..b.requests].iter().map(String::as_str).collect();
+        let seg = model.reason(&prompts, &ctx)?.seg_embedding.detach();
+        let latent = fake_quantize(&bn.encode(&act)?)?.detach();
+        let full = model.tier_tail(&bn.decode(&latent)?, &tier)?;
+        let (logits, _) = model.mask_logits(&full.index_select(&b.request_scene, 0)?, &seg)?;
+        let loss = avery_model::losses::mask_loss(&logits, &b.targets, &b.valid)?;
+        last.push(loss.to_scalar::<f32>()?);
+        let grads = loss.backward()?;
+        opt.step(&grads, avery_train::learning_rate(step, finetune, (finetune / 10).max(1), lr * 0.3), 1.0)?;
+    }
+    if finetune > 0 {
+        let tail: Vec<f32> = last.iter().rev().take(10).copied().collect();
+        println!("fine-tune: {finetune} steps; last-10 mean mask loss {:.4}", tail.iter().sum::<f32>() / tail.len().max(1) as f32);
+    }
     let dir = tempfile::tempdir()?;
     let path = dir.path().join("probe.safetensors");
     weights::save_where(vars.varmap(), &path, DType::F32, |n| !n.starts_with(avery_train::AUX_PREFIX))?;

@@ -37,6 +37,11 @@ impl AuxHeads {
         })
     }
 
+    /// The linear head on each Context patch token (for probes of what the tokens know).
+    pub fn context_head(&self) -> &candle_nn::Linear {
+        &self.context
+    }
+
     /// Side of the dense label map for `cfg`.
     pub fn dense_side(cfg: &ModelConfig) -> usize {
         cfg.image.grid() * DENSE_SUB

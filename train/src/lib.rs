@@ -4,7 +4,9 @@
 //! end to end (LISA's mask loss plus the answer loss); then, per tier (BottleFit), the tier's
 //! bottleneck is distilled with the rest frozen (MSE to the uncompressed split activation and
 //! to the image embedding the unsplit tail gives), and its decoder is fine-tuned on the task loss
-//! with the bottleneck encoder and the rest frozen. The tail stays shared by every tier.
+//! with the bottleneck encoder and the rest frozen. Each tier has its own copy of the first tail
+//! block (trained in both of its phases, started from the shared block); the rest of the tail is
+//! shared by every tier.
 
 mod aux;
 mod batch;
@@ -208,6 +210,22 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
     }
 }
 
+/// Starts a tier's own tail block (`<prefix>decoder.block.*`) as a copy of the trained shared
+/// block `k`, so distillation begins from the unsplit model's tail. Returns the tensors copied.
+pub fn copy_tail_block(vars: &candle_nn::VarMap, prefix: &str, k: usize) -> Result<usize> {
+    let data = vars.data().lock().expect("var map lock");
+    let shared = format!("image_encoder.blocks.{k}.");
+    let mut copied = 0;
+    for (name, var) in data.iter().filter(|(n, _)| n.starts_with(&shared)) {
+        let own = format!("{prefix}decoder.block.{}", &name[shared.len()..]);
+        if let Some(target) = data.get(&own) {
+            target.set(var.as_tensor())?;
+            copied += 1;
+        }
+    }
+    Ok(copied)
+}
+
 fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     (a - b)?.sqr()?.mean_all()
 }
@@ -246,7 +264,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let act = act.detach();
             let teacher = enc.tail(&act, k)?.detach();
             let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
-            let student = enc.tail(&restored, k)?;
+            let student = model.tier_tail(&restored, &cfg.tiers[*t].name)?;
             Ok((mse(&restored, &act)? + mse(&student, &teacher)?)?)
         }
         Phase::Finetune(t) => {
@@ -255,7 +273,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
             let out = model.reason(&prompts, &gather(&ctx, &batch.request_scene)?)?;
             let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
-            let full = enc.tail(&bn.decode(&latent)?, k)?;
+            let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let dense = aux.insight_loss(&full, &batch.dense)?;
             let embedding = full.index_select(&batch.request_scene, 0)?;
             let (logits, _) = model.mask_logits(&embedding, &out.seg_embedding.detach())?;
@@ -419,7 +437,8 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             let prefix = format!("{}.", bottleneck_prefix(model_cfg.split_block, tier.ratio));
             let kept = avery_model::kept_channels(tier.ratio, model_cfg.image.embed_dim);
             let variance = pca_init(&model, vars.varmap(), &prefix, model_cfg.split_block, kept, cfg.seed)?;
-            tracing::info!(tier = %tier.name, kept, variance, "bottleneck initialised from PCA");
+            let copied = copy_tail_block(vars.varmap(), &prefix, model_cfg.split_block)?;
+            tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
         }
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);
@@ -485,6 +504,26 @@ fn checkpoint(vars: &SeededVarMap, opt: &AdamW, state: &RunState, ckpt: &Path, o
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_copied_tail_block_computes_the_shared_tail() {
+        let cfg = ModelConfig::avery_tiny();
+        let device = Device::Cpu;
+        let vars = SeededVarMap::new(0);
+        let model = AveryModel::new(&cfg, vars.builder(&device)).unwrap();
+        let (g, _, c) = model.image_encoder().activation_shape();
+        let act = Tensor::randn(0f32, 1.0, (1, g, g, c), &device).unwrap();
+        let tier = &cfg.tiers[2];
+        let shared = model.image_encoder().tail(&act, cfg.split_block).unwrap();
+        let gap = |t: &Tensor| (t - &shared).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        // Seeded on its own, the tier's block differs from the shared one...
+        assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) > 1e-3);
+        let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
+        let copied = copy_tail_block(vars.varmap(), &prefix, cfg.split_block).unwrap();
+        assert!(copied >= 10, "only {copied} tensors copied");
+        // ...and once copied it computes exactly the shared tail.
+        assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6);
+    }
 
     #[test]
     fn sharded_gradients_are_the_mean_of_the_shards() {
