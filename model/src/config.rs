@@ -243,6 +243,14 @@ pub struct ModelConfig {
     pub split_block: usize,
     /// Insight tiers, best fidelity first.
     pub tiers: Vec<TierConfig>,
+    /// Tail blocks (from `split_block` on) each tier owns a copy of, trained with its bottleneck;
+    /// they cost the drone nothing. Configurations written before this field own one.
+    #[serde(default = "one_tier_tail_block")]
+    pub tier_tail_blocks: usize,
+}
+
+fn one_tier_tail_block() -> usize {
+    1
 }
 
 /// The paper's three tiers: r = 0.25, 0.10, 0.05.
@@ -266,6 +274,7 @@ impl ModelConfig {
             decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)) },
             split_block: 1,
             tiers: paper_tiers(),
+            tier_tail_blocks: 1,
         }
     }
 
@@ -290,6 +299,7 @@ impl ModelConfig {
             decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None },
             split_block: 1,
             tiers: paper_tiers(),
+            tier_tail_blocks: 1,
         }
     }
 

@@ -34,7 +34,7 @@ pub use nn::{add_rows, gelu, layer_norm};
 pub use model::{AveryModel, MaskPrediction, TextAnswer};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};
-pub use sam::{ImageEncoder, TierBlock};
+pub use sam::{tier_block_name, ImageEncoder, TierTail};
 pub use text::{TextEncoder, TokenBatch, Tokenizer};
 
 /// Where the shipped weights of a configuration live (`model/weights/<name>.safetensors`).

@@ -12,7 +12,7 @@ use crate::config::{ModelConfig, TierConfig};
 use crate::decoder::MaskDecoder;
 use crate::preprocess;
 use crate::reasoner::{decode_answers, Decoded, Reasoner, ReasonerOutput};
-use crate::sam::{ImageEncoder, TierBlock};
+use crate::sam::{ImageEncoder, TierTail};
 use crate::text::{TextEncoder, Tokenizer};
 use crate::weights;
 use crate::{Error, Result};
@@ -59,15 +59,16 @@ pub struct AveryModel {
 struct Tier {
     config: TierConfig,
     bottleneck: Bottleneck,
-    /// The tier's copy of the first tail block (`<prefix>.decoder.block.*`).
-    block: Option<TierBlock>,
+    /// The tier's copies of the first tail blocks (`<prefix>.decoder.block.*`, `.block1.*`, ...).
+    tail: TierTail,
 }
 
 impl AveryModel {
     /// Builds every part from one `VarBuilder` rooted at the checkpoint: `image_encoder.*`,
     /// `prompt_encoder.*`, `mask_decoder.*` (SAM names), `vision_model.*` and `visual_projection.*`
     /// (CLIP names), `text.*`, `reasoner.*`, `bottleneck.k{K}.r{R}.*` (each tier's bottleneck
-    /// and, under `.decoder.block.*`, its own copy of the first tail block).
+    /// and, under `.decoder.block.*`, `.decoder.block1.*`, ..., its own copies of the first
+    /// `tier_tail_blocks` tail blocks).
     pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         config.validate()?;
         let device = vb.device().clone();
@@ -84,8 +85,8 @@ impl AveryModel {
             .map(|t| {
                 let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
                 let bottleneck = Bottleneck::new(t.ratio, config.image.embed_dim, vb.clone())?;
-                let block = image_encoder.tier_block(config.split_block, vb.pp("decoder").pp("block"))?;
-                Ok(Tier { config: t.clone(), bottleneck, block })
+                let tail = image_encoder.tier_tail(config.split_block, config.tier_tail_blocks, vb.pp("decoder"))?;
+                Ok(Tier { config: t.clone(), bottleneck, tail })
             })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { config: config.clone(), device, image_encoder, context_encoder, tokenizer, text_encoder, reasoner, decoder, tiers })
@@ -156,7 +157,7 @@ impl AveryModel {
     /// Server side of a tier after its bottleneck decoder: the tier's own first tail block, the
     /// shared blocks after it and the neck. `restored: [B, H, W, C]` to the image embedding.
     pub fn tier_tail(&self, restored: &Tensor, tier: &str) -> Result<Tensor> {
-        self.image_encoder.tail_through(self.tier(tier)?.block.as_ref(), restored, self.config.split_block)
+        self.image_encoder.tail_through(&self.tier(tier)?.tail, restored, self.config.split_block)
     }
 
     /// Insight encoder input for a frame.

@@ -218,11 +218,33 @@ fn window_unpartition(
     xs.contiguous()
 }
 
-/// A tier's own copy of the first tail block: the server runs it in place of the shared block
-/// `k` on activations restored from that tier's bottleneck, so each tier's tail can adapt to
-/// what its bottleneck loses (the shared blocks after it stay shared).
-#[derive(Debug, Clone)]
-pub struct TierBlock(Block);
+/// A tier's own copies of the first tail blocks: the server runs them in place of the shared
+/// blocks `k..k + n` on activations restored from that tier's bottleneck, so each tier's tail can
+/// adapt to what its bottleneck loses (the shared blocks after them stay shared).
+#[derive(Debug, Clone, Default)]
+pub struct TierTail(Vec<Block>);
+
+impl TierTail {
+    /// Blocks this tier owns (0: it runs the shared tail).
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    /// Whether the tier runs the shared tail unchanged.
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+/// Name, relative to a tier's `decoder`, of its copy of tail block `k + j`: `block`, `block1`, ...
+/// (the first keeps the name it had when tiers owned one block, so those weights still load).
+pub fn tier_block_name(j: usize) -> String {
+    if j == 0 {
+        "block".into()
+    } else {
+        format!("block{j}")
+    }
+}
 
 /// The Insight encoder. `head(x, k)` runs on the drone, `tail(a, k)` on the server.
 #[derive(Debug, Clone)]
@@ -337,23 +359,21 @@ impl ImageEncoder {
         Ok(self.neck(&xs)?)
     }
 
-    /// A [`TierBlock`] for split `k` under `vb` (block `k`'s names relative to it); `None` when
-    /// `k` is the last block's end and no tail block is left to adapt.
-    pub fn tier_block(&self, k: usize, vb: VarBuilder) -> Result<Option<TierBlock>> {
+    /// A [`TierTail`] for split `k` of up to `n` blocks (fewer when the encoder ends first), each
+    /// under `vb.pp(tier_block_name(j))` with block `k + j`'s names relative to it.
+    pub fn tier_tail(&self, k: usize, n: usize, vb: VarBuilder) -> Result<TierTail> {
         self.check_k(k)?;
-        if k == self.cfg.depth {
-            return Ok(None);
-        }
-        Ok(Some(TierBlock(Block::new(&self.cfg, k, vb)?)))
+        let n = n.min(self.cfg.depth - k);
+        let blocks = (0..n).map(|j| Block::new(&self.cfg, k + j, vb.pp(tier_block_name(j)))).collect::<Result<Vec<_>>>()?;
+        Ok(TierTail(blocks))
     }
 
-    /// Like [`Self::tail`], with `first` (when given) in place of block `k`.
-    pub fn tail_through(&self, first: Option<&TierBlock>, act: &Tensor, k: usize) -> Result<Tensor> {
-        let Some(TierBlock(first)) = first else { return self.tail(act, k) };
+    /// Like [`Self::tail`], with the tier's own blocks in place of the first shared ones.
+    pub fn tail_through(&self, own: &TierTail, act: &Tensor, k: usize) -> Result<Tensor> {
         self.check_activation(act)?;
         self.check_k(k)?;
-        let mut xs = first.forward(act)?;
-        for block in &self.blocks[k + 1..] {
+        let mut xs = act.clone();
+        for block in own.0.iter().chain(&self.blocks[(k + own.len()).min(self.cfg.depth)..]) {
             xs = block.forward(&xs)?;
         }
         Ok(self.neck(&xs)?)

@@ -23,12 +23,12 @@ fn every_variable_of_avery_tiny_gets_a_gradient() {
     let out = model.reason(&prompts, &ctx).unwrap();
     let enc = model.image_encoder();
     let act = enc.head(&pixels, cfg.split_block).unwrap();
-    // Uncompressed path plus every tier's bottleneck path.
+    // Uncompressed path plus every tier's bottleneck path and its own tail blocks.
     let mut embeddings = vec![enc.tail(&act, cfg.split_block).unwrap()];
     for tier in &cfg.tiers {
         let bn = model.bottleneck(&tier.name).unwrap();
         let latent = fake_quantize(&bn.encode(&act).unwrap()).unwrap();
-        embeddings.push(enc.tail(&bn.decode(&latent).unwrap(), cfg.split_block).unwrap());
+        embeddings.push(model.tier_tail(&bn.decode(&latent).unwrap(), &tier.name).unwrap());
     }
     let target = Tensor::rand(0f32, 1f32, (b, s, s), &dev).unwrap().ge(0.7).unwrap().to_dtype(DType::F32).unwrap();
     let valid = Tensor::ones((b, s, s), DType::F32, &dev).unwrap();

@@ -7,7 +7,9 @@
 //! compare probes with probes, not with the card.
 //!
 //! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [block]
-//! [finetune=N] [embed=W] [SCENES]` (`embed` weighs the distillation's image-embedding term)
+//! [finetune=N] [embed=W] [tail=N] [kd=W] [SCENES]` (`embed` weighs the distillation's image-embedding
+//! term; `tail` sets how many tail blocks the tier owns; `kd` adds the mask loss against the
+//! uncompressed model's mask probabilities to the distillation, with that weight)
 use avery_model::weights::{self, SeededVarMap};
 use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor};
@@ -24,11 +26,15 @@ fn main() -> anyhow::Result<()> {
     let pca = args.iter().any(|a| a == "pca");
     let train_block = args.iter().any(|a| a == "block");
     let embed_weight: f64 = args.iter().find_map(|a| a.strip_prefix("embed=")).and_then(|s| s.parse().ok()).unwrap_or(1.0);
+    let kd: f64 = args.iter().find_map(|a| a.strip_prefix("kd=")).and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let finetune: u64 = args.iter().find_map(|a| a.strip_prefix("finetune=")).and_then(|s| s.parse().ok()).unwrap_or(0);
     let scenes: usize = args.iter().skip(4).find_map(|s| s.parse().ok()).unwrap_or(30);
     let dev = Device::Cpu;
     let shipped = candle_core::safetensors::load("model/weights/avery-tiny.safetensors", &dev)?;
     let mut cfg = ModelConfig::avery_tiny();
+    if let Some(n) = args.iter().find_map(|a| a.strip_prefix("tail=")).and_then(|s| s.parse().ok()) {
+        cfg.tier_tail_blocks = n;
+    }
     if !shipped.contains_key("vision_model.embeddings.stem.0.weight") {
         cfg.context.stem_channels.clear(); // weights from before the Context stem
     }
@@ -58,7 +64,7 @@ fn main() -> anyhow::Result<()> {
     }
     let copied = avery_train::copy_tail_block(vars.varmap(), &prefix, k)?;
     println!("tail block: {copied} tensors copied from the shared block, {}", if train_block { "trained" } else { "frozen" });
-    let block = format!("{prefix}decoder.block.");
+    let block = format!("{prefix}decoder.block");
     let select = |keep: &dyn Fn(&str) -> bool| -> Vec<(String, candle_core::Var)> {
         let data = vars.varmap().data().lock().expect("lock");
         let mut v: Vec<_> = data.iter().filter(|(n, _)| keep(n) && (train_block || !n.starts_with(&block))).map(|(n, v)| (n.clone(), v.clone())).collect();
@@ -70,12 +76,24 @@ fn main() -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut last = vec![];
     for step in 0..steps {
-        let b = avery_train::train_batch(&cfg, 0, 50_000, 1_000_000 + step, 8, 1, &dev)?;
+        let b = avery_train::train_batch(&cfg, 0, 50_000, 1_000_000 + step, 8, if kd > 0.0 { 3 } else { 1 }, &dev)?;
         let act = enc.head(&b.pixels, k)?.detach();
         let teacher = enc.tail(&act, k)?.detach();
         let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
         let student = model.tier_tail(&restored, &tier)?;
-        let loss = (mse(&restored, &act)? + (mse(&student, &teacher)? * embed_weight)?)?;
+        let mut loss = (mse(&restored, &act)? + (mse(&student, &teacher)? * embed_weight)?)?;
+        if kd > 0.0 {
+            // Match the teacher's masks too: its probabilities are the soft targets of the mask loss.
+            let ctx = model.context_encoder().forward(&b.context_pixels)?;
+            let ctx = avery_model::ContextFeatures { pooled: ctx.pooled.index_select(&b.request_scene, 0)?, tokens: ctx.tokens.index_select(&b.request_scene, 0)? };
+            let prompts: Vec<&str> = b.prompts[..b.requests].iter().map(String::as_str).collect();
+            let seg = model.reason(&prompts, &ctx)?.seg_embedding.detach();
+            let (t_logits, _) = model.mask_logits(&teacher.index_select(&b.request_scene, 0)?, &seg)?;
+            let soft = candle_nn::ops::sigmoid(&t_logits.detach())?;
+            let (s_logits, _) = model.mask_logits(&student.index_select(&b.request_scene, 0)?, &seg)?;
+            let ones = soft.ones_like()?;
+            loss = (loss + (avery_model::losses::mask_loss(&s_logits, &soft, &ones)? * kd)?)?;
+        }
         let value = loss.to_scalar::<f32>()?;
         if step == 0 || step + 1 == steps {
             println!("step {step}: distill loss {value:.4}");

@@ -210,17 +210,24 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
     }
 }
 
-/// Starts a tier's own tail block (`<prefix>decoder.block.*`) as a copy of the trained shared
-/// block `k`, so distillation begins from the unsplit model's tail. Returns the tensors copied.
+/// Starts a tier's own tail blocks (`<prefix>decoder.block.*`, `.block1.*`, ...) as copies of
+/// the trained shared blocks `k, k + 1, ...`, so distillation begins from the unsplit model's
+/// tail. Returns the tensors copied.
 pub fn copy_tail_block(vars: &candle_nn::VarMap, prefix: &str, k: usize) -> Result<usize> {
     let data = vars.data().lock().expect("var map lock");
-    let shared = format!("image_encoder.blocks.{k}.");
     let mut copied = 0;
-    for (name, var) in data.iter().filter(|(n, _)| n.starts_with(&shared)) {
-        let own = format!("{prefix}decoder.block.{}", &name[shared.len()..]);
-        if let Some(target) = data.get(&own) {
-            target.set(var.as_tensor())?;
-            copied += 1;
+    for j in 0.. {
+        let shared = format!("image_encoder.blocks.{}.", k + j);
+        let own = format!("{prefix}decoder.{}.", avery_model::tier_block_name(j));
+        let before = copied;
+        for (name, var) in data.iter().filter(|(n, _)| n.starts_with(&shared)) {
+            if let Some(target) = data.get(&format!("{own}{}", &name[shared.len()..])) {
+                target.set(var.as_tensor())?;
+                copied += 1;
+            }
+        }
+        if copied == before {
+            break;
         }
     }
     Ok(copied)
@@ -506,23 +513,26 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_copied_tail_block_computes_the_shared_tail() {
-        let cfg = ModelConfig::avery_tiny();
-        let device = Device::Cpu;
-        let vars = SeededVarMap::new(0);
-        let model = AveryModel::new(&cfg, vars.builder(&device)).unwrap();
-        let (g, _, c) = model.image_encoder().activation_shape();
-        let act = Tensor::randn(0f32, 1.0, (1, g, g, c), &device).unwrap();
-        let tier = &cfg.tiers[2];
-        let shared = model.image_encoder().tail(&act, cfg.split_block).unwrap();
-        let gap = |t: &Tensor| (t - &shared).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        // Seeded on its own, the tier's block differs from the shared one...
-        assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) > 1e-3);
-        let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
-        let copied = copy_tail_block(vars.varmap(), &prefix, cfg.split_block).unwrap();
-        assert!(copied >= 10, "only {copied} tensors copied");
-        // ...and once copied it computes exactly the shared tail.
-        assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6);
+    fn copied_tail_blocks_compute_the_shared_tail() {
+        for owned in [1, 3] {
+            let cfg = ModelConfig { tier_tail_blocks: owned, ..ModelConfig::avery_tiny() };
+            let device = Device::Cpu;
+            let vars = SeededVarMap::new(0);
+            let model = AveryModel::new(&cfg, vars.builder(&device)).unwrap();
+            let (g, _, c) = model.image_encoder().activation_shape();
+            let act = Tensor::randn(0f32, 1.0, (1, g, g, c), &device).unwrap();
+            let tier = &cfg.tiers[2];
+            let shared = model.image_encoder().tail(&act, cfg.split_block).unwrap();
+            let gap = |t: &Tensor| (t - &shared).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            // Seeded on their own, the tier's blocks differ from the shared ones...
+            assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) > 1e-3);
+            let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
+            let copied = copy_tail_block(vars.varmap(), &prefix, cfg.split_block).unwrap();
+            let per_block = vars.varmap().data().lock().unwrap().keys().filter(|n| n.starts_with("image_encoder.blocks.1.")).count();
+            assert_eq!(copied, owned * per_block, "{owned} owned blocks");
+            // ...and once copied they compute exactly the shared tail.
+            assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6, "{owned} owned blocks");
+        }
     }
 
     #[test]
