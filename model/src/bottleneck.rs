@@ -32,17 +32,27 @@ pub struct Bottleneck {
 }
 
 impl Bottleneck {
-    /// A bottleneck keeping `round(ratio * c)` of `c` channels.
+    /// A bottleneck keeping `round(ratio * c)` of `c` channels, its encoder per position.
     pub fn new(ratio: f64, c: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_encoder_kernel(ratio, c, 1, vb)
+    }
+
+    /// Like [`Self::new`], with a `kernel x kernel` first encoder convolution (odd), so each
+    /// code can also summarise its neighbours.
+    pub fn with_encoder_kernel(ratio: f64, c: usize, kernel: usize, vb: VarBuilder) -> Result<Self> {
+        if kernel % 2 == 0 {
+            return Err(Error::Config(format!("bottleneck encoder kernel {kernel} is not odd")));
+        }
         let k = kept_channels(ratio, c);
         let pad1 = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
+        let same = candle_nn::Conv2dConfig { padding: kernel / 2, ..Default::default() };
         let enc = vb.pp("encoder");
         let dec = vb.pp("decoder");
         Ok(Self {
             ratio,
             channels: k,
             full_channels: c,
-            enc1: candle_nn::conv2d(c, c, 1, Default::default(), enc.pp("0"))?,
+            enc1: candle_nn::conv2d(c, c, kernel, same, enc.pp("0"))?,
             enc2: candle_nn::conv2d(c, k, 1, Default::default(), enc.pp("2"))?,
             dec1: candle_nn::conv2d(k, c, 3, pad1, dec.pp("0"))?,
             dec2: candle_nn::conv2d(c, c, 1, Default::default(), dec.pp("2"))?,

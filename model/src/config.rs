@@ -245,11 +245,15 @@ pub struct ModelConfig {
     pub tiers: Vec<TierConfig>,
     /// Tail blocks (from `split_block` on) each tier owns a copy of, trained with its bottleneck;
     /// they cost the drone nothing. Configurations written before this field own one.
-    #[serde(default = "one_tier_tail_block")]
+    #[serde(default = "one")]
     pub tier_tail_blocks: usize,
+    /// Kernel of each bottleneck's first encoder convolution (odd; 1: per position, as before
+    /// the field existed).
+    #[serde(default = "one")]
+    pub bottleneck_encoder_kernel: usize,
 }
 
-fn one_tier_tail_block() -> usize {
+fn one() -> usize {
     1
 }
 
@@ -275,6 +279,7 @@ impl ModelConfig {
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,
+            bottleneck_encoder_kernel: 1,
         }
     }
 
@@ -300,6 +305,7 @@ impl ModelConfig {
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,
+            bottleneck_encoder_kernel: 1,
         }
     }
 
@@ -341,6 +347,9 @@ impl ModelConfig {
         }
         if !im.out_chans.is_multiple_of(self.decoder.num_heads) || !im.out_chans.is_multiple_of(8) {
             return err("decoder width must divide by heads and by 8".into());
+        }
+        if self.bottleneck_encoder_kernel % 2 == 0 {
+            return err(format!("bottleneck_encoder_kernel {} is not odd", self.bottleneck_encoder_kernel));
         }
         for t in &self.tiers {
             if !(t.ratio > 0.0 && t.ratio <= 1.0) {

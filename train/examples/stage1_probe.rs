@@ -7,9 +7,10 @@
 //! compare probes with probes, not with the card.
 //!
 //! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [block]
-//! [finetune=N] [embed=W] [tail=N] [kd=W] [SCENES]` (`embed` weighs the distillation's image-embedding
+//! [finetune=N] [embed=W] [tail=N] [kd=W] [kernel=K] [SCENES]` (`embed` weighs the distillation's image-embedding
 //! term; `tail` sets how many tail blocks the tier owns; `kd` adds the mask loss against the
-//! uncompressed model's mask probabilities to the distillation, with that weight)
+//! uncompressed model's mask probabilities to the distillation, with that weight; `kernel` widens
+//! the bottleneck encoder's first convolution)
 use avery_model::weights::{self, SeededVarMap};
 use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor};
@@ -32,6 +33,9 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let shipped = candle_core::safetensors::load("model/weights/avery-tiny.safetensors", &dev)?;
     let mut cfg = ModelConfig::avery_tiny();
+    if let Some(n) = args.iter().find_map(|a| a.strip_prefix("kernel=")).and_then(|s| s.parse().ok()) {
+        cfg.bottleneck_encoder_kernel = n;
+    }
     if let Some(n) = args.iter().find_map(|a| a.strip_prefix("tail=")).and_then(|s| s.parse().ok()) {
         cfg.tier_tail_blocks = n;
     }

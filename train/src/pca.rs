@@ -3,7 +3,7 @@
 //! from random weights (on avery-tiny the distillation loss starts ~100x lower).
 
 use avery_model::AveryModel;
-use candle_core::{DType, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 
 /// Batches of activations the statistics come from (8 scenes each: 8192 tokens for avery-tiny).
@@ -64,6 +64,24 @@ pub fn eigen_symmetric(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
     (values, vectors)
 }
 
+/// `[out, in, kernel, kernel]` weights whose centre tap is the `[out, in]` row-major `matrix`
+/// and whose other taps are zero: the convolution starts as that per-position projection.
+fn centre_tap(matrix: &[f32], out: usize, inp: usize, kernel: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    let taps = kernel * kernel;
+    let mut w = vec![0f32; out * inp * taps];
+    for (i, &m) in matrix.iter().enumerate().take(out * inp) {
+        w[i * taps + taps / 2] = m;
+    }
+    Tensor::from_vec(w, (out, inp, kernel, kernel), dev)
+}
+
+/// Kernel side of the convolution weight `name` (`[out, in, k, k]`).
+fn kernel_of(vars: &VarMap, name: &str) -> candle_core::Result<usize> {
+    let data = vars.data().lock().expect("var map lock");
+    let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
+    var.as_tensor().dim(3)
+}
+
 fn set(vars: &VarMap, name: &str, t: Tensor) -> candle_core::Result<()> {
     let data = vars.data().lock().expect("var map lock");
     let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
@@ -118,30 +136,55 @@ pub fn pca_init(model: &AveryModel, vars: &VarMap, prefix: &str, k: usize, kept:
     let basis: Vec<f32> = (0..c).flat_map(|r| (0..kept).map(move |col| (r, col))).map(|(r, col)| vectors[r * c + col] as f32).collect();
     let v = Tensor::from_vec(basis.clone(), (c, kept), dev)?; // [C, k]
     let mu = Tensor::from_vec(mean.iter().map(|&m| m as f32).collect::<Vec<_>>(), c, dev)?;
-    let eye = Tensor::eye(c, DType::F32, dev)?;
-    // Encoder: h = gelu(x + shift) ~ x + shift; z = V^T (h - shift - mu).
-    set(vars, &format!("{prefix}encoder.0.weight"), eye.clone())?;
+    // Encoder: h = gelu(x + shift) ~ x + shift (the centre tap of a wider kernel);
+    // z = V^T (h - shift - mu).
+    let identity: Vec<f32> = (0..c * c).map(|i| if i / c == i % c { 1.0 } else { 0.0 }).collect();
+    let first = format!("{prefix}encoder.0.weight");
+    set(vars, &first, centre_tap(&identity, c, c, kernel_of(vars, &first)?, dev)?)?;
     set(vars, &format!("{prefix}encoder.0.bias"), Tensor::full(shift, c, dev)?)?;
     set(vars, &format!("{prefix}encoder.2.weight"), v.t()?.contiguous()?)?;
     let shifted_mean = (mu.clone() + shift as f64)?.unsqueeze(1)?;
     set(vars, &format!("{prefix}encoder.2.bias"), v.t()?.matmul(&shifted_mean)?.squeeze(1)?.neg()?)?;
     // Decoder: the 3x3 convolution's centre tap is V, then gelu(V z + mu + shift) - shift.
-    let mut w = vec![0f32; c * kept * 9];
-    for o in 0..c {
-        for i in 0..kept {
-            w[((o * kept + i) * 3 + 1) * 3 + 1] = basis[o * kept + i];
-        }
-    }
-    set(vars, &format!("{prefix}decoder.0.weight"), Tensor::from_vec(w, (c, kept, 3, 3), dev)?)?;
+    set(vars, &format!("{prefix}decoder.0.weight"), centre_tap(&basis, c, kept, 3, dev)?)?;
     set(vars, &format!("{prefix}decoder.0.bias"), (mu + shift as f64)?)?;
-    set(vars, &format!("{prefix}decoder.2.weight"), eye)?;
+    set(vars, &format!("{prefix}decoder.2.weight"), Tensor::eye(c, DType::F32, dev)?)?;
     set(vars, &format!("{prefix}decoder.2.bias"), Tensor::full(-shift, c, dev)?)?;
     Ok(kept_variance)
 }
 
 #[cfg(test)]
 mod tests {
-    use super::eigen_symmetric;
+    use super::{eigen_symmetric, pca_init};
+    use avery_model::weights::SeededVarMap;
+    use avery_model::{bottleneck_prefix, AveryModel, ModelConfig};
+    use candle_core::{Device, Tensor};
+
+    #[test]
+    fn a_wider_encoder_kernel_starts_as_the_same_pca_projection() {
+        let dev = Device::Cpu;
+        let side = ModelConfig::avery_tiny().image.img_size;
+        let pixels = Tensor::randn(0f32, 1.0, (1, 3, side, side), &dev).unwrap();
+        let restored = |kernel: usize| {
+            let cfg = ModelConfig { bottleneck_encoder_kernel: kernel, ..ModelConfig::avery_tiny() };
+            let vars = SeededVarMap::new(3);
+            let model = AveryModel::new(&cfg, vars.builder(&dev)).unwrap();
+            let tier = &cfg.tiers[1];
+            let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
+            let kept = avery_model::kept_channels(tier.ratio, cfg.image.embed_dim);
+            pca_init(&model, vars.varmap(), &prefix, cfg.split_block, kept, 0).unwrap();
+            let act = model.image_encoder().head(&pixels, cfg.split_block).unwrap();
+            let bn = model.bottleneck(&tier.name).unwrap();
+            (bn.decode(&bn.encode(&act).unwrap()).unwrap(), act)
+        };
+        let (one, act) = restored(1);
+        let (three, _) = restored(3);
+        let gap = (&one - &three).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(gap < 1e-3, "3x3 and 1x1 encoders differ by {gap} after PCA init");
+        // ...and both are a real projection, not the identity.
+        let err = (&one - &act).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(err > 1e-3, "a 10% bottleneck reconstructs exactly");
+    }
 
     #[test]
     fn jacobi_recovers_a_known_spectrum() {
