@@ -27,7 +27,8 @@ pub enum BenchCommand {
         json: bool,
     },
     /// Forward + backward time of the model's fused training ops against candle's composed ones,
-    /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster).
+    /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster), and of its im2col
+    /// convolutions against candle's conv2d.
     TrainOps {
         /// Timed repeats per side.
         #[arg(long, default_value_t = 21)]
@@ -309,6 +310,19 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
         time_op("bias_add", &hidden, repeats, |x| avery_model::add_rows(x, &bias), |x| x.broadcast_add(&bias))?,
         time_op("gelu", &hidden, repeats, avery_model::gelu, |x| x.gelu_erf())?,
     ];
+    // The convolutions at one shard's batch (4): the Context stem's three stride-2 3x3s and the
+    // encoder neck's 3x3, im2col + gemm against candle's conv2d.
+    let halving = avery_model::ConvGeometry { kernel: 3, stride: 2, padding: 1 };
+    let same = avery_model::ConvGeometry { kernel: 3, stride: 1, padding: 1 };
+    let convs = [("stem_conv1", 3, 16, 128, halving), ("stem_conv2", 16, 32, 64, halving), ("stem_conv3", 32, 64, 32, halving), ("neck_conv3x3", 64, 64, 16, same)];
+    let mut rows = rows;
+    for (op, cin, cout, side, geometry) in convs {
+        let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+        let conv = avery_model::Conv2d::new(cin, cout, geometry, true, vb)?;
+        let reference = conv.to_candle();
+        let x = candle_core::Var::randn(0f32, 1f32, (4, cin, side, side), &dev)?;
+        rows.push(time_op(op, &x, repeats, |x| conv.forward(x), |x| candle_core::Module::forward(&reference, x))?);
+    }
     if json {
         println!("{}", serde_json::json!({
             "benchmark": "train-ops",
@@ -318,7 +332,7 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     } else {
         for r in &rows {
             println!(
-                "{:<11} {:?}: fused {:.5}s, composed {:.5}s, speedup {:.2}x ({} repeats)",
+                "{:<13} {:?}: fused {:.5}s, composed {:.5}s, speedup {:.2}x ({} repeats)",
                 r.op, r.shape, r.fused_seconds, r.composed_seconds, r.speedup, repeats
             );
         }

@@ -4,9 +4,10 @@
 //! Drone: `[1, H, W, C]` activation -> encoder -> `[1, c, H, W]`, `c = round(r * C)` -> u8 codes.
 //! Server: codes -> dequantize -> decoder -> `[1, H, W, C]` -> rest of the image encoder.
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::conv::{Conv2d, ConvGeometry};
 use crate::{Error, Result};
 
 /// Channels a bottleneck of ratio `r` keeps out of `c` (at least one).
@@ -25,10 +26,10 @@ pub struct Bottleneck {
     ratio: f64,
     channels: usize,
     full_channels: usize,
-    enc1: candle_nn::Conv2d,
-    enc2: candle_nn::Conv2d,
-    dec1: candle_nn::Conv2d,
-    dec2: candle_nn::Conv2d,
+    enc1: Conv2d,
+    enc2: Conv2d,
+    dec1: Conv2d,
+    dec2: Conv2d,
 }
 
 impl Bottleneck {
@@ -44,18 +45,17 @@ impl Bottleneck {
             return Err(Error::Config(format!("bottleneck encoder kernel {kernel} is not odd")));
         }
         let k = kept_channels(ratio, c);
-        let pad1 = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
-        let same = candle_nn::Conv2dConfig { padding: kernel / 2, ..Default::default() };
+        let same = |kernel| ConvGeometry { kernel, stride: 1, padding: kernel / 2 };
         let enc = vb.pp("encoder");
         let dec = vb.pp("decoder");
         Ok(Self {
             ratio,
             channels: k,
             full_channels: c,
-            enc1: candle_nn::conv2d(c, c, kernel, same, enc.pp("0"))?,
-            enc2: candle_nn::conv2d(c, k, 1, Default::default(), enc.pp("2"))?,
-            dec1: candle_nn::conv2d(k, c, 3, pad1, dec.pp("0"))?,
-            dec2: candle_nn::conv2d(c, c, 1, Default::default(), dec.pp("2"))?,
+            enc1: Conv2d::new(c, c, same(kernel), true, enc.pp("0"))?,
+            enc2: Conv2d::new(c, k, same(1), true, enc.pp("2"))?,
+            dec1: Conv2d::new(k, c, same(3), true, dec.pp("0"))?,
+            dec2: Conv2d::new(c, c, same(1), true, dec.pp("2"))?,
         })
     }
 
@@ -75,7 +75,7 @@ impl Bottleneck {
         if c != self.full_channels {
             return Err(Error::BadShape { what: "bottleneck input", expected: format!("[B, H, W, {}]", self.full_channels), got: format!("{:?}", act.dims()) });
         }
-        let xs = act.permute((0, 3, 1, 2))?.contiguous()?;
+        let xs = act.permute((0, 3, 1, 2))?;
         Ok(self.enc2.forward(&crate::nn::gelu(&self.enc1.forward(&xs)?)?)?)
     }
 

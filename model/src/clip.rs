@@ -14,6 +14,7 @@ use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisi
 
 use crate::attention::{Activation, EncoderLayer};
 use crate::config::{ContextBackend, ContextEncoderConfig};
+use crate::conv::{Conv2d, ConvGeometry};
 use crate::nn::{self, LayerNorm};
 use crate::{Error, Result};
 
@@ -28,7 +29,7 @@ pub struct ContextFeatures {
 
 #[derive(Debug, Clone)]
 struct OwnClip {
-    stem: Vec<candle_nn::Conv2d>,
+    stem: Vec<Conv2d>,
     patch_embedding: nn::PatchEmbed,
     class_embedding: Tensor,
     position_embedding: Tensor,
@@ -43,11 +44,11 @@ impl OwnClip {
             return Err(Error::Config(format!("context patch_size {} cannot be halved by {} stem convolutions", cfg.patch_size, cfg.stem_channels.len())));
         }
         let emb = vb.pp("embeddings");
-        let conv = candle_nn::Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let halving = ConvGeometry { kernel: 3, stride: 2, padding: 1 };
         let mut stem = Vec::with_capacity(cfg.stem_channels.len());
         let mut channels = 3;
         for (i, &out) in cfg.stem_channels.iter().enumerate() {
-            stem.push(candle_nn::conv2d(channels, out, 3, conv, emb.pp("stem").pp(i))?);
+            stem.push(Conv2d::new(channels, out, halving, true, emb.pp("stem").pp(i))?);
             channels = out;
         }
         let patch_embedding = nn::PatchEmbed::new(channels, cfg.embed_dim, cfg.stem_patch(), false, emb.pp("patch_embedding"))?;

@@ -10,6 +10,7 @@ mod attention;
 mod bottleneck;
 mod clip;
 mod config;
+mod conv;
 mod decoder;
 mod error;
 pub mod losses;
@@ -28,6 +29,7 @@ pub use config::{
     paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, ReasonerConfig, TextConfig,
     TierConfig,
 };
+pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::MaskDecoder;
 pub use error::{Error, Result};
 pub use nn::{add_rows, gelu, layer_norm};

@@ -49,11 +49,11 @@ fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) ->
 }
 
 /// The fused ops below have CPU f32 kernels only; anything else takes candle's composed ops.
-fn fused_ok(t: &Tensor) -> bool {
+pub(crate) fn fused_ok(t: &Tensor) -> bool {
     t.dtype() == DType::F32 && t.device().is_cpu()
 }
 
-fn contiguous_f32<'a>(storage: &'a candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<&'a [f32]> {
+pub(crate) fn contiguous_f32<'a>(storage: &'a candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<&'a [f32]> {
     let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op input must be contiguous".into()))?;
     Ok(&storage.as_slice::<f32>()?[start..end])
 }

@@ -9,6 +9,7 @@ use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ImageEncoderConfig;
+use crate::conv::{Conv2d, ConvGeometry};
 use crate::nn::{self, LayerNorm, LayerNorm2d, MlpBlock};
 use crate::{Error, Result};
 
@@ -253,9 +254,9 @@ pub struct ImageEncoder {
     patch_embed: nn::PatchEmbed,
     pos_embed: Tensor,
     blocks: Vec<Block>,
-    neck_conv1: candle_nn::Conv2d,
+    neck_conv1: Conv2d,
     neck_ln1: LayerNorm2d,
-    neck_conv2: candle_nn::Conv2d,
+    neck_conv2: Conv2d,
     neck_ln2: LayerNorm2d,
 }
 
@@ -269,15 +270,16 @@ impl ImageEncoder {
             .map(|i| Block::new(cfg, i, vb.pp("blocks").pp(i)))
             .collect::<Result<Vec<_>>>()?;
         let neck = vb.pp("neck");
-        let pad1 = candle_nn::Conv2dConfig { padding: 1, ..Default::default() };
+        let pointwise = ConvGeometry { kernel: 1, stride: 1, padding: 0 };
+        let same3x3 = ConvGeometry { kernel: 3, stride: 1, padding: 1 };
         Ok(Self {
             cfg: cfg.clone(),
             patch_embed,
             pos_embed,
             blocks,
-            neck_conv1: candle_nn::conv2d_no_bias(cfg.embed_dim, cfg.out_chans, 1, Default::default(), neck.pp("0"))?,
+            neck_conv1: Conv2d::new(cfg.embed_dim, cfg.out_chans, pointwise, false, neck.pp("0"))?,
             neck_ln1: LayerNorm2d::new(cfg.out_chans, 1e-6, neck.pp("1"))?,
-            neck_conv2: candle_nn::conv2d_no_bias(cfg.out_chans, cfg.out_chans, 3, pad1, neck.pp("2"))?,
+            neck_conv2: Conv2d::new(cfg.out_chans, cfg.out_chans, same3x3, false, neck.pp("2"))?,
             neck_ln2: LayerNorm2d::new(cfg.out_chans, 1e-6, neck.pp("3"))?,
         })
     }
@@ -320,7 +322,7 @@ impl ImageEncoder {
     }
 
     fn neck(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let xs = xs.permute((0, 3, 1, 2))?.contiguous()?;
+        let xs = xs.permute((0, 3, 1, 2))?;
         let xs = self.neck_ln1.forward(&self.neck_conv1.forward(&xs)?)?;
         self.neck_ln2.forward(&self.neck_conv2.forward(&xs)?)
     }

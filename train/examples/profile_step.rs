@@ -4,7 +4,7 @@ use std::time::Instant;
 use avery_model::losses::mask_loss;
 use avery_model::weights::SeededVarMap;
 use avery_model::{AveryModel, ModelConfig};
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 
 fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
