@@ -75,8 +75,8 @@ impl Bottleneck {
         if c != self.full_channels {
             return Err(Error::BadShape { what: "bottleneck input", expected: format!("[B, H, W, {}]", self.full_channels), got: format!("{:?}", act.dims()) });
         }
-        let xs = act.permute((0, 3, 1, 2))?;
-        Ok(self.enc2.forward(&crate::nn::gelu(&self.enc1.forward(&xs)?)?)?)
+        let xs = crate::nn::gelu(&self.enc1.forward_channels_last(act)?)?;
+        Ok(self.enc2.forward_channels_last(&xs)?.permute((0, 3, 1, 2))?)
     }
 
     /// Server side, after dequantization: `[B, c, H, W]` -> `[B, H, W, C]`.
@@ -85,8 +85,8 @@ impl Bottleneck {
         if c != self.channels {
             return Err(Error::BadShape { what: "bottleneck latent", expected: format!("[B, {}, H, W]", self.channels), got: format!("{:?}", latent.dims()) });
         }
-        let xs = self.dec2.forward(&crate::nn::gelu(&self.dec1.forward(latent)?)?)?;
-        Ok(xs.permute((0, 2, 3, 1))?.contiguous()?)
+        let xs = crate::nn::gelu(&self.dec1.forward_channels_last(&latent.permute((0, 2, 3, 1))?)?)?;
+        Ok(self.dec2.forward_channels_last(&xs)?)
     }
 }
 

@@ -81,11 +81,13 @@ impl OwnClip {
 
     fn forward(&self, pixels: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let b = pixels.dim(0)?;
-        let mut xs = pixels.clone();
+        // The stem runs channels last, as its convolutions multiply, and hands the patch
+        // embedding a channels-first view.
+        let mut xs = pixels.permute((0, 2, 3, 1))?;
         for conv in &self.stem {
-            xs = nn::gelu(&conv.forward(&xs)?)?;
+            xs = nn::gelu(&conv.forward_channels_last(&xs)?)?;
         }
-        let patches = self.patch_embedding.forward(&xs)?.flatten(1, 2)?;
+        let patches = self.patch_embedding.forward(&xs.permute((0, 3, 1, 2))?)?.flatten(1, 2)?;
         let d = patches.dim(2)?;
         let cls = self.class_embedding.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
         let xs = nn::add_rows(&Tensor::cat(&[&cls, &patches], 1)?, &self.position_embedding)?;

@@ -2,10 +2,13 @@
 //!
 //! candle's CPU `conv2d` differentiates a strided convolution through a transposed convolution
 //! and a second convolution whose kernel is the output gradient, both slow at the Context stem's
-//! sizes, and its forward tiles im2col for large maps. Here the forward gathers patches in one
-//! pass, multiplies once with candle's gemm, and the backward scatters the patch gradient back
-//! in one pass. Parameter names and initialisation are `candle_nn::conv2d`'s, so checkpoints
-//! written with candle's layer load unchanged. Off CPU f32 it falls back to candle's conv.
+//! sizes (and it takes the transposed conv's output padding from the height alone, so inputs
+//! whose sides differ in parity fail). Here the forward gathers channels-last patches in one
+//! pass and multiplies once with candle's gemm; the backward scatters the patch gradient back in
+//! one pass. Channels last is the layout of the model's token maps, so the encoder's neck and the
+//! bottlenecks convolve them without transposes. Parameter names and initialisation are
+//! `candle_nn::conv2d`'s, so checkpoints written with candle's layer load unchanged. Off CPU f32
+//! it falls back to candle's conv.
 
 use candle_core::{CpuStorage, Layout, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -69,13 +72,23 @@ impl Conv2d {
         candle_nn::Conv2d::new(self.weight.clone(), self.bias.clone(), cfg)
     }
 
-    /// Applies the convolution; the result is a channels-last tensor permuted to `[B, C, H, W]`,
-    /// so a following channel-wise op reads it without a copy.
+    /// `[B, C_in, H, W] -> [B, C_out, H', W']`; the result is a channels-last tensor permuted to
+    /// channels-first, so a following channel-wise op reads it without a copy.
     pub fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         if !fused_ok(xs) || !fused_ok(&self.weight) {
             return candle_core::Module::forward(&self.to_candle(), xs);
         }
-        let (b, c, h, w) = xs.dims4()?;
+        self.forward_channels_last(&xs.permute((0, 2, 3, 1))?)?.permute((0, 3, 1, 2))
+    }
+
+    /// `[B, H, W, C_in] -> [B, H', W', C_out]` (contiguous), the layout the model's token maps
+    /// already have: no transposes around the product.
+    pub fn forward_channels_last(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        if !fused_ok(xs) || !fused_ok(&self.weight) {
+            let y = candle_core::Module::forward(&self.to_candle(), &xs.permute((0, 3, 1, 2))?)?;
+            return y.permute((0, 2, 3, 1))?.contiguous();
+        }
+        let (b, h, w, c) = xs.dims4()?;
         let (out, in_ch, k, _) = self.weight.dims4()?;
         if c != in_ch {
             candle_core::bail!("conv2d: input has {c} channels, the kernel expects {in_ch}");
@@ -84,23 +97,23 @@ impl Conv2d {
         let (Some(oh), Some(ow)) = (g.output_side(h), g.output_side(w)) else {
             candle_core::bail!("conv2d: a {k}x{k} kernel with padding {} does not fit a {h}x{w} input", g.padding);
         };
-        // [B, H', W', C k k]: one row per output pixel, columns in the kernel's (c, dy, dx) order.
-        // A pointwise conv needs no gather: its rows are the channels-last pixels, a view when
-        // the input is a permuted channels-last tensor.
+        // One row per output pixel, columns in (dy, dx, c) order, so each kernel tap copies one
+        // pixel's channels. A pointwise conv needs no gather: its rows are the pixels.
         let cols = if g == (ConvGeometry { kernel: 1, stride: 1, padding: 0 }) {
-            xs.permute((0, 2, 3, 1))?.reshape((b * h * w, c))?
+            xs.reshape((b * h * w, c))?
         } else {
-            xs.contiguous()?.apply_op1(Im2Col { geometry: g })?.reshape((b * oh * ow, c * k * k))?
+            xs.contiguous()?.apply_op1(Im2Col { geometry: g })?.reshape((b * oh * ow, k * k * c))?
         };
-        let mut y = cols.matmul(&self.weight.reshape((out, c * k * k))?.t()?)?;
+        let kernel = self.weight.permute((0, 2, 3, 1))?.reshape((out, k * k * c))?;
+        let mut y = cols.matmul(&kernel.t()?)?;
         if let Some(bias) = &self.bias {
             y = add_rows(&y, bias)?;
         }
-        y.reshape((b, oh, ow, out))?.permute((0, 3, 1, 2))
+        y.reshape((b, oh, ow, out))
     }
 }
 
-/// `[B, C, H, W]` -> `[B, H', W', C k k]` patches, zero outside the input.
+/// `[B, H, W, C]` -> `[B, H', W', k k C]` patches, zero outside the input.
 struct Im2Col {
     geometry: ConvGeometry,
 }
@@ -117,25 +130,20 @@ impl candle_core::CustomOp1 for Im2Col {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(storage, layout)?;
-        let &[b, c, h, w] = layout.dims() else { candle_core::bail!("im2col: expected [B, C, H, W], got {:?}", layout.dims()) };
+        let &[b, h, w, c] = layout.dims() else { candle_core::bail!("im2col: expected [B, H, W, C], got {:?}", layout.dims()) };
         let g = self.geometry;
         let k = g.kernel;
         let (Some(oh), Some(ow)) = (g.output_side(h), g.output_side(w)) else { candle_core::bail!("im2col: kernel does not fit {h}x{w}") };
-        let row = c * k * k;
+        let row = k * k * c;
         let mut cols = vec![0f32; b * oh * ow * row];
-        for bi in 0..b {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let dst = &mut cols[((bi * oh + oy) * ow + ox) * row..][..row];
-                    for dy in 0..k {
-                        let Some(iy) = source(oy, dy, g, h) else { continue };
-                        for dx in 0..k {
-                            let Some(ix) = source(ox, dx, g, w) else { continue };
-                            for ci in 0..c {
-                                dst[(ci * k + dy) * k + dx] = x[((bi * c + ci) * h + iy) * w + ix];
-                            }
-                        }
-                    }
+        for (p, dst) in cols.chunks_exact_mut(row).enumerate() {
+            let (bi, oy, ox) = (p / (oh * ow), p / ow % oh, p % ow);
+            for dy in 0..k {
+                let Some(iy) = source(oy, dy, g, h) else { continue };
+                for dx in 0..k {
+                    let Some(ix) = source(ox, dx, g, w) else { continue };
+                    let src = ((bi * h + iy) * w + ix) * c;
+                    dst[(dy * k + dx) * c..][..c].copy_from_slice(&x[src..src + c]);
                 }
             }
         }
@@ -143,7 +151,7 @@ impl candle_core::CustomOp1 for Im2Col {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let (_, c, h, w) = arg.dims4()?;
+        let (_, h, w, c) = arg.dims4()?;
         Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Col2Im { geometry: self.geometry, channels: c, height: h, width: w })?))
     }
 }
@@ -163,30 +171,27 @@ impl candle_core::CustomOp1 for Col2Im {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let cols = contiguous_f32(storage, layout)?;
-        let &[b, oh, ow, row] = layout.dims() else { candle_core::bail!("col2im: expected [B, H', W', C k k], got {:?}", layout.dims()) };
+        let &[b, oh, ow, row] = layout.dims() else { candle_core::bail!("col2im: expected [B, H', W', k k C], got {:?}", layout.dims()) };
         let (g, c, h, w) = (self.geometry, self.channels, self.height, self.width);
         let k = g.kernel;
-        if row != c * k * k {
+        if row != k * k * c {
             candle_core::bail!("col2im: rows of {row} for {c} channels and a {k}x{k} kernel");
         }
-        let mut x = vec![0f32; b * c * h * w];
-        for bi in 0..b {
-            for oy in 0..oh {
-                for ox in 0..ow {
-                    let src = &cols[((bi * oh + oy) * ow + ox) * row..][..row];
-                    for dy in 0..k {
-                        let Some(iy) = source(oy, dy, g, h) else { continue };
-                        for dx in 0..k {
-                            let Some(ix) = source(ox, dx, g, w) else { continue };
-                            for ci in 0..c {
-                                x[((bi * c + ci) * h + iy) * w + ix] += src[(ci * k + dy) * k + dx];
-                            }
-                        }
+        let mut x = vec![0f32; b * h * w * c];
+        for (p, src) in cols.chunks_exact(row).enumerate() {
+            let (bi, oy, ox) = (p / (oh * ow), p / ow % oh, p % ow);
+            for dy in 0..k {
+                let Some(iy) = source(oy, dy, g, h) else { continue };
+                for dx in 0..k {
+                    let Some(ix) = source(ox, dx, g, w) else { continue };
+                    let dst = ((bi * h + iy) * w + ix) * c;
+                    for (d, s) in x[dst..dst + c].iter_mut().zip(&src[(dy * k + dx) * c..][..c]) {
+                        *d += s;
                     }
                 }
             }
         }
-        Ok((CpuStorage::F32(x), Shape::from((b, c, h, w))))
+        Ok((CpuStorage::F32(x), Shape::from((b, h, w, c))))
     }
 }
 
@@ -237,6 +242,18 @@ mod tests {
         assert!(max_diff(&y, &conv.to_candle().forward(x.as_tensor()).unwrap()) < 1e-5);
         let grads = y.sum_all().unwrap().backward().unwrap();
         assert_eq!(grads.get(x.as_tensor()).unwrap().dims(), &[1, 2, 9, 8]);
+    }
+
+    #[test]
+    fn the_channels_last_path_is_the_same_convolution() {
+        let dev = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
+        let conv = Conv2d::new(5, 6, ConvGeometry { kernel: 3, stride: 2, padding: 1 }, true, vb).unwrap();
+        let x = Tensor::randn(0f32, 1f32, (2, 5, 8, 8), &dev).unwrap();
+        let last = conv.forward_channels_last(&x.permute((0, 2, 3, 1)).unwrap()).unwrap();
+        let want = conv.to_candle().forward(&x).unwrap().permute((0, 2, 3, 1)).unwrap();
+        assert!(last.is_contiguous());
+        assert!(max_diff(&last, &want) < 1e-5);
     }
 
     #[test]

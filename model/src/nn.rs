@@ -228,6 +228,13 @@ impl LayerNorm2d {
     }
 }
 
+impl LayerNorm2d {
+    /// The same normalisation on a `[B, H, W, C]` tensor: the fused row-wise norm, no transposes.
+    pub fn forward_channels_last(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        LayerNorm { weight: self.weight.clone(), bias: self.bias.clone(), eps: self.eps }.forward(xs)
+    }
+}
+
 impl Module for LayerNorm2d {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         // Channels last, then the fused row-wise norm.

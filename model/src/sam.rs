@@ -322,9 +322,9 @@ impl ImageEncoder {
     }
 
     fn neck(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let xs = xs.permute((0, 3, 1, 2))?;
-        let xs = self.neck_ln1.forward(&self.neck_conv1.forward(&xs)?)?;
-        self.neck_ln2.forward(&self.neck_conv2.forward(&xs)?)
+        let xs = self.neck_ln1.forward_channels_last(&self.neck_conv1.forward_channels_last(xs)?)?;
+        let xs = self.neck_ln2.forward_channels_last(&self.neck_conv2.forward_channels_last(&xs)?)?;
+        xs.permute((0, 3, 1, 2))?.contiguous()
     }
 
     /// Drone side: patch embedding, position embedding and blocks `0..k`.
