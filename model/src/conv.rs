@@ -123,6 +123,23 @@ fn source(o: usize, d: usize, g: ConvGeometry, side: usize) -> Option<usize> {
     (o * g.stride + d).checked_sub(g.padding).filter(|&i| i < side)
 }
 
+/// Calls `f(patch, tap, pixel)` for every kernel tap that lands inside the input: `patch` is the
+/// output pixel (a row of the patch matrix), `tap` is `dy * k + dx`, `pixel` the input pixel
+/// `(b * H + y) * W + x` it reads. Im2col and its adjoint walk the same taps.
+fn for_each_tap(g: ConvGeometry, batch: usize, (h, w): (usize, usize), (oh, ow): (usize, usize), mut f: impl FnMut(usize, usize, usize)) {
+    let k = g.kernel;
+    for patch in 0..batch * oh * ow {
+        let (b, oy, ox) = (patch / (oh * ow), patch / ow % oh, patch % ow);
+        for dy in 0..k {
+            let Some(iy) = source(oy, dy, g, h) else { continue };
+            for dx in 0..k {
+                let Some(ix) = source(ox, dx, g, w) else { continue };
+                f(patch, dy * k + dx, (b * h + iy) * w + ix);
+            }
+        }
+    }
+}
+
 impl candle_core::CustomOp1 for Im2Col {
     fn name(&self) -> &'static str {
         "avery-im2col"
@@ -136,17 +153,9 @@ impl candle_core::CustomOp1 for Im2Col {
         let (Some(oh), Some(ow)) = (g.output_side(h), g.output_side(w)) else { candle_core::bail!("im2col: kernel does not fit {h}x{w}") };
         let row = k * k * c;
         let mut cols = vec![0f32; b * oh * ow * row];
-        for (p, dst) in cols.chunks_exact_mut(row).enumerate() {
-            let (bi, oy, ox) = (p / (oh * ow), p / ow % oh, p % ow);
-            for dy in 0..k {
-                let Some(iy) = source(oy, dy, g, h) else { continue };
-                for dx in 0..k {
-                    let Some(ix) = source(ox, dx, g, w) else { continue };
-                    let src = ((bi * h + iy) * w + ix) * c;
-                    dst[(dy * k + dx) * c..][..c].copy_from_slice(&x[src..src + c]);
-                }
-            }
-        }
+        for_each_tap(g, b, (h, w), (oh, ow), |patch, tap, pixel| {
+            cols[patch * row + tap * c..][..c].copy_from_slice(&x[pixel * c..][..c]);
+        });
         Ok((CpuStorage::F32(cols), Shape::from((b, oh, ow, row))))
     }
 
@@ -178,19 +187,11 @@ impl candle_core::CustomOp1 for Col2Im {
             candle_core::bail!("col2im: rows of {row} for {c} channels and a {k}x{k} kernel");
         }
         let mut x = vec![0f32; b * h * w * c];
-        for (p, src) in cols.chunks_exact(row).enumerate() {
-            let (bi, oy, ox) = (p / (oh * ow), p / ow % oh, p % ow);
-            for dy in 0..k {
-                let Some(iy) = source(oy, dy, g, h) else { continue };
-                for dx in 0..k {
-                    let Some(ix) = source(ox, dx, g, w) else { continue };
-                    let dst = ((bi * h + iy) * w + ix) * c;
-                    for (d, s) in x[dst..dst + c].iter_mut().zip(&src[(dy * k + dx) * c..][..c]) {
-                        *d += s;
-                    }
-                }
+        for_each_tap(g, b, (h, w), (oh, ow), |patch, tap, pixel| {
+            for (d, s) in x[pixel * c..][..c].iter_mut().zip(&cols[patch * row + tap * c..][..c]) {
+                *d += s;
             }
-        }
+        });
         Ok((CpuStorage::F32(x), Shape::from((b, h, w, c))))
     }
 }
