@@ -187,6 +187,11 @@ pub struct ReasonerConfig {
     pub num_layers: usize,
     /// Attention heads.
     pub num_heads: usize,
+    /// Vision tokens attend only to each other, as the image tokens before the prompt in a
+    /// causal LLM (LISA's) do, so a frame's vision states are computed once for all of its
+    /// prompts instead of once per prompt. Configurations written before the field mix both ways.
+    #[serde(default)]
+    pub vision_prefix: bool,
 }
 
 /// SAM-style mask decoder.
@@ -274,7 +279,7 @@ impl ModelConfig {
             context: ContextEncoderConfig::avery_tiny(),
             context_backend: ContextBackend::Own,
             text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
-            reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4 },
+            reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
             decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)) },
             split_block: 1,
             tiers: paper_tiers(),
@@ -300,7 +305,7 @@ impl ModelConfig {
             context: ContextEncoderConfig::clip_vit_l14(),
             context_backend: ContextBackend::CandleTransformers,
             text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
-            reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8 },
+            reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8, vision_prefix: true },
             decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None },
             split_block: 1,
             tiers: paper_tiers(),

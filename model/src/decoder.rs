@@ -66,6 +66,32 @@ impl TwoWayBlock {
     }
 }
 
+/// A transposed convolution whose kernel equals its stride (SAM's 2x2 at stride 2): each input
+/// pixel alone makes a 2x2 block of output pixels, so it is one matmul over pixels, channels last.
+/// The checkpoint's names, shapes (`weight [in, out, 2, 2]`, `bias [out]`) and initialisation
+/// are candle's `conv_transpose2d`'s.
+#[derive(Debug, Clone)]
+struct PixelUpscale {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl PixelUpscale {
+    fn new(in_ch: usize, out_ch: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let bound = 1.0 / (out_ch as f64).sqrt() / 2.0;
+        let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
+        Ok(Self { weight: vb.get_with_hints((in_ch, out_ch, 2, 2), "weight", init)?, bias: vb.get_with_hints(out_ch, "bias", init)? })
+    }
+
+    /// `pixels: [N, in]` to `[N * 4, out]`: each pixel's 2x2 block, row-major.
+    fn forward(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+        let (in_ch, out_ch, _, _) = self.weight.dims4()?;
+        let kernel = self.weight.permute((0, 2, 3, 1))?.reshape((in_ch, 4 * out_ch))?;
+        let n = pixels.dim(0)?;
+        pixels.matmul(&kernel)?.reshape((n * 4, out_ch))?.broadcast_add(&self.bias)
+    }
+}
+
 /// The decoder, with the two prompt-encoder tensors it needs.
 #[derive(Debug, Clone)]
 pub struct MaskDecoder {
@@ -76,9 +102,9 @@ pub struct MaskDecoder {
     layers: Vec<TwoWayBlock>,
     final_attn_token_to_image: Attention,
     norm_final_attn: LayerNorm,
-    upscale_conv1: candle_nn::ConvTranspose2d,
+    upscale_conv1: PixelUpscale,
     upscale_norm: LayerNorm2d,
-    upscale_conv2: candle_nn::ConvTranspose2d,
+    upscale_conv2: PixelUpscale,
     hypernetworks: Vec<Mlp>,
     iou_prediction_head: Mlp,
     dim: usize,
@@ -98,7 +124,6 @@ impl MaskDecoder {
         let layers = (0..cfg.depth)
             .map(|i| TwoWayBlock::new(dim, cfg, i == 0, tr.pp("layers").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let up = candle_nn::ConvTranspose2dConfig { stride: 2, ..Default::default() };
         let (up1, up2) = cfg.upscale(dim);
         let hypernetworks = (0..cfg.num_mask_tokens)
             .map(|i| Mlp::new(dim, dim, up2, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
@@ -111,9 +136,9 @@ impl MaskDecoder {
             layers,
             final_attn_token_to_image: Attention::new(dim, dim / 2, cfg.num_heads, tr.pp("final_attn_token_to_image"))?,
             norm_final_attn: LayerNorm::new(dim, 1e-5, tr.pp("norm_final_attn"))?,
-            upscale_conv1: candle_nn::conv_transpose2d(dim, up1, 2, up, md.pp("output_upscaling").pp("0"))?,
+            upscale_conv1: PixelUpscale::new(dim, up1, md.pp("output_upscaling").pp("0"))?,
             upscale_norm: LayerNorm2d::new(up1, 1e-6, md.pp("output_upscaling").pp("1"))?,
-            upscale_conv2: candle_nn::conv_transpose2d(up1, up2, 2, up, md.pp("output_upscaling").pp("3"))?,
+            upscale_conv2: PixelUpscale::new(up1, up2, md.pp("output_upscaling").pp("3"))?,
             hypernetworks,
             iou_prediction_head: Mlp::new(dim, dim, cfg.num_mask_tokens, 3, false, md.pp("iou_prediction_head"))?,
             dim,
@@ -159,15 +184,61 @@ impl MaskDecoder {
         let queries = self.norm_final_attn.forward(&queries)?;
         let iou_out = queries.i((.., 0, ..))?;
         let mask_out = queries.i((.., 1, ..))?; // first mask token
-        let src = keys.transpose(1, 2)?.reshape((b, c, h, w))?;
-        let up = self.upscale_conv1.forward(&src)?;
-        let up = nn::gelu(&self.upscale_norm.forward(&up)?)?;
-        let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B, up2, 4h, 4w]
-        let (_, c8, uh, uw) = up.dims4()?;
-        let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, c/8]
-        let masks = hyper.unsqueeze(1)?.matmul(&up.reshape((b, c8, uh * uw))?)?.reshape((b, 1, uh, uw))?;
+        // Every upscaled pixel comes from one token alone (2x2 kernels at stride 2), so the
+        // upscaling runs per token, channels last, and only the one-channel mask is rearranged.
+        let up = self.upscale_conv1.forward(&keys.reshape((b * h * w, c))?)?;
+        let up = nn::gelu(&self.upscale_norm.forward_channels_last(&up)?)?;
+        let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B*h*w*16, up2], (y, x, i1, j1, i2, j2)
+        let c8 = up.dim(1)?;
+        let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2]
+        let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.unsqueeze(2)?)?;
+        let masks = masks.reshape((b * h, w, 2, 2, 2, 2))?.permute((0, 2, 4, 1, 3, 5))?;
+        let (uh, uw) = (4 * h, 4 * w);
+        let masks = masks.reshape((b, 1, uh, uw))?;
         let masks = nn::resize_bilinear(&masks, out_h, out_w)?.reshape((b, out_h, out_w))?;
         let iou = self.iou_prediction_head.forward(&iou_out)?.i((.., 0))?;
         Ok((masks, iou))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+
+    #[test]
+    fn pixel_upscale_is_candles_transposed_convolution() {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let ours = PixelUpscale::new(6, 5, vb.pp("up")).unwrap();
+        let reference = candle_nn::ConvTranspose2d::new(ours.weight.clone(), Some(ours.bias.clone()), candle_nn::ConvTranspose2dConfig { stride: 2, ..Default::default() });
+        let (b, h, w) = (2, 3, 4);
+        let x = Var::randn(0f32, 1f32, (b, 6, h, w), &dev).unwrap();
+        let expected = reference.forward(x.as_tensor()).unwrap(); // [B, 5, 2h, 2w]
+        let pixels = x.as_tensor().permute((0, 2, 3, 1)).unwrap().reshape((b * h * w, 6)).unwrap();
+        let got = ours.forward(&pixels).unwrap(); // rows (b, y, x, i, j)
+        let got = got.reshape((b, h, w, 2, 2, 5)).unwrap().permute((0, 5, 1, 3, 2, 4)).unwrap().reshape((b, 5, 2 * h, 2 * w)).unwrap();
+        let diff: f32 = (got - expected).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-5, "max diff {diff}");
+    }
+
+    #[test]
+    fn decoder_masks_have_the_input_side_and_train() {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)) };
+        let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
+        let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
+        let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
+        let (masks, iou) = decoder.forward(&embedding, &seg, 32, 40).unwrap();
+        assert_eq!(masks.dims(), &[3, 32, 40]);
+        assert_eq!(iou.dims(), &[3]);
+        let loss = (masks.sqr().unwrap().sum_all().unwrap() + iou.sum_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        for var in varmap.all_vars() {
+            assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable", var.dims());
+        }
     }
 }

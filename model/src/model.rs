@@ -209,6 +209,15 @@ impl AveryModel {
         Ok(self.reasoner.forward(&text, &batch.mask, &context.tokens, &context.pooled)?)
     }
 
+    /// [`AveryModel::reason`] for prompts about fewer frames: `context` holds each frame once and
+    /// prompt `i` is about frame `frame_of[i]` (`[B]` u32). A frame's vision states are computed
+    /// once for all of its prompts when the reasoner has `vision_prefix`.
+    pub fn reason_grouped(&self, prompts: &[&str], context: &ContextFeatures, frame_of: &Tensor) -> Result<ReasonerOutput> {
+        let batch = self.tokenizer.batch(prompts, &self.device)?;
+        let text = self.text_encoder.forward(&batch)?;
+        Ok(self.reasoner.forward_grouped(&text, &batch.mask, &context.tokens, &context.pooled, frame_of)?)
+    }
+
     /// A Context-level answer: the sentence rendered from the heads' predictions.
     pub fn answer(&self, prompt: &str, context: &ContextFeatures) -> Result<TextAnswer> {
         let out = self.reason(&[prompt], context)?;

@@ -179,6 +179,7 @@ pub struct Reasoner {
     seg_fc1: candle_nn::Linear,
     seg_fc2: candle_nn::Linear,
     layout: AnswerLayout,
+    vision_prefix: bool,
 }
 
 impl Reasoner {
@@ -204,6 +205,7 @@ impl Reasoner {
             seg_fc1: nn::linear(d, d, true, vb.pp("text_hidden_fcs").pp("0"))?,
             seg_fc2: nn::linear(d, decoder_dim, true, vb.pp("text_hidden_fcs").pp("2"))?,
             layout,
+            vision_prefix: cfg.vision_prefix,
         })
     }
 
@@ -215,28 +217,51 @@ impl Reasoner {
     /// `text: [B, L, text_dim]` with `text_mask: [B, L]`, CLIP tokens `vision: [B, N, vision_dim]`
     /// and the pooled CLIP embedding `pooled: [B, pooled_dim]` (one more token).
     pub fn forward(&self, text: &Tensor, text_mask: &Tensor, vision: &Tensor, pooled: &Tensor) -> candle_core::Result<ReasonerOutput> {
+        let rows = Tensor::arange(0u32, text.dim(0)? as u32, text.device())?;
+        self.forward_grouped(text, text_mask, vision, pooled, &rows)
+    }
+
+    /// [`Reasoner::forward`] for prompts about fewer frames: `vision: [S, N, vision_dim]` and
+    /// `pooled: [S, pooled_dim]` hold each frame once and prompt `i` is about frame
+    /// `frame_of[i]` (`[B]` u32). With `vision_prefix` the frames' tokens are computed once per
+    /// frame, which is what makes a batch of many questions per frame cheap.
+    pub fn forward_grouped(&self, text: &Tensor, text_mask: &Tensor, vision: &Tensor, pooled: &Tensor, frame_of: &Tensor) -> candle_core::Result<ReasonerOutput> {
         let (b, _, _) = text.dims3()?;
+        let (vision, pooled) = if self.vision_prefix {
+            (vision.clone(), pooled.clone())
+        } else {
+            (vision.index_select(frame_of, 0)?, pooled.index_select(frame_of, 0)?)
+        };
         let (_, n, _) = vision.dims3()?;
         let d = self.queries.dim(1)?;
         let typed = |xs: Tensor, t: usize| nn::add_rows(&xs, &self.type_embedding.i(t)?.reshape((1, 1, d))?);
         let queries = typed(self.queries.unsqueeze(0)?.broadcast_as((b, 2, d))?.contiguous()?, 0)?;
         let text = typed(nn::apply_linear(&self.text_proj, text)?, 1)?;
-        let vision = nn::gelu(&nn::apply_linear(&self.mm_proj1, vision)?)?;
+        let vision = nn::gelu(&nn::apply_linear(&self.mm_proj1, &vision)?)?;
         let vision = typed(nn::apply_linear(&self.mm_proj2, &vision)?, 2)?;
-        let global = typed(nn::apply_linear(&self.pooled_proj, pooled)?.unsqueeze(1)?, 3)?;
-        let xs = Tensor::cat(&[&queries, &text, &global, &vision], 1)?;
+        let global = typed(nn::apply_linear(&self.pooled_proj, &pooled)?.unsqueeze(1)?, 3)?;
         let ones = |len: usize| Tensor::ones((b, len), candle_core::DType::F32, text_mask.device());
         let mask = Tensor::cat(&[&ones(2)?, &text_mask.to_dtype(candle_core::DType::F32)?, &ones(n + 1)?], 1)?;
         let bias = nn::key_padding_bias(&mask)?;
-        let mut xs = xs;
-        for layer in &self.layers {
-            xs = layer.forward(&xs, Some(&bias))?;
-        }
-        let xs = self.norm.forward(&xs)?;
-        let ans = xs.i((.., 0, ..))?;
-        let seg = xs.i((.., 1, ..))?;
-        // The image's patch tokens are the last n - 1 (after its class token).
-        let patches = xs.narrow(1, xs.dim(1)? - (n - 1), n - 1)?;
+        let (prompt, frame) = if self.vision_prefix {
+            let (mut prompt, mut frame) = (Tensor::cat(&[&queries, &text], 1)?, Tensor::cat(&[&global, &vision], 1)?);
+            for layer in &self.layers {
+                (prompt, frame) = layer.forward_prefixed(&prompt, Some(&bias), &frame, frame_of)?;
+            }
+            (self.norm.forward(&prompt)?, self.norm.forward(&frame)?.index_select(frame_of, 0)?)
+        } else {
+            let mut xs = Tensor::cat(&[&queries, &text, &global, &vision], 1)?;
+            for layer in &self.layers {
+                xs = layer.forward(&xs, Some(&bias))?;
+            }
+            let xs = self.norm.forward(&xs)?;
+            let own = xs.dim(1)? - (n + 1);
+            (xs.narrow(1, 0, own)?, xs.narrow(1, own, n + 1)?)
+        };
+        let ans = prompt.i((.., 0, ..))?;
+        let seg = prompt.i((.., 1, ..))?;
+        // The image's patch tokens are the last n - 1 (after the global and class tokens).
+        let patches = frame.narrow(1, 2, n - 1)?;
         let answer_logits = (nn::apply_linear(&self.answer_head, &ans)? + self.counter.forward(&ans, &patches)?)?;
         let seg_embedding = nn::apply_linear(&self.seg_fc2, &nn::apply_linear(&self.seg_fc1, &seg)?.relu()?)?;
         Ok(ReasonerOutput { answer_logits, seg_embedding })

@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use avery_model::losses::{answer_loss, mask_loss};
 use avery_model::weights::{self, SeededVarMap};
-use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ContextFeatures, ModelConfig};
+use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
@@ -244,16 +244,11 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
     let enc = model.image_encoder();
     let r = batch.requests;
     let act = enc.head(&batch.pixels, k)?;
-    // Each prompt row sees its own scene's features.
-    let gather = |ctx: &ContextFeatures, rows: &Tensor| -> candle_core::Result<ContextFeatures> {
-        Ok(ContextFeatures { pooled: ctx.pooled.index_select(rows, 0)?, tokens: ctx.tokens.index_select(rows, 0)? })
-    };
     match phase {
         Phase::Stage0 => {
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
-            let per_prompt = gather(&ctx, &batch.prompt_scene)?;
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
-            let out = model.reason(&prompts, &per_prompt)?;
+            let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
             let full = enc.tail(&act, k)?;
             let dense = aux.insight_loss(&full, &batch.dense)?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells)?;
@@ -278,7 +273,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
-            let out = model.reason(&prompts, &gather(&ctx, &batch.request_scene)?)?;
+            let out = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?;
             let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let dense = aux.insight_loss(&full, &batch.dense)?;
