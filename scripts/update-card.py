@@ -118,7 +118,8 @@ md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width
 96, split@1), CLIP-style context encoder (the 128 px frame through a convolutional stem to one token
-per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner with a counting
+per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner (the frame's
+tokens a prefix that never sees the prompt, as in LISA's causal LLM) with a counting
 readout, SAM-style mask decoder (16 upscaled channels), and one learned bottleneck per tier
 (r = 0.25 / 0.10 / 0.05), each with its own copy of the first tail block. Shipped as f16
 safetensors (`avery-tiny.safetensors`). Every number below was produced by the commands shown

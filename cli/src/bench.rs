@@ -288,6 +288,29 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
     Ok(())
 }
 
+/// The reasoner over one shard's prompts (4 frames, 6 questions and 6 requests each), forward +
+/// backward through the frames' tokens: the frame as a prefix computed once against every prompt
+/// seeing every token (the same weights).
+fn time_reasoner_prefix(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
+    let vars = avery_model::weights::SeededVarMap::new(0);
+    let mut cfg = avery_model::ModelConfig::avery_tiny();
+    cfg.reasoner.vision_prefix = true;
+    let prefixed = avery_model::AveryModel::new(&cfg, vars.builder(dev))?;
+    cfg.reasoner.vision_prefix = false;
+    let mixed = avery_model::AveryModel::new(&cfg, vars.builder(dev))?;
+    let (frames, per_frame) = (4usize, 12usize);
+    let tokens = candle_core::Var::randn(0f32, 1f32, (frames, cfg.context.num_tokens(), cfg.context.embed_dim), dev)?;
+    let pooled = Tensor::randn(0f32, 1f32, (frames, cfg.context.projection_dim), dev)?;
+    let prompts: Vec<String> = (0..frames * per_frame).map(|i| format!("how many people are on the roofs in the north {i}?")).collect();
+    let prompts: Vec<&str> = prompts.iter().map(String::as_str).collect();
+    let frame_of = Tensor::from_vec((0..frames * per_frame).map(|i| (i / per_frame) as u32).collect::<Vec<_>>(), frames * per_frame, dev)?;
+    let run = |model: &avery_model::AveryModel, x: &Tensor| -> candle_core::Result<Tensor> {
+        let ctx = avery_model::ContextFeatures { pooled: pooled.clone(), tokens: x.clone() };
+        model.reason_grouped(&prompts, &ctx, &frame_of).map(|o| o.answer_logits).map_err(|e| candle_core::Error::Msg(e.to_string()))
+    };
+    time_op("reasoner_prefix", &tokens, repeats, |x| run(&prefixed, x), |x| run(&mixed, x))
+}
+
 fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     if repeats == 0 {
         anyhow::bail!("--repeats must be at least 1");
@@ -323,6 +346,15 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
         let x = candle_core::Var::randn(0f32, 1f32, (4, cin, side, side), &dev)?;
         rows.push(time_op(op, &x, repeats, |x| conv.forward(x), |x| candle_core::Module::forward(&reference, x))?);
     }
+    // The mask decoder's first upscaling at one shard's requests (4 scenes x 6): per token,
+    // channels last, against candle's transposed conv on the NCHW map it needed before.
+    let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+    let upscale = avery_model::PixelUpscale::new(64, 32, vb)?;
+    let reference = upscale.to_candle();
+    let keys = candle_core::Var::randn(0f32, 1f32, (24 * 256, 64), &dev)?;
+    let nchw = |x: &Tensor| x.reshape((24, 256, 64))?.transpose(1, 2)?.reshape((24, 64, 16, 16));
+    rows.push(time_op("decoder_upscale", &keys, repeats, |x| upscale.forward(x), |x| candle_core::Module::forward(&reference, &nchw(x)?))?);
+    rows.push(time_reasoner_prefix(repeats, &dev)?);
     if json {
         println!("{}", serde_json::json!({
             "benchmark": "train-ops",

@@ -209,6 +209,12 @@ pub struct MaskDecoderConfig {
     /// combination of the second's channels, so a narrow decoder needs more than width/8.
     #[serde(default)]
     pub upscale_channels: Option<(usize, usize)>,
+    /// Channels of prompt-independent mask features made once per frame from the image
+    /// embedding, each token drawing its own 4x4 block of output pixels (as HQ-SAM adds
+    /// high-resolution features to SAM's): the hypernetwork weights them next to the upscaled
+    /// channels, so every prompt of a frame shares them. 0: SAM's decoder.
+    #[serde(default)]
+    pub frame_channels: usize,
 }
 
 impl MaskDecoderConfig {
@@ -280,7 +286,7 @@ impl ModelConfig {
             context_backend: ContextBackend::Own,
             text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
             reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)) },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)), frame_channels: 0 },
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,
@@ -306,7 +312,7 @@ impl ModelConfig {
             context_backend: ContextBackend::CandleTransformers,
             text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
             reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None, frame_channels: 0 },
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,

@@ -71,25 +71,67 @@ impl TwoWayBlock {
 /// The checkpoint's names, shapes (`weight [in, out, 2, 2]`, `bias [out]`) and initialisation
 /// are candle's `conv_transpose2d`'s.
 #[derive(Debug, Clone)]
-struct PixelUpscale {
+pub struct PixelUpscale {
     weight: Tensor,
     bias: Tensor,
 }
 
 impl PixelUpscale {
-    fn new(in_ch: usize, out_ch: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    /// `in_ch -> out_ch`, each input pixel to a 2x2 block.
+    pub fn new(in_ch: usize, out_ch: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let bound = 1.0 / (out_ch as f64).sqrt() / 2.0;
         let init = candle_nn::Init::Uniform { lo: -bound, up: bound };
         Ok(Self { weight: vb.get_with_hints((in_ch, out_ch, 2, 2), "weight", init)?, bias: vb.get_with_hints(out_ch, "bias", init)? })
     }
 
+    /// candle's layer with the same tensors (the reference in tests and benchmarks).
+    pub fn to_candle(&self) -> candle_nn::ConvTranspose2d {
+        candle_nn::ConvTranspose2d::new(self.weight.clone(), Some(self.bias.clone()), candle_nn::ConvTranspose2dConfig { stride: 2, ..Default::default() })
+    }
+
     /// `pixels: [N, in]` to `[N * 4, out]`: each pixel's 2x2 block, row-major.
-    fn forward(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn forward(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
         let (in_ch, out_ch, _, _) = self.weight.dims4()?;
         let kernel = self.weight.permute((0, 2, 3, 1))?.reshape((in_ch, 4 * out_ch))?;
         let n = pixels.dim(0)?;
         pixels.matmul(&kernel)?.reshape((n * 4, out_ch))?.broadcast_add(&self.bias)
     }
+}
+
+/// Prompt-independent mask features of a frame (`MaskDecoderConfig::frame_channels`): an MLP from
+/// each token of the image embedding to its 4x4 block of output pixels.
+#[derive(Debug, Clone)]
+struct FrameFeatures {
+    fc1: candle_nn::Linear,
+    fc2: candle_nn::Linear,
+    channels: usize,
+}
+
+impl FrameFeatures {
+    fn new(dim: usize, channels: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self { fc1: nn::linear(dim, 2 * dim, true, vb.pp("fc1"))?, fc2: nn::linear(2 * dim, 16 * channels, true, vb.pp("fc2"))?, channels })
+    }
+
+    /// `[S, dim, h, w]` to `[S, 16hw, channels]`, pixels in the upscaling's order (y, x, then the
+    /// 2x2 blocks of the two upscalings).
+    fn forward(&self, embedding: &Tensor) -> candle_core::Result<Tensor> {
+        let (s, c, h, w) = embedding.dims4()?;
+        let tokens = embedding.permute((0, 2, 3, 1))?.reshape((s * h * w, c))?;
+        let hidden = nn::gelu(&nn::apply_linear(&self.fc1, &tokens)?)?;
+        nn::apply_linear(&self.fc2, &hidden)?.reshape((s, h * w * 16, self.channels))
+    }
+}
+
+/// Each prompt's combination of its frame's features: `features: [S, N, D]`, `weights: [R, D]`,
+/// `frame_of: [R]` to `[R, N]`. Every frame against every prompt is one matmul (frames and prompts
+/// per batch are few), then each prompt's own frame is picked out.
+fn pick_frame_masks(features: &Tensor, weights: &Tensor, frame_of: &Tensor) -> candle_core::Result<Tensor> {
+    let (s, n, d) = features.dims3()?;
+    let r = weights.dim(0)?;
+    let all = features.reshape((s * n, d))?.matmul(&weights.t()?)?; // [S*N, R]
+    let all = all.reshape((s, n, r))?.transpose(1, 2)?.contiguous()?.reshape((s * r, n))?;
+    let rows: Vec<u32> = frame_of.to_vec1::<u32>()?.iter().enumerate().map(|(i, &f)| f * r as u32 + i as u32).collect();
+    all.index_select(&Tensor::new(rows.as_slice(), features.device())?, 0)
 }
 
 /// The decoder, with the two prompt-encoder tensors it needs.
@@ -107,6 +149,7 @@ pub struct MaskDecoder {
     upscale_conv2: PixelUpscale,
     hypernetworks: Vec<Mlp>,
     iou_prediction_head: Mlp,
+    frame: Option<FrameFeatures>,
     dim: usize,
 }
 
@@ -126,7 +169,7 @@ impl MaskDecoder {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let (up1, up2) = cfg.upscale(dim);
         let hypernetworks = (0..cfg.num_mask_tokens)
-            .map(|i| Mlp::new(dim, dim, up2, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
+            .map(|i| Mlp::new(dim, dim, up2 + cfg.frame_channels, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             gaussian,
@@ -141,6 +184,10 @@ impl MaskDecoder {
             upscale_conv2: PixelUpscale::new(up1, up2, md.pp("output_upscaling").pp("3"))?,
             hypernetworks,
             iou_prediction_head: Mlp::new(dim, dim, cfg.num_mask_tokens, 3, false, md.pp("iou_prediction_head"))?,
+            frame: match cfg.frame_channels {
+                0 => None,
+                channels => Some(FrameFeatures::new(dim, channels, md.pp("frame_features"))?),
+            },
             dim,
         })
     }
@@ -164,6 +211,25 @@ impl MaskDecoder {
     /// `image_embedding: [B, dim, h, w]`, `seg: [B, dim]`. Returns mask logits `[B, out_h, out_w]`
     /// (the first mask token, as LISA uses) and the predicted IoU `[B]`.
     pub fn forward(&self, image_embedding: &Tensor, seg: &Tensor, out_h: usize, out_w: usize) -> candle_core::Result<(Tensor, Tensor)> {
+        let rows = Tensor::arange(0u32, seg.dim(0)? as u32, seg.device())?;
+        let frame = self.frame_features(image_embedding)?;
+        self.forward_grouped(image_embedding, frame.as_ref(), seg, &rows, out_h, out_w)
+    }
+
+    /// The prompt-independent mask features of frames `[S, dim, h, w]`: `[S, 16hw, frame_channels]`
+    /// (None without `frame_channels`).
+    pub fn frame_features(&self, image_embedding: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        self.frame.as_ref().map(|f| f.forward(image_embedding)).transpose()
+    }
+
+    /// [`MaskDecoder::forward`] for prompts about fewer frames: `image_embedding: [S, dim, h, w]`
+    /// and its `frame_features` hold each frame once, and prompt `r` is about frame `frame_of[r]`
+    /// (`seg: [R, dim]`, `frame_of: [R]` u32).
+    pub fn forward_grouped(&self, image_embedding: &Tensor, frame_features: Option<&Tensor>, seg: &Tensor, frame_of: &Tensor, out_h: usize, out_w: usize) -> candle_core::Result<(Tensor, Tensor)> {
+        if frame_features.is_some() != self.frame.is_some() {
+            candle_core::bail!("frame features must be given exactly when the decoder has frame channels");
+        }
+        let image_embedding = &image_embedding.index_select(frame_of, 0)?;
         let (b, c, h, w) = image_embedding.dims4()?;
         let n_mask = self.mask_tokens.dim(0)?;
         let output_tokens = Tensor::cat(&[&self.iou_token, &self.mask_tokens], 0)?;
@@ -190,8 +256,12 @@ impl MaskDecoder {
         let up = nn::gelu(&self.upscale_norm.forward_channels_last(&up)?)?;
         let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B*h*w*16, up2], (y, x, i1, j1, i2, j2)
         let c8 = up.dim(1)?;
-        let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2]
-        let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.unsqueeze(2)?)?;
+        let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2 + frame_channels]
+        let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.narrow(1, 0, c8)?.unsqueeze(2)?)?.reshape((b, h * w * 16))?;
+        let masks = match frame_features {
+            Some(features) => (masks + pick_frame_masks(features, &hyper.narrow(1, c8, hyper.dim(1)? - c8)?, frame_of)?)?,
+            None => masks,
+        };
         let masks = masks.reshape((b * h, w, 2, 2, 2, 2))?.permute((0, 2, 4, 1, 3, 5))?;
         let (uh, uw) = (4 * h, 4 * w);
         let masks = masks.reshape((b, 1, uh, uw))?;
@@ -212,7 +282,7 @@ mod tests {
         let varmap = candle_nn::VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let ours = PixelUpscale::new(6, 5, vb.pp("up")).unwrap();
-        let reference = candle_nn::ConvTranspose2d::new(ours.weight.clone(), Some(ours.bias.clone()), candle_nn::ConvTranspose2dConfig { stride: 2, ..Default::default() });
+        let reference = ours.to_candle();
         let (b, h, w) = (2, 3, 4);
         let x = Var::randn(0f32, 1f32, (b, 6, h, w), &dev).unwrap();
         let expected = reference.forward(x.as_tensor()).unwrap(); // [B, 5, 2h, 2w]
@@ -225,20 +295,66 @@ mod tests {
 
     #[test]
     fn decoder_masks_have_the_input_side_and_train() {
-        let dev = Device::Cpu;
-        let varmap = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)) };
-        let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
-        let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
-        let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
-        let (masks, iou) = decoder.forward(&embedding, &seg, 32, 40).unwrap();
-        assert_eq!(masks.dims(), &[3, 32, 40]);
-        assert_eq!(iou.dims(), &[3]);
-        let loss = (masks.sqr().unwrap().sum_all().unwrap() + iou.sum_all().unwrap()).unwrap();
-        let grads = loss.backward().unwrap();
-        for var in varmap.all_vars() {
-            assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable", var.dims());
+        for frame_channels in [0, 3] {
+            let dev = Device::Cpu;
+            let varmap = candle_nn::VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+            let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels };
+            let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
+            let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
+            let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
+            let (masks, iou) = decoder.forward(&embedding, &seg, 32, 40).unwrap();
+            assert_eq!(masks.dims(), &[3, 32, 40]);
+            assert_eq!(iou.dims(), &[3]);
+            let loss = (masks.sqr().unwrap().sum_all().unwrap() + iou.sum_all().unwrap()).unwrap();
+            let grads = loss.backward().unwrap();
+            for var in varmap.all_vars() {
+                assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable (frame channels {frame_channels})", var.dims());
+            }
         }
+    }
+
+    #[test]
+    fn prompts_grouped_by_frame_get_the_masks_they_get_alone() {
+        let dev = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
+        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 3 };
+        let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
+        let frames = Tensor::randn(0f32, 1f32, (2, 16, 4, 4), &dev).unwrap();
+        let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
+        let frame_of = Tensor::new(&[1u32, 0, 1], &dev).unwrap();
+        let features = decoder.frame_features(&frames).unwrap();
+        let (grouped, _) = decoder.forward_grouped(&frames, features.as_ref(), &seg, &frame_of, 16, 16).unwrap();
+        for (r, f) in [1usize, 0, 1].into_iter().enumerate() {
+            let (alone, _) = decoder.forward(&frames.narrow(0, f, 1).unwrap(), &seg.narrow(0, r, 1).unwrap(), 16, 16).unwrap();
+            let diff: f32 = (grouped.narrow(0, r, 1).unwrap() - alone).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+            assert!(diff < 1e-4, "prompt {r}: max diff {diff}");
+        }
+        assert!(decoder.forward_grouped(&frames, None, &seg, &frame_of, 16, 16).is_err(), "frame features are required");
+    }
+
+    #[test]
+    fn each_frame_feature_row_draws_one_output_pixel() {
+        // Row ((y*w + x)*4 + i1*2 + j1)*4 + i2*2 + j2 is pixel (4y + 2i1 + i2, 4x + 2j1 + j2).
+        let dev = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
+        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 2 };
+        let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
+        let (h, w) = (3, 4);
+        let frames = Tensor::randn(0f32, 1f32, (1, 16, h, w), &dev).unwrap();
+        let seg = Tensor::randn(0f32, 1f32, (1, 16), &dev).unwrap();
+        let frame_of = Tensor::new(&[0u32], &dev).unwrap();
+        let features = decoder.frame_features(&frames).unwrap().unwrap();
+        let (base, _) = decoder.forward_grouped(&frames, Some(&features), &seg, &frame_of, 4 * h, 4 * w).unwrap();
+        let (y, x, i1, j1, i2, j2) = (2, 1, 1, 0, 0, 1);
+        let row = ((y * w + x) * 4 + i1 * 2 + j1) * 4 + i2 * 2 + j2;
+        let mut bump = vec![0f32; 16 * h * w * 2];
+        bump[row * 2] = 10.0;
+        bump[row * 2 + 1] = 10.0;
+        let bumped = (&features + Tensor::from_vec(bump, (1, 16 * h * w, 2), &dev).unwrap()).unwrap();
+        let (moved, _) = decoder.forward_grouped(&frames, Some(&bumped), &seg, &frame_of, 4 * h, 4 * w).unwrap();
+        let diff: Vec<Vec<f32>> = (moved - base).unwrap().squeeze(0).unwrap().abs().unwrap().to_vec2().unwrap();
+        let changed: Vec<(usize, usize)> = (0..4 * h).flat_map(|r| (0..4 * w).map(move |c| (r, c))).filter(|&(r, c)| diff[r][c] > 1e-6).collect();
+        assert_eq!(changed, vec![(4 * y + 2 * i1 + i2, 4 * x + 2 * j1 + j2)]);
     }
 }

@@ -30,9 +30,9 @@ pub use config::{
     TierConfig,
 };
 pub use conv::{Conv2d, ConvGeometry};
-pub use decoder::MaskDecoder;
+pub use decoder::{MaskDecoder, PixelUpscale};
 pub use error::{Error, Result};
-pub use nn::{add_rows, gelu, layer_norm};
+pub use nn::{add_rows, gelu, layer_norm, resize_bilinear};
 pub use model::{AveryModel, MaskPrediction, TextAnswer};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};

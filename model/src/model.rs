@@ -227,6 +227,20 @@ impl AveryModel {
         Ok(TextAnswer { text: decoded.answer.render(), decoded })
     }
 
+    /// The decoder's prompt-independent mask features of frames' image embeddings
+    /// (`MaskDecoderConfig::frame_channels`; None without them), to share across their prompts.
+    pub fn frame_features(&self, image_embedding: &Tensor) -> Result<Option<Tensor>> {
+        Ok(self.decoder.frame_features(image_embedding)?)
+    }
+
+    /// [`AveryModel::mask_logits`] for prompts about fewer frames: `image_embedding` and its
+    /// [`AveryModel::frame_features`] hold each frame once and prompt `r` is about frame
+    /// `frame_of[r]` (`[R]` u32).
+    pub fn mask_logits_grouped(&self, image_embedding: &Tensor, frame_features: Option<&Tensor>, seg_embedding: &Tensor, frame_of: &Tensor) -> Result<(Tensor, Tensor)> {
+        let s = self.config.image.img_size;
+        Ok(self.decoder.forward_grouped(image_embedding, frame_features, seg_embedding, frame_of, s, s)?)
+    }
+
     /// Mask logits `[B, S, S]` (S = input side) from image embeddings and `<SEG>` embeddings.
     pub fn mask_logits(&self, image_embedding: &Tensor, seg_embedding: &Tensor) -> Result<(Tensor, Tensor)> {
         let s = self.config.image.img_size;

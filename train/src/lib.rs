@@ -250,11 +250,11 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
             let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
             let full = enc.tail(&act, k)?;
-            let dense = aux.insight_loss(&full, &batch.dense)?;
+            let frame = model.frame_features(&full)?;
+            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense)?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells)?;
-            let embedding = full.index_select(&batch.request_scene, 0)?;
             let seg = out.seg_embedding.narrow(0, 0, r)?;
-            let (logits, iou_pred) = model.mask_logits(&embedding, &seg)?;
+            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
             let mask = mask_loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             let iou_loss = mse(&iou_pred, &iou)?;
@@ -276,9 +276,9 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let out = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?;
             let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
-            let dense = aux.insight_loss(&full, &batch.dense)?;
-            let embedding = full.index_select(&batch.request_scene, 0)?;
-            let (logits, _) = model.mask_logits(&embedding, &out.seg_embedding.detach())?;
+            let frame = model.frame_features(&full)?;
+            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense)?;
+            let (logits, _) = model.mask_logits_grouped(&full, frame.as_ref(), &out.seg_embedding.detach(), &batch.request_scene)?;
             Ok((mask_loss(&logits, &batch.targets, &batch.valid)? + dense)?)
         }
     }
