@@ -93,10 +93,15 @@ tier_losses = [(t["name"], (u["avg_iou"] - t["scores"]["avg_iou"]) * 100) for t 
 card["tier_loss_points"] = {name: round(loss, 2) for name, loss in tier_losses}
 json.dump(card, open(card_path, "w"), indent=2)
 
-rows = [f"| uncompressed split | 1.0 | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
+rows = [f"| uncompressed split | 1.0 | | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
 for t in e["tiers"]:
     s = t["scores"]
-    rows.append(f"| {t['name']} | {t['ratio']} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
+    rows.append(f"| {t['name']} | {t['ratio']} | {t.get('levels') or 256} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
+
+def steps_note(key, default):
+    """Per-tier step counts that differ from the default, as text."""
+    extra = cfg.get(key) or []
+    return "".join(f" ({n} for {name.replace('_', ' ')})" for name, n in extra)
 hist_rows = [
     f"| {h['version']} | {h['train_seconds'] / 60:.0f} min | {h['avg_iou']:.4f} | "
     + " / ".join(f"{x:.4f}" for x in h["tiers_avg_iou"])
@@ -139,9 +144,9 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine.
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
   kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
-  {cfg['distill_steps']} steps distill both (MSE to the split activation and to the unsplit image embedding,
-  8-bit quantizer in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
-  {cfg['finetune_steps']} steps fine-tune the decoder and the tail block on the mask loss and the dense loss with
+  {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,
+  the tier's quantizer (its levels per channel) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
+  {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
   everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.
 
 Command ({total_seconds / 60:.1f} min on this 2-core machine{timing_note}):
@@ -152,11 +157,12 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{timing_note}):
 
 ## Measured (val scenes 0..{e['scenes']}, {u['samples']} Insight requests, {e['answer_questions']} Context questions)
 
-| path | r | gIoU | cIoU | Average IoU | latent bytes |
-|---|---|---|---|---|---|
+| path | r | levels | gIoU | cIoU | Average IoU | latent bytes as sent (zstd) |
+|---|---|---|---|---|---|---|
 """ + "\n".join(rows) + f"""
 
-Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
+Everything is scored as a worker receives it: the Context features through the wire's 8-bit codes,
+each tier's latent at its own levels. Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
 """ + breakdown(e) + f"""
 ## Earlier runs (from the previous cards; each scored on its own card's slice)
 

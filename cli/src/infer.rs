@@ -103,7 +103,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     }
     let out = args.out.as_ref().context("this is an Insight request (a mask): pass --out FILE.png")?;
     let latent = model.insight_head(&frame, &args.tier)?;
-    let wire_bytes = latent.wire_len();
+    // What the Insight packet carries: the Q8 layout, zstd-compressed.
+    let wire_bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())?.len();
     let embedding = model.insight_tail(&latent, &args.tier)?;
     let (mask, reply) = model.segment(&args.prompt, &context, &embedding)?;
     let overlay = overlay(&frame, &mask);

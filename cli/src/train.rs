@@ -49,9 +49,21 @@ pub struct TrainArgs {
     /// run's numbers depend on it, not on the number of cores).
     #[arg(long, default_value_t = TrainConfig::default().shards)]
     shards: usize,
+    /// A tier that distills for another number of steps, as `NAME=STEPS` (repeatable).
+    #[arg(long, value_parser = tier_steps, value_name = "TIER=STEPS")]
+    tier_distill_steps: Vec<(String, u64)>,
+    /// A tier that fine-tunes for another number of steps, as `NAME=STEPS` (repeatable).
+    #[arg(long, value_parser = tier_steps, value_name = "TIER=STEPS")]
+    tier_finetune_steps: Vec<(String, u64)>,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
+}
+
+fn tier_steps(s: &str) -> Result<(String, u64), String> {
+    let (name, steps) = s.split_once('=').ok_or_else(|| format!("{s:?} is not TIER=STEPS"))?;
+    let steps = steps.parse().map_err(|_| format!("{steps:?} is not a number of steps"))?;
+    Ok((name.to_string(), steps))
 }
 
 struct Bars {
@@ -110,8 +122,16 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         eval_scenes: args.eval_scenes,
         per_scene: args.per_scene,
         shards: args.shards,
+        tier_distill_steps: args.tier_distill_steps,
+        tier_finetune_steps: args.tier_finetune_steps,
         ..TrainConfig::default()
     };
+    for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {
+        if !model.tiers.iter().any(|t| &t.name == name) {
+            let known: Vec<&str> = model.tiers.iter().map(|t| t.name.as_str()).collect();
+            anyhow::bail!("no tier {name:?} in {} (tiers: {})", model.name, known.join(", "));
+        }
+    }
     let bars = Bars { bar: Default::default(), smoothed: std::cell::Cell::new(f32::NAN) };
     let report = avery_train::train(&model, &cfg, &args.out, &bars)?;
     if args.json {

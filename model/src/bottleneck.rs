@@ -24,6 +24,7 @@ pub fn bottleneck_prefix(k: usize, ratio: f64) -> String {
 #[derive(Debug, Clone)]
 pub struct Bottleneck {
     ratio: f64,
+    levels: u16,
     channels: usize,
     full_channels: usize,
     enc1: Conv2d,
@@ -50,6 +51,7 @@ impl Bottleneck {
         let dec = vb.pp("decoder");
         Ok(Self {
             ratio,
+            levels: 256,
             channels: k,
             full_channels: c,
             enc1: Conv2d::new(c, c, same(kernel), true, enc.pp("0"))?,
@@ -59,9 +61,31 @@ impl Bottleneck {
         })
     }
 
+    /// The same bottleneck quantizing to `levels` codes per channel (2..=256).
+    pub fn with_levels(mut self, levels: u16) -> Result<Self> {
+        check_levels(levels)?;
+        self.levels = levels;
+        Ok(self)
+    }
+
     /// The compression ratio `r`.
     pub fn ratio(&self) -> f64 {
         self.ratio
+    }
+
+    /// Quantization levels per channel.
+    pub fn levels(&self) -> u16 {
+        self.levels
+    }
+
+    /// Drone side: the codes of an encoded `[1, c, H, W]` latent at this tier's levels.
+    pub fn quantize(&self, latent: &Tensor) -> Result<QuantizedLatent> {
+        QuantizedLatent::quantize_levels(latent, self.levels)
+    }
+
+    /// Training: the quantize-dequantize round trip at this tier's levels, straight-through.
+    pub fn fake_quantize(&self, latent: &Tensor) -> Result<Tensor> {
+        fake_quantize_levels(latent, self.levels)
     }
 
     /// Channels on the wire, `round(r * C)`.
@@ -114,10 +138,19 @@ pub const PER_CHANNEL_BYTES: usize = 5;
 const MAGIC: [u8; 2] = *b"Q8";
 
 impl QuantizedLatent {
-    /// Quantizes a `[1, c, H, W]` latent: per channel, `scale = (max - min) / 255`,
-    /// `zero_point = round(-min / scale)`, `code = clamp(round(x / scale) + zero_point, 0, 255)`.
-    /// Rounds before converting, since candle's `to_dtype(U8)` truncates.
+    /// Quantizes a `[1, c, H, W]` latent to 256 levels (see [`Self::quantize_levels`]).
     pub fn quantize(latent: &Tensor) -> Result<Self> {
+        Self::quantize_levels(latent, 256)
+    }
+
+    /// Quantizes a `[1, c, H, W]` latent to `L = levels` codes: per channel,
+    /// `scale = (max - min) / (L - 1)`, `zero_point = round(-min / scale)`,
+    /// `code = clamp(round(x / scale) + zero_point, 0, L - 1)`. The layout is the same for every
+    /// `L`, so the server needs no flag. Rounds before converting, since candle's `to_dtype(U8)`
+    /// truncates.
+    pub fn quantize_levels(latent: &Tensor, levels: u16) -> Result<Self> {
+        check_levels(levels)?;
+        let top = (levels - 1) as f32;
         let (b, c, h, w) = latent.dims4()?;
         if b != 1 {
             return Err(Error::BadShape { what: "latent to quantize", expected: "[1, c, H, W]".into(), got: format!("{:?}", latent.dims()) });
@@ -130,11 +163,11 @@ impl QuantizedLatent {
         for ch in values.chunks_exact(plane) {
             let (lo, hi) = ch.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
             let (lo, hi) = (lo.min(0.0), hi.max(0.0)); // 0 is exactly representable
-            let scale = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
-            let zp = (-lo / scale).round().clamp(0.0, 255.0);
+            let scale = if hi > lo { (hi - lo) / top } else { 1.0 };
+            let zp = (-lo / scale).round().clamp(0.0, top);
             scales.push(scale);
             zero_points.push(zp as u8);
-            codes.extend(ch.iter().map(|&v| ((v / scale).round() + zp).clamp(0.0, 255.0) as u8));
+            codes.extend(ch.iter().map(|&v| ((v / scale).round() + zp).clamp(0.0, top) as u8));
         }
         Ok(Self { channels: c, height: h, width: w, scales, zero_points, codes })
     }
@@ -214,16 +247,31 @@ impl QuantizedLatent {
     }
 }
 
+fn check_levels(levels: u16) -> Result<()> {
+    if !(2..=256).contains(&levels) {
+        return Err(Error::Config(format!("{levels} quantization levels: a one-byte code holds 2 to 256")));
+    }
+    Ok(())
+}
+
 /// Quantize-dequantize with a straight-through gradient: forward is the 8-bit round trip,
 /// backward is the identity (for training the bottleneck with the quantizer in the loop).
 pub fn fake_quantize(latent: &Tensor) -> Result<Tensor> {
+    fake_quantize_levels(latent, 256)
+}
+
+/// [`fake_quantize`] at `levels` codes per channel, the forward of
+/// [`QuantizedLatent::quantize_levels`].
+pub fn fake_quantize_levels(latent: &Tensor, levels: u16) -> Result<Tensor> {
+    check_levels(levels)?;
+    let top = (levels - 1) as f64;
     let (b, c, h, w) = latent.dims4()?;
     let detached = latent.detach();
     let lo = detached.flatten_from(2)?.min_keepdim(2)?.minimum(0.0)?.reshape((b, c, 1, 1))?;
     let hi = detached.flatten_from(2)?.max_keepdim(2)?.maximum(0.0)?.reshape((b, c, 1, 1))?;
-    let scale = ((hi - &lo)? / 255.0)?.maximum(1e-8)?;
+    let scale = ((hi - &lo)? / top)?.maximum(1e-8)?;
     let zp = lo.neg()?.broadcast_div(&scale)?.round()?;
-    let q = detached.broadcast_div(&scale)?.round()?.broadcast_add(&zp)?.clamp(0.0, 255.0)?;
+    let q = detached.broadcast_div(&scale)?.round()?.broadcast_add(&zp)?.clamp(0.0, top)?;
     let deq = q.broadcast_sub(&zp)?.broadcast_mul(&scale)?;
     let _ = (h, w);
     Ok((latent + (deq - &detached)?)?)

@@ -215,6 +215,12 @@ pub struct MaskDecoderConfig {
     /// channels, so every prompt of a frame shares them. 0: SAM's decoder.
     #[serde(default)]
     pub frame_channels: usize,
+    /// The frame features are one map per subject (trained as such by the dense loss) and a
+    /// prompt picks among them: a softmax over the hypernetwork's frame weights, scaled by a
+    /// learned gate that starts at 0, so training begins from SAM's decoder. False: the weights
+    /// are free, as in HQ-SAM.
+    #[serde(default)]
+    pub frame_select: bool,
 }
 
 impl MaskDecoderConfig {
@@ -231,6 +237,15 @@ pub struct TierConfig {
     pub name: String,
     /// Compression ratio `r`: the bottleneck keeps `round(r * C)` channels.
     pub ratio: f64,
+    /// Quantization levels per channel on the wire (2..=256; codes stay one byte each and
+    /// zstd's entropy stage turns fewer levels into fewer bytes). Configurations written before
+    /// the field use 256.
+    #[serde(default = "full_levels")]
+    pub levels: u16,
+}
+
+fn full_levels() -> u16 {
+    256
 }
 
 /// A whole model: every part and the split it runs with.
@@ -272,7 +287,7 @@ fn one() -> usize {
 pub fn paper_tiers() -> Vec<TierConfig> {
     [("high_accuracy", 0.25), ("balanced", 0.10), ("high_throughput", 0.05)]
         .into_iter()
-        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio })
+        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio, levels: 256 })
         .collect()
 }
 
@@ -286,9 +301,11 @@ impl ModelConfig {
             context_backend: ContextBackend::Own,
             text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
             reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)), frame_channels: 0 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)), frame_channels: 0, frame_select: false },
             split_block: 1,
-            tiers: paper_tiers(),
+            // More channels at fewer levels: on v7's weights 24 channels at 16 levels scored as
+            // at 256 in half the bytes (train/EXPERIMENTS.md, "Levels per tier").
+            tiers: paper_tiers().into_iter().zip([16, 32, 64]).map(|(t, levels)| TierConfig { levels, ..t }).collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }
@@ -312,7 +329,7 @@ impl ModelConfig {
             context_backend: ContextBackend::CandleTransformers,
             text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
             reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None, frame_channels: 0 },
+            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None, frame_channels: 0, frame_select: false },
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,

@@ -150,6 +150,8 @@ pub struct MaskDecoder {
     hypernetworks: Vec<Mlp>,
     iou_prediction_head: Mlp,
     frame: Option<FrameFeatures>,
+    /// `frame_select`: the `[1]` gate on the softmax-picked subject map.
+    frame_gate: Option<Tensor>,
     dim: usize,
 }
 
@@ -184,6 +186,11 @@ impl MaskDecoder {
             upscale_conv2: PixelUpscale::new(up1, up2, md.pp("output_upscaling").pp("3"))?,
             hypernetworks,
             iou_prediction_head: Mlp::new(dim, dim, cfg.num_mask_tokens, 3, false, md.pp("iou_prediction_head"))?,
+            frame_gate: match (cfg.frame_select, cfg.frame_channels) {
+                (false, _) => None,
+                (true, 0) => candle_core::bail!("frame_select needs frame_channels (one per subject)"),
+                (true, _) => Some(md.pp("frame_select").get_with_hints(1, "gate", candle_nn::Init::Const(0.0))?),
+            },
             frame: match cfg.frame_channels {
                 0 => None,
                 channels => Some(FrameFeatures::new(dim, channels, md.pp("frame_features"))?),
@@ -259,7 +266,14 @@ impl MaskDecoder {
         let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2 + frame_channels]
         let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.narrow(1, 0, c8)?.unsqueeze(2)?)?.reshape((b, h * w * 16))?;
         let masks = match frame_features {
-            Some(features) => (masks + pick_frame_masks(features, &hyper.narrow(1, c8, hyper.dim(1)? - c8)?, frame_of)?)?,
+            Some(features) => {
+                let weights = hyper.narrow(1, c8, hyper.dim(1)? - c8)?.contiguous()?;
+                let weights = match &self.frame_gate {
+                    Some(gate) => candle_nn::ops::softmax_last_dim(&weights)?.broadcast_mul(gate)?,
+                    None => weights,
+                };
+                (masks + pick_frame_masks(features, &weights, frame_of)?)?
+            }
             None => masks,
         };
         let masks = masks.reshape((b * h, w, 2, 2, 2, 2))?.permute((0, 2, 4, 1, 3, 5))?;
@@ -295,11 +309,11 @@ mod tests {
 
     #[test]
     fn decoder_masks_have_the_input_side_and_train() {
-        for frame_channels in [0, 3] {
+        for (frame_channels, frame_select) in [(0, false), (3, false), (3, true)] {
             let dev = Device::Cpu;
             let varmap = candle_nn::VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-            let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels };
+            let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select };
             let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
             let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
             let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -309,7 +323,7 @@ mod tests {
             let loss = (masks.sqr().unwrap().sum_all().unwrap() + iou.sum_all().unwrap()).unwrap();
             let grads = loss.backward().unwrap();
             for var in varmap.all_vars() {
-                assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable (frame channels {frame_channels})", var.dims());
+                assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable (frame channels {frame_channels}, select {frame_select})", var.dims());
             }
         }
     }
@@ -318,7 +332,7 @@ mod tests {
     fn prompts_grouped_by_frame_get_the_masks_they_get_alone() {
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 3 };
+        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 3, frame_select: false };
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let frames = Tensor::randn(0f32, 1f32, (2, 16, 4, 4), &dev).unwrap();
         let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -338,7 +352,7 @@ mod tests {
         // Row ((y*w + x)*4 + i1*2 + j1)*4 + i2*2 + j2 is pixel (4y + 2i1 + i2, 4x + 2j1 + j2).
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 2 };
+        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 2, frame_select: false };
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let (h, w) = (3, 4);
         let frames = Tensor::randn(0f32, 1f32, (1, 16, h, w), &dev).unwrap();

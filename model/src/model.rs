@@ -84,7 +84,7 @@ impl AveryModel {
             .iter()
             .map(|t| {
                 let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
-                let bottleneck = Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?;
+                let bottleneck = Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?.with_levels(t.levels)?;
                 let tail = image_encoder.tier_tail(config.split_block, config.tier_tail_blocks, vb.pp("decoder"))?;
                 Ok(Tier { config: t.clone(), bottleneck, tail })
             })
@@ -177,11 +177,11 @@ impl AveryModel {
         self.context_encoder.forward(&self.context_pixels(frame)?)
     }
 
-    /// Insight stream, drone side: head to `split_block`, the tier's bottleneck encoder, 8-bit codes.
+    /// Insight stream, drone side: head to `split_block`, the tier's bottleneck encoder, one-byte codes at the tier's levels.
     pub fn insight_head(&self, frame: &RgbImage, tier: &str) -> Result<QuantizedLatent> {
         let bottleneck = self.bottleneck(tier)?;
         let act = self.image_encoder.head(&self.insight_pixels(frame)?, self.config.split_block)?;
-        QuantizedLatent::quantize(&bottleneck.encode(&act)?)
+        bottleneck.quantize(&bottleneck.encode(&act)?)
     }
 
     // ---- server side ----

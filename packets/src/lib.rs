@@ -3,7 +3,7 @@
 //! model (tier known, shapes right) before any compute. Nothing else knows both sides.
 
 use avery_model::{AveryModel, ContextFeatures, QuantizedLatent};
-use avery_protocol::{ContextPacket, F16Tensor, InsightPacket};
+use avery_protocol::{ContextPacket, InsightPacket, Q8Rows};
 use candle_core::{Device, Tensor};
 
 /// Why a packet does not fit the model.
@@ -23,13 +23,13 @@ pub enum Error {
     Mismatch(String),
 }
 
-/// Model features to the wire (f16).
+/// Model features to the wire (per-row 8-bit codes; [`features_as_sent`] is the round trip).
 pub fn features_to_wire(f: &ContextFeatures) -> Result<avery_protocol::ContextFeatures, Error> {
     let pooled = f.pooled.squeeze(0)?;
     let tokens = f.tokens.squeeze(0)?;
     Ok(avery_protocol::ContextFeatures {
-        pooled: F16Tensor::encode(pooled.dims(), &pooled.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)?,
-        tokens: F16Tensor::encode(tokens.dims(), &tokens.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?)?,
+        pooled: Q8Rows::encode(pooled.dims(), &pooled.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)?,
+        tokens: Q8Rows::encode(tokens.dims(), &tokens.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?)?,
     })
 }
 
@@ -47,6 +47,12 @@ pub fn features_from_wire(model: &AveryModel, f: &avery_protocol::ContextFeature
     let pooled = Tensor::from_vec(f.pooled.decode()?, (1, cfg.projection_dim), device)?;
     let tokens = Tensor::from_vec(f.tokens.decode()?, (1, cfg.num_tokens(), cfg.embed_dim), device)?;
     Ok(ContextFeatures { pooled, tokens })
+}
+
+/// A frame's features as the server gets them: to the wire and back, so evaluation and
+/// profiling score exactly what a worker sees.
+pub fn features_as_sent(model: &AveryModel, f: &ContextFeatures) -> Result<ContextFeatures, Error> {
+    features_from_wire(model, &features_to_wire(f)?, f.tokens.device())
 }
 
 /// The Insight packet of one frame at one tier (drone side), with the features it carries.

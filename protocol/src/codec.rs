@@ -6,7 +6,7 @@ use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, Insigh
 use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it.
-pub const VERSION: u16 = 1;
+pub const VERSION: u16 = 2;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,8 +72,8 @@ fn check_features(f: &ContextFeatures) -> Result<(), Error> {
     if f.pooled.shape.len() != 1 || f.tokens.shape.len() != 2 {
         return Err(Error::Shape(format!("context features: pooled {:?}, tokens {:?}", f.pooled.shape, f.tokens.shape)));
     }
-    f.pooled.len()?;
-    f.tokens.len()?;
+    f.pooled.check()?;
+    f.tokens.check()?;
     Ok(())
 }
 

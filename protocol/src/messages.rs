@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::keys::Target;
-use crate::tensor::{F16Tensor, MaskRle};
+use crate::tensor::{MaskRle, Q8Rows};
 
 /// Operator intent level (the paper's Context-level / Insight-level).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -47,13 +47,13 @@ pub struct Intent {
     pub duration_s: Option<f32>,
 }
 
-/// CLIP-style features of one frame.
+/// CLIP-style features of one frame, one byte per value (per-row 8-bit codes).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ContextFeatures {
     /// `[projection_dim]` pooled embedding.
-    pub pooled: F16Tensor,
-    /// `[tokens, width]` last hidden states.
-    pub tokens: F16Tensor,
+    pub pooled: Q8Rows,
+    /// `[tokens, width]` last hidden states, one row per token.
+    pub tokens: Q8Rows,
 }
 
 /// Context stream: what a drone sends often.

@@ -1,4 +1,5 @@
-//! Tensor and mask payloads: f16 values zstd-compressed, masks run-length encoded.
+//! Tensor and mask payloads: features as per-row 8-bit codes (or f16) zstd-compressed, masks
+//! run-length encoded.
 
 use serde::{Deserialize, Serialize};
 
@@ -50,6 +51,102 @@ impl F16Tensor {
         let n = self.len()?;
         let raw = crate::codec::decompress_exact(&self.zstd, 2 * n)?;
         Ok(raw.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect())
+    }
+}
+
+/// A small f32 tensor sent as one byte per value: each row (the last dimension) is quantized to
+/// 256 levels between its own minimum and maximum, and the codes are zstd-compressed. Half the
+/// bytes of [`F16Tensor`]; the error is at most half a step, `(max - min) / 510`, of the row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Q8Rows {
+    /// Dimensions (at least one); rows are everything but the last.
+    pub shape: Vec<u32>,
+    /// Per row: the value of code 0.
+    pub offsets: Vec<f32>,
+    /// Per row: the step between codes (0 for a constant row).
+    pub steps: Vec<f32>,
+    /// zstd frame of `prod(shape)` codes, row-major.
+    pub codes_zstd: Vec<u8>,
+}
+
+impl Q8Rows {
+    /// Encodes `values` of `shape` (lengths must agree; no NaN or infinity).
+    pub fn encode(shape: &[usize], values: &[f32]) -> Result<Self, Error> {
+        let n: usize = shape.iter().product();
+        let cols = *shape.last().ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))?;
+        if n != values.len() {
+            return Err(Error::Shape(format!("{} values for shape {shape:?}", values.len())));
+        }
+        if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+            return Err(Error::Content(format!("feature value {v} is not finite")));
+        }
+        let (mut offsets, mut steps, mut codes) = (Vec::new(), Vec::new(), Vec::with_capacity(n));
+        if cols > 0 {
+            for row in values.chunks_exact(cols) {
+                let (lo, hi) = row.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                let step = (hi - lo) / 255.0;
+                offsets.push(lo);
+                steps.push(step);
+                codes.extend(row.iter().map(|&v| if step > 0.0 { ((v - lo) / step).round().clamp(0.0, 255.0) as u8 } else { 0 }));
+            }
+        }
+        let codes_zstd = zstd::bulk::compress(&codes, 3).map_err(|e| Error::Compression(e.to_string()))?;
+        Ok(Self { shape: shape.iter().map(|&d| d as u32).collect(), offsets, steps, codes_zstd })
+    }
+
+    /// Elements the shape implies, or an error if it overflows the cap.
+    pub fn len(&self) -> Result<usize, Error> {
+        let mut n: usize = 1;
+        for &d in &self.shape {
+            n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
+                what: "tensor",
+                limit: crate::MAX_TENSOR_ELEMENTS,
+            })?;
+        }
+        Ok(n)
+    }
+
+    /// Whether the tensor has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len().map(|n| n == 0).unwrap_or(true)
+    }
+
+    /// Rows the shape implies.
+    fn rows(&self) -> Result<usize, Error> {
+        let n = self.len()?;
+        let cols = *self.shape.last().ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))? as usize;
+        Ok(if cols == 0 { 0 } else { n / cols })
+    }
+
+    /// Checks the shape and the per-row parameters without decompressing.
+    pub fn check(&self) -> Result<(), Error> {
+        let rows = self.rows()?;
+        if self.offsets.len() != rows || self.steps.len() != rows {
+            return Err(Error::Shape(format!("{} offsets and {} steps for {rows} rows", self.offsets.len(), self.steps.len())));
+        }
+        if let Some(v) = self.offsets.iter().chain(&self.steps).find(|v| !v.is_finite()) {
+            return Err(Error::Content(format!("quantization parameter {v} is not finite")));
+        }
+        if let Some(s) = self.steps.iter().find(|s| **s < 0.0) {
+            return Err(Error::Content(format!("negative quantization step {s}")));
+        }
+        Ok(())
+    }
+
+    /// Decodes to f32, with the decompressed size bounded by the shape.
+    pub fn decode(&self) -> Result<Vec<f32>, Error> {
+        self.check()?;
+        let n = self.len()?;
+        let codes = crate::codec::decompress_exact(&self.codes_zstd, n)?;
+        let cols = self.shape.last().copied().unwrap_or(0) as usize;
+        if cols == 0 {
+            return Ok(vec![]);
+        }
+        Ok(codes
+            .chunks_exact(cols)
+            .zip(self.offsets.iter().zip(&self.steps))
+            .flat_map(|(row, (&lo, &step))| row.iter().map(move |&q| lo + q as f32 * step))
+            .collect())
     }
 }
 

@@ -5,8 +5,8 @@ use avery_protocol::*;
 fn features() -> ContextFeatures {
     let tokens: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
     ContextFeatures {
-        pooled: F16Tensor::encode(&[64], &tokens[..64]).unwrap(),
-        tokens: F16Tensor::encode(&[65, 64], &tokens).unwrap(),
+        pooled: Q8Rows::encode(&[64], &tokens[..64]).unwrap(),
+        tokens: Q8Rows::encode(&[65, 64], &tokens).unwrap(),
     }
 }
 
@@ -41,12 +41,16 @@ fn insight() -> InsightPacket {
     }
 }
 
+fn context() -> ContextPacket {
+    ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, prompt: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }
+}
+
 #[test]
 fn every_message_round_trips() {
     let mask: Vec<u8> = (0..128 * 128).map(|i| ((i / 7) % 3 == 0) as u8).collect();
     let messages = vec![
         Message::Intent(intent()),
-        Message::Context(ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, prompt: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }),
+        Message::Context(context()),
         Message::Insight(insight()),
         Message::Answer(Answer {
             id: "a-1".into(),
@@ -94,11 +98,24 @@ fn every_message_round_trips() {
 }
 
 #[test]
-fn f16_features_and_latents_survive() {
+fn features_and_latents_survive() {
     let f = features();
     let back = f.tokens.decode().unwrap();
     assert_eq!(back.len(), 65 * 64);
-    assert!((back[100] - (1.0f32).sin()).abs() < 1e-3);
+    let values: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
+    for (row, (got, want)) in back.chunks(64).zip(values.chunks(64)).enumerate() {
+        let (lo, hi) = want.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let half_step = (hi - lo) / 510.0;
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() <= half_step * 1.001 + 1e-7, "row {row}: {g} for {w}, half a step is {half_step}");
+        }
+        assert!(got.iter().any(|&g| g == lo) && got.iter().any(|g| (g - hi).abs() <= 1e-6), "row {row} keeps its extremes");
+    }
+    // One byte per value: well under the two of f16.
+    let f16 = F16Tensor::encode(&[65, 64], &values).unwrap();
+    assert!(f.tokens.codes_zstd.len() + 8 * 65 < f16.zstd.len(), "{} + header against {}", f.tokens.codes_zstd.len(), f16.zstd.len());
+    let constant = Q8Rows::encode(&[2, 3], &[1.5; 6]).unwrap();
+    assert_eq!(constant.decode().unwrap(), vec![1.5; 6]);
     let p = insight();
     let q8 = p.latent_bytes().unwrap();
     assert_eq!(q8.len(), 6272);
@@ -124,7 +141,8 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
     }
     let mut v2 = good.clone();
     v2[0] = 2;
-    assert!(matches!(decode(&v2), Err(Error::Version { got: 2, expected: 1 })));
+    v2[0] = 1;
+    assert!(matches!(decode(&v2), Err(Error::Version { got: 1, expected: 2 })));
     assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
 }
 
@@ -137,10 +155,14 @@ fn a_zstd_bomb_is_refused_without_allocating_it() {
     let bytes = encode(&Message::Insight(p)).unwrap();
     let Message::Insight(p) = decode(&bytes).unwrap() else { panic!() };
     assert!(matches!(p.latent_bytes(), Err(Error::Compression(_))));
-    let t = F16Tensor { shape: vec![65, 64], zstd: frame };
+    let t = F16Tensor { shape: vec![65, 64], zstd: frame.clone() };
     assert!(t.decode().is_err());
     let t = F16Tensor { shape: vec![u32::MAX, u32::MAX], zstd: vec![] };
     assert!(matches!(t.decode(), Err(Error::TooLarge { .. })));
+    let q = Q8Rows { shape: vec![65, 64], offsets: vec![0.0; 65], steps: vec![1.0; 65], codes_zstd: frame };
+    assert!(q.decode().is_err());
+    let q = Q8Rows { shape: vec![u32::MAX, u32::MAX], offsets: vec![], steps: vec![], codes_zstd: vec![] };
+    assert!(matches!(q.decode(), Err(Error::TooLarge { .. })));
 }
 
 #[test]
@@ -155,8 +177,20 @@ fn bad_content_is_refused() {
     assert!(decode(&encode(&Message::Intent(nan)).unwrap()).is_err());
     let big_preview = InsightPacket { preview_jpeg: Some(vec![0; MAX_PREVIEW_BYTES + 1]), ..insight() };
     assert!(matches!(decode(&encode(&Message::Insight(big_preview)).unwrap()), Err(Error::TooLarge { what: "preview", .. })));
-    let bad_shape = InsightPacket { features: ContextFeatures { pooled: F16Tensor::encode(&[2, 2], &[0.0; 4]).unwrap(), ..features() }, ..insight() };
+    let bad_shape = InsightPacket { features: ContextFeatures { pooled: Q8Rows::encode(&[2, 2], &[0.0; 4]).unwrap(), ..features() }, ..insight() };
     assert!(matches!(decode(&encode(&Message::Insight(bad_shape)).unwrap()), Err(Error::Shape(_))));
+    let mut short = features();
+    short.tokens.steps.pop();
+    let bad_rows = InsightPacket { features: short, ..insight() };
+    assert!(matches!(decode(&encode(&Message::Insight(bad_rows)).unwrap()), Err(Error::Shape(_))));
+    let mut nan = features();
+    nan.tokens.offsets[3] = f32::NAN;
+    assert!(matches!(decode(&encode(&Message::Insight(InsightPacket { features: nan, ..insight() })).unwrap()), Err(Error::Content(_))));
+    let mut negative = features();
+    negative.pooled.steps[0] = -1.0;
+    assert!(matches!(decode(&encode(&Message::Context(ContextPacket { features: negative, ..context() })).unwrap()), Err(Error::Content(_))));
+    assert!(Q8Rows::encode(&[3], &[1.0, 2.0]).is_err());
+    assert!(Q8Rows::encode(&[2], &[1.0, f32::INFINITY]).is_err());
     let runs = MaskRle { width: 4, height: 4, runs: vec![3, 3] };
     assert!(runs.decode().is_err());
     assert!(F16Tensor::encode(&[3], &[1.0, 2.0]).is_err());

@@ -31,6 +31,9 @@ enum InsightHead {
     /// A linear layer on each pixel of the decoder's frame features
     /// (`MaskDecoderConfig::frame_channels`), so they hold every subject the prompts can ask for.
     FrameFeatures(candle_nn::Linear),
+    /// The decoder's frame features are themselves the subject maps
+    /// (`MaskDecoderConfig::frame_select`): the loss reads them directly.
+    Subjects,
 }
 
 impl AuxHeads {
@@ -39,6 +42,12 @@ impl AuxHeads {
         let vb = vb.pp("aux");
         let d = cfg.image.out_chans;
         let insight = match cfg.decoder.frame_channels {
+            _ if cfg.decoder.frame_select => {
+                if cfg.decoder.frame_channels != DENSE_CHANNELS {
+                    candle_core::bail!("frame_select draws one map per subject: frame_channels must be {DENSE_CHANNELS}, not {}", cfg.decoder.frame_channels);
+                }
+                InsightHead::Subjects
+            }
             0 => InsightHead::Embedding {
                 fc1: candle_nn::linear(d, 2 * d, vb.pp("insight_fc1"))?,
                 fc2: candle_nn::linear(2 * d, DENSE_CHANNELS * DENSE_SUB * DENSE_SUB, vb.pp("insight_fc2"))?,
@@ -80,11 +89,10 @@ impl AuxHeads {
                 logits.permute((0, 3, 1, 4, 2, 5))?.reshape((b, c, g * s, g * s))
             }
             (InsightHead::FrameFeatures(head), Some(features)) => {
-                // Features are in the upscaling's order: (y, x, i1, j1, i2, j2) with 4 = 2 x 2 per side.
                 let logits = features.broadcast_matmul(&head.weight().t()?)?.broadcast_add(head.bias().expect("linear has a bias"))?;
-                let logits = logits.transpose(1, 2)?.contiguous()?.reshape((b * c * g, g, 2, 2, 2, 2))?;
-                logits.permute((0, 2, 4, 1, 3, 5))?.reshape((b, c, g * s, g * s))
+                upscaling_to_raster(&logits, b, c, g)
             }
+            (InsightHead::Subjects, Some(features)) => upscaling_to_raster(features, b, c, g),
             _ => candle_core::bail!("the dense head reads frame features exactly when the decoder makes them"),
         }
     }
@@ -100,6 +108,13 @@ impl AuxHeads {
     }
 }
 
+/// `[B, 16 g^2, C]` in the decoder's upscaling order (y, x, i1, j1, i2, j2; 4 = 2 x 2 per side)
+/// to raster maps `[B, C, 4g, 4g]`.
+fn upscaling_to_raster(logits: &Tensor, b: usize, c: usize, g: usize) -> candle_core::Result<Tensor> {
+    let logits = logits.transpose(1, 2)?.contiguous()?.reshape((b * c * g, g, 2, 2, 2, 2))?;
+    logits.permute((0, 2, 4, 1, 3, 5))?.reshape((b, c, g * DENSE_SUB, g * DENSE_SUB))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,9 +127,10 @@ mod tests {
     #[test]
     fn a_token_draws_only_its_own_block_of_dense_labels() {
         let dev = Device::Cpu;
-        for frame_channels in [0, 4] {
+        for (frame_channels, frame_select) in [(0, false), (4, false), (DENSE_CHANNELS, true)] {
             let mut cfg = ModelConfig::avery_tiny();
             cfg.decoder.frame_channels = frame_channels;
+            cfg.decoder.frame_select = frame_select;
             let vars = SeededVarMap::new(3);
             let model = AveryModel::new(&cfg, vars.builder(&dev)).unwrap();
             let aux = AuxHeads::new(&cfg, vars.builder(&dev)).unwrap();

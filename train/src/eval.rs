@@ -2,7 +2,7 @@
 //! model card and, later, the LUT.
 
 use avery_model::metrics::{AnswerMeter, Overlap, SegmentationMeter};
-use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantizedLatent};
+use avery_model::{decode_answers, AveryModel, ContextFeatures};
 use candle_core::{DType, IndexOp, Tensor};
 use flood_synth::{scene_seed, ContextAnswer, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
 use serde::{Deserialize, Serialize};
@@ -35,7 +35,10 @@ pub struct TierScores {
     pub ratio: f64,
     /// Mask quality through this tier's bottleneck.
     pub scores: SegScores,
-    /// Mean bytes of the quantized latent on the wire.
+    /// Quantization levels per channel.
+    #[serde(default)]
+    pub levels: u16,
+    /// Mean bytes of the quantized latent as the packet carries it (Q8 layout, zstd).
     pub latent_bytes_mean: f64,
     /// Largest.
     pub latent_bytes_max: usize,
@@ -121,7 +124,8 @@ fn overlap(m: &[u8], r: &flood_synth::InsightRequest) -> avery_model::Result<Ove
 
 fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConfig]) -> avery_model::Result<SceneScores> {
     let k = model.config().split_block;
-    let ctx = model.context_features(&scene.image)?;
+    // Scored as a worker gets them: through the wire's 8-bit feature codes.
+    let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?).map_err(|e| avery_model::Error::Config(e.to_string()))?;
     let requests = scene.insight_requests();
     let questions = scene.context_questions();
     let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
@@ -152,10 +156,12 @@ fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConf
         out.full.push((r.query.subject.index(), overlap(&m, r)?));
     }
     for t in tiers {
-        let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
+        let bottleneck = model.bottleneck(&t.name)?;
+        let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
+        let sent = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| avery_model::Error::Config(e.to_string()))?.len();
         let embedding = model.insight_tail(&latent, &t.name)?;
         let overlaps = requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?).map(|(r, m)| overlap(&m, r)).collect::<avery_model::Result<_>>()?;
-        out.tiers.push((overlaps, latent.wire_len()));
+        out.tiers.push((overlaps, sent));
     }
     Ok(out)
 }
@@ -206,6 +212,7 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
             .map(|(t, (m, bytes, max, latents))| TierScores {
                 name: t.name.clone(),
                 ratio: t.ratio,
+                levels: t.levels,
                 scores: (&m).into(),
                 latent_bytes_mean: bytes as f64 / latents.max(1) as f64,
                 latent_bytes_max: max,

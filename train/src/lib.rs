@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use avery_model::losses::{answer_loss, mask_loss};
 use avery_model::weights::{self, SeededVarMap};
-use avery_model::{bottleneck_prefix, fake_quantize, AveryModel, ModelConfig};
+use avery_model::{bottleneck_prefix, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
@@ -32,7 +32,7 @@ pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, Tie
 pub use optim::{learning_rate, AdamW};
 pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
-pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
+pub use report::{edge_cost, equal_bytes_baseline, jpeg_within, psnr, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]
@@ -106,6 +106,24 @@ pub struct TrainConfig {
     /// parallel (candle runs most CPU ops on one thread); their gradients are averaged.
     #[serde(default = "one")]
     pub shards: usize,
+    /// Tiers that distill for another number of steps than `distill_steps`, by name.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tier_distill_steps: Vec<(String, u64)>,
+    /// Tiers that fine-tune for another number of steps than `finetune_steps`, by name.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub tier_finetune_steps: Vec<(String, u64)>,
+}
+
+impl TrainConfig {
+    /// Distillation steps of the named tier.
+    pub fn distill_steps_of(&self, tier: &str) -> u64 {
+        self.tier_distill_steps.iter().find(|(n, _)| n == tier).map_or(self.distill_steps, |(_, s)| *s)
+    }
+
+    /// Fine-tuning steps of the named tier.
+    pub fn finetune_steps_of(&self, tier: &str) -> u64 {
+        self.tier_finetune_steps.iter().find(|(n, _)| n == tier).map_or(self.finetune_steps, |(_, s)| *s)
+    }
 }
 
 fn one() -> usize {
@@ -129,6 +147,8 @@ impl Default for TrainConfig {
             eval_scenes: 200,
             per_scene: 1,
             shards: 2,
+            tier_distill_steps: vec![],
+            tier_finetune_steps: vec![],
         }
     }
 }
@@ -265,7 +285,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
             let act = act.detach();
             let teacher = enc.tail(&act, k)?.detach();
-            let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
+            let restored = bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?;
             let student = model.tier_tail(&restored, &cfg.tiers[*t].name)?;
             Ok((mse(&restored, &act)? + mse(&student, &teacher)?)?)
         }
@@ -274,7 +294,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
             let out = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?;
-            let latent = fake_quantize(&bn.encode(&act.detach())?)?.detach();
+            let latent = bn.fake_quantize(&bn.encode(&act.detach())?)?.detach();
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let frame = model.frame_features(&full)?;
             let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense)?;
@@ -424,8 +444,8 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         let name = phase.name(model_cfg);
         let (total, peak) = match phase {
             Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
-            Phase::Distill(_) => (cfg.distill_steps, cfg.lr_bottleneck),
-            Phase::Finetune(_) => (cfg.finetune_steps, cfg.lr_bottleneck * 0.3),
+            Phase::Distill(t) => (cfg.distill_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck),
+            Phase::Finetune(t) => (cfg.finetune_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck * 0.3),
         };
         let trainable = phase_vars(&vars, model_cfg, phase);
         let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;

@@ -25,8 +25,8 @@ pub struct EqualBytesRow {
     pub latent_q8_bytes: f64,
     /// The tier's own masks.
     pub bottleneck: SegScores,
-    /// The frame as a JPEG within the budget (best quality that fits, downscaled when needed),
-    /// decoded on the server and run through the unsplit model.
+    /// The frame as a JPEG within the budget (of the sides and qualities that fit, the best PSNR;
+    /// see [`jpeg_within`]), decoded on the server and run through the unsplit model.
     pub raw_jpeg: SegScores,
     /// Mean JPEG bytes actually used.
     pub jpeg_bytes_mean: f64,
@@ -40,13 +40,33 @@ pub struct EqualBytesRow {
     pub margin_percent: f64,
 }
 
-/// The largest-quality JPEG of `frame` whose size is at most `budget` bytes, trying smaller
-/// sides when even the lowest quality does not fit. Returns the decoded frame at full size.
+/// Sides (px, of the longer edge) the JPEG baseline may downscale the frame to.
+const JPEG_SIDES: [u32; 10] = [128, 112, 96, 80, 64, 56, 48, 32, 24, 16];
+
+/// Peak signal-to-noise ratio of `b` against `a` (same size), in dB.
+pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
+    let n = a.as_raw().len().max(1) as f64;
+    let se: f64 = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
+    if se == 0.0 {
+        return f64::INFINITY;
+    }
+    10.0 * (255.0f64 * 255.0 / (se / n)).log10()
+}
+
+/// The raw-image baseline's best JPEG of `frame` within `budget` bytes: for every side in
+/// [`JPEG_SIDES`] (up to the frame's own) the highest quality that fits, and of those the one
+/// whose decoded frame, scaled back to full size, has the highest PSNR (a rate-distortion
+/// choice that never looks at the model). Returns the decoded frame at full size, its bytes,
+/// quality and side; `None` when nothing fits.
 pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, u8, u32)> {
     let (w, h) = frame.dimensions();
-    let mut side = w.max(h);
-    while side >= 8 {
-        let small = if side == w.max(h) { frame.clone() } else { image::imageops::resize(frame, side * w / w.max(h), side * h / w.max(h), image::imageops::FilterType::Triangle) };
+    let full = w.max(h);
+    let mut best: Option<(f64, (RgbImage, usize, u8, u32))> = None;
+    for side in JPEG_SIDES.iter().map(|&s| s.min(full)).filter(|&s| s >= 8) {
+        if best.as_ref().is_some_and(|(_, b)| b.3 == side) {
+            continue;
+        }
+        let small = if side == full { frame.clone() } else { image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle) };
         for quality in (5..=95u8).rev().step_by(5) {
             let mut out = Vec::new();
             let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
@@ -56,12 +76,15 @@ pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, 
             if out.len() <= budget {
                 let decoded = image::load_from_memory(&out).ok()?.to_rgb8();
                 let back = image::imageops::resize(&decoded, w, h, image::imageops::FilterType::Triangle);
-                return Some((back, out.len(), quality, side));
+                let score = psnr(frame, &back);
+                if best.as_ref().is_none_or(|(b, _)| score > *b) {
+                    best = Some((score, (back, out.len(), quality, side)));
+                }
+                break;
             }
         }
-        side /= 2;
     }
-    None
+    best.map(|(_, b)| b)
 }
 
 fn repeat(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeatures> {
@@ -114,11 +137,14 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             continue;
         }
         let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
-        let ctx = model.context_features(&scene.image)?;
+        // The tiers' features travel in the packet (8-bit codes); the JPEG's are computed on the
+        // server from the decoded frame.
+        let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?).map_err(err)?;
         let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
         let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
-            let latent = QuantizedLatent::quantize(&model.bottleneck(&t.name)?.encode(&act)?)?;
+            let bottleneck = model.bottleneck(&t.name)?;
+            let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
             // The budget is what the protocol sends: the Q8 bytes, zstd-compressed (JPEG is
             // entropy-coded too).
             let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| err(e.to_string()))?.len();
@@ -327,15 +353,20 @@ mod tests {
     #[test]
     fn jpeg_within_respects_the_budget_and_keeps_the_size() {
         let frame = Scene::generate(scene_seed(Split::Val, 0, 0), &SceneConfig { width: 128, height: 128 }).image;
-        let mut last = usize::MAX;
+        let mut last = f64::INFINITY;
+        let mut sides = vec![];
         for budget in [20_000, 6000, 2500, 1200, 900] {
             let (img, bytes, quality, side) = jpeg_within(&frame, budget).expect("some JPEG fits");
             assert!(bytes <= budget, "{bytes} > {budget}");
             assert_eq!(img.dimensions(), (128, 128));
-            assert!(bytes <= last);
+            let quality_db = psnr(&frame, &img);
+            assert!(quality_db <= last + 1e-9, "a smaller budget gave a better frame: {quality_db} dB after {last} dB");
             assert!((5..=95).contains(&quality) && side <= 128);
-            last = bytes;
+            last = quality_db;
+            sides.push(side);
         }
+        assert_eq!(sides[0], 128, "a generous budget keeps the full frame");
+        assert!(sides.last() < Some(&128), "a tight budget downscales: {sides:?}");
         assert!(jpeg_within(&frame, 10).is_none(), "nothing fits in 10 bytes");
     }
 }
