@@ -126,7 +126,7 @@ The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches,
 per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner (the frame's
 tokens a prefix that never sees the prompt, as in LISA's causal LLM) with a counting
 readout, SAM-style mask decoder (16 upscaled channels), and one learned bottleneck per tier
-(r = 0.25 / 0.10 / 0.05), each with its own copy of the first tail block. Shipped as f16
+(r = 0.25 / 0.10 / 0.05, its codes at the tier's own number of levels), each with its own copy of the first tail block. Shipped as f16
 safetensors (`avery-tiny.safetensors`). Every number below was produced by the commands shown
 (this file is written by `scripts/update-card.py` from the run's `train-report.json`) and is
 re-checked by `cargo test -p avery-train --test shipped` and `avery lut verify`.
