@@ -5,6 +5,19 @@ use serde::{Deserialize, Serialize};
 
 use crate::Error;
 
+/// Elements of `shape`, or an error past [`crate::MAX_TENSOR_ELEMENTS`] (checked as it multiplies,
+/// so a hostile shape cannot overflow).
+fn elements(shape: &[u32]) -> Result<usize, Error> {
+    let mut n: usize = 1;
+    for &d in shape {
+        n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
+            what: "tensor",
+            limit: crate::MAX_TENSOR_ELEMENTS,
+        })?;
+    }
+    Ok(n)
+}
+
 /// A small f32 tensor sent as little-endian f16, zstd-compressed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct F16Tensor {
@@ -31,14 +44,7 @@ impl F16Tensor {
 
     /// Elements the shape implies, or an error if it overflows the cap.
     pub fn len(&self) -> Result<usize, Error> {
-        let mut n: usize = 1;
-        for &d in &self.shape {
-            n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
-                what: "tensor",
-                limit: crate::MAX_TENSOR_ELEMENTS,
-            })?;
-        }
-        Ok(n)
+        elements(&self.shape)
     }
 
     /// Whether the tensor has no elements.
@@ -96,14 +102,7 @@ impl Q8Rows {
 
     /// Elements the shape implies, or an error if it overflows the cap.
     pub fn len(&self) -> Result<usize, Error> {
-        let mut n: usize = 1;
-        for &d in &self.shape {
-            n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
-                what: "tensor",
-                limit: crate::MAX_TENSOR_ELEMENTS,
-            })?;
-        }
-        Ok(n)
+        elements(&self.shape)
     }
 
     /// Whether the tensor has no elements.

@@ -1,71 +1,26 @@
 //! How many quantization levels does each tier need? On the shipped weights, quantizes every
-//! tier's latent to L levels per channel (min-max, or clipped at the given percentile), sends it
-//! as the protocol would (Q8 layout, zstd) and scores the masks; then the raw frame as a JPEG in
-//! the same bytes through the unsplit model. Inference only: the bottlenecks were trained with the
-//! 8-bit quantizer in the loop.
+//! tier's latent to L levels per channel (min-max, as the drone does), sends it as the protocol
+//! would (Q8 layout, zstd) and scores the masks; then the raw frame as a JPEG in the same bytes
+//! through the unsplit model. Inference only: whatever levels the bottlenecks were trained with.
 //!
-//! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...] [clip=P]`
+//! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...]`
 use avery_model::metrics::SegmentationMeter;
-use avery_model::{AveryModel, ContextFeatures, ModelConfig, QuantizedLatent};
-use avery_train::{jpeg_within, SegScores};
-use candle_core::{DType, Device, IndexOp, Tensor};
+use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
+use avery_train::{frame_masks as masks, jpeg_within, repeat_features as repeat, SegScores};
+use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
-
-fn repeat(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeatures> {
-    let rep = |t: &Tensor| -> candle_core::Result<Tensor> {
-        let mut dims = t.dims().to_vec();
-        dims[0] = n;
-        t.broadcast_as(dims)?.contiguous()
-    };
-    Ok(ContextFeatures { pooled: rep(&ctx.pooled)?, tokens: rep(&ctx.tokens)? })
-}
-
-fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> anyhow::Result<Vec<Vec<u8>>> {
-    let n = seg.dim(0)?;
-    let mut dims = embedding.dims().to_vec();
-    dims[0] = n;
-    let (logits, _) = model.mask_logits(&embedding.broadcast_as(dims)?.contiguous()?, seg)?;
-    let bin = logits.gt(0.0)?.to_dtype(DType::U8)?;
-    (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
-}
-
-fn quantize(latent: &Tensor, levels: usize, clip: f64) -> anyhow::Result<QuantizedLatent> {
-    let (_, c, h, w) = latent.dims4()?;
-    let values: Vec<f32> = latent.flatten_all()?.to_vec1()?;
-    let plane = h * w;
-    let top = (levels - 1) as f32;
-    let (mut scales, mut zero_points, mut codes) = (vec![], vec![], vec![]);
-    for ch in values.chunks_exact(plane) {
-        let (lo, hi) = if clip < 100.0 {
-            let mut s = ch.to_vec();
-            s.sort_by(|a, b| a.total_cmp(b));
-            let k = ((1.0 - clip / 100.0) * plane as f64).round() as usize;
-            (s[k.min(plane - 1)], s[(plane - 1).saturating_sub(k)])
-        } else {
-            ch.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)))
-        };
-        let (lo, hi) = (lo.min(0.0), hi.max(0.0));
-        let scale = if hi > lo { (hi - lo) / top } else { 1.0 };
-        let zp = (-lo / scale).round().clamp(0.0, top);
-        scales.push(scale);
-        zero_points.push(zp as u8);
-        codes.extend(ch.iter().map(|&v| ((v / scale).round() + zp).clamp(0.0, top) as u8));
-    }
-    Ok(QuantizedLatent { channels: c, height: h, width: w, scales, zero_points, codes })
-}
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let scenes: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(100);
-    let levels: Vec<usize> = args.get(2).map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect()).unwrap_or_else(|| vec![256, 64, 32, 16]);
-    let clip: f64 = args.iter().find_map(|a| a.strip_prefix("clip=")).and_then(|s| s.parse().ok()).unwrap_or(100.0);
+    let levels: Vec<u16> = args.get(2).map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect()).unwrap_or_else(|| vec![256, 64, 32, 16]);
     let dev = Device::Cpu;
     let cfg = ModelConfig::avery_tiny();
     let model = AveryModel::load(&cfg, &["model/weights/avery-tiny.safetensors".into()], &dev)?;
     let k = cfg.split_block;
     let s = cfg.image.img_size as u32;
     // (tier, levels) -> (meter, bytes, n); and the JPEG at the same bytes.
-    let mut rows: Vec<(String, usize, SegmentationMeter, SegmentationMeter, f64, f64, f64, usize)> = vec![];
+    let mut rows: Vec<(String, u16, SegmentationMeter, SegmentationMeter, f64, f64, f64, usize)> = vec![];
     for t in &cfg.tiers {
         for &l in &levels {
             rows.push((t.name.clone(), l, SegmentationMeter::new(), SegmentationMeter::new(), 0.0, 0.0, 0.0, 0));
@@ -79,7 +34,7 @@ fn main() -> anyhow::Result<()> {
             continue;
         }
         let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
-        let ctx = model.context_features(&scene.image)?;
+        let ctx = avery_packets::features_as_sent(&model, &model.context_features(&scene.image)?)?;
         let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
         let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
         let emb = model.image_encoder().tail(&act, k)?;
@@ -89,7 +44,7 @@ fn main() -> anyhow::Result<()> {
         let mut jpeg_cache: std::collections::HashMap<usize, Vec<Vec<u8>>> = Default::default();
         for row in rows.iter_mut() {
             let latent = model.bottleneck(&row.0)?.encode(&act)?;
-            let q = quantize(&latent, row.1, clip)?;
+            let q = QuantizedLatent::quantize_levels(&latent, row.1)?;
             let bytes = avery_protocol::InsightPacket::compress_latent(&q.to_bytes())?.len();
             let embedding = model.insight_tail(&q, &row.0)?;
             for (r, m) in requests.iter().zip(masks(&model, &embedding, &out.seg_embedding)?) {
@@ -122,7 +77,7 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let u: SegScores = (&unsplit).into();
-    println!("unsplit avg_iou {:.4} (val 0..{scenes}, clip {clip})", u.avg_iou);
+    println!("unsplit avg_iou {:.4} (val 0..{scenes})", u.avg_iou);
     println!("tier levels bytes avg_iou loss jpeg_bytes jpeg_avg_iou margin% no_jpeg_fits");
     for (name, l, m, j, b, jb, n, none) in &rows {
         let (m, j): (SegScores, SegScores) = (m.into(), j.into());

@@ -87,7 +87,8 @@ pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, 
     best.map(|(_, b)| b)
 }
 
-fn repeat(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeatures> {
+/// One frame's features repeated for `n` prompts (a batch of `n`).
+pub fn repeat_features(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeatures> {
     let rep = |t: &Tensor| -> candle_core::Result<Tensor> {
         let mut dims = t.dims().to_vec();
         dims[0] = n;
@@ -96,7 +97,8 @@ fn repeat(ctx: &ContextFeatures, n: usize) -> candle_core::Result<ContextFeature
     Ok(ContextFeatures { pooled: rep(&ctx.pooled)?, tokens: rep(&ctx.tokens)? })
 }
 
-fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
+/// Binary masks (`logits > 0`, flattened) of one frame's embedding for each `<SEG>` row.
+pub fn frame_masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
     let n = seg.dim(0)?;
     let mut dims = embedding.dims().to_vec();
     dims[0] = n;
@@ -140,7 +142,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         // The tiers' features travel in the packet (8-bit codes); the JPEG's are computed on the
         // server from the decoded frame.
         let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?).map_err(err)?;
-        let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
+        let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
         let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
             let bottleneck = model.bottleneck(&t.name)?;
@@ -150,17 +152,17 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| err(e.to_string()))?.len();
             a.q8_bytes += latent.wire_len() as f64;
             let embedding = model.insight_tail(&latent, &t.name)?;
-            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+            for (r, m) in requests.iter().zip(frame_masks(model, &embedding, &out.seg_embedding)?) {
                 a.tier.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
             // The raw frame in the same bytes; the server has only the JPEG, so both encoders
             // (Insight and Context) see the decoded frame.
             let (frame, jpeg_bytes, quality, side) = jpeg_within(&scene.image, bytes).ok_or_else(|| err(format!("no JPEG fits in {bytes} bytes")))?;
             let jctx = model.context_features(&frame)?;
-            let jout = model.reason(&prompts, &repeat(&jctx, prompts.len())?)?;
+            let jout = model.reason(&prompts, &repeat_features(&jctx, prompts.len())?)?;
             let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
             let jemb = model.image_encoder().tail(&jact, k)?;
-            for (r, m) in requests.iter().zip(masks(model, &jemb, &jout.seg_embedding)?) {
+            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &jout.seg_embedding)?) {
                 a.jpeg.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
             a.latent_bytes += bytes as f64;
@@ -327,8 +329,8 @@ pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, se
             let embedding = enc.tail(&bn.decode(&latent.dequantize(&dev)?)?, k)?;
             let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
             let ctx = model.context_features(frame)?;
-            let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
-            for (r, m) in requests.iter().zip(masks(model, &embedding, &out.seg_embedding)?) {
+            let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
+            for (r, m) in requests.iter().zip(frame_masks(model, &embedding, &out.seg_embedding)?) {
                 meter.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
         }
