@@ -101,7 +101,7 @@ for t in e["tiers"]:
 def steps_note(key, default):
     """Per-tier step counts that differ from the default, as text."""
     extra = cfg.get(key) or []
-    return "".join(f" ({n} for {name.replace('_', ' ')})" for name, n in extra)
+    return f" ({', '.join(f'{n} for {name.replace(chr(95), chr(32))}' for name, n in extra)})" if extra else ""
 hist_rows = [
     f"| {h['version']} | {h['train_seconds'] / 60:.0f} min | {h['avg_iou']:.4f} | "
     + " / ".join(f"{x:.4f}" for x in h["tiers_avg_iou"])
