@@ -118,6 +118,8 @@ over = [f"{name} loses {loss:.1f}" for name, loss in tier_losses if loss > 5.0]
 if over:
     status += " Tiers over the 5-point loss limit against uncompressed: " + ", ".join(over) + " points."
 
+if total_seconds > 3600:
+    status += f" The run took {total_seconds / 60:.1f} min here, over the issue's 60 (see the command below)."
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
