@@ -65,6 +65,7 @@ if old.get("eval"):
         "avg_iou": old["eval"]["uncompressed"]["avg_iou"],
         "tiers_avg_iou": [t["scores"]["avg_iou"] for t in old["eval"]["tiers"]],
         "answer_accuracy": old["eval"]["answer_accuracy"],
+        "reproductions": old.get("reproductions", []),
     })
 
 card = {
@@ -78,6 +79,7 @@ card = {
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
     },
     "command": cmd,
+    "train_cpu": rep.get("cpu", ""),
     "train_config": cfg,
     "train_seconds": total_seconds,
     "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds, "prior_note": prior_note},
@@ -151,7 +153,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
   everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.
 
-Command ({total_seconds / 60:.1f} min on this 2-core machine{timing_note}):
+Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] + ')') if rep.get('cpu') else ''}{timing_note}):
 
 ```
 {cmd}

@@ -50,6 +50,22 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// One training phase's step (forward + backward, batch 8 in 2 shards, 6 requests per scene)
+    /// with the frozen weights as variables against the phase's view in which they are detached
+    /// (what `avery train` uses), on seeded random weights; also checks both give the same loss
+    /// and gradients.
+    TrainPhase {
+        /// Phase index: 0 stage 0, then distillation and fine-tuning of each tier (1 and 2 for
+        /// high accuracy, 3 and 4 balanced, 5 and 6 high throughput).
+        #[arg(long, default_value_t = 5)]
+        phase: usize,
+        /// Timed repeats per side.
+        #[arg(long, default_value_t = 9)]
+        repeats: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Server-Sent Events the dashboard sustains with a simulated fleet streaming telemetry.
     Dashboard {
         /// Simulated drones.
@@ -144,6 +160,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
         BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
+        BenchCommand::TrainPhase { phase, repeats, json } => bench_train_phase(phase, repeats, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -284,6 +301,29 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
             base.batch,
             one / many
         );
+    }
+    Ok(())
+}
+
+fn bench_train_phase(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+    if repeats == 0 {
+        anyhow::bail!("--repeats must be at least 1");
+    }
+    let cfg = avery_train::TrainConfig { per_scene: 6, shards: 2, ..avery_train::TrainConfig::default() };
+    let [full, view] = avery_train::time_phase_views(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
+    let (full, view) = (median(full), median(view));
+    if json {
+        println!("{}", serde_json::json!({
+            "benchmark": "train-phase",
+            "note": "forward + backward of one step, batch 8 in 2 shards; medians of interleaved repeats on this machine's CPU",
+            "phase": phase,
+            "all_variables_seconds": full,
+            "frozen_view_seconds": view,
+            "speedup": full / view,
+            "repeats": repeats,
+        }));
+    } else {
+        println!("phase {phase} step: all weights variables {full:.3}s, frozen ones detached {view:.3}s, speedup {:.2}x ({repeats} repeats)", full / view);
     }
     Ok(())
 }

@@ -83,6 +83,20 @@ impl SeededVarMap {
         let tensors = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
         Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
     }
+
+    /// A builder over the variables created so far in which only the names `trainable` accepts
+    /// are `Var`s; every other weight is a detached view of the same storage. candle's backward
+    /// pass computes a gradient for every variable in the graph, so a training phase that
+    /// freezes most of the model builds it over this and skips the frozen weights' gradients
+    /// (the values, and so the loss and the trainable gradients, are the same).
+    pub fn partly_frozen(&self, device: &Device, trainable: impl Fn(&str) -> bool) -> Result<VarBuilder<'static>> {
+        let data = self.map.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
+        let tensors = data
+            .iter()
+            .map(|(k, v)| (k.clone(), if trainable(k) { v.as_tensor().clone() } else { v.as_tensor().detach() }))
+            .collect();
+        Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
+    }
 }
 
 /// Builds `T` with seeded random weights that do not track gradients (benchmarks, plumbing

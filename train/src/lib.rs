@@ -57,6 +57,22 @@ pub enum Error {
     /// A bounded run stopped before the end (resume it to finish).
     #[error("training stopped before the end; run it again to resume")]
     Stopped,
+    /// A phase index past the run's phases.
+    #[error("phase {phase} does not exist: the run has {phases} (0 is stage 0, then each tier's distillation and fine-tuning)")]
+    NoPhase {
+        /// The index asked for.
+        phase: usize,
+        /// How many there are.
+        phases: usize,
+    },
+    /// A phase's partly frozen view computed something the full model did not.
+    #[error("the frozen view of phase {phase} disagrees with the full model: {what}")]
+    ViewMismatch {
+        /// The phase.
+        phase: usize,
+        /// What differed.
+        what: String,
+    },
     /// The loss stopped being a number.
     #[error("loss became {loss} at phase {phase} step {step}: lower the learning rate")]
     Diverged {
@@ -203,6 +219,22 @@ pub struct TrainReport {
     pub seconds: f64,
     /// Mean loss of the last 50 steps of each phase.
     pub final_losses: Vec<(String, f32)>,
+    /// The CPU this invocation ran on ([`cpu_description`]); empty in reports written before it.
+    #[serde(default)]
+    pub cpu: String,
+}
+
+/// The CPU's model name, core count and the SIMD features kernels choose by, e.g. "AMD EPYC (2
+/// cores; avx2 fma)". The same program can round differently on another CPU, and a training run
+/// then follows another trajectory, so a run's report says where it ran.
+pub fn cpu_description() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string());
+    let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    let flags = field("flags").unwrap_or_default();
+    let simd: Vec<&str> = flags.split_whitespace().filter(|f| ["avx2", "fma", "avx512f"].contains(f)).collect();
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    format!("{model} ({cores} cores; {})", if simd.is_empty() { "no avx2, fma or avx512f".to_string() } else { simd.join(" ") })
 }
 
 fn io<T>(path: &Path, r: std::io::Result<T>) -> Result<T> {
@@ -228,6 +260,15 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
             vars_where(vars, |k| k.starts_with(&p))
         }
     }
+}
+
+/// The model and auxiliary heads of one phase: its trainable weights are the run's variables and
+/// every other weight a detached view of them, so the backward pass skips the frozen weights'
+/// gradients (most of stage 1's backward work otherwise). Built after the phase's initialisation.
+fn phase_view(vars: &SeededVarMap, model_cfg: &ModelConfig, trainable: &[(String, Var)], device: &Device) -> Result<(AveryModel, AuxHeads)> {
+    let names: std::collections::HashSet<&str> = trainable.iter().map(|(k, _)| k.as_str()).collect();
+    let view = vars.partly_frozen(device, |k| names.contains(k))?;
+    Ok((AveryModel::new(model_cfg, view.clone())?, AuxHeads::new(model_cfg, view)?))
 }
 
 /// Starts a tier's own tail blocks (`<prefix>decoder.block.*`, `.block1.*`, ...) as copies of
@@ -378,6 +419,50 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
     Ok(seconds)
 }
 
+/// Seconds of one forward + backward pass (no optimiser step) of phase `phase` (an index into the
+/// run's phases: 0 stage 0, then distillation and fine-tuning of each tier), built over the
+/// run's variables (`[0]`) and over the phase's view with its frozen weights detached (`[1]`),
+/// `repeats` times, interleaved. Also checks that both give the same loss and gradients.
+pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize) -> Result<[Vec<f64>; 2]> {
+    let device = Device::Cpu;
+    let vars = SeededVarMap::new(0);
+    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
+    let all = phases(model_cfg);
+    let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
+    let trainable = phase_vars(&vars, model_cfg, which);
+    let (view, view_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+    let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
+    for r in 0..=repeats as u64 {
+        let t = Instant::now();
+        let (a, ga) = sharded_step(&model, &aux, which, &trainable, model_cfg, cfg, r, &device)?;
+        let ta = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let (b, gb) = sharded_step(&view, &view_aux, which, &trainable, model_cfg, cfg, r, &device)?;
+        let tb = t.elapsed().as_secs_f64();
+        if a != b {
+            return Err(Error::ViewMismatch { phase, what: format!("loss {b} against {a}") });
+        }
+        for (name, var) in &trainable {
+            let (x, y) = (ga.get(var.as_tensor()), gb.get(var.as_tensor()));
+            let same = match (x, y) {
+                (Some(x), Some(y)) => (x - y)?.abs()?.max_all()?.to_scalar::<f32>()? == 0.0,
+                (None, None) => true,
+                _ => false,
+            };
+            if !same {
+                return Err(Error::ViewMismatch { phase, what: format!("the gradient of {name}") });
+            }
+        }
+        // The first pass of each is untimed: first-touch allocations and thread start-up.
+        if r > 0 {
+            seconds[0].push(ta);
+            seconds[1].push(tb);
+        }
+    }
+    Ok(seconds)
+}
+
 /// IoU of thresholded predictions per sample (the decoder's IoU head learns to predict it).
 fn soft_iou(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<Tensor> {
     let pred = (logits.gt(0.0)?.to_dtype(DType::F32)? * valid)?.flatten_from(1)?;
@@ -421,7 +506,9 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     let device = Device::Cpu;
     let vars = SeededVarMap::new(cfg.seed);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
-    let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
+    // Creates the auxiliary heads' variables, which the checkpoint holds; each phase trains
+    // through its own view of them.
+    AuxHeads::new(model_cfg, vars.builder(&device))?;
     let state_path = dir.join("state.json");
     let ckpt_path = dir.join("checkpoint.safetensors");
     let optim_path = dir.join("optimizer.safetensors");
@@ -462,6 +549,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             let copied = copy_tail_block(vars.varmap(), &prefix, model_cfg.split_block)?;
             tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
         }
+        let (phase_model, phase_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);
         while state.step < total {
@@ -473,7 +561,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             }
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
-            let (value, grads) = sharded_step(&model, &aux, phase, &trainable, model_cfg, cfg, global, &device)?;
+            let (value, grads) = sharded_step(&phase_model, &phase_aux, phase, &trainable, model_cfg, cfg, global, &device)?;
             if !value.is_finite() {
                 return Err(Error::Diverged { phase: name, step: state.step, loss: value });
             }
@@ -505,7 +593,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             (n, tail.iter().sum::<f32>() / tail.len().max(1) as f32)
         })
         .collect();
-    let report = TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses };
+    let report = TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses, cpu: cpu_description() };
     let report_path = dir.join("train-report.json");
     io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
     Ok(Some(report))
@@ -548,6 +636,32 @@ mod tests {
             // ...and once copied they compute exactly the shared tail.
             assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6, "{owned} owned blocks");
         }
+    }
+
+    /// Stage 1's view: the same loss and trainable gradients as the model over variables, and no
+    /// gradient at all for the frozen weights (the work it saves).
+    #[test]
+    fn a_phase_view_computes_no_gradient_for_frozen_weights() {
+        let model_cfg = ModelConfig::avery_tiny();
+        let cfg = TrainConfig { batch: 1, shards: 1, per_scene: 1, train_scenes: 16, ..TrainConfig::default() };
+        for phase in [1, 2] {
+            let [full, view] = time_phase_views(&model_cfg, &cfg, phase, 1).unwrap();
+            assert_eq!((full.len(), view.len()), (1, 1));
+        }
+        let device = Device::Cpu;
+        let vars = SeededVarMap::new(0);
+        AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
+        AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        let phase = Phase::Distill(0);
+        let trainable = phase_vars(&vars, &model_cfg, &phase);
+        let (view, aux) = phase_view(&vars, &model_cfg, &trainable, &device).unwrap();
+        let (_, grads) = sharded_step(&view, &aux, &phase, &trainable, &model_cfg, &cfg, 0, &device).unwrap();
+        let frozen = vars_where(&vars, |k| k.starts_with("image_encoder.blocks.2."));
+        assert!(!frozen.is_empty());
+        for (name, var) in &frozen {
+            assert!(grads.get(var.as_tensor()).is_none(), "{name} got a gradient");
+        }
+        assert!(trainable.iter().any(|(_, v)| grads.get(v.as_tensor()).is_some()));
     }
 
     #[test]
