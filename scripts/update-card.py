@@ -75,7 +75,7 @@ card = {
     "status": ("meets" if met else "below") + f" the issue's targets (Average IoU >= {target_iou}, answer accuracy >= {target_answers})",
     "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
     "recipe": {
-        "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine",
+        "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
     },
     "command": cmd,
@@ -122,6 +122,7 @@ if over:
 
 if total_seconds > 3600:
     status += f" The run took {total_seconds / 60:.1f} min here, over the issue's 60 (see the command below)."
+ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
@@ -145,7 +146,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
 - Stage 0 ({cfg['stage0_steps']} steps, batch {cfg['batch']} in {cfg.get('shards', 1)} parallel shard(s) whose gradients are averaged, up to {cfg.get('per_scene', 1)} requests and questions per scene): everything but
   the bottlenecks; LISA's mask loss (2*BCE + 0.5*Dice, stable BCE), the answer-head loss, an IoU-head
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
-  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine.
+  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine{ema_note}.
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
   kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,

@@ -55,6 +55,10 @@ pub struct TrainArgs {
     /// A tier that fine-tunes for another number of steps, as `NAME=STEPS` (repeatable).
     #[arg(long, value_parser = tier_steps, value_name = "TIER=STEPS")]
     tier_finetune_steps: Vec<(String, u64)>,
+    /// Decay of a moving average of stage 0's weights that replaces them when stage 0 ends, e.g.
+    /// 0.998 (about the last 500 steps); 0 keeps the last step's weights.
+    #[arg(long, default_value_t = TrainConfig::default().ema)]
+    ema: f64,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -108,6 +112,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.batch == 0 || args.per_scene == 0 || args.shards == 0 {
         anyhow::bail!("--batch, --per-scene and --shards must be at least 1");
     }
+    if !(0.0..1.0).contains(&args.ema) {
+        anyhow::bail!("--ema must be in [0, 1), not {}", args.ema);
+    }
     if args.batch % args.shards != 0 {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
@@ -124,6 +131,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         shards: args.shards,
         tier_distill_steps: args.tier_distill_steps,
         tier_finetune_steps: args.tier_finetune_steps,
+        ema: args.ema,
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

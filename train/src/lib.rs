@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 pub use aux::{AuxHeads, AUX_PREFIX};
 pub use batch::{train_batch, Batch};
 pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
-pub use optim::{learning_rate, AdamW};
+pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
 pub use report::{edge_cost, equal_bytes_baseline, frame_masks, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
@@ -128,6 +128,11 @@ pub struct TrainConfig {
     /// Tiers that fine-tune for another number of steps than `finetune_steps`, by name.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tier_finetune_steps: Vec<(String, u64)>,
+    /// Decay of an exponential moving average of stage 0's weights, which replace the last
+    /// step's when stage 0 ends (0: no average). The last step's are kept as
+    /// `stage0-last.safetensors` in the run folder.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ema: f64,
 }
 
 impl TrainConfig {
@@ -144,6 +149,10 @@ impl TrainConfig {
 
 fn one() -> usize {
     1
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for TrainConfig {
@@ -165,6 +174,7 @@ impl Default for TrainConfig {
             shards: 2,
             tier_distill_steps: vec![],
             tier_finetune_steps: vec![],
+            ema: 0.0,
         }
     }
 }
@@ -536,9 +546,16 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         };
         let trainable = phase_vars(&vars, model_cfg, phase);
         let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;
+        let mut ema = match phase {
+            Phase::Stage0 if cfg.ema > 0.0 => Some(Ema::new(trainable.clone(), cfg.ema)?),
+            _ => None,
+        };
         if state.step > 0 && optim_path.exists() {
             let saved = candle_core::safetensors::load(&optim_path, &device)?;
             opt.load_state(&saved, state.optimizer_t);
+            if let Some(ema) = ema.as_mut() {
+                ema.load_state(&saved);
+            }
         }
         if let (Phase::Distill(t), 0) = (phase, state.step) {
             // A fresh bottleneck starts as the PCA projection (not on resume: the checkpoint has it).
@@ -555,7 +572,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         while state.step < total {
             if budget == 0 {
                 state.optimizer_t = opt.t;
-                checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+                checkpoint(&vars, &opt, ema.as_ref(), &state, &ckpt_path, &optim_path, &state_path)?;
                 progress.finish_phase();
                 return Ok(None);
             }
@@ -567,18 +584,30 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             }
             opt.step(&grads, learning_rate(state.step, total, warmup, peak), 1.0)?;
             state.step += 1;
+            if let Some(ema) = ema.as_mut() {
+                ema.update(state.step)?;
+            }
             state.losses.push((name.clone(), state.step, value));
             progress.step(value);
             if state.step % cfg.checkpoint_every == 0 || state.step == total {
                 state.optimizer_t = opt.t;
-                checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+                checkpoint(&vars, &opt, ema.as_ref(), &state, &ckpt_path, &optim_path, &state_path)?;
             }
         }
         progress.finish_phase();
+        if let Some(ema) = &ema {
+            // Keep the last step's weights beside the average that replaces them, so the two
+            // can be compared on the same run (the average is what later phases build on).
+            let last = dir.join("stage0-last.safetensors");
+            vars.varmap().save(last.with_extension("tmp"))?;
+            io(&last, std::fs::rename(last.with_extension("tmp"), &last))?;
+            ema.apply()?;
+            tracing::info!(decay = cfg.ema, "stage 0 ends on its weights' moving average");
+        }
         state.phase += 1;
         state.step = 0;
         state.optimizer_t = 0;
-        checkpoint(&vars, &opt, &state, &ckpt_path, &optim_path, &state_path)?;
+        checkpoint(&vars, &opt, None, &state, &ckpt_path, &optim_path, &state_path)?;
     }
     let weights_path = dir.join(format!("{}.safetensors", model_cfg.name));
     weights::save_where(vars.varmap(), &weights_path, DType::F16, |name| !name.starts_with(AUX_PREFIX))?;
@@ -599,11 +628,13 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     Ok(Some(report))
 }
 
-fn checkpoint(vars: &SeededVarMap, opt: &AdamW, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
+fn checkpoint(vars: &SeededVarMap, opt: &AdamW, ema: Option<&Ema>, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
     // Write to temporary names and rename, so an interrupted write never corrupts a checkpoint.
     let tmp = |p: &Path| p.with_extension("tmp");
     vars.varmap().save(tmp(ckpt))?;
-    candle_core::safetensors::save(&opt.state(), tmp(optim))?;
+    let mut optim_state = opt.state();
+    optim_state.extend(ema.map(Ema::state).unwrap_or_default());
+    candle_core::safetensors::save(&optim_state, tmp(optim))?;
     io(state_path, std::fs::write(tmp(state_path), serde_json::to_string(state).unwrap_or_default()))?;
     for p in [ckpt, optim, state_path] {
         io(p, std::fs::rename(tmp(p), p))?;

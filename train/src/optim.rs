@@ -86,3 +86,83 @@ pub fn learning_rate(step: u64, total: u64, warmup: u64, peak: f64) -> f64 {
     let p = (step - warmup) as f64 / (total.saturating_sub(warmup)).max(1) as f64;
     peak * (0.05 + 0.95 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos()))
 }
+
+/// An exponential moving average of a set of variables (Polyak averaging). Small, noisy batches
+/// leave the last step's weights scattered around where training is heading; their average over
+/// the last few hundred steps is a steadier estimate of it, and a run's result then depends less
+/// on where its final steps happened to land.
+pub struct Ema {
+    vars: Vec<(String, Var)>,
+    avg: Vec<Tensor>,
+    decay: f64,
+}
+
+impl Ema {
+    /// Starts the average at the variables' current values.
+    pub fn new(vars: Vec<(String, Var)>, decay: f64) -> candle_core::Result<Self> {
+        let avg = vars.iter().map(|(_, v)| v.as_tensor().detach().copy()).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { vars, avg, decay })
+    }
+
+    /// Folds in the variables' values after update `t` (1-based). The decay ramps up as
+    /// `(1 + t) / (10 + t)` so the first steps, far from the end, do not linger in the average.
+    pub fn update(&mut self, t: u64) -> candle_core::Result<()> {
+        let d = self.decay.min((1 + t) as f64 / (10 + t) as f64);
+        for (avg, (_, var)) in self.avg.iter_mut().zip(&self.vars) {
+            *avg = ((&*avg * d)? + (var.as_tensor().detach() * (1.0 - d))?)?;
+        }
+        Ok(())
+    }
+
+    /// The average as named tensors (`ema.<var>`), for checkpoints.
+    pub fn state(&self) -> HashMap<String, Tensor> {
+        self.vars.iter().zip(&self.avg).map(|((name, _), avg)| (format!("ema.{name}"), avg.clone())).collect()
+    }
+
+    /// Restores an average saved by [`Self::state`]; entries it lacks stay as they are.
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>) {
+        for (avg, (name, _)) in self.avg.iter_mut().zip(&self.vars) {
+            if let Some(saved) = state.get(&format!("ema.{name}")) {
+                *avg = saved.clone();
+            }
+        }
+    }
+
+    /// Sets every variable to its average.
+    pub fn apply(&self) -> candle_core::Result<()> {
+        for (avg, (_, var)) in self.avg.iter().zip(&self.vars) {
+            var.set(avg)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn the_average_follows_the_ramped_decay_and_applies_in_place() {
+        let var = Var::new(&[0f32, 2.0], &Device::Cpu).unwrap();
+        let mut ema = Ema::new(vec![("w".into(), var.clone())], 0.5).unwrap();
+        let mut expected = [0f32, 2.0];
+        for (t, value) in [(1u64, [4f32, 4.0]), (2, [8.0, 0.0]), (3, [0.0, 8.0])] {
+            var.set(&Tensor::new(&value, &Device::Cpu).unwrap()).unwrap();
+            ema.update(t).unwrap();
+            // (1 + t) / (10 + t) stays below 0.5 until t = 8, so these steps use the ramp.
+            let d = (1 + t) as f32 / (10 + t) as f32;
+            for (e, v) in expected.iter_mut().zip(value) {
+                *e = d * *e + (1.0 - d) * v;
+            }
+        }
+        let saved = ema.state();
+        let mut restored = Ema::new(vec![("w".into(), var.clone())], 0.5).unwrap();
+        restored.load_state(&saved);
+        restored.apply().unwrap();
+        let got = var.as_tensor().to_vec1::<f32>().unwrap();
+        for (g, e) in got.iter().zip(expected) {
+            assert!((g - e).abs() < 1e-6, "{got:?} against {expected:?}");
+        }
+    }
+}

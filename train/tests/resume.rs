@@ -11,8 +11,28 @@ fn tiny_run() -> TrainConfig {
 
 #[test]
 fn stopped_and_resumed_equals_uninterrupted() {
+    stopped_and_resumed_equal_uninterrupted(tiny_run());
+}
+
+/// Stage 0's moving average is part of the checkpoint: a run stopped inside stage 0 resumes it.
+#[test]
+fn a_moving_average_resumes_with_the_run() {
+    let cfg = TrainConfig { ema: 0.5, ..tiny_run() };
+    stopped_and_resumed_equal_uninterrupted(cfg.clone());
+    // The average replaced the last step's weights, which the run folder keeps beside it.
+    let dir = tempfile::tempdir().unwrap();
     let model = ModelConfig::avery_tiny();
-    let cfg = tiny_run();
+    train(&model, &TrainConfig { distill_steps: 0, finetune_steps: 0, ..cfg }, dir.path(), &NoProgress).unwrap();
+    let last = candle_core::safetensors::load(dir.path().join("stage0-last.safetensors"), &Device::Cpu).unwrap();
+    let averaged = candle_core::safetensors::load(dir.path().join("checkpoint.safetensors"), &Device::Cpu).unwrap();
+    let name = "image_encoder.blocks.0.attn.qkv.weight";
+    let (a, b) = (&last[name], &averaged[name]);
+    let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(d > 0.0, "the averaged weights equal the last step's");
+}
+
+fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
+    let model = ModelConfig::avery_tiny();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let straight = train(&model, &cfg, a.path(), &NoProgress).unwrap();
     // Stop twice: once inside stage 0, once inside stage 1.
