@@ -303,9 +303,9 @@ impl ModelConfig {
             reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
             decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)), frame_channels: 0, frame_select: false },
             split_block: 1,
-            // More channels at fewer levels: on v7's weights 24 channels at 16 levels scored as
-            // at 256 in half the bytes (train/EXPERIMENTS.md, "Levels per tier").
-            tiers: paper_tiers().into_iter().zip([16, 32, 64]).map(|(t, levels)| TierConfig { levels, ..t }).collect(),
+            // More channels at fewer levels, each tier at the fewest levels within about a point
+            // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee").
+            tiers: paper_tiers().into_iter().zip([16, 16, 32]).map(|(t, levels)| TierConfig { levels, ..t }).collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }
