@@ -3,11 +3,13 @@
 to the shipped numbers, so a newcomer knows the spread to expect. Nothing is typed in: the numbers
 come from the run's train-report.json and an `avery eval` of its weights.
 
-usage: scripts/add-reproduction.py RUN_DIR FULL_EVAL_JSON "NOTE"
+usage: scripts/add-reproduction.py RUN_DIR FULL_EVAL_JSON "NOTE" [PRIOR_SECONDS]
   RUN_DIR         the reproduction's `avery train --out` folder (its train-report.json)
   FULL_EVAL_JSON  `avery eval --weights RUN_DIR/avery-tiny.safetensors --scenes N --json`, N the
                   card's evaluation size
   NOTE            what differed (machine, seed, code), in a sentence
+  PRIOR_SECONDS   optional: when RUN_DIR resumed an earlier invocation (say, another run's stage 0
+                  at phase 1), the seconds that invocation spent; they are added to the time
 
 Re-running with the same RUN_DIR replaces its entry. The card's README gets a "Reproductions"
 section, rewritten from the card's JSON each time.
@@ -16,6 +18,7 @@ import json
 import sys
 
 run, eval_path, note = sys.argv[1:4]
+prior_seconds = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0
 card_path, readme_path = "model/weights/avery-tiny.card.json", "model/weights/README.md"
 card = json.load(open(card_path))
 rep = json.load(open(f"{run}/train-report.json"))
@@ -29,13 +32,18 @@ def knobs(cfg, keys=None):
     """The recipe's flags (all, or `keys`) without the seed, which the table shows on its own."""
     return {k: v for k, v in cfg.items() if k != "seed" and (keys is None or k in keys)}
 
+def levels(e):
+    """The tiers' quantization levels an evaluation scored (a stage-1 setting of the model's configuration)."""
+    return [(t["name"], t.get("levels")) for t in e["tiers"]]
+
 entry = {
     "run": run,
     "note": note,
     "seed": rep["config"]["seed"],
-    "same_recipe_as_card": knobs(rep["config"]) == knobs(card["train_config"]),
+    "same_recipe_as_card": knobs(rep["config"]) == knobs(card["train_config"]) and levels(ev) == levels(shipped),
     "same_stage0_as_card": knobs(rep["config"], STAGE0) == knobs(card["train_config"], STAGE0),
-    "train_seconds": rep["seconds"],
+    "train_seconds": rep["seconds"] + prior_seconds,
+    "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds},
     "cpu": rep.get("cpu", ""),
     "final_losses": rep["final_losses"],
     "avg_iou": ev["uncompressed"]["avg_iou"],
