@@ -395,6 +395,14 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     let nchw = |x: &Tensor| x.reshape((24, 256, 64))?.transpose(1, 2)?.reshape((24, 64, 16, 16));
     rows.push(time_op("decoder_upscale", &keys, repeats, |x| upscale.forward(x), |x| candle_core::Module::forward(&reference, &nchw(x)?))?);
     rows.push(time_reasoner_prefix(repeats, &dev)?);
+    // The mask loss at one shard's requests (4 scenes x 6) on the 128 px logits, about 10% of
+    // them ignored; the dense loss has as many pixels (4 scenes x 24 subjects x 64 x 64).
+    let logits = candle_core::Var::randn(0f32, 3f32, (24, 128, 128), &dev)?;
+    let targets = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?.ge(0.9)?.to_dtype(candle_core::DType::F32)?;
+    let valid = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?.ge(0.1)?.to_dtype(candle_core::DType::F32)?;
+    use avery_model::losses::MaskLossKernel;
+    let (t, v) = (&targets, &valid);
+    rows.push(time_op("mask_loss", &logits, repeats, |x| MaskLossKernel::Fused.loss(x, t, v), |x| MaskLossKernel::Composed.loss(x, t, v))?);
     if json {
         println!("{}", serde_json::json!({
             "benchmark": "train-ops",

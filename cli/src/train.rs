@@ -59,6 +59,11 @@ pub struct TrainArgs {
     /// 0.998 (about the last 500 steps); 0 keeps the last step's weights.
     #[arg(long, default_value_t = TrainConfig::default().ema)]
     ema: f64,
+    /// Compute the per-pixel mask losses in one fused pass each way (CPU f32), about a quarter
+    /// of a stage-0 step faster. The same loss, rounded differently: a run follows another
+    /// trajectory with it, so it is part of the recipe (off: candle's composed ops).
+    #[arg(long)]
+    fused_mask_loss: bool,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -132,6 +137,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         tier_distill_steps: args.tier_distill_steps,
         tier_finetune_steps: args.tier_finetune_steps,
         ema: args.ema,
+        mask_loss: if args.fused_mask_loss { avery_model::losses::MaskLossKernel::Fused } else { avery_model::losses::MaskLossKernel::Composed },
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

@@ -6,7 +6,7 @@
 //! Context tokens (what the reasoner sees), live under `aux.` in the checkpoint and are never
 //! shipped: the model's outputs do not depend on them.
 
-use avery_model::losses::mask_loss;
+use avery_model::losses::MaskLossKernel;
 use avery_model::ModelConfig;
 use candle_core::{Module, Tensor};
 use candle_nn::VarBuilder;
@@ -69,12 +69,12 @@ impl AuxHeads {
 
     /// `embedding: [B, D, g, g]` with its frame features (`Some` exactly when the decoder has
     /// frame channels), `labels: [B, C, g*sub, g*sub]` (soft 0..1).
-    pub fn insight_loss(&self, embedding: &Tensor, frame_features: Option<&Tensor>, labels: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn insight_loss(&self, embedding: &Tensor, frame_features: Option<&Tensor>, labels: &Tensor, kernel: MaskLossKernel) -> candle_core::Result<Tensor> {
         let logits = self.insight_logits(embedding, frame_features)?;
         let (b, c, side, _) = logits.dims4()?;
         let logits = logits.reshape((b * c, side, side))?;
         let labels = labels.reshape((b * c, side, side))?;
-        mask_loss(&logits, &labels, &labels.ones_like()?)
+        kernel.loss(&logits, &labels, &labels.ones_like()?)
     }
 
     /// The dense logits `[B, C, g*sub, g*sub]` of frames `embedding: [B, D, g, g]`.
@@ -98,13 +98,13 @@ impl AuxHeads {
     }
 
     /// `tokens: [B, 1 + g*g, d]` (class token first), `labels: [B, C, g*g]`.
-    pub fn context_loss(&self, tokens: &Tensor, labels: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn context_loss(&self, tokens: &Tensor, labels: &Tensor, kernel: MaskLossKernel) -> candle_core::Result<Tensor> {
         let (b, n, _) = tokens.dims3()?;
         let cells = n - 1;
         let patch = tokens.narrow(1, 1, cells)?.contiguous()?;
         let logits = self.context.forward(&patch.reshape((b * cells, ()))?)?.reshape((b, cells, DENSE_CHANNELS))?;
         let logits = logits.transpose(1, 2)?.contiguous()?;
-        mask_loss(&logits, labels, &labels.ones_like()?)
+        kernel.loss(&logits, labels, &labels.ones_like()?)
     }
 }
 

@@ -20,7 +20,7 @@ mod report;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use avery_model::losses::{answer_loss, mask_loss};
+use avery_model::losses::{answer_loss, MaskLossKernel};
 use avery_model::weights::{self, SeededVarMap};
 use avery_model::{bottleneck_prefix, AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor, Var};
@@ -133,6 +133,11 @@ pub struct TrainConfig {
     /// `stage0-last.safetensors` in the run folder.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub ema: f64,
+    /// How the per-pixel mask losses (requests and dense labels) are computed. The kernels give
+    /// the same loss and round differently, so this is part of the recipe; runs before the
+    /// field used [`MaskLossKernel::Composed`].
+    #[serde(default, skip_serializing_if = "is_composed")]
+    pub mask_loss: MaskLossKernel,
 }
 
 impl TrainConfig {
@@ -155,6 +160,10 @@ fn is_zero(x: &f64) -> bool {
     *x == 0.0
 }
 
+fn is_composed(k: &MaskLossKernel) -> bool {
+    *k == MaskLossKernel::Composed
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
@@ -175,6 +184,7 @@ impl Default for TrainConfig {
             tier_distill_steps: vec![],
             tier_finetune_steps: vec![],
             ema: 0.0,
+            mask_loss: MaskLossKernel::Composed,
         }
     }
 }
@@ -309,7 +319,7 @@ fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// The loss of one batch in one phase.
-fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) -> Result<Tensor> {
+fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch, kernel: MaskLossKernel) -> Result<Tensor> {
     let cfg = model.config();
     let k = cfg.split_block;
     let enc = model.image_encoder();
@@ -322,11 +332,11 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
             let full = enc.tail(&act, k)?;
             let frame = model.frame_features(&full)?;
-            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense)?;
-            let cells = aux.context_loss(&ctx.tokens, &batch.cells)?;
+            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense, kernel)?;
+            let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
             let seg = out.seg_embedding.narrow(0, 0, r)?;
             let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
-            let mask = mask_loss(&logits, &batch.targets, &batch.valid)?;
+            let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             let iou_loss = mse(&iou_pred, &iou)?;
             let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
@@ -348,9 +358,9 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch) 
             let latent = bn.fake_quantize(&bn.encode(&act.detach())?)?.detach();
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let frame = model.frame_features(&full)?;
-            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense)?;
+            let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense, kernel)?;
             let (logits, _) = model.mask_logits_grouped(&full, frame.as_ref(), &out.seg_embedding.detach(), &batch.request_scene)?;
-            Ok((mask_loss(&logits, &batch.targets, &batch.valid)? + dense)?)
+            Ok((kernel.loss(&logits, &batch.targets, &batch.valid)? + dense)?)
         }
     }
 }
@@ -374,7 +384,7 @@ fn sharded_step(
     let shard = |i: usize| -> Result<(f32, candle_core::backprop::GradStore)> {
         let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
         let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
-        let loss = phase_loss(model, aux, phase, &batch)?;
+        let loss = phase_loss(model, aux, phase, &batch, cfg.mask_loss)?;
         Ok((loss.to_scalar::<f32>()?, loss.backward()?))
     };
     let mut results = parallel::map(shards, shards, shard)?.into_iter();

@@ -1,6 +1,7 @@
 //! Training is seeded and resumable: a run stopped and resumed ends with the same weights as
 //! one that ran straight through.
 
+use avery_model::losses::MaskLossKernel;
 use avery_model::ModelConfig;
 use avery_train::{train, train_for, NoProgress, TrainConfig};
 use candle_core::Device;
@@ -29,6 +30,26 @@ fn a_moving_average_resumes_with_the_run() {
     let (a, b) = (&last[name], &averaged[name]);
     let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
     assert!(d > 0.0, "the averaged weights equal the last step's");
+}
+
+/// The mask-loss kernel is part of the recipe: the default stays out of `state.json` (runs saved
+/// before the field resume), a fused run resumes exactly and only as a fused run, and both kernels
+/// train on the same loss (equal up to rounding after a few steps).
+#[test]
+fn the_mask_loss_kernel_is_part_of_the_recipe() {
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    assert!(saved.get("mask_loss").is_none(), "{saved}");
+    let fused = TrainConfig { mask_loss: MaskLossKernel::Fused, ..tiny_run() };
+    stopped_and_resumed_equal_uninterrupted(fused.clone());
+    let model = ModelConfig::avery_tiny();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let stage0 = |cfg: &TrainConfig| TrainConfig { distill_steps: 0, finetune_steps: 0, ..cfg.clone() };
+    let with_fused = train(&model, &stage0(&fused), a.path(), &NoProgress).unwrap();
+    let composed = TrainConfig { mask_loss: MaskLossKernel::Composed, ..stage0(&fused) };
+    assert!(matches!(train(&model, &composed, a.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+    let with_composed = train(&model, &composed, b.path(), &NoProgress).unwrap();
+    let (f, c) = (with_fused.final_losses[0].1, with_composed.final_losses[0].1);
+    assert!((f - c).abs() <= 1e-3 * c.abs(), "stage-0 loss {f} fused against {c} composed");
 }
 
 fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
