@@ -26,7 +26,7 @@ ev = json.load(open(eval_path))
 shipped = card["eval"]
 assert ev["scenes"] == shipped["scenes"] and ev["split"] == shipped["split"], "score the reproduction on the card's slice"
 
-STAGE0 = ("batch", "stage0_steps", "lr", "weight_decay", "warmup", "train_scenes", "per_scene", "shards")
+STAGE0 = ("batch", "stage0_steps", "lr", "weight_decay", "warmup", "train_scenes", "per_scene", "shards", "ema", "mask_loss")
 
 def knobs(cfg, keys=None):
     """The recipe's flags (all, or `keys`) without the seed, which the table shows on its own."""
