@@ -394,19 +394,31 @@ fn sharded_step(
     }
     let others: Vec<_> = results.collect();
     let scale = 1.0 / shards as f64;
-    for (_, var) in trainable {
-        let var = var.as_tensor();
-        let mut sum = grads.get(var).cloned();
-        for (_, g) in &others {
-            if let Some(g) = g.get(var) {
-                sum = Some(match sum {
-                    Some(s) => (s + g)?,
-                    None => g.clone(),
-                });
-            }
-        }
-        if let Some(sum) = sum {
-            grads.insert(var, (sum * scale)?);
+    // The mean of the shards' gradients, the variables split across the cores by size.
+    let sizes: Vec<usize> = trainable.iter().map(|(_, v)| v.elem_count()).collect();
+    let ranges = parallel::balanced_ranges(&sizes, parallel::cores());
+    let first = &grads;
+    let means: Vec<Vec<Option<Tensor>>> = parallel::map(ranges.len(), ranges.len(), |c| {
+        trainable[ranges[c].clone()]
+            .iter()
+            .map(|(_, var)| {
+                let var = var.as_tensor();
+                let mut sum = first.get(var).cloned();
+                for (_, g) in &others {
+                    if let Some(g) = g.get(var) {
+                        sum = Some(match sum {
+                            Some(s) => (s + g)?,
+                            None => g.clone(),
+                        });
+                    }
+                }
+                sum.map(|s| s * scale).transpose()
+            })
+            .collect::<candle_core::Result<Vec<_>>>()
+    })?;
+    for ((_, var), mean) in trainable.iter().zip(means.into_iter().flatten()) {
+        if let Some(mean) = mean {
+            grads.insert(var.as_tensor(), mean);
         }
     }
     for (v, _) in &others {

@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 
-use candle_core::{Tensor, Var};
+use candle_core::{DType, Tensor, Var};
 
 /// AdamW over a named set of variables.
 pub struct AdamW {
@@ -27,7 +27,38 @@ impl AdamW {
     }
 
     /// One step at learning rate `lr`; returns the global gradient norm before clipping at `clip`.
+    ///
+    /// The variables are updated on every core, each in one pass ([`adamw_f32`]), with the same
+    /// f32 roundings as [`Self::step_composed`]: a run gives the same weights to the last bit
+    /// either way, so the speed-up is not a change of recipe.
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore, lr: f64, clip: f64) -> candle_core::Result<f64> {
+        let gs: Vec<Option<Tensor>> = self.vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect();
+        let sizes: Vec<usize> = self.vars.iter().map(|(_, v)| v.elem_count()).collect();
+        let ranges = crate::parallel::balanced_ranges(&sizes, crate::parallel::cores());
+        // Each variable's squared norm is computed as the composed step does; summed in order.
+        let sq: Vec<Vec<f32>> = crate::parallel::map(ranges.len(), ranges.len(), |c| {
+            gs[ranges[c].clone()].iter().flatten().map(|g| g.sqr()?.sum_all()?.to_scalar::<f32>()).collect()
+        })?;
+        let norm = sq.iter().flatten().fold(0f64, |acc, &x| acc + x as f64).sqrt();
+        let scale = if norm > clip { clip / norm } else { 1.0 };
+        self.t += 1;
+        let k = Coefficients::new(self, lr, scale);
+        let (vars, m, v) = (&self.vars, &self.m, &self.v);
+        let moments: Vec<Vec<Option<(Tensor, Tensor)>>> = crate::parallel::map(ranges.len(), ranges.len(), |c| {
+            ranges[c].clone().map(|i| gs[i].as_ref().map(|g| update_one(&vars[i].1, g, &m[i], &v[i], &k)).transpose()).collect()
+        })?;
+        for (i, mv) in moments.into_iter().flatten().enumerate() {
+            if let Some((m, v)) = mv {
+                self.m[i] = m;
+                self.v[i] = v;
+            }
+        }
+        Ok(norm)
+    }
+
+    /// [`Self::step`] as candle ops, one variable after another: the reference the fused step
+    /// is tested against, and what it falls back to for dtypes other than f32.
+    pub fn step_composed(&mut self, grads: &candle_core::backprop::GradStore, lr: f64, clip: f64) -> candle_core::Result<f64> {
         let mut sq = 0f64;
         let gs: Vec<Option<Tensor>> = self.vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect();
         for g in gs.iter().flatten() {
@@ -36,22 +67,12 @@ impl AdamW {
         let norm = sq.sqrt();
         let scale = if norm > clip { clip / norm } else { 1.0 };
         self.t += 1;
-        let (b1, b2) = (self.beta1, self.beta2);
-        let c1 = 1.0 - b1.powi(self.t as i32);
-        let c2 = 1.0 - b2.powi(self.t as i32);
+        let k = Coefficients::new(self, lr, scale);
         for (i, g) in gs.into_iter().enumerate() {
             let Some(g) = g else { continue };
-            // Detach: gradients carry the step's graph, and moments that kept it would chain
-            // every step's graph together (unbounded memory).
-            let g = (g.detach() * scale)?;
-            let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
-            let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let var = &self.vars[i].1;
-            let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * self.weight_decay))?;
-            var.set(&(decayed - (update * lr)?)?)?;
-            self.m[i] = m.detach();
-            self.v[i] = v.detach();
+            let (m, v) = composed_one(&self.vars[i].1, &g, &self.m[i], &self.v[i], &k)?;
+            self.m[i] = m;
+            self.v[i] = v;
         }
         Ok(norm)
     }
@@ -75,6 +96,75 @@ impl AdamW {
             }
         }
         self.t = t;
+    }
+}
+
+/// A step's scalars, in f64 as the composed ops take them.
+struct Coefficients {
+    scale: f64,
+    b1: f64,
+    b2: f64,
+    c1: f64,
+    c2: f64,
+    eps: f64,
+    lr: f64,
+    decay: f64,
+}
+
+impl Coefficients {
+    fn new(opt: &AdamW, lr: f64, scale: f64) -> Self {
+        let (b1, b2) = (opt.beta1, opt.beta2);
+        let c1 = 1.0 - b1.powi(opt.t as i32);
+        let c2 = 1.0 - b2.powi(opt.t as i32);
+        Self { scale, b1, b2, c1, c2, eps: opt.eps, lr, decay: 1.0 - lr * opt.weight_decay }
+    }
+}
+
+/// One variable's update as candle ops; returns its new moments.
+fn composed_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -> candle_core::Result<(Tensor, Tensor)> {
+    // Detach: gradients carry the step's graph, and moments that kept it would chain
+    // every step's graph together (unbounded memory).
+    let g = (g.detach() * k.scale)?;
+    let m = ((m * k.b1)? + (&g * (1.0 - k.b1))?)?;
+    let v = ((v * k.b2)? + (g.sqr()? * (1.0 - k.b2))?)?;
+    let update = ((&m / k.c1)? / ((&v / k.c2)?.sqrt()? + k.eps)?)?;
+    let decayed = (var.as_tensor() * k.decay)?;
+    var.set(&(decayed - (update * k.lr)?)?)?;
+    Ok((m.detach(), v.detach()))
+}
+
+/// One variable's update: f32 in one pass, or the composed ops for other dtypes.
+fn update_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -> candle_core::Result<(Tensor, Tensor)> {
+    let f32s = [var.as_tensor(), g, m, v].iter().all(|t| t.dtype() == DType::F32);
+    if !f32s {
+        return composed_one(var, g, m, v, k);
+    }
+    let shape = var.shape().clone();
+    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+    let (mut w, g, mut m1, mut v1) = (flat(var.as_tensor())?, flat(g)?, flat(m)?, flat(v)?);
+    if g.len() != w.len() || m1.len() != w.len() || v1.len() != w.len() {
+        return Err(candle_core::Error::Msg(format!("AdamW: a gradient or moment does not match its variable's {shape:?}")));
+    }
+    adamw_f32(&mut w, &g, &mut m1, &mut v1, k);
+    let device = var.device();
+    var.set(&Tensor::from_vec(w, &shape, device)?)?;
+    Ok((Tensor::from_vec(m1, &shape, device)?, Tensor::from_vec(v1, &shape, device)?))
+}
+
+/// [`composed_one`] on f32 slices, rounding exactly as its ops do: each `tensor * f64`,
+/// `tensor / f64` and `tensor + f64` is candle's affine map `x * a + b` with `a` and `b`
+/// rounded to f32 (a division by `c` multiplies by `1 / c`), and Rust does not fuse a multiply
+/// and an add into one rounding.
+fn adamw_f32(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &Coefficients) {
+    let affine = |x: f32, a: f64, b: f64| x * a as f32 + b as f32;
+    for i in 0..w.len() {
+        let g = affine(g[i], k.scale, 0.0);
+        let mi = affine(m[i], k.b1, 0.0) + affine(g, 1.0 - k.b1, 0.0);
+        let vi = affine(v[i], k.b2, 0.0) + affine(g * g, 1.0 - k.b2, 0.0);
+        let update = affine(mi, 1.0 / k.c1, 0.0) / affine(affine(vi, 1.0 / k.c2, 0.0).sqrt(), 1.0, k.eps);
+        w[i] = affine(w[i], k.decay, 0.0) - affine(update, k.lr, 0.0);
+        m[i] = mi;
+        v[i] = vi;
     }
 }
 
@@ -163,6 +253,55 @@ mod tests {
         let got = var.as_tensor().to_vec1::<f32>().unwrap();
         for (g, e) in got.iter().zip(expected) {
             assert!((g - e).abs() < 1e-6, "{got:?} against {expected:?}");
+        }
+    }
+
+    /// The fused, parallel step must give the composed ops' weights and moments to the last bit
+    /// (a speed-up, not a change of recipe), with and without clipping and weight decay, and
+    /// leave a variable without a gradient as it is.
+    #[test]
+    fn the_fused_step_equals_the_composed_step_bit_for_bit() {
+        let dev = Device::Cpu;
+        let shapes: [&[usize]; 5] = [&[7, 5], &[1], &[64, 33], &[3, 2, 4], &[300]];
+        let make = |seed: u64| -> Vec<(String, Var)> {
+            shapes.iter().enumerate().map(|(i, s)| {
+                let t = Tensor::randn(0f32, 1.0, *s, &dev).unwrap();
+                let t = (t * (1.0 + seed as f64 + i as f64)).unwrap();
+                (format!("w{i}"), Var::from_tensor(&t).unwrap())
+            }).collect()
+        };
+        for (clip, decay) in [(1.0, 0.01), (1e6, 0.0), (0.05, 0.1)] {
+            let vars = make(1);
+            let twins: Vec<(String, Var)> = vars.iter().map(|(n, v)| (n.clone(), Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap())).collect();
+            let mut fused = AdamW::new(vars.clone(), decay).unwrap();
+            let mut composed = AdamW::new(twins.clone(), decay).unwrap();
+            for step in 0..4 {
+                // GradStore has no public constructor: d/dv sum(v * g) is exactly g.
+                let (mut la, mut lb) = (Tensor::zeros((), DType::F32, &dev).unwrap(), Tensor::zeros((), DType::F32, &dev).unwrap());
+                for (i, ((_, v), (_, w))) in vars.iter().zip(&twins).enumerate() {
+                    if i == 1 && step % 2 == 0 {
+                        continue; // no gradient this step
+                    }
+                    let g = Tensor::randn(0f32, 0.3 * (1 + i) as f32, v.shape(), &dev).unwrap();
+                    la = (la + (v.as_tensor() * &g).unwrap().sum_all().unwrap()).unwrap();
+                    lb = (lb + (w.as_tensor() * &g).unwrap().sum_all().unwrap()).unwrap();
+                }
+                let (a, b) = (la.backward().unwrap(), lb.backward().unwrap());
+                assert!(a.get(vars[1].1.as_tensor()).is_none() == (step % 2 == 0));
+                let lr = 1e-3 * (1 + step) as f64;
+                let na = fused.step(&a, lr, clip).unwrap();
+                let nb = composed.step_composed(&b, lr, clip).unwrap();
+                assert_eq!(na.to_bits(), nb.to_bits(), "norm at step {step}");
+                for ((name, v), (_, w)) in vars.iter().zip(&twins) {
+                    let (x, y) = (v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), w.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                    assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name} at step {step}, clip {clip}");
+                }
+                for (key, x) in fused.state() {
+                    let y = &composed.state()[&key];
+                    let (x, y) = (x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), y.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                    assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{key} at step {step}");
+                }
+            }
         }
     }
 }

@@ -38,6 +38,28 @@ pub fn map<T: Send, E: Send>(n: usize, workers: usize, f: impl Fn(usize) -> Resu
     Ok(out)
 }
 
+/// `0..weights.len()` cut into at most `parts` contiguous, non-empty ranges of about equal total
+/// weight, in order (so work split by weight, such as variables by size, keeps every core busy).
+pub fn balanced_ranges(weights: &[usize], parts: usize) -> Vec<std::ops::Range<usize>> {
+    let total: usize = weights.iter().sum();
+    let parts = parts.clamp(1, weights.len().max(1));
+    let mut out = Vec::with_capacity(parts);
+    let (mut start, mut acc) = (0, 0usize);
+    for (i, w) in weights.iter().enumerate() {
+        acc += w;
+        // Close range k once its running total reaches k/parts of the whole.
+        let k = out.len() + 1;
+        if k < parts && acc * parts >= total * k && i + 1 < weights.len() {
+            out.push(start..i + 1);
+            start = i + 1;
+        }
+    }
+    if start < weights.len() {
+        out.push(start..weights.len());
+    }
+    out
+}
+
 /// Worker threads for evaluation: the machine's cores.
 pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
@@ -58,5 +80,18 @@ mod tests {
     fn the_first_error_in_index_order_wins() {
         let r = super::map(10, 3, |i| if i == 4 || i == 8 { Err(i) } else { Ok(i) });
         assert_eq!(r, Err(4));
+    }
+
+    #[test]
+    fn balanced_ranges_cover_every_index_in_order() {
+        let cases: [(&[usize], usize); 6] = [(&[], 2), (&[5], 2), (&[1, 1, 1, 1], 2), (&[10, 1, 1, 1, 1, 1], 2), (&[0, 0, 3], 3), (&[4, 4, 4], 8)];
+        for (weights, parts) in cases {
+            let r = super::balanced_ranges(weights, parts);
+            let flat: Vec<usize> = r.iter().cloned().flatten().collect();
+            assert_eq!(flat, (0..weights.len()).collect::<Vec<_>>(), "{weights:?} in {parts}");
+            assert!(r.len() <= parts.max(1) && r.iter().all(|r| !r.is_empty()), "{r:?}");
+        }
+        assert_eq!(super::balanced_ranges(&[1, 1, 1, 1], 2), vec![0..2, 2..4]);
+        assert_eq!(super::balanced_ranges(&[10, 1, 1, 1, 1, 1], 2), vec![0..1, 1..6]);
     }
 }
