@@ -27,8 +27,8 @@ pub enum BenchCommand {
         json: bool,
     },
     /// Forward + backward time of the model's fused training ops against candle's composed ones,
-    /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster), and of its im2col
-    /// convolutions against candle's conv2d.
+    /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster), of its im2col
+    /// convolutions against candle's conv2d, and of its one-pass AdamW step against candle's ops.
     TrainOps {
         /// Timed repeats per side.
         #[arg(long, default_value_t = 21)]
@@ -351,6 +351,39 @@ fn time_reasoner_prefix(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
     time_op("reasoner_prefix", &tokens, repeats, |x| run(&prefixed, x), |x| run(&mixed, x))
 }
 
+/// One AdamW step over avery-tiny's stage-0 variables (the model and its auxiliary heads, one
+/// random gradient each): a single f32 pass per variable on every core against candle's ops
+/// one variable after another. The two give the same weights to the last bit (a unit test).
+fn time_adamw_step(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
+    let vars = avery_model::weights::SeededVarMap::new(0);
+    let cfg = ModelConfig::avery_tiny();
+    avery_model::AveryModel::new(&cfg, vars.builder(dev))?;
+    avery_train::AuxHeads::new(&cfg, vars.builder(dev))?;
+    let all: Vec<(String, candle_core::Var)> = vars.varmap().data().lock().expect("var map").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+    // d/dv sum(v * g) is g, so this backward pass is a store of the gradients g.
+    let mut loss = Tensor::zeros((), candle_core::DType::F32, dev)?;
+    for (_, v) in &all {
+        let g = Tensor::randn(0f32, 0.01, v.shape(), dev)?;
+        loss = (loss + (v.as_tensor() * g)?.sum_all()?)?;
+    }
+    let grads = loss.backward()?;
+    let elements = all.iter().map(|(_, v)| v.elem_count()).sum();
+    let mut fused = avery_train::AdamW::new(all.clone(), 0.01)?;
+    let mut composed = avery_train::AdamW::new(all.clone(), 0.01)?;
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for r in 0..=repeats {
+        let ta = time(|| Ok(fused.step(&grads, 1e-4, 1.0)?))?;
+        let tb = time(|| Ok(composed.step_composed(&grads, 1e-4, 1.0)?))?;
+        // The first of each is untimed: first-touch allocations and thread start-up.
+        if r > 0 {
+            a.push(ta);
+            b.push(tb);
+        }
+    }
+    let (a, b) = (median(a), median(b));
+    Ok(OpRow { op: "adamw_step", shape: vec![all.len(), elements], fused_seconds: a, composed_seconds: b, speedup: b / a })
+}
+
 fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     if repeats == 0 {
         anyhow::bail!("--repeats must be at least 1");
@@ -403,10 +436,11 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     use avery_model::losses::MaskLossKernel;
     let (t, v) = (&targets, &valid);
     rows.push(time_op("mask_loss", &logits, repeats, |x| MaskLossKernel::Fused.loss(x, t, v), |x| MaskLossKernel::Composed.loss(x, t, v))?);
+    rows.push(time_adamw_step(repeats, &dev)?);
     if json {
         println!("{}", serde_json::json!({
             "benchmark": "train-ops",
-            "note": "forward + backward, medians of interleaved repeats on this machine's CPU",
+            "note": "forward + backward (adamw_step: one optimiser step over every stage-0 variable), medians of interleaved repeats on this machine's CPU",
             "ops": rows,
         }));
     } else {
