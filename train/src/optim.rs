@@ -21,8 +21,9 @@ pub struct AdamW {
 impl AdamW {
     /// Zero moments for `vars`.
     pub fn new(vars: Vec<(String, Var)>, weight_decay: f64) -> candle_core::Result<Self> {
-        let m = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
-        let v = m.clone();
+        let zeros = || vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<Vec<_>>>();
+        // Two allocations: the fused step reads both moments at once.
+        let (m, v) = (zeros()?, zeros()?);
         Ok(Self { vars, m, v, t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay })
     }
 
@@ -35,10 +36,8 @@ impl AdamW {
         let gs: Vec<Option<Tensor>> = self.vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect();
         let sizes: Vec<usize> = self.vars.iter().map(|(_, v)| v.elem_count()).collect();
         let ranges = crate::parallel::balanced_ranges(&sizes, crate::parallel::cores());
-        // Each variable's squared norm is computed as the composed step does; summed in order.
-        let sq: Vec<Vec<f32>> = crate::parallel::map(ranges.len(), ranges.len(), |c| {
-            gs[ranges[c].clone()].iter().flatten().map(|g| g.sqr()?.sum_all()?.to_scalar::<f32>()).collect()
-        })?;
+        // Each variable's squared norm as the composed step computes it, summed in the same order.
+        let sq: Vec<Vec<f32>> = crate::parallel::map(ranges.len(), ranges.len(), |c| gs[ranges[c].clone()].iter().flatten().map(squared_sum).collect())?;
         let norm = sq.iter().flatten().fold(0f64, |acc, &x| acc + x as f64).sqrt();
         let scale = if norm > clip { clip / norm } else { 1.0 };
         self.t += 1;
@@ -140,32 +139,63 @@ fn update_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -
         return composed_one(var, g, m, v, k);
     }
     let shape = var.shape().clone();
-    let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-    let (mut w, g, mut m1, mut v1) = (flat(var.as_tensor())?, flat(g)?, flat(m)?, flat(v)?);
-    if g.len() != w.len() || m1.len() != w.len() || v1.len() != w.len() {
-        return Err(candle_core::Error::Msg(format!("AdamW: a gradient or moment does not match its variable's {shape:?}")));
-    }
-    adamw_f32(&mut w, &g, &mut m1, &mut v1, k);
+    let n = shape.elem_count();
+    let updated = {
+        // Read in place where contiguous (always, in training); the guards go before `set`.
+        let (gs, gl) = g.storage_and_layout();
+        let (ms, ml) = m.storage_and_layout();
+        let (vs, vl) = v.storage_and_layout();
+        let (ws, wl) = var.as_tensor().storage_and_layout();
+        match (contiguous_f32(&ws, wl), contiguous_f32(&gs, gl), contiguous_f32(&ms, ml), contiguous_f32(&vs, vl)) {
+            (Some(w), Some(g), Some(m), Some(v)) if [w.len(), g.len(), m.len(), v.len()] == [n; 4] => Some(adamw_f32(w, g, m, v, k)),
+            _ => None,
+        }
+    };
+    let (w, m1, v1) = match updated {
+        Some(u) => u,
+        None => {
+            let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+            let (w, g, m, v) = (flat(var.as_tensor())?, flat(g)?, flat(m)?, flat(v)?);
+            if [g.len(), m.len(), v.len()] != [w.len(); 3] {
+                return Err(candle_core::Error::Msg(format!("AdamW: a gradient or moment does not match its variable's {shape:?}")));
+            }
+            adamw_f32(&w, &g, &m, &v, k)
+        }
+    };
     let device = var.device();
     var.set(&Tensor::from_vec(w, &shape, device)?)?;
     Ok((Tensor::from_vec(m1, &shape, device)?, Tensor::from_vec(v1, &shape, device)?))
+}
+
+/// The f32 elements of a contiguous CPU tensor, borrowed.
+fn contiguous_f32<'a>(storage: &'a candle_core::Storage, layout: &candle_core::Layout) -> Option<&'a [f32]> {
+    let candle_core::Storage::Cpu(cpu) = storage else { return None };
+    let (start, end) = layout.contiguous_offsets()?;
+    cpu.as_slice::<f32>().ok()?.get(start..end)
+}
+
+/// A variable's squared gradient norm, as candle's ops compute it in the composed step.
+fn squared_sum(g: &Tensor) -> candle_core::Result<f32> {
+    g.sqr()?.sum_all()?.to_scalar::<f32>()
 }
 
 /// [`composed_one`] on f32 slices, rounding exactly as its ops do: each `tensor * f64`,
 /// `tensor / f64` and `tensor + f64` is candle's affine map `x * a + b` with `a` and `b`
 /// rounded to f32 (a division by `c` multiplies by `1 / c`), and Rust does not fuse a multiply
 /// and an add into one rounding.
-fn adamw_f32(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &Coefficients) {
+fn adamw_f32(w: &[f32], g: &[f32], m: &[f32], v: &[f32], k: &Coefficients) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let affine = |x: f32, a: f64, b: f64| x * a as f32 + b as f32;
+    let (mut w1, mut m1, mut v1) = (Vec::with_capacity(w.len()), Vec::with_capacity(w.len()), Vec::with_capacity(w.len()));
     for i in 0..w.len() {
         let g = affine(g[i], k.scale, 0.0);
         let mi = affine(m[i], k.b1, 0.0) + affine(g, 1.0 - k.b1, 0.0);
         let vi = affine(v[i], k.b2, 0.0) + affine(g * g, 1.0 - k.b2, 0.0);
         let update = affine(mi, 1.0 / k.c1, 0.0) / affine(affine(vi, 1.0 / k.c2, 0.0).sqrt(), 1.0, k.eps);
-        w[i] = affine(w[i], k.decay, 0.0) - affine(update, k.lr, 0.0);
-        m[i] = mi;
-        v[i] = vi;
+        w1.push(affine(w[i], k.decay, 0.0) - affine(update, k.lr, 0.0));
+        m1.push(mi);
+        v1.push(vi);
     }
+    (w1, m1, v1)
 }
 
 /// Linear warm-up then cosine decay to 5% of `peak`.
