@@ -70,11 +70,13 @@ section = f"""## Reproductions (fresh runs of this recipe, written by `scripts/a
 """ + "\n".join(rows) + "\n\n"
 
 md = open(readme_path).read()
-start = md.find("## Reproductions")
+start = md.find("## Reproductions (")
 if start >= 0:
     end = md.find("\n## ", start + 1)
     md = md[:start] + md[end + 1:]
-at = md.find("## Earlier runs")
+# This card's own reproductions come before those of earlier cards' recipes (`update-card.py`).
+at = md.find("## Reproductions of ")
+at = at if at >= 0 else md.find("## Earlier runs")
 md = md[:at] + section + md[at:] if at >= 0 else md + "\n" + section
 open(readme_path, "w").write(md)
 print("reproduction recorded:", entry["avg_iou"], entry["tiers_avg_iou"], entry["answer_accuracy"])

@@ -104,6 +104,25 @@ def steps_note(key, default):
     """Per-tier step counts that differ from the default, as text."""
     extra = cfg.get(key) or []
     return f" ({', '.join(f'{n} for {name.replace(chr(95), chr(32))}' for name, n in extra)})" if extra else ""
+def earlier_reproductions(history):
+    """The fresh runs recorded against the previous cards' recipes: the spread a newcomer should
+    expect does not go away when the card moves on. Labels are relative to the card they were
+    compared with, which is the one that held them."""
+    out = ""
+    for h in history:
+        reps = h.get("reproductions") or []
+        if not reps:
+            continue
+        out += f"\n## Reproductions of {h['version']}'s recipe (recorded on its card)\n\n| run | seed | time | Average IoU | tiers | answer accuracy | what differed |\n|---|---|---|---|---|---|---|\n"
+        for r in reps:
+            recipe = "" if r["same_recipe_as_card"] else " (same stage 0, other stage 1)" if r["same_stage0_as_card"] else " (other flags)"
+            out += (f"| `{r['run']}`{recipe} | {r['seed']} | {r['train_seconds'] / 60:.1f} min | {r['avg_iou']:.4f} | "
+                    + " / ".join(f"{x:.4f}" for x in r["tiers_avg_iou"])
+                    + f" | {r['answer_accuracy']:.4f} | {r['note']} |\n")
+        break  # the latest card that had any; older ones stay in the JSON
+    return out
+
+
 hist_rows = [
     f"| {h['version']} | {h['train_seconds'] / 60:.0f} min | {h['avg_iou']:.4f} | "
     + " / ".join(f"{x:.4f}" for x in h["tiers_avg_iou"])
@@ -168,7 +187,7 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] 
 
 Everything is scored as a worker receives it: the Context features through the wire's 8-bit codes,
 each tier's latent at its own levels. Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
-""" + breakdown(e) + f"""
+""" + breakdown(e) + earlier_reproductions(history) + f"""
 ## Earlier runs (from the previous cards; each scored on its own card's slice)
 
 | run | time | Average IoU | tiers | answer accuracy |
