@@ -56,6 +56,15 @@ def breakdown(e):
     return out
 
 
+def stage0_trace(run, steps=500):
+    """The run's stage-0 losses up to `steps`, from its state.json (kept by `avery train`)."""
+    try:
+        losses = json.load(open(f"{run}/state.json"))["losses"]
+    except (OSError, ValueError, KeyError):
+        return []
+    return [l for l in losses if l[0] == "stage0" and l[1] <= steps]
+
+
 history = old.get("history", [])
 if old.get("eval"):
     history.insert(0, {
@@ -89,6 +98,9 @@ card = {
     "verify_slice": sl,
     "verify_command": old.get("verify_command", "cargo run --release --bin avery -- eval --scenes 20 --json"),
     "history": history,
+    # The first stage-0 losses, so a run on another machine can tell within minutes whether it is
+    # on this card's trajectory (`scripts/compare-trajectory.py`).
+    "stage0_trace": stage0_trace(run),
 }
 # The issue also bounds each tier's loss against the uncompressed split at 5 points.
 tier_losses = [(t["name"], (u["avg_iou"] - t["scores"]["avg_iou"]) * 100) for t in e["tiers"]]
