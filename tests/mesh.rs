@@ -100,7 +100,13 @@ fn a_context_question_gets_text_and_an_insight_request_a_mask_identical_to_one_p
         let embedding = m.insight_tail(&latent, &p.tier).unwrap();
         let (local, _) = m.segment(prompt, &features, &embedding).unwrap();
         let score = iou(&local.mask, &mesh_mask);
-        eprintln!("frame {} tier {}: IoU mesh vs one process {score:.4} ({} / {} pixels)", a.frame_id, p.tier, local.mask.iter().filter(|&&v| v != 0).count(), mesh_mask.iter().filter(|&&v| v != 0).count());
+        eprintln!(
+            "frame {} tier {}: IoU mesh vs one process {score:.4} ({} / {} pixels)",
+            a.frame_id,
+            p.tier,
+            local.mask.iter().filter(|&&v| v != 0).count(),
+            mesh_mask.iter().filter(|&&v| v != 0).count()
+        );
         assert!(score >= 0.99, "frame {}: IoU {score}", a.frame_id);
         checked += 1;
         pixels += mesh_mask.iter().filter(|&&v| v != 0).count();
@@ -219,8 +225,14 @@ fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
         publish(&obs, &intent(&format!("m-{id}"), Target::Uav(id.clone()), "Highlight the people on the roofs", Level::Insight));
         std::thread::sleep(Duration::from_secs(36));
         agent.stop();
-        let tiers: Vec<(f32, Option<String>)> =
-            obs.telemetry.lock().unwrap().iter().filter(|t| t.uav == id && t.intent_id.is_some()).map(|t| (t.link_mbps.unwrap_or(0.0), t.tier.clone())).collect();
+        let tiers: Vec<(f32, Option<String>)> = obs
+            .telemetry
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|t| t.uav == id && t.intent_id.is_some())
+            .map(|t| (t.link_mbps.unwrap_or(0.0), t.tier.clone()))
+            .collect();
         // Collapse runs: the sequence of tiers the drone went through.
         let mut runs: Vec<String> = Vec::new();
         for (_, t) in &tiers {
@@ -268,7 +280,11 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
     wrong_features.features.tokens = avery_protocol::Q8Rows::encode(&[3, 64], &[0.0; 192]).unwrap();
     wrong_features.frame_id = 3;
     let wrong_tier = InsightPacket { tier: "ultra".into(), frame_id: 4, ..good.clone() };
-    let wrong_latent = InsightPacket { latent_q8_zstd: InsightPacket::compress_latent(&m.insight_head(&frame, "high_accuracy").unwrap().to_bytes()).unwrap(), frame_id: 5, ..good.clone() };
+    let wrong_latent = InsightPacket {
+        latent_q8_zstd: InsightPacket::compress_latent(&m.insight_head(&frame, "high_accuracy").unwrap().to_bytes()).unwrap(),
+        frame_id: 5,
+        ..good.clone()
+    };
     let mut rng_bytes = vec![0u8; 4096];
     let mut x = 0x2545_F491_4F6C_DD1Du64;
     for b in rng_bytes.iter_mut() {

@@ -172,12 +172,15 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
                 rows.push(bench_config(name, repeats, &device)?);
             }
             if json {
-                println!("{}", serde_json::json!({
-                    "benchmark": "split",
-                    "note": "medians of interleaved repeats on this machine's CPU; seeded random weights",
-                    "paper_edge_energy_saving_percent": 93.98,
-                    "configs": rows,
-                }));
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "benchmark": "split",
+                        "note": "medians of interleaved repeats on this machine's CPU; seeded random weights",
+                        "paper_edge_energy_saving_percent": 93.98,
+                        "configs": rows,
+                    })
+                );
             } else {
                 for r in &rows {
                     println!(
@@ -260,9 +263,7 @@ fn time_op(
     fused: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
     composed: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
 ) -> anyhow::Result<OpRow> {
-    let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>| -> anyhow::Result<f64> {
-        time(|| Ok(f(x.as_tensor())?.sqr()?.sum_all()?.backward()?))
-    };
+    let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>| -> anyhow::Result<f64> { time(|| Ok(f(x.as_tensor())?.sqr()?.sum_all()?.backward()?)) };
     run(&fused)?;
     run(&composed)?;
     let (mut a, mut b) = (Vec::new(), Vec::new());
@@ -284,17 +285,20 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
     let (one, many) = (median(seconds[0].clone()), median(seconds[1].clone()));
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
     if json {
-        println!("{}", serde_json::json!({
-            "benchmark": "train-step",
-            "note": "stage-0 forward + backward, batch 8, 3 requests per scene; medians of interleaved repeats on this machine's CPU",
-            "batch": base.batch,
-            "shards": shards,
-            "rayon_num_threads": threads,
-            "unsharded_seconds": one,
-            "sharded_seconds": many,
-            "speedup": one / many,
-            "repeats": repeats,
-        }));
+        println!(
+            "{}",
+            serde_json::json!({
+                "benchmark": "train-step",
+                "note": "stage-0 forward + backward, batch 8, 3 requests per scene; medians of interleaved repeats on this machine's CPU",
+                "batch": base.batch,
+                "shards": shards,
+                "rayon_num_threads": threads,
+                "unsharded_seconds": one,
+                "sharded_seconds": many,
+                "speedup": one / many,
+                "repeats": repeats,
+            })
+        );
     } else {
         println!(
             "stage-0 step, batch {}: unsharded {one:.3}s, {shards} shards {many:.3}s, speedup {:.2}x ({repeats} repeats, RAYON_NUM_THREADS={threads})",
@@ -313,15 +317,18 @@ fn bench_train_phase(phase: usize, repeats: usize, json: bool) -> anyhow::Result
     let [full, view] = avery_train::time_phase_views(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
     let (full, view) = (median(full), median(view));
     if json {
-        println!("{}", serde_json::json!({
-            "benchmark": "train-phase",
-            "note": "forward + backward of one step, batch 8 in 2 shards; medians of interleaved repeats on this machine's CPU",
-            "phase": phase,
-            "all_variables_seconds": full,
-            "frozen_view_seconds": view,
-            "speedup": full / view,
-            "repeats": repeats,
-        }));
+        println!(
+            "{}",
+            serde_json::json!({
+                "benchmark": "train-phase",
+                "note": "forward + backward of one step, batch 8 in 2 shards; medians of interleaved repeats on this machine's CPU",
+                "phase": phase,
+                "all_variables_seconds": full,
+                "frozen_view_seconds": view,
+                "speedup": full / view,
+                "repeats": repeats,
+            })
+        );
     } else {
         println!("phase {phase} step: all weights variables {full:.3}s, frozen ones detached {view:.3}s, speedup {:.2}x ({repeats} repeats)", full / view);
     }
@@ -410,7 +417,8 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     // encoder neck's 3x3, im2col + gemm against candle's conv2d.
     let halving = avery_model::ConvGeometry { kernel: 3, stride: 2, padding: 1 };
     let same = avery_model::ConvGeometry { kernel: 3, stride: 1, padding: 1 };
-    let convs = [("stem_conv1", 3, 16, 128, halving), ("stem_conv2", 16, 32, 64, halving), ("stem_conv3", 32, 64, 32, halving), ("neck_conv3x3", 64, 64, 16, same)];
+    let convs =
+        [("stem_conv1", 3, 16, 128, halving), ("stem_conv2", 16, 32, 64, halving), ("stem_conv3", 32, 64, 32, halving), ("neck_conv3x3", 64, 64, 16, same)];
     let mut rows = rows;
     for (op, cin, cout, side, geometry) in convs {
         let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
@@ -438,11 +446,14 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     rows.push(time_op("mask_loss", &logits, repeats, |x| MaskLossKernel::Fused.loss(x, t, v), |x| MaskLossKernel::Composed.loss(x, t, v))?);
     rows.push(time_adamw_step(repeats, &dev)?);
     if json {
-        println!("{}", serde_json::json!({
-            "benchmark": "train-ops",
-            "note": "forward + backward (adamw_step: one optimiser step over every stage-0 variable), medians of interleaved repeats on this machine's CPU",
-            "ops": rows,
-        }));
+        println!(
+            "{}",
+            serde_json::json!({
+                "benchmark": "train-ops",
+                "note": "forward + backward (adamw_step: one optimiser step over every stage-0 variable), medians of interleaved repeats on this machine's CPU",
+                "ops": rows,
+            })
+        );
     } else {
         for r in &rows {
             println!(

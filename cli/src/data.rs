@@ -43,8 +43,8 @@ pub fn run(command: DataCommand) -> anyhow::Result<()> {
                 anyhow::bail!("--width and --height must be at least 32 (got {width}x{height})");
             }
             let config = SceneConfig { width, height };
-            let summary = flood_synth::export_reasonseg(&out, split, count, seed, &config)
-                .with_context(|| format!("writing {split} split to {}", out.display()))?;
+            let summary =
+                flood_synth::export_reasonseg(&out, split, count, seed, &config).with_context(|| format!("writing {split} split to {}", out.display()))?;
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {

@@ -50,7 +50,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             report.scenes, report.split, u.avg_iou, u.giou, u.ciou, u.samples, report.answer_accuracy, report.answer_questions, report.intent_accuracy
         );
         for t in &report.tiers {
-            println!("  {:<16} r={:.2}: Average IoU {:.4} (gIoU {:.4}, cIoU {:.4}); latent {:.0} B mean, {} B max", t.name, t.ratio, t.scores.avg_iou, t.scores.giou, t.scores.ciou, t.latent_bytes_mean, t.latent_bytes_max);
+            println!(
+                "  {:<16} r={:.2}: Average IoU {:.4} (gIoU {:.4}, cIoU {:.4}); latent {:.0} B mean, {} B max",
+                t.name, t.ratio, t.scores.avg_iou, t.scores.giou, t.scores.ciou, t.latent_bytes_mean, t.latent_bytes_max
+            );
         }
     }
     Ok(())

@@ -52,18 +52,14 @@ enum Intent {
 }
 
 fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
-    let config = ModelConfig::by_name(&args.config)
-        .with_context(|| format!("unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)", args.config))?;
+    let config = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)", args.config))?;
     if args.random_weights {
         tracing::warn!("running with seeded random weights: answers and masks are meaningless");
         return Ok(avery_model::weights::seeded_inference(0, device, |vb| AveryModel::new(&config, vb))?);
     }
     let paths = if args.weights.is_empty() { vec![avery_model::default_weights_path(&config.name)] } else { args.weights.clone() };
     if let Some(p) = paths.iter().find(|p| !p.exists()) {
-        bail!(
-            "no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline",
-            p.display()
-        );
+        bail!("no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline", p.display());
     }
     if args.allow_missing {
         let (model, filled) = AveryModel::load_partial(&config, &paths, device, 0)?;

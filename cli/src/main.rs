@@ -89,7 +89,10 @@ fn main() -> std::process::ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
-    if matches!(cli.command, Command::Train(_) | Command::Eval(_) | Command::Bench { command: bench::BenchCommand::TrainStep { .. } | bench::BenchCommand::TrainPhase { .. } }) {
+    if matches!(
+        cli.command,
+        Command::Train(_) | Command::Eval(_) | Command::Bench { command: bench::BenchCommand::TrainStep { .. } | bench::BenchCommand::TrainPhase { .. } }
+    ) {
         one_thread_per_kernel();
     }
     let result = match cli.command {

@@ -353,7 +353,8 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     for i in 0..args.uavs {
         let id = format!("uav-{}", i + 1);
         let link = args.uplink.link(&lut, i as u64)?;
-        let mut cfg = AgentConfig::new(&id, groups[i % groups.len()], FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 1000 * i as u64 }, link);
+        let mut cfg =
+            AgentConfig::new(&id, groups[i % groups.len()], FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 1000 * i as u64 }, link);
         args.uplink.apply(&mut cfg);
         if i == 0 {
             print_scales(&cfg);
@@ -404,14 +405,24 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
 
     // Wait until the drones are online and have a worker, then ask.
     let deadline = Instant::now() + Duration::from_secs(30);
-    while Instant::now() < deadline && dash.with_state(|s| s.uavs.values().filter(|u| u.online).count() < args.uavs + args.sim_uavs || s.workers.values().filter(|w| w.online).count() < args.workers) {
+    while Instant::now() < deadline
+        && dash.with_state(|s| {
+            s.uavs.values().filter(|u| u.online).count() < args.uavs + args.sim_uavs || s.workers.values().filter(|w| w.online).count() < args.workers
+        })
+    {
         std::thread::sleep(Duration::from_millis(100));
     }
     let post = |body: serde_json::Value| -> anyhow::Result<()> {
         let r = avery_dashboard::client::post_json(addr, "/api/intents", &body)?;
         let v = r.json();
         anyhow::ensure!(r.status == 200, "POST /api/intents {body}: {} {v}", r.status);
-        println!("intent  {} -> {}: {:?} ({})", v["id"].as_str().unwrap_or("?"), v["target"].as_str().unwrap_or("?"), body["prompt"].as_str().unwrap_or(""), v["level"].as_str().unwrap_or("?"));
+        println!(
+            "intent  {} -> {}: {:?} ({})",
+            v["id"].as_str().unwrap_or("?"),
+            v["target"].as_str().unwrap_or("?"),
+            body["prompt"].as_str().unwrap_or(""),
+            v["level"].as_str().unwrap_or("?")
+        );
         Ok(())
     };
     post(serde_json::json!({"target": "fleet", "prompt": "How many people are stranded on the roofs?"}))?;

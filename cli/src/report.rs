@@ -59,7 +59,10 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     let sweep = if sweep_steps > 0 {
         anyhow::ensure!(sweep_scenes > 0, "--sweep-scenes must be at least 1");
         let bar = indicatif::ProgressBar::new(sweep_steps * config.image.depth as u64);
-        bar.set_style(indicatif::ProgressStyle::with_template("split sweep {msg} [{bar:30}] {pos}/{len} eta {eta}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("split sweep {msg} [{bar:30}] {pos}/{len} eta {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
         let rows = avery_train::split_sweep(&model, ratio, sweep_steps, sweep_scenes, 0, |k, _| {
             bar.set_message(format!("k={k}"));
             bar.inc(1);
@@ -71,7 +74,11 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     };
     let mut scsv = String::from("k,edge_ms,edge_fraction,avg_iou,giou,ciou,latent_bytes_mean,final_distill_loss\n");
     for r in &sweep {
-        writeln!(scsv, "{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5}", r.k, r.edge_ms, r.edge_fraction, r.scores.avg_iou, r.scores.giou, r.scores.ciou, r.latent_bytes_mean, r.final_loss)?;
+        writeln!(
+            scsv,
+            "{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5}",
+            r.k, r.edge_ms, r.edge_fraction, r.scores.avg_iou, r.scores.giou, r.scores.ciou, r.latent_bytes_mean, r.final_loss
+        )?;
     }
     if !sweep.is_empty() {
         write(&out.join("split-sweep.csv"), &scsv)?;
@@ -83,7 +90,21 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         writeln!(
             csv,
             "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1}",
-            r.tier, r.ratio, r.budget_bytes, r.bottleneck.avg_iou, r.bottleneck.giou, r.bottleneck.ciou, r.raw_jpeg.avg_iou, r.raw_jpeg.giou, r.raw_jpeg.ciou, r.jpeg_bytes_mean, r.jpeg_quality_mean, r.jpeg_side_mean, r.margin_points, r.margin_percent, r.latent_q8_bytes
+            r.tier,
+            r.ratio,
+            r.budget_bytes,
+            r.bottleneck.avg_iou,
+            r.bottleneck.giou,
+            r.bottleneck.ciou,
+            r.raw_jpeg.avg_iou,
+            r.raw_jpeg.giou,
+            r.raw_jpeg.ciou,
+            r.jpeg_bytes_mean,
+            r.jpeg_quality_mean,
+            r.jpeg_side_mean,
+            r.margin_points,
+            r.margin_percent,
+            r.latent_q8_bytes
         )?;
     }
     write(&out.join("equal-bytes.csv"), &csv)?;
@@ -107,13 +128,31 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         for r in &rows {
             println!(
                 "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points ({:+.1}%)",
-                r.tier, r.budget_bytes, r.bottleneck.avg_iou, r.jpeg_quality_mean, r.jpeg_side_mean, r.jpeg_bytes_mean, r.raw_jpeg.avg_iou, r.margin_points, r.margin_percent
+                r.tier,
+                r.budget_bytes,
+                r.bottleneck.avg_iou,
+                r.jpeg_quality_mean,
+                r.jpeg_side_mean,
+                r.jpeg_bytes_mean,
+                r.raw_jpeg.avg_iou,
+                r.margin_points,
+                r.margin_percent
             );
         }
         for r in &sweep {
-            println!("split@{}: edge {:.2} ms ({:.0}% of the encoder), Average IoU {:.4}, latent {:.0} B", r.k, r.edge_ms, r.edge_fraction * 100.0, r.scores.avg_iou, r.latent_bytes_mean);
+            println!(
+                "split@{}: edge {:.2} ms ({:.0}% of the encoder), Average IoU {:.4}, latent {:.0} B",
+                r.k,
+                r.edge_ms,
+                r.edge_fraction * 100.0,
+                r.scores.avg_iou,
+                r.latent_bytes_mean
+            );
         }
-        println!("edge: Context {:.2} ms, Insight ({}) {:.2} ms: Insight/Context = {:.2}", edge.context_ms, edge.insight_ms[0].0, edge.insight_ms[0].1, edge.insight_over_context);
+        println!(
+            "edge: Context {:.2} ms, Insight ({}) {:.2} ms: Insight/Context = {:.2}",
+            edge.context_ms, edge.insight_ms[0].0, edge.insight_ms[0].1, edge.insight_over_context
+        );
         println!("wrote {}", out.display());
     }
     Ok(())

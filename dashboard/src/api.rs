@@ -94,7 +94,9 @@ pub struct IntentRequest {
 static NEXT_INTENT: AtomicU64 = AtomicU64::new(1);
 
 async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRequest>, JsonRejection>) -> Result<Json<Value>, ApiError> {
-    let Json(req) = body.map_err(|r| ApiError(r.status(), format!("{}: send JSON like {{\"target\": \"fleet\", \"prompt\": \"are there people on the roofs?\"}}", r.body_text())))?;
+    let Json(req) = body.map_err(|r| {
+        ApiError(r.status(), format!("{}: send JSON like {{\"target\": \"fleet\", \"prompt\": \"are there people on the roofs?\"}}", r.body_text()))
+    })?;
     let target = Target::parse(req.target.trim()).map_err(|e| bad(e.to_string()))?;
     let prompt = req.prompt.trim().to_string();
     if prompt.is_empty() {
@@ -160,7 +162,13 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
     avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent)
         .await
         .map_err(|e| ApiError(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")))?;
-    let ev = d.state.lock().expect("state lock").sent(SentIntent { id: id.clone(), target: target.to_string(), prompt, level: level(level_used), issued_at: issued_at_ms });
+    let ev = d.state.lock().expect("state lock").sent(SentIntent {
+        id: id.clone(),
+        target: target.to_string(),
+        prompt,
+        level: level(level_used),
+        issued_at: issued_at_ms,
+    });
     let _ = d.events.send(ev);
     Ok(Json(json!({
         "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),

@@ -8,7 +8,9 @@ fn main() {
     for i in 0..300 {
         let s = Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: 128, height: 128 });
         for q in s.context_questions() {
-            if q.answer.kind != QuestionKind::Count { continue; }
+            if q.answer.kind != QuestionKind::Count {
+                continue;
+            }
             let mut cells = std::collections::BTreeSet::new();
             let mut c = 0;
             for inst in &s.instances {
@@ -21,7 +23,10 @@ fn main() {
             let c = c.min(8);
             n += 1;
             by_count[c] += 1;
-            if cells.len().min(8) < c { over += 1; over_by[c] += 1; }
+            if cells.len().min(8) < c {
+                over += 1;
+                over_by[c] += 1;
+            }
         }
     }
     println!("count questions {n}, true count > occupied cells in {over} ({:.1}%)", 100.0 * over as f64 / n as f64);

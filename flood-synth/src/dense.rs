@@ -116,7 +116,9 @@ mod tests {
                 if r.query.region.is_some() || r.ignore.iter().any(|&v| v != 0) {
                     continue;
                 }
-                let Some(c) = dense_queries().iter().position(|q| q.subject == r.query.subject && q.roof_colour == r.query.effective_colour()) else { continue };
+                let Some(c) = dense_queries().iter().position(|q| q.subject == r.query.subject && q.roof_colour == r.query.effective_colour()) else {
+                    continue;
+                };
                 assert_eq!(&dense[c * n..(c + 1) * n], r.target.as_slice(), "seed {seed} {:?}", r.query);
             }
             let cells = scene.cell_labels(8);

@@ -125,10 +125,12 @@ const CONTEXT_CUES: &[(&str, f32)] = &[
 
 /// The mask verbs themselves: when one is asked for and not negated, a mask is wanted even if
 /// the operator also asks for a count ("count the people and highlight them").
-const EXPLICIT_INSIGHT: &[&str] = &["highlight", "hilite", "hilight", "segment", "mask", "outline", "delineate", "delimit", "pinpoint", "overlay", "colour in", "color in"];
+const EXPLICIT_INSIGHT: &[&str] =
+    &["highlight", "hilite", "hilight", "segment", "mask", "outline", "delineate", "delimit", "pinpoint", "overlay", "colour in", "color in"];
 
 /// What negates a cue from after it ("highlighting not needed").
-const POST_NEGATORS: &[&[&str]] = &[&["not", "needed"], &["not", "necessary"], &["unnecessary"], &["not", "required"], &["isnt", "needed"], &["isnt", "necessary"], &["not", "wanted"]];
+const POST_NEGATORS: &[&[&str]] =
+    &[&["not", "needed"], &["not", "necessary"], &["unnecessary"], &["not", "required"], &["isnt", "needed"], &["isnt", "necessary"], &["not", "wanted"]];
 
 /// Words that negate a following Insight cue.
 const NEGATORS: &[&str] = &["no", "not", "without", "never", "skip", "nor", "neither", "forget"];
@@ -179,23 +181,18 @@ fn find(tokens: &[String], cue: &str) -> Vec<usize> {
     if tokens.len() < parts.len() {
         return vec![];
     }
-    (0..=tokens.len() - parts.len())
-        .filter(|&i| {
-            parts.iter().enumerate().all(|(j, p)| word_matches(&tokens[i + j], p))
-        })
-        .collect()
+    (0..=tokens.len() - parts.len()).filter(|&i| parts.iter().enumerate().all(|(j, p)| word_matches(&tokens[i + j], p))).collect()
 }
 
 fn negated(tokens: &[String], clauses: &[usize], at: usize) -> bool {
     let after = POST_NEGATORS.iter().any(|neg| {
-        (at + 1..(at + 4).min(tokens.len())).any(|i| {
-            neg.iter().enumerate().all(|(j, w)| tokens.get(i + j).is_some_and(|t| t == w && clauses[i + j] == clauses[at]))
-        })
+        (at + 1..(at + 4).min(tokens.len()))
+            .any(|i| neg.iter().enumerate().all(|(j, w)| tokens.get(i + j).is_some_and(|t| t == w && clauses[i + j] == clauses[at])))
     });
     after
         || (at.saturating_sub(4)..at)
-        .filter(|&i| clauses[i] == clauses[at])
-        .any(|i| NEGATORS.contains(&tokens[i].as_str()) || (tokens[i].ends_with("nt") && tokens[i].len() > 3 && NT_WORDS.contains(&tokens[i].as_str())))
+            .filter(|&i| clauses[i] == clauses[at])
+            .any(|i| NEGATORS.contains(&tokens[i].as_str()) || (tokens[i].ends_with("nt") && tokens[i].len() > 3 && NT_WORDS.contains(&tokens[i].as_str())))
 }
 
 /// Contractions that negate ("don't" is read as "dont").

@@ -96,12 +96,8 @@ pub fn decide(lut: &Lut, inputs: &Inputs) -> Decision {
         Some(t) => Decision::Insight { tier: t.name.clone(), pps: rate(t) },
         None => {
             let best_pps = lut.tiers.iter().map(rate).fold(0.0, f64::max);
-            let needed_mbps = lut
-                .tiers
-                .iter()
-                .filter(|t| fidelity_ok(t))
-                .map(|t| required_mbps(t.payload_bytes_mean, inputs.min_rate_pps))
-                .min_by(|a, b| a.total_cmp(b));
+            let needed_mbps =
+                lut.tiers.iter().filter(|t| fidelity_ok(t)).map(|t| required_mbps(t.payload_bytes_mean, inputs.min_rate_pps)).min_by(|a, b| a.total_cmp(b));
             Decision::NoFeasibleTier { best_pps, needed_mbps }
         }
     }

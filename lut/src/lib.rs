@@ -136,7 +136,10 @@ impl Lut {
                 return Err(Error::Invalid(format!("tier {}: avg_iou {} outside [0, 1] (fractions, not percent)", t.name, t.avg_iou)));
             }
             if !(t.payload_bytes_mean.is_finite() && t.payload_bytes_mean > 0.0 && t.payload_bytes_max >= t.payload_bytes_mean) {
-                return Err(Error::Invalid(format!("tier {}: payload sizes {} / {} are not positive with max >= mean", t.name, t.payload_bytes_mean, t.payload_bytes_max)));
+                return Err(Error::Invalid(format!(
+                    "tier {}: payload sizes {} / {} are not positive with max >= mean",
+                    t.name, t.payload_bytes_mean, t.payload_bytes_max
+                )));
             }
         }
         Ok(())

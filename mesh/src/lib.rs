@@ -45,9 +45,7 @@ pub fn load_config(path: &Path) -> Result<zenoh::Config, Error> {
 }
 
 fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), Error> {
-    config
-        .insert_json5(key, json5)
-        .map_err(|e| Error::Config { path: PathBuf::from("<built-in>"), message: format!("{key}: {e}") })
+    config.insert_json5(key, json5).map_err(|e| Error::Config { path: PathBuf::from("<built-in>"), message: format!("{key}: {e}") })
 }
 
 /// The embedded router of one machine: listens on `endpoint` (e.g. `tcp/127.0.0.1:7447`),

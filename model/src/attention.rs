@@ -35,9 +35,7 @@ impl Attention {
 
     fn heads(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
-        xs.reshape((b, l, self.num_heads, self.internal_dim / self.num_heads))?
-            .transpose(1, 2)?
-            .contiguous()
+        xs.reshape((b, l, self.num_heads, self.internal_dim / self.num_heads))?.transpose(1, 2)?.contiguous()
     }
 
     /// `q: [B, Lq, D]`, `k, v: [B, Lk, D]`; `bias` is added to the `[B, heads, Lq, Lk]` scores.
@@ -73,10 +71,7 @@ impl Attention {
         if let Some(bias) = bias {
             scores = scores.broadcast_add(bias)?;
         }
-        let out = nn::softmax_last(&scores)?
-            .matmul(v)?
-            .transpose(1, 2)?
-            .reshape((b, lq, self.internal_dim))?;
+        let out = nn::softmax_last(&scores)?.matmul(v)?.transpose(1, 2)?.reshape((b, lq, self.internal_dim))?;
         nn::apply_linear(&self.out_proj, &out)
     }
 }

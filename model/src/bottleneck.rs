@@ -189,7 +189,12 @@ impl QuantizedLatent {
         if self.codes.len() != n || self.scales.len() != self.channels || self.zero_points.len() != self.channels {
             return Err(Error::Payload(format!(
                 "{} codes, {} scales, {} zero points for shape {}x{}x{}",
-                self.codes.len(), self.scales.len(), self.zero_points.len(), self.channels, self.height, self.width
+                self.codes.len(),
+                self.scales.len(),
+                self.zero_points.len(),
+                self.channels,
+                self.height,
+                self.width
             )));
         }
         if let Some(s) = self.scales.iter().find(|s| !s.is_finite() || **s <= 0.0) {
@@ -235,9 +240,7 @@ impl QuantizedLatent {
             return Err(bad(format!("{} bytes for shape {c}x{h}x{w}, expected {need}", bytes.len())));
         }
         let mut at = HEADER_BYTES;
-        let scales = (0..c)
-            .map(|i| f32::from_le_bytes(bytes[at + 4 * i..at + 4 * i + 4].try_into().unwrap_or([0; 4])))
-            .collect();
+        let scales = (0..c).map(|i| f32::from_le_bytes(bytes[at + 4 * i..at + 4 * i + 4].try_into().unwrap_or([0; 4]))).collect();
         at += 4 * c;
         let zero_points = bytes[at..at + c].to_vec();
         at += c;

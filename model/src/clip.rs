@@ -53,20 +53,9 @@ impl OwnClip {
         }
         let patch_embedding = nn::PatchEmbed::new(channels, cfg.embed_dim, cfg.stem_patch(), false, emb.pp("patch_embedding"))?;
         let class_embedding = emb.get_with_hints(cfg.embed_dim, "class_embedding", nn::EMBED_INIT)?;
-        let position_embedding = emb
-            .pp("position_embedding")
-            .get_with_hints((cfg.num_tokens(), cfg.embed_dim), "weight", nn::EMBED_INIT)?;
+        let position_embedding = emb.pp("position_embedding").get_with_hints((cfg.num_tokens(), cfg.embed_dim), "weight", nn::EMBED_INIT)?;
         let layers = (0..cfg.num_layers)
-            .map(|i| {
-                EncoderLayer::new(
-                    cfg.embed_dim,
-                    cfg.num_heads,
-                    cfg.intermediate_size,
-                    Activation::QuickGelu,
-                    1e-5,
-                    vb.pp("encoder").pp("layers").pp(i),
-                )
-            })
+            .map(|i| EncoderLayer::new(cfg.embed_dim, cfg.num_heads, cfg.intermediate_size, Activation::QuickGelu, 1e-5, vb.pp("encoder").pp("layers").pp(i)))
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             stem,

@@ -301,7 +301,15 @@ impl ModelConfig {
             context_backend: ContextBackend::Own,
             text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
             reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 4, mlp_dim: 256, num_mask_tokens: 1, upscale_channels: Some((32, 16)), frame_channels: 0, frame_select: false },
+            decoder: MaskDecoderConfig {
+                depth: 2,
+                num_heads: 4,
+                mlp_dim: 256,
+                num_mask_tokens: 1,
+                upscale_channels: Some((32, 16)),
+                frame_channels: 0,
+                frame_select: false,
+            },
             split_block: 1,
             // More channels at fewer levels, each tier at the fewest levels within about a point
             // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee").
@@ -329,7 +337,15 @@ impl ModelConfig {
             context_backend: ContextBackend::CandleTransformers,
             text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
             reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8, vision_prefix: true },
-            decoder: MaskDecoderConfig { depth: 2, num_heads: 8, mlp_dim: 2048, num_mask_tokens: 4, upscale_channels: None, frame_channels: 0, frame_select: false },
+            decoder: MaskDecoderConfig {
+                depth: 2,
+                num_heads: 8,
+                mlp_dim: 2048,
+                num_mask_tokens: 4,
+                upscale_channels: None,
+                frame_channels: 0,
+                frame_select: false,
+            },
             split_block: 1,
             tiers: paper_tiers(),
             tier_tail_blocks: 1,

@@ -161,14 +161,13 @@ impl MaskDecoder {
     pub fn new(cfg: &MaskDecoderConfig, dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let pe = vb.pp("prompt_encoder");
         let md = vb.pp("mask_decoder");
-        let gaussian = pe.pp("pe_layer").get_with_hints((2, dim / 2), "positional_encoding_gaussian_matrix", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
+        let gaussian =
+            pe.pp("pe_layer").get_with_hints((2, dim / 2), "positional_encoding_gaussian_matrix", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
         let no_mask_embed = pe.pp("no_mask_embed").get_with_hints((1, dim), "weight", nn::EMBED_INIT)?;
         let iou_token = md.pp("iou_token").get_with_hints((1, dim), "weight", nn::EMBED_INIT)?;
         let mask_tokens = md.pp("mask_tokens").get_with_hints((cfg.num_mask_tokens, dim), "weight", nn::EMBED_INIT)?;
         let tr = md.pp("transformer");
-        let layers = (0..cfg.depth)
-            .map(|i| TwoWayBlock::new(dim, cfg, i == 0, tr.pp("layers").pp(i)))
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        let layers = (0..cfg.depth).map(|i| TwoWayBlock::new(dim, cfg, i == 0, tr.pp("layers").pp(i))).collect::<candle_core::Result<Vec<_>>>()?;
         let (up1, up2) = cfg.upscale(dim);
         let hypernetworks = (0..cfg.num_mask_tokens)
             .map(|i| Mlp::new(dim, dim, up2 + cfg.frame_channels, 3, false, md.pp("output_hypernetworks_mlps").pp(i)))
@@ -232,7 +231,15 @@ impl MaskDecoder {
     /// [`MaskDecoder::forward`] for prompts about fewer frames: `image_embedding: [S, dim, h, w]`
     /// and its `frame_features` hold each frame once, and prompt `r` is about frame `frame_of[r]`
     /// (`seg: [R, dim]`, `frame_of: [R]` u32).
-    pub fn forward_grouped(&self, image_embedding: &Tensor, frame_features: Option<&Tensor>, seg: &Tensor, frame_of: &Tensor, out_h: usize, out_w: usize) -> candle_core::Result<(Tensor, Tensor)> {
+    pub fn forward_grouped(
+        &self,
+        image_embedding: &Tensor,
+        frame_features: Option<&Tensor>,
+        seg: &Tensor,
+        frame_of: &Tensor,
+        out_h: usize,
+        out_w: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
         if frame_features.is_some() != self.frame.is_some() {
             candle_core::bail!("frame features must be given exactly when the decoder has frame channels");
         }
@@ -257,8 +264,8 @@ impl MaskDecoder {
         let queries = self.norm_final_attn.forward(&queries)?;
         let iou_out = queries.i((.., 0, ..))?;
         let mask_out = queries.i((.., 1, ..))?; // first mask token
-        // Every upscaled pixel comes from one token alone (2x2 kernels at stride 2), so the
-        // upscaling runs per token, channels last, and only the one-channel mask is rearranged.
+                                                // Every upscaled pixel comes from one token alone (2x2 kernels at stride 2), so the
+                                                // upscaling runs per token, channels last, and only the one-channel mask is rearranged.
         let up = self.upscale_conv1.forward(&keys.reshape((b * h * w, c))?)?;
         let up = nn::gelu(&self.upscale_norm.forward_channels_last(&up)?)?;
         let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B*h*w*16, up2], (y, x, i1, j1, i2, j2)
@@ -313,7 +320,8 @@ mod tests {
             let dev = Device::Cpu;
             let varmap = candle_nn::VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-            let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select };
+            let cfg =
+                MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select };
             let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
             let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
             let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -323,7 +331,11 @@ mod tests {
             let loss = (masks.sqr().unwrap().sum_all().unwrap() + iou.sum_all().unwrap()).unwrap();
             let grads = loss.backward().unwrap();
             for var in varmap.all_vars() {
-                assert!(grads.get(var.as_tensor()).is_some(), "no gradient for a {:?} variable (frame channels {frame_channels}, select {frame_select})", var.dims());
+                assert!(
+                    grads.get(var.as_tensor()).is_some(),
+                    "no gradient for a {:?} variable (frame channels {frame_channels}, select {frame_select})",
+                    var.dims()
+                );
             }
         }
     }
@@ -332,7 +344,15 @@ mod tests {
     fn prompts_grouped_by_frame_get_the_masks_they_get_alone() {
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 3, frame_select: false };
+        let cfg = MaskDecoderConfig {
+            depth: 1,
+            num_heads: 2,
+            mlp_dim: 16,
+            num_mask_tokens: 1,
+            upscale_channels: Some((8, 4)),
+            frame_channels: 3,
+            frame_select: false,
+        };
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let frames = Tensor::randn(0f32, 1f32, (2, 16, 4, 4), &dev).unwrap();
         let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -352,7 +372,15 @@ mod tests {
         // Row ((y*w + x)*4 + i1*2 + j1)*4 + i2*2 + j2 is pixel (4y + 2i1 + i2, 4x + 2j1 + j2).
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels: 2, frame_select: false };
+        let cfg = MaskDecoderConfig {
+            depth: 1,
+            num_heads: 2,
+            mlp_dim: 16,
+            num_mask_tokens: 1,
+            upscale_channels: Some((8, 4)),
+            frame_channels: 2,
+            frame_select: false,
+        };
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let (h, w) = (3, 4);
         let frames = Tensor::randn(0f32, 1f32, (1, 16, h, w), &dev).unwrap();

@@ -26,14 +26,13 @@ pub mod weights;
 pub use bottleneck::{bottleneck_prefix, fake_quantize, fake_quantize_levels, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES};
 pub use clip::{ContextEncoder, ContextFeatures};
 pub use config::{
-    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, ReasonerConfig, TextConfig,
-    TierConfig,
+    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, ReasonerConfig, TextConfig, TierConfig,
 };
 pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::{MaskDecoder, PixelUpscale};
 pub use error::{Error, Result};
-pub use nn::{add_rows, gelu, layer_norm, resize_bilinear};
 pub use model::{AveryModel, MaskPrediction, TextAnswer};
+pub use nn::{add_rows, gelu, layer_norm, resize_bilinear};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};
 pub use sam::{tier_block_name, ImageEncoder, TierTail};

@@ -84,7 +84,8 @@ impl AveryModel {
             .iter()
             .map(|t| {
                 let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
-                let bottleneck = Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?.with_levels(t.levels)?;
+                let bottleneck =
+                    Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?.with_levels(t.levels)?;
                 let tail = image_encoder.tier_tail(config.split_block, config.tier_tail_blocks, vb.pp("decoder"))?;
                 Ok(Tier { config: t.clone(), bottleneck, tail })
             })
@@ -221,9 +222,7 @@ impl AveryModel {
     /// A Context-level answer: the sentence rendered from the heads' predictions.
     pub fn answer(&self, prompt: &str, context: &ContextFeatures) -> Result<TextAnswer> {
         let out = self.reason(&[prompt], context)?;
-        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
-            .pop()
-            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
         Ok(TextAnswer { text: decoded.answer.render(), decoded })
     }
 
@@ -236,7 +235,13 @@ impl AveryModel {
     /// [`AveryModel::mask_logits`] for prompts about fewer frames: `image_embedding` and its
     /// [`AveryModel::frame_features`] hold each frame once and prompt `r` is about frame
     /// `frame_of[r]` (`[R]` u32).
-    pub fn mask_logits_grouped(&self, image_embedding: &Tensor, frame_features: Option<&Tensor>, seg_embedding: &Tensor, frame_of: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn mask_logits_grouped(
+        &self,
+        image_embedding: &Tensor,
+        frame_features: Option<&Tensor>,
+        seg_embedding: &Tensor,
+        frame_of: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let s = self.config.image.img_size;
         Ok(self.decoder.forward_grouped(image_embedding, frame_features, seg_embedding, frame_of, s, s)?)
     }
@@ -250,9 +255,7 @@ impl AveryModel {
     /// An Insight-level answer: the mask for `prompt` over an image embedding, and the text reply.
     pub fn segment(&self, prompt: &str, context: &ContextFeatures, image_embedding: &Tensor) -> Result<(MaskPrediction, TextAnswer)> {
         let out = self.reason(&[prompt], context)?;
-        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
-            .pop()
-            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
         let (logits, iou) = self.mask_logits(image_embedding, &out.seg_embedding)?;
         let s = self.config.image.img_size;
         let mask = logits.i(0)?.gt(0.0)?.to_dtype(DType::U8)?.flatten_all()?.to_vec1::<u8>()?;

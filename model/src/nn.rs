@@ -397,10 +397,7 @@ pub struct MlpBlock {
 impl MlpBlock {
     /// `dim -> hidden -> dim`.
     pub fn new(dim: usize, hidden: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self {
-            lin1: linear(dim, hidden, true, vb.pp("lin1"))?,
-            lin2: linear(hidden, dim, true, vb.pp("lin2"))?,
-        })
+        Ok(Self { lin1: linear(dim, hidden, true, vb.pp("lin1"))?, lin2: linear(hidden, dim, true, vb.pp("lin2"))? })
     }
 }
 
@@ -420,14 +417,7 @@ pub struct Mlp {
 
 impl Mlp {
     /// `input -> hidden x (num_layers - 1) -> output`.
-    pub fn new(
-        input: usize,
-        hidden: usize,
-        output: usize,
-        num_layers: usize,
-        sigmoid_output: bool,
-        vb: VarBuilder,
-    ) -> candle_core::Result<Self> {
+    pub fn new(input: usize, hidden: usize, output: usize, num_layers: usize, sigmoid_output: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         let mut layers = Vec::with_capacity(num_layers);
         for i in 0..num_layers {
             let inp = if i == 0 { input } else { hidden };
@@ -523,11 +513,7 @@ impl PatchEmbed {
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
         let out = self.weight.dim(0)?;
-        let patches = xs
-            .reshape((b, c, gh, p, gw, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((b * gh * gw, c * p * p))?;
+        let patches = xs.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b * gh * gw, c * p * p))?;
         let w = self.weight.reshape((out, c * p * p))?;
         let mut y = patches.matmul(&w.t()?)?;
         if let Some(bias) = &self.bias {

@@ -225,13 +225,17 @@ impl Reasoner {
     /// `pooled: [S, pooled_dim]` hold each frame once and prompt `i` is about frame
     /// `frame_of[i]` (`[B]` u32). With `vision_prefix` the frames' tokens are computed once per
     /// frame, which is what makes a batch of many questions per frame cheap.
-    pub fn forward_grouped(&self, text: &Tensor, text_mask: &Tensor, vision: &Tensor, pooled: &Tensor, frame_of: &Tensor) -> candle_core::Result<ReasonerOutput> {
+    pub fn forward_grouped(
+        &self,
+        text: &Tensor,
+        text_mask: &Tensor,
+        vision: &Tensor,
+        pooled: &Tensor,
+        frame_of: &Tensor,
+    ) -> candle_core::Result<ReasonerOutput> {
         let (b, _, _) = text.dims3()?;
-        let (vision, pooled) = if self.vision_prefix {
-            (vision.clone(), pooled.clone())
-        } else {
-            (vision.index_select(frame_of, 0)?, pooled.index_select(frame_of, 0)?)
-        };
+        let (vision, pooled) =
+            if self.vision_prefix { (vision.clone(), pooled.clone()) } else { (vision.index_select(frame_of, 0)?, pooled.index_select(frame_of, 0)?) };
         let (_, n, _) = vision.dims3()?;
         let d = self.queries.dim(1)?;
         let typed = |xs: Tensor, t: usize| nn::add_rows(&xs, &self.type_embedding.i(t)?.reshape((1, 1, d))?);

@@ -45,10 +45,12 @@ impl Attention {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = xs.dims4()?;
         let hd = c / self.num_heads;
-        let qkv = nn::apply_linear(&self.qkv, &xs.reshape((b, h * w, c))?)?
-            .reshape((b, h * w, 3, self.num_heads, hd))?
-            .permute((2, 0, 3, 1, 4))?
-            .reshape((3, b * self.num_heads, h * w, hd))?;
+        let qkv = nn::apply_linear(&self.qkv, &xs.reshape((b, h * w, c))?)?.reshape((b, h * w, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?.reshape((
+            3,
+            b * self.num_heads,
+            h * w,
+            hd,
+        ))?;
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
@@ -57,11 +59,7 @@ impl Attention {
             attn = add_decomposed_rel_pos(&attn, &q, rel_h, rel_w, (h, w))?;
         }
         let attn = nn::softmax_last(&attn)?;
-        let out = attn
-            .matmul(&v)?
-            .reshape((b, self.num_heads, h, w, hd))?
-            .permute((0, 2, 3, 1, 4))?
-            .reshape((b, h * w, c))?;
+        let out = attn.matmul(&v)?.reshape((b, self.num_heads, h, w, hd))?.permute((0, 2, 3, 1, 4))?.reshape((b, h * w, c))?;
         nn::apply_linear(&self.proj, &out)?.reshape((b, h, w, c))
     }
 }
@@ -90,13 +88,7 @@ fn get_rel_pos(q_size: usize, k_size: usize, rel_pos: &Tensor) -> candle_core::R
     resized.index_select(&idx, 0)?.reshape((q_size, k_size, ()))
 }
 
-fn add_decomposed_rel_pos(
-    attn: &Tensor,
-    q: &Tensor,
-    rel_pos_h: &Tensor,
-    rel_pos_w: &Tensor,
-    (h, w): (usize, usize),
-) -> candle_core::Result<Tensor> {
+fn add_decomposed_rel_pos(attn: &Tensor, q: &Tensor, rel_pos_h: &Tensor, rel_pos_w: &Tensor, (h, w): (usize, usize)) -> candle_core::Result<Tensor> {
     let r_h = get_rel_pos(h, h, rel_pos_h)?; // [h, k_h, c]
     let r_w = get_rel_pos(w, w, rel_pos_w)?; // [w, k_w, c]
     let (b, _, dim) = q.dims3()?;
@@ -189,27 +181,14 @@ fn window_partition(xs: &Tensor, ws: usize) -> candle_core::Result<(Tensor, (usi
         xs = xs.pad_with_zeros(2, 0, pad_w)?;
     }
     let (hp, wp) = (h + pad_h, w + pad_w);
-    let windows = xs
-        .reshape((b, hp / ws, ws, wp / ws, ws, c))?
-        .transpose(2, 3)?
-        .contiguous()?
-        .reshape((b * (hp / ws) * (wp / ws), ws, ws, c))?;
+    let windows = xs.reshape((b, hp / ws, ws, wp / ws, ws, c))?.transpose(2, 3)?.contiguous()?.reshape((b * (hp / ws) * (wp / ws), ws, ws, c))?;
     Ok((windows, (hp, wp)))
 }
 
-fn window_unpartition(
-    windows: &Tensor,
-    ws: usize,
-    (hp, wp): (usize, usize),
-    (h, w): (usize, usize),
-) -> candle_core::Result<Tensor> {
+fn window_unpartition(windows: &Tensor, ws: usize, (hp, wp): (usize, usize), (h, w): (usize, usize)) -> candle_core::Result<Tensor> {
     let c = windows.dim(3)?;
     let b = windows.dim(0)? / ((hp / ws) * (wp / ws));
-    let mut xs = windows
-        .reshape((b, hp / ws, wp / ws, ws, ws, c))?
-        .transpose(2, 3)?
-        .contiguous()?
-        .reshape((b, hp, wp, c))?;
+    let mut xs = windows.reshape((b, hp / ws, wp / ws, ws, ws, c))?.transpose(2, 3)?.contiguous()?.reshape((b, hp, wp, c))?;
     if hp > h {
         xs = xs.narrow(1, 0, h)?;
     }
@@ -266,9 +245,7 @@ impl ImageEncoder {
         let patch_embed = nn::PatchEmbed::new(3, cfg.embed_dim, cfg.patch_size, true, vb.pp("patch_embed").pp("proj"))?;
         let g = cfg.grid();
         let pos_embed = vb.get_with_hints((1, g, g, cfg.embed_dim), "pos_embed", nn::EMBED_INIT)?;
-        let blocks = (0..cfg.depth)
-            .map(|i| Block::new(cfg, i, vb.pp("blocks").pp(i)))
-            .collect::<Result<Vec<_>>>()?;
+        let blocks = (0..cfg.depth).map(|i| Block::new(cfg, i, vb.pp("blocks").pp(i))).collect::<Result<Vec<_>>>()?;
         let neck = vb.pp("neck");
         let pointwise = ConvGeometry { kernel: 1, stride: 1, padding: 0 };
         let same3x3 = ConvGeometry { kernel: 3, stride: 1, padding: 1 };

@@ -60,10 +60,7 @@ impl Tokenizer {
 
     /// Lowercase words of a prompt: runs of letters and digits.
     pub fn words(prompt: &str) -> impl Iterator<Item = String> + '_ {
-        prompt
-            .split(|c: char| !c.is_alphanumeric())
-            .filter(|w| !w.is_empty())
-            .map(|w| w.to_lowercase())
+        prompt.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(|w| w.to_lowercase())
     }
 
     /// Ids of one prompt, `BOS` first, cut to `max_len`.

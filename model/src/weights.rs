@@ -91,10 +91,7 @@ impl SeededVarMap {
     /// (the values, and so the loss and the trainable gradients, are the same).
     pub fn partly_frozen(&self, device: &Device, trainable: impl Fn(&str) -> bool) -> Result<VarBuilder<'static>> {
         let data = self.map.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
-        let tensors = data
-            .iter()
-            .map(|(k, v)| (k.clone(), if trainable(k) { v.as_tensor().clone() } else { v.as_tensor().detach() }))
-            .collect();
+        let tensors = data.iter().map(|(k, v)| (k.clone(), if trainable(k) { v.as_tensor().clone() } else { v.as_tensor().detach() })).collect();
         Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
     }
 }

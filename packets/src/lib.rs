@@ -39,10 +39,7 @@ pub fn features_from_wire(model: &AveryModel, f: &avery_protocol::ContextFeature
     let want_pooled = [cfg.projection_dim as u32];
     let want_tokens = [cfg.num_tokens() as u32, cfg.embed_dim as u32];
     if f.pooled.shape != want_pooled || f.tokens.shape != want_tokens {
-        return Err(Error::Mismatch(format!(
-            "context features {:?}/{:?}, model expects {want_pooled:?}/{want_tokens:?}",
-            f.pooled.shape, f.tokens.shape
-        )));
+        return Err(Error::Mismatch(format!("context features {:?}/{:?}, model expects {want_pooled:?}/{want_tokens:?}", f.pooled.shape, f.tokens.shape)));
     }
     let pooled = Tensor::from_vec(f.pooled.decode()?, (1, cfg.projection_dim), device)?;
     let tokens = Tensor::from_vec(f.tokens.decode()?, (1, cfg.num_tokens(), cfg.embed_dim), device)?;
@@ -116,7 +113,11 @@ pub fn latent_from_packet(model: &AveryModel, p: &InsightPacket) -> Result<Quant
     if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
         return Err(Error::Mismatch(format!(
             "latent {}x{}x{} for tier {}, expected {}x{g}x{g}",
-            latent.channels, latent.height, latent.width, p.tier, bottleneck.channels()
+            latent.channels,
+            latent.height,
+            latent.width,
+            p.tier,
+            bottleneck.channels()
         )));
     }
     Ok(latent)

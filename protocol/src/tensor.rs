@@ -10,10 +10,10 @@ use crate::Error;
 fn elements(shape: &[u32]) -> Result<usize, Error> {
     let mut n: usize = 1;
     for &d in shape {
-        n = n.checked_mul(d as usize).filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS).ok_or(Error::TooLarge {
-            what: "tensor",
-            limit: crate::MAX_TENSOR_ELEMENTS,
-        })?;
+        n = n
+            .checked_mul(d as usize)
+            .filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS)
+            .ok_or(Error::TooLarge { what: "tensor", limit: crate::MAX_TENSOR_ELEMENTS })?;
     }
     Ok(n)
 }

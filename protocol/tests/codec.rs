@@ -4,10 +4,7 @@ use avery_protocol::*;
 
 fn features() -> ContextFeatures {
     let tokens: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
-    ContextFeatures {
-        pooled: Q8Rows::encode(&[64], &tokens[..64]).unwrap(),
-        tokens: Q8Rows::encode(&[65, 64], &tokens).unwrap(),
-    }
+    ContextFeatures { pooled: Q8Rows::encode(&[64], &tokens[..64]).unwrap(), tokens: Q8Rows::encode(&[65, 64], &tokens).unwrap() }
 }
 
 fn intent() -> Intent {
@@ -89,11 +86,25 @@ fn every_message_round_trips() {
         let bytes = encode(&m).unwrap();
         assert_eq!(decode(&bytes).unwrap(), m);
     }
-    let Message::Answer(a) = decode(&encode(&Message::Answer(Answer {
-        id: "a".into(), uav: "u".into(), intent_id: "i".into(), frame_id: 0, worker: "w".into(), tier: None,
-        body: AnswerBody::Mask { text: String::new(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
-        captured_at_ms: 0, answered_at_ms: 0, server_ms: 0.0, preview_jpeg: None,
-    })).unwrap()).unwrap() else { panic!() };
+    let Message::Answer(a) = decode(
+        &encode(&Message::Answer(Answer {
+            id: "a".into(),
+            uav: "u".into(),
+            intent_id: "i".into(),
+            frame_id: 0,
+            worker: "w".into(),
+            tier: None,
+            body: AnswerBody::Mask { text: String::new(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
+            captured_at_ms: 0,
+            answered_at_ms: 0,
+            server_ms: 0.0,
+            preview_jpeg: None,
+        }))
+        .unwrap(),
+    )
+    .unwrap() else {
+        panic!()
+    };
     assert_eq!(answer_mask(&a).unwrap().unwrap(), mask);
 }
 
@@ -131,12 +142,14 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
     let mut rng = 0x1234_5678u64;
     for _ in 0..2000 {
         let len = (rng % 300) as usize;
-        let bytes: Vec<u8> = (0..len).map(|_| {
-            rng ^= rng << 13;
-            rng ^= rng >> 7;
-            rng ^= rng << 17;
-            rng as u8
-        }).collect();
+        let bytes: Vec<u8> = (0..len)
+            .map(|_| {
+                rng ^= rng << 13;
+                rng ^= rng >> 7;
+                rng ^= rng << 17;
+                rng as u8
+            })
+            .collect();
         let _ = decode(&bytes); // must not panic
     }
     let mut v2 = good.clone();
@@ -205,7 +218,10 @@ fn targets_and_keys() {
         assert!(Target::parse(bad).is_err(), "{bad:?}");
     }
     assert_eq!(Target::parse("group:north").unwrap().to_string(), "group:north");
-    assert_eq!(keys::intent_subscriptions("uav-1", "north"), ["avery/v1/intent/fleet".to_string(), "avery/v1/intent/group/north".into(), "avery/v1/intent/uav/uav-1".into()]);
+    assert_eq!(
+        keys::intent_subscriptions("uav-1", "north"),
+        ["avery/v1/intent/fleet".to_string(), "avery/v1/intent/group/north".into(), "avery/v1/intent/uav/uav-1".into()]
+    );
     assert_eq!(keys::id_after("avery/v1/alive/worker/w-2", "avery/v1/alive/worker").as_deref(), Some("w-2"));
     assert_eq!(keys::id_after("avery/v1/uav/u-1/insight", "avery/v1/uav").as_deref(), Some("u-1"));
     assert_eq!(keys::id_after("elsewhere/x", "avery/v1/uav"), None);
@@ -213,7 +229,20 @@ fn targets_and_keys() {
 
 #[test]
 fn mask_rle_edge_cases() {
-    for mask in [vec![0u8; 16], vec![1u8; 16], { let mut m = vec![0u8; 16]; m[15] = 1; m }, { let mut m = vec![1u8; 16]; m[0] = 0; m }] {
+    for mask in [
+        vec![0u8; 16],
+        vec![1u8; 16],
+        {
+            let mut m = vec![0u8; 16];
+            m[15] = 1;
+            m
+        },
+        {
+            let mut m = vec![1u8; 16];
+            m[0] = 0;
+            m
+        },
+    ] {
         let r = MaskRle::encode(4, 4, &mask).unwrap();
         assert_eq!(r.decode().unwrap(), mask);
     }

@@ -35,7 +35,11 @@ fn main() -> anyhow::Result<()> {
     summary("before", &before);
     let trainable: Vec<(String, Var)> = {
         let data = vars.varmap().data().lock().expect("var map lock");
-        let mut v: Vec<_> = data.iter().filter(|(k, _)| k.starts_with("reasoner.answer_head.") || k.starts_with("reasoner.counter.")).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let mut v: Vec<_> = data
+            .iter()
+            .filter(|(k, _)| k.starts_with("reasoner.answer_head.") || k.starts_with("reasoner.counter."))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     };

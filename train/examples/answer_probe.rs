@@ -90,7 +90,14 @@ fn main() -> anyhow::Result<()> {
         let bits = if t.bits == 0 { f64::NAN } else { t.bits_ok as f64 / t.bits as f64 };
         println!(
             "{:<11} {:>5} {:>6.3} {:>6.3} {:>6.3} {:>7.3} {:>7.3} {:>9.3}",
-            k.name(), t.n, t.exact as f64 / n, t.kind_ok as f64 / n, t.subject_ok as f64 / n, t.near as f64 / n, bits, majority
+            k.name(),
+            t.n,
+            t.exact as f64 / n,
+            t.kind_ok as f64 / n,
+            t.subject_ok as f64 / n,
+            t.near as f64 / n,
+            bits,
+            majority
         );
     }
     Ok(())

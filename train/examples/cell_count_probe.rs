@@ -8,7 +8,7 @@
 use avery_model::{AveryModel, ModelConfig};
 use avery_train::AuxHeads;
 use candle_core::{Device, Module};
-use flood_synth::{dense_queries, scene_seed, Quadrant, QuestionKind, Query, Scene, SceneConfig, Split, MAX_COUNT, SUMMARY_SUBJECTS};
+use flood_synth::{dense_queries, scene_seed, Quadrant, Query, QuestionKind, Scene, SceneConfig, Split, MAX_COUNT, SUMMARY_SUBJECTS};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -60,9 +60,10 @@ fn main() -> anyhow::Result<()> {
                     by_truth[truth.count as usize][1] += by_cells as usize;
                 }
                 QuestionKind::Summary => {
-                    let by_cells = SUMMARY_SUBJECTS.iter().zip(truth.summary).all(|(&subject, n)| {
-                        count(&Query { subject, roof_colour: None, region: truth.query.region }) == Some(n)
-                    });
+                    let by_cells = SUMMARY_SUBJECTS
+                        .iter()
+                        .zip(truth.summary)
+                        .all(|(&subject, n)| count(&Query { subject, roof_colour: None, region: truth.query.region }) == Some(n));
                     tally[1][0] += 1;
                     tally[1][1] += by_cells as usize;
                     tally[1][2] += (a.summary == truth.summary) as usize;

@@ -1,8 +1,8 @@
 //! Encoder backward cost under configuration variants.
-use std::time::Instant;
 use avery_model::weights::SeededVarMap;
 use avery_model::{ImageEncoder, ImageEncoderConfig};
 use candle_core::{Device, Tensor};
+use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;

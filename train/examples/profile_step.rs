@@ -40,7 +40,9 @@ fn main() -> anyhow::Result<()> {
         lm.backward()?;
         let t_bwd_dec = t2.elapsed();
         println!("prompts {} ctx fwd {t_ctx:?}", prompts.len());
-        println!("encoder fwd {t_fwd_enc:?} bwd {t_bwd_enc:?} | ctx+reason fwd {t_fwd_reason:?} bwd {t_bwd_reason:?} | decoder fwd {t_fwd_dec:?} bwd {t_bwd_dec:?}");
+        println!(
+            "encoder fwd {t_fwd_enc:?} bwd {t_bwd_enc:?} | ctx+reason fwd {t_fwd_reason:?} bwd {t_bwd_reason:?} | decoder fwd {t_fwd_dec:?} bwd {t_bwd_dec:?}"
+        );
     }
     Ok(())
 }

@@ -26,7 +26,8 @@ fn main() -> anyhow::Result<()> {
     }
     let per_scene = option("per_scene=").unwrap_or(3);
     let shards = option("shards=").unwrap_or(TrainConfig::default().shards);
-    let cfg = TrainConfig { stage0_steps: steps, distill_steps: 1, finetune_steps: 1, lr: 0.0015, per_scene, shards, eval_scenes: 100, ..TrainConfig::default() };
+    let cfg =
+        TrainConfig { stage0_steps: steps, distill_steps: 1, finetune_steps: 1, lr: 0.0015, per_scene, shards, eval_scenes: 100, ..TrainConfig::default() };
     let started = std::time::Instant::now();
     let report = avery_train::train(&model, &cfg, &dir, &NoProgress)?;
     let by_kind: Vec<String> = report.eval.answers_by_kind.iter().map(|k| format!("{} {:.3}", k.kind, k.accuracy)).collect();

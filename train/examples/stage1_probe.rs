@@ -89,7 +89,8 @@ fn main() -> anyhow::Result<()> {
         if kd > 0.0 {
             // Match the teacher's masks too: its probabilities are the soft targets of the mask loss.
             let ctx = model.context_encoder().forward(&b.context_pixels)?;
-            let ctx = avery_model::ContextFeatures { pooled: ctx.pooled.index_select(&b.request_scene, 0)?, tokens: ctx.tokens.index_select(&b.request_scene, 0)? };
+            let ctx =
+                avery_model::ContextFeatures { pooled: ctx.pooled.index_select(&b.request_scene, 0)?, tokens: ctx.tokens.index_select(&b.request_scene, 0)? };
             let prompts: Vec<&str> = b.prompts[..b.requests].iter().map(String::as_str).collect();
             let seg = model.reason(&prompts, &ctx)?.seg_embedding.detach();
             let (t_logits, _) = model.mask_logits(&teacher.index_select(&b.request_scene, 0)?, &seg)?;
@@ -136,6 +137,11 @@ fn main() -> anyhow::Result<()> {
     let trained = AveryModel::load(&cfg, &[path], &dev)?;
     let report = avery_train::evaluate(&trained, flood_synth::Split::Val, 0, scenes, true)?;
     let t = report.tiers.iter().find(|t| t.name == tier).ok_or_else(|| anyhow::anyhow!("tier missing"))?;
-    println!("{tier}: {scenes} val scenes: tier Average IoU {:.4} (uncompressed {:.4}){}", t.scores.avg_iou, report.uncompressed.avg_iou, if pca { ", PCA init" } else { "" });
+    println!(
+        "{tier}: {scenes} val scenes: tier Average IoU {:.4} (uncompressed {:.4}){}",
+        t.scores.avg_iou,
+        report.uncompressed.avg_iou,
+        if pca { ", PCA init" } else { "" }
+    );
     Ok(())
 }

@@ -110,7 +110,15 @@ impl Rows {
 
 /// Draws batch number `step` deterministically from the train split of `base_seed`, with up to
 /// `per_scene` requests and questions of each scene (drawn without replacement).
-pub fn train_batch(model: &ModelConfig, base_seed: u64, train_scenes: u64, step: u64, batch: usize, per_scene: usize, device: &Device) -> candle_core::Result<Batch> {
+pub fn train_batch(
+    model: &ModelConfig,
+    base_seed: u64,
+    train_scenes: u64,
+    step: u64,
+    batch: usize,
+    per_scene: usize,
+    device: &Device,
+) -> candle_core::Result<Batch> {
     let s = model.image.img_size;
     let scene_cfg = SceneConfig { width: s as u32, height: s as u32 };
     let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));

@@ -160,7 +160,8 @@ fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConf
         let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
         let sent = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| avery_model::Error::Config(e.to_string()))?.len();
         let embedding = model.insight_tail(&latent, &t.name)?;
-        let overlaps = requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?).map(|(r, m)| overlap(&m, r)).collect::<avery_model::Result<_>>()?;
+        let overlaps =
+            requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?).map(|(r, m)| overlap(&m, r)).collect::<avery_model::Result<_>>()?;
         out.tiers.push((overlaps, sent));
     }
     Ok(out)

@@ -644,7 +644,8 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             (n, tail.iter().sum::<f32>() / tail.len().max(1) as f32)
         })
         .collect();
-    let report = TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses, cpu: cpu_description() };
+    let report =
+        TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses, cpu: cpu_description() };
     let report_path = dir.join("train-report.json");
     io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
     Ok(Some(report))

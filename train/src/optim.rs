@@ -294,11 +294,15 @@ mod tests {
         let dev = Device::Cpu;
         let shapes: [&[usize]; 5] = [&[7, 5], &[1], &[64, 33], &[3, 2, 4], &[300]];
         let make = |seed: u64| -> Vec<(String, Var)> {
-            shapes.iter().enumerate().map(|(i, s)| {
-                let t = Tensor::randn(0f32, 1.0, *s, &dev).unwrap();
-                let t = (t * (1.0 + seed as f64 + i as f64)).unwrap();
-                (format!("w{i}"), Var::from_tensor(&t).unwrap())
-            }).collect()
+            shapes
+                .iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    let t = Tensor::randn(0f32, 1.0, *s, &dev).unwrap();
+                    let t = (t * (1.0 + seed as f64 + i as f64)).unwrap();
+                    (format!("w{i}"), Var::from_tensor(&t).unwrap())
+                })
+                .collect()
         };
         for (clip, decay) in [(1.0, 0.01), (1e6, 0.0), (0.05, 0.1)] {
             let vars = make(1);
@@ -323,7 +327,8 @@ mod tests {
                 let nb = composed.step_composed(&b, lr, clip).unwrap();
                 assert_eq!(na.to_bits(), nb.to_bits(), "norm at step {step}");
                 for ((name, v), (_, w)) in vars.iter().zip(&twins) {
-                    let (x, y) = (v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), w.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                    let (x, y) =
+                        (v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), w.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
                     assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name} at step {step}, clip {clip}");
                 }
                 for (key, x) in fused.state() {

@@ -37,7 +37,19 @@ pub fn profile_lut(model: &AveryModel, scenes: usize, command: Option<String>, c
             let features = model.context_features(&scene.image)?;
             let latent = model.insight_head(&scene.image, &t.name)?;
             let edge = started.elapsed().as_secs_f64() * 1e3;
-            let packet = avery_packets::insight_packet(model, "profile", index, 0, "profile", "highlight the people on the roofs", &t.name, &latent, &features, edge as f32).map_err(packet_err)?;
+            let packet = avery_packets::insight_packet(
+                model,
+                "profile",
+                index,
+                0,
+                "profile",
+                "highlight the people on the roofs",
+                &t.name,
+                &latent,
+                &features,
+                edge as f32,
+            )
+            .map_err(packet_err)?;
             let wire = encode(&Message::Insight(packet.clone())).map_err(|e| avery_model::Error::Config(e.to_string()))?;
             bytes.push(wire.len() as f64);
             if tiers.is_empty() {

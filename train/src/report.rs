@@ -66,7 +66,11 @@ pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, 
         if best.as_ref().is_some_and(|(_, b)| b.3 == side) {
             continue;
         }
-        let small = if side == full { frame.clone() } else { image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle) };
+        let small = if side == full {
+            frame.clone()
+        } else {
+            image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle)
+        };
         for quality in (5..=95u8).rev().step_by(5) {
             let mut out = Vec::new();
             let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
@@ -130,7 +134,16 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
     let mut acc: Vec<Acc> = cfg
         .tiers
         .iter()
-        .map(|_| Acc { tier: SegmentationMeter::new(), jpeg: SegmentationMeter::new(), latent_bytes: 0.0, q8_bytes: 0.0, jpeg_bytes: 0.0, quality: 0.0, side: 0.0, n: 0.0 })
+        .map(|_| Acc {
+            tier: SegmentationMeter::new(),
+            jpeg: SegmentationMeter::new(),
+            latent_bytes: 0.0,
+            q8_bytes: 0.0,
+            jpeg_bytes: 0.0,
+            quality: 0.0,
+            side: 0.0,
+            n: 0.0,
+        })
         .collect();
     for index in 0..scenes as u64 {
         let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
@@ -213,7 +226,8 @@ pub struct EdgeCost {
 /// Times the drone's work for a Context packet and for an Insight packet of each tier.
 pub fn edge_cost(model: &AveryModel, repeats: usize) -> avery_model::Result<EdgeCost> {
     let s = model.config().image.img_size as u32;
-    let frames: Vec<RgbImage> = (0..repeats.max(1) as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
+    let frames: Vec<RgbImage> =
+        (0..repeats.max(1) as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
     let tiers: Vec<String> = model.config().tiers.iter().map(|t| t.name.clone()).collect();
     let (mut ctx, mut ins): (Vec<f64>, Vec<Vec<f64>>) = (Vec::new(), vec![Vec::new(); tiers.len()]);
     // One warm-up, then interleave so machine noise hits every side alike.
@@ -261,7 +275,14 @@ pub struct SplitRow {
 /// embedding, quantizer in the loop; the rest of the model frozen), then scored on val scenes
 /// `0..scenes`, with the drone's compute measured (all splits and the whole encoder timed
 /// interleaved, medians). Every split gets the same recipe.
-pub fn split_sweep(model: &AveryModel, ratio: f64, steps: u64, scenes: usize, seed: u64, mut progress: impl FnMut(usize, u64)) -> avery_model::Result<Vec<SplitRow>> {
+pub fn split_sweep(
+    model: &AveryModel,
+    ratio: f64,
+    steps: u64,
+    scenes: usize,
+    seed: u64,
+    mut progress: impl FnMut(usize, u64),
+) -> avery_model::Result<Vec<SplitRow>> {
     use avery_model::{fake_quantize, Bottleneck};
     let cfg = model.config();
     let dev = model.device().clone();

@@ -7,7 +7,17 @@ use avery_train::{train, train_for, NoProgress, TrainConfig};
 use candle_core::Device;
 
 fn tiny_run() -> TrainConfig {
-    TrainConfig { batch: 2, stage0_steps: 3, distill_steps: 1, finetune_steps: 1, warmup: 1, train_scenes: 16, checkpoint_every: 1, eval_scenes: 1, ..TrainConfig::default() }
+    TrainConfig {
+        batch: 2,
+        stage0_steps: 3,
+        distill_steps: 1,
+        finetune_steps: 1,
+        warmup: 1,
+        train_scenes: 16,
+        checkpoint_every: 1,
+        eval_scenes: 1,
+        ..TrainConfig::default()
+    }
 }
 
 #[test]
@@ -66,7 +76,15 @@ fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
     for (name, ta) in &wa {
         let tb = &wb[name];
         let d = (ta.to_dtype(candle_core::DType::F32).unwrap() - tb.to_dtype(candle_core::DType::F32).unwrap())
-            .unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d <= 1e-6, "{name} differs by {d}");
     }
     assert_eq!(straight.eval, resumed.eval);

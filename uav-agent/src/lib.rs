@@ -204,9 +204,7 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
     if !(config.context_pps.is_finite() && config.context_pps > 0.0 && config.max_insight_pps.is_finite() && config.max_insight_pps > 0.0) {
         return Err(Error::Config("context and Insight rates must be positive".into()));
     }
-    let link = Link::new(config.link.trace.clone(), config.link.time_scale, config.link.bandwidth_scale)
-        .map_err(|e| Error::Config(e.to_string()))?
-        .repeating();
+    let link = Link::new(config.link.trace.clone(), config.link.time_scale, config.link.bandwidth_scale).map_err(|e| Error::Config(e.to_string()))?.repeating();
     let camera = Camera::new(config.source.clone(), model.config().image.img_size as u32)?;
 
     let session = avery_mesh::open(zenoh_config)?;
@@ -564,8 +562,8 @@ impl Control {
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
             let features = self.model.context_features(&frame).map_err(model_err)?;
-            let mut packet = avery_packets::context_packet(&self.cfg.id, frame_id, avery_mesh::now_ms(), Some((&q.id, &q.prompt)), &features, 0.0)
-                .map_err(model_err)?;
+            let mut packet =
+                avery_packets::context_packet(&self.cfg.id, frame_id, avery_mesh::now_ms(), Some((&q.id, &q.prompt)), &features, 0.0).map_err(model_err)?;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             self.note_edge(packet.edge_ms);
@@ -610,7 +608,16 @@ impl Control {
                 let latent = self.model.insight_head(&frame, &tier).map_err(model_err)?;
                 let edge = ms(started);
                 let mut packet = avery_packets::insight_packet(
-                    &self.model, &self.cfg.id, frame_id, avery_mesh::now_ms(), &intent.id, &intent.prompt, &tier, &latent, &features, edge,
+                    &self.model,
+                    &self.cfg.id,
+                    frame_id,
+                    avery_mesh::now_ms(),
+                    &intent.id,
+                    &intent.prompt,
+                    &tier,
+                    &latent,
+                    &features,
+                    edge,
                 )
                 .map_err(model_err)?;
                 packet.preview_jpeg = self.preview(&frame);

@@ -65,7 +65,10 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
                     for (i, id) in ids.iter().enumerate() {
                         let b = traces[i].at(t % 1200.0);
                         let insight = i % 2 == 0;
-                        let d = decide(&lut, &Inputs { bandwidth_mbps: b, level: avery_lut::Level::Insight, goal: MissionGoal::Accuracy, min_rate_pps: 0.5, min_fidelity: None });
+                        let d = decide(
+                            &lut,
+                            &Inputs { bandwidth_mbps: b, level: avery_lut::Level::Insight, goal: MissionGoal::Accuracy, min_rate_pps: 0.5, min_fidelity: None },
+                        );
                         let (tier, pps, none) = match (&d, insight) {
                             (Decision::Insight { tier, pps }, true) => (Some(tier.clone()), *pps as f32, false),
                             (Decision::NoFeasibleTier { .. }, true) => (None, 1.0, true),

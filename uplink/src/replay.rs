@@ -121,7 +121,10 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             BandwidthMode::Estimated => estimator.estimate_mbps(),
         };
         let decision = match sensed {
-            Some(b) => decide(lut, &Inputs { bandwidth_mbps: b, level: Level::Insight, goal: cfg.goal, min_rate_pps: cfg.min_rate_pps, min_fidelity: cfg.min_fidelity }),
+            Some(b) => decide(
+                lut,
+                &Inputs { bandwidth_mbps: b, level: Level::Insight, goal: cfg.goal, min_rate_pps: cfg.min_rate_pps, min_fidelity: cfg.min_fidelity },
+            ),
             // No sample yet: probe with the smallest tier.
             None => Decision::Insight { tier: smallest.clone().unwrap_or_default(), pps: 0.0 },
         };
