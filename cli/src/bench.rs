@@ -281,8 +281,12 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
         anyhow::bail!("--repeats must be at least 1 and --shards must divide the batch ({})", base.batch);
     }
     let sharded = avery_train::TrainConfig { shards, ..base.clone() };
-    let seconds = avery_train::time_stage0_steps(&avery_model::ModelConfig::avery_tiny(), &[base.clone(), sharded], repeats)?;
+    let seconds = avery_train::time_stage0_steps(&avery_model::ModelConfig::avery_tiny(), &[base.clone(), sharded.clone()], repeats)?;
     let (one, many) = (median(seconds[0].clone()), median(seconds[1].clone()));
+    // Each shard alone, paired with the sharded step: the part of it that is its slowest shard's own work.
+    let shard_times = avery_train::time_stage0_shards(&avery_model::ModelConfig::avery_tiny(), &sharded, repeats)?;
+    let alone: Vec<f64> = shard_times.alone.iter().cloned().map(median).collect();
+    let slowest_share = median(shard_times.slowest_shares());
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
     if json {
         println!(
@@ -296,6 +300,8 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
                 "unsharded_seconds": one,
                 "sharded_seconds": many,
                 "speedup": one / many,
+                "shard_alone_seconds": alone,
+                "slowest_shard_share": slowest_share,
                 "repeats": repeats,
             })
         );
@@ -304,6 +310,12 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
             "stage-0 step, batch {}: unsharded {one:.3}s, {shards} shards {many:.3}s, speedup {:.2}x ({repeats} repeats, RAYON_NUM_THREADS={threads})",
             base.batch,
             one / many
+        );
+        let alone_text: Vec<String> = alone.iter().map(|s| format!("{s:.3}s")).collect();
+        println!(
+            "each shard alone: {}; the slowest is {:.0}% of the sharded step beside it (median of paired repeats; the rest: the shards slowing each other on shared caches and memory, and the averaging)",
+            alone_text.join(" / "),
+            100.0 * slowest_share
         );
     }
     Ok(())

@@ -314,14 +314,18 @@ mod tests {
         assert!(diff < 1e-5, "max diff {diff}");
     }
 
+    /// A decoder small enough for unit tests: one block, width 16, upscaled to 8 then 4 channels.
+    fn small_config(frame_channels: usize, frame_select: bool) -> MaskDecoderConfig {
+        MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select }
+    }
+
     #[test]
     fn decoder_masks_have_the_input_side_and_train() {
         for (frame_channels, frame_select) in [(0, false), (3, false), (3, true)] {
             let dev = Device::Cpu;
             let varmap = candle_nn::VarMap::new();
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-            let cfg =
-                MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select };
+            let cfg = small_config(frame_channels, frame_select);
             let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
             let embedding = Tensor::randn(0f32, 1f32, (3, 16, 4, 5), &dev).unwrap();
             let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -344,15 +348,7 @@ mod tests {
     fn prompts_grouped_by_frame_get_the_masks_they_get_alone() {
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig {
-            depth: 1,
-            num_heads: 2,
-            mlp_dim: 16,
-            num_mask_tokens: 1,
-            upscale_channels: Some((8, 4)),
-            frame_channels: 3,
-            frame_select: false,
-        };
+        let cfg = small_config(3, false);
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let frames = Tensor::randn(0f32, 1f32, (2, 16, 4, 4), &dev).unwrap();
         let seg = Tensor::randn(0f32, 1f32, (3, 16), &dev).unwrap();
@@ -372,15 +368,7 @@ mod tests {
         // Row ((y*w + x)*4 + i1*2 + j1)*4 + i2*2 + j2 is pixel (4y + 2i1 + i2, 4x + 2j1 + j2).
         let dev = Device::Cpu;
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
-        let cfg = MaskDecoderConfig {
-            depth: 1,
-            num_heads: 2,
-            mlp_dim: 16,
-            num_mask_tokens: 1,
-            upscale_channels: Some((8, 4)),
-            frame_channels: 2,
-            frame_select: false,
-        };
+        let cfg = small_config(2, false);
         let decoder = MaskDecoder::new(&cfg, 16, vb).unwrap();
         let (h, w) = (3, 4);
         let frames = Tensor::randn(0f32, 1f32, (1, 16, h, w), &dev).unwrap();

@@ -365,6 +365,30 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch, 
     }
 }
 
+fn shard_count(cfg: &TrainConfig) -> usize {
+    cfg.shards.clamp(1, cfg.batch.max(1))
+}
+
+/// Loss and gradients of shard `i` of batch `global` (see [`sharded_step`]).
+#[allow(clippy::too_many_arguments)]
+fn shard_pass(
+    model: &AveryModel,
+    aux: &AuxHeads,
+    phase: &Phase,
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    global: u64,
+    i: usize,
+    device: &Device,
+) -> Result<(f32, candle_core::backprop::GradStore)> {
+    let shards = shard_count(cfg);
+    let size = (cfg.batch / shards).max(1);
+    let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
+    let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
+    let loss = phase_loss(model, aux, phase, &batch, cfg.mask_loss)?;
+    Ok((loss.to_scalar::<f32>()?, loss.backward()?))
+}
+
 /// Loss and gradients of batch `global`, as the mean over `cfg.shards` shards of `batch / shards`
 /// scenes each, run in parallel. Shard `i` of batch `g` is batch `g * shards + i` of the smaller
 /// size, so the shards cover the scenes one unsharded batch would (the train split is walked in
@@ -379,14 +403,8 @@ fn sharded_step(
     global: u64,
     device: &Device,
 ) -> Result<(f32, candle_core::backprop::GradStore)> {
-    let shards = cfg.shards.clamp(1, cfg.batch.max(1));
-    let size = (cfg.batch / shards).max(1);
-    let shard = |i: usize| -> Result<(f32, candle_core::backprop::GradStore)> {
-        let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
-        let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
-        let loss = phase_loss(model, aux, phase, &batch, cfg.mask_loss)?;
-        Ok((loss.to_scalar::<f32>()?, loss.backward()?))
-    };
+    let shards = shard_count(cfg);
+    let shard = |i: usize| shard_pass(model, aux, phase, model_cfg, cfg, global, i, device);
     let mut results = parallel::map(shards, shards, shard)?.into_iter();
     let (mut value, mut grads) = results.next().expect("at least one shard");
     if shards == 1 {
@@ -449,6 +467,48 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
         }
     }
     Ok(seconds)
+}
+
+/// Seconds of a sharded stage-0 step under `cfg` and of each of its shards' forward + backward
+/// passes run alone on this thread, interleaved repeat by repeat so that the machine's drift
+/// cancels in their ratio. The ratio says how much of the sharded step is its slowest shard's own
+/// work and how much the shards lose to each other (shared caches and memory) and to averaging.
+pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: usize) -> Result<ShardTimes> {
+    let device = Device::Cpu;
+    let vars = SeededVarMap::new(0);
+    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
+    let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
+    let shards = shard_count(cfg);
+    let mut times = ShardTimes { sharded: Vec::with_capacity(repeats), alone: vec![Vec::with_capacity(repeats); shards] };
+    sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
+    for r in 0..repeats as u64 {
+        let t = Instant::now();
+        sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+        times.sharded.push(t.elapsed().as_secs_f64());
+        for (i, out) in times.alone.iter_mut().enumerate() {
+            let t = Instant::now();
+            shard_pass(&model, &aux, &Phase::Stage0, model_cfg, cfg, r + 1, i, &device)?;
+            out.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(times)
+}
+
+/// What [`time_stage0_shards`] measured, in seconds.
+#[derive(Debug, Clone)]
+pub struct ShardTimes {
+    /// The sharded step, per repeat.
+    pub sharded: Vec<f64>,
+    /// Each shard alone, `[shard][repeat]`.
+    pub alone: Vec<Vec<f64>>,
+}
+
+impl ShardTimes {
+    /// Per repeat, the slowest shard alone over the sharded step.
+    pub fn slowest_shares(&self) -> Vec<f64> {
+        (0..self.sharded.len()).map(|r| self.alone.iter().map(|a| a[r]).fold(0.0, f64::max) / self.sharded[r]).collect()
+    }
 }
 
 /// Seconds of one forward + backward pass (no optimiser step) of phase `phase` (an index into the
@@ -690,6 +750,12 @@ mod tests {
             // ...and once copied they compute exactly the shared tail.
             assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6, "{owned} owned blocks");
         }
+    }
+
+    #[test]
+    fn the_slowest_shard_is_paired_with_its_own_repeat() {
+        let times = ShardTimes { sharded: vec![1.0, 2.0], alone: vec![vec![0.5, 0.4], vec![0.8, 1.0]] };
+        assert_eq!(times.slowest_shares(), vec![0.8, 0.5]);
     }
 
     /// Stage 1's view: the same loss and trainable gradients as the model over variables, and no
