@@ -86,6 +86,7 @@ card = {
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
+        **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
     },
     "command": cmd,
     "train_cpu": rep.get("cpu", ""),
@@ -153,6 +154,13 @@ if over:
 
 if total_seconds > 3600:
     status += f" The run took {total_seconds / 60:.1f} min here, over the issue's 60 (see the command below)."
+answers_note = (
+    f"\n- Answers ({cfg['answer_steps']} steps, lr {cfg['answer_lr']:g}): the Context encoder, text encoder and reasoner train on the\n"
+    f"  answer loss and the per-cell Context loss, plus {cfg['answer_seg_weight']:g} times the MSE between each Insight request's `<SEG>`\n"
+    "  embedding and the one the phase's starting weights give; the image encoder, decoder and bottlenecks are frozen."
+    if cfg.get("answer_steps")
+    else ""
+)
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
@@ -183,7 +191,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,
   the tier's quantizer (its levels per channel) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
   {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
-  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.
+  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}
 
 Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] + ')') if rep.get('cpu') else ''}{timing_note}):
 

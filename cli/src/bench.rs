@@ -56,7 +56,7 @@ pub enum BenchCommand {
     /// and gradients.
     TrainPhase {
         /// Phase index: 0 stage 0, then distillation and fine-tuning of each tier (1 and 2 for
-        /// high accuracy, 3 and 4 balanced, 5 and 6 high throughput).
+        /// high accuracy, 3 and 4 balanced, 5 and 6 high throughput), 7 the answers phase.
         #[arg(long, default_value_t = 5)]
         phase: usize,
         /// Timed repeats per side.
@@ -325,7 +325,15 @@ fn bench_train_phase(phase: usize, repeats: usize, json: bool) -> anyhow::Result
     if repeats == 0 {
         anyhow::bail!("--repeats must be at least 1");
     }
-    let cfg = avery_train::TrainConfig { per_scene: 6, shards: 2, ..avery_train::TrainConfig::default() };
+    let cfg = avery_train::TrainConfig {
+        per_scene: 6,
+        shards: 2,
+        // So that the run has its last phase, the answers phase, to time.
+        answer_steps: 1,
+        answer_lr: 5e-4,
+        answer_seg_weight: 10.0,
+        ..avery_train::TrainConfig::default()
+    };
     let [full, view] = avery_train::time_phase_views(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
     let (full, view) = (median(full), median(view));
     if json {

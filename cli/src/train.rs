@@ -64,6 +64,17 @@ pub struct TrainArgs {
     /// trajectory with it, so it is part of the recipe (off: candle's composed ops).
     #[arg(long)]
     fused_mask_loss: bool,
+    /// Steps of an answers phase after stage 1 (0: none): the Context encoder, text encoder and
+    /// reasoner train on the Context answers while their `<SEG>` embeddings are held to where
+    /// the phase started, so the masks stay as stage 1 left them.
+    #[arg(long, default_value_t = 0)]
+    answer_steps: u64,
+    /// Peak learning rate of the answers phase.
+    #[arg(long, default_value_t = 5e-4)]
+    answer_lr: f64,
+    /// Weight of the answers phase's `<SEG>` MSE.
+    #[arg(long, default_value_t = 10.0)]
+    answer_seg_weight: f64,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -120,6 +131,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if !(0.0..1.0).contains(&args.ema) {
         anyhow::bail!("--ema must be in [0, 1), not {}", args.ema);
     }
+    if args.answer_steps > 0 && !(args.answer_lr > 0.0 && args.answer_seg_weight >= 0.0 && args.answer_seg_weight.is_finite()) {
+        anyhow::bail!("--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})", args.answer_lr, args.answer_seg_weight);
+    }
     if args.batch % args.shards != 0 {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
@@ -138,6 +152,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         tier_finetune_steps: args.tier_finetune_steps,
         ema: args.ema,
         mask_loss: if args.fused_mask_loss { avery_model::losses::MaskLossKernel::Fused } else { avery_model::losses::MaskLossKernel::Composed },
+        // Without the phase its settings stay out of the run's state, as in runs saved before it.
+        answer_steps: args.answer_steps,
+        answer_lr: if args.answer_steps > 0 { args.answer_lr } else { 0.0 },
+        answer_seg_weight: if args.answer_steps > 0 { args.answer_seg_weight } else { 0.0 },
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

@@ -58,7 +58,7 @@ pub enum Error {
     #[error("training stopped before the end; run it again to resume")]
     Stopped,
     /// A phase index past the run's phases.
-    #[error("phase {phase} does not exist: the run has {phases} (0 is stage 0, then each tier's distillation and fine-tuning)")]
+    #[error("phase {phase} does not exist: the run has {phases} (0 is stage 0, then each tier's distillation and fine-tuning, then the answers phase if the run has one)")]
     NoPhase {
         /// The index asked for.
         phase: usize,
@@ -138,6 +138,18 @@ pub struct TrainConfig {
     /// field used [`MaskLossKernel::Composed`].
     #[serde(default, skip_serializing_if = "is_composed")]
     pub mask_loss: MaskLossKernel,
+    /// Steps of the answers phase, after stage 1 (0: none): the Context path (Context encoder,
+    /// text encoder, reasoner) trains on the answer and per-cell losses while an MSE holds each
+    /// Insight request's `<SEG>` embedding to the one the phase started with, so the masks stay
+    /// where stage 0 and stage 1 left them.
+    #[serde(default, skip_serializing_if = "is_zero_steps")]
+    pub answer_steps: u64,
+    /// Peak learning rate of the answers phase.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub answer_lr: f64,
+    /// Weight of the `<SEG>` MSE in the answers phase.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub answer_seg_weight: f64,
 }
 
 impl TrainConfig {
@@ -158,6 +170,10 @@ fn one() -> usize {
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
+}
+
+fn is_zero_steps(x: &u64) -> bool {
+    *x == 0
 }
 
 fn is_composed(k: &MaskLossKernel) -> bool {
@@ -185,6 +201,9 @@ impl Default for TrainConfig {
             tier_finetune_steps: vec![],
             ema: 0.0,
             mask_loss: MaskLossKernel::Composed,
+            answer_steps: 0,
+            answer_lr: 0.0,
+            answer_seg_weight: 0.0,
         }
     }
 }
@@ -194,6 +213,7 @@ enum Phase {
     Stage0,
     Distill(usize),
     Finetune(usize),
+    Answers,
 }
 
 impl Phase {
@@ -202,17 +222,34 @@ impl Phase {
             Phase::Stage0 => "stage0".into(),
             Phase::Distill(t) => format!("distill-{}", cfg.tiers[*t].name),
             Phase::Finetune(t) => format!("finetune-{}", cfg.tiers[*t].name),
+            Phase::Answers => "answers".into(),
         }
     }
 }
 
-fn phases(model: &ModelConfig) -> Vec<Phase> {
+fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
     let mut p = vec![Phase::Stage0];
     for t in 0..model.tiers.len() {
         p.push(Phase::Distill(t));
         p.push(Phase::Finetune(t));
     }
+    if cfg.answer_steps > 0 {
+        p.push(Phase::Answers);
+    }
     p
+}
+
+/// What the answers phase trains: every weight a Context answer depends on (the Context
+/// encoder, the text encoder, the reasoner) and the auxiliary per-cell head on the Context tokens.
+const ANSWER_PATH: [&str; 5] = ["vision_model.", "visual_projection.", "text.", "reasoner.", "aux.context."];
+
+/// The models one training step runs: the phase's view, its auxiliary heads and, in the answers
+/// phase, the frozen copy of the weights it started from whose `<SEG>` embeddings it holds.
+#[derive(Clone, Copy)]
+struct Nets<'a> {
+    model: &'a AveryModel,
+    aux: &'a AuxHeads,
+    teacher: Option<&'a AveryModel>,
 }
 
 /// Where a run stands; written next to the checkpoint.
@@ -279,6 +316,7 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
             let p = format!("{}.decoder.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
             vars_where(vars, |k| k.starts_with(&p))
         }
+        Phase::Answers => vars_where(vars, |k| ANSWER_PATH.iter().any(|p| k.starts_with(p))),
     }
 }
 
@@ -319,14 +357,17 @@ fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// The loss of one batch in one phase.
-fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch, kernel: MaskLossKernel) -> Result<Tensor> {
+fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> Result<Tensor> {
+    let Nets { model, aux, teacher } = nets;
+    let kernel = train.mask_loss;
     let cfg = model.config();
     let k = cfg.split_block;
     let enc = model.image_encoder();
     let r = batch.requests;
-    let act = enc.head(&batch.pixels, k)?;
+    let act = || enc.head(&batch.pixels, k);
     match phase {
         Phase::Stage0 => {
+            let act = act()?;
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
             let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
@@ -344,7 +385,7 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch, 
         }
         Phase::Distill(t) => {
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
-            let act = act.detach();
+            let act = act()?.detach();
             let teacher = enc.tail(&act, k)?.detach();
             let restored = bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?;
             let student = model.tier_tail(&restored, &cfg.tiers[*t].name)?;
@@ -355,12 +396,23 @@ fn phase_loss(model: &AveryModel, aux: &AuxHeads, phase: &Phase, batch: &Batch, 
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
             let out = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?;
-            let latent = bn.fake_quantize(&bn.encode(&act.detach())?)?.detach();
+            let latent = bn.fake_quantize(&bn.encode(&act()?.detach())?)?.detach();
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let frame = model.frame_features(&full)?;
             let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense, kernel)?;
             let (logits, _) = model.mask_logits_grouped(&full, frame.as_ref(), &out.seg_embedding.detach(), &batch.request_scene)?;
             Ok((kernel.loss(&logits, &batch.targets, &batch.valid)? + dense)?)
+        }
+        Phase::Answers => {
+            let teacher = teacher.ok_or_else(|| candle_core::Error::Msg("the answers phase needs its starting weights".into()))?;
+            let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
+            let held = teacher.reason_grouped(&prompts[..r], &teacher.context_encoder().forward(&batch.context_pixels)?, &batch.request_scene)?.seg_embedding;
+            let ctx = model.context_encoder().forward(&batch.context_pixels)?;
+            let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
+            let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
+            let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
+            let seg = mse(&out.seg_embedding.narrow(0, 0, r)?, &held.detach())?;
+            Ok(((answers + cells)? + (seg * train.answer_seg_weight)?)?)
         }
     }
 }
@@ -370,10 +422,8 @@ fn shard_count(cfg: &TrainConfig) -> usize {
 }
 
 /// Loss and gradients of shard `i` of batch `global` (see [`sharded_step`]).
-#[allow(clippy::too_many_arguments)]
 fn shard_pass(
-    model: &AveryModel,
-    aux: &AuxHeads,
+    nets: Nets,
     phase: &Phase,
     model_cfg: &ModelConfig,
     cfg: &TrainConfig,
@@ -385,7 +435,7 @@ fn shard_pass(
     let size = (cfg.batch / shards).max(1);
     let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
     let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
-    let loss = phase_loss(model, aux, phase, &batch, cfg.mask_loss)?;
+    let loss = phase_loss(nets, phase, &batch, cfg)?;
     Ok((loss.to_scalar::<f32>()?, loss.backward()?))
 }
 
@@ -394,8 +444,7 @@ fn shard_pass(
 /// size, so the shards cover the scenes one unsharded batch would (the train split is walked in
 /// order). Each shard runs on its own thread (see [`parallel`]).
 fn sharded_step(
-    model: &AveryModel,
-    aux: &AuxHeads,
+    nets: Nets,
     phase: &Phase,
     trainable: &[(String, Var)],
     model_cfg: &ModelConfig,
@@ -404,7 +453,7 @@ fn sharded_step(
     device: &Device,
 ) -> Result<(f32, candle_core::backprop::GradStore)> {
     let shards = shard_count(cfg);
-    let shard = |i: usize| shard_pass(model, aux, phase, model_cfg, cfg, global, i, device);
+    let shard = |i: usize| shard_pass(nets, phase, model_cfg, cfg, global, i, device);
     let mut results = parallel::map(shards, shards, shard)?.into_iter();
     let (mut value, mut grads) = results.next().expect("at least one shard");
     if shards == 1 {
@@ -454,15 +503,16 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
+    let nets = Nets { model: &model, aux: &aux, teacher: None };
     let mut seconds = vec![Vec::with_capacity(repeats); cfgs.len()];
     // One untimed pass each: first-touch allocations and thread start-up.
     for cfg in cfgs {
-        sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
+        sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
     }
     for r in 0..repeats as u64 {
         for (cfg, out) in cfgs.iter().zip(seconds.iter_mut()) {
             let t = Instant::now();
-            sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+            sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
             out.push(t.elapsed().as_secs_f64());
         }
     }
@@ -480,15 +530,16 @@ pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: u
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
     let shards = shard_count(cfg);
+    let nets = Nets { model: &model, aux: &aux, teacher: None };
     let mut times = ShardTimes { sharded: Vec::with_capacity(repeats), alone: vec![Vec::with_capacity(repeats); shards] };
-    sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
+    sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
     for r in 0..repeats as u64 {
         let t = Instant::now();
-        sharded_step(&model, &aux, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+        sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
         times.sharded.push(t.elapsed().as_secs_f64());
         for (i, out) in times.alone.iter_mut().enumerate() {
             let t = Instant::now();
-            shard_pass(&model, &aux, &Phase::Stage0, model_cfg, cfg, r + 1, i, &device)?;
+            shard_pass(nets, &Phase::Stage0, model_cfg, cfg, r + 1, i, &device)?;
             out.push(t.elapsed().as_secs_f64());
         }
     }
@@ -520,17 +571,21 @@ pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize
     let vars = SeededVarMap::new(0);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
-    let all = phases(model_cfg);
+    let all = phases(model_cfg, cfg);
     let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
     let trainable = phase_vars(&vars, model_cfg, which);
     let (view, view_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+    // No step is taken, so a view of the same weights can stand in for the answers phase's copy.
+    let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
+    let (full_nets, view_nets) =
+        (Nets { model: &model, aux: &aux, teacher: teacher.as_ref() }, Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() });
     let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
     for r in 0..=repeats as u64 {
         let t = Instant::now();
-        let (a, ga) = sharded_step(&model, &aux, which, &trainable, model_cfg, cfg, r, &device)?;
+        let (a, ga) = sharded_step(full_nets, which, &trainable, model_cfg, cfg, r, &device)?;
         let ta = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let (b, gb) = sharded_step(&view, &view_aux, which, &trainable, model_cfg, cfg, r, &device)?;
+        let (b, gb) = sharded_step(view_nets, which, &trainable, model_cfg, cfg, r, &device)?;
         let tb = t.elapsed().as_secs_f64();
         if a != b {
             return Err(Error::ViewMismatch { phase, what: format!("loss {b} against {a}") });
@@ -617,7 +672,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     } else {
         RunState { config: cfg.clone(), model: model_cfg.clone(), phase: 0, step: 0, optimizer_t: 0, losses: vec![] }
     };
-    let all = phases(model_cfg);
+    let all = phases(model_cfg, cfg);
     while state.phase < all.len() {
         let phase = &all[state.phase];
         let name = phase.name(model_cfg);
@@ -625,6 +680,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
             Phase::Distill(t) => (cfg.distill_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck),
             Phase::Finetune(t) => (cfg.finetune_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck * 0.3),
+            Phase::Answers => (cfg.answer_steps, cfg.answer_lr),
         };
         let trainable = phase_vars(&vars, model_cfg, phase);
         let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;
@@ -649,6 +705,11 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
         }
         let (phase_model, phase_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+        let teacher = match phase {
+            Phase::Answers => Some(answers_start(&vars, model_cfg, dir, state.step == 0, &device)?),
+            _ => None,
+        };
+        let nets = Nets { model: &phase_model, aux: &phase_aux, teacher: teacher.as_ref() };
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);
         while state.step < total {
@@ -660,7 +721,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             }
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
-            let (value, grads) = sharded_step(&phase_model, &phase_aux, phase, &trainable, model_cfg, cfg, global, &device)?;
+            let (value, grads) = sharded_step(nets, phase, &trainable, model_cfg, cfg, global, &device)?;
             if !value.is_finite() {
                 return Err(Error::Diverged { phase: name, step: state.step, loss: value });
             }
@@ -709,6 +770,19 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     let report_path = dir.join("train-report.json");
     io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
     Ok(Some(report))
+}
+
+/// The frozen weights the answers phase starts from (its `<SEG>` targets), kept in the run folder
+/// as `answers-start.safetensors` so a resumed phase holds the same ones: written when the phase
+/// starts, read when it resumes.
+fn answers_start(vars: &SeededVarMap, model_cfg: &ModelConfig, dir: &Path, starting: bool, device: &Device) -> Result<AveryModel> {
+    let path = dir.join("answers-start.safetensors");
+    if starting {
+        let tmp = path.with_extension("tmp");
+        weights::save_where(vars.varmap(), &tmp, DType::F32, |name| !name.starts_with(AUX_PREFIX))?;
+        io(&path, std::fs::rename(&tmp, &path))?;
+    }
+    Ok(AveryModel::load(model_cfg, std::slice::from_ref(&path), device)?)
 }
 
 fn checkpoint(vars: &SeededVarMap, opt: &AdamW, ema: Option<&Ema>, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
@@ -768,6 +842,10 @@ mod tests {
             let [full, view] = time_phase_views(&model_cfg, &cfg, phase, 1).unwrap();
             assert_eq!((full.len(), view.len()), (1, 1));
         }
+        // The answers phase, last of the run's eight.
+        let answers = TrainConfig { answer_steps: 1, answer_lr: 1e-3, answer_seg_weight: 10.0, ..cfg.clone() };
+        assert_eq!(phases(&model_cfg, &answers).last(), Some(&Phase::Answers));
+        time_phase_views(&model_cfg, &answers, 7, 1).unwrap();
         let device = Device::Cpu;
         let vars = SeededVarMap::new(0);
         AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
@@ -775,7 +853,7 @@ mod tests {
         let phase = Phase::Distill(0);
         let trainable = phase_vars(&vars, &model_cfg, &phase);
         let (view, aux) = phase_view(&vars, &model_cfg, &trainable, &device).unwrap();
-        let (_, grads) = sharded_step(&view, &aux, &phase, &trainable, &model_cfg, &cfg, 0, &device).unwrap();
+        let (_, grads) = sharded_step(Nets { model: &view, aux: &aux, teacher: None }, &phase, &trainable, &model_cfg, &cfg, 0, &device).unwrap();
         let frozen = vars_where(&vars, |k| k.starts_with("image_encoder.blocks.2."));
         assert!(!frozen.is_empty());
         for (name, var) in &frozen {
@@ -794,9 +872,10 @@ mod tests {
         let trainable = phase_vars(&vars, &model_cfg, &Phase::Stage0);
         let sharded = TrainConfig { batch: 2, shards: 2, train_scenes: 16, ..TrainConfig::default() };
         let single = TrainConfig { batch: 1, shards: 1, ..sharded.clone() };
-        let (loss, grads) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &sharded, 3, &device).unwrap();
-        let (l0, g0) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &single, 6, &device).unwrap();
-        let (l1, g1) = sharded_step(&model, &aux, &Phase::Stage0, &trainable, &model_cfg, &single, 7, &device).unwrap();
+        let nets = Nets { model: &model, aux: &aux, teacher: None };
+        let (loss, grads) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &sharded, 3, &device).unwrap();
+        let (l0, g0) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &single, 6, &device).unwrap();
+        let (l1, g1) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &single, 7, &device).unwrap();
         assert!((loss - (l0 + l1) / 2.0).abs() < 1e-5, "{loss} against {l0} and {l1}");
         assert_ne!(l0, l1, "the two shards must be different batches");
         let mut compared = 0;
@@ -808,5 +887,35 @@ mod tests {
             compared += 1;
         }
         assert!(compared > trainable.len() / 2, "only {compared} of {} gradients compared", trainable.len());
+    }
+
+    /// The answers phase trains the Context path only, and its `<SEG>` term is the distance to the
+    /// starting weights' embeddings of the same requests: nothing while the two agree.
+    #[test]
+    fn the_answers_phase_holds_the_seg_embeddings_it_started_from() {
+        let model_cfg = ModelConfig::avery_tiny();
+        let device = Device::Cpu;
+        let vars = SeededVarMap::new(0);
+        let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
+        let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        let batch = train_batch(&model_cfg, 0, 16, 0, 1, 3, &device).unwrap();
+        assert!(batch.requests > 0 && batch.prompts.len() > batch.requests);
+        let loss = |weight: f64, teacher: &AveryModel| {
+            let cfg = TrainConfig { answer_seg_weight: weight, ..TrainConfig::default() };
+            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(teacher) }, &Phase::Answers, &batch, &cfg).unwrap().to_scalar::<f32>().unwrap()
+        };
+        let same = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
+        assert_eq!(loss(0.0, &same), loss(100.0, &same));
+        let other = SeededVarMap::new(1);
+        let moved = AveryModel::new(&model_cfg, other.builder(&device)).unwrap();
+        assert!(loss(100.0, &moved) > loss(0.0, &moved) + 1e-3);
+        let trainable = phase_vars(&vars, &model_cfg, &Phase::Answers);
+        assert!(trainable.iter().any(|(k, _)| k.starts_with("vision_model.")) && trainable.iter().any(|(k, _)| k.starts_with("reasoner.")));
+        for (k, _) in &trainable {
+            assert!(
+                !["image_encoder.", "mask_decoder.", "prompt_encoder.", "bottleneck.", "aux.insight", "aux.frame"].iter().any(|p| k.starts_with(p)),
+                "{k} trains"
+            );
+        }
     }
 }

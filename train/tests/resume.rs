@@ -63,12 +63,46 @@ fn the_mask_loss_kernel_is_part_of_the_recipe() {
 }
 
 fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
+    stopped_at_and_resumed_equal_uninterrupted(cfg, &[2, 2]);
+}
+
+/// The answers phase comes last and resumes exactly (its `<SEG>` targets are the run folder's
+/// `answers-start.safetensors`); it moves the Context path and nothing the masks are drawn by.
+#[test]
+fn the_answers_phase_resumes_and_moves_only_the_context_path() {
+    let cfg = TrainConfig { answer_steps: 3, answer_lr: 1e-3, answer_seg_weight: 10.0, ..tiny_run() };
+    // 3 stage-0 steps and 6 of stage 1, so the second stop falls inside the answers phase.
+    stopped_at_and_resumed_equal_uninterrupted(cfg.clone(), &[2, 8]);
+    let model = ModelConfig::avery_tiny();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let with = train(&model, &cfg, a.path(), &NoProgress).unwrap();
+    let without = train(&model, &TrainConfig { answer_steps: 0, answer_lr: 0.0, answer_seg_weight: 0.0, ..cfg }, b.path(), &NoProgress).unwrap();
+    assert_eq!(with.final_losses.last().map(|l| l.0.as_str()), Some("answers"));
+    let wa = candle_core::safetensors::load(&with.weights, &Device::Cpu).unwrap();
+    let wb = candle_core::safetensors::load(&without.weights, &Device::Cpu).unwrap();
+    let differ = |name: &str| {
+        let d = (wa[name].to_dtype(candle_core::DType::F32).unwrap() - wb[name].to_dtype(candle_core::DType::F32).unwrap()).unwrap();
+        d.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap() > 0.0
+    };
+    for name in wa.keys() {
+        let context_path = ["vision_model.", "visual_projection.", "text.", "reasoner."].iter().any(|p| name.starts_with(p));
+        if !context_path {
+            assert!(!differ(name), "{name} moved in the answers phase");
+        }
+    }
+    assert!(differ("reasoner.answer_head.weight") && differ("vision_model.pre_layrnorm.weight"));
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    assert!(saved.get("answer_steps").is_none(), "runs saved before the phase must still resume: {saved}");
+}
+
+fn stopped_at_and_resumed_equal_uninterrupted(cfg: TrainConfig, stops: &[u64]) {
     let model = ModelConfig::avery_tiny();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let straight = train(&model, &cfg, a.path(), &NoProgress).unwrap();
-    // Stop twice: once inside stage 0, once inside stage 1.
-    assert!(train_for(&model, &cfg, b.path(), &NoProgress, Some(2)).unwrap().is_none());
-    assert!(train_for(&model, &cfg, b.path(), &NoProgress, Some(2)).unwrap().is_none());
+    // Stop (by default twice: once inside stage 0, once inside stage 1) and resume.
+    for &steps in stops {
+        assert!(train_for(&model, &cfg, b.path(), &NoProgress, Some(steps)).unwrap().is_none());
+    }
     let resumed = train_for(&model, &cfg, b.path(), &NoProgress, None).unwrap().expect("finishes");
     let wa = candle_core::safetensors::load(&straight.weights, &Device::Cpu).unwrap();
     let wb = candle_core::safetensors::load(&resumed.weights, &Device::Cpu).unwrap();
