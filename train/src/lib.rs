@@ -803,6 +803,14 @@ fn checkpoint(vars: &SeededVarMap, opt: &AdamW, ema: Option<&Ema>, state: &RunSt
 mod tests {
     use super::*;
 
+    /// avery-tiny on seed 0's weights, with its auxiliary heads, over the variables.
+    fn seeded() -> (ModelConfig, Device, SeededVarMap, AveryModel, AuxHeads) {
+        let (model_cfg, device, vars) = (ModelConfig::avery_tiny(), Device::Cpu, SeededVarMap::new(0));
+        let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
+        let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        (model_cfg, device, vars, model, aux)
+    }
+
     #[test]
     fn copied_tail_blocks_compute_the_shared_tail() {
         for owned in [1, 3] {
@@ -864,11 +872,7 @@ mod tests {
 
     #[test]
     fn sharded_gradients_are_the_mean_of_the_shards() {
-        let model_cfg = ModelConfig::avery_tiny();
-        let device = Device::Cpu;
-        let vars = SeededVarMap::new(0);
-        let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
-        let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        let (model_cfg, device, vars, model, aux) = seeded();
         let trainable = phase_vars(&vars, &model_cfg, &Phase::Stage0);
         let sharded = TrainConfig { batch: 2, shards: 2, train_scenes: 16, ..TrainConfig::default() };
         let single = TrainConfig { batch: 1, shards: 1, ..sharded.clone() };
@@ -893,11 +897,7 @@ mod tests {
     /// starting weights' embeddings of the same requests: nothing while the two agree.
     #[test]
     fn the_answers_phase_holds_the_seg_embeddings_it_started_from() {
-        let model_cfg = ModelConfig::avery_tiny();
-        let device = Device::Cpu;
-        let vars = SeededVarMap::new(0);
-        let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
-        let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
+        let (model_cfg, device, vars, model, aux) = seeded();
         let batch = train_batch(&model_cfg, 0, 16, 0, 1, 3, &device).unwrap();
         assert!(batch.requests > 0 && batch.prompts.len() > batch.requests);
         let loss = |weight: f64, teacher: &AveryModel| {
