@@ -277,7 +277,7 @@ fn time_op(
 
 fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
     let base = avery_train::TrainConfig { per_scene: 3, shards: 1, ..avery_train::TrainConfig::default() };
-    if repeats == 0 || shards == 0 || base.batch % shards != 0 {
+    if repeats == 0 || shards == 0 || !base.batch.is_multiple_of(shards) {
         anyhow::bail!("--repeats must be at least 1 and --shards must divide the batch ({})", base.batch);
     }
     let sharded = avery_train::TrainConfig { shards, ..base.clone() };

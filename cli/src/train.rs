@@ -134,7 +134,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.answer_steps > 0 && !(args.answer_lr > 0.0 && args.answer_seg_weight >= 0.0 && args.answer_seg_weight.is_finite()) {
         anyhow::bail!("--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})", args.answer_lr, args.answer_seg_weight);
     }
-    if args.batch % args.shards != 0 {
+    if !args.batch.is_multiple_of(args.shards) {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
     let cfg = TrainConfig {
