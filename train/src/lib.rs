@@ -241,7 +241,7 @@ fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
 
 /// What the answers phase trains: every weight a Context answer depends on (the Context
 /// encoder, the text encoder, the reasoner) and the auxiliary per-cell head on the Context tokens.
-const ANSWER_PATH: [&str; 5] = ["vision_model.", "visual_projection.", "text.", "reasoner.", "aux.context."];
+pub const ANSWER_PATH: [&str; 5] = ["vision_model.", "visual_projection.", "text.", "reasoner.", "aux.context."];
 
 /// The models one training step runs: the phase's view, its auxiliary heads and, in the answers
 /// phase, the frozen copy of the weights it started from whose `<SEG>` embeddings it holds.
