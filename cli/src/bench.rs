@@ -66,6 +66,21 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// One training phase's step (the view `avery train` uses, batch 8 in 2 shards, 6 requests per
+    /// scene) with candle's backward pass as upstream (every gradient seeded with zeros) against
+    /// the patched one (third_party/candle-core/AVERY-PATCH.md); also checks that both give the
+    /// same loss and the same gradients bit for bit.
+    Backprop {
+        /// Phase index, as for `train-phase`: 0 stage 0, 7 the answers phase.
+        #[arg(long, default_value_t = 0)]
+        phase: usize,
+        /// Timed repeats per side.
+        #[arg(long, default_value_t = 9)]
+        repeats: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Server-Sent Events the dashboard sustains with a simulated fleet streaming telemetry.
     Dashboard {
         /// Simulated drones.
@@ -161,6 +176,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
         BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
         BenchCommand::TrainPhase { phase, repeats, json } => bench_train_phase(phase, repeats, json),
+        BenchCommand::Backprop { phase, repeats, json } => bench_backprop(phase, repeats, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -316,6 +332,43 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
             "each shard alone: {}; the slowest is {:.0}% of the sharded step beside it (median of paired repeats; the rest: the shards slowing each other on shared caches and memory, and the averaging)",
             alone_text.join(" / "),
             100.0 * slowest_share
+        );
+    }
+    Ok(())
+}
+
+fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+    if repeats == 0 {
+        anyhow::bail!("--repeats must be at least 1");
+    }
+    let cfg = avery_train::TrainConfig {
+        per_scene: 6,
+        shards: 2,
+        // So that the run has its last phase, the answers phase, to time.
+        answer_steps: 1,
+        answer_lr: 5e-4,
+        answer_seg_weight: 10.0,
+        ..avery_train::TrainConfig::default()
+    };
+    let [upstream, patched] = avery_train::time_gradient_seeding(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
+    let (upstream, patched) = (median(upstream), median(patched));
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "benchmark": "backprop",
+                "note": "forward + backward of one step, batch 8 in 2 shards, 6 requests per scene; gradients checked equal bit for bit; medians of interleaved repeats on this machine's CPU",
+                "phase": phase,
+                "zero_seeded_seconds": upstream,
+                "patched_seconds": patched,
+                "speedup": upstream / patched,
+                "repeats": repeats,
+            })
+        );
+    } else {
+        println!(
+            "phase {phase} step: gradients seeded with zeros (upstream candle) {upstream:.3}s, first contribution stored (patched) {patched:.3}s, speedup {:.2}x, same gradients bit for bit ({repeats} repeats)",
+            upstream / patched
         );
     }
     Ok(())

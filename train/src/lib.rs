@@ -73,6 +73,14 @@ pub enum Error {
         /// What differed.
         what: String,
     },
+    /// Gradients seeded with zeros (upstream candle) differ from those of the patched backward pass.
+    #[error("phase {phase}: the patched backward pass and upstream candle's zero-seeded one disagree: {what}")]
+    SeedingMismatch {
+        /// The phase.
+        phase: usize,
+        /// What differed.
+        what: String,
+    },
     /// The loss stopped being a number.
     #[error("loss became {loss} at phase {phase} step {step}: lower the learning rate")]
     Diverged {
@@ -605,6 +613,66 @@ pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize
         if r > 0 {
             seconds[0].push(ta);
             seconds[1].push(tb);
+        }
+    }
+    Ok(seconds)
+}
+
+/// Restores candle's gradient seeding when dropped, so an error cannot leave it switched.
+struct SeedingGuard(bool);
+
+impl Drop for SeedingGuard {
+    fn drop(&mut self) {
+        candle_core::backprop::set_zero_seeded_gradients(self.0);
+    }
+}
+
+/// Seconds of one step of phase `phase` (the view `avery train` uses, sharded as `cfg` says) with
+/// gradients seeded with zeros as upstream candle does (`[0]`) and with the patched backward pass
+/// that stores each node's first contribution as it is (`[1]`), interleaved repeat by repeat.
+/// Every repeat also checks that both give the same loss and, bit for bit, the same gradient for
+/// every trained variable (a zero's sign aside), so the patch can only change the time.
+pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize) -> Result<[Vec<f64>; 2]> {
+    let device = Device::Cpu;
+    let vars = SeededVarMap::new(0);
+    // Building the model creates its seeded variables, which the phase's view then reads.
+    AveryModel::new(model_cfg, vars.builder(&device))?;
+    AuxHeads::new(model_cfg, vars.builder(&device))?;
+    let all = phases(model_cfg, cfg);
+    let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
+    let trainable = phase_vars(&vars, model_cfg, which);
+    let (view, view_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+    let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
+    let nets = Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() };
+    let _restore = SeedingGuard(candle_core::backprop::zero_seeded_gradients());
+    let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
+    for r in 0..=repeats as u64 {
+        let mut runs = Vec::with_capacity(2);
+        for (side, zero_seeded) in [true, false].into_iter().enumerate() {
+            candle_core::backprop::set_zero_seeded_gradients(zero_seeded);
+            let t = Instant::now();
+            let out = sharded_step(nets, which, &trainable, model_cfg, cfg, r, &device)?;
+            // The first pass of each is untimed: first-touch allocations and thread start-up.
+            if r > 0 {
+                seconds[side].push(t.elapsed().as_secs_f64());
+            }
+            runs.push(out);
+        }
+        let ((a, ga), (b, gb)) = (&runs[0], &runs[1]);
+        if a != b {
+            return Err(Error::SeedingMismatch { phase, what: format!("loss {b} against {a}") });
+        }
+        for (name, var) in &trainable {
+            let bits = |g: Option<&Tensor>| -> Result<Option<Vec<u32>>> {
+                // -0.0 and 0.0 compare equal: `0 + g` and `g` may differ only there.
+                Ok(match g {
+                    Some(g) => Some(g.flatten_all()?.to_vec1::<f32>()?.iter().map(|x| if *x == 0.0 { 0 } else { x.to_bits() }).collect()),
+                    None => None,
+                })
+            };
+            if bits(ga.get(var.as_tensor()))? != bits(gb.get(var.as_tensor()))? {
+                return Err(Error::SeedingMismatch { phase, what: format!("the gradient of {name}") });
+            }
         }
     }
     Ok(seconds)
