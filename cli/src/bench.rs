@@ -350,6 +350,8 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
         answer_seg_weight: 10.0,
         ..avery_train::TrainConfig::default()
     };
+    // As the shipped recipe trains (`--fused-mask-loss`).
+    let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..cfg };
     let [upstream, patched] = avery_train::time_gradient_seeding(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
     let (upstream, patched) = (median(upstream), median(patched));
     if json {
@@ -357,7 +359,7 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
             "{}",
             serde_json::json!({
                 "benchmark": "backprop",
-                "note": "forward + backward of one step, batch 8 in 2 shards, 6 requests per scene; gradients checked equal bit for bit; medians of interleaved repeats on this machine's CPU",
+                "note": "forward + backward of one step, batch 8 in 2 shards, 6 requests per scene, the fused mask loss; gradients checked equal bit for bit; medians of interleaved repeats on this machine's CPU",
                 "phase": phase,
                 "zero_seeded_seconds": upstream,
                 "patched_seconds": patched,

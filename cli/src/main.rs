@@ -91,7 +91,9 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     if matches!(
         cli.command,
-        Command::Train(_) | Command::Eval(_) | Command::Bench { command: bench::BenchCommand::TrainStep { .. } | bench::BenchCommand::TrainPhase { .. } }
+        Command::Train(_)
+            | Command::Eval(_)
+            | Command::Bench { command: bench::BenchCommand::TrainStep { .. } | bench::BenchCommand::TrainPhase { .. } | bench::BenchCommand::Backprop { .. } }
     ) {
         one_thread_per_kernel();
     }

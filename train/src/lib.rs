@@ -627,6 +627,9 @@ impl Drop for SeedingGuard {
     }
 }
 
+/// Untimed steps per side before [`time_gradient_seeding`] times any (fewer when fewer are timed).
+const WARMUP_STEPS: u64 = 3;
+
 /// Seconds of one step of phase `phase` (the view `avery train` uses, sharded as `cfg` says) with
 /// gradients seeded with zeros as upstream candle does (`[0]`) and with the patched backward pass
 /// that stores each node's first contribution as it is (`[1]`), interleaved repeat by repeat.
@@ -646,14 +649,16 @@ pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: 
     let nets = Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() };
     let _restore = SeedingGuard(candle_core::backprop::zero_seeded_gradients());
     let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
-    for r in 0..=repeats as u64 {
+    // Untimed passes first: first-touch allocations, thread start-up and the allocator's
+    // thresholds settling, as they have in a running `avery train`.
+    let warmup = WARMUP_STEPS.min(repeats as u64);
+    for r in 0..warmup + repeats as u64 {
         let mut runs = Vec::with_capacity(2);
         for (side, zero_seeded) in [true, false].into_iter().enumerate() {
             candle_core::backprop::set_zero_seeded_gradients(zero_seeded);
             let t = Instant::now();
             let out = sharded_step(nets, which, &trainable, model_cfg, cfg, r, &device)?;
-            // The first pass of each is untimed: first-touch allocations and thread start-up.
-            if r > 0 {
+            if r >= warmup {
                 seconds[side].push(t.elapsed().as_secs_f64());
             }
             runs.push(out);

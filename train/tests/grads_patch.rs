@@ -2,6 +2,7 @@
 //! node's first gradient contribution instead of adding it to zeros. These check that it gives
 //! upstream's gradients bit for bit, on small expressions and on real training steps.
 
+use avery_model::losses::MaskLossKernel;
 use avery_model::ModelConfig;
 use avery_train::{time_gradient_seeding, TrainConfig};
 use candle_core::backprop::set_zero_seeded_gradients;
@@ -47,7 +48,9 @@ fn small_run() -> TrainConfig {
 
 #[test]
 fn a_stage0_step_has_upstreams_gradients() {
-    let seconds = time_gradient_seeding(&ModelConfig::avery_tiny(), &small_run(), 0, 1).unwrap();
+    // With the shipped recipe's fused mask loss (the other test keeps the composed one).
+    let cfg = TrainConfig { mask_loss: MaskLossKernel::Fused, ..small_run() };
+    let seconds = time_gradient_seeding(&ModelConfig::avery_tiny(), &cfg, 0, 1).unwrap();
     assert_eq!(seconds.map(|s| s.len()), [1, 1]);
 }
 
