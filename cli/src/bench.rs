@@ -337,11 +337,10 @@ fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result
     Ok(())
 }
 
-fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
-    if repeats == 0 {
-        anyhow::bail!("--repeats must be at least 1");
-    }
-    let cfg = avery_train::TrainConfig {
+/// The training configuration the per-phase benchmarks time: batch 8 in 2 shards, 6 requests and
+/// questions per scene, with an answers phase.
+fn phase_bench_config() -> avery_train::TrainConfig {
+    avery_train::TrainConfig {
         per_scene: 6,
         shards: 2,
         // So that the run has its last phase, the answers phase, to time.
@@ -349,9 +348,15 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
         answer_lr: 5e-4,
         answer_seg_weight: 10.0,
         ..avery_train::TrainConfig::default()
-    };
+    }
+}
+
+fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+    if repeats == 0 {
+        anyhow::bail!("--repeats must be at least 1");
+    }
     // As the shipped recipe trains (`--fused-mask-loss`).
-    let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..cfg };
+    let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..phase_bench_config() };
     let [upstream, patched] = avery_train::time_gradient_seeding(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
     let (upstream, patched) = (median(upstream), median(patched));
     if json {
@@ -380,15 +385,7 @@ fn bench_train_phase(phase: usize, repeats: usize, json: bool) -> anyhow::Result
     if repeats == 0 {
         anyhow::bail!("--repeats must be at least 1");
     }
-    let cfg = avery_train::TrainConfig {
-        per_scene: 6,
-        shards: 2,
-        // So that the run has its last phase, the answers phase, to time.
-        answer_steps: 1,
-        answer_lr: 5e-4,
-        answer_seg_weight: 10.0,
-        ..avery_train::TrainConfig::default()
-    };
+    let cfg = phase_bench_config();
     let [full, view] = avery_train::time_phase_views(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
     let (full, view) = (median(full), median(view));
     if json {
