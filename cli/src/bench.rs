@@ -358,6 +358,9 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
     // As the shipped recipe trains (`--fused-mask-loss`).
     let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..phase_bench_config() };
     let [upstream, patched] = avery_train::time_gradient_seeding(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
+    // Each repeat's two steps ran back to back: the median of their ratios is the least
+    // disturbed by a machine whose speed drifts between repeats.
+    let paired = median(upstream.iter().zip(&patched).map(|(u, p)| u / p).collect());
     let (upstream, patched) = (median(upstream), median(patched));
     if json {
         println!(
@@ -369,12 +372,13 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
                 "zero_seeded_seconds": upstream,
                 "patched_seconds": patched,
                 "speedup": upstream / patched,
+                "paired_speedup": paired,
                 "repeats": repeats,
             })
         );
     } else {
         println!(
-            "phase {phase} step: gradients seeded with zeros (upstream candle) {upstream:.3}s, first contribution stored (patched) {patched:.3}s, speedup {:.2}x, same gradients bit for bit ({repeats} repeats)",
+            "phase {phase} step: gradients seeded with zeros (upstream candle) {upstream:.3}s, first contribution stored (patched) {patched:.3}s, speedup {:.2}x (median of paired ratios {paired:.2}x), same gradients bit for bit ({repeats} repeats)",
             upstream / patched
         );
     }
