@@ -108,10 +108,14 @@ tier_losses = [(t["name"], (u["avg_iou"] - t["scores"]["avg_iou"]) * 100) for t 
 card["tier_loss_points"] = {name: round(loss, 2) for name, loss in tier_losses}
 json.dump(card, open(card_path, "w"), indent=2)
 
+# A shared step: the widest channel of a frame spans the levels, the others the same step.
+shared_note = ", one step for all of a frame's channels" if any(t.get("step") == "shared" for t in e["tiers"]) else ""
+
 rows = [f"| uncompressed split | 1.0 | | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
 for t in e["tiers"]:
     s = t["scores"]
-    rows.append(f"| {t['name']} | {t['ratio']} | {t.get('levels') or 256} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
+    step = " (shared step)" if t.get("step") == "shared" else ""
+    rows.append(f"| {t['name']} | {t['ratio']} | {t.get('levels') or 256}{step} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
 
 def steps_note(key, default):
     """Per-tier step counts that differ from the default, as text."""
@@ -170,7 +174,7 @@ The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches,
 per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner (the frame's
 tokens a prefix that never sees the prompt, as in LISA's causal LLM) with a counting
 readout, SAM-style mask decoder (16 upscaled channels), and one learned bottleneck per tier
-(r = 0.25 / 0.10 / 0.05, its codes at the tier's own number of levels), each with its own copy of the first tail block. Shipped as f16
+(r = 0.25 / 0.10 / 0.05, its codes at the tier's own number of levels{shared_note}), each with its own copy of the first tail block. Shipped as f16
 safetensors (`avery-tiny.safetensors`). Every number below was produced by the commands shown
 (this file is written by `scripts/update-card.py` from the run's `train-report.json`) and is
 re-checked by `cargo test -p avery-train --test shipped` and `avery lut verify`.
@@ -189,7 +193,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
   kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,
-  the tier's quantizer (its levels per channel) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
+  the tier's quantizer (its levels{' for the widest channel, one step for all' if shared_note else ' per channel'}) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
   {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
   everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}
 

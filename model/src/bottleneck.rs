@@ -7,6 +7,7 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::config::QuantStep;
 use crate::conv::{Conv2d, ConvGeometry};
 use crate::{Error, Result};
 
@@ -25,6 +26,7 @@ pub fn bottleneck_prefix(k: usize, ratio: f64) -> String {
 pub struct Bottleneck {
     ratio: f64,
     levels: u16,
+    step: QuantStep,
     channels: usize,
     full_channels: usize,
     enc1: Conv2d,
@@ -52,6 +54,7 @@ impl Bottleneck {
         Ok(Self {
             ratio,
             levels: 256,
+            step: QuantStep::PerChannel,
             channels: k,
             full_channels: c,
             enc1: Conv2d::new(c, c, same(kernel), true, enc.pp("0"))?,
@@ -68,6 +71,17 @@ impl Bottleneck {
         Ok(self)
     }
 
+    /// The same bottleneck spacing its codes by `step`.
+    pub fn with_step(mut self, step: QuantStep) -> Self {
+        self.step = step;
+        self
+    }
+
+    /// How the quantizer spaces each channel's codes.
+    pub fn step(&self) -> QuantStep {
+        self.step
+    }
+
     /// The compression ratio `r`.
     pub fn ratio(&self) -> f64 {
         self.ratio
@@ -78,14 +92,14 @@ impl Bottleneck {
         self.levels
     }
 
-    /// Drone side: the codes of an encoded `[1, c, H, W]` latent at this tier's levels.
+    /// Drone side: the codes of an encoded `[1, c, H, W]` latent at this tier's levels and step.
     pub fn quantize(&self, latent: &Tensor) -> Result<QuantizedLatent> {
-        QuantizedLatent::quantize_levels(latent, self.levels)
+        QuantizedLatent::quantize_with(latent, self.levels, self.step)
     }
 
-    /// Training: the quantize-dequantize round trip at this tier's levels, straight-through.
+    /// Training: the quantize-dequantize round trip at this tier's levels and step, straight-through.
     pub fn fake_quantize(&self, latent: &Tensor) -> Result<Tensor> {
-        fake_quantize_levels(latent, self.levels)
+        fake_quantize_with(latent, self.levels, self.step)
     }
 
     /// Channels on the wire, `round(r * C)`.
@@ -149,6 +163,14 @@ impl QuantizedLatent {
     /// `L`, so the server needs no flag. Rounds before converting, since candle's `to_dtype(U8)`
     /// truncates.
     pub fn quantize_levels(latent: &Tensor, levels: u16) -> Result<Self> {
+        Self::quantize_with(latent, levels, QuantStep::PerChannel)
+    }
+
+    /// [`Self::quantize_levels`] with each channel's step chosen by `step`: with
+    /// [`QuantStep::Shared`] every channel takes the widest channel's `scale` (so the others use
+    /// fewer of the `L` codes) and its own zero point. Both fill the same layout: the server
+    /// dequantizes either without knowing which.
+    pub fn quantize_with(latent: &Tensor, levels: u16, step: QuantStep) -> Result<Self> {
         check_levels(levels)?;
         let top = (levels - 1) as f32;
         let (b, c, h, w) = latent.dims4()?;
@@ -157,13 +179,23 @@ impl QuantizedLatent {
         }
         let values: Vec<f32> = latent.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let plane = h * w;
+        let ranges: Vec<(f32, f32)> = values
+            .chunks_exact(plane)
+            .map(|ch| {
+                let (lo, hi) = ch.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                (lo.min(0.0), hi.max(0.0)) // 0 is exactly representable
+            })
+            .collect();
+        let widest = ranges.iter().map(|(lo, hi)| hi - lo).fold(0f32, f32::max);
         let mut scales = Vec::with_capacity(c);
         let mut zero_points = Vec::with_capacity(c);
         let mut codes = Vec::with_capacity(c * plane);
-        for ch in values.chunks_exact(plane) {
-            let (lo, hi) = ch.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-            let (lo, hi) = (lo.min(0.0), hi.max(0.0)); // 0 is exactly representable
-            let scale = if hi > lo { (hi - lo) / top } else { 1.0 };
+        for (ch, &(lo, hi)) in values.chunks_exact(plane).zip(&ranges) {
+            let span = match step {
+                QuantStep::PerChannel => hi - lo,
+                QuantStep::Shared => widest,
+            };
+            let scale = if span > 0.0 { span / top } else { 1.0 };
             let zp = (-lo / scale).round().clamp(0.0, top);
             scales.push(scale);
             zero_points.push(zp as u8);
@@ -266,16 +298,25 @@ pub fn fake_quantize(latent: &Tensor) -> Result<Tensor> {
 /// [`fake_quantize`] at `levels` codes per channel, the forward of
 /// [`QuantizedLatent::quantize_levels`].
 pub fn fake_quantize_levels(latent: &Tensor, levels: u16) -> Result<Tensor> {
+    fake_quantize_with(latent, levels, QuantStep::PerChannel)
+}
+
+/// [`fake_quantize`] at `levels` codes and `step`, the forward of [`QuantizedLatent::quantize_with`].
+pub fn fake_quantize_with(latent: &Tensor, levels: u16, step: QuantStep) -> Result<Tensor> {
     check_levels(levels)?;
     let top = (levels - 1) as f64;
-    let (b, c, h, w) = latent.dims4()?;
+    let (b, c, _, _) = latent.dims4()?;
     let detached = latent.detach();
     let lo = detached.flatten_from(2)?.min_keepdim(2)?.minimum(0.0)?.reshape((b, c, 1, 1))?;
     let hi = detached.flatten_from(2)?.max_keepdim(2)?.maximum(0.0)?.reshape((b, c, 1, 1))?;
-    let scale = ((hi - &lo)? / top)?.maximum(1e-8)?;
-    let zp = lo.neg()?.broadcast_div(&scale)?.round()?;
+    let span = (hi - &lo)?;
+    let span = match step {
+        QuantStep::PerChannel => span,
+        QuantStep::Shared => span.max_keepdim(1)?,
+    };
+    let scale = (span / top)?.maximum(1e-8)?;
+    let zp = lo.neg().and_then(|l| l.broadcast_div(&scale))?.round()?.clamp(0.0, top)?;
     let q = detached.broadcast_div(&scale)?.round()?.broadcast_add(&zp)?.clamp(0.0, top)?;
     let deq = q.broadcast_sub(&zp)?.broadcast_mul(&scale)?;
-    let _ = (h, w);
     Ok((latent + (deq - &detached)?)?)
 }

@@ -242,10 +242,27 @@ pub struct TierConfig {
     /// the field use 256.
     #[serde(default = "full_levels")]
     pub levels: u16,
+    /// How the quantizer picks each channel's step. Configurations written before the field
+    /// use [`QuantStep::PerChannel`].
+    #[serde(default)]
+    pub step: QuantStep,
 }
 
 fn full_levels() -> u16 {
     256
+}
+
+/// How a tier's quantizer spaces each channel's codes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QuantStep {
+    /// Every channel spans all `levels` codes between its own minimum and maximum.
+    #[default]
+    PerChannel,
+    /// One step for every channel of a frame: the widest channel spans `levels` codes and a
+    /// narrower one fewer, so the low-variance channels cost few bits (the equal-distortion
+    /// allocation that reverse water-filling gives Gaussian channels).
+    Shared,
 }
 
 /// A whole model: every part and the split it runs with.
@@ -287,7 +304,7 @@ fn one() -> usize {
 pub fn paper_tiers() -> Vec<TierConfig> {
     [("high_accuracy", 0.25), ("balanced", 0.10), ("high_throughput", 0.05)]
         .into_iter()
-        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio, levels: 256 })
+        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio, levels: 256, step: QuantStep::PerChannel })
         .collect()
 }
 
@@ -312,8 +329,13 @@ impl ModelConfig {
             },
             split_block: 1,
             // More channels at fewer levels, each tier at the fewest levels within about a point
-            // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee").
-            tiers: paper_tiers().into_iter().zip([16, 16, 32]).map(|(t, levels)| TierConfig { levels, ..t }).collect(),
+            // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee"),
+            // one step for all of a frame's channels ("One step for every channel").
+            tiers: paper_tiers()
+                .into_iter()
+                .zip([24, 24, 32])
+                .map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t })
+                .collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }

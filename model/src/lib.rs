@@ -23,10 +23,10 @@ mod sam;
 mod text;
 pub mod weights;
 
-pub use bottleneck::{bottleneck_prefix, fake_quantize, fake_quantize_levels, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES};
+pub use bottleneck::{bottleneck_prefix, fake_quantize, fake_quantize_levels, fake_quantize_with, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES};
 pub use clip::{ContextEncoder, ContextFeatures};
 pub use config::{
-    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, ReasonerConfig, TextConfig, TierConfig,
+    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, QuantStep, ReasonerConfig, TextConfig, TierConfig,
 };
 pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::{MaskDecoder, PixelUpscale};

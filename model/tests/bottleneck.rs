@@ -109,3 +109,35 @@ fn fake_quantize_matches_the_real_round_trip() {
         assert!((a - b).abs() <= q.scales[i / 20] * 1.0001 + 1e-6, "element {i}: {a} vs {b}");
     }
 }
+
+/// A shared step gives every channel the widest one's step: the widest spans all the codes, a
+/// channel a tenth as wide about a tenth of them, each value within half a step, and the
+/// training round trip agrees with the drone's.
+#[test]
+fn a_shared_step_spends_few_codes_on_narrow_channels() {
+    use avery_model::{fake_quantize_with, QuantStep};
+    let dev = Device::Cpu;
+    let (h, w, levels) = (8, 8, 32u16);
+    let wide = Tensor::randn(0f32, 4f32, (1, 1, h, w), &dev).unwrap();
+    let narrow = Tensor::randn(0f32, 0.4f32, (1, 1, h, w), &dev).unwrap();
+    let t = Tensor::cat(&[&wide, &narrow], 1).unwrap();
+    let per_channel = QuantizedLatent::quantize_with(&t, levels, QuantStep::PerChannel).unwrap();
+    assert_eq!(per_channel, QuantizedLatent::quantize_levels(&t, levels).unwrap());
+    let q = QuantizedLatent::quantize_with(&t, levels, QuantStep::Shared).unwrap();
+    assert_eq!(q.scales[0], q.scales[1]);
+    assert_eq!(q.scales[0], per_channel.scales[0]);
+    let plane = h * w;
+    let distinct = |ch: usize| q.codes[ch * plane..(ch + 1) * plane].iter().collect::<std::collections::BTreeSet<_>>().len();
+    let (lo, hi) = (q.codes[..plane].iter().min().unwrap(), q.codes[..plane].iter().max().unwrap());
+    assert_eq!((*lo, *hi), (0, (levels - 1) as u8), "the widest channel spans every code");
+    assert!(distinct(1) <= levels as usize / 4, "a narrow channel uses few codes: {}", distinct(1));
+    let values: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+    let real: Vec<f32> = q.dequantize(&dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let fake: Vec<f32> = fake_quantize_with(&t, levels, QuantStep::Shared).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    for (i, ((v, r), f)) in values.iter().zip(&real).zip(&fake).enumerate() {
+        assert!((v - r).abs() <= q.scales[0] * 0.5001 + 1e-6, "element {i}: {v} decoded as {r}");
+        assert!((r - f).abs() <= 1e-4 * q.scales[0], "element {i}: drone {r}, training {f}");
+    }
+    let back = QuantizedLatent::from_bytes(&q.to_bytes()).unwrap();
+    assert_eq!(back, q, "the wire layout carries a shared step unchanged");
+}

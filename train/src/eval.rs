@@ -2,7 +2,7 @@
 //! model card and, later, the LUT.
 
 use avery_model::metrics::{AnswerMeter, Overlap, SegmentationMeter};
-use avery_model::{decode_answers, AveryModel, ContextFeatures};
+use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantStep};
 use candle_core::{DType, IndexOp, Tensor};
 use flood_synth::{scene_seed, ContextAnswer, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
 use serde::{Deserialize, Serialize};
@@ -38,6 +38,9 @@ pub struct TierScores {
     /// Quantization levels per channel.
     #[serde(default)]
     pub levels: u16,
+    /// How the channels' steps were chosen.
+    #[serde(default)]
+    pub step: QuantStep,
     /// Mean bytes of the quantized latent as the packet carries it (Q8 layout, zstd).
     pub latent_bytes_mean: f64,
     /// Largest.
@@ -214,6 +217,7 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
                 name: t.name.clone(),
                 ratio: t.ratio,
                 levels: t.levels,
+                step: t.step,
                 scores: (&m).into(),
                 latent_bytes_mean: bytes as f64 / latents.max(1) as f64,
                 latent_bytes_max: max,
