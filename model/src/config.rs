@@ -331,11 +331,7 @@ impl ModelConfig {
             // More channels at fewer levels, each tier at the fewest levels within about a point
             // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee"),
             // one step for all of a frame's channels ("One step for every channel").
-            tiers: paper_tiers()
-                .into_iter()
-                .zip([24, 24, 32])
-                .map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t })
-                .collect(),
+            tiers: paper_tiers().into_iter().zip([24, 24, 32]).map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t }).collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }

@@ -23,7 +23,9 @@ mod sam;
 mod text;
 pub mod weights;
 
-pub use bottleneck::{bottleneck_prefix, fake_quantize, fake_quantize_levels, fake_quantize_with, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES};
+pub use bottleneck::{
+    bottleneck_prefix, fake_quantize, fake_quantize_levels, fake_quantize_with, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES,
+};
 pub use clip::{ContextEncoder, ContextFeatures};
 pub use config::{
     paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, QuantStep, ReasonerConfig, TextConfig, TierConfig,

@@ -84,8 +84,9 @@ impl AveryModel {
             .iter()
             .map(|t| {
                 let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
-                let bottleneck =
-                    Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?.with_levels(t.levels)?.with_step(t.step);
+                let bottleneck = Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?
+                    .with_levels(t.levels)?
+                    .with_step(t.step);
                 let tail = image_encoder.tier_tail(config.split_block, config.tier_tail_blocks, vb.pp("decoder"))?;
                 Ok(Tier { config: t.clone(), bottleneck, tail })
             })

@@ -1,7 +1,8 @@
 //! What does one quantization step for all channels give? On the shipped weights (whatever
 //! quantizer their bottlenecks were trained with), val scenes `0..N`: each tier's latent
-//! quantized per channel at the tier's levels, then with a shared step at each of `L,L,...`
-//! levels for the widest channel, sent as the protocol would (Q8 layout, zstd) and scored.
+//! quantized at each of `L,L,...` levels per channel and with a shared step (the widest channel
+//! at `L` levels), sent as the protocol would (Q8 layout, zstd) and scored; with each channel's
+//! mean step when quantized per channel, widest first.
 //! Inference only; `WEIGHTS` (default: the shipped ones) may be a training checkpoint.
 //!
 //! `cargo run --release -p avery-train --example shared_step_probe -- [SCENES] [L,L,...] [WEIGHTS]`
@@ -21,12 +22,13 @@ fn main() -> anyhow::Result<()> {
     let (model, _) = AveryModel::load_partial(&cfg, &[weights], &dev, 0)?;
     let k = cfg.split_block;
     let s = cfg.image.img_size as u32;
-    // (tier, step, levels, meter, latent bytes summed)
-    let mut rows: Vec<(String, QuantStep, u16, SegmentationMeter, f64)> = vec![];
+    // (tier, step, levels, meter, latent bytes summed, per-channel steps summed)
+    let mut rows: Vec<(String, QuantStep, u16, SegmentationMeter, f64, Vec<f64>)> = vec![];
     for t in &cfg.tiers {
-        rows.push((t.name.clone(), QuantStep::PerChannel, t.levels, SegmentationMeter::new(), 0.0));
         for &l in &levels {
-            rows.push((t.name.clone(), QuantStep::Shared, l, SegmentationMeter::new(), 0.0));
+            for step in [QuantStep::PerChannel, QuantStep::Shared] {
+                rows.push((t.name.clone(), step, l, SegmentationMeter::new(), 0.0, vec![]));
+            }
         }
     }
     let mut frames = 0f64;
@@ -41,9 +43,13 @@ fn main() -> anyhow::Result<()> {
         let ctx = avery_packets::features_as_sent(&model, &model.context_features(&scene.image)?)?;
         let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
         let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
-        for (tier, step, l, meter, bytes) in rows.iter_mut() {
+        for (tier, step, l, meter, bytes, scales) in rows.iter_mut() {
             let latent = model.bottleneck(tier)?.encode(&act)?;
             let q = QuantizedLatent::quantize_with(&latent, *l, *step)?;
+            scales.resize(q.scales.len(), 0.0);
+            for (sum, &s) in scales.iter_mut().zip(&q.scales) {
+                *sum += s as f64;
+            }
             *bytes += avery_protocol::InsightPacket::compress_latent(&q.to_bytes())?.len() as f64;
             let embedding = model.insight_tail(&q, tier)?;
             for (r, m) in requests.iter().zip(masks(&model, &embedding, &out.seg_embedding)?) {
@@ -51,10 +57,13 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    println!("tier step levels latent_bytes avg_iou (val 0..{scenes})");
-    for (tier, step, l, meter, bytes) in &rows {
+    println!("tier step levels latent_bytes avg_iou (val 0..{scenes}) [mean step per channel]");
+    for (tier, step, l, meter, bytes, scales) in &rows {
         let m: SegScores = meter.into();
-        println!("{tier} {step:?} {l} {:.0} {:.4}", bytes / frames.max(1.0), m.avg_iou);
+        let mut means: Vec<f64> = scales.iter().map(|s| s / frames.max(1.0)).collect();
+        means.sort_by(|a, b| b.total_cmp(a));
+        let steps = if *step == QuantStep::PerChannel { format!(" {:.2?}", means) } else { String::new() };
+        println!("{tier} {step:?} {l} {:.0} {:.4}{steps}", bytes / frames.max(1.0), m.avg_iou);
     }
     Ok(())
 }
