@@ -209,11 +209,19 @@ fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
     let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
-    // The paper's units: 16 Mbps (above 11.68), then 10 (below), then 16; played 2x faster.
-    let mut per_second = vec![16.0; 24];
-    per_second.extend(vec![10.0; 24]);
-    per_second.extend(vec![16.0; 24]);
     let lut = lut();
+    // The paper's units: 16 Mbps (above 11.68), then halfway between High Accuracy's line (11.68 by
+    // the bandwidth scale) and Balanced's own (where our LUT's Balanced packets put it), then 16;
+    // played 2x faster. Our tiers' packets are closer in size than LISA's, so a fixed 10 Mbps could
+    // fall below Balanced's line too.
+    let scale = lut.paper_bandwidth_scale();
+    let line = |tier: &str| avery_lut::required_mbps(lut.tier(tier).expect("tier in the LUT").payload_bytes_mean, 0.5) / scale;
+    let (accuracy_line, balanced_line) = (line("high_accuracy"), line("balanced"));
+    assert!((accuracy_line - 11.68).abs() < 0.01 && balanced_line < accuracy_line, "lines at {accuracy_line} and {balanced_line} Mbps");
+    let low = (accuracy_line + balanced_line) / 2.0;
+    let mut per_second = vec![16.0; 24];
+    per_second.extend(vec![low; 24]);
+    per_second.extend(vec![16.0; 24]);
     for mode in [BandwidthMode::Oracle, BandwidthMode::Estimated] {
         let mut cfg = drone(&format!("uav-{}", if mode == BandwidthMode::Oracle { "o" } else { "e" }), "north", 0.0);
         cfg.link = LinkConfig { trace: Trace::from_per_second(&per_second), time_scale: 2.0, bandwidth_scale: lut.paper_bandwidth_scale() };
@@ -247,8 +255,8 @@ fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
         let bal = pos("balanced", ha).unwrap_or_else(|| panic!("{mode:?}: never balanced below 11.68 Mbps: {runs:?}"));
         assert!(pos("high_accuracy", bal).is_some(), "{mode:?}: no return to high_accuracy: {runs:?}");
         // While the link was below the line, the drone was in balanced (after the estimate caught up).
-        let scale = lut.paper_bandwidth_scale() as f32;
-        let low: Vec<&Option<String>> = tiers.iter().filter(|(l, _)| (*l / scale - 10.0).abs() < 0.01).map(|(_, t)| t).collect();
+        let scale = scale as f32;
+        let low: Vec<&Option<String>> = tiers.iter().filter(|(l, _)| (*l / scale - low as f32).abs() < 0.01).map(|(_, t)| t).collect();
         let in_balanced = low.iter().filter(|t| t.as_deref() == Some("balanced")).count();
         eprintln!("{mode:?}: balanced in {in_balanced} of {} seconds below the line", low.len());
         assert!(in_balanced * 2 >= low.len(), "{mode:?}: balanced {in_balanced} of {} low seconds", low.len());
