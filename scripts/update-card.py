@@ -210,7 +210,8 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] 
 """ + "\n".join(rows) + f"""
 
 Everything is scored as a worker receives it: the Context features through the wire's 8-bit codes,
-each tier's latent at its own levels. Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
+each tier's latent at its own levels; answered as a worker answers, a sector summary as the counts the
+reasoner gives when asked about each of its four subjects (`AveryModel::context_answers`). Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
 """ + breakdown(e) + earlier_reproductions(history) + f"""
 ## Earlier runs (from the previous cards; each scored on its own card's slice)
 

@@ -33,7 +33,7 @@ pub use config::{
 pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::{MaskDecoder, PixelUpscale};
 pub use error::{Error, Result};
-pub use model::{AveryModel, MaskPrediction, TextAnswer};
+pub use model::{summary_count_prompts, AveryModel, MaskPrediction, TextAnswer};
 pub use nn::{add_rows, gelu, layer_norm, resize_bilinear};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};

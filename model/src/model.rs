@@ -16,6 +16,14 @@ use crate::sam::{ImageEncoder, TierTail};
 use crate::text::{TextEncoder, Tokenizer};
 use crate::weights;
 use crate::{Error, Result};
+use flood_synth::{Quadrant, QuestionKind, SUMMARY_SUBJECTS};
+
+/// The count questions a sector summary is answered by, one per [`SUMMARY_SUBJECTS`] in order,
+/// about `region` (the whole view for `None`).
+pub fn summary_count_prompts(region: Option<Quadrant>) -> Vec<String> {
+    let place = region.map(|q| format!(" in the {} quadrant", q.name())).unwrap_or_default();
+    SUMMARY_SUBJECTS.iter().map(|s| format!("how many {} are there{place}?", s.phrase(true, None))).collect()
+}
 
 /// A predicted mask at the input resolution.
 #[derive(Debug, Clone, PartialEq)]
@@ -222,9 +230,35 @@ impl AveryModel {
 
     /// A Context-level answer: the sentence rendered from the heads' predictions.
     pub fn answer(&self, prompt: &str, context: &ContextFeatures) -> Result<TextAnswer> {
-        let out = self.reason(&[prompt], context)?;
-        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        let decoded = self.context_answers(&[prompt], context)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
         Ok(TextAnswer { text: decoded.answer.render(), decoded })
+    }
+
+    /// The decoded answers to `prompts`, row `i` about `context` row `i`, as a worker gives them.
+    /// A sector summary is answered by asking the reasoner to count each of its subjects in the
+    /// sector ([`summary_count_prompts`]): one subject at a time the counting readout is right
+    /// more often than the summary head's four joint counts (`train/EXPERIMENTS.md`, "Summaries
+    /// as four counts"). The summary head still parses the question (kind and sector).
+    pub fn context_answers(&self, prompts: &[&str], context: &ContextFeatures) -> Result<Vec<Decoded>> {
+        let out = self.reason(prompts, context)?;
+        let mut decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?;
+        let summaries: Vec<usize> = (0..decoded.len()).filter(|&i| decoded[i].answer.kind == QuestionKind::Summary).collect();
+        if summaries.is_empty() {
+            return Ok(decoded);
+        }
+        let per = SUMMARY_SUBJECTS.len();
+        let count_prompts: Vec<String> = summaries.iter().flat_map(|&i| summary_count_prompts(decoded[i].answer.query.region)).collect();
+        let rows: Vec<u32> = summaries.iter().flat_map(|&i| std::iter::repeat_n(i as u32, per)).collect();
+        let rows = Tensor::new(rows.as_slice(), &self.device)?;
+        let counted = ContextFeatures { pooled: context.pooled.index_select(&rows, 0)?, tokens: context.tokens.index_select(&rows, 0)? };
+        let refs: Vec<&str> = count_prompts.iter().map(String::as_str).collect();
+        let counts = decode_answers(&self.reasoner.layout(), &self.reason(&refs, &counted)?.answer_logits)?;
+        for (&i, counts) in summaries.iter().zip(counts.chunks(per)) {
+            for (slot, c) in decoded[i].answer.summary.iter_mut().zip(counts) {
+                *slot = c.answer.count;
+            }
+        }
+        Ok(decoded)
     }
 
     /// The decoder's prompt-independent mask features of frames' image embeddings

@@ -34,3 +34,18 @@ fn long_prompts_are_cut_and_empty_prompts_are_just_bos() {
     assert_eq!(batch.ids.dims(), &[2, 4]);
     assert_eq!(batch.mask.to_vec2::<f32>().unwrap(), vec![vec![1., 1., 1., 1.], vec![1., 1., 0., 0.]]);
 }
+
+#[test]
+fn the_count_prompts_of_a_summary_use_only_known_words() {
+    let tok = Tokenizer::new(&ModelConfig::avery_tiny().text);
+    let regions = std::iter::once(None).chain(flood_synth::Quadrant::ALL.map(Some));
+    for region in regions {
+        let prompts = avery_model::summary_count_prompts(region);
+        assert_eq!(prompts.len(), flood_synth::SUMMARY_SUBJECTS.len());
+        for p in &prompts {
+            let unknown: Vec<String> = Tokenizer::words(p).filter(|w| !tok.knows(w)).collect();
+            assert!(unknown.is_empty(), "{p:?} has unknown words {unknown:?}");
+        }
+        assert_eq!(region.is_some(), prompts.iter().all(|p| p.contains(" quadrant")));
+    }
+}

@@ -137,8 +137,7 @@ fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConf
     let mut out = SceneScores { answers: vec![], intent_ok: 0, intent_total: 0, full: vec![], tiers: vec![] };
     if !questions.is_empty() {
         let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
-        let reasoned = model.reason(&prompts, &repeat(prompts.len())?)?;
-        for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &reasoned.answer_logits)?) {
+        for (q, d) in questions.iter().zip(model.context_answers(&prompts, &repeat(prompts.len())?)?) {
             out.intent_ok += (!d.wants_mask) as u64;
             out.intent_total += 1;
             out.answers.push((q.answer.kind.index(), d.answer, q.answer.clone()));

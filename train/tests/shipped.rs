@@ -5,7 +5,7 @@ use avery_lut::Lut;
 use avery_model::{default_weights_path, AveryModel, ModelConfig};
 use avery_train::{evaluate, EvalReport};
 use candle_core::Device;
-use flood_synth::Split;
+use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split};
 
 #[test]
 fn shipped_weights_match_their_card_and_the_lut() {
@@ -30,4 +30,32 @@ fn shipped_weights_match_their_card_and_the_lut() {
         assert_eq!(row.name, t.name);
         close(row.avg_iou, t.scores.avg_iou, &format!("LUT {}", row.name));
     }
+}
+
+/// A sector summary is the four counts the model gives when asked about each of its subjects in
+/// the sector it parsed, whatever the summary head itself would say.
+#[test]
+fn a_summary_is_the_four_counts_of_its_sector() {
+    let cfg = ModelConfig::avery_tiny();
+    let model = AveryModel::load(&cfg, &[default_weights_path(&cfg.name)], &Device::Cpu).unwrap();
+    let side = cfg.image.img_size as u32;
+    let (mut summaries, mut nonzero) = (0, 0);
+    for index in 0..12 {
+        let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: side, height: side });
+        let ctx = model.context_features(&scene.image).unwrap();
+        for q in scene.context_questions().iter().filter(|q| q.answer.kind == QuestionKind::Summary) {
+            let decoded = model.answer(&q.prompt, &ctx).unwrap().decoded.answer;
+            assert_eq!(decoded.kind, QuestionKind::Summary, "{:?}", q.prompt);
+            assert_eq!(decoded.query.region, q.answer.query.region, "{:?}", q.prompt);
+            let prompts = avery_model::summary_count_prompts(decoded.query.region);
+            for (slot, p) in decoded.summary.iter().zip(&prompts) {
+                let count = model.answer(p, &ctx).unwrap().decoded.answer;
+                assert_eq!(count.kind, QuestionKind::Count, "{p:?}");
+                assert_eq!(*slot, count.count, "{p:?} in {:?}", q.prompt);
+            }
+            summaries += 1;
+            nonzero += decoded.summary.iter().any(|&c| c > 0) as u32;
+        }
+    }
+    assert!(summaries >= 5 && nonzero >= 2, "too few summaries to check: {summaries} ({nonzero} not all zero)");
 }
