@@ -13,7 +13,8 @@ fn repeat(t: &Tensor, n: usize) -> candle_core::Result<Tensor> {
 }
 
 /// flood-synth's count templates (`text::COUNT`, crate-private there).
-const COUNT: &[&str] = &["how many {p} are there{r}?", "count the {p}{r}", "how many {p} can you see{r}?", "what is the number of {p}{r}?", "give me a count of the {p}{r}"];
+const COUNT: &[&str] =
+    &["how many {p} are there{r}?", "count the {p}{r}", "how many {p} can you see{r}?", "what is the number of {p}{r}?", "give me a count of the {p}{r}"];
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();

@@ -66,7 +66,18 @@ fn main() -> anyhow::Result<()> {
             slots_counts += counts.iter().zip(&q.answer.summary).filter(|(a, b)| a == b).count();
         }
     }
-    println!("summary {n}: native {:.3} (slots {:.3}), by counts {:.3} (slots {:.3})", native as f64 / n as f64, slots_native as f64 / (4 * n) as f64, by_counts as f64 / n as f64, slots_counts as f64 / (4 * n) as f64);
-    println!("where {wn}: native {:.3}, by presence {:.3}, by counts {:.3}", w_native as f64 / wn as f64, w_presence as f64 / wn as f64, w_count as f64 / wn as f64);
+    println!(
+        "summary {n}: native {:.3} (slots {:.3}), by counts {:.3} (slots {:.3})",
+        native as f64 / n as f64,
+        slots_native as f64 / (4 * n) as f64,
+        by_counts as f64 / n as f64,
+        slots_counts as f64 / (4 * n) as f64
+    );
+    println!(
+        "where {wn}: native {:.3}, by presence {:.3}, by counts {:.3}",
+        w_native as f64 / wn as f64,
+        w_presence as f64 / wn as f64,
+        w_count as f64 / wn as f64
+    );
     Ok(())
 }
