@@ -1,7 +1,7 @@
 //! Do paraphrases count better together? For the shipped weights (or WEIGHTS) on val scenes
 //! `0..SCENES`: each count question answered by the model, and by the mean of the count head's
 //! log-probabilities over flood-synth's five count templates with the subject and region the
-//! model parsed (with and without the question itself), by true count.
+//! model parsed (with and without the question itself), by true count; the model's by subject.
 //!
 //! `cargo run --release -p avery-train --example count_ensemble_probe -- [SCENES] [WEIGHTS]`
 use avery_model::{decode_answers, head_log_softmax, AveryModel, ContextFeatures, ModelConfig};
@@ -27,8 +27,9 @@ fn main() -> anyhow::Result<()> {
     let layout = model.reasoner().layout();
     let r = layout.ranges();
     let s = cfg.image.img_size as u32;
-    let (mut n, mut native, mut ens, mut ens_orig) = (0, 0, 0, 0);
+    let (mut n, mut native, mut ens, mut ens_orig, mut differ) = (0, 0, 0, 0, 0);
     let mut by_true = vec![(0u32, 0u32, 0u32); 9];
+    let mut by_subject = vec![(0u32, 0u32); flood_synth::SubjectKind::COUNT];
     for index in 0..scenes {
         let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
         let ctx = model.context_features(&scene.image)?;
@@ -55,16 +56,28 @@ fn main() -> anyhow::Result<()> {
             let t = q.answer.count;
             native += (d0.answer.count == t) as u32;
             ens += (k == t) as u32;
+            differ += (k != d0.answer.count) as u32;
             ens_orig += (k2 == t) as u32;
+            let e = &mut by_subject[q.answer.query.subject.index()];
+            e.0 += 1;
+            e.1 += (d0.answer.count == t) as u32;
             let e = &mut by_true[t as usize];
             e.0 += 1;
             e.1 += (d0.answer.count == t) as u32;
             e.2 += (k2 == t) as u32;
         }
     }
-    println!("count {n}: native {:.3}, ensemble {:.3}, ensemble+original {:.3}", native as f64 / n as f64, ens as f64 / n as f64, ens_orig as f64 / n as f64);
+    println!(
+        "count {n}: native {:.3}, ensemble {:.3}, ensemble+original {:.3}; the ensemble changes {differ} answers",
+        native as f64 / n as f64,
+        ens as f64 / n as f64,
+        ens_orig as f64 / n as f64
+    );
     for (t, e) in by_true.iter().enumerate().filter(|(_, e)| e.0 > 0) {
         println!("  true {t}: {} questions, native {:.3}, ensemble {:.3}", e.0, e.1 as f64 / e.0 as f64, e.2 as f64 / e.0 as f64);
+    }
+    for (s, e) in flood_synth::SubjectKind::ALL.iter().zip(&by_subject).filter(|(_, e)| e.0 > 0) {
+        println!("  {:<36} {:>3} questions, native {:.3}", s.name(), e.0, e.1 as f64 / e.0 as f64);
     }
     Ok(())
 }
