@@ -25,6 +25,9 @@ card_path = "model/weights/avery-tiny.card.json"
 old = json.load(open(card_path))
 sl = json.load(open(slice_path))
 cfg = rep["config"]
+cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
+cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
+cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
 prior_seconds = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0
 prior_note = sys.argv[7] if len(sys.argv) > 7 else ""
 total_seconds = rep["seconds"] + prior_seconds
@@ -86,7 +89,7 @@ card = {
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
-        **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
+        **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
     },
     "command": cmd,
     "train_cpu": rep.get("cpu", ""),
@@ -160,7 +163,7 @@ if total_seconds > 3600:
     status += f" The run took {total_seconds / 60:.1f} min here, over the issue's 60 (see the command below)."
 answers_note = (
     f"\n- Answers ({cfg['answer_steps']} steps, lr {cfg['answer_lr']:g}): the Context encoder, text encoder and reasoner train on the\n"
-    f"  answer loss and the per-cell Context loss, plus {cfg['answer_seg_weight']:g} times the MSE between each Insight request's `<SEG>`\n"
+    f"  answer loss and {cell_term}, plus {cfg['answer_seg_weight']:g} times the MSE between each Insight request's `<SEG>`\n"
     "  embedding and the one the phase's starting weights give; the image encoder, decoder and bottlenecks are frozen."
     if cfg.get("answer_steps")
     else ""

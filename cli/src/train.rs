@@ -75,6 +75,9 @@ pub struct TrainArgs {
     /// Weight of the answers phase's `<SEG>` MSE.
     #[arg(long, default_value_t = 10.0)]
     answer_seg_weight: f64,
+    /// Weight of the answers phase's per-cell Context loss.
+    #[arg(long, default_value_t = 1.0)]
+    answer_cell_weight: f64,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -134,6 +137,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.answer_steps > 0 && !(args.answer_lr > 0.0 && args.answer_seg_weight >= 0.0 && args.answer_seg_weight.is_finite()) {
         anyhow::bail!("--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})", args.answer_lr, args.answer_seg_weight);
     }
+    if !(args.answer_cell_weight >= 0.0 && args.answer_cell_weight.is_finite()) {
+        anyhow::bail!("--answer-cell-weight must be a finite number at least 0 (got {})", args.answer_cell_weight);
+    }
     if !args.batch.is_multiple_of(args.shards) {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
@@ -156,6 +162,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         answer_steps: args.answer_steps,
         answer_lr: if args.answer_steps > 0 { args.answer_lr } else { 0.0 },
         answer_seg_weight: if args.answer_steps > 0 { args.answer_seg_weight } else { 0.0 },
+        answer_cell_weight: if args.answer_steps > 0 { args.answer_cell_weight } else { 1.0 },
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

@@ -158,6 +158,10 @@ pub struct TrainConfig {
     /// Weight of the `<SEG>` MSE in the answers phase.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub answer_seg_weight: f64,
+    /// Weight of the per-cell Context loss in the answers phase (1 in stage 0). Left out of a
+    /// saved configuration at 1, so runs from before the field resume unchanged.
+    #[serde(default = "one_f64", skip_serializing_if = "is_one")]
+    pub answer_cell_weight: f64,
 }
 
 impl TrainConfig {
@@ -178,6 +182,14 @@ fn one() -> usize {
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
+}
+
+fn one_f64() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 fn is_zero_steps(x: &u64) -> bool {
@@ -212,6 +224,7 @@ impl Default for TrainConfig {
             answer_steps: 0,
             answer_lr: 0.0,
             answer_seg_weight: 0.0,
+            answer_cell_weight: 1.0,
         }
     }
 }
@@ -420,6 +433,8 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> 
             let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
             let seg = mse(&out.seg_embedding.narrow(0, 0, r)?, &held.detach())?;
+            // At weight 1 the graph is the one runs before the field had, bit for bit.
+            let cells = if train.answer_cell_weight == 1.0 { cells } else { (cells * train.answer_cell_weight)? };
             Ok(((answers + cells)? + (seg * train.answer_seg_weight)?)?)
         }
     }
@@ -964,6 +979,31 @@ mod tests {
             compared += 1;
         }
         assert!(compared > trainable.len() / 2, "only {compared} of {} gradients compared", trainable.len());
+    }
+
+    /// The answers phase's per-cell term scales with its weight, and a configuration at the
+    /// default weight saves as runs before the field did, so they resume.
+    #[test]
+    fn the_answers_phase_weighs_its_cell_loss() {
+        let (model_cfg, device, vars, model, aux) = seeded();
+        let batch = train_batch(&model_cfg, 0, 16, 0, 1, 3, &device).unwrap();
+        let teacher = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
+        let loss = |weight: f64| {
+            let cfg = TrainConfig { answer_cell_weight: weight, ..TrainConfig::default() };
+            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(&teacher) }, &Phase::Answers, &batch, &cfg).unwrap().to_scalar::<f32>().unwrap()
+        };
+        let cells = aux.context_loss(&model.context_encoder().forward(&batch.context_pixels).unwrap().tokens, &batch.cells, MaskLossKernel::Composed).unwrap();
+        let cells = cells.to_scalar::<f32>().unwrap();
+        assert!(cells > 1e-3);
+        let (l0, l1, l3) = (loss(0.0), loss(1.0), loss(3.0));
+        assert!((l1 - l0 - cells).abs() < 1e-4 * l1.abs().max(1.0), "{l1} - {l0} against {cells}");
+        assert!((l3 - l0 - 3.0 * cells).abs() < 1e-4 * l3.abs().max(1.0), "{l3} - {l0} against 3 x {cells}");
+        let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+        assert!(saved.get("answer_cell_weight").is_none());
+        let old: TrainConfig = serde_json::from_value(saved).unwrap();
+        assert_eq!(old.answer_cell_weight, 1.0);
+        let set = serde_json::to_value(TrainConfig { answer_cell_weight: 4.0, ..TrainConfig::default() }).unwrap();
+        assert_eq!(set["answer_cell_weight"], 4.0);
     }
 
     /// The answers phase trains the Context path only, and its `<SEG>` term is the distance to the
