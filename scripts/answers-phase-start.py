@@ -6,9 +6,10 @@ never read those flags (ARCHITECTURE.md, "which checkpoint a stage-1 resume need
 usage: scripts/answers-phase-start.py RUN AUX_CHECKPOINT OUT STEPS [CELL_WEIGHT]
   RUN             a finished `avery train --out` folder with an answers phase: its
                   answers-start.safetensors (the weights at the phase's start) and state.json
-  AUX_CHECKPOINT  a checkpoint.safetensors taken at phase 7, step 0 of a run with the same stage 0
+  AUX_CHECKPOINT  a checkpoint.safetensors taken at the answers phase's start (step 0) of a run with the same stage 0
                   (the aux.* heads at the phase's start; the final checkpoint's are trained further)
-  OUT             the new folder (must not exist), at phase 7, step 0, with RUN's configuration,
+  OUT             the new folder (must not exist), at the answers phase (7, or 8 after a
+                  mask phase), step 0, with RUN's configuration,
                   --answer-steps STEPS and --answer-cell-weight CELL_WEIGHT (default 1), and
                   RUN's losses before the phase. Resume it with RUN's command and those flags.
 """
@@ -62,7 +63,9 @@ def main():
     save(os.path.join(out, "checkpoint.safetensors"), {**start, **aux}, meta)
     shutil.copy(os.path.join(run, "answers-start.safetensors"), out)
     state["losses"] = [l for l in state["losses"] if l[0] != "answers"]
-    state["phase"], state["step"], state["optimizer_t"] = 7, 0, 0
+    # Stage 0, the mask phase if the run has one, then two phases per tier.
+    answers = 1 + (1 if state["config"].get("mask_steps") else 0) + 2 * len(state["model"]["tiers"])
+    state["phase"], state["step"], state["optimizer_t"] = answers, 0, 0
     state["config"]["answer_steps"] = steps
     state["config"].pop("answer_cell_weight", None)
     if weight != 1.0:

@@ -28,6 +28,17 @@ cfg = rep["config"]
 cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
 cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
 cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
+# The decoder's refining convolution is part of the model's configuration, kept in the run's state.
+refine = json.load(open(f"{run}/state.json"))["model"]["decoder"].get("refine_kernel", 0)
+refine_note = f" and a {refine}x{refine} residual convolution over them at the mask's resolution" if refine else ""
+mask_note = (
+    f"\n- Mask phase ({cfg['mask_steps']} steps, lr {cfg['mask_lr']:g}): the mask decoder"
+    + (f" (with its {refine}x{refine} refining convolution, which starts at zero and trains only here)" if refine else "")
+    + " and the\n  shared encoder tail after the split's first block (blocks 2-3 and the neck) train on the mask loss and the\n"
+    "  IoU-head MSE; the encoder's head, the split's first block and the Context path are frozen."
+    if cfg.get("mask_steps")
+    else ""
+)
 prior_seconds = float(sys.argv[6]) if len(sys.argv) > 6 else 0.0
 prior_note = sys.argv[7] if len(sys.argv) > 7 else ""
 total_seconds = rep["seconds"] + prior_seconds
@@ -88,6 +99,7 @@ card = {
     "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
+        **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
         **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
     },
@@ -176,7 +188,7 @@ The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches,
 96, split@1), CLIP-style context encoder (the 128 px frame through a convolutional stem to one token
 per 16 px cell, 3 layers of width 64), word-level text encoder, fusion reasoner (the frame's
 tokens a prefix that never sees the prompt, as in LISA's causal LLM) with a counting
-readout, SAM-style mask decoder (16 upscaled channels), and one learned bottleneck per tier
+readout, SAM-style mask decoder (16 upscaled channels{refine_note}), and one learned bottleneck per tier
 (r = 0.25 / 0.10 / 0.05, its codes at the tier's own number of levels{shared_note}), each with its own copy of the first tail block. Shipped as f16
 safetensors (`avery-tiny.safetensors`). Every number below was produced by the commands shown
 (this file is written by `scripts/update-card.py` from the run's `train-report.json`) and is
@@ -192,7 +204,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
 - Stage 0 ({cfg['stage0_steps']} steps, batch {cfg['batch']} in {cfg.get('shards', 1)} parallel shard(s) whose gradients are averaged, up to {cfg.get('per_scene', 1)} requests and questions per scene): everything but
   the bottlenecks; LISA's mask loss (2*BCE + 0.5*Dice, stable BCE), the answer-head loss, an IoU-head
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
-  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine{ema_note}.
+  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine{ema_note}.{mask_note}
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
   kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,

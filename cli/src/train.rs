@@ -78,6 +78,14 @@ pub struct TrainArgs {
     /// Weight of the answers phase's per-cell Context loss.
     #[arg(long, default_value_t = 1.0)]
     answer_cell_weight: f64,
+    /// Steps of a mask phase right after stage 0 (0: none): the mask decoder alone trains on the
+    /// mask loss, on the frozen encoders' outputs; a decoder with a refining convolution gains
+    /// it there, so a configuration with one needs this.
+    #[arg(long, default_value_t = 0)]
+    mask_steps: u64,
+    /// Peak learning rate of the mask phase.
+    #[arg(long, default_value_t = 5e-4)]
+    mask_lr: f64,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -137,6 +145,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.answer_steps > 0 && !(args.answer_lr > 0.0 && args.answer_seg_weight >= 0.0 && args.answer_seg_weight.is_finite()) {
         anyhow::bail!("--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})", args.answer_lr, args.answer_seg_weight);
     }
+    if args.mask_steps > 0 && !(args.mask_lr > 0.0 && args.mask_lr.is_finite()) {
+        anyhow::bail!("--mask-lr must be a finite number above 0 (got {})", args.mask_lr);
+    }
+    if model.decoder.refine_kernel > 0 && args.mask_steps == 0 {
+        anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);
+    }
     if !(args.answer_cell_weight >= 0.0 && args.answer_cell_weight.is_finite()) {
         anyhow::bail!("--answer-cell-weight must be a finite number at least 0 (got {})", args.answer_cell_weight);
     }
@@ -163,6 +177,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         answer_lr: if args.answer_steps > 0 { args.answer_lr } else { 0.0 },
         answer_seg_weight: if args.answer_steps > 0 { args.answer_seg_weight } else { 0.0 },
         answer_cell_weight: if args.answer_steps > 0 { args.answer_cell_weight } else { 1.0 },
+        mask_steps: args.mask_steps,
+        mask_lr: if args.mask_steps > 0 { args.mask_lr } else { 0.0 },
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

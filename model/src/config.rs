@@ -221,6 +221,17 @@ pub struct MaskDecoderConfig {
     /// are free, as in HQ-SAM.
     #[serde(default)]
     pub frame_select: bool,
+    /// Side of a residual convolution over the upscaled channels at the mask's resolution
+    /// (odd; 0: none, SAM's decoder). SAM's upscaling draws each output pixel from one token
+    /// alone, so an object across a token border is drawn by two tokens that never see each
+    /// other's pixels; the convolution lets neighbouring pixels agree. Its kernel starts at zero,
+    /// so a decoder gains it without changing what it draws.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub refine_kernel: usize,
+}
+
+fn is_zero_usize(x: &usize) -> bool {
+    *x == 0
 }
 
 impl MaskDecoderConfig {
@@ -326,6 +337,9 @@ impl ModelConfig {
                 upscale_channels: Some((32, 16)),
                 frame_channels: 0,
                 frame_select: false,
+                // 3 gains 1.9 points uncompressed with a mask phase, but High Throughput then loses
+                // more than 5 against it (train/EXPERIMENTS.md, "A refining convolution").
+                refine_kernel: 0,
             },
             split_block: 1,
             // More channels at fewer levels, each tier at the fewest levels within about a point
@@ -363,6 +377,7 @@ impl ModelConfig {
                 upscale_channels: None,
                 frame_channels: 0,
                 frame_select: false,
+                refine_kernel: 0,
             },
             split_block: 1,
             tiers: paper_tiers(),
@@ -409,6 +424,9 @@ impl ModelConfig {
         }
         if !im.out_chans.is_multiple_of(self.decoder.num_heads) || !im.out_chans.is_multiple_of(8) {
             return err("decoder width must divide by heads and by 8".into());
+        }
+        if self.decoder.refine_kernel.is_multiple_of(2) && self.decoder.refine_kernel != 0 {
+            return err(format!("decoder refine_kernel {} is not odd", self.decoder.refine_kernel));
         }
         if self.bottleneck_encoder_kernel % 2 == 0 {
             return err(format!("bottleneck_encoder_kernel {} is not odd", self.bottleneck_encoder_kernel));

@@ -46,17 +46,19 @@ impl Conv2d {
     /// `in_ch -> out_ch` with a `geometry.kernel`-sided kernel, loaded or initialised as
     /// `candle_nn::conv2d` (`bias`) or `candle_nn::conv2d_no_bias` would.
     pub fn new(in_ch: usize, out_ch: usize, geometry: ConvGeometry, bias: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+        let bound = 1.0 / (in_ch as f64).sqrt();
+        let bias = bias.then_some(Init::Uniform { lo: -bound, up: bound });
+        Self::with_init(in_ch, out_ch, geometry, bias, candle_nn::init::DEFAULT_KAIMING_NORMAL, vb)
+    }
+
+    /// [`Conv2d::new`] with the initialisation of a fresh kernel and bias given (`bias: None`: no bias).
+    pub fn with_init(in_ch: usize, out_ch: usize, geometry: ConvGeometry, bias: Option<Init>, weight: Init, vb: VarBuilder) -> candle_core::Result<Self> {
         if geometry.kernel == 0 || geometry.stride == 0 {
             candle_core::bail!("conv2d: kernel {} and stride {} must be positive", geometry.kernel, geometry.stride);
         }
         let k = geometry.kernel;
-        let weight = vb.get_with_hints((out_ch, in_ch, k, k), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
-        let bias = if bias {
-            let bound = 1.0 / (in_ch as f64).sqrt();
-            Some(vb.get_with_hints(out_ch, "bias", Init::Uniform { lo: -bound, up: bound })?)
-        } else {
-            None
-        };
+        let weight = vb.get_with_hints((out_ch, in_ch, k, k), "weight", weight)?;
+        let bias = bias.map(|init| vb.get_with_hints(out_ch, "bias", init)).transpose()?;
         Ok(Self { weight, bias, geometry })
     }
 

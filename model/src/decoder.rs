@@ -12,6 +12,7 @@ use candle_nn::VarBuilder;
 
 use crate::attention::Attention;
 use crate::config::MaskDecoderConfig;
+use crate::conv::{Conv2d, ConvGeometry};
 use crate::nn::{self, LayerNorm, LayerNorm2d, Mlp};
 
 #[derive(Debug, Clone)]
@@ -134,6 +135,19 @@ fn pick_frame_masks(features: &Tensor, weights: &Tensor, frame_of: &Tensor) -> c
     all.index_select(&Tensor::new(rows.as_slice(), features.device())?, 0)
 }
 
+/// `[B, 16hw, C]` rows in the upscaling's order (y, x, i1, j1, i2, j2) to the `[B, 4h, 4w, C]`
+/// image they draw (row `4y + 2i1 + i2`, column `4x + 2j1 + j2`).
+fn to_image_order(rows: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (b, _, c) = rows.dims3()?;
+    rows.reshape((b * h, w, 2, 2, 2, 2 * c))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b, 4 * h, 4 * w, c))
+}
+
+/// The inverse of [`to_image_order`].
+fn from_image_order(image: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (b, _, _, c) = image.dims4()?;
+    image.reshape((b * h, 2, 2, w, 2, 2 * c))?.permute((0, 3, 1, 4, 2, 5))?.contiguous()?.reshape((b, h * w * 16, c))
+}
+
 /// The decoder, with the two prompt-encoder tensors it needs.
 #[derive(Debug, Clone)]
 pub struct MaskDecoder {
@@ -152,6 +166,8 @@ pub struct MaskDecoder {
     frame: Option<FrameFeatures>,
     /// `frame_select`: the `[1]` gate on the softmax-picked subject map.
     frame_gate: Option<Tensor>,
+    /// `refine_kernel`: the residual convolution over the upscaled channels.
+    refine: Option<Conv2d>,
     dim: usize,
 }
 
@@ -193,6 +209,16 @@ impl MaskDecoder {
             frame: match cfg.frame_channels {
                 0 => None,
                 channels => Some(FrameFeatures::new(dim, channels, md.pp("frame_features"))?),
+            },
+            refine: match cfg.refine_kernel {
+                0 => None,
+                k => {
+                    let (_, up2) = cfg.upscale(dim);
+                    let geometry = ConvGeometry { kernel: k, stride: 1, padding: k / 2 };
+                    // A zero kernel and bias: the decoder draws what it drew without the layer.
+                    let zero = candle_nn::Init::Const(0.0);
+                    Some(Conv2d::with_init(up2, up2, geometry, Some(zero), zero, md.pp("output_refine"))?)
+                }
             },
             dim,
         })
@@ -271,6 +297,15 @@ impl MaskDecoder {
         let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B*h*w*16, up2], (y, x, i1, j1, i2, j2)
         let c8 = up.dim(1)?;
         let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2 + frame_channels]
+        let up = match &self.refine {
+            // To the image's layout for the convolution and back to the tokens' for the rest.
+            Some(conv) => {
+                let image = to_image_order(&up.reshape((b, h * w * 16, c8))?, h, w)?;
+                let refined = (&image + conv.forward_channels_last(&image)?)?;
+                from_image_order(&refined, h, w)?.reshape((b * h * w * 16, c8))?
+            }
+            None => up,
+        };
         let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.narrow(1, 0, c8)?.unsqueeze(2)?)?.reshape((b, h * w * 16))?;
         let masks = match frame_features {
             Some(features) => {
@@ -316,7 +351,53 @@ mod tests {
 
     /// A decoder small enough for unit tests: one block, width 16, upscaled to 8 then 4 channels.
     fn small_config(frame_channels: usize, frame_select: bool) -> MaskDecoderConfig {
-        MaskDecoderConfig { depth: 1, num_heads: 2, mlp_dim: 16, num_mask_tokens: 1, upscale_channels: Some((8, 4)), frame_channels, frame_select }
+        MaskDecoderConfig {
+            depth: 1,
+            num_heads: 2,
+            mlp_dim: 16,
+            num_mask_tokens: 1,
+            upscale_channels: Some((8, 4)),
+            frame_channels,
+            frame_select,
+            refine_kernel: 0,
+        }
+    }
+
+    #[test]
+    fn image_order_is_the_order_the_masks_are_drawn_in() {
+        let dev = Device::Cpu;
+        let (b, h, w, c) = (2, 3, 4, 5);
+        let rows = Tensor::randn(0f32, 1f32, (b, h * w * 16, c), &dev).unwrap();
+        let image = to_image_order(&rows, h, w).unwrap();
+        assert_eq!(image.dims(), &[b, 4 * h, 4 * w, c]);
+        let (y, x, i1, j1, i2, j2) = (2, 1, 1, 0, 0, 1);
+        let row = ((y * w + x) * 4 + i1 * 2 + j1) * 4 + i2 * 2 + j2;
+        let want: Vec<f32> = rows.i((1, row)).unwrap().to_vec1().unwrap();
+        let got: Vec<f32> = image.i((1, 4 * y + 2 * i1 + i2, 4 * x + 2 * j1 + j2)).unwrap().to_vec1().unwrap();
+        assert_eq!(got, want);
+        let back = from_image_order(&image, h, w).unwrap();
+        let diff: f32 = (back - &rows).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn a_fresh_refining_convolution_changes_nothing_and_trains() {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let plain = MaskDecoder::new(&small_config(0, false), 16, vb.clone()).unwrap();
+        let refined = MaskDecoder::new(&MaskDecoderConfig { refine_kernel: 3, ..small_config(0, false) }, 16, vb).unwrap();
+        let embedding = Tensor::randn(0f32, 1f32, (2, 16, 4, 5), &dev).unwrap();
+        let seg = Tensor::randn(0f32, 1f32, (2, 16), &dev).unwrap();
+        let (a, _) = plain.forward(&embedding, &seg, 16, 20).unwrap();
+        let (b, _) = refined.forward(&embedding, &seg, 16, 20).unwrap();
+        let diff: f32 = (&a - &b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        assert!(diff < 1e-6, "max diff {diff}");
+        let grads = b.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let kernel = varmap.data().lock().unwrap().get("mask_decoder.output_refine.weight").cloned().expect("the kernel is a variable");
+        let g = grads.get(kernel.as_tensor()).expect("the kernel has a gradient");
+        let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!(norm > 0.0, "a zero kernel still learns");
     }
 
     #[test]

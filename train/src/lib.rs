@@ -54,11 +54,14 @@ pub enum Error {
     /// A checkpoint belongs to another configuration.
     #[error("cannot resume from {0}: it was written with a different training configuration (delete it or use the same flags)")]
     Mismatch(PathBuf),
+    /// The decoder has a refining convolution and the run no mask phase to train it in.
+    #[error("the decoder's refining convolution (refine_kernel {0}) trains in the mask phase only: give the run mask steps and a mask learning rate")]
+    NoMaskPhase(usize),
     /// A bounded run stopped before the end (resume it to finish).
     #[error("training stopped before the end; run it again to resume")]
     Stopped,
     /// A phase index past the run's phases.
-    #[error("phase {phase} does not exist: the run has {phases} (0 is stage 0, then each tier's distillation and fine-tuning, then the answers phase if the run has one)")]
+    #[error("phase {phase} does not exist: the run has {phases} (0 is stage 0, then the mask phase if the run has one, each tier's distillation and fine-tuning, then the answers phase if the run has one)")]
     NoPhase {
         /// The index asked for.
         phase: usize,
@@ -162,6 +165,16 @@ pub struct TrainConfig {
     /// saved configuration at 1, so runs from before the field resume unchanged.
     #[serde(default = "one_f64", skip_serializing_if = "is_one")]
     pub answer_cell_weight: f64,
+    /// Steps of a mask phase right after stage 0 (0: none): the mask decoder and the shared
+    /// encoder tail ([`mask_phase_trains`]) train on the mask loss and the IoU-head MSE, on the
+    /// frozen encoder head's split activations and the frozen reasoner's `<SEG>` embeddings. A decoder with a
+    /// refining convolution (`MaskDecoderConfig::refine_kernel`) gains it here: stage 0 trains
+    /// the decoder without it.
+    #[serde(default, skip_serializing_if = "is_zero_steps")]
+    pub mask_steps: u64,
+    /// Peak learning rate of the mask phase.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub mask_lr: f64,
 }
 
 impl TrainConfig {
@@ -225,6 +238,8 @@ impl Default for TrainConfig {
             answer_lr: 0.0,
             answer_seg_weight: 0.0,
             answer_cell_weight: 1.0,
+            mask_steps: 0,
+            mask_lr: 0.0,
         }
     }
 }
@@ -232,6 +247,7 @@ impl Default for TrainConfig {
 #[derive(Debug, Clone, PartialEq)]
 enum Phase {
     Stage0,
+    Mask,
     Distill(usize),
     Finetune(usize),
     Answers,
@@ -241,6 +257,7 @@ impl Phase {
     fn name(&self, cfg: &ModelConfig) -> String {
         match self {
             Phase::Stage0 => "stage0".into(),
+            Phase::Mask => "mask".into(),
             Phase::Distill(t) => format!("distill-{}", cfg.tiers[*t].name),
             Phase::Finetune(t) => format!("finetune-{}", cfg.tiers[*t].name),
             Phase::Answers => "answers".into(),
@@ -250,6 +267,9 @@ impl Phase {
 
 fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
     let mut p = vec![Phase::Stage0];
+    if cfg.mask_steps > 0 {
+        p.push(Phase::Mask);
+    }
     for t in 0..model.tiers.len() {
         p.push(Phase::Distill(t));
         p.push(Phase::Finetune(t));
@@ -258,6 +278,33 @@ fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
         p.push(Phase::Answers);
     }
     p
+}
+
+/// What the mask phase trains besides the shared tail ([`mask_phase_trains`]): the mask decoder
+/// and the two prompt-encoder tensors it reads.
+pub const MASK_PATH: [&str; 2] = ["mask_decoder.", "prompt_encoder."];
+
+/// Whether the mask phase trains variable `name`: the decoder and the image encoder's tail after
+/// the split's first block (the block each tier copies when its distillation starts), with the
+/// neck. The encoder's head, the split's first block and the Context path stay frozen.
+pub fn mask_phase_trains(model: &ModelConfig, name: &str) -> bool {
+    MASK_PATH.iter().any(|p| name.starts_with(p))
+        || name.starts_with("image_encoder.neck.")
+        || (model.split_block + 1..model.image.depth).any(|b| name.starts_with(&format!("image_encoder.blocks.{b}.")))
+}
+
+/// The decoder's refining convolution, which joins the model in the mask phase.
+const REFINE_PREFIX: &str = "mask_decoder.output_refine.";
+
+/// The model a phase trains: stage 0 trains the decoder without its refining convolution (a
+/// layer that starts at zero and joins in the mask phase), so stage 0 is the same whatever the
+/// decoder gains after it.
+fn phase_config(model: &ModelConfig, phase: &Phase) -> ModelConfig {
+    let mut cfg = model.clone();
+    if *phase == Phase::Stage0 {
+        cfg.decoder.refine_kernel = 0;
+    }
+    cfg
 }
 
 /// What the answers phase trains: every weight a Context answer depends on (the Context
@@ -328,7 +375,8 @@ fn vars_where(vars: &SeededVarMap, keep: impl Fn(&str) -> bool) -> Vec<(String, 
 
 fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(String, Var)> {
     match phase {
-        Phase::Stage0 => vars_where(vars, |k| !k.starts_with("bottleneck.")),
+        Phase::Stage0 => vars_where(vars, |k| !k.starts_with("bottleneck.") && !k.starts_with(REFINE_PREFIX)),
+        Phase::Mask => vars_where(vars, |k| mask_phase_trains(model, k)),
         Phase::Distill(t) => {
             let p = format!("{}.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
             vars_where(vars, |k| k.starts_with(&p))
@@ -344,10 +392,11 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
 /// The model and auxiliary heads of one phase: its trainable weights are the run's variables and
 /// every other weight a detached view of them, so the backward pass skips the frozen weights'
 /// gradients (most of stage 1's backward work otherwise). Built after the phase's initialisation.
-fn phase_view(vars: &SeededVarMap, model_cfg: &ModelConfig, trainable: &[(String, Var)], device: &Device) -> Result<(AveryModel, AuxHeads)> {
+fn phase_view(vars: &SeededVarMap, model_cfg: &ModelConfig, phase: &Phase, trainable: &[(String, Var)], device: &Device) -> Result<(AveryModel, AuxHeads)> {
     let names: std::collections::HashSet<&str> = trainable.iter().map(|(k, _)| k.as_str()).collect();
     let view = vars.partly_frozen(device, |k| names.contains(k))?;
-    Ok((AveryModel::new(model_cfg, view.clone())?, AuxHeads::new(model_cfg, view)?))
+    let cfg = phase_config(model_cfg, phase);
+    Ok((AveryModel::new(&cfg, view.clone())?, AuxHeads::new(&cfg, view)?))
 }
 
 /// Starts a tier's own tail blocks (`<prefix>decoder.block.*`, `.block1.*`, ...) as copies of
@@ -403,6 +452,17 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> 
             let iou_loss = mse(&iou_pred, &iou)?;
             let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
             Ok(((((mask + answers)? + iou_loss)? + dense)? + cells)?)
+        }
+        Phase::Mask => {
+            let ctx = model.context_encoder().forward(&batch.context_pixels)?;
+            let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
+            let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
+            let full = enc.tail(&act()?.detach(), k)?;
+            let frame = model.frame_features(&full)?;
+            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
+            let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
+            let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
+            Ok((mask + mse(&iou_pred, &iou)?)?)
         }
         Phase::Distill(t) => {
             let bn = model.bottleneck(&cfg.tiers[*t].name)?;
@@ -523,6 +583,7 @@ fn sharded_step(
 pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats: usize) -> Result<Vec<Vec<f64>>> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
+    let model_cfg = &phase_config(model_cfg, &Phase::Stage0);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
@@ -549,6 +610,7 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
 pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: usize) -> Result<ShardTimes> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
+    let model_cfg = &phase_config(model_cfg, &Phase::Stage0);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
@@ -592,12 +654,13 @@ impl ShardTimes {
 pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize) -> Result<[Vec<f64>; 2]> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
-    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
+    AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let all = phases(model_cfg, cfg);
     let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
     let trainable = phase_vars(&vars, model_cfg, which);
-    let (view, view_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+    let model = AveryModel::new(&phase_config(model_cfg, which), vars.builder(&device))?;
+    let (view, view_aux) = phase_view(&vars, model_cfg, which, &trainable, &device)?;
     // No step is taken, so a view of the same weights can stand in for the answers phase's copy.
     let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
     let (full_nets, view_nets) =
@@ -659,7 +722,7 @@ pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: 
     let all = phases(model_cfg, cfg);
     let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
     let trainable = phase_vars(&vars, model_cfg, which);
-    let (view, view_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+    let (view, view_aux) = phase_view(&vars, model_cfg, which, &trainable, &device)?;
     let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
     let nets = Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() };
     let _restore = SeedingGuard(candle_core::backprop::zero_seeded_gradients());
@@ -735,6 +798,9 @@ pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &
 /// Like [`train`], but stops (checkpointed) after `max_steps` steps of this call; `None` when it
 /// stopped before the end. Rerunning resumes exactly where it stopped.
 pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress, max_steps: Option<u64>) -> Result<Option<TrainReport>> {
+    if model_cfg.decoder.refine_kernel > 0 && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0) {
+        return Err(Error::NoMaskPhase(model_cfg.decoder.refine_kernel));
+    }
     let mut budget = max_steps.unwrap_or(u64::MAX);
     let started = Instant::now();
     io(dir, std::fs::create_dir_all(dir))?;
@@ -766,6 +832,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         let name = phase.name(model_cfg);
         let (total, peak) = match phase {
             Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
+            Phase::Mask => (cfg.mask_steps, cfg.mask_lr),
             Phase::Distill(t) => (cfg.distill_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck),
             Phase::Finetune(t) => (cfg.finetune_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck * 0.3),
             Phase::Answers => (cfg.answer_steps, cfg.answer_lr),
@@ -792,7 +859,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             let copied = copy_tail_block(vars.varmap(), &prefix, model_cfg.split_block)?;
             tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
         }
-        let (phase_model, phase_aux) = phase_view(&vars, model_cfg, &trainable, &device)?;
+        let (phase_model, phase_aux) = phase_view(&vars, model_cfg, phase, &trainable, &device)?;
         let teacher = match phase {
             Phase::Answers => Some(answers_start(&vars, model_cfg, dir, state.step == 0, &device)?),
             _ => None,
@@ -948,7 +1015,7 @@ mod tests {
         AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
         let phase = Phase::Distill(0);
         let trainable = phase_vars(&vars, &model_cfg, &phase);
-        let (view, aux) = phase_view(&vars, &model_cfg, &trainable, &device).unwrap();
+        let (view, aux) = phase_view(&vars, &model_cfg, &phase, &trainable, &device).unwrap();
         let (_, grads) = sharded_step(Nets { model: &view, aux: &aux, teacher: None }, &phase, &trainable, &model_cfg, &cfg, 0, &device).unwrap();
         let frozen = vars_where(&vars, |k| k.starts_with("image_encoder.blocks.2."));
         assert!(!frozen.is_empty());

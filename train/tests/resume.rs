@@ -62,6 +62,52 @@ fn the_mask_loss_kernel_is_part_of_the_recipe() {
     assert!((f - c).abs() <= 1e-3 * c.abs(), "stage-0 loss {f} fused against {c} composed");
 }
 
+/// The mask phase comes right after stage 0 and resumes exactly; it moves the decoder (its
+/// refining convolution too, which stage 0 leaves at zero) and the shared encoder tail, and
+/// nothing the drone runs or the Context answers depend on. A decoder with the convolution
+/// needs the phase.
+#[test]
+fn the_mask_phase_resumes_and_moves_only_the_decoder_and_the_shared_tail() {
+    let cfg = TrainConfig { distill_steps: 0, finetune_steps: 0, mask_steps: 2, mask_lr: 1e-3, ..tiny_run() };
+    let plain = ModelConfig::avery_tiny();
+    let model = ModelConfig { decoder: avery_model::MaskDecoderConfig { refine_kernel: 3, ..plain.decoder.clone() }, ..plain.clone() };
+    // The second stop falls inside the mask phase.
+    stopped_at_and_resumed_equal_uninterrupted_with(&model, cfg.clone(), &[2, 2]);
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let with = train(&model, &cfg, a.path(), &NoProgress).unwrap();
+    assert_eq!(with.final_losses.iter().map(|l| l.0.as_str()).take(2).collect::<Vec<_>>(), ["stage0", "mask"]);
+    let without_phase = TrainConfig { mask_steps: 0, mask_lr: 0.0, ..cfg.clone() };
+    assert!(matches!(train(&model, &without_phase, b.path(), &NoProgress), Err(avery_train::Error::NoMaskPhase(3))));
+    let without = train(&plain, &without_phase, b.path(), &NoProgress).unwrap();
+    // Stage 0 never sees the convolution: its losses are those of a decoder without it.
+    assert_eq!(with.final_losses[0], without.final_losses[0]);
+    let wa = candle_core::safetensors::load(&with.weights, &Device::Cpu).unwrap();
+    let wb = candle_core::safetensors::load(&without.weights, &Device::Cpu).unwrap();
+    let max_abs = |t: &candle_core::Tensor| {
+        t.to_dtype(candle_core::DType::F32).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    };
+    let mut moved = vec![];
+    for (name, ta) in &wa {
+        let Some(tb) = wb.get(name) else {
+            assert!(name.starts_with("mask_decoder.output_refine."), "{name} is new");
+            assert!(max_abs(ta) > 0.0, "{name} did not train");
+            continue;
+        };
+        if max_abs(&(ta.to_dtype(candle_core::DType::F32).unwrap() - tb.to_dtype(candle_core::DType::F32).unwrap()).unwrap()) > 0.0 {
+            assert!(avery_train::mask_phase_trains(&model, name), "{name} moved in the mask phase");
+            moved.push(name.clone());
+        }
+    }
+    for expected in ["mask_decoder.output_hypernetworks_mlps.0.layers.0.weight", "image_encoder.blocks.2.attn.qkv.weight", "image_encoder.neck.0.weight"] {
+        assert!(moved.iter().any(|n| n == expected), "{expected} did not move: {moved:?}");
+    }
+    for frozen in ["image_encoder.blocks.0.", "image_encoder.blocks.1.", "vision_model.", "reasoner."] {
+        assert!(!avery_train::mask_phase_trains(&model, &format!("{frozen}x")), "{frozen} trains in the mask phase");
+    }
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    assert!(saved.get("mask_steps").is_none() && saved.get("mask_lr").is_none(), "runs saved before the phase must still resume: {saved}");
+}
+
 fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
     stopped_at_and_resumed_equal_uninterrupted(cfg, &[2, 2]);
 }
@@ -96,14 +142,17 @@ fn the_answers_phase_resumes_and_moves_only_the_context_path() {
 }
 
 fn stopped_at_and_resumed_equal_uninterrupted(cfg: TrainConfig, stops: &[u64]) {
-    let model = ModelConfig::avery_tiny();
+    stopped_at_and_resumed_equal_uninterrupted_with(&ModelConfig::avery_tiny(), cfg, stops);
+}
+
+fn stopped_at_and_resumed_equal_uninterrupted_with(model: &ModelConfig, cfg: TrainConfig, stops: &[u64]) {
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let straight = train(&model, &cfg, a.path(), &NoProgress).unwrap();
+    let straight = train(model, &cfg, a.path(), &NoProgress).unwrap();
     // Stop (by default twice: once inside stage 0, once inside stage 1) and resume.
     for &steps in stops {
-        assert!(train_for(&model, &cfg, b.path(), &NoProgress, Some(steps)).unwrap().is_none());
+        assert!(train_for(model, &cfg, b.path(), &NoProgress, Some(steps)).unwrap().is_none());
     }
-    let resumed = train_for(&model, &cfg, b.path(), &NoProgress, None).unwrap().expect("finishes");
+    let resumed = train_for(model, &cfg, b.path(), &NoProgress, None).unwrap().expect("finishes");
     let wa = candle_core::safetensors::load(&straight.weights, &Device::Cpu).unwrap();
     let wb = candle_core::safetensors::load(&resumed.weights, &Device::Cpu).unwrap();
     assert_eq!(wa.len(), wb.len());
@@ -124,5 +173,5 @@ fn stopped_at_and_resumed_equal_uninterrupted(cfg: TrainConfig, stops: &[u64]) {
     assert_eq!(straight.eval, resumed.eval);
     // Another configuration cannot resume this run.
     let other = TrainConfig { seed: 1, ..cfg };
-    assert!(matches!(train(&model, &other, b.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+    assert!(matches!(train(model, &other, b.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
 }
