@@ -5,9 +5,13 @@
 //! blocks after the split's own (`image_encoder.blocks.{k+1..}`, the neck) train too. Scores the
 //! uncompressed masks on val scenes 0..SCENES before and after. With `refine=K`, the decoder gains
 //! a K x K refining convolution over its upscaled channels (`MaskDecoderConfig::refine_kernel`),
-//! which starts at zero, so both runs start from the shipped masks.
+//! which starts at zero, so both runs start from the shipped masks. With `weights=PATH` it starts
+//! from those weights instead (a decoder with `refine=K` already in them). With `mixed` the steps
+//! take their image embeddings in turn from the uncompressed split and each tier's bottleneck
+//! (through its own first tail block, frozen), so the decoder and the shared tail learn for every
+//! path; the tiers are then scored too.
 //!
-//! `cargo run --release -p avery-train --example decoder_finetune -- [STEPS] [LR] [SCENES] [tail] [refine=K] [OUT.safetensors]`
+//! `cargo run --release -p avery-train --example decoder_finetune -- [STEPS] [LR] [SCENES] [tail] [mixed] [refine=K] [weights=PATH] [OUT.safetensors]`
 use std::time::Instant;
 
 use avery_model::losses::MaskLossKernel;
@@ -22,6 +26,7 @@ fn main() -> anyhow::Result<()> {
     let lr: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(5e-4);
     let scenes: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(300);
     let with_tail = args.iter().any(|a| a == "tail");
+    let mixed = args.iter().any(|a| a == "mixed");
     let out = args.iter().skip(4).find(|a| a.ends_with(".safetensors")).map(std::path::PathBuf::from);
     let dev = Device::Cpu;
     let shipped_cfg = ModelConfig::avery_tiny();
@@ -29,8 +34,11 @@ fn main() -> anyhow::Result<()> {
     cfg.decoder.refine_kernel = args.iter().find_map(|a| a.strip_prefix("refine=").and_then(|v| v.parse().ok())).unwrap_or(0);
     cfg.validate()?;
     let k = cfg.split_block;
-    let shipped = avery_model::default_weights_path("avery-tiny");
-    let teacher = AveryModel::load(&shipped_cfg, std::slice::from_ref(&shipped), &dev)?;
+    let (shipped, teacher_cfg) = match args.iter().find_map(|a| a.strip_prefix("weights=")) {
+        Some(path) => (std::path::PathBuf::from(path), cfg.clone()),
+        None => (avery_model::default_weights_path("avery-tiny"), shipped_cfg.clone()),
+    };
+    let (teacher, _) = AveryModel::load_partial(&teacher_cfg, std::slice::from_ref(&shipped), &dev, 0)?;
     let vars = SeededVarMap::new(0);
     AveryModel::new(&cfg, vars.builder(&dev))?;
     AuxHeads::new(&cfg, vars.builder(&dev))?;
@@ -56,7 +64,7 @@ fn main() -> anyhow::Result<()> {
         if with_tail { " (decoder and shared tail)" } else { " (decoder)" },
         cfg.decoder.refine_kernel
     );
-    let before = evaluate(&teacher, flood_synth::Split::Val, 0, scenes, false)?;
+    let before = evaluate(&teacher, flood_synth::Split::Val, 0, scenes, mixed)?;
     println!(
         "shipped: uncompressed Average IoU {:.4} (gIoU {:.4}, cIoU {:.4})",
         before.uncompressed.avg_iou, before.uncompressed.giou, before.uncompressed.ciou
@@ -75,7 +83,18 @@ fn main() -> anyhow::Result<()> {
         let seg =
             teacher.reason_grouped(&prompts[..r], &teacher.context_encoder().forward(&batch.context_pixels)?, &batch.request_scene)?.seg_embedding.detach();
         let act = teacher.image_encoder().head(&batch.pixels, k)?.detach();
-        let full = if with_tail { model.image_encoder().tail(&act, k)? } else { teacher.image_encoder().tail(&act, k)?.detach() };
+        // Path 0 is the uncompressed split, path t + 1 tier t (its quantized latent restored).
+        let path = if mixed { step as usize % (cfg.tiers.len() + 1) } else { 0 };
+        let full = match path {
+            0 if with_tail => model.image_encoder().tail(&act, k)?,
+            0 => teacher.image_encoder().tail(&act, k)?.detach(),
+            p => {
+                let tier = &cfg.tiers[p - 1].name;
+                let bn = teacher.bottleneck(tier)?;
+                let restored = bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?.detach();
+                if with_tail { model.tier_tail(&restored, tier)? } else { teacher.tier_tail(&restored, tier)?.detach() }
+            }
+        };
         let (logits, iou_pred) = model.mask_logits_grouped(&full, None, &seg, &batch.request_scene)?;
         let mask = MaskLossKernel::Fused.loss(&logits, &batch.targets, &batch.valid)?;
         // The IoU head's target, as stage 0 computes it: the thresholded mask's IoU.
@@ -93,7 +112,10 @@ fn main() -> anyhow::Result<()> {
         }
     }
     let tuned = AveryModel::new(&cfg, vars.frozen(&dev)?)?;
-    let after = evaluate(&tuned, flood_synth::Split::Val, 0, scenes, false)?;
+    let after = evaluate(&tuned, flood_synth::Split::Val, 0, scenes, mixed)?;
+    for (a, b) in before.tiers.iter().zip(&after.tiers) {
+        println!("  tier {:<16} {:.4} -> {:.4}", a.name, a.scores.avg_iou, b.scores.avg_iou);
+    }
     println!(
         "after {steps} decoder steps at lr {lr}: uncompressed Average IoU {:.4} (gIoU {:.4}, cIoU {:.4})",
         after.uncompressed.avg_iou, after.uncompressed.giou, after.uncompressed.ciou
