@@ -27,7 +27,7 @@ fn main() -> anyhow::Result<()> {
     let scenes: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(300);
     let with_tail = args.iter().any(|a| a == "tail");
     let mixed = args.iter().any(|a| a == "mixed");
-    let out = args.iter().skip(4).find(|a| a.ends_with(".safetensors")).map(std::path::PathBuf::from);
+    let out = args.iter().skip(4).find(|a| a.ends_with(".safetensors") && !a.starts_with("weights=")).map(std::path::PathBuf::from);
     let dev = Device::Cpu;
     let shipped_cfg = ModelConfig::avery_tiny();
     let mut cfg = shipped_cfg.clone();
@@ -92,7 +92,11 @@ fn main() -> anyhow::Result<()> {
                 let tier = &cfg.tiers[p - 1].name;
                 let bn = teacher.bottleneck(tier)?;
                 let restored = bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?.detach();
-                if with_tail { model.tier_tail(&restored, tier)? } else { teacher.tier_tail(&restored, tier)?.detach() }
+                if with_tail {
+                    model.tier_tail(&restored, tier)?
+                } else {
+                    teacher.tier_tail(&restored, tier)?.detach()
+                }
             }
         };
         let (logits, iou_pred) = model.mask_logits_grouped(&full, None, &seg, &batch.request_scene)?;
