@@ -28,7 +28,8 @@ pub enum BenchCommand {
     },
     /// Forward + backward time of the model's fused training ops against candle's composed ones,
     /// at avery-tiny's encoder sizes (what made a stage-0 step 1.5x faster), of its im2col
-    /// convolutions against candle's conv2d, and of its one-pass AdamW step against candle's ops.
+    /// convolutions against candle's conv2d, of the decoder's refinement folded into one-output
+    /// kernels against its convolution, and of its one-pass AdamW step against candle's ops.
     TrainOps {
         /// Timed repeats per side.
         #[arg(long, default_value_t = 21)]
@@ -511,6 +512,19 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     let keys = candle_core::Var::randn(0f32, 1f32, (24 * 256, 64), &dev)?;
     let nchw = |x: &Tensor| x.reshape((24, 256, 64))?.transpose(1, 2)?.reshape((24, 64, 16, 16));
     rows.push(time_op("decoder_upscale", &keys, repeats, |x| upscale.forward(x), |x| candle_core::Module::forward(&reference, &nchw(x)?))?);
+    // The decoder's refining 3x3 convolution at one shard's requests (4 scenes x 6), 16 channels
+    // at 64 px: the request's weights folded into the kernel against convolving every channel.
+    let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+    let refine = avery_model::Conv2d::new(16, 16, same, true, vb.pp("refine"))?;
+    let up = candle_core::Var::randn(0f32, 1f32, (24, 16 * 256, 16), &dev)?;
+    let weights = Tensor::randn(0f32, 1f32, (24, 16), &dev)?;
+    rows.push(time_op(
+        "mask_refine",
+        &up,
+        repeats,
+        |x| avery_model::refine_masks(&refine, x, &weights, 16, 16),
+        |x| avery_model::refine_masks_by_convolution(&refine, x, &weights, 16, 16),
+    )?);
     rows.push(time_reasoner_prefix(repeats, &dev)?);
     // The mask loss at one shard's requests (4 scenes x 6) on the 128 px logits, about 10% of
     // them ignored; the dense loss has as many pixels (4 scenes x 24 subjects x 64 x 64).

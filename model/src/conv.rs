@@ -67,6 +67,11 @@ impl Conv2d {
         &self.weight
     }
 
+    /// The `[C_out]` bias, if the layer has one.
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
     /// The same layer as candle's, for reference and for devices without the fused path.
     pub fn to_candle(&self) -> candle_nn::Conv2d {
         let g = self.geometry;
@@ -195,6 +200,30 @@ impl candle_core::CustomOp1 for Col2Im {
             }
         });
         Ok((CpuStorage::F32(x), Shape::from((b, h, w, c))))
+    }
+}
+
+/// `[B, H', W', k k]` per-tap values of a stride-1 convolution's output pixels, each added onto
+/// the input pixel that tap reads: `[B, H, W, 1]`. With the kernel's taps reversed, that is the
+/// sum over taps of each pixel's neighbours (see `MaskDecoder`'s refinement), one pass each way.
+pub(crate) fn scatter_taps(per_tap: &Tensor, geometry: ConvGeometry, height: usize, width: usize) -> candle_core::Result<Tensor> {
+    per_tap.contiguous()?.apply_op1(TapScatter(Col2Im { geometry, channels: 1, height, width }))
+}
+
+/// [`Col2Im`] of one channel, differentiable: its adjoint is [`Im2Col`].
+struct TapScatter(Col2Im);
+
+impl candle_core::CustomOp1 for TapScatter {
+    fn name(&self) -> &'static str {
+        "avery-tap-scatter"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        self.0.cpu_fwd(storage, layout)
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&Im2Col { geometry: self.0.geometry })?))
     }
 }
 

@@ -143,9 +143,70 @@ fn to_image_order(rows: &Tensor, h: usize, w: usize) -> candle_core::Result<Tens
 }
 
 /// The inverse of [`to_image_order`].
+#[cfg(test)]
 fn from_image_order(image: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
     let (b, _, _, c) = image.dims4()?;
     image.reshape((b * h, 2, 2, w, 2, 2 * c))?.permute((0, 3, 1, 4, 2, 5))?.contiguous()?.reshape((b, h * w * 16, c))
+}
+
+/// What the refining convolution adds to each mask: `up: [B, 16hw, C]` upscaled channels in the
+/// upscaling's order, `mask_weights: [B, C]` each request's hypernetwork weights, to `[B, 4h, 4w]`
+/// in image order.
+///
+/// The mask is a dot product of the refined channels with the request's weights, and the
+/// convolution is linear, so the weights are folded into the kernel first: one `C -> k k`
+/// product per pixel and a shifted sum of `k k` maps, instead of a `C -> C` convolution over
+/// `k k C` gathered columns (16 times the work at avery-tiny's sizes). Equal to convolving the
+/// channels and then taking the dot product, up to rounding (tested against that).
+pub fn refine_masks(conv: &Conv2d, up: &Tensor, mask_weights: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (b, _, c) = up.dims3()?;
+    let (out, in_ch, k, _) = conv.weight().dims4()?;
+    if out != c || in_ch != c {
+        candle_core::bail!("refining convolution {out}x{in_ch} over {c} upscaled channels");
+    }
+    let taps = k * k;
+    let (uh, uw) = (4 * h, 4 * w);
+    let geometry = ConvGeometry { kernel: k, stride: 1, padding: k / 2 };
+    let kernel = conv.weight().reshape((out * in_ch, taps))?;
+    let on_cpu = crate::nn::fused_ok(up);
+    // Scattering a pixel's taps onto the pixels they read walks the kernel backwards, so the CPU
+    // path reverses the taps first (an odd kernel: the reversed tap reads the mirrored offset).
+    let kernel = match on_cpu {
+        true => kernel.index_select(&Tensor::new((0..taps as u32).rev().collect::<Vec<_>>().as_slice(), up.device())?, 1)?,
+        false => kernel,
+    };
+    // [B, C_out] x [C_out, C_in k k]: each request's one-output kernel over the channels.
+    let kernel = mask_weights.matmul(&kernel.reshape((out, in_ch * taps))?)?.reshape((b, in_ch, taps))?;
+    let per_tap = to_image_order(&up.matmul(&kernel)?, h, w)?; // [B, 4h, 4w, k k]
+    let sum = match on_cpu {
+        true => crate::conv::scatter_taps(&per_tap, geometry, uh, uw)?.reshape((b, uh, uw))?,
+        false => {
+            let pad = k / 2;
+            let padded = per_tap.pad_with_zeros(1, pad, pad)?.pad_with_zeros(2, pad, pad)?;
+            let mut sum = Tensor::zeros((b, uh, uw, 1), up.dtype(), up.device())?;
+            for dy in 0..k {
+                for dx in 0..k {
+                    // Output pixel (y, x) reads input pixel (y + dy - pad, x + dx - pad) at this tap.
+                    sum = (sum + padded.narrow(1, dy, uh)?.narrow(2, dx, uw)?.narrow(3, dy * k + dx, 1)?)?;
+                }
+            }
+            sum.reshape((b, uh, uw))?
+        }
+    };
+    match conv.bias() {
+        // The bias adds (bias . weights) to every pixel, borders included.
+        Some(bias) => sum.broadcast_add(&mask_weights.matmul(&bias.unsqueeze(1)?)?.reshape((b, 1, 1))?),
+        None => Ok(sum),
+    }
+}
+
+/// [`refine_masks`] the direct way: the `C -> C` convolution over the upscaled channels in image
+/// order, then each request's dot product. The reference the fast path is tested and
+/// benchmarked against (`avery bench train-ops`, `mask_refine`).
+pub fn refine_masks_by_convolution(conv: &Conv2d, up: &Tensor, mask_weights: &Tensor, h: usize, w: usize) -> candle_core::Result<Tensor> {
+    let (b, _, c) = up.dims3()?;
+    let convolved = conv.forward_channels_last(&to_image_order(up, h, w)?)?.reshape((b, 16 * h * w, c))?;
+    convolved.matmul(&mask_weights.unsqueeze(2)?)?.reshape((b, 4 * h, 4 * w))
 }
 
 /// The decoder, with the two prompt-encoder tensors it needs.
@@ -297,16 +358,13 @@ impl MaskDecoder {
         let up = nn::gelu(&self.upscale_conv2.forward(&up)?)?; // [B*h*w*16, up2], (y, x, i1, j1, i2, j2)
         let c8 = up.dim(1)?;
         let hyper = self.hypernetworks[0].forward(&mask_out)?; // [B, up2 + frame_channels]
-        let up = match &self.refine {
-            // To the image's layout for the convolution and back to the tokens' for the rest.
-            Some(conv) => {
-                let image = to_image_order(&up.reshape((b, h * w * 16, c8))?, h, w)?;
-                let refined = (&image + conv.forward_channels_last(&image)?)?;
-                from_image_order(&refined, h, w)?.reshape((b * h * w * 16, c8))?
-            }
-            None => up,
+        let up = up.reshape((b, h * w * 16, c8))?;
+        let mask_weights = hyper.narrow(1, 0, c8)?.contiguous()?;
+        let refined = match &self.refine {
+            Some(conv) => Some(refine_masks(conv, &up, &mask_weights, h, w)?),
+            None => None,
         };
-        let masks = up.reshape((b, h * w * 16, c8))?.matmul(&hyper.narrow(1, 0, c8)?.unsqueeze(2)?)?.reshape((b, h * w * 16))?;
+        let masks = up.matmul(&mask_weights.unsqueeze(2)?)?.reshape((b, h * w * 16))?;
         let masks = match frame_features {
             Some(features) => {
                 let weights = hyper.narrow(1, c8, hyper.dim(1)? - c8)?.contiguous()?;
@@ -321,6 +379,10 @@ impl MaskDecoder {
         let masks = masks.reshape((b * h, w, 2, 2, 2, 2))?.permute((0, 2, 4, 1, 3, 5))?;
         let (uh, uw) = (4 * h, 4 * w);
         let masks = masks.reshape((b, 1, uh, uw))?;
+        let masks = match refined {
+            Some(refined) => (masks + refined.reshape((b, 1, uh, uw))?)?,
+            None => masks,
+        };
         let masks = nn::resize_bilinear(&masks, out_h, out_w)?.reshape((b, out_h, out_w))?;
         let iou = self.iou_prediction_head.forward(&iou_out)?.i((.., 0))?;
         Ok((masks, iou))
@@ -378,6 +440,36 @@ mod tests {
         let back = from_image_order(&image, h, w).unwrap();
         let diff: f32 = (back - &rows).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
         assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn refined_masks_are_the_convolved_channels_dotted_with_the_weights() {
+        let dev = Device::Cpu;
+        let (b, h, w, c) = (3, 2, 3, 5);
+        // f32 takes the one-pass scatter, f64 the composed shifts every device has.
+        for (k, dtype) in [(1, DType::F32), (3, DType::F32), (5, DType::F32), (3, DType::F64)] {
+            let varmap = candle_nn::VarMap::new();
+            let vb = VarBuilder::from_varmap(&varmap, dtype, &dev);
+            let conv = Conv2d::new(c, c, ConvGeometry { kernel: k, stride: 1, padding: k / 2 }, true, vb.pp("refine")).unwrap();
+            let up = Var::from_tensor(&Tensor::randn(0f32, 1f32, (b, h * w * 16, c), &dev).unwrap().to_dtype(dtype).unwrap()).unwrap();
+            let weights = Tensor::randn(0f32, 1f32, (b, c), &dev).unwrap().to_dtype(dtype).unwrap();
+            let ours = refine_masks(&conv, up.as_tensor(), &weights, h, w).unwrap();
+            let reference = refine_masks_by_convolution(&conv, up.as_tensor(), &weights, h, w).unwrap();
+            let gap = |x: &Tensor, y: &Tensor| -> f32 {
+                (x - y).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_dtype(DType::F32).unwrap().to_scalar().unwrap()
+            };
+            assert!(gap(&ours, &reference) < 1e-4, "k = {k}, {dtype:?}: {}", gap(&ours, &reference));
+            // The same gradients, for the kernel, the bias and the channels.
+            let probe = Tensor::randn(0f32, 1f32, (b, 4 * h, 4 * w), &dev).unwrap().to_dtype(dtype).unwrap();
+            let g_ours = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_ref = (&reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let mut wrt: Vec<Tensor> = varmap.all_vars().iter().map(|v| v.as_tensor().clone()).collect();
+            wrt.push(up.as_tensor().clone());
+            for t in &wrt {
+                let (x, y) = (g_ours.get(t).expect("a gradient"), g_ref.get(t).expect("a gradient"));
+                assert!(gap(x, y) < 1e-3, "k = {k}, {dtype:?}: gradient gap {}", gap(x, y));
+            }
+        }
     }
 
     #[test]

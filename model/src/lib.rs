@@ -31,7 +31,7 @@ pub use config::{
     paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, QuantStep, ReasonerConfig, TextConfig, TierConfig,
 };
 pub use conv::{Conv2d, ConvGeometry};
-pub use decoder::{MaskDecoder, PixelUpscale};
+pub use decoder::{refine_masks, refine_masks_by_convolution, MaskDecoder, PixelUpscale};
 pub use error::{Error, Result};
 pub use model::{summary_count_prompts, AveryModel, MaskPrediction, TextAnswer};
 pub use nn::{add_rows, gelu, layer_norm, resize_bilinear};
