@@ -337,15 +337,15 @@ impl ModelConfig {
                 upscale_channels: Some((32, 16)),
                 frame_channels: 0,
                 frame_select: false,
-                // 3 gains 1.9 points uncompressed with a mask phase, but High Throughput then loses
-                // more than 5 against it (train/EXPERIMENTS.md, "A refining convolution").
-                refine_kernel: 0,
+                // Lets pixels across a token border agree: 1.9 points uncompressed with a mask
+                // phase (train/EXPERIMENTS.md, "A refining convolution").
+                refine_kernel: 3,
             },
             split_block: 1,
             // More channels at fewer levels, each tier at the fewest levels within about a point
             // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee"),
             // one step for all of a frame's channels ("One step for every channel").
-            tiers: paper_tiers().into_iter().zip([24, 24, 32]).map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t }).collect(),
+            tiers: paper_tiers().into_iter().zip([24, 24, 64]).map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t }).collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }

@@ -6,6 +6,13 @@ use avery_model::ModelConfig;
 use avery_train::{train, train_for, NoProgress, TrainConfig};
 use candle_core::Device;
 
+/// avery-tiny without its decoder's refining convolution, which trains in a mask phase these
+/// short runs leave out (the mask-phase test below adds it back).
+fn plain_tiny() -> ModelConfig {
+    let tiny = ModelConfig::avery_tiny();
+    ModelConfig { decoder: avery_model::MaskDecoderConfig { refine_kernel: 0, ..tiny.decoder.clone() }, ..tiny }
+}
+
 fn tiny_run() -> TrainConfig {
     TrainConfig {
         batch: 2,
@@ -32,7 +39,7 @@ fn a_moving_average_resumes_with_the_run() {
     stopped_and_resumed_equal_uninterrupted(cfg.clone());
     // The average replaced the last step's weights, which the run folder keeps beside it.
     let dir = tempfile::tempdir().unwrap();
-    let model = ModelConfig::avery_tiny();
+    let model = plain_tiny();
     train(&model, &TrainConfig { distill_steps: 0, finetune_steps: 0, ..cfg }, dir.path(), &NoProgress).unwrap();
     let last = candle_core::safetensors::load(dir.path().join("stage0-last.safetensors"), &Device::Cpu).unwrap();
     let averaged = candle_core::safetensors::load(dir.path().join("checkpoint.safetensors"), &Device::Cpu).unwrap();
@@ -51,7 +58,7 @@ fn the_mask_loss_kernel_is_part_of_the_recipe() {
     assert!(saved.get("mask_loss").is_none(), "{saved}");
     let fused = TrainConfig { mask_loss: MaskLossKernel::Fused, ..tiny_run() };
     stopped_and_resumed_equal_uninterrupted(fused.clone());
-    let model = ModelConfig::avery_tiny();
+    let model = plain_tiny();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let stage0 = |cfg: &TrainConfig| TrainConfig { distill_steps: 0, finetune_steps: 0, ..cfg.clone() };
     let with_fused = train(&model, &stage0(&fused), a.path(), &NoProgress).unwrap();
@@ -69,7 +76,7 @@ fn the_mask_loss_kernel_is_part_of_the_recipe() {
 #[test]
 fn the_mask_phase_resumes_and_moves_only_the_decoder_and_the_shared_tail() {
     let cfg = TrainConfig { distill_steps: 0, finetune_steps: 0, mask_steps: 2, mask_lr: 1e-3, ..tiny_run() };
-    let plain = ModelConfig::avery_tiny();
+    let plain = plain_tiny();
     let model = ModelConfig { decoder: avery_model::MaskDecoderConfig { refine_kernel: 3, ..plain.decoder.clone() }, ..plain.clone() };
     // The second stop falls inside the mask phase.
     stopped_at_and_resumed_equal_uninterrupted_with(&model, cfg.clone(), &[2, 2]);
@@ -119,7 +126,7 @@ fn the_answers_phase_resumes_and_moves_only_the_context_path() {
     let cfg = TrainConfig { answer_steps: 3, answer_lr: 1e-3, answer_seg_weight: 10.0, ..tiny_run() };
     // 3 stage-0 steps and 6 of stage 1, so the second stop falls inside the answers phase.
     stopped_at_and_resumed_equal_uninterrupted(cfg.clone(), &[2, 8]);
-    let model = ModelConfig::avery_tiny();
+    let model = plain_tiny();
     let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let with = train(&model, &cfg, a.path(), &NoProgress).unwrap();
     let without = train(&model, &TrainConfig { answer_steps: 0, answer_lr: 0.0, answer_seg_weight: 0.0, ..cfg }, b.path(), &NoProgress).unwrap();
@@ -142,7 +149,7 @@ fn the_answers_phase_resumes_and_moves_only_the_context_path() {
 }
 
 fn stopped_at_and_resumed_equal_uninterrupted(cfg: TrainConfig, stops: &[u64]) {
-    stopped_at_and_resumed_equal_uninterrupted_with(&ModelConfig::avery_tiny(), cfg, stops);
+    stopped_at_and_resumed_equal_uninterrupted_with(&plain_tiny(), cfg, stops);
 }
 
 fn stopped_at_and_resumed_equal_uninterrupted_with(model: &ModelConfig, cfg: TrainConfig, stops: &[u64]) {
