@@ -101,6 +101,7 @@ card = {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
+        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}"} if cfg.get("mask_paths_steps") else {}),
         **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
     },
     "command": cmd,
@@ -180,6 +181,13 @@ answers_note = (
     if cfg.get("answer_steps")
     else ""
 )
+mask_paths_note = (
+    f"\n- Every path's masks, last ({cfg['mask_paths_steps']} steps, lr {cfg['mask_paths_lr']:g}): the mask decoder and the shared encoder\n"
+    "  tail after the split's first block train on the mask loss and the IoU-head MSE, each step on one path in turn: the\n"
+    "  uncompressed split, then each tier's latent as the server restores it (its bottleneck and own tail block frozen)."
+    if cfg.get("mask_paths_steps")
+    else ""
+)
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
@@ -210,7 +218,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,
   the tier's quantizer (its levels{' for the widest channel, one step for all' if shared_note else ' per channel'}) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
   {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
-  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}
+  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}{mask_paths_note}
 
 Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] + ')') if rep.get('cpu') else ''}{timing_note}):
 

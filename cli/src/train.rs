@@ -86,6 +86,15 @@ pub struct TrainArgs {
     /// Peak learning rate of the mask phase.
     #[arg(long, default_value_t = 5e-4)]
     mask_lr: f64,
+    /// Steps of a last phase (0: none) in which the mask decoder and the shared encoder tail
+    /// train on every path's masks in turn: the uncompressed split and each tier's restored
+    /// latent. Being last, it extends a run folder of the same command without it (finished or
+    /// not): rerun that command with this flag added.
+    #[arg(long, default_value_t = 0)]
+    mask_paths_steps: u64,
+    /// Peak learning rate of the every-path mask phase.
+    #[arg(long, default_value_t = 5e-4)]
+    mask_paths_lr: f64,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -148,6 +157,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.mask_steps > 0 && !(args.mask_lr > 0.0 && args.mask_lr.is_finite()) {
         anyhow::bail!("--mask-lr must be a finite number above 0 (got {})", args.mask_lr);
     }
+    if args.mask_paths_steps > 0 && !(args.mask_paths_lr > 0.0 && args.mask_paths_lr.is_finite()) {
+        anyhow::bail!("--mask-paths-lr must be a finite number above 0 (got {})", args.mask_paths_lr);
+    }
     if model.decoder.refine_kernel > 0 && args.mask_steps == 0 {
         anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);
     }
@@ -179,6 +191,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         answer_cell_weight: if args.answer_steps > 0 { args.answer_cell_weight } else { 1.0 },
         mask_steps: args.mask_steps,
         mask_lr: if args.mask_steps > 0 { args.mask_lr } else { 0.0 },
+        mask_paths_steps: args.mask_paths_steps,
+        mask_paths_lr: if args.mask_paths_steps > 0 { args.mask_paths_lr } else { 0.0 },
         ..TrainConfig::default()
     };
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {

@@ -175,6 +175,16 @@ pub struct TrainConfig {
     /// Peak learning rate of the mask phase.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub mask_lr: f64,
+    /// Steps of a last phase, after every other (0: none), in which the mask decoder and the
+    /// shared encoder tail ([`mask_phase_trains`]) train on the masks of every path in turn: the
+    /// uncompressed split and each tier's restored latent (its bottleneck and own tail blocks
+    /// frozen), so the decoder fits what each tier sends, not only the uncompressed activation.
+    /// Being last, it can extend a finished run ([`TrainConfig::extends`]).
+    #[serde(default, skip_serializing_if = "is_zero_steps")]
+    pub mask_paths_steps: u64,
+    /// Peak learning rate of the every-path mask phase.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub mask_paths_lr: f64,
 }
 
 impl TrainConfig {
@@ -186,6 +196,15 @@ impl TrainConfig {
     /// Fine-tuning steps of the named tier.
     pub fn finetune_steps_of(&self, tier: &str) -> u64 {
         self.tier_finetune_steps.iter().find(|(n, _)| n == tier).map_or(self.finetune_steps, |(_, s)| *s)
+    }
+
+    /// Whether this recipe is `saved`'s with only phases appended after its last: then every
+    /// phase `saved` has runs the same steps on the same batches under both, and a run folder
+    /// of `saved` (finished or not) resumes as a run of this one, exactly as if it had started
+    /// so. Only the every-path mask phase ([`TrainConfig::mask_paths_steps`]) comes last.
+    pub fn extends(&self, saved: &TrainConfig) -> bool {
+        let appended = saved.mask_paths_steps == 0 && self.mask_paths_steps > 0;
+        appended && TrainConfig { mask_paths_steps: 0, mask_paths_lr: saved.mask_paths_lr, ..self.clone() } == *saved
     }
 }
 
@@ -240,6 +259,8 @@ impl Default for TrainConfig {
             answer_cell_weight: 1.0,
             mask_steps: 0,
             mask_lr: 0.0,
+            mask_paths_steps: 0,
+            mask_paths_lr: 0.0,
         }
     }
 }
@@ -251,6 +272,7 @@ enum Phase {
     Distill(usize),
     Finetune(usize),
     Answers,
+    MaskPaths,
 }
 
 impl Phase {
@@ -261,6 +283,7 @@ impl Phase {
             Phase::Distill(t) => format!("distill-{}", cfg.tiers[*t].name),
             Phase::Finetune(t) => format!("finetune-{}", cfg.tiers[*t].name),
             Phase::Answers => "answers".into(),
+            Phase::MaskPaths => "mask-paths".into(),
         }
     }
 }
@@ -276,6 +299,9 @@ fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
     }
     if cfg.answer_steps > 0 {
         p.push(Phase::Answers);
+    }
+    if cfg.mask_paths_steps > 0 {
+        p.push(Phase::MaskPaths);
     }
     p
 }
@@ -376,7 +402,7 @@ fn vars_where(vars: &SeededVarMap, keep: impl Fn(&str) -> bool) -> Vec<(String, 
 fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(String, Var)> {
     match phase {
         Phase::Stage0 => vars_where(vars, |k| !k.starts_with("bottleneck.") && !k.starts_with(REFINE_PREFIX)),
-        Phase::Mask => vars_where(vars, |k| mask_phase_trains(model, k)),
+        Phase::Mask | Phase::MaskPaths => vars_where(vars, |k| mask_phase_trains(model, k)),
         Phase::Distill(t) => {
             let p = format!("{}.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
             vars_where(vars, |k| k.starts_with(&p))
@@ -426,8 +452,9 @@ fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
     (a - b)?.sqr()?.mean_all()
 }
 
-/// The loss of one batch in one phase.
-fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> Result<Tensor> {
+/// The loss of one batch in one phase; `global` is the batch's number ([`sharded_step`]), by
+/// which the every-path mask phase takes its paths in turn.
+fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, global: u64) -> Result<Tensor> {
     let Nets { model, aux, teacher } = nets;
     let kernel = train.mask_loss;
     let cfg = model.config();
@@ -458,6 +485,26 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> 
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
             let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
             let full = enc.tail(&act()?.detach(), k)?;
+            let frame = model.frame_features(&full)?;
+            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
+            let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
+            let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
+            Ok((mask + mse(&iou_pred, &iou)?)?)
+        }
+        Phase::MaskPaths => {
+            let ctx = model.context_encoder().forward(&batch.context_pixels)?;
+            let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
+            let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
+            let act = act()?.detach();
+            // Path 0 is the uncompressed split, path t + 1 tier t's latent as the server restores it.
+            let full = match mask_path(cfg, global) {
+                None => enc.tail(&act, k)?,
+                Some(t) => {
+                    let name = &cfg.tiers[t].name;
+                    let bn = model.bottleneck(name)?;
+                    model.tier_tail(&bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?.detach(), name)?
+                }
+            };
             let frame = model.frame_features(&full)?;
             let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
             let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
@@ -500,6 +547,13 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig) -> 
     }
 }
 
+/// The path batch `global` of the every-path mask phase trains on: `None` for the uncompressed
+/// split, else a tier's index; consecutive batches take the paths in turn.
+fn mask_path(model: &ModelConfig, global: u64) -> Option<usize> {
+    let t = (global % (model.tiers.len() as u64 + 1)) as usize;
+    t.checked_sub(1)
+}
+
 fn shard_count(cfg: &TrainConfig) -> usize {
     cfg.shards.clamp(1, cfg.batch.max(1))
 }
@@ -518,7 +572,7 @@ fn shard_pass(
     let size = (cfg.batch / shards).max(1);
     let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
     let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
-    let loss = phase_loss(nets, phase, &batch, cfg)?;
+    let loss = phase_loss(nets, phase, &batch, cfg, global)?;
     Ok((loss.to_scalar::<f32>()?, loss.backward()?))
 }
 
@@ -815,9 +869,13 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     let optim_path = dir.join("optimizer.safetensors");
     let mut state = if state_path.exists() {
         let text = io(&state_path, std::fs::read_to_string(&state_path))?;
-        let state: RunState = serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
-        if &state.config != cfg || &state.model != model_cfg {
+        let mut state: RunState = serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
+        if (&state.config != cfg && !cfg.extends(&state.config)) || &state.model != model_cfg {
             return Err(Error::Mismatch(state_path));
+        }
+        if &state.config != cfg {
+            tracing::info!(phase = state.phase, "the recipe appends phases to the saved run's: resuming it as this recipe's run");
+            state.config = cfg.clone();
         }
         let mut varmap = vars.varmap().clone();
         varmap.load(&ckpt_path)?;
@@ -836,6 +894,7 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             Phase::Distill(t) => (cfg.distill_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck),
             Phase::Finetune(t) => (cfg.finetune_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck * 0.3),
             Phase::Answers => (cfg.answer_steps, cfg.answer_lr),
+            Phase::MaskPaths => (cfg.mask_paths_steps, cfg.mask_paths_lr),
         };
         let trainable = phase_vars(&vars, model_cfg, phase);
         let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;
@@ -989,6 +1048,19 @@ mod tests {
         }
     }
 
+    /// Consecutive batches of the every-path mask phase take the uncompressed split and each tier
+    /// in turn, wherever the phase's batch numbers start.
+    #[test]
+    fn the_every_path_mask_phase_takes_every_path_in_turn() {
+        let cfg = ModelConfig::avery_tiny();
+        let paths = cfg.tiers.len() as u64 + 1;
+        for start in [0, 9_000_000, 7] {
+            let mut seen: Vec<Option<usize>> = (start..start + paths).map(|g| mask_path(&cfg, g)).collect();
+            seen.sort();
+            assert_eq!(seen, [None, Some(0), Some(1), Some(2)], "from batch {start}");
+        }
+    }
+
     #[test]
     fn the_slowest_shard_is_paired_with_its_own_repeat() {
         let times = ShardTimes { sharded: vec![1.0, 2.0], alone: vec![vec![0.5, 0.4], vec![0.8, 1.0]] };
@@ -1057,7 +1129,7 @@ mod tests {
         let teacher = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
         let loss = |weight: f64| {
             let cfg = TrainConfig { answer_cell_weight: weight, ..TrainConfig::default() };
-            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(&teacher) }, &Phase::Answers, &batch, &cfg).unwrap().to_scalar::<f32>().unwrap()
+            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(&teacher) }, &Phase::Answers, &batch, &cfg, 0).unwrap().to_scalar::<f32>().unwrap()
         };
         let cells = aux.context_loss(&model.context_encoder().forward(&batch.context_pixels).unwrap().tokens, &batch.cells, MaskLossKernel::Composed).unwrap();
         let cells = cells.to_scalar::<f32>().unwrap();
@@ -1082,7 +1154,7 @@ mod tests {
         assert!(batch.requests > 0 && batch.prompts.len() > batch.requests);
         let loss = |weight: f64, teacher: &AveryModel| {
             let cfg = TrainConfig { answer_seg_weight: weight, ..TrainConfig::default() };
-            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(teacher) }, &Phase::Answers, &batch, &cfg).unwrap().to_scalar::<f32>().unwrap()
+            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(teacher) }, &Phase::Answers, &batch, &cfg, 0).unwrap().to_scalar::<f32>().unwrap()
         };
         let same = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
         assert_eq!(loss(0.0, &same), loss(100.0, &same));

@@ -148,6 +148,54 @@ fn the_answers_phase_resumes_and_moves_only_the_context_path() {
     assert!(saved.get("answer_steps").is_none(), "runs saved before the phase must still resume: {saved}");
 }
 
+/// The every-path mask phase comes last, resumes exactly, and moves only the decoder and the
+/// shared tail. A run folder of the recipe without it, finished or stopped, resumes as a run of
+/// the recipe with it, and ends on the same weights as a run of it from the start; any other
+/// change to the recipe is still refused.
+#[test]
+fn the_every_path_mask_phase_extends_a_run_and_moves_only_the_decoder_and_the_shared_tail() {
+    let model = plain_tiny();
+    let base = tiny_run();
+    let cfg = TrainConfig { mask_paths_steps: 4, mask_paths_lr: 1e-3, ..base.clone() };
+    // 3 stage-0 steps and 6 of stage 1, so the second stop falls inside the new phase.
+    stopped_at_and_resumed_equal_uninterrupted(cfg.clone(), &[2, 8]);
+    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let straight = train(&model, &cfg, a.path(), &NoProgress).unwrap();
+    assert_eq!(straight.final_losses.last().map(|l| l.0.as_str()), Some("mask-paths"));
+    let before = train(&model, &base, b.path(), &NoProgress).unwrap();
+    let load = |r: &avery_train::TrainReport| candle_core::safetensors::load(&r.weights, &Device::Cpu).unwrap();
+    // Read now: the extended run writes its weights over these.
+    let wb = load(&before);
+    // Another change besides the appended phase is not an extension.
+    let changed = TrainConfig { lr: base.lr * 2.0, ..cfg.clone() };
+    assert!(matches!(train(&model, &changed, b.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+    let extended = train(&model, &cfg, b.path(), &NoProgress).unwrap();
+    // Stopped inside stage 1, then resumed with the phase appended.
+    assert!(train_for(&model, &base, c.path(), &NoProgress, Some(5)).unwrap().is_none());
+    let from_stopped = train(&model, &cfg, c.path(), &NoProgress).unwrap();
+    let (ws, we, wc) = (load(&straight), load(&extended), load(&from_stopped));
+    let gap = |x: &candle_core::Tensor, y: &candle_core::Tensor| {
+        let d = (x.to_dtype(candle_core::DType::F32).unwrap() - y.to_dtype(candle_core::DType::F32).unwrap()).unwrap();
+        d.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    };
+    let mut moved = vec![];
+    for (name, t) in &ws {
+        assert_eq!(gap(t, &we[name]), 0.0, "{name}: the extended run differs from the straight one");
+        assert_eq!(gap(t, &wc[name]), 0.0, "{name}: the run resumed from a stop differs from the straight one");
+        if gap(t, &wb[name]) > 0.0 {
+            assert!(avery_train::mask_phase_trains(&model, name), "{name} moved in the every-path mask phase");
+            moved.push(name.clone());
+        }
+    }
+    for expected in ["mask_decoder.output_hypernetworks_mlps.0.layers.0.weight", "image_encoder.blocks.2.attn.qkv.weight"] {
+        assert!(moved.iter().any(|n| n == expected), "{expected} did not move: {moved:?}");
+    }
+    assert_eq!(straight.eval, extended.eval);
+    assert_eq!(straight.final_losses, extended.final_losses);
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    assert!(saved.get("mask_paths_steps").is_none() && saved.get("mask_paths_lr").is_none(), "runs saved before the phase must still resume: {saved}");
+}
+
 fn stopped_at_and_resumed_equal_uninterrupted(cfg: TrainConfig, stops: &[u64]) {
     stopped_at_and_resumed_equal_uninterrupted_with(&plain_tiny(), cfg, stops);
 }
