@@ -68,13 +68,18 @@ pub enum BenchCommand {
         json: bool,
     },
     /// One training phase's step (the view `avery train` uses, batch 8 in 2 shards, 6 requests per
-    /// scene) with candle's backward pass as upstream (every gradient seeded with zeros) against
-    /// the patched one (third_party/candle-core/AVERY-PATCH.md); also checks that both give the
-    /// same loss and the same gradients bit for bit.
+    /// scene) with upstream candle's arithmetic against the vendored, patched candle-core's
+    /// (third_party/candle-core/AVERY-PATCH.md); also checks that both give the same loss and the
+    /// same gradients bit for bit.
     Backprop {
         /// Phase index, as for `train-phase`: 0 stage 0, 7 the answers phase.
         #[arg(long, default_value_t = 0)]
         phase: usize,
+        /// Which patch to compare: `all`, `gradient-seeding` (each node's first gradient
+        /// contribution stored, not added to zeros) or `reduce-sum` (sums over leading dimensions
+        /// in runs, without a division per element).
+        #[arg(long, default_value = "all")]
+        patch: String,
         /// Timed repeats per side.
         #[arg(long, default_value_t = 9)]
         repeats: usize,
@@ -177,7 +182,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
         BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
         BenchCommand::TrainPhase { phase, repeats, json } => bench_train_phase(phase, repeats, json),
-        BenchCommand::Backprop { phase, repeats, json } => bench_backprop(phase, repeats, json),
+        BenchCommand::Backprop { phase, patch, repeats, json } => bench_backprop(phase, &patch, repeats, json),
         BenchCommand::Split { configs, repeats, json } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
@@ -352,13 +357,20 @@ fn phase_bench_config() -> avery_train::TrainConfig {
     }
 }
 
-fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
+fn bench_backprop(phase: usize, patch: &str, repeats: usize, json: bool) -> anyhow::Result<()> {
+    use avery_train::CandlePatch;
     if repeats == 0 {
         anyhow::bail!("--repeats must be at least 1");
     }
+    let patches: &[CandlePatch] = match patch {
+        "all" => &CandlePatch::ALL,
+        "gradient-seeding" => &[CandlePatch::GradientSeeding],
+        "reduce-sum" => &[CandlePatch::ReduceSum],
+        other => anyhow::bail!("--patch {other:?}: expected all, gradient-seeding or reduce-sum"),
+    };
     // As the shipped recipe trains (`--fused-mask-loss`).
     let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..phase_bench_config() };
-    let [upstream, patched] = avery_train::time_gradient_seeding(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
+    let [upstream, patched] = avery_train::time_candle_patches(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats, patches)?;
     // Each repeat's two steps ran back to back: the median of their ratios is the least
     // disturbed by a machine whose speed drifts between repeats.
     let paired = median(upstream.iter().zip(&patched).map(|(u, p)| u / p).collect());
@@ -370,7 +382,8 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
                 "benchmark": "backprop",
                 "note": "forward + backward of one step, batch 8 in 2 shards, 6 requests per scene, the fused mask loss; gradients checked equal bit for bit; medians of interleaved repeats on this machine's CPU",
                 "phase": phase,
-                "zero_seeded_seconds": upstream,
+                "patch": patch,
+                "upstream_seconds": upstream,
                 "patched_seconds": patched,
                 "speedup": upstream / patched,
                 "paired_speedup": paired,
@@ -379,7 +392,7 @@ fn bench_backprop(phase: usize, repeats: usize, json: bool) -> anyhow::Result<()
         );
     } else {
         println!(
-            "phase {phase} step: gradients seeded with zeros (upstream candle) {upstream:.3}s, first contribution stored (patched) {patched:.3}s, speedup {:.2}x (median of paired ratios {paired:.2}x), same gradients bit for bit ({repeats} repeats)",
+            "phase {phase} step: upstream candle ({patch} switched back) {upstream:.3}s, patched {patched:.3}s, speedup {:.2}x (median of paired ratios {paired:.2}x), same gradients bit for bit ({repeats} repeats)",
             upstream / patched
         );
     }
@@ -489,6 +502,8 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
         )?,
         time_op("bias_add", &hidden, repeats, |x| avery_model::add_rows(x, &bias), |x| x.broadcast_add(&bias))?,
         time_op("gelu", &hidden, repeats, avery_model::gelu, |x| x.gelu_erf())?,
+        // The same op with the forward's erf kept for the backward against computed again.
+        time_op("gelu_kept_erf", &hidden, repeats, avery_model::gelu, avery_model::gelu_recomputing)?,
     ];
     // The convolutions at one shard's batch (4): the Context stem's three stride-2 3x3s and the
     // encoder neck's 3x3, im2col + gemm against candle's conv2d.

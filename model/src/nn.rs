@@ -290,23 +290,73 @@ impl candle_core::CustomOp1 for SoftmaxLast {
 /// Exact (erf) GELU, as SAM uses, with a fused backward.
 ///
 /// candle's `gelu_erf` calls libm's `erf` forward and again backward; this uses an erf within
-/// 1.5e-7 (Abramowitz & Stegun 7.1.26) and one pass each way.
+/// 1.5e-7 (Abramowitz & Stegun 7.1.26) and one pass each way. When `xs` takes part in a
+/// backward pass, the forward keeps each element's erf for it, so the backward computes only the
+/// density: the same numbers as [`gelu_recomputing`] bit for bit, one `exp` fewer per element.
 pub fn gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
     if !fused_ok(xs) {
         return xs.gelu_erf();
     }
-    xs.contiguous()?.apply_op1(Gelu)
+    let kept = if xs.track_op() { Some(std::sync::Arc::new(std::sync::OnceLock::new())) } else { None };
+    xs.contiguous()?.apply_op1(Gelu { kept })
 }
 
+/// [`gelu`] whose backward computes every element's erf again instead of keeping the
+/// forward's (the reference the kept one is checked and timed against).
+pub fn gelu_recomputing(xs: &Tensor) -> candle_core::Result<Tensor> {
+    if !fused_ok(xs) {
+        return xs.gelu_erf();
+    }
+    xs.contiguous()?.apply_op1(Gelu { kept: None })
+}
+
+/// The erf, as [`erf_over_sqrt2`] computes it for one value (the tests' reference).
+#[cfg(test)]
 fn erf(x: f32) -> f32 {
     let z = x.abs();
-    let t = 1.0 / (1.0 + 0.327_591_1 * z);
-    let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_7 + t * (-1.453_152_1 + t * 1.061_405_4))));
+    let t = 1.0 / (1.0 + ERF_P * z);
+    let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
     let y = 1.0 - poly * (-z * z).exp();
     y.copysign(x)
 }
 
-struct Gelu;
+const ERF_P: f32 = 0.327_591_1;
+const ERF_A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152_1, 1.061_405_4];
+const INV_SQRT_2PI: f32 = 0.398_942_28;
+
+/// libm's `exp` of every element, in place: the one step of the GELU's arithmetic that cannot
+/// be vectorised without rounding differently, so it runs alone between vectorisable passes.
+fn exp_in_place(xs: &mut [f32]) {
+    for x in xs {
+        *x = x.exp();
+    }
+}
+
+/// `erf(v / sqrt 2)` of every element (A&S 7.1.26, within 1.5e-7) in passes the compiler can
+/// vectorise around libm's `exp`: the exponent, its exponential, then the polynomial combined
+/// with it. The same operations on each element in the same order as one pass would do them,
+/// so the same bits; the buffers are written as they are made (no zero fill).
+fn erf_over_sqrt2(x: &[f32]) -> Vec<f32> {
+    let z = |v: f32| (v * std::f32::consts::FRAC_1_SQRT_2).abs();
+    let mut exponential: Vec<f32> = x.iter().map(|&v| -z(v) * z(v)).collect();
+    exp_in_place(&mut exponential);
+    x.iter()
+        .zip(&exponential)
+        .map(|(&v, &e)| {
+            let t = 1.0 / (1.0 + ERF_P * z(v));
+            let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
+            (1.0 - poly * e).copysign(v * std::f32::consts::FRAC_1_SQRT_2)
+        })
+        .collect()
+}
+
+/// The erf of each element over sqrt(2), as the forward computed them.
+type KeptErf = std::sync::Arc<std::sync::OnceLock<Vec<f32>>>;
+
+struct Gelu {
+    /// Where the forward leaves each element's erf for the backward (`None`: not kept).
+    kept: Option<KeptErf>,
+}
 
 impl candle_core::CustomOp1 for Gelu {
     fn name(&self) -> &'static str {
@@ -315,17 +365,26 @@ impl candle_core::CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = contiguous_f32(storage, layout)?;
-        let out = x.iter().map(|&v| 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2))).collect();
+        let e = erf_over_sqrt2(x);
+        let out = x.iter().zip(&e).map(|(&v, &e)| 0.5 * v * (1.0 + e)).collect();
+        if let Some(kept) = &self.kept {
+            // A second forward of the same op (never made by `gelu`) would find it set: its
+            // input, and so its erf, is the same.
+            let _ = kept.set(e);
+        }
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &GeluGrad)?))
+        let op = GeluGrad { erf: self.kept.clone() };
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?))
     }
 }
 
-/// `grad * d gelu(x) / dx = grad * (Φ(x) + x φ(x))`.
-struct GeluGrad;
+/// `grad * d gelu(x) / dx = grad * (Φ(x) + x φ(x))`, with `Φ` from the forward's erf when kept.
+struct GeluGrad {
+    erf: Option<KeptErf>,
+}
 
 impl candle_core::CustomOp2 for GeluGrad {
     fn name(&self) -> &'static str {
@@ -343,16 +402,22 @@ impl candle_core::CustomOp2 for GeluGrad {
         if x.len() != g.len() {
             candle_core::bail!("gelu grad: {:?} against {:?}", l1.dims(), l2.dims());
         }
-        const INV_SQRT_2PI: f32 = 0.398_942_28;
-        let out = x
-            .iter()
-            .zip(g)
-            .map(|(&v, &g)| {
-                let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
-                let pdf = INV_SQRT_2PI * (-0.5 * v * v).exp();
-                g * (cdf + v * pdf)
-            })
-            .collect();
+        let recomputed;
+        let e = match self.erf.as_ref().and_then(|k| k.get()) {
+            Some(e) if e.len() == x.len() => e,
+            _ => {
+                recomputed = erf_over_sqrt2(x);
+                &recomputed
+            }
+        };
+        // The density's exponential, in passes as in `erf_over_sqrt2`.
+        let mut out: Vec<f32> = x.iter().map(|&v| -0.5 * v * v).collect();
+        exp_in_place(&mut out);
+        for (((o, &v), &e), &g) in out.iter_mut().zip(x).zip(e).zip(g) {
+            let cdf = 0.5 * (1.0 + e);
+            let pdf = INV_SQRT_2PI * *o;
+            *o = g * (cdf + v * pdf);
+        }
         Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -594,6 +659,60 @@ mod tests {
         let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
+    }
+
+    /// The GELU and its gradient one element at a time, as the op computed them before it ran in
+    /// passes: the passes must give these bits.
+    fn gelu_reference(v: f32) -> f32 {
+        0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2))
+    }
+
+    fn gelu_grad_reference(v: f32, g: f32) -> f32 {
+        let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        let pdf = INV_SQRT_2PI * (-0.5 * v * v).exp();
+        g * (cdf + v * pdf)
+    }
+
+    #[test]
+    fn gelu_in_passes_is_the_one_element_arithmetic_bit_for_bit() {
+        let dev = Device::Cpu;
+        let mut values: Vec<f32> = Tensor::randn(0f32, 3f32, 997, &dev).unwrap().to_vec1().unwrap();
+        values.extend([0.0, -0.0, 1e-30, -1e-30, 5.0, -5.0, 12.0, -12.0, 40.0, -40.0]);
+        let n = values.len();
+        let grads: Vec<f32> = Tensor::randn(0f32, 1f32, n, &dev).unwrap().to_vec1().unwrap();
+        let x = candle_core::Var::from_vec(values.clone(), n, &dev).unwrap();
+        for kept in [true, false] {
+            let y = if kept { gelu(x.as_tensor()) } else { gelu_recomputing(x.as_tensor()) }.unwrap();
+            let got: Vec<f32> = y.to_vec1().unwrap();
+            for (i, (&v, &y)) in values.iter().zip(&got).enumerate() {
+                assert_eq!(y.to_bits(), gelu_reference(v).to_bits(), "gelu({v}) at {i}");
+            }
+            let probe = Tensor::from_vec(grads.clone(), n, &dev).unwrap();
+            let dx: Vec<f32> = (y * probe).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().to_vec1().unwrap();
+            for (i, ((&v, &g), &d)) in values.iter().zip(&grads).zip(&dx).enumerate() {
+                assert_eq!(d.to_bits(), gelu_grad_reference(v, g).to_bits(), "gelu'({v}) x {g} at {i}, erf kept: {kept}");
+            }
+        }
+    }
+
+    #[test]
+    fn gelu_with_the_erf_kept_is_the_recomputing_one_bit_for_bit() {
+        let dev = Device::Cpu;
+        let x = candle_core::Var::randn(0f32, 3f32, (6, 70), &dev).unwrap();
+        let probe = Tensor::randn(0f32, 1f32, (6, 70), &dev).unwrap();
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let (kept, recomputed) = (gelu(x.as_tensor()).unwrap(), gelu_recomputing(x.as_tensor()).unwrap());
+        assert_eq!(bits(&kept), bits(&recomputed));
+        // Through a transposed view, and twice over the same graph (the kept erf is read, not taken).
+        let loss = |y: &Tensor| (y.t().unwrap() * probe.t().unwrap()).unwrap().sum_all().unwrap();
+        let (lk, lr) = (loss(&kept), loss(&recomputed));
+        for _ in 0..2 {
+            let (gk, gr) = (lk.backward().unwrap(), lr.backward().unwrap());
+            assert_eq!(bits(gk.get(x.as_tensor()).unwrap()), bits(gr.get(x.as_tensor()).unwrap()));
+        }
+        // Without gradients the erf is not kept; the value is the same.
+        let plain = Tensor::randn(0f32, 3f32, (3, 9), &dev).unwrap();
+        assert_eq!(bits(&gelu(&plain).unwrap()), bits(&gelu_recomputing(&plain).unwrap()));
     }
 
     #[test]

@@ -76,9 +76,10 @@ pub enum Error {
         /// What differed.
         what: String,
     },
-    /// Gradients seeded with zeros (upstream candle) differ from those of the patched backward pass.
-    #[error("phase {phase}: the patched backward pass and upstream candle's zero-seeded one disagree: {what}")]
-    SeedingMismatch {
+    /// Upstream candle's arithmetic (some of its AVERY patches switched off) and the patched one
+    /// gave different results.
+    #[error("phase {phase}: patched candle and upstream candle disagree: {what}")]
+    PatchMismatch {
         /// The phase.
         phase: usize,
         /// What differed.
@@ -750,24 +751,56 @@ pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize
     Ok(seconds)
 }
 
-/// Restores candle's gradient seeding when dropped, so an error cannot leave it switched.
-struct SeedingGuard(bool);
+/// The vendored candle-core's changes to upstream (third_party/candle-core/AVERY-PATCH.md), each
+/// of which a switch turns back to upstream's behaviour at run time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CandlePatch {
+    /// A node's first gradient contribution is stored as it is, not added to zeros.
+    GradientSeeding,
+    /// A sum over non-trailing dimensions walks its source in runs, not dividing per element.
+    ReduceSum,
+}
 
-impl Drop for SeedingGuard {
-    fn drop(&mut self) {
-        candle_core::backprop::set_zero_seeded_gradients(self.0);
+impl CandlePatch {
+    /// Every patch.
+    pub const ALL: [CandlePatch; 2] = [CandlePatch::GradientSeeding, CandlePatch::ReduceSum];
+
+    /// Switches upstream's behaviour on (`true`) or the patch's (`false`).
+    fn set_upstream(self, on: bool) {
+        match self {
+            CandlePatch::GradientSeeding => candle_core::backprop::set_zero_seeded_gradients(on),
+            CandlePatch::ReduceSum => candle_core::cpu_backend::set_indexed_reduce_sum(on),
+        }
+    }
+
+    fn upstream(self) -> bool {
+        match self {
+            CandlePatch::GradientSeeding => candle_core::backprop::zero_seeded_gradients(),
+            CandlePatch::ReduceSum => candle_core::cpu_backend::indexed_reduce_sum(),
+        }
     }
 }
 
-/// Untimed steps per side before [`time_gradient_seeding`] times any (fewer when fewer are timed).
+/// Restores the patches' switches when dropped, so an error cannot leave one switched.
+struct PatchGuard(Vec<(CandlePatch, bool)>);
+
+impl Drop for PatchGuard {
+    fn drop(&mut self) {
+        for &(patch, upstream) in &self.0 {
+            patch.set_upstream(upstream);
+        }
+    }
+}
+
+/// Untimed steps per side before [`time_candle_patches`] times any (fewer when fewer are timed).
 const WARMUP_STEPS: u64 = 3;
 
 /// Seconds of one step of phase `phase` (the view `avery train` uses, sharded as `cfg` says) with
-/// gradients seeded with zeros as upstream candle does (`[0]`) and with the patched backward pass
-/// that stores each node's first contribution as it is (`[1]`), interleaved repeat by repeat.
-/// Every repeat also checks that both give the same loss and, bit for bit, the same gradient for
-/// every trained variable (a zero's sign aside), so the patch can only change the time.
-pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize) -> Result<[Vec<f64>; 2]> {
+/// `patches` switched to upstream candle's behaviour (`[0]`) and patched (`[1]`), interleaved
+/// repeat by repeat. Every repeat also checks that both give the same loss and, bit for bit, the
+/// same gradient for every trained variable (a zero's sign aside), so the patches can only change
+/// the time.
+pub fn time_candle_patches(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize, patches: &[CandlePatch]) -> Result<[Vec<f64>; 2]> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
     // Building the model creates its seeded variables, which the phase's view then reads.
@@ -779,15 +812,17 @@ pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: 
     let (view, view_aux) = phase_view(&vars, model_cfg, which, &trainable, &device)?;
     let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
     let nets = Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() };
-    let _restore = SeedingGuard(candle_core::backprop::zero_seeded_gradients());
+    let _restore = PatchGuard(patches.iter().map(|&p| (p, p.upstream())).collect());
     let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
     // Untimed passes first: first-touch allocations, thread start-up and the allocator's
     // thresholds settling, as they have in a running `avery train`.
     let warmup = WARMUP_STEPS.min(repeats as u64);
     for r in 0..warmup + repeats as u64 {
         let mut runs = Vec::with_capacity(2);
-        for (side, zero_seeded) in [true, false].into_iter().enumerate() {
-            candle_core::backprop::set_zero_seeded_gradients(zero_seeded);
+        for (side, upstream) in [true, false].into_iter().enumerate() {
+            for patch in patches {
+                patch.set_upstream(upstream);
+            }
             let t = Instant::now();
             let out = sharded_step(nets, which, &trainable, model_cfg, cfg, r, &device)?;
             if r >= warmup {
@@ -797,7 +832,7 @@ pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: 
         }
         let ((a, ga), (b, gb)) = (&runs[0], &runs[1]);
         if a != b {
-            return Err(Error::SeedingMismatch { phase, what: format!("loss {b} against {a}") });
+            return Err(Error::PatchMismatch { phase, what: format!("loss {b} against {a}") });
         }
         for (name, var) in &trainable {
             let bits = |g: Option<&Tensor>| -> Result<Option<Vec<u32>>> {
@@ -808,7 +843,7 @@ pub fn time_gradient_seeding(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: 
                 })
             };
             if bits(ga.get(var.as_tensor()))? != bits(gb.get(var.as_tensor()))? {
-                return Err(Error::SeedingMismatch { phase, what: format!("the gradient of {name}") });
+                return Err(Error::PatchMismatch { phase, what: format!("the gradient of {name}") });
             }
         }
     }
