@@ -41,7 +41,8 @@ entry = {
     "note": note,
     "seed": rep["config"]["seed"],
     "same_recipe_as_card": knobs(rep["config"]) == knobs(card["train_config"]) and levels(ev) == levels(shipped),
-    "same_stage0_as_card": knobs(rep["config"], STAGE0) == knobs(card["train_config"], STAGE0),
+    # A card of a run from a finished model (`--from`) keeps its base's stage 0.
+    "same_stage0_as_card": knobs(rep["config"], STAGE0) == knobs(card.get("base_train_config", card["train_config"]), STAGE0),
     "train_seconds": rep["seconds"] + prior_seconds,
     "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds},
     "cpu": rep.get("cpu", ""),

@@ -24,7 +24,8 @@ def load(path):
             if not data.get("stage0_trace"):
                 print(f"error: {file}: this card keeps no stage0_trace (update-card.py records one from the run's state.json)", file=sys.stderr)
                 sys.exit(2)
-            return data["train_config"], {(phase, step): loss for phase, step, loss in data["stage0_trace"]}
+            # A card of a run from a finished model (`--from`) keeps its base's stage 0.
+            return data.get("base_train_config", data["train_config"]), {(phase, step): loss for phase, step, loss in data["stage0_trace"]}
         return data["config"], {(phase, step): loss for phase, step, loss in data["losses"]}
     except (OSError, ValueError, KeyError, TypeError) as e:
         print(f"error: {file}: not a run's state.json or a trace file ({e})", file=sys.stderr)

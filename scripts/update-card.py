@@ -25,6 +25,13 @@ card_path = "model/weights/avery-tiny.card.json"
 old = json.load(open(card_path))
 sl = json.load(open(slice_path))
 cfg = rep["config"]
+# A run from a finished model (`avery train --from`) trains the every-path mask phase only: the
+# card describes the base's recipe (the previous card's) with this run's phase after it, and the
+# command from scratch is the base's, then this one.
+tuned = cfg if cfg.get("from") else None
+if tuned:
+    cfg = old["train_config"]
+    cmd = f"{old['command']} && {cmd}"
 cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
 cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
 cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
@@ -54,6 +61,20 @@ if len(sys.argv) > 5:
 u = e["uncompressed"]
 target_iou, target_answers = 0.75, 0.85
 met = u["avg_iou"] >= target_iou and e["answer_accuracy"] >= target_answers
+
+def weights_text(c):
+    """A run's path weights, as text."""
+    named = dict(c.get("mask_paths_weights") or [])
+    return ", ".join(f"{p.replace(chr(95), chr(32))} {named.get(p, 1)}" for p in ["uncompressed"] + [t["name"] for t in e["tiers"]])
+
+
+tuned_note = (
+    f"; then, from those weights (`--from`), {tuned['mask_paths_steps']} more steps of the phase, lr {tuned['mask_paths_lr']:g}, "
+    f"each turn's batches weighed by path ({weights_text(tuned)})"
+    if tuned
+    else ""
+)
+
 
 def breakdown(e):
     """Per-subject masks and per-kind answers, when the evaluation has them."""
@@ -101,15 +122,16 @@ card = {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
-        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}"} if cfg.get("mask_paths_steps") else {}),
+        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}" + tuned_note} if cfg.get("mask_paths_steps") else {}),
         **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
     },
     "command": cmd,
     "train_cpu": rep.get("cpu", ""),
-    "train_config": cfg,
+    "train_config": tuned or cfg,
+    **({"base_train_config": cfg} if tuned else {}),
     "train_seconds": total_seconds,
     "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds, "prior_note": prior_note},
-    "final_losses": rep["final_losses"],
+    "final_losses": (old["final_losses"] + [[f"{n} (--from)", l] for n, l in rep["final_losses"]]) if tuned else rep["final_losses"],
     "eval": e,
     "train_report_eval": rep["eval"],
     "verify_slice": sl,
@@ -117,7 +139,7 @@ card = {
     "history": history,
     # The first stage-0 losses, so a run on another machine can tell within minutes whether it is
     # on this card's trajectory (`scripts/compare-trajectory.py`).
-    "stage0_trace": stage0_trace(run),
+    "stage0_trace": old.get("stage0_trace", []) if tuned else stage0_trace(run),
 }
 # The issue also bounds each tier's loss against the uncompressed split at 5 points.
 tier_losses = [(t["name"], (u["avg_iou"] - t["scores"]["avg_iou"]) * 100) for t in e["tiers"]]
@@ -185,11 +207,13 @@ mask_paths_note = (
     f"\n- Every path's masks, last ({cfg['mask_paths_steps']} steps, lr {cfg['mask_paths_lr']:g}): the mask decoder and the shared encoder\n"
     "  tail after the split's first block train on the mask loss and the IoU-head MSE, each step on one path in turn: the\n"
     "  uncompressed split, then each tier's latent as the server restores it (its bottleneck and own tail block frozen)."
+    + (f"\n- The same phase again, from the weights above (a second command, `--from`): {tuned['mask_paths_steps']} steps,\n"
+       f"  lr {tuned['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(tuned)}), interleaved." if tuned else "")
     if cfg.get("mask_paths_steps")
     else ""
 )
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
-timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min resuming it" if prior_seconds else "")
+timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min " + ("for the second command" if tuned else "resuming it") if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width

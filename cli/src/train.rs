@@ -95,6 +95,19 @@ pub struct TrainArgs {
     /// Peak learning rate of the every-path mask phase.
     #[arg(long, default_value_t = 5e-4)]
     mask_paths_lr: f64,
+    /// How many batches of each turn of the every-path mask phase a path takes, as `PATH=N`
+    /// (repeatable; `uncompressed` or a tier's name; a path not named takes 1).
+    #[arg(long = "mask-paths-weight", value_parser = tier_steps, value_name = "PATH=N")]
+    mask_paths_weights: Vec<(String, u64)>,
+    /// Start from a finished model's weights (e.g. model/weights/avery-tiny.safetensors) and
+    /// run the every-path mask phase only: every earlier phase is the base model's, so their
+    /// flags do not apply.
+    #[arg(long, value_name = "WEIGHTS", conflicts_with_all = [
+        "stage0_steps", "distill_steps", "finetune_steps", "lr", "lr_bottleneck", "tier_distill_steps",
+        "tier_finetune_steps", "ema", "answer_steps", "answer_lr", "answer_seg_weight", "answer_cell_weight",
+        "mask_steps", "mask_lr",
+    ])]
+    from: Option<PathBuf>,
     /// Print the final report as one JSON object.
     #[arg(long)]
     json: bool,
@@ -160,7 +173,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.mask_paths_steps > 0 && !(args.mask_paths_lr > 0.0 && args.mask_paths_lr.is_finite()) {
         anyhow::bail!("--mask-paths-lr must be a finite number above 0 (got {})", args.mask_paths_lr);
     }
-    if model.decoder.refine_kernel > 0 && args.mask_steps == 0 {
+    if args.from.is_some() && args.mask_paths_steps == 0 {
+        anyhow::bail!("--from trains the every-path mask phase only: give --mask-paths-steps (e.g. 2000)");
+    }
+    if model.decoder.refine_kernel > 0 && args.mask_steps == 0 && args.from.is_none() {
         anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);
     }
     if !(args.answer_cell_weight >= 0.0 && args.answer_cell_weight.is_finite()) {
@@ -169,7 +185,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if !args.batch.is_multiple_of(args.shards) {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
-    let cfg = TrainConfig {
+    let mut cfg = TrainConfig {
         seed: args.seed,
         batch: args.batch,
         stage0_steps: args.stage0_steps,
@@ -193,8 +209,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         mask_lr: if args.mask_steps > 0 { args.mask_lr } else { 0.0 },
         mask_paths_steps: args.mask_paths_steps,
         mask_paths_lr: if args.mask_paths_steps > 0 { args.mask_paths_lr } else { 0.0 },
+        mask_paths_weights: args.mask_paths_weights,
         ..TrainConfig::default()
     };
+    if let Some(base) = args.from {
+        if !base.is_file() {
+            anyhow::bail!("--from {}: no such file", base.display());
+        }
+        // The earlier phases are the base model's: none of their settings is this run's.
+        cfg = TrainConfig { stage0_steps: 0, distill_steps: 0, finetune_steps: 0, lr: 0.0, lr_bottleneck: 0.0, from: Some(base), ..cfg };
+    }
+    cfg.check(&model)?;
     for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {
         if !model.tiers.iter().any(|t| &t.name == name) {
             let known: Vec<&str> = model.tiers.iter().map(|t| t.name.as_str()).collect();

@@ -85,6 +85,17 @@ pub enum Error {
         /// What differed.
         what: String,
     },
+    /// The recipe cannot run as given.
+    #[error("{0}")]
+    Recipe(String),
+    /// The weights a run starts from ([`TrainConfig::from`]) do not fit the model.
+    #[error("cannot start from {path}: {what}")]
+    Base {
+        /// The weights file.
+        path: PathBuf,
+        /// What does not fit.
+        what: String,
+    },
     /// The loss stopped being a number.
     #[error("loss became {loss} at phase {phase} step {step}: lower the learning rate")]
     Diverged {
@@ -186,6 +197,17 @@ pub struct TrainConfig {
     /// Peak learning rate of the every-path mask phase.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub mask_paths_lr: f64,
+    /// How many batches of each turn of the every-path mask phase each path takes, by name
+    /// ([`UNCOMPRESSED_PATH`] or a tier's); a path not named takes 1, a path named with 0 none.
+    /// Within a turn the paths interleave ([`path_schedule`]). Empty: one batch each in turn,
+    /// the uncompressed split first, as runs saved before the field did.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mask_paths_weights: Vec<(String, u64)>,
+    /// A finished model's weights (safetensors, any float type) this run starts from instead of
+    /// seeded ones: then it runs the every-path mask phase only, every earlier phase being the
+    /// base model's. Read when the run starts; a resumed run reads its checkpoint.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub from: Option<PathBuf>,
 }
 
 impl TrainConfig {
@@ -205,7 +227,28 @@ impl TrainConfig {
     /// so. Only the every-path mask phase ([`TrainConfig::mask_paths_steps`]) comes last.
     pub fn extends(&self, saved: &TrainConfig) -> bool {
         let appended = saved.mask_paths_steps == 0 && self.mask_paths_steps > 0;
-        appended && TrainConfig { mask_paths_steps: 0, mask_paths_lr: saved.mask_paths_lr, ..self.clone() } == *saved
+        let without =
+            TrainConfig { mask_paths_steps: 0, mask_paths_lr: saved.mask_paths_lr, mask_paths_weights: saved.mask_paths_weights.clone(), ..self.clone() };
+        appended && without == *saved
+    }
+
+    /// Checks what the types allow and the run cannot do: paths weighed that `model` does not
+    /// have, a turn of the every-path mask phase with no batch in it, a run from a base model
+    /// with nothing to train.
+    pub fn check(&self, model: &ModelConfig) -> Result<()> {
+        let known: Vec<&str> = std::iter::once(UNCOMPRESSED_PATH).chain(model.tiers.iter().map(|t| t.name.as_str())).collect();
+        for (name, _) in &self.mask_paths_weights {
+            if !known.contains(&name.as_str()) {
+                return Err(Error::Recipe(format!("the every-path mask phase has no path {name:?} (paths: {})", known.join(", "))));
+            }
+        }
+        if self.mask_paths_steps > 0 && path_schedule(model, self).is_empty() {
+            return Err(Error::Recipe("the every-path mask phase's weights give every path 0 batches".into()));
+        }
+        if self.from.is_some() && self.mask_paths_steps == 0 {
+            return Err(Error::Recipe("a run from a finished model trains the every-path mask phase only: give it mask-paths steps".into()));
+        }
+        Ok(())
     }
 }
 
@@ -262,6 +305,8 @@ impl Default for TrainConfig {
             mask_lr: 0.0,
             mask_paths_steps: 0,
             mask_paths_lr: 0.0,
+            mask_paths_weights: vec![],
+            from: None,
         }
     }
 }
@@ -290,6 +335,10 @@ impl Phase {
 }
 
 fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
+    if cfg.from.is_some() {
+        // Every earlier phase is the base model's.
+        return if cfg.mask_paths_steps > 0 { vec![Phase::MaskPaths] } else { vec![] };
+    }
     let mut p = vec![Phase::Stage0];
     if cfg.mask_steps > 0 {
         p.push(Phase::Mask);
@@ -498,7 +547,7 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
             let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
             let act = act()?.detach();
             // Path 0 is the uncompressed split, path t + 1 tier t's latent as the server restores it.
-            let full = match mask_path(cfg, global) {
+            let full = match mask_path(&path_schedule(cfg, train), global) {
                 None => enc.tail(&act, k)?,
                 Some(t) => {
                     let name = &cfg.tiers[t].name;
@@ -548,11 +597,38 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
     }
 }
 
+/// The name by which [`TrainConfig::mask_paths_weights`] weighs the uncompressed split.
+pub const UNCOMPRESSED_PATH: &str = "uncompressed";
+
+/// One turn of the every-path mask phase: the path of each of its batches, `None` for the
+/// uncompressed split, else a tier's index. Each path takes as many batches as its weight
+/// ([`TrainConfig::mask_paths_weights`]), interleaved by smooth weighted round robin (each
+/// batch goes to the path furthest behind its share; ties to the earlier path), so a heavier
+/// path never waits a whole turn. At equal weights a turn is the uncompressed split, then each
+/// tier in order.
+pub fn path_schedule(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Option<usize>> {
+    let paths: Vec<Option<usize>> = std::iter::once(None).chain((0..model.tiers.len()).map(Some)).collect();
+    let weight = |p: &Option<usize>| {
+        let name = p.map_or(UNCOMPRESSED_PATH, |t| model.tiers[t].name.as_str());
+        cfg.mask_paths_weights.iter().find(|(n, _)| n == name).map_or(1, |(_, w)| *w) as i64
+    };
+    let weights: Vec<i64> = paths.iter().map(weight).collect();
+    let total: i64 = weights.iter().sum();
+    let mut credit = vec![0i64; paths.len()];
+    (0..total)
+        .map(|_| {
+            credit.iter_mut().zip(&weights).for_each(|(c, w)| *c += w);
+            let (best, _) = credit.iter().enumerate().fold((0, i64::MIN), |(b, bc), (i, &c)| if c > bc && weights[i] > 0 { (i, c) } else { (b, bc) });
+            credit[best] -= total;
+            paths[best]
+        })
+        .collect()
+}
+
 /// The path batch `global` of the every-path mask phase trains on: `None` for the uncompressed
-/// split, else a tier's index; consecutive batches take the paths in turn.
-fn mask_path(model: &ModelConfig, global: u64) -> Option<usize> {
-    let t = (global % (model.tiers.len() as u64 + 1)) as usize;
-    t.checked_sub(1)
+/// split, else a tier's index; consecutive batches walk [`path_schedule`]'s turn.
+fn mask_path(schedule: &[Option<usize>], global: u64) -> Option<usize> {
+    schedule[(global % schedule.len() as u64) as usize]
 }
 
 fn shard_count(cfg: &TrainConfig) -> usize {
@@ -887,9 +963,10 @@ pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &
 /// Like [`train`], but stops (checkpointed) after `max_steps` steps of this call; `None` when it
 /// stopped before the end. Rerunning resumes exactly where it stopped.
 pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress, max_steps: Option<u64>) -> Result<Option<TrainReport>> {
-    if model_cfg.decoder.refine_kernel > 0 && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0) {
+    if model_cfg.decoder.refine_kernel > 0 && cfg.from.is_none() && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0) {
         return Err(Error::NoMaskPhase(model_cfg.decoder.refine_kernel));
     }
+    cfg.check(model_cfg)?;
     let mut budget = max_steps.unwrap_or(u64::MAX);
     let started = Instant::now();
     io(dir, std::fs::create_dir_all(dir))?;
@@ -917,6 +994,10 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         tracing::info!(phase = state.phase, step = state.step, "resuming");
         state
     } else {
+        if let Some(base) = &cfg.from {
+            let set = load_base(&vars, base, &device)?;
+            tracing::info!(base = %base.display(), tensors = set, "starting from a finished model's weights");
+        }
         RunState { config: cfg.clone(), model: model_cfg.clone(), phase: 0, step: 0, optimizer_t: 0, losses: vec![] }
     };
     let all = phases(model_cfg, cfg);
@@ -1021,6 +1102,32 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     Ok(Some(report))
 }
 
+/// Sets every model variable from `path`, a finished model's weights (the auxiliary heads keep
+/// their seeded values: a shipped model has none, and the every-path mask phase reads none).
+/// Each must be there with its shape; returns how many were set.
+fn load_base(vars: &SeededVarMap, path: &Path, device: &Device) -> Result<usize> {
+    let tensors = weights::read_checkpoints(&[path.to_path_buf()], device)?;
+    let data = vars.varmap().data().lock().expect("var map lock");
+    let mut wrong = vec![];
+    let mut set = 0;
+    for (name, var) in data.iter().filter(|(n, _)| !n.starts_with(AUX_PREFIX)) {
+        match tensors.get(name) {
+            Some(t) if t.dims() == var.dims() => {
+                var.set(&t.to_dtype(DType::F32)?)?;
+                set += 1;
+            }
+            Some(t) => wrong.push(format!("{name} is {:?}, the model's {:?}", t.dims(), var.dims())),
+            None => wrong.push(format!("{name} is missing")),
+        }
+    }
+    if !wrong.is_empty() {
+        wrong.sort();
+        let more = if wrong.len() > 5 { format!(" (and {} more)", wrong.len() - 5) } else { String::new() };
+        return Err(Error::Base { path: path.to_path_buf(), what: format!("{}{more}", wrong[..wrong.len().min(5)].join("; ")) });
+    }
+    Ok(set)
+}
+
 /// The frozen weights the answers phase starts from (its `<SEG>` targets), kept in the run folder
 /// as `answers-start.safetensors` so a resumed phase holds the same ones: written when the phase
 /// starts, read when it resumes.
@@ -1088,12 +1195,43 @@ mod tests {
     #[test]
     fn the_every_path_mask_phase_takes_every_path_in_turn() {
         let cfg = ModelConfig::avery_tiny();
+        let schedule = path_schedule(&cfg, &TrainConfig::default());
+        // The turn runs before the weights had: batch g took path g mod 4.
+        assert_eq!(schedule, [None, Some(0), Some(1), Some(2)]);
         let paths = cfg.tiers.len() as u64 + 1;
         for start in [0, 9_000_000, 7] {
-            let mut seen: Vec<Option<usize>> = (start..start + paths).map(|g| mask_path(&cfg, g)).collect();
+            let mut seen: Vec<Option<usize>> = (start..start + paths).map(|g| mask_path(&schedule, g)).collect();
             seen.sort();
             assert_eq!(seen, [None, Some(0), Some(1), Some(2)], "from batch {start}");
         }
+    }
+
+    /// Weighted, each path takes its weight's batches per turn, interleaved: a path of weight 3
+    /// in a turn of 6 never runs twice in a row, and a path weighed 0 never runs.
+    #[test]
+    fn weighted_paths_take_their_share_of_each_turn_interleaved() {
+        let model = ModelConfig::avery_tiny();
+        let weigh = |w: &[(&str, u64)]| TrainConfig {
+            mask_paths_weights: w.iter().map(|(n, k)| (n.to_string(), *k)).collect(),
+            mask_paths_steps: 10,
+            ..TrainConfig::default()
+        };
+        let cfg = weigh(&[("high_throughput", 3)]);
+        let turn = path_schedule(&model, &cfg);
+        assert_eq!(turn.len(), 6);
+        let count = |p: Option<usize>| turn.iter().filter(|&&q| q == p).count();
+        assert_eq!([count(None), count(Some(0)), count(Some(1)), count(Some(2))], [1, 1, 1, 3]);
+        for (g, pair) in turn.iter().chain(&turn).collect::<Vec<_>>().windows(2).enumerate() {
+            assert!(!(pair[0] == &Some(2) && pair[1] == &Some(2)), "high_throughput twice in a row at batch {g}: {turn:?}");
+        }
+        let skipped = path_schedule(&model, &weigh(&[("uncompressed", 0), ("balanced", 2)]));
+        assert_eq!(skipped.len(), 4);
+        assert!(!skipped.contains(&None) && skipped.iter().filter(|&&p| p == Some(1)).count() == 2, "{skipped:?}");
+        // What cannot run is refused before any step.
+        assert!(matches!(weigh(&[("uncompressed", 0), ("high_accuracy", 0), ("balanced", 0), ("high_throughput", 0)]).check(&model), Err(Error::Recipe(_))));
+        assert!(matches!(weigh(&[("hight_throughput", 2)]).check(&model), Err(Error::Recipe(_))));
+        assert!(matches!(TrainConfig { from: Some("base.safetensors".into()), ..TrainConfig::default() }.check(&model), Err(Error::Recipe(_))));
+        assert!(cfg.check(&model).is_ok());
     }
 
     #[test]

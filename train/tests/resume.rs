@@ -230,3 +230,47 @@ fn stopped_at_and_resumed_equal_uninterrupted_with(model: &ModelConfig, cfg: Tra
     let other = TrainConfig { seed: 1, ..cfg };
     assert!(matches!(train(model, &other, b.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
 }
+
+/// A run from a finished model's weights trains the every-path mask phase only, on weighted
+/// paths: everything else stays the base's, a stopped run resumes exactly, and a base that does
+/// not fit the model is refused before any step, with no run state written.
+#[test]
+fn a_run_from_a_finished_model_trains_only_the_every_path_mask_phase() {
+    let model = plain_tiny();
+    let based = tempfile::tempdir().unwrap();
+    let base = train(&model, &tiny_run(), based.path(), &NoProgress).unwrap();
+    let weights = vec![("high_throughput".to_string(), 3), ("uncompressed".to_string(), 0)];
+    let cfg = TrainConfig { mask_paths_steps: 5, mask_paths_lr: 1e-3, mask_paths_weights: weights, from: Some(base.weights.clone()), ..tiny_run() };
+    stopped_at_and_resumed_equal_uninterrupted_with(&model, cfg.clone(), &[2]);
+    let dir = tempfile::tempdir().unwrap();
+    let tuned = train(&model, &cfg, dir.path(), &NoProgress).unwrap();
+    assert_eq!(tuned.final_losses.iter().map(|l| l.0.as_str()).collect::<Vec<_>>(), ["mask-paths"]);
+    let load = |p: &std::path::Path| candle_core::safetensors::load(p, &Device::Cpu).unwrap();
+    let (wb, wt) = (load(&base.weights), load(&tuned.weights));
+    assert_eq!(wb.len(), wt.len());
+    let mut moved = 0;
+    for (name, t) in &wt {
+        let d = (t.to_dtype(candle_core::DType::F32).unwrap() - wb[name].to_dtype(candle_core::DType::F32).unwrap()).unwrap();
+        let gap = d.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        if gap > 0.0 {
+            assert!(avery_train::mask_phase_trains(&model, name), "{name} moved in a run from a finished model");
+            moved += 1;
+        }
+    }
+    assert!(moved > 0, "nothing trained");
+    // Another base on resume is another recipe.
+    let other = TrainConfig { from: Some(based.path().join("elsewhere.safetensors")), ..cfg.clone() };
+    assert!(matches!(train(&model, &other, dir.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+    // A base without one of the model's tensors.
+    let mut partial = load(&base.weights);
+    partial.remove("mask_decoder.iou_token.weight").expect("the decoder has an IoU token");
+    let partial_path = based.path().join("partial.safetensors");
+    candle_core::safetensors::save(&partial, &partial_path).unwrap();
+    let fresh = tempfile::tempdir().unwrap();
+    let refused = train(&model, &TrainConfig { from: Some(partial_path), ..cfg }, fresh.path(), &NoProgress);
+    match refused {
+        Err(avery_train::Error::Base { what, .. }) => assert!(what.contains("mask_decoder.iou_token.weight is missing"), "{what}"),
+        other => panic!("a base without a tensor was not refused: {:?}", other.map(|r| r.weights)),
+    }
+    assert!(!fresh.path().join("state.json").exists(), "a refused run wrote its state");
+}
