@@ -28,10 +28,14 @@ cfg = rep["config"]
 # A run from a finished model (`avery train --from`) trains the every-path mask phase only: the
 # card describes the base's recipe (the previous card's) with this run's phase after it, and the
 # command from scratch is the base's, then this one.
+# The base is the previous card's run, or, when that card is itself a run from the same file,
+# that card's base.
 tuned = cfg if cfg.get("from") else None
 if tuned:
-    cfg = old["train_config"]
-    cmd = f"{old['command']} && {cmd}"
+    same_base = old.get("base_train_config") and old["train_config"].get("from") == tuned["from"]
+    cfg = old["base_train_config"] if same_base else old["train_config"]
+    base_cmd = old["command"].split(" && ")[0] if same_base else old["command"]
+    cmd = f"{base_cmd} && {cmd}"
 cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
 cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
 cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
@@ -131,7 +135,7 @@ card = {
     **({"base_train_config": cfg} if tuned else {}),
     "train_seconds": total_seconds,
     "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds, "prior_note": prior_note},
-    "final_losses": (old["final_losses"] + [[f"{n} (--from)", l] for n, l in rep["final_losses"]]) if tuned else rep["final_losses"],
+    "final_losses": ([l for l in old["final_losses"] if not l[0].endswith(" (--from)")] + [[f"{n} (--from)", l] for n, l in rep["final_losses"]]) if tuned else rep["final_losses"],
     "eval": e,
     "train_report_eval": rep["eval"],
     "verify_slice": sl,
