@@ -25,17 +25,41 @@ card_path = "model/weights/avery-tiny.card.json"
 old = json.load(open(card_path))
 sl = json.load(open(slice_path))
 cfg = rep["config"]
-# A run from a finished model (`avery train --from`) trains the every-path mask phase only: the
-# card describes the base's recipe (the previous card's) with this run's phase after it, and the
-# command from scratch is the base's, then this one.
-# The base is the previous card's run, or, when that card is itself a run from the same file,
-# that card's base.
+# A run from a finished model (`avery train --from`) trains the answers phase and the every-path
+# mask phase only. Its card describes a chain: the from-scratch run (`base_train_config`), then each
+# `--from` run in order (`from_runs`), each starting from the weights the one before wrote. The new
+# run joins the chain after the run whose weights it starts from (replacing any after that one).
+# The command from scratch is every command of the chain joined by `&&`.
+def out_weights(command):
+    """The weights file an `avery train` command writes (its `--out` folder's)."""
+    words = command.split()
+    return f"{words[words.index('--out') + 1]}/avery-tiny.safetensors"
+
+
+def old_chain(old):
+    """The previous card's base command and config and its `--from` runs."""
+    if not old.get("base_train_config"):
+        return old["command"], old["train_config"], []
+    commands = old["command"].split(" && ")
+    runs = old.get("from_runs") or [{
+        # Cards before `from_runs` held one `--from` run, its losses marked " (--from)".
+        "config": old["train_config"],
+        "command": commands[1],
+        "seconds": old["train_seconds_parts"]["this_invocation"],
+        "final_losses": [[n[: -len(" (--from)")], l] for n, l in old["final_losses"] if n.endswith(" (--from)")],
+    }]
+    return commands[0], old["base_train_config"], runs
+
+
 tuned = cfg if cfg.get("from") else None
+from_runs = []
 if tuned:
-    same_base = old.get("base_train_config") and old["train_config"].get("from") == tuned["from"]
-    cfg = old["base_train_config"] if same_base else old["train_config"]
-    base_cmd = old["command"].split(" && ")[0] if same_base else old["command"]
-    cmd = f"{base_cmd} && {cmd}"
+    base_cmd, cfg, chain = old_chain(old)
+    outputs = [out_weights(base_cmd)] + [out_weights(r["command"]) for r in chain]
+    assert tuned["from"] in outputs, f"{tuned['from']} is none of the chain's weights ({', '.join(outputs)})"
+    from_runs = chain[: outputs.index(tuned["from"])] + [{"config": tuned, "command": cmd, "seconds": rep["seconds"], "final_losses": rep["final_losses"]}]
+    cmd = " && ".join([base_cmd] + [r["command"] for r in from_runs])
+    base_losses = [l for l in old["final_losses"] if "(--from" not in l[0]]
 cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
 cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
 cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
@@ -72,12 +96,23 @@ def weights_text(c):
     return ", ".join(f"{p.replace(chr(95), chr(32))} {named.get(p, 1)}" for p in ["uncompressed"] + [t["name"] for t in e["tiers"]])
 
 
-tuned_note = (
-    f"; then, from those weights (`--from`), {tuned['mask_paths_steps']} more steps of the phase, lr {tuned['mask_paths_lr']:g}, "
-    f"each turn's batches weighed by path ({weights_text(tuned)})"
-    if tuned
-    else ""
-)
+def from_run_text(c):
+    """What one `--from` run trains, as text."""
+    parts = []
+    if c.get("answer_steps"):
+        parts.append(
+            f"{c['answer_steps']} steps of the answers phase, lr {c['answer_lr']:g}, {c.get('answer_cell_weight', 1.0):g} times the per-cell Context loss, "
+            f"{c['answer_seg_weight']:g} times the `<SEG>` MSE to the weights it starts from (the auxiliary Context head, which a shipped model does not hold, from its seeded start)"
+        )
+    if c.get("mask_paths_steps"):
+        parts.append(f"{c['mask_paths_steps']} steps of the every-path mask phase, lr {c['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(c)}), interleaved")
+    return ", then ".join(parts)
+
+
+def from_losses(k, losses):
+    """A `--from` run's losses, named after their place in the chain."""
+    mark = " (--from)" if k == 0 else f" (--from {k + 1})"
+    return [[f"{n}{mark}", l] for n, l in losses]
 
 
 def breakdown(e):
@@ -126,16 +161,17 @@ card = {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
-        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}" + tuned_note} if cfg.get("mask_paths_steps") else {}),
+        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}"} if cfg.get("mask_paths_steps") else {}),
         **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
+        **({"from_runs": [f"then, from the weights before (`--from`): {from_run_text(r['config'])}" for r in from_runs]} if from_runs else {}),
     },
     "command": cmd,
     "train_cpu": rep.get("cpu", ""),
     "train_config": tuned or cfg,
-    **({"base_train_config": cfg} if tuned else {}),
+    **({"base_train_config": cfg, "from_runs": from_runs} if tuned else {}),
     "train_seconds": total_seconds,
     "train_seconds_parts": {"this_invocation": rep["seconds"], "prior": prior_seconds, "prior_note": prior_note},
-    "final_losses": ([l for l in old["final_losses"] if not l[0].endswith(" (--from)")] + [[f"{n} (--from)", l] for n, l in rep["final_losses"]]) if tuned else rep["final_losses"],
+    "final_losses": (base_losses + [l for k, r in enumerate(from_runs) for l in from_losses(k, r["final_losses"])]) if tuned else rep["final_losses"],
     "eval": e,
     "train_report_eval": rep["eval"],
     "verify_slice": sl,
@@ -211,13 +247,12 @@ mask_paths_note = (
     f"\n- Every path's masks, last ({cfg['mask_paths_steps']} steps, lr {cfg['mask_paths_lr']:g}): the mask decoder and the shared encoder\n"
     "  tail after the split's first block train on the mask loss and the IoU-head MSE, each step on one path in turn: the\n"
     "  uncompressed split, then each tier's latent as the server restores it (its bottleneck and own tail block frozen)."
-    + (f"\n- The same phase again, from the weights above (a second command, `--from`): {tuned['mask_paths_steps']} steps,\n"
-       f"  lr {tuned['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(tuned)}), interleaved." if tuned else "")
     if cfg.get("mask_paths_steps")
     else ""
 )
+from_notes = "".join(f"\n- Then, from the weights above (command {k + 2}, `--from`): {from_run_text(r['config'])}." for k, r in enumerate(from_runs))
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
-timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min " + ("for the second command" if tuned else "resuming it") if prior_seconds else "")
+timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min " + ("for the last command" if tuned else "resuming it") if prior_seconds else "")
 md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width
@@ -246,7 +281,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,
   the tier's quantizer (its levels{' for the widest channel, one step for all' if shared_note else ' per channel'}) in the loop with a straight-through gradient, lr {cfg.get('lr_bottleneck', 0.001)}), then
   {cfg['finetune_steps']} steps{steps_note('tier_finetune_steps', cfg['finetune_steps'])} fine-tune the decoder and the tail block on the mask loss and the dense loss with
-  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}{mask_paths_note}
+  everything else frozen (lr {cfg.get('lr_bottleneck', 0.001) * 0.3:g}). The tail blocks after the first are shared.{answers_note}{mask_paths_note}{from_notes}
 
 Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] + ')') if rep.get('cpu') else ''}{timing_note}):
 

@@ -100,12 +100,11 @@ pub struct TrainArgs {
     #[arg(long = "mask-paths-weight", value_parser = tier_steps, value_name = "PATH=N")]
     mask_paths_weights: Vec<(String, u64)>,
     /// Start from a finished model's weights (e.g. model/weights/avery-tiny.safetensors) and
-    /// run the every-path mask phase only: every earlier phase is the base model's, so their
-    /// flags do not apply.
+    /// run the answers phase and the every-path mask phase only (those given steps): every
+    /// other phase is the base model's, so their flags do not apply.
     #[arg(long, value_name = "WEIGHTS", conflicts_with_all = [
         "stage0_steps", "distill_steps", "finetune_steps", "lr", "lr_bottleneck", "tier_distill_steps",
-        "tier_finetune_steps", "ema", "answer_steps", "answer_lr", "answer_seg_weight", "answer_cell_weight",
-        "mask_steps", "mask_lr",
+        "tier_finetune_steps", "ema", "mask_steps", "mask_lr",
     ])]
     from: Option<PathBuf>,
     /// Print the final report as one JSON object.
@@ -173,8 +172,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.mask_paths_steps > 0 && !(args.mask_paths_lr > 0.0 && args.mask_paths_lr.is_finite()) {
         anyhow::bail!("--mask-paths-lr must be a finite number above 0 (got {})", args.mask_paths_lr);
     }
-    if args.from.is_some() && args.mask_paths_steps == 0 {
-        anyhow::bail!("--from trains the every-path mask phase only: give --mask-paths-steps (e.g. 2000)");
+    if args.from.is_some() && args.mask_paths_steps == 0 && args.answer_steps == 0 {
+        anyhow::bail!("--from trains the answers phase and the every-path mask phase only: give --answer-steps or --mask-paths-steps (e.g. 2000)");
     }
     if model.decoder.refine_kernel > 0 && args.mask_steps == 0 && args.from.is_none() {
         anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);

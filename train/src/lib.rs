@@ -204,8 +204,9 @@ pub struct TrainConfig {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub mask_paths_weights: Vec<(String, u64)>,
     /// A finished model's weights (safetensors, any float type) this run starts from instead of
-    /// seeded ones: then it runs the every-path mask phase only, every earlier phase being the
-    /// base model's. Read when the run starts; a resumed run reads its checkpoint.
+    /// seeded ones: then it runs the answers phase and the every-path mask phase only (those with
+    /// steps, in that order), every other phase being the base model's. Read when the run starts;
+    /// a resumed run reads its checkpoint.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub from: Option<PathBuf>,
 }
@@ -245,8 +246,10 @@ impl TrainConfig {
         if self.mask_paths_steps > 0 && path_schedule(model, self).is_empty() {
             return Err(Error::Recipe("the every-path mask phase's weights give every path 0 batches".into()));
         }
-        if self.from.is_some() && self.mask_paths_steps == 0 {
-            return Err(Error::Recipe("a run from a finished model trains the every-path mask phase only: give it mask-paths steps".into()));
+        if self.from.is_some() && self.mask_paths_steps == 0 && self.answer_steps == 0 {
+            return Err(Error::Recipe(
+                "a run from a finished model trains the answers phase and the every-path mask phase only: give either of them steps".into(),
+            ));
         }
         Ok(())
     }
@@ -335,17 +338,17 @@ impl Phase {
 }
 
 fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
-    if cfg.from.is_some() {
-        // Every earlier phase is the base model's.
-        return if cfg.mask_paths_steps > 0 { vec![Phase::MaskPaths] } else { vec![] };
-    }
-    let mut p = vec![Phase::Stage0];
-    if cfg.mask_steps > 0 {
-        p.push(Phase::Mask);
-    }
-    for t in 0..model.tiers.len() {
-        p.push(Phase::Distill(t));
-        p.push(Phase::Finetune(t));
+    let mut p = vec![];
+    // From a finished model, every phase before the answers phase is the base model's.
+    if cfg.from.is_none() {
+        p.push(Phase::Stage0);
+        if cfg.mask_steps > 0 {
+            p.push(Phase::Mask);
+        }
+        for t in 0..model.tiers.len() {
+            p.push(Phase::Distill(t));
+            p.push(Phase::Finetune(t));
+        }
     }
     if cfg.answer_steps > 0 {
         p.push(Phase::Answers);
@@ -1103,7 +1106,8 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
 }
 
 /// Sets every model variable from `path`, a finished model's weights (the auxiliary heads keep
-/// their seeded values: a shipped model has none, and the every-path mask phase reads none).
+/// their seeded values: a shipped model has none; the every-path mask phase reads none, and the
+/// answers phase trains the Context one it reads from its seeded start).
 /// Each must be there with its shape; returns how many were set.
 fn load_base(vars: &SeededVarMap, path: &Path, device: &Device) -> Result<usize> {
     let tensors = weights::read_checkpoints(&[path.to_path_buf()], device)?;

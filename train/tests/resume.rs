@@ -274,3 +274,54 @@ fn a_run_from_a_finished_model_trains_only_the_every_path_mask_phase() {
     }
     assert!(!fresh.path().join("state.json").exists(), "a refused run wrote its state");
 }
+
+/// A run from a finished model can train the answers phase, then the every-path mask phase, and
+/// nothing before them: it resumes exactly (its `<SEG>` targets are the base's, kept in the run
+/// folder), the answers phase moves only the Context path, and the mask phase after it only the
+/// decoder and the shared tail.
+#[test]
+fn a_run_from_a_finished_model_trains_the_answers_phase_then_the_every_path_mask_phase() {
+    let model = plain_tiny();
+    let based = tempfile::tempdir().unwrap();
+    let base = train(&model, &tiny_run(), based.path(), &NoProgress).unwrap();
+    let answers =
+        TrainConfig { answer_steps: 3, answer_lr: 1e-3, answer_seg_weight: 10.0, answer_cell_weight: 20.0, from: Some(base.weights.clone()), ..tiny_run() };
+    let both = TrainConfig { mask_paths_steps: 2, mask_paths_lr: 1e-3, ..answers.clone() };
+    // One stop inside the answers phase, one inside the mask phase.
+    stopped_at_and_resumed_equal_uninterrupted_with(&model, both.clone(), &[2, 2]);
+    let load = |p: &std::path::Path| candle_core::safetensors::load(p, &Device::Cpu).unwrap();
+    let moved = |a: &std::collections::HashMap<String, candle_core::Tensor>, b: &std::collections::HashMap<String, candle_core::Tensor>| {
+        assert_eq!(a.len(), b.len());
+        let mut names: Vec<String> = a
+            .iter()
+            .filter(|(name, t)| {
+                let d = (t.to_dtype(candle_core::DType::F32).unwrap() - b[*name].to_dtype(candle_core::DType::F32).unwrap()).unwrap();
+                d.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap() > 0.0
+            })
+            .map(|(name, _)| name.clone())
+            .collect();
+        names.sort();
+        names
+    };
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let answered = train(&model, &answers, a.path(), &NoProgress).unwrap();
+    assert_eq!(answered.final_losses.iter().map(|l| l.0.as_str()).collect::<Vec<_>>(), ["answers"]);
+    let (wb, wa) = (load(&base.weights), load(&answered.weights));
+    let by_answers = moved(&wa, &wb);
+    assert!(by_answers.iter().any(|n| n == "reasoner.answer_head.weight"), "the answers phase trained nothing: {by_answers:?}");
+    for name in &by_answers {
+        assert!(avery_train::ANSWER_PATH.iter().any(|p| name.starts_with(p)), "{name} moved in the answers phase");
+    }
+    let tuned = train(&model, &both, b.path(), &NoProgress).unwrap();
+    assert_eq!(tuned.final_losses.iter().map(|l| l.0.as_str()).collect::<Vec<_>>(), ["answers", "mask-paths"]);
+    // The answers phase of both runs is the same; what differs after it is the mask phase's.
+    let wt = load(&tuned.weights);
+    let by_masks = moved(&wt, &wa);
+    assert!(!by_masks.is_empty(), "the mask phase trained nothing");
+    for name in &by_masks {
+        assert!(avery_train::mask_phase_trains(&model, name), "{name} moved in the every-path mask phase");
+    }
+    // A run from a finished model with neither phase has nothing to do.
+    let idle = TrainConfig { answer_steps: 0, answer_lr: 0.0, answer_seg_weight: 0.0, answer_cell_weight: 1.0, ..answers };
+    assert!(matches!(train(&model, &idle, tempfile::tempdir().unwrap().path(), &NoProgress), Err(avery_train::Error::Recipe(_))));
+}

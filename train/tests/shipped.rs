@@ -59,3 +59,41 @@ fn a_summary_is_the_four_counts_of_its_sector() {
     }
     assert!(summaries >= 5 && nonzero >= 2, "too few summaries to check: {summaries} ({nonzero} not all zero)");
 }
+
+/// The card's recipe is a chain of `avery train` commands: a run from scratch, then runs each
+/// starting (`--from`) from the weights the one before wrote. `scripts/retrain.sh`, the one
+/// command a newcomer runs, runs exactly those, with every folder moved together.
+#[test]
+fn the_cards_recipe_is_a_chain_the_retrain_script_runs() {
+    let card: serde_json::Value = serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
+    let chain: Vec<&str> = card["command"].as_str().unwrap().split(" && ").collect();
+    let flag = |command: &str, name: &str| {
+        let words: Vec<&str> = command.split_whitespace().collect();
+        words.iter().position(|w| *w == name).map(|i| words[i + 1].to_string())
+    };
+    for (i, command) in chain.iter().enumerate() {
+        assert!(command.starts_with("cargo run --release --bin avery -- train "), "{command}");
+        let from = flag(command, "--from");
+        if i == 0 {
+            assert_eq!(from, None, "the first command starts from scratch");
+        } else {
+            let before = flag(chain[i - 1], "--out").unwrap();
+            assert_eq!(from, Some(format!("{before}/avery-tiny.safetensors")), "command {} starts from another run's weights", i + 1);
+        }
+    }
+    assert_eq!(card["train_config"]["from"].as_str().map(String::from), flag(chain.last().unwrap(), "--from"));
+    if chain.len() > 1 {
+        assert_eq!(card["from_runs"].as_array().map(Vec::len), Some(chain.len() - 1), "one `from_runs` entry per `--from` command");
+    }
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let moved = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new("bash").arg(root.join("scripts/retrain.sh")).arg("--print").arg(moved.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let printed = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = printed.lines().collect();
+    assert_eq!(lines.len(), chain.len());
+    let dir = moved.path().display().to_string();
+    for (line, command) in lines.iter().zip(&chain) {
+        assert_eq!(*line, command.replace("/root/avery-runs", &dir));
+    }
+}
