@@ -15,6 +15,11 @@ usage: scripts/update-card.py RUN_DIR SLICE_JSON "COMMAND" VERSION [FULL_EVAL_JS
               run's time and stated in the card
 
 The previous card's evaluation moves to `history`, so earlier runs stay on record.
+
+A run from a finished model (`avery train --from WEIGHTS`) must start from the weights of a run in
+the previous card's chain (its first command's `--out` folder or a later one's); the card then
+lists that chain up to that run, then this one (`command`, `base_train_config`, `from_runs`).
+PRIOR_SECONDS is then the chain's time before this run.
 """
 import json
 import sys
@@ -226,7 +231,7 @@ hist_rows = [
     if h.get("train_seconds")
 ]
 status = (
-    "**Status: meets the targets.**"
+    f"**Status: meets the accuracy targets** (Average IoU >= {target_iou}, answer accuracy >= {target_answers})."
     if met
     else f"**Status: still below the targets** (Average IoU >= {target_iou}, answer accuracy >= {target_answers})."
 )
@@ -253,6 +258,12 @@ mask_paths_note = (
 from_notes = "".join(f"\n- Then, from the weights above (command {k + 2}, `--from`): {from_run_text(r['config'])}." for k, r in enumerate(from_runs))
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min " + ("for the last command" if tuned else "resuming it") if prior_seconds else "")
+chain_note = (
+    f"\nThe {len(from_runs) + 1} commands as one (each resumes its own run folder, so rerunning it goes on where it stopped;\n"
+    "`RUNS_DIR` moves every folder together): `scripts/retrain.sh [RUNS_DIR]`.\n"
+    if from_runs
+    else ""
+)
 md = f"""# Model card: avery-tiny ({version})
 
 The built-in model of AVERY mesh: SAM-style image encoder (128 px, 8 px patches, 4 blocks of width
@@ -288,7 +299,7 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] 
 ```
 {cmd}
 ```
-
+{chain_note}
 ## Measured (val scenes 0..{e['scenes']}, {u['samples']} Insight requests, {e['answer_questions']} Context questions)
 
 | path | r | levels | gIoU | cIoU | Average IoU | latent bytes as sent (zstd) |
