@@ -149,7 +149,12 @@ pub struct QuantizedLatent {
 pub const HEADER_BYTES: usize = 8;
 /// Bytes per channel of quantization parameters: f32 scale and u8 zero point.
 pub const PER_CHANNEL_BYTES: usize = 5;
-const MAGIC: [u8; 2] = *b"Q8";
+/// The codes position-major: each of the `H * W` positions' `c` codes together, so zstd sees a
+/// position's channels side by side (5-8% fewer bytes than channel-major for avery-tiny's tiers,
+/// `train/EXPERIMENTS.md`, "Position-major codes").
+const MAGIC: [u8; 2] = *b"QP";
+/// The channel-major layout protocol version 2 sent, refused by name rather than misread.
+const CHANNEL_MAJOR_MAGIC: [u8; 2] = *b"Q8";
 
 impl QuantizedLatent {
     /// Quantizes a `[1, c, H, W]` latent to 256 levels (see [`Self::quantize_levels`]).
@@ -240,8 +245,8 @@ impl QuantizedLatent {
         HEADER_BYTES + PER_CHANNEL_BYTES * self.channels + self.codes.len()
     }
 
-    /// Canonical little-endian layout: `"Q8"`, c, H, W (u16 each), scales (f32 x c),
-    /// zero points (u8 x c), codes.
+    /// Canonical little-endian layout: `"QP"`, c, H, W (u16 each), scales (f32 x c),
+    /// zero points (u8 x c), codes position-major (`[H * W][c]`; [`Self::codes`] is channel-major).
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.wire_len());
         out.extend_from_slice(&MAGIC);
@@ -252,15 +257,19 @@ impl QuantizedLatent {
             out.extend_from_slice(&s.to_le_bytes());
         }
         out.extend_from_slice(&self.zero_points);
-        out.extend_from_slice(&self.codes);
+        let plane = self.height * self.width;
+        out.extend((0..plane).flat_map(|p| (0..self.channels).map(move |c| c * plane + p)).map(|i| self.codes[i]));
         out
     }
 
     /// Parses [`Self::to_bytes`]; rejects anything malformed, never panics.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let bad = |m: String| Error::Payload(m);
+        if bytes.len() >= 2 && bytes[..2] == CHANNEL_MAJOR_MAGIC {
+            return Err(bad("a channel-major latent (\"Q8\", protocol version 2): this side reads the position-major layout (\"QP\")".into()));
+        }
         if bytes.len() < HEADER_BYTES || bytes[..2] != MAGIC {
-            return Err(bad("missing Q8 header".into()));
+            return Err(bad("missing QP header".into()));
         }
         let dim = |i: usize| u16::from_le_bytes([bytes[2 + 2 * i], bytes[3 + 2 * i]]) as usize;
         let (c, h, w) = (dim(0), dim(1), dim(2));
@@ -276,7 +285,9 @@ impl QuantizedLatent {
         at += 4 * c;
         let zero_points = bytes[at..at + c].to_vec();
         at += c;
-        let q = Self { channels: c, height: h, width: w, scales, zero_points, codes: bytes[at..].to_vec() };
+        let (plane, sent) = (h * w, &bytes[at..]);
+        let codes = (0..c).flat_map(|ch| (0..plane).map(move |p| p * c + ch)).map(|i| sent[i]).collect();
+        let q = Self { channels: c, height: h, width: w, scales, zero_points, codes };
         q.check()?;
         Ok(q)
     }

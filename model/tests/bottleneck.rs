@@ -141,3 +141,29 @@ fn a_shared_step_spends_few_codes_on_narrow_channels() {
     let back = QuantizedLatent::from_bytes(&q.to_bytes()).unwrap();
     assert_eq!(back, q, "the wire layout carries a shared step unchanged");
 }
+
+/// On the wire the codes are position-major (each position's channels together, which zstd
+/// compresses better); in memory they stay channel-major. The version-2 channel-major bytes
+/// (magic "Q8") are refused by name, never read as the other order.
+#[test]
+fn codes_travel_position_major_and_the_channel_major_layout_is_refused() {
+    let (c, h, w) = (3, 2, 2);
+    let q = QuantizedLatent {
+        channels: c,
+        height: h,
+        width: w,
+        scales: vec![1.0; c],
+        zero_points: vec![0; c],
+        // Channel-major: channel k's four codes are 10k, 10k + 1, 10k + 2, 10k + 3.
+        codes: (0..c).flat_map(|k| (0..h * w).map(move |p| (10 * k + p) as u8)).collect(),
+    };
+    let bytes = q.to_bytes();
+    assert_eq!(&bytes[..2], b"QP");
+    let codes = &bytes[HEADER_BYTES + PER_CHANNEL_BYTES * c..];
+    assert_eq!(codes, [0, 10, 20, 1, 11, 21, 2, 12, 22, 3, 13, 23]);
+    assert_eq!(QuantizedLatent::from_bytes(&bytes).unwrap(), q);
+    let mut old = bytes.clone();
+    old[..2].copy_from_slice(b"Q8");
+    let refused = QuantizedLatent::from_bytes(&old).unwrap_err().to_string();
+    assert!(refused.contains("channel-major"), "{refused}");
+}

@@ -5,8 +5,14 @@ use serde::{Deserialize, Serialize};
 use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
 use crate::{keys, Error};
 
-/// Version of the envelope and of every message layout in it.
-pub const VERSION: u16 = 2;
+/// Version of the envelope and of every message layout in it (3: the Insight latent's codes
+/// position-major, `avery_model::QuantizedLatent::to_bytes`).
+pub const VERSION: u16 = 3;
+
+/// zstd level of the Insight latent. Against level 3, 12 sends avery-tiny's High Accuracy latent in
+/// 10% fewer bytes (Balanced 5%, High Throughput 3%) for about 0.6 ms more on the drone; 19 saves
+/// 1% more for 3 times that (`cargo run --release -p avery-train --example latent_zstd_levels`).
+pub const LATENT_ZSTD_LEVEL: i32 = 12;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -170,7 +176,7 @@ impl InsightPacket {
         if q8.len() > crate::MAX_LATENT_BYTES {
             return Err(Error::TooLarge { what: "latent", limit: crate::MAX_LATENT_BYTES });
         }
-        zstd::bulk::compress(q8, 3).map_err(|e| Error::Compression(e.to_string()))
+        zstd::bulk::compress(q8, LATENT_ZSTD_LEVEL).map_err(|e| Error::Compression(e.to_string()))
     }
 }
 

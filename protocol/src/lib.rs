@@ -8,7 +8,7 @@ pub mod keys;
 mod messages;
 mod tensor;
 
-pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION};
+pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, LATENT_ZSTD_LEVEL, VERSION};
 pub use keys::Target;
 pub use messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level, Telemetry, WorkerStatus};
 pub use tensor::{F16Tensor, MaskRle, Q8Rows};

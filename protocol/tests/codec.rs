@@ -152,10 +152,13 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
             .collect();
         let _ = decode(&bytes); // must not panic
     }
-    let mut v2 = good.clone();
-    v2[0] = 2;
-    v2[0] = 1;
-    assert!(matches!(decode(&v2), Err(Error::Version { got: 1, expected: 2 })));
+    // Every earlier version is refused by number: version 2's latent bytes were channel-major.
+    assert_eq!(VERSION, 3);
+    for old in [1u8, 2] {
+        let mut earlier = good.clone();
+        earlier[0] = old;
+        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 3 }) if got == old as u16));
+    }
     assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
 }
 
