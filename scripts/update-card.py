@@ -16,13 +16,73 @@ usage: scripts/update-card.py RUN_DIR SLICE_JSON "COMMAND" VERSION [FULL_EVAL_JS
 
 The previous card's evaluation moves to `history`, so earlier runs stay on record.
 
+   or: scripts/update-card.py --re-evaluate SLICE_JSON FULL_JSON "NOTE"
+  The same weights measured again after a change outside them (the wire's coding of the latent, say):
+  every accuracy must equal the card's, and only the evaluation's other numbers (the latent bytes)
+  and the verification slice are replaced, in the JSON and in the README's table; NOTE says why, in
+  the card's `re_evaluations`. No history entry: the run is the same.
+
 A run from a finished model (`avery train --from WEIGHTS`) must start from the weights of a run in
 the previous card's chain (its first command's `--out` folder or a later one's); the card then
 lists that chain up to that run, then this one (`command`, `base_train_config`, `from_runs`).
 PRIOR_SECONDS is then the chain's time before this run.
 """
 import json
+import re
 import sys
+
+
+def tier_rows(e):
+    """The README's table of paths, from an evaluation."""
+    u = e["uncompressed"]
+    rows = [f"| uncompressed split | 1.0 | | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
+    for t in e["tiers"]:
+        s = t["scores"]
+        step = " (shared step)" if t.get("step") == "shared" else ""
+        rows.append(f"| {t['name']} | {t['ratio']} | {t.get('levels') or 256}{step} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
+    return rows
+
+
+TABLE_HEAD = "| path | r | levels | gIoU | cIoU | Average IoU | latent bytes as sent |"
+
+
+def accuracies(e):
+    """Every accuracy of an evaluation, flattened with its path, for comparing two of them."""
+    out = {}
+    def walk(x, path):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{path}.{k}")
+        elif isinstance(x, list):
+            for i, v in enumerate(x):
+                walk(v, f"{path}[{i}]")
+        elif isinstance(x, float) and "bytes" not in path:
+            out[path] = x
+    walk(e, "")
+    return out
+
+
+if sys.argv[1:2] == ["--re-evaluate"]:
+    slice_path, full_path, note = sys.argv[2:5]
+    card_path = "model/weights/avery-tiny.card.json"
+    card = json.load(open(card_path))
+    sl, full = json.load(open(slice_path)), json.load(open(full_path))
+    for old, new, what in [(card["eval"], full, "evaluation"), (card["verify_slice"], sl, "verification slice")]:
+        assert old["scenes"] == new["scenes"], f"the {what} covers {new['scenes']} scenes, the card's {old['scenes']}"
+        a, b = accuracies(old), accuracies(new)
+        assert a.keys() == b.keys(), f"the {what} has other fields than the card's"
+        moved = [k for k in a if abs(a[k] - b[k]) > 1e-9]
+        assert not moved, f"the {what}'s accuracies moved (other weights?): {moved[:5]}"
+    card.setdefault("re_evaluations", []).append({"note": note, "latent_bytes_mean_before": [t["latent_bytes_mean"] for t in card["eval"]["tiers"]]})
+    card["eval"], card["verify_slice"] = full, sl
+    json.dump(card, open(card_path, "w"), indent=2)
+    readme = open("model/weights/README.md").read()
+    table = re.compile(r"\| path \| r \| levels .*?\n\|---.*?\n((?:\|.*\n)+)")
+    assert table.search(readme), "no table of paths in the README"
+    readme = table.sub(lambda m: TABLE_HEAD + "\n|---|---|---|---|---|---|---|\n" + "\n".join(tier_rows(full)) + "\n", readme, count=1)
+    open("model/weights/README.md", "w").write(readme)
+    print("card re-evaluated:", [round(t["latent_bytes_mean"]) for t in full["tiers"]])
+    sys.exit(0)
 
 run, slice_path, cmd, version = sys.argv[1:5]
 rep = json.load(open(f"{run}/train-report.json"))
@@ -194,11 +254,7 @@ json.dump(card, open(card_path, "w"), indent=2)
 # A shared step: the widest channel of a frame spans the levels, the others the same step.
 shared_note = ", one step for all of a frame's channels" if any(t.get("step") == "shared" for t in e["tiers"]) else ""
 
-rows = [f"| uncompressed split | 1.0 | | {u['giou']:.4f} | {u['ciou']:.4f} | {u['avg_iou']:.4f} | 98304 (f32) |"]
-for t in e["tiers"]:
-    s = t["scores"]
-    step = " (shared step)" if t.get("step") == "shared" else ""
-    rows.append(f"| {t['name']} | {t['ratio']} | {t.get('levels') or 256}{step} | {s['giou']:.4f} | {s['ciou']:.4f} | {s['avg_iou']:.4f} | {t['latent_bytes_mean']:.0f} |")
+rows = tier_rows(e)
 
 def steps_note(key, default):
     """Per-tier step counts that differ from the default, as text."""
@@ -302,7 +358,7 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] 
 {chain_note}
 ## Measured (val scenes 0..{e['scenes']}, {u['samples']} Insight requests, {e['answer_questions']} Context questions)
 
-| path | r | levels | gIoU | cIoU | Average IoU | latent bytes as sent (zstd) |
+""" + TABLE_HEAD + """
 |---|---|---|---|---|---|---|
 """ + "\n".join(rows) + f"""
 

@@ -283,13 +283,13 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
     let encode = |p: &InsightPacket| avery_protocol::encode(&Message::Insight(p.clone())).unwrap();
     let good_bytes = encode(&good);
 
-    let bomb = InsightPacket { latent_q8_zstd: zstd::bulk::compress(&vec![0u8; 64 << 20], 19).unwrap(), frame_id: 2, ..good.clone() };
+    let bomb = InsightPacket { latent_coded: zstd::bulk::compress(&vec![0u8; 64 << 20], 19).unwrap(), frame_id: 2, ..good.clone() };
     let mut wrong_features = good.clone();
     wrong_features.features.tokens = avery_protocol::Q8Rows::encode(&[3, 64], &[0.0; 192]).unwrap();
     wrong_features.frame_id = 3;
     let wrong_tier = InsightPacket { tier: "ultra".into(), frame_id: 4, ..good.clone() };
     let wrong_latent = InsightPacket {
-        latent_q8_zstd: InsightPacket::compress_latent(&m.insight_head(&frame, "high_accuracy").unwrap().to_bytes()).unwrap(),
+        latent_coded: InsightPacket::compress_latent(&m.insight_head(&frame, "high_accuracy").unwrap().to_bytes()).unwrap(),
         frame_id: 5,
         ..good.clone()
     };

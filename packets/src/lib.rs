@@ -74,7 +74,7 @@ pub fn insight_packet(
         prompt: prompt.to_string(),
         tier: tier.to_string(),
         split_block: model.config().split_block as u16,
-        latent_q8_zstd: InsightPacket::compress_latent(&latent.to_bytes())?,
+        latent_coded: InsightPacket::compress_latent(&latent.to_bytes())?,
         features: features_to_wire(features)?,
         preview_jpeg: None,
         edge_ms,

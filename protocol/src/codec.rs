@@ -5,14 +5,9 @@ use serde::{Deserialize, Serialize};
 use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
 use crate::{keys, Error};
 
-/// Version of the envelope and of every message layout in it (3: the Insight latent's codes
-/// position-major, `avery_model::QuantizedLatent::to_bytes`).
-pub const VERSION: u16 = 3;
-
-/// zstd level of the Insight latent. Against level 3, 12 sends avery-tiny's High Accuracy latent in
-/// 10% fewer bytes (Balanced 5%, High Throughput 3%) for about 0.6 ms more on the drone; 19 saves
-/// 1% more for 3 times that (`cargo run --release -p avery-train --example latent_zstd_levels`).
-pub const LATENT_ZSTD_LEVEL: i32 = 12;
+/// Version of the envelope and of every message layout in it (4: the Insight latent range-coded
+/// under a context model, `crate::latent`; 3 sent it zstd-compressed).
+pub const VERSION: u16 = 4;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -138,7 +133,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             check_text("prompt", &p.prompt)?;
             check_features(&p.features)?;
             check_preview(&p.preview_jpeg)?;
-            if p.latent_q8_zstd.is_empty() {
+            if p.latent_coded.is_empty() {
                 return Err(Error::Content("empty latent".into()));
             }
         }
@@ -166,17 +161,15 @@ fn validate(m: &Message) -> Result<(), Error> {
 }
 
 impl InsightPacket {
-    /// The latent's `Q8` bytes, decompressed with the size cap.
+    /// The latent's raw `QP` bytes (`avery_model::QuantizedLatent::to_bytes`), decoded with the
+    /// size cap checked against the header before any work.
     pub fn latent_bytes(&self) -> Result<Vec<u8>, Error> {
-        decompress_bounded(&self.latent_q8_zstd, crate::MAX_LATENT_BYTES)
+        crate::latent::decode(&self.latent_coded, crate::MAX_LATENT_BYTES)
     }
 
-    /// Compresses `Q8` bytes for [`Self::latent_q8_zstd`].
-    pub fn compress_latent(q8: &[u8]) -> Result<Vec<u8>, Error> {
-        if q8.len() > crate::MAX_LATENT_BYTES {
-            return Err(Error::TooLarge { what: "latent", limit: crate::MAX_LATENT_BYTES });
-        }
-        zstd::bulk::compress(q8, LATENT_ZSTD_LEVEL).map_err(|e| Error::Compression(e.to_string()))
+    /// Codes raw `QP` bytes for [`Self::latent_coded`]; anything else is refused.
+    pub fn compress_latent(raw: &[u8]) -> Result<Vec<u8>, Error> {
+        crate::latent::encode(raw)
     }
 }
 

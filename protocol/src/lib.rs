@@ -1,14 +1,16 @@
 //! The AVERY mesh protocol: every key expression ([`keys`]) and every message ([`Message`]),
-//! encoded with postcard in a versioned envelope, tensor bytes zstd-compressed, decoded strictly:
+//! encoded with postcard in a versioned envelope, tensor bytes zstd-compressed and the Insight
+//! latent range-coded, decoded strictly:
 //! a size cap before and after decompression, shapes and ids checked, a typed [`Error`] for
 //! every failure, never a panic. Knows nothing of candle, zenoh or axum.
 
 mod codec;
 pub mod keys;
+mod latent;
 mod messages;
 mod tensor;
 
-pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, LATENT_ZSTD_LEVEL, VERSION};
+pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION};
 pub use keys::Target;
 pub use messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level, Telemetry, WorkerStatus};
 pub use tensor::{F16Tensor, MaskRle, Q8Rows};

@@ -94,8 +94,8 @@ pub struct InsightPacket {
     pub tier: String,
     /// Block after which the encoder was split.
     pub split_block: u16,
-    /// The quantized bottleneck latent in the model's `Q8` layout, zstd-compressed.
-    pub latent_q8_zstd: Vec<u8>,
+    /// The quantized bottleneck latent, its model's raw `QP` layout range-coded (`crate::latent`).
+    pub latent_coded: Vec<u8>,
     /// CLIP features of the same frame.
     pub features: ContextFeatures,
     /// Optional small JPEG of the frame.

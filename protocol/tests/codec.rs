@@ -21,8 +21,33 @@ fn intent() -> Intent {
     }
 }
 
+/// A latent in the model's raw `QP` layout (`avery_model::QuantizedLatent::to_bytes`): `code(p, ch)`
+/// at position `p`, channel `ch`.
+fn raw_latent(c: usize, h: usize, w: usize, scales: &[f32], zero_points: &[u8], code: impl Fn(usize, usize) -> u8) -> Vec<u8> {
+    let mut raw = b"QP".to_vec();
+    for d in [c, h, w] {
+        raw.extend_from_slice(&(d as u16).to_le_bytes());
+    }
+    for ch in 0..c {
+        raw.extend_from_slice(&scales[ch % scales.len()].to_le_bytes());
+    }
+    raw.extend_from_slice(zero_points);
+    raw.extend((0..h * w).flat_map(|p| (0..c).map(move |ch| (p, ch))).map(|(p, ch)| code(p, ch)));
+    raw
+}
+
+/// avery-tiny's High Accuracy shape (24 x 16 x 16, 6272 bytes raw), each channel a smooth field
+/// around its zero point as a bottleneck's are.
+fn tiny_latent() -> Vec<u8> {
+    let smooth = |p: usize, ch: usize| {
+        let (y, x) = ((p / 16) as f32, (p % 16) as f32);
+        (12.0 + 6.0 * (x / 4.0 + ch as f32).sin() * (y / 5.0).cos()).round() as u8
+    };
+    raw_latent(24, 16, 16, &[0.25], &[12; 24], smooth)
+}
+
 fn insight() -> InsightPacket {
-    let q8: Vec<u8> = (0..6272u32).map(|i| (i % 251) as u8).collect();
+    let q8 = tiny_latent();
     InsightPacket {
         uav: "uav-1".into(),
         frame_id: 7,
@@ -31,7 +56,7 @@ fn insight() -> InsightPacket {
         prompt: "highlight the people".into(),
         tier: "high_accuracy".into(),
         split_block: 1,
-        latent_q8_zstd: InsightPacket::compress_latent(&q8).unwrap(),
+        latent_coded: InsightPacket::compress_latent(&q8).unwrap(),
         features: features(),
         preview_jpeg: Some(vec![0xff; 100]),
         edge_ms: 3.5,
@@ -128,9 +153,84 @@ fn features_and_latents_survive() {
     let constant = Q8Rows::encode(&[2, 3], &[1.5; 6]).unwrap();
     assert_eq!(constant.decode().unwrap(), vec![1.5; 6]);
     let p = insight();
-    let q8 = p.latent_bytes().unwrap();
-    assert_eq!(q8.len(), 6272);
-    assert_eq!(q8[300], (300 % 251) as u8);
+    assert_eq!(p.latent_bytes().unwrap(), tiny_latent());
+}
+
+#[test]
+fn the_latent_coder_gives_back_every_byte() {
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        rng
+    };
+    // Smooth planes like a bottleneck's, noise, one code everywhere, the extremes of the alphabet,
+    // per-channel and shared scales, a single position and a single channel.
+    let mut cases = vec![
+        tiny_latent(),
+        raw_latent(24, 16, 16, &[0.25], &[0; 24], |_, _| 0),
+        raw_latent(3, 1, 1, &[1.0, 2.0, 3.0], &[0, 1, 255], |_, ch| [7, 0, 255][ch]),
+        raw_latent(1, 5, 9, &[0.5], &[2], |p, _| (p % 3) as u8),
+        raw_latent(5, 16, 16, &[0.1, 0.2], &[31, 30, 29, 28, 27], |p, ch| (31 + (p / 16 + p % 16) % 7 - ch) as u8),
+    ];
+    for _ in 0..40 {
+        let (c, h, w) = (1 + next() as usize % 12, 1 + next() as usize % 20, 1 + next() as usize % 20);
+        let levels = 2 + next() as usize % 255;
+        let zero_points: Vec<u8> = (0..c).map(|_| (next() as usize % levels) as u8).collect();
+        let noise: Vec<u8> = (0..c * h * w).map(|_| (next() as usize % levels) as u8).collect();
+        cases.push(raw_latent(c, h, w, &[0.3, 0.7], &zero_points, |p, ch| noise[p * c + ch]));
+    }
+    for raw in &cases {
+        let coded = InsightPacket::compress_latent(raw).unwrap();
+        let p = InsightPacket { latent_coded: coded, ..insight() };
+        assert_eq!(&p.latent_bytes().unwrap(), raw);
+    }
+    // A smooth latent takes a fraction of its raw bytes; noise over 256 codes about all of them.
+    let smooth = InsightPacket::compress_latent(&cases[0]).unwrap().len();
+    assert!(smooth * 4 < cases[0].len(), "{smooth} B of {}", cases[0].len());
+}
+
+#[test]
+fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
+    let raw = tiny_latent();
+    let coded = InsightPacket::compress_latent(&raw).unwrap();
+    let latent = |bytes: Vec<u8>| InsightPacket { latent_coded: bytes, ..insight() }.latent_bytes();
+    for n in 0..coded.len() {
+        assert!(latent(coded[..n].to_vec()).is_err(), "prefix {n} decoded");
+    }
+    // The last word's low bits can be slack in the range coder: flipped, they may give back the
+    // same latent, which is right too. Anything else is refused.
+    let mut refused = 0;
+    for i in 0..coded.len() {
+        for bit in [0x01u8, 0x80] {
+            let mut flipped = coded.clone();
+            flipped[i] ^= bit;
+            match latent(flipped) {
+                Err(_) => refused += 1,
+                Ok(back) => assert_eq!(back, raw, "byte {i} flipped by {bit:#x} decoded to another latent"),
+            }
+        }
+    }
+    assert!(refused >= 2 * (coded.len() - 4), "{refused} of {} flips refused", 2 * coded.len());
+    for tail in [&[0u8; 4][..], &[0xab; 4], &[1, 2, 3], &[0xff; 64]] {
+        let mut longer = coded.clone();
+        longer.extend_from_slice(tail);
+        if let Ok(back) = latent(longer) {
+            assert_eq!(back, raw, "{tail:?} appended decoded to another latent");
+        }
+    }
+    // Only the raw layout is coded: version 3's zstd frames and channel-major bytes are not it.
+    assert!(matches!(InsightPacket::compress_latent(&zstd::bulk::compress(&raw, 3).unwrap()), Err(Error::Shape(_))));
+    let mut channel_major = raw.clone();
+    channel_major[..2].copy_from_slice(b"Q8");
+    assert!(InsightPacket::compress_latent(&channel_major).is_err());
+    assert!(InsightPacket::compress_latent(&raw[..raw.len() - 1]).is_err());
+    assert!(InsightPacket::compress_latent(&raw_latent(0, 16, 16, &[1.0], &[], |_, _| 0)).is_err());
+    // A header that claims more than the cap is refused before any work.
+    let mut huge = coded.clone();
+    huge[2..8].copy_from_slice(&[0xff; 6]);
+    assert!(matches!(latent(huge), Err(Error::TooLarge { .. })));
 }
 
 #[test]
@@ -152,12 +252,13 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
             .collect();
         let _ = decode(&bytes); // must not panic
     }
-    // Every earlier version is refused by number: version 2's latent bytes were channel-major.
-    assert_eq!(VERSION, 3);
-    for old in [1u8, 2] {
+    // Every earlier version is refused by number: version 2's latent bytes were channel-major,
+    // version 3's zstd-compressed.
+    assert_eq!(VERSION, 4);
+    for old in [1u8, 2, 3] {
         let mut earlier = good.clone();
         earlier[0] = old;
-        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 3 }) if got == old as u16));
+        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 4 }) if got == old as u16));
     }
     assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
 }
@@ -167,7 +268,7 @@ fn a_zstd_bomb_is_refused_without_allocating_it() {
     let huge = vec![0u8; 64 << 20]; // compresses to a few KB
     let frame = zstd::bulk::compress(&huge, 19).unwrap();
     assert!(frame.len() < 1 << 20);
-    let p = InsightPacket { latent_q8_zstd: frame.clone(), ..insight() };
+    let p = InsightPacket { latent_coded: frame.clone(), ..insight() };
     let bytes = encode(&Message::Insight(p)).unwrap();
     let Message::Insight(p) = decode(&bytes).unwrap() else { panic!() };
     assert!(matches!(p.latent_bytes(), Err(Error::Compression(_))));

@@ -11,7 +11,7 @@ use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
 fn main() -> anyhow::Result<()> {
     let scenes: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(50);
-    let levels = [3, 9, avery_protocol::LATENT_ZSTD_LEVEL, 15, 19];
+    let levels = [3, 9, 12, 15, 19];
     let cfg = ModelConfig::avery_tiny();
     let model = AveryModel::load(&cfg, &["model/weights/avery-tiny.safetensors".into()], &Device::Cpu)?;
     let s = cfg.image.img_size as u32;
