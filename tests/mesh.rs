@@ -283,7 +283,11 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
     let encode = |p: &InsightPacket| avery_protocol::encode(&Message::Insight(p.clone())).unwrap();
     let good_bytes = encode(&good);
 
-    let bomb = InsightPacket { latent_coded: zstd::bulk::compress(&vec![0u8; 64 << 20], 19).unwrap(), frame_id: 2, ..good.clone() };
+    // A coded latent whose header claims 65535^3 codes, and version 3's zstd frame of a huge one.
+    let mut huge = good.latent_coded.clone();
+    huge[2..8].copy_from_slice(&[0xff; 6]);
+    let bomb = InsightPacket { latent_coded: huge, frame_id: 2, ..good.clone() };
+    let zstd_bomb = InsightPacket { latent_coded: zstd::bulk::compress(&vec![0u8; 64 << 20], 19).unwrap(), frame_id: 6, ..good.clone() };
     let mut wrong_features = good.clone();
     wrong_features.features.tokens = avery_protocol::Q8Rows::encode(&[3, 64], &[0.0; 192]).unwrap();
     wrong_features.frame_id = 3;
@@ -306,6 +310,7 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
         good_bytes[..good_bytes.len() / 2].to_vec(),
         vec![],
         encode(&bomb),
+        encode(&zstd_bomb),
         encode(&wrong_features),
         encode(&wrong_tier),
         encode(&wrong_latent),

@@ -99,7 +99,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     }
     let out = args.out.as_ref().context("this is an Insight request (a mask): pass --out FILE.png")?;
     let latent = model.insight_head(&frame, &args.tier)?;
-    // What the Insight packet carries: the Q8 layout, zstd-compressed.
+    // What the Insight packet carries: the `QP` layout, range-coded.
     let wire_bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())?.len();
     let embedding = model.insight_tail(&latent, &args.tier)?;
     let (mask, reply) = model.segment(&args.prompt, &context, &embedding)?;

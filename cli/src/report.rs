@@ -85,11 +85,11 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
     }
 
-    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes\n");
+    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou\n");
     for r in &rows {
         writeln!(
             csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1}",
+            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4}",
             r.tier,
             r.ratio,
             r.budget_bytes,
@@ -104,7 +104,8 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
             r.jpeg_side_mean,
             r.margin_points,
             r.margin_percent,
-            r.latent_q8_bytes
+            r.latent_q8_bytes,
+            r.raw_jpeg_own_features.avg_iou
         )?;
     }
     write(&out.join("equal-bytes.csv"), &csv)?;
@@ -127,7 +128,7 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     } else {
         for r in &rows {
             println!(
-                "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points ({:+.1}%)",
+                "{:<16} {:>6.0} B: bottleneck Average IoU {:.4}, raw JPEG (q{:.0}, {:.0} px, {:.0} B) {:.4}: {:+.2} points ({:+.1}%); with Context features from the JPEG too {:.4}",
                 r.tier,
                 r.budget_bytes,
                 r.bottleneck.avg_iou,
@@ -136,7 +137,8 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
                 r.jpeg_bytes_mean,
                 r.raw_jpeg.avg_iou,
                 r.margin_points,
-                r.margin_percent
+                r.margin_percent,
+                r.raw_jpeg_own_features.avg_iou
             );
         }
         for r in &sweep {
@@ -196,7 +198,7 @@ fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow:
     chart
         .draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.52, 0.0), (i as f64 + 0.85, r.raw_jpeg.avg_iou)], grey.filled())))
         .map_err(plot_err)?
-        .label("raw JPEG, unsplit model")
+        .label("raw JPEG, unsplit image encoder")
         .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], grey.filled()));
     chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(plot_err)?;
     root.present().map_err(plot_err)?;

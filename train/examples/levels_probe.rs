@@ -1,6 +1,6 @@
 //! How many quantization levels does each tier need? On the shipped weights, quantizes every
 //! tier's latent to L levels per channel (min-max, as the drone does), sends it as the protocol
-//! would (Q8 layout, zstd) and scores the masks; then the raw frame as a JPEG in the same bytes
+//! would (the `QP` layout, coded by the protocol; zstd before version 4) and scores the masks; then the raw frame as a JPEG in the same bytes
 //! through the unsplit model. Inference only: whatever levels the bottlenecks were trained with.
 //!
 //! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...]`

@@ -1,7 +1,7 @@
 //! What does one quantization step for all channels give? On the shipped weights (whatever
 //! quantizer their bottlenecks were trained with), val scenes `0..N`: each tier's latent
 //! quantized at each of `L,L,...` levels per channel and with a shared step (the widest channel
-//! at `L` levels), sent as the protocol would (Q8 layout, zstd) and scored; with each channel's
+//! at `L` levels), sent as the protocol would (the `QP` layout, coded by the protocol; zstd before version 4) and scored; with each channel's
 //! mean step when quantized per channel, widest first.
 //! Inference only; `WEIGHTS` (default: the shipped ones) may be a training checkpoint.
 //!

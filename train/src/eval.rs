@@ -41,7 +41,7 @@ pub struct TierScores {
     /// How the channels' steps were chosen.
     #[serde(default)]
     pub step: QuantStep,
-    /// Mean bytes of the quantized latent as the packet carries it (Q8 layout, zstd).
+    /// Mean bytes of the quantized latent as the packet carries it (the `QP` layout range-coded).
     pub latent_bytes_mean: f64,
     /// Largest.
     pub latent_bytes_max: usize,

@@ -19,15 +19,21 @@ pub struct EqualBytesRow {
     pub tier: String,
     /// Its compression ratio.
     pub ratio: f64,
-    /// Budget: the tier's mean latent bytes on the wire (Q8, zstd-compressed, as sent).
+    /// Budget: the tier's mean latent bytes on the wire (the `QP` layout range-coded, as sent).
     pub budget_bytes: f64,
-    /// The tier's mean Q8 bytes before zstd.
+    /// The tier's mean raw `QP` bytes before the range coder.
     pub latent_q8_bytes: f64,
     /// The tier's own masks.
     pub bottleneck: SegScores,
     /// The frame as a JPEG within the budget (of the sides and qualities that fit, the best PSNR;
-    /// see [`jpeg_within`]), decoded on the server and run through the unsplit model.
+    /// see [`jpeg_within`]), decoded on the server and run through the whole image encoder, with
+    /// the packet's Context features as the tier has them: only the image encoder's input differs
+    /// between the two, as in the paper's comparison of split@1 against raw image compression.
     pub raw_jpeg: SegScores,
+    /// The same JPEG with the Context features computed from it too (the server has nothing but
+    /// the JPEG): also the reasoner sees the degraded frame. Reports before this field compared
+    /// against this, which favours the tiers (their packet carries the features besides).
+    pub raw_jpeg_own_features: SegScores,
     /// Mean JPEG bytes actually used.
     pub jpeg_bytes_mean: f64,
     /// Mean JPEG quality used.
@@ -124,6 +130,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
     struct Acc {
         tier: SegmentationMeter,
         jpeg: SegmentationMeter,
+        jpeg_own: SegmentationMeter,
         latent_bytes: f64,
         q8_bytes: f64,
         jpeg_bytes: f64,
@@ -137,6 +144,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         .map(|_| Acc {
             tier: SegmentationMeter::new(),
             jpeg: SegmentationMeter::new(),
+            jpeg_own: SegmentationMeter::new(),
             latent_bytes: 0.0,
             q8_bytes: 0.0,
             jpeg_bytes: 0.0,
@@ -160,7 +168,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
             let bottleneck = model.bottleneck(&t.name)?;
             let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
-            // The budget is what the protocol sends: the Q8 bytes, zstd-compressed (JPEG is
+            // The budget is what the protocol sends: the `QP` bytes range-coded (JPEG is
             // entropy-coded too).
             let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| err(e.to_string()))?.len();
             a.q8_bytes += latent.wire_len() as f64;
@@ -168,15 +176,18 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             for (r, m) in requests.iter().zip(frame_masks(model, &embedding, &out.seg_embedding)?) {
                 a.tier.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
-            // The raw frame in the same bytes; the server has only the JPEG, so both encoders
-            // (Insight and Context) see the decoded frame.
+            // The raw frame in the same bytes through the whole image encoder, with the packet's
+            // Context features (the tier's); then with the features computed from the JPEG too.
             let (frame, jpeg_bytes, quality, side) = jpeg_within(&scene.image, bytes).ok_or_else(|| err(format!("no JPEG fits in {bytes} bytes")))?;
-            let jctx = model.context_features(&frame)?;
-            let jout = model.reason(&prompts, &repeat_features(&jctx, prompts.len())?)?;
             let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
             let jemb = model.image_encoder().tail(&jact, k)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &jout.seg_embedding)?) {
+            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &out.seg_embedding)?) {
                 a.jpeg.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            }
+            let jctx = model.context_features(&frame)?;
+            let jout = model.reason(&prompts, &repeat_features(&jctx, prompts.len())?)?;
+            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &jout.seg_embedding)?) {
+                a.jpeg_own.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
             a.latent_bytes += bytes as f64;
             a.jpeg_bytes += jpeg_bytes as f64;
@@ -201,6 +212,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 margin_percent: if j.avg_iou > 0.0 { (b.avg_iou / j.avg_iou - 1.0) * 100.0 } else { f64::NAN },
                 bottleneck: b,
                 raw_jpeg: j,
+                raw_jpeg_own_features: (&a.jpeg_own).into(),
                 jpeg_bytes_mean: a.jpeg_bytes / n,
                 jpeg_quality_mean: a.quality / n,
                 jpeg_side_mean: a.side / n,
