@@ -8,7 +8,9 @@
 //! histograms of train scenes `0..N`. Schemes: what is coded (the code, its residual from the left
 //! neighbour or from LOCO-I's median predictor), then the contexts (`ch` one model per channel,
 //! `shared` one for all, `band` one per quarter of the channels, `act` five activity buckets,
-//! `act7` seven, `dist` the prediction's distance from the zero point).
+//! `act7` seven, `dist` the prediction's distance from the zero point, `prev` the residual's
+//! size at the same position in the channel before, `prev2` that summed with its left and upper
+//! neighbours').
 //!
 //! `ALPHA=0.2 cargo run --release -p avery-train --example latent_entropy_probe -- [SCENES]`
 use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
@@ -16,8 +18,19 @@ use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
 static ALPHA: std::sync::LazyLock<f64> = std::sync::LazyLock::new(|| std::env::var("ALPHA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5));
-const SCHEMES: [&str; 9] =
-    ["code/ch", "left/ch", "med/ch", "med/ch+act", "med/shared+act", "med/band+act", "med/shared+act7", "med/shared+act+dist", "med/shared+act7+dist"];
+const SCHEMES: [&str; 11] = [
+    "code/ch",
+    "left/ch",
+    "med/ch",
+    "med/ch+act",
+    "med/shared+act",
+    "med/band+act",
+    "med/shared+act7",
+    "med/shared+act+dist",
+    "med/shared+act7+dist",
+    "med/shared+act+prev",
+    "med/shared+act+prev2",
+];
 
 fn main() -> anyhow::Result<()> {
     let scenes: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(100);
@@ -147,7 +160,10 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
     let (h, w) = (q.height, q.width);
     let plane = h * w;
     let mut bits = 0.0;
+    // Each position's residual magnitude in the channel before (folded mod levels), 0 before the first.
+    let mut previous = vec![0usize; plane];
     for ch in 0..q.channels {
+        let mut current = vec![0usize; plane];
         let codes = &q.codes[ch * plane..(ch + 1) * plane];
         let zp = q.zero_points[ch] as i32;
         let at = |y: isize, x: isize| -> i32 {
@@ -192,6 +208,16 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
                     _ => 3,
                 };
                 let residual = |p: i32| (v - p).rem_euclid(levels as i32) as usize;
+                let r = residual(med);
+                let p = y as usize * w + x as usize;
+                current[p] = r.min(levels - r);
+                let prev = previous[p].min(3);
+                let prev2 = match previous[p] + if x > 0 { previous[p - 1] } else { 0 } + if y > 0 { previous[p - w] } else { 0 } {
+                    0 => 0,
+                    1..=2 => 1,
+                    3..=5 => 2,
+                    _ => 3,
+                };
                 let band = (ch * 4 / q.channels).min(3);
                 bits += match scheme {
                     0 => model.code((ch, 0), v as usize),
@@ -202,10 +228,13 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
                     5 => model.code((band, act), residual(med)),
                     6 => model.code((0, act7), residual(med)),
                     7 => model.code((dist, act), residual(med)),
-                    _ => model.code((dist, act7), residual(med)),
+                    8 => model.code((dist, act7), residual(med)),
+                    9 => model.code((prev, act), residual(med)),
+                    _ => model.code((prev2, act), residual(med)),
                 };
             }
         }
+        previous = current;
     }
     bits
 }
