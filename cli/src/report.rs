@@ -85,11 +85,11 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
     }
 
-    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou\n");
+    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou,jpeg_over_budget_frames\n");
     for r in &rows {
         writeln!(
             csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4}",
+            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4},{}",
             r.tier,
             r.ratio,
             r.budget_bytes,
@@ -105,7 +105,8 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
             r.margin_points,
             r.margin_percent,
             r.latent_q8_bytes,
-            r.raw_jpeg_own_features.avg_iou
+            r.raw_jpeg_own_features.avg_iou,
+            r.jpeg_over_budget_frames
         )?;
     }
     write(&out.join("equal-bytes.csv"), &csv)?;
@@ -140,6 +141,9 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
                 r.margin_percent,
                 r.raw_jpeg_own_features.avg_iou
             );
+            if r.jpeg_over_budget_frames > 0 {
+                println!("{:<16} no JPEG fit {} frames' budgets: the baseline had its smallest JPEG there, over the budget", "", r.jpeg_over_budget_frames);
+            }
         }
         for r in &sweep {
             println!(

@@ -32,7 +32,9 @@ pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, Tie
 pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
-pub use report::{edge_cost, equal_bytes_baseline, frame_masks, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, SplitRow};
+pub use report::{
+    edge_cost, equal_bytes_baseline, frame_masks, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, SplitRow,
+};
 
 /// Errors of training.
 #[derive(Debug, thiserror::Error)]

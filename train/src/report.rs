@@ -40,6 +40,8 @@ pub struct EqualBytesRow {
     pub jpeg_quality_mean: f64,
     /// Mean side of the JPEG (px) before upscaling back.
     pub jpeg_side_mean: f64,
+    /// Frames where no JPEG fit the budget, so the baseline had [`jpeg_smallest`]'s, over it.
+    pub jpeg_over_budget_frames: usize,
     /// `bottleneck.avg_iou - raw_jpeg.avg_iou`, in points of Average IoU.
     pub margin_points: f64,
     /// `bottleneck.avg_iou / raw_jpeg.avg_iou - 1`, in percent (how the paper states its +11.2%).
@@ -65,27 +67,13 @@ pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
 /// choice that never looks at the model). Returns the decoded frame at full size, its bytes,
 /// quality and side; `None` when nothing fits.
 pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, u8, u32)> {
-    let (w, h) = frame.dimensions();
-    let full = w.max(h);
     let mut best: Option<(f64, (RgbImage, usize, u8, u32))> = None;
-    for side in JPEG_SIDES.iter().map(|&s| s.min(full)).filter(|&s| s >= 8) {
-        if best.as_ref().is_some_and(|(_, b)| b.3 == side) {
-            continue;
-        }
-        let small = if side == full {
-            frame.clone()
-        } else {
-            image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle)
-        };
-        for quality in (5..=95u8).rev().step_by(5) {
-            let mut out = Vec::new();
-            let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality);
-            if small.write_with_encoder(enc).is_err() {
-                return None;
-            }
+    for side in jpeg_sides(frame) {
+        let small = downscaled(frame, side);
+        for quality in JPEG_QUALITIES {
+            let out = encode_jpeg(&small, quality)?;
             if out.len() <= budget {
-                let decoded = image::load_from_memory(&out).ok()?.to_rgb8();
-                let back = image::imageops::resize(&decoded, w, h, image::imageops::FilterType::Triangle);
+                let back = decoded_at_full_size(&out, frame)?;
                 let score = psnr(frame, &back);
                 if best.as_ref().is_none_or(|(b, _)| score > *b) {
                     best = Some((score, (back, out.len(), quality, side)));
@@ -95,6 +83,48 @@ pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, 
         }
     }
     best.map(|(_, b)| b)
+}
+
+/// The fewest bytes the baseline's JPEGs come to: the smallest side at the lowest quality. Where
+/// no JPEG fits a tier's budget (a JPEG's headers alone take several hundred bytes), the
+/// baseline gets this one, over the budget: the comparison then favours the JPEG.
+pub fn jpeg_smallest(frame: &RgbImage) -> Option<(RgbImage, usize, u8, u32)> {
+    let side = *jpeg_sides(frame).last()?;
+    let quality = *JPEG_QUALITIES.last()?;
+    let out = encode_jpeg(&downscaled(frame, side), quality)?;
+    Some((decoded_at_full_size(&out, frame)?, out.len(), quality, side))
+}
+
+/// Qualities the baseline tries, best first.
+const JPEG_QUALITIES: [u8; 19] = [95, 90, 85, 80, 75, 70, 65, 60, 55, 50, 45, 40, 35, 30, 25, 20, 15, 10, 5];
+
+fn jpeg_sides(frame: &RgbImage) -> Vec<u32> {
+    let full = frame.width().max(frame.height());
+    let mut sides: Vec<u32> = JPEG_SIDES.iter().map(|&s| s.min(full)).filter(|&s| s >= 8).collect();
+    sides.dedup();
+    sides
+}
+
+fn downscaled(frame: &RgbImage, side: u32) -> RgbImage {
+    let (w, h) = frame.dimensions();
+    let full = w.max(h);
+    if side == full {
+        frame.clone()
+    } else {
+        image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle)
+    }
+}
+
+fn encode_jpeg(small: &RgbImage, quality: u8) -> Option<Vec<u8>> {
+    let mut out = Vec::new();
+    small.write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)).ok()?;
+    Some(out)
+}
+
+/// What the server sees: the JPEG decoded and scaled back to the frame's size.
+fn decoded_at_full_size(jpeg: &[u8], frame: &RgbImage) -> Option<RgbImage> {
+    let decoded = image::load_from_memory(jpeg).ok()?.to_rgb8();
+    Some(image::imageops::resize(&decoded, frame.width(), frame.height(), image::imageops::FilterType::Triangle))
 }
 
 /// One frame's features repeated for `n` prompts (a batch of `n`).
@@ -136,6 +166,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         jpeg_bytes: f64,
         quality: f64,
         side: f64,
+        over_budget: usize,
         n: f64,
     }
     let mut acc: Vec<Acc> = cfg
@@ -150,6 +181,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             jpeg_bytes: 0.0,
             quality: 0.0,
             side: 0.0,
+            over_budget: 0,
             n: 0.0,
         })
         .collect();
@@ -178,7 +210,11 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             }
             // The raw frame in the same bytes through the whole image encoder, with the packet's
             // Context features (the tier's); then with the features computed from the JPEG too.
-            let (frame, jpeg_bytes, quality, side) = jpeg_within(&scene.image, bytes).ok_or_else(|| err(format!("no JPEG fits in {bytes} bytes")))?;
+            let fitted = jpeg_within(&scene.image, bytes).or_else(|| {
+                a.over_budget += 1;
+                jpeg_smallest(&scene.image)
+            });
+            let (frame, jpeg_bytes, quality, side) = fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
             let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
             let jemb = model.image_encoder().tail(&jact, k)?;
             for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &out.seg_embedding)?) {
@@ -216,6 +252,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 jpeg_bytes_mean: a.jpeg_bytes / n,
                 jpeg_quality_mean: a.quality / n,
                 jpeg_side_mean: a.side / n,
+                jpeg_over_budget_frames: a.over_budget,
             }
         })
         .collect())
@@ -403,5 +440,8 @@ mod tests {
         assert_eq!(sides[0], 128, "a generous budget keeps the full frame");
         assert!(sides.last() < Some(&128), "a tight budget downscales: {sides:?}");
         assert!(jpeg_within(&frame, 10).is_none(), "nothing fits in 10 bytes");
+        let (img, bytes, quality, side) = jpeg_smallest(&frame).expect("the smallest JPEG");
+        assert_eq!((img.dimensions(), quality, side), ((128, 128), 5, 16));
+        assert!(jpeg_within(&frame, bytes - 1).is_none() && jpeg_within(&frame, bytes).is_some(), "{bytes} B is the fewest any JPEG takes");
     }
 }
