@@ -108,8 +108,10 @@ pub fn latent_from_packet(model: &AveryModel, p: &InsightPacket) -> Result<Quant
     if p.split_block as usize != model.config().split_block {
         return Err(Error::Mismatch(format!("split at block {}, model splits at {}", p.split_block, model.config().split_block)));
     }
-    let latent = QuantizedLatent::from_bytes(&p.latent_bytes()?)?;
     let (g, _, _) = model.image_encoder().activation_shape();
+    // A header claiming more than the tier's latent is refused before it is decoded.
+    let c = bottleneck.channels();
+    let latent = QuantizedLatent::from_bytes(&p.latent_bytes_within(avery_model::HEADER_BYTES + avery_model::PER_CHANNEL_BYTES * c + c * g * g)?)?;
     if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
         return Err(Error::Mismatch(format!(
             "latent {}x{}x{} for tier {}, expected {}x{g}x{g}",

@@ -164,7 +164,13 @@ impl InsightPacket {
     /// The latent's raw `QP` bytes (`avery_model::QuantizedLatent::to_bytes`), decoded with the
     /// size cap checked against the header before any work.
     pub fn latent_bytes(&self) -> Result<Vec<u8>, Error> {
-        crate::latent::decode(&self.latent_coded, crate::MAX_LATENT_BYTES)
+        self.latent_bytes_within(crate::MAX_LATENT_BYTES)
+    }
+
+    /// [`Self::latent_bytes`], refusing before any work a latent whose raw bytes would pass
+    /// `limit` (a worker knows its tier's size, so a forged header costs it nothing).
+    pub fn latent_bytes_within(&self, limit: usize) -> Result<Vec<u8>, Error> {
+        crate::latent::decode(&self.latent_coded, limit.min(crate::MAX_LATENT_BYTES))
     }
 
     /// Codes raw `QP` bytes for [`Self::latent_coded`]; anything else is refused.

@@ -231,6 +231,10 @@ fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
     let mut huge = coded.clone();
     huge[2..8].copy_from_slice(&[0xff; 6]);
     assert!(matches!(latent(huge), Err(Error::TooLarge { .. })));
+    // And one that claims more than the reader's own bound (a worker's tier size).
+    let p = InsightPacket { latent_coded: coded.clone(), ..insight() };
+    assert!(matches!(p.latent_bytes_within(raw.len() - 1), Err(Error::TooLarge { limit, .. }) if limit == raw.len() - 1));
+    assert_eq!(p.latent_bytes_within(raw.len()).unwrap(), raw);
 }
 
 #[test]
