@@ -138,7 +138,7 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
     let checksum = u32::from_le_bytes([coded[11], coded[12], coded[13], coded[14]]);
     let scale_count = if shared { 1 } else { c };
     let body = 15 + 4 * scale_count + c;
-    if coded.len() < body || (coded.len() - body) % 4 != 0 {
+    if coded.len() < body || !(coded.len() - body).is_multiple_of(4) {
         return Err(bad(format!("{} bytes after a {c}-channel header", coded.len())));
     }
     let scales: Vec<&[u8]> = coded[15..15 + 4 * scale_count].chunks_exact(4).collect();
@@ -162,9 +162,8 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
 
     let mut coder = DefaultRangeDecoder::from_compressed(words).map_err(|e| bad(format!("{e:?}")))?;
     let mut models = Models::new(alphabet);
-    for ch in 0..c {
-        let zp = zero_points[ch] as i32;
-        decode_channel(h, w, zp, &mut raw[start..], c, ch, alphabet, |bucket| {
+    for (ch, &zp) in zero_points.iter().enumerate() {
+        decode_channel(h, w, zp as i32, &mut raw[start..], c, ch, alphabet, |bucket| {
             let symbol = coder.decode_symbol(&models.0[bucket]).map_err(|e| bad(format!("{e:?}")))?;
             models.0[bucket].learn(symbol);
             Ok(symbol)
