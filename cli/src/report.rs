@@ -85,11 +85,11 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
     }
 
-    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou,jpeg_over_budget_frames\n");
+    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou,jpeg_over_budget_frames,jpeg_scan_only_avg_iou,jpeg_scan_bytes_mean,jpeg_scan_side_mean,margin_scan_only_points,margin_scan_only_percent\n");
     for r in &rows {
         writeln!(
             csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4},{}",
+            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4},{},{:.4},{:.1},{:.1},{:.2},{:.1}",
             r.tier,
             r.ratio,
             r.budget_bytes,
@@ -106,7 +106,12 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
             r.margin_percent,
             r.latent_q8_bytes,
             r.raw_jpeg_own_features.avg_iou,
-            r.jpeg_over_budget_frames
+            r.jpeg_over_budget_frames,
+            r.raw_jpeg_scan_only.avg_iou,
+            r.jpeg_scan_bytes_mean,
+            r.jpeg_scan_side_mean,
+            r.margin_scan_only_points,
+            r.margin_scan_only_percent
         )?;
     }
     write(&out.join("equal-bytes.csv"), &csv)?;
@@ -140,6 +145,10 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
                 r.margin_points,
                 r.margin_percent,
                 r.raw_jpeg_own_features.avg_iou
+            );
+            println!(
+                "{:<16} against a JPEG whose scan alone fits ({:.0} px, {:.0} B counted; headers agreed out of band) {:.4}: {:+.2} points ({:+.1}%)",
+                "", r.jpeg_scan_side_mean, r.jpeg_scan_bytes_mean, r.raw_jpeg_scan_only.avg_iou, r.margin_scan_only_points, r.margin_scan_only_percent
             );
             if r.jpeg_over_budget_frames > 0 {
                 println!("{:<16} no JPEG fit {} frames' budgets: the baseline had its smallest JPEG there, over the budget", "", r.jpeg_over_budget_frames);

@@ -6,7 +6,7 @@
 //! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...]`
 use avery_model::metrics::SegmentationMeter;
 use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
-use avery_train::{frame_masks as masks, jpeg_within, repeat_features as repeat, SegScores};
+use avery_train::{frame_masks as masks, jpeg_within, repeat_features as repeat, JpegCount, SegScores};
 use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
@@ -50,7 +50,7 @@ fn main() -> anyhow::Result<()> {
             for (r, m) in requests.iter().zip(masks(&model, &embedding, &out.seg_embedding)?) {
                 row.2.push(&m, &r.target, Some(&r.ignore))?;
             }
-            let Some((frame, jb, _, _)) = jpeg_within(&scene.image, bytes) else {
+            let Some((frame, jb, _, _)) = jpeg_within(&scene.image, bytes, JpegCount::File) else {
                 // Nothing fits: the raw baseline sends no frame at all.
                 for r in &requests {
                     row.3.push(&vec![0u8; r.target.len()], &r.target, Some(&r.ignore))?;

@@ -33,7 +33,8 @@ pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
 pub use report::{
-    edge_cost, equal_bytes_baseline, frame_masks, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, SplitRow,
+    edge_cost, equal_bytes_baseline, frame_masks, jpeg_counted_bytes, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow,
+    JpegCount, SplitRow,
 };
 
 /// Errors of training.

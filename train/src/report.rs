@@ -42,6 +42,17 @@ pub struct EqualBytesRow {
     pub jpeg_side_mean: f64,
     /// Frames where no JPEG fit the budget, so the baseline had [`jpeg_smallest`]'s, over it.
     pub jpeg_over_budget_frames: usize,
+    /// The stronger baseline: a JPEG whose scan alone fits the budget ([`JpegCount::Scan`]), with
+    /// the packet's Context features, as [`Self::raw_jpeg`].
+    pub raw_jpeg_scan_only: SegScores,
+    /// Mean counted bytes (scan + 5) of those JPEGs.
+    pub jpeg_scan_bytes_mean: f64,
+    /// Mean side (px) of those JPEGs.
+    pub jpeg_scan_side_mean: f64,
+    /// `bottleneck.avg_iou - raw_jpeg_scan_only.avg_iou`, in points.
+    pub margin_scan_only_points: f64,
+    /// `bottleneck.avg_iou / raw_jpeg_scan_only.avg_iou - 1`, in percent.
+    pub margin_scan_only_percent: f64,
     /// `bottleneck.avg_iou - raw_jpeg.avg_iou`, in points of Average IoU.
     pub margin_points: f64,
     /// `bottleneck.avg_iou / raw_jpeg.avg_iou - 1`, in percent (how the paper states its +11.2%).
@@ -61,22 +72,56 @@ pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
     10.0 * (255.0f64 * 255.0 / (se / n)).log10()
 }
 
-/// The raw-image baseline's best JPEG of `frame` within `budget` bytes: for every side in
-/// [`JPEG_SIDES`] (up to the frame's own) the highest quality that fits, and of those the one
-/// whose decoded frame, scaled back to full size, has the highest PSNR (a rate-distortion
-/// choice that never looks at the model). Returns the decoded frame at full size, its bytes,
-/// quality and side; `None` when nothing fits.
-pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, u8, u32)> {
+/// Which of a JPEG's bytes count against a budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JpegCount {
+    /// The whole file, headers and tables included.
+    File,
+    /// Only the entropy-coded scan, plus 5 bytes for the side and the quality: the headers and
+    /// tables agreed out of band, as JPEG's abbreviated format allows. The stronger baseline at a
+    /// few hundred bytes, where a file is mostly headers.
+    Scan,
+}
+
+/// The bytes of `jpeg` that `count` counts; `None` if it is not a baseline JPEG with one scan.
+pub fn jpeg_counted_bytes(jpeg: &[u8], count: JpegCount) -> Option<usize> {
+    if count == JpegCount::File {
+        return Some(jpeg.len());
+    }
+    // Markers after SOI: each `FF xx` with a big-endian length, up to SOS (`FF DA`), whose
+    // header is followed by the scan and then EOI (`FF D9`).
+    let mut at = 2;
+    while at + 4 <= jpeg.len() {
+        if jpeg[at] != 0xff {
+            return None;
+        }
+        let length = u16::from_be_bytes([jpeg[at + 2], jpeg[at + 3]]) as usize;
+        if jpeg[at + 1] == 0xda {
+            let scan = jpeg.len().checked_sub(at + 2 + length + 2)?;
+            return Some(scan + 5);
+        }
+        at += 2 + length;
+    }
+    None
+}
+
+/// The raw-image baseline's best JPEG of `frame` within `budget` bytes (as `count` counts them):
+/// for every side in [`JPEG_SIDES`] (up to the frame's own) the highest quality that fits, and of
+/// those the one whose decoded frame, scaled back to full size, has the highest PSNR (a
+/// rate-distortion choice that never looks at the model). Returns the decoded frame at full size,
+/// its counted bytes, quality and side; `None` when nothing fits.
+pub fn jpeg_within(frame: &RgbImage, budget: usize, count: JpegCount) -> Option<(RgbImage, usize, u8, u32)> {
     let mut best: Option<(f64, (RgbImage, usize, u8, u32))> = None;
     for side in jpeg_sides(frame) {
         let small = downscaled(frame, side);
         for quality in JPEG_QUALITIES {
             let out = encode_jpeg(&small, quality)?;
-            if out.len() <= budget {
+            let bytes = jpeg_counted_bytes(&out, count)?;
+            if bytes <= budget {
                 let back = decoded_at_full_size(&out, frame)?;
                 let score = psnr(frame, &back);
                 if best.as_ref().is_none_or(|(b, _)| score > *b) {
-                    best = Some((score, (back, out.len(), quality, side)));
+                    best = Some((score, (back, bytes, quality, side)));
                 }
                 break;
             }
@@ -86,13 +131,13 @@ pub fn jpeg_within(frame: &RgbImage, budget: usize) -> Option<(RgbImage, usize, 
 }
 
 /// The fewest bytes the baseline's JPEGs come to: the smallest side at the lowest quality. Where
-/// no JPEG fits a tier's budget (a JPEG's headers alone take several hundred bytes), the
+/// no JPEG fits a tier's budget (a JPEG file's headers alone take several hundred bytes), the
 /// baseline gets this one, over the budget: the comparison then favours the JPEG.
-pub fn jpeg_smallest(frame: &RgbImage) -> Option<(RgbImage, usize, u8, u32)> {
+pub fn jpeg_smallest(frame: &RgbImage, count: JpegCount) -> Option<(RgbImage, usize, u8, u32)> {
     let side = *jpeg_sides(frame).last()?;
     let quality = *JPEG_QUALITIES.last()?;
     let out = encode_jpeg(&downscaled(frame, side), quality)?;
-    Some((decoded_at_full_size(&out, frame)?, out.len(), quality, side))
+    Some((decoded_at_full_size(&out, frame)?, jpeg_counted_bytes(&out, count)?, quality, side))
 }
 
 /// Qualities the baseline tries, best first.
@@ -161,6 +206,9 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         tier: SegmentationMeter,
         jpeg: SegmentationMeter,
         jpeg_own: SegmentationMeter,
+        jpeg_scan: SegmentationMeter,
+        scan_bytes: f64,
+        scan_side: f64,
         latent_bytes: f64,
         q8_bytes: f64,
         jpeg_bytes: f64,
@@ -176,6 +224,9 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             tier: SegmentationMeter::new(),
             jpeg: SegmentationMeter::new(),
             jpeg_own: SegmentationMeter::new(),
+            jpeg_scan: SegmentationMeter::new(),
+            scan_bytes: 0.0,
+            scan_side: 0.0,
             latent_bytes: 0.0,
             q8_bytes: 0.0,
             jpeg_bytes: 0.0,
@@ -210,9 +261,9 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             }
             // The raw frame in the same bytes through the whole image encoder, with the packet's
             // Context features (the tier's); then with the features computed from the JPEG too.
-            let fitted = jpeg_within(&scene.image, bytes).or_else(|| {
+            let fitted = jpeg_within(&scene.image, bytes, JpegCount::File).or_else(|| {
                 a.over_budget += 1;
-                jpeg_smallest(&scene.image)
+                jpeg_smallest(&scene.image, JpegCount::File)
             });
             let (frame, jpeg_bytes, quality, side) = fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
             let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
@@ -225,6 +276,16 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
             for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &jout.seg_embedding)?) {
                 a.jpeg_own.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
+            // The stronger baseline: only the JPEG's scan counts against the budget.
+            let fitted = jpeg_within(&scene.image, bytes, JpegCount::Scan).or_else(|| jpeg_smallest(&scene.image, JpegCount::Scan));
+            let (frame, scan_bytes, _, scan_side) = fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
+            let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
+            let jemb = model.image_encoder().tail(&jact, k)?;
+            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &out.seg_embedding)?) {
+                a.jpeg_scan.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            }
+            a.scan_bytes += scan_bytes as f64;
+            a.scan_side += scan_side as f64;
             a.latent_bytes += bytes as f64;
             a.jpeg_bytes += jpeg_bytes as f64;
             a.quality += quality as f64;
@@ -238,7 +299,7 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         .zip(acc)
         .map(|(t, a)| {
             let n = a.n.max(1.0);
-            let (b, j): (SegScores, SegScores) = ((&a.tier).into(), (&a.jpeg).into());
+            let (b, j, scan): (SegScores, SegScores, SegScores) = ((&a.tier).into(), (&a.jpeg).into(), (&a.jpeg_scan).into());
             EqualBytesRow {
                 tier: t.name.clone(),
                 ratio: t.ratio,
@@ -253,6 +314,11 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 jpeg_quality_mean: a.quality / n,
                 jpeg_side_mean: a.side / n,
                 jpeg_over_budget_frames: a.over_budget,
+                margin_scan_only_points: (b.avg_iou - scan.avg_iou) * 100.0,
+                margin_scan_only_percent: if scan.avg_iou > 0.0 { (b.avg_iou / scan.avg_iou - 1.0) * 100.0 } else { f64::NAN },
+                raw_jpeg_scan_only: scan,
+                jpeg_scan_bytes_mean: a.scan_bytes / n,
+                jpeg_scan_side_mean: a.scan_side / n,
             }
         })
         .collect())
@@ -428,7 +494,7 @@ mod tests {
         let mut last = f64::INFINITY;
         let mut sides = vec![];
         for budget in [20_000, 6000, 2500, 1200, 900] {
-            let (img, bytes, quality, side) = jpeg_within(&frame, budget).expect("some JPEG fits");
+            let (img, bytes, quality, side) = jpeg_within(&frame, budget, JpegCount::File).expect("some JPEG fits");
             assert!(bytes <= budget, "{bytes} > {budget}");
             assert_eq!(img.dimensions(), (128, 128));
             let quality_db = psnr(&frame, &img);
@@ -439,9 +505,18 @@ mod tests {
         }
         assert_eq!(sides[0], 128, "a generous budget keeps the full frame");
         assert!(sides.last() < Some(&128), "a tight budget downscales: {sides:?}");
-        assert!(jpeg_within(&frame, 10).is_none(), "nothing fits in 10 bytes");
-        let (img, bytes, quality, side) = jpeg_smallest(&frame).expect("the smallest JPEG");
+        assert!(jpeg_within(&frame, 10, JpegCount::File).is_none(), "nothing fits in 10 bytes");
+        let (img, bytes, quality, side) = jpeg_smallest(&frame, JpegCount::File).expect("the smallest JPEG");
         assert_eq!((img.dimensions(), quality, side), ((128, 128), 5, 16));
-        assert!(jpeg_within(&frame, bytes - 1).is_none() && jpeg_within(&frame, bytes).is_some(), "{bytes} B is the fewest any JPEG takes");
+        let fits = |budget, count| jpeg_within(&frame, budget, count).is_some();
+        assert!(!fits(bytes - 1, JpegCount::File) && fits(bytes, JpegCount::File), "{bytes} B is the fewest any JPEG takes");
+        // Counting the scan alone: the same JPEG is far fewer bytes, and the search finds a larger
+        // or better one in the same budget.
+        let (_, scan, _, _) = jpeg_smallest(&frame, JpegCount::Scan).expect("the smallest JPEG");
+        assert!(scan + 300 < bytes, "its scan, {scan} B, is not most of its {bytes} B");
+        let (file_img, ..) = jpeg_within(&frame, 1200, JpegCount::File).expect("fits");
+        let (scan_img, scan_bytes, _, _) = jpeg_within(&frame, 1200, JpegCount::Scan).expect("fits");
+        assert!(scan_bytes <= 1200 && psnr(&frame, &scan_img) > psnr(&frame, &file_img));
+        assert_eq!(jpeg_counted_bytes(b"not a jpeg", JpegCount::Scan), None);
     }
 }
