@@ -151,6 +151,12 @@ if retime:
         stop = md.find(" Most flood-synth", at)
         end = stop if 0 <= stop < end else end
         md = md[:at] + retimed + md[end:]
+    # The command's own line said how the composed runs were timed; say how this one was.
+    at = md.find("\nCommand (")
+    if at >= 0:
+        end = md.find("\n", at + 1)
+        md = (md[:at] + f"\nCommand ({entry['train_seconds'] / 60:.1f} min in one go ({minutes}) on one 2-core machine, {entry['cpu']},"
+              f" by `scripts/retrain.sh`; {card['train_seconds_composed'] / 60:.1f} min as the runs that first made these weights were composed):" + md[end:])
 start = md.find("## Reproductions (")
 if start >= 0:
     end = md.find("\n## ", start + 1)

@@ -76,8 +76,9 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         phase: usize,
         /// Which patch to compare: `all`, `gradient-seeding` (each node's first gradient
-        /// contribution stored, not added to zeros) or `reduce-sum` (sums over leading dimensions
-        /// in runs, without a division per element).
+        /// contribution stored, not added to zeros), `reduce-sum` (sums over leading dimensions
+        /// in runs, without a division per element) or `exp-lanes` (not candle's: libm's expf
+        /// eight lanes at a time in the model's fused ops, avery-expf).
         #[arg(long, default_value = "all")]
         patch: String,
         /// Timed repeats per side.
@@ -366,7 +367,8 @@ fn bench_backprop(phase: usize, patch: &str, repeats: usize, json: bool) -> anyh
         "all" => &CandlePatch::ALL,
         "gradient-seeding" => &[CandlePatch::GradientSeeding],
         "reduce-sum" => &[CandlePatch::ReduceSum],
-        other => anyhow::bail!("--patch {other:?}: expected all, gradient-seeding or reduce-sum"),
+        "exp-lanes" => &[CandlePatch::ExpLanes],
+        other => anyhow::bail!("--patch {other:?}: expected all, gradient-seeding, reduce-sum or exp-lanes"),
     };
     // As the shipped recipe trains (`--fused-mask-loss`).
     let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..phase_bench_config() };

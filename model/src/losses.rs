@@ -91,12 +91,26 @@ pub fn mask_losses_fused(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> c
     Ok((bce, dice))
 }
 
-/// `BCE(sigmoid(x), t)` and `sigmoid(x)` for one logit, stable for any `x`.
-fn bce_and_sigmoid(x: f32, t: f32) -> (f32, f32) {
-    let e = (-x.abs()).exp();
-    let bce = x.max(0.0) - x * t + e.ln_1p();
-    let p = if x >= 0.0 { 1.0 / (1.0 + e) } else { e / (1.0 + e) };
-    (bce, p)
+/// `exp(-|x|)` of every logit: the one exponential a logit's BCE and sigmoid share, taken for a
+/// whole row at once ([`avery_expf`], libm's bits).
+fn exp_neg_abs(xs: &[f32]) -> Vec<f32> {
+    let mut e: Vec<f32> = xs.iter().map(|x| -x.abs()).collect();
+    avery_expf::exp_in_place(&mut e);
+    e
+}
+
+/// `BCE(sigmoid(x), t)` for one logit, stable for any `x`, given `e = exp(-|x|)`.
+fn bce_given(x: f32, t: f32, e: f32) -> f32 {
+    x.max(0.0) - x * t + e.ln_1p()
+}
+
+/// `sigmoid(x)` for one logit, given `e = exp(-|x|)`.
+fn sigmoid_given(x: f32, e: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + e)
+    } else {
+        e / (1.0 + e)
+    }
 }
 
 /// Per row of `[B, N]` logits `x`, targets `t` and weights `v`: `[Σ v bce(x, t), Σ v σ(x) t,
@@ -126,8 +140,9 @@ impl candle_core::CustomOp3 for MaskRowSums {
         for r in 0..rows {
             let span = r * cols..(r + 1) * cols;
             let mut acc = [0f64; 5];
-            for ((&x, &t), &v) in x[span.clone()].iter().zip(&t[span.clone()]).zip(&v[span]) {
-                let (bce, p) = bce_and_sigmoid(x, t);
+            let e = exp_neg_abs(&x[span.clone()]);
+            for (((&x, &t), &v), &e) in x[span.clone()].iter().zip(&t[span.clone()]).zip(&v[span]).zip(&e) {
+                let (bce, p) = (bce_given(x, t, e), sigmoid_given(x, e));
                 acc[0] += (v * bce) as f64;
                 acc[1] += (v * p * t) as f64;
                 acc[2] += (v * p) as f64;
@@ -147,8 +162,9 @@ impl candle_core::CustomOp3 for MaskRowSums {
         let mut dx = Vec::with_capacity(xs.len());
         for (r, g) in g.iter().enumerate() {
             let span = r * cols..(r + 1) * cols;
-            for ((&x, &t), &v) in xs[span.clone()].iter().zip(&ts[span.clone()]).zip(&vs[span]) {
-                let (_, p) = bce_and_sigmoid(x, t);
+            let e = exp_neg_abs(&xs[span.clone()]);
+            for (((&x, &t), &v), &e) in xs[span.clone()].iter().zip(&ts[span.clone()]).zip(&vs[span]).zip(&e) {
+                let p = sigmoid_given(x, e);
                 dx.push(v * (g[0] * (p - t) + (g[1] * t + g[2]) * p * (1.0 - p)));
             }
         }

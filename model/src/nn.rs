@@ -267,13 +267,18 @@ impl candle_core::CustomOp1 for SoftmaxLast {
         let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("softmax input must be contiguous".into()))?;
         let src = &src[start..end];
         let dim = *layout.dims().last().unwrap_or(&1);
-        let mut dst = vec![0f32; src.len()];
-        for (row, out) in src.chunks_exact(dim).zip(dst.chunks_exact_mut(dim)) {
+        // In passes (each row's shift by its max, every exponential at once, then each row's sum
+        // in order and its scaling): the arithmetic of one pass per row, bit for bit.
+        let mut dst = Vec::with_capacity(src.len());
+        for row in src.chunks_exact(dim) {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            dst.extend(row.iter().map(|&v| v - max));
+        }
+        exp_in_place(&mut dst);
+        for out in dst.chunks_exact_mut(dim) {
             let mut sum = 0f32;
-            for (o, &v) in out.iter_mut().zip(row) {
-                *o = (v - max).exp();
-                sum += *o;
+            for &o in out.iter() {
+                sum += o;
             }
             let inv = 1.0 / sum;
             out.iter_mut().for_each(|o| *o *= inv);
@@ -324,12 +329,11 @@ const ERF_P: f32 = 0.327_591_1;
 const ERF_A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152_1, 1.061_405_4];
 const INV_SQRT_2PI: f32 = 0.398_942_28;
 
-/// libm's `exp` of every element, in place: the one step of the GELU's arithmetic that cannot
-/// be vectorised without rounding differently, so it runs alone between vectorisable passes.
+/// libm's `exp` of every element, in place, eight lanes at a time where the lanes give libm's
+/// bits ([`avery_expf`]): the step of the GELU's and the softmax's arithmetic the compiler cannot
+/// vectorise itself, so it runs alone between vectorisable passes.
 fn exp_in_place(xs: &mut [f32]) {
-    for x in xs {
-        *x = x.exp();
-    }
+    avery_expf::exp_in_place(xs);
 }
 
 /// `erf(v / sqrt 2)` of every element (A&S 7.1.26, within 1.5e-7) in passes the compiler can

@@ -841,17 +841,21 @@ pub enum CandlePatch {
     GradientSeeding,
     /// A sum over non-trailing dimensions walks its source in runs, not dividing per element.
     ReduceSum,
+    /// Not candle's: libm's `expf` eight lanes at a time in the model's fused ops (`avery-expf`,
+    /// the same bits), against one call per element.
+    ExpLanes,
 }
 
 impl CandlePatch {
     /// Every patch.
-    pub const ALL: [CandlePatch; 2] = [CandlePatch::GradientSeeding, CandlePatch::ReduceSum];
+    pub const ALL: [CandlePatch; 3] = [CandlePatch::GradientSeeding, CandlePatch::ReduceSum, CandlePatch::ExpLanes];
 
     /// Switches upstream's behaviour on (`true`) or the patch's (`false`).
     fn set_upstream(self, on: bool) {
         match self {
             CandlePatch::GradientSeeding => candle_core::backprop::set_zero_seeded_gradients(on),
             CandlePatch::ReduceSum => candle_core::cpu_backend::set_indexed_reduce_sum(on),
+            CandlePatch::ExpLanes => avery_expf::set_lanes_wanted(!on),
         }
     }
 
@@ -859,6 +863,7 @@ impl CandlePatch {
         match self {
             CandlePatch::GradientSeeding => candle_core::backprop::zero_seeded_gradients(),
             CandlePatch::ReduceSum => candle_core::cpu_backend::indexed_reduce_sum(),
+            CandlePatch::ExpLanes => !avery_expf::lanes_wanted(),
         }
     }
 }
@@ -879,7 +884,7 @@ const WARMUP_STEPS: u64 = 3;
 
 /// Seconds of one step of phase `phase` (the view `avery train` uses, sharded as `cfg` says) with
 /// `patches` switched to upstream candle's behaviour (`[0]`) and patched (`[1]`), interleaved
-/// repeat by repeat. Every repeat also checks that both give the same loss and, bit for bit, the
+/// repeat by repeat, the side that runs first alternating. Every repeat also checks that both give the same loss and, bit for bit, the
 /// same gradient for every trained variable (a zero's sign aside), so the patches can only change
 /// the time.
 pub fn time_candle_patches(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize, patches: &[CandlePatch]) -> Result<[Vec<f64>; 2]> {
@@ -900,19 +905,24 @@ pub fn time_candle_patches(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: us
     // thresholds settling, as they have in a running `avery train`.
     let warmup = WARMUP_STEPS.min(repeats as u64);
     for r in 0..warmup + repeats as u64 {
-        let mut runs = Vec::with_capacity(2);
-        for (side, upstream) in [true, false].into_iter().enumerate() {
+        let mut runs = [None, None];
+        // Sides alternate which runs first (ABBA), so a machine speeding up or slowing down
+        // within a repeat, or the second step finding warmer caches, favours neither.
+        let order = if r % 2 == 0 { [0, 1] } else { [1, 0] };
+        for side in order {
             for patch in patches {
-                patch.set_upstream(upstream);
+                patch.set_upstream(side == 0);
             }
             let t = Instant::now();
             let out = sharded_step(nets, which, &trainable, model_cfg, cfg, r, &device)?;
             if r >= warmup {
                 seconds[side].push(t.elapsed().as_secs_f64());
             }
-            runs.push(out);
+            runs[side] = Some(out);
         }
-        let ((a, ga), (b, gb)) = (&runs[0], &runs[1]);
+        let [Some((a, ga)), Some((b, gb))] = &runs else {
+            return Err(Error::PatchMismatch { phase, what: "a side did not run".into() });
+        };
         if a != b {
             return Err(Error::PatchMismatch { phase, what: format!("loss {b} against {a}") });
         }
