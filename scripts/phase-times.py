@@ -73,9 +73,17 @@ def main():
         sys.exit(__doc__)
     lines = []
     for path in sys.argv[1:]:
-        with open(path, encoding="utf-8", errors="replace") as f:
-            lines.extend(f)
-    grand = sum(report(run) for run in invocations(lines) if run["phases"])
+        try:
+            with open(path, encoding="utf-8", errors="replace") as f:
+                lines.extend(f)
+        except OSError as e:
+            print(f"error: {path}: {e.strerror}", file=sys.stderr)
+            sys.exit(2)
+    runs = [run for run in invocations(lines) if run["phases"]]
+    if not runs:
+        print("error: no `phase phase=...` line: not a log of `avery train`", file=sys.stderr)
+        sys.exit(2)
+    grand = sum(report(run) for run in runs)
     print(f"all invocations: {grand / 60:.1f} min")
 
 
