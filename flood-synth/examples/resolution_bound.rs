@@ -48,11 +48,11 @@ fn main() {
                 }
                 let back = resize(&pooled, n, s);
                 let (mut inter, mut union) = (0u64, 0u64);
-                for i in 0..s * s {
-                    if r.ignore[i] != 0 {
+                for ((&ignore, &target), &b) in r.ignore.iter().zip(&r.target).zip(&back).take(s * s) {
+                    if ignore != 0 {
                         continue;
                     }
-                    let (p, t) = (back[i] > 0.5, r.target[i] != 0);
+                    let (p, t) = (b > 0.5, target != 0);
                     inter += (p && t) as u64;
                     union += (p || t) as u64;
                 }

@@ -44,7 +44,7 @@ impl Bottleneck {
     /// Like [`Self::new`], with a `kernel x kernel` first encoder convolution (odd), so each
     /// code can also summarise its neighbours.
     pub fn with_encoder_kernel(ratio: f64, c: usize, kernel: usize, vb: VarBuilder) -> Result<Self> {
-        if kernel % 2 == 0 {
+        if kernel.is_multiple_of(2) {
             return Err(Error::Config(format!("bottleneck encoder kernel {kernel} is not odd")));
         }
         let k = kept_channels(ratio, c);

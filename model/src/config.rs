@@ -428,7 +428,7 @@ impl ModelConfig {
         if self.decoder.refine_kernel.is_multiple_of(2) && self.decoder.refine_kernel != 0 {
             return err(format!("decoder refine_kernel {} is not odd", self.decoder.refine_kernel));
         }
-        if self.bottleneck_encoder_kernel % 2 == 0 {
+        if self.bottleneck_encoder_kernel.is_multiple_of(2) {
             return err(format!("bottleneck_encoder_kernel {} is not odd", self.bottleneck_encoder_kernel));
         }
         for t in &self.tiers {

@@ -327,7 +327,7 @@ fn erf(x: f32) -> f32 {
 
 const ERF_P: f32 = 0.327_591_1;
 const ERF_A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152_1, 1.061_405_4];
-const INV_SQRT_2PI: f32 = 0.398_942_28;
+const INV_SQRT_2PI: f32 = 0.398_942_3;
 
 /// libm's `exp` of every element, in place, eight lanes at a time where the lanes give libm's
 /// bits ([`avery_expf`]): the step of the GELU's and the softmax's arithmetic the compiler cannot

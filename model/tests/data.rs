@@ -77,9 +77,10 @@ fn masks_match_annotations() {
                     *u |= m;
                 }
             }
-            for i in 0..union.len() {
-                if req.ignore[i] == 0 {
-                    assert_eq!(req.target[i], union[i], "scene {index} {:?} pixel {i}", req.prompt);
+            assert_eq!((req.ignore.len(), req.target.len()), (union.len(), union.len()));
+            for (i, ((&ignore, &target), &u)) in req.ignore.iter().zip(&req.target).zip(&union).enumerate() {
+                if ignore == 0 {
+                    assert_eq!(target, u, "scene {index} {:?} pixel {i}", req.prompt);
                 }
             }
         }

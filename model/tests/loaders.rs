@@ -150,7 +150,7 @@ fn the_context_stem_halves_the_view_once_per_convolution_and_keeps_the_token_gri
     let names = manifest(|vb| ContextEncoder::new(&cfg, ContextBackend::Own, vb)).unwrap();
     assert_eq!(shape(&names, "vision_model.embeddings.stem.0.weight"), vec![16, 3, 3, 3]);
     assert_eq!(shape(&names, "vision_model.embeddings.patch_embedding.weight"), vec![cfg.embed_dim, 64, 2, 2]);
-    let enc = weights::seeded_inference(1, &dev, |vb| Ok(ContextEncoder::new(&cfg, ContextBackend::Own, vb)?)).unwrap();
+    let enc = weights::seeded_inference(1, &dev, |vb| ContextEncoder::new(&cfg, ContextBackend::Own, vb)).unwrap();
     let x = Tensor::randn(0f32, 1f32, (2, 3, cfg.image_size, cfg.image_size), &dev).unwrap();
     assert_eq!(enc.forward(&x).unwrap().tokens.dims(), &[2, cfg.num_tokens(), cfg.embed_dim]);
     // A stem needs one halving of the patch per convolution, and candle-transformers has none.

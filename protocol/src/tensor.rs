@@ -114,7 +114,7 @@ impl Q8Rows {
     fn rows(&self) -> Result<usize, Error> {
         let n = self.len()?;
         let cols = *self.shape.last().ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))? as usize;
-        Ok(if cols == 0 { 0 } else { n / cols })
+        Ok(n.checked_div(cols).unwrap_or(0))
     }
 
     /// Checks the shape and the per-row parameters without decompressing.

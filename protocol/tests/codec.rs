@@ -145,7 +145,7 @@ fn features_and_latents_survive() {
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() <= half_step * 1.001 + 1e-7, "row {row}: {g} for {w}, half a step is {half_step}");
         }
-        assert!(got.iter().any(|&g| g == lo) && got.iter().any(|g| (g - hi).abs() <= 1e-6), "row {row} keeps its extremes");
+        assert!(got.contains(&lo) && got.iter().any(|g| (g - hi).abs() <= 1e-6), "row {row} keeps its extremes");
     }
     // One byte per value: well under the two of f16.
     let f16 = F16Tensor::encode(&[65, 64], &values).unwrap();

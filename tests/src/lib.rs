@@ -97,15 +97,18 @@ impl Drop for Mesh {
     }
 }
 
+/// What an [`Observer`] has seen of one kind, in arrival order, shared with its subscriber.
+pub type Seen<T> = Arc<Mutex<Vec<T>>>;
+
 /// Records answers, telemetry and the work packets seen on the mesh.
 pub struct Observer {
     session: Session,
     /// Every answer, in arrival order.
-    pub answers: Arc<Mutex<Vec<Answer>>>,
+    pub answers: Seen<Answer>,
     /// Every telemetry sample.
-    pub telemetry: Arc<Mutex<Vec<Telemetry>>>,
+    pub telemetry: Seen<Telemetry>,
     /// Every Insight work packet: (key, bytes).
-    pub insight: Arc<Mutex<Vec<(String, Vec<u8>)>>>,
+    pub insight: Seen<(String, Vec<u8>)>,
     _subs: Vec<Box<dyn std::any::Any>>,
 }
 

@@ -26,7 +26,7 @@ fn main() -> anyhow::Result<()> {
     let channel_of = |q: &Query| channels.iter().position(|c| c.subject == q.subject && c.roof_colour == q.effective_colour());
     // (questions, right by cells, right by the model) for count, then summary.
     let mut tally = [[0usize; 3]; 2];
-    let mut by_truth = vec![[0usize; 2]; MAX_COUNT + 1];
+    let mut by_truth = [[0usize; 2]; MAX_COUNT + 1];
     for index in 0..scenes {
         let s = cfg.image.img_size as u32;
         let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });

@@ -28,7 +28,7 @@ fn main() -> anyhow::Result<()> {
     let r = layout.ranges();
     let s = cfg.image.img_size as u32;
     let (mut n, mut native, mut ens, mut ens_orig, mut differ) = (0, 0, 0, 0, 0);
-    let mut by_true = vec![(0u32, 0u32, 0u32); 9];
+    let mut by_true = [(0u32, 0u32, 0u32); 9];
     let mut by_subject = vec![(0u32, 0u32); flood_synth::SubjectKind::COUNT];
     for index in 0..scenes {
         let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });

@@ -20,7 +20,8 @@ fn main() -> anyhow::Result<()> {
     let k = cfg.split_block;
     let s = cfg.image.img_size as u32;
     // (tier, levels) -> (meter, bytes, n); and the JPEG at the same bytes.
-    let mut rows: Vec<(String, u16, SegmentationMeter, SegmentationMeter, f64, f64, f64, usize)> = vec![];
+    type Row = (String, u16, SegmentationMeter, SegmentationMeter, f64, f64, f64, usize);
+    let mut rows: Vec<Row> = vec![];
     for t in &cfg.tiers {
         for &l in &levels {
             rows.push((t.name.clone(), l, SegmentationMeter::new(), SegmentationMeter::new(), 0.0, 0.0, 0.0, 0));
@@ -61,12 +62,12 @@ fn main() -> anyhow::Result<()> {
                 continue;
             };
             let key = jb;
-            if !jpeg_cache.contains_key(&key) {
+            if let std::collections::hash_map::Entry::Vacant(e) = jpeg_cache.entry(key) {
                 let jctx = model.context_features(&frame)?;
                 let jout = model.reason(&prompts, &repeat(&jctx, prompts.len())?)?;
                 let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
                 let jemb = model.image_encoder().tail(&jact, k)?;
-                jpeg_cache.insert(key, masks(&model, &jemb, &jout.seg_embedding)?);
+                e.insert(masks(&model, &jemb, &jout.seg_embedding)?);
             }
             for (r, m) in requests.iter().zip(&jpeg_cache[&key]) {
                 row.3.push(m, &r.target, Some(&r.ignore))?;

@@ -35,9 +35,22 @@ fn main() -> anyhow::Result<()> {
         f()?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
-    let sides: Vec<(&str, Box<dyn Fn() -> anyhow::Result<()>>)> = vec![
-        ("context encoder, stem", Box::new(|| Ok(drop(with_stem.forward(&x)?)))),
-        ("context encoder, no stem", Box::new(|| Ok(drop(without.forward(&x)?)))),
+    type Side<'a> = (&'a str, Box<dyn Fn() -> anyhow::Result<()> + 'a>);
+    let sides: Vec<Side> = vec![
+        (
+            "context encoder, stem",
+            Box::new(|| {
+                with_stem.forward(&x)?;
+                Ok(())
+            }),
+        ),
+        (
+            "context encoder, no stem",
+            Box::new(|| {
+                without.forward(&x)?;
+                Ok(())
+            }),
+        ),
         (
             "stem alone (im2col)",
             Box::new(|| {

@@ -146,10 +146,11 @@ mod tests {
             let diff = (logits(&moved) - logits(&embedding)).unwrap().abs().unwrap().max(1).unwrap().squeeze(0).unwrap();
             let diff: Vec<Vec<f32>> = diff.to_vec2().unwrap();
             let side = g * DENSE_SUB;
-            for r in 0..side {
-                for c in 0..side {
+            assert_eq!(diff.len(), side);
+            for (r, row) in diff.iter().enumerate() {
+                for (c, &d) in row.iter().enumerate() {
                     let inside = r / DENSE_SUB == y && c / DENSE_SUB == x;
-                    assert_eq!(diff[r][c] > 1e-6, inside, "pixel ({r}, {c}), frame channels {frame_channels}");
+                    assert_eq!(d > 1e-6, inside, "pixel ({r}, {c}), frame channels {frame_channels}");
                 }
             }
         }

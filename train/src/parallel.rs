@@ -73,7 +73,7 @@ mod tests {
         for workers in [2, 3, 8] {
             assert_eq!(super::map(7, workers, |i| Ok::<_, ()>(i * i)), one);
         }
-        assert_eq!(super::map(0, 4, |i| Ok::<_, ()>(i)), Ok(vec![]));
+        assert_eq!(super::map(0, 4, Ok::<_, ()>), Ok(vec![]));
     }
 
     #[test]
