@@ -16,7 +16,7 @@ import sys
 
 
 def load(path):
-    """The run's configuration and its losses keyed by (phase, step)."""
+    """The run's configuration and its losses keyed by (phase, step), in the order they were kept."""
     file = os.path.join(path, "state.json") if os.path.isdir(path) else path
     try:
         data = json.load(open(file))
@@ -41,7 +41,8 @@ ignored = {"checkpoint_every", "eval_scenes"}
 flags = sorted(k for k in set(cfg_a) | set(cfg_b) if k not in ignored and cfg_a.get(k) != cfg_b.get(k))
 if flags:
     print("the runs' configurations differ in: " + ", ".join(flags) + " (their losses are compared anyway)")
-common = sorted(set(a) & set(b), key=lambda k: (k[0] != "stage0", k[0], k[1]))
+# In training order (A's, as its losses were kept), so the first difference is the earliest step.
+common = [k for k in a if k in b]
 if not common:
     print("error: the runs have no step in common", file=sys.stderr)
     sys.exit(2)

@@ -125,6 +125,9 @@ if tuned:
     from_runs = chain[: outputs.index(tuned["from"])] + [{"config": tuned, "command": cmd, "seconds": rep["seconds"], "final_losses": rep["final_losses"]}]
     cmd = " && ".join([base_cmd] + [r["command"] for r in from_runs])
     base_losses = [l for l in old["final_losses"] if "(--from" not in l[0]]
+# `later_batch` (left out of a configuration at 0: the same) is the batch of every phase after stage 0.
+later_batch = cfg.get("later_batch") or cfg["batch"]
+later_note = f" (stage 0; {later_batch} in every later phase)" if later_batch != cfg["batch"] else ""
 cell_weight = cfg.get("answer_cell_weight", 1.0)  # left out of the run's configuration at 1
 cell_prefix = "" if cell_weight == 1.0 else f"{cell_weight:g} * "
 cell_term = "the per-cell Context loss" if cell_weight == 1.0 else f"{cell_weight:g} times the per-cell Context loss"
@@ -163,6 +166,12 @@ def weights_text(c):
 
 def from_run_text(c):
     """What one `--from` run trains, as text."""
+    batch = c.get("later_batch") or c["batch"]
+    return ", then ".join(from_run_parts(c)) + (f", at batch {batch}" if batch != cfg["batch"] else "")
+
+
+def from_run_parts(c):
+    """What one `--from` run trains, phase by phase."""
     parts = []
     if c.get("answer_steps"):
         parts.append(
@@ -171,7 +180,7 @@ def from_run_text(c):
         )
     if c.get("mask_paths_steps"):
         parts.append(f"{c['mask_paths_steps']} steps of the every-path mask phase, lr {c['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(c)}), interleaved")
-    return ", then ".join(parts)
+    return parts
 
 
 def from_losses(k, losses):
@@ -221,7 +230,7 @@ card = {
     "version": version,
     "weights": "model/weights/avery-tiny.safetensors (f16)",
     "status": ("meets" if met else "below") + f" the issue's targets (Average IoU >= {target_iou}, answer accuracy >= {target_answers})",
-    "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
+    "data": f"flood-synth train split, base seed {cfg['seed']}, scenes 0..{cfg['train_scenes']}, 128x128; each step {cfg['batch']} scenes{later_note} with up to {cfg.get('per_scene', 1)} Insight requests and {cfg.get('per_scene', 1)} Context questions each (the encoders run once per scene), plus dense labels of all 24 subject channels of every scene, drawn deterministically by step",
     "recipe": {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
@@ -312,6 +321,7 @@ mask_paths_note = (
     else ""
 )
 from_notes = "".join(f"\n- Then, from the weights above (command {k + 2}, `--from`): {from_run_text(r['config'])}." for k, r in enumerate(from_runs))
+later_phases_note = f"\n- Every phase after stage 0 trains on batches of {later_batch} scenes (`--later-batch`), split into the same shards." if later_batch != cfg["batch"] else ""
 ema_note = (f"; stage 0 ends on the exponential moving average of its weights (decay {cfg['ema']}), not the last step's" if cfg.get("ema") else "")
 timing_note = (f": {prior_seconds / 60:.1f} min of {prior_note}, then {rep['seconds'] / 60:.1f} min " + ("for the last command" if tuned else "resuming it") if prior_seconds else "")
 chain_note = (
@@ -342,7 +352,7 @@ vehicles, boats and debris; `cargo run --release -p flood-synth --example target
 - Stage 0 ({cfg['stage0_steps']} steps, batch {cfg['batch']} in {cfg.get('shards', 1)} parallel shard(s) whose gradients are averaged, up to {cfg.get('per_scene', 1)} requests and questions per scene): everything but
   the bottlenecks; LISA's mask loss (2*BCE + 0.5*Dice, stable BCE), the answer-head loss, an IoU-head
   MSE, and two training-only dense heads (not shipped): the image embedding predicts the 64x64 map of
-  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine{ema_note}.{mask_note}
+  all 24 subject channels, the Context patch tokens their cell's labels. AdamW, lr {cfg['lr']}, warm-up then cosine{ema_note}.{later_phases_note}{mask_note}
 - Stage 1 per tier: the bottleneck starts as the PCA projection of the split activation onto its
   kept channels (`train/src/pca.rs`) and its own tail block as a copy of the shared block 1; then
   {cfg['distill_steps']} steps{steps_note('tier_distill_steps', cfg['distill_steps'])} distill both (MSE to the split activation and to the unsplit image embedding,

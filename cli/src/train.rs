@@ -23,6 +23,10 @@ pub struct TrainArgs {
     /// Scenes per batch.
     #[arg(long, default_value_t = TrainConfig::default().batch)]
     batch: usize,
+    /// Scenes per batch of every phase after stage 0 (the mask phase, stage 1, the answers and
+    /// every-path phases), e.g. 4; by default `--batch`.
+    #[arg(long, value_name = "SCENES")]
+    later_batch: Option<usize>,
     /// Stage-0 (end-to-end) steps.
     #[arg(long, default_value_t = TrainConfig::default().stage0_steps)]
     stage0_steps: u64,
@@ -184,9 +188,16 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if !args.batch.is_multiple_of(args.shards) {
         anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
     }
+    if let Some(later) = args.later_batch {
+        if later == 0 || !later.is_multiple_of(args.shards) {
+            anyhow::bail!("--later-batch ({later}) must be at least 1 and a multiple of --shards ({})", args.shards);
+        }
+    }
     let mut cfg = TrainConfig {
         seed: args.seed,
         batch: args.batch,
+        // Equal to the batch it is the one-batch recipe, saved as runs before the flag were.
+        later_batch: args.later_batch.filter(|&b| b != args.batch).unwrap_or(0),
         stage0_steps: args.stage0_steps,
         distill_steps: args.distill_steps,
         finetune_steps: args.finetune_steps,

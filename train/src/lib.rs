@@ -119,8 +119,13 @@ pub type Result<T> = std::result::Result<T, Error>;
 pub struct TrainConfig {
     /// Seed of initialisation and data order; also the train split's base seed.
     pub seed: u64,
-    /// Scenes per batch.
+    /// Scenes per batch (of stage 0, and of every later phase unless `later_batch` says otherwise).
     pub batch: usize,
+    /// Scenes per batch of every phase after stage 0 (0: `batch`). Stage 0 learns from scratch and
+    /// needs its larger batches; the later phases start from a trained model and learn about as
+    /// much per scene at half the batch, in half the time (EXPERIMENTS.md, x-mp-b4 and x-b4-chain).
+    #[serde(default, skip_serializing_if = "is_zero_size")]
+    pub later_batch: usize,
     /// Stage-0 steps.
     pub stage0_steps: u64,
     /// Bottleneck distillation steps per tier.
@@ -215,6 +220,15 @@ pub struct TrainConfig {
 }
 
 impl TrainConfig {
+    /// Scenes per batch of `phase`.
+    fn batch_of(&self, phase: &Phase) -> usize {
+        match phase {
+            Phase::Stage0 => self.batch,
+            _ if self.later_batch > 0 => self.later_batch,
+            _ => self.batch,
+        }
+    }
+
     /// Distillation steps of the named tier.
     pub fn distill_steps_of(&self, tier: &str) -> u64 {
         self.tier_distill_steps.iter().find(|(n, _)| n == tier).map_or(self.distill_steps, |(_, s)| *s)
@@ -274,6 +288,10 @@ fn is_one(x: &f64) -> bool {
     *x == 1.0
 }
 
+fn is_zero_size(x: &usize) -> bool {
+    *x == 0
+}
+
 fn is_zero_steps(x: &u64) -> bool {
     *x == 0
 }
@@ -287,6 +305,7 @@ impl Default for TrainConfig {
         Self {
             seed: 0,
             batch: 8,
+            later_batch: 0,
             stage0_steps: 3000,
             distill_steps: 300,
             finetune_steps: 200,
@@ -637,8 +656,8 @@ fn mask_path(schedule: &[Option<usize>], global: u64) -> Option<usize> {
     schedule[(global % schedule.len() as u64) as usize]
 }
 
-fn shard_count(cfg: &TrainConfig) -> usize {
-    cfg.shards.clamp(1, cfg.batch.max(1))
+fn shard_count(cfg: &TrainConfig, phase: &Phase) -> usize {
+    cfg.shards.clamp(1, cfg.batch_of(phase).max(1))
 }
 
 /// Loss and gradients of shard `i` of batch `global` (see [`sharded_step`]).
@@ -651,8 +670,8 @@ fn shard_pass(
     i: usize,
     device: &Device,
 ) -> Result<(f32, candle_core::backprop::GradStore)> {
-    let shards = shard_count(cfg);
-    let size = (cfg.batch / shards).max(1);
+    let shards = shard_count(cfg, phase);
+    let size = (cfg.batch_of(phase) / shards).max(1);
     let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
     let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
     let loss = phase_loss(nets, phase, &batch, cfg, global)?;
@@ -672,7 +691,7 @@ fn sharded_step(
     global: u64,
     device: &Device,
 ) -> Result<(f32, candle_core::backprop::GradStore)> {
-    let shards = shard_count(cfg);
+    let shards = shard_count(cfg, phase);
     let shard = |i: usize| shard_pass(nets, phase, model_cfg, cfg, global, i, device);
     let mut results = parallel::map(shards, shards, shard)?.into_iter();
     let (mut value, mut grads) = results.next().expect("at least one shard");
@@ -751,7 +770,7 @@ pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: u
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
-    let shards = shard_count(cfg);
+    let shards = shard_count(cfg, &Phase::Stage0);
     let nets = Nets { model: &model, aux: &aux, teacher: None };
     let mut times = ShardTimes { sharded: Vec::with_capacity(repeats), alone: vec![Vec::with_capacity(repeats); shards] };
     sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;

@@ -69,6 +69,30 @@ fn the_mask_loss_kernel_is_part_of_the_recipe() {
     assert!((f - c).abs() <= 1e-3 * c.abs(), "stage-0 loss {f} fused against {c} composed");
 }
 
+/// `later_batch` is the batch of every phase after stage 0: stage 0 trains as the one-batch run
+/// does, bit for bit, the later phases on their own batches; such a run resumes exactly, and the
+/// one-batch default stays out of `state.json` (runs saved before the field resume).
+#[test]
+fn a_later_batch_leaves_stage_0_alone_and_trains_the_later_phases_on_it() {
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    assert!(saved.get("later_batch").is_none(), "{saved}");
+    let mut old = saved.clone();
+    old.as_object_mut().unwrap().remove("later_batch");
+    assert_eq!(serde_json::from_value::<TrainConfig>(old).unwrap().later_batch, 0);
+    let one_batch = tiny_run();
+    let later = TrainConfig { later_batch: 1, ..one_batch.clone() };
+    stopped_and_resumed_equal_uninterrupted(later.clone());
+    let model = plain_tiny();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let with_later = train(&model, &later, a.path(), &NoProgress).unwrap();
+    let without = train(&model, &one_batch, b.path(), &NoProgress).unwrap();
+    assert_eq!(with_later.final_losses[0], without.final_losses[0], "stage 0 must not see the later batch");
+    let later_phases = |r: &avery_train::TrainReport| r.final_losses[1..].to_vec();
+    assert_ne!(later_phases(&with_later), later_phases(&without), "the later phases must train on their own batch");
+    // A run folder of one recipe is not the other's.
+    assert!(matches!(train(&model, &one_batch, a.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+}
+
 /// The mask phase comes right after stage 0 and resumes exactly; it moves the decoder (its
 /// refining convolution too, which stage 0 leaves at zero) and the shared encoder tail, and
 /// nothing the drone runs or the Context answers depend on. A decoder with the convolution

@@ -94,6 +94,14 @@ fn compare_trajectory_tells_equal_losses_from_the_first_difference() {
     let out = python("compare-trajectory.py", &[&a, &c]);
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
     assert!(text(&out).contains("first differ at stage0 step 2") && text(&out).contains("differ in: lr"), "{}", text(&out));
+    // The first difference in training order, not by phase name: the mask phase runs before the
+    // answers phase, though "answers" sorts first.
+    let later = [("stage0", 1, 9.5f32), ("mask", 1, 0.5), ("answers", 1, 4.0)];
+    let d = state(dir.path(), "d", &later, 0.0015);
+    let e = state(dir.path(), "e", &[("stage0", 1, 9.5), ("mask", 1, 0.25), ("answers", 1, 3.0)], 0.0015);
+    let out = python("compare-trajectory.py", &[&d, &e]);
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out));
+    assert!(text(&out).contains("first differ at mask step 1"), "{}", text(&out));
 }
 
 #[test]
