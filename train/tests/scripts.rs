@@ -1,5 +1,6 @@
-//! The training scripts under `scripts/` on small made-up inputs: what they print, and that bad
-//! input is a clear error (exit status 2), not a traceback. They need python3, which CI has.
+//! The training scripts under `scripts/` on small made-up inputs: what they print or write (the
+//! model card, in a copied layout), and that bad input is a clear error, not a silent change.
+//! They need python3, which CI has.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -117,4 +118,107 @@ fn compare_trajectory_refuses_bad_input() {
     let out = python("compare-trajectory.py", &[&a, &junk]);
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
     assert!(text(&out).contains("not a run's state.json") && !text(&out).contains("Traceback"), "{}", text(&out));
+}
+
+/// An evaluation as `avery eval --json` writes it: uncompressed and three tiers, answers.
+fn evaluation(scenes: u64, uncompressed: f64, tiers: [f64; 3], answers: f64) -> serde_json::Value {
+    let scores = |iou: f64| serde_json::json!({ "giou": iou - 0.05, "ciou": iou + 0.05, "avg_iou": iou, "samples": 4 * scenes });
+    let names = [("high_accuracy", 0.25, 1500.0), ("balanced", 0.1, 900.0), ("high_throughput", 0.05, 700.0)];
+    let tiers: Vec<_> = names
+        .iter()
+        .zip(tiers)
+        .map(|((name, ratio, bytes), iou)| {
+            serde_json::json!({ "name": name, "ratio": ratio, "scores": scores(iou), "levels": 24, "step": "shared", "latent_bytes_mean": bytes, "latent_bytes_max": 2000 })
+        })
+        .collect();
+    serde_json::json!({
+        "split": "val", "base_seed": 0, "scenes": scenes, "uncompressed": scores(uncompressed), "tiers": tiers,
+        "answer_accuracy": answers, "answer_questions": 4 * scenes, "intent_accuracy": 1.0,
+    })
+}
+
+/// A finished run folder: `train-report.json` and the `state.json` the card reads its decoder from.
+fn finished_run(dir: &Path, name: &str, config: serde_json::Value, eval: serde_json::Value, seconds: f64) -> PathBuf {
+    let run = dir.join(name);
+    std::fs::create_dir_all(&run).unwrap();
+    let report = serde_json::json!({
+        "config": config, "weights": format!("/runs/{name}/avery-tiny.safetensors"), "eval": eval, "seconds": seconds,
+        "final_losses": [["stage0", 2.25], ["mask", 0.1875]], "cpu": "test CPU",
+    });
+    std::fs::write(run.join("train-report.json"), report.to_string()).unwrap();
+    let state = serde_json::json!({ "model": { "decoder": { "refine_kernel": 3 } }, "losses": [["stage0", 1, 9.5], ["stage0", 2, 7.25]] });
+    std::fs::write(run.join("state.json"), state.to_string()).unwrap();
+    run
+}
+
+fn update_card(cwd: &Path, args: &[&str]) -> Output {
+    Command::new("python3").arg(script("update-card.py")).args(args).current_dir(cwd).output().expect("python3 runs")
+}
+
+/// `update-card.py` writes the card from a run's report, with nothing typed in: a from-scratch run
+/// whose later phases have their own batch, then a `--from` run joining its chain; a `--from` run
+/// that starts from weights outside the chain is refused and leaves the card alone.
+#[test]
+fn update_card_writes_the_card_from_the_runs_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("model/weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    let old = serde_json::json!({
+        "version": "v1", "command": "avery train --out /runs/old", "train_config": { "seed": 0, "batch": 8 },
+        "train_seconds": 6000.0, "eval": evaluation(300, 0.70, [0.69, 0.68, 0.66], 0.80),
+    });
+    let card_path = weights.join("avery-tiny.card.json");
+    std::fs::write(&card_path, old.to_string()).unwrap();
+    let base = serde_json::json!({
+        "seed": 1, "batch": 8, "later_batch": 4, "stage0_steps": 4500, "distill_steps": 500, "finetune_steps": 200,
+        "lr": 0.0015, "lr_bottleneck": 0.002, "weight_decay": 0.01, "warmup": 100, "train_scenes": 50000,
+        "checkpoint_every": 250, "eval_scenes": 20, "per_scene": 6, "shards": 2, "mask_steps": 800, "mask_lr": 0.0005,
+    });
+    let a = finished_run(dir.path(), "a", base, evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78), 1800.0);
+    let slice = dir.path().join("slice.json");
+    std::fs::write(&slice, evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78).to_string()).unwrap();
+    let (cmd_a, cmd_b) = ("avery train --out /runs/a --later-batch 4", "avery train --out /runs/b --from /runs/a/avery-tiny.safetensors");
+    let out = update_card(dir.path(), &[a.to_str().unwrap(), slice.to_str().unwrap(), cmd_a, "v2"]);
+    assert!(out.status.success(), "{}", text(&out));
+    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
+    assert_eq!(card["version"], "v2");
+    assert_eq!(card["history"][0]["version"], "v1");
+    assert!(card["status"].as_str().unwrap().starts_with("below"), "{}", card["status"]);
+    assert!(card["data"].as_str().unwrap().contains("each step 8 scenes (stage 0; 4 in every later phase)"), "{}", card["data"]);
+    assert_eq!(card["stage0_trace"], serde_json::json!([["stage0", 1, 9.5], ["stage0", 2, 7.25]]));
+    assert_eq!(card["tier_loss_points"]["high_throughput"], 4.0);
+    let readme = std::fs::read_to_string(weights.join("README.md")).unwrap();
+    assert!(readme.contains("Every phase after stage 0 trains on batches of 4 scenes"), "{readme}");
+    assert!(readme.contains("| high_throughput | 0.05 | 24 (shared step) | 0.6500 | 0.7500 | 0.7000 | 700 |"), "{readme}");
+
+    // The `--from` run joins the chain; the card's evaluation is the larger one given.
+    let tuned = serde_json::json!({
+        "seed": 1, "batch": 8, "later_batch": 4, "stage0_steps": 0, "distill_steps": 0, "finetune_steps": 0, "lr": 0.0,
+        "lr_bottleneck": 0.0, "weight_decay": 0.01, "warmup": 100, "train_scenes": 50000, "checkpoint_every": 250,
+        "eval_scenes": 20, "per_scene": 6, "shards": 2, "answer_steps": 3000, "answer_lr": 0.0015, "answer_seg_weight": 10.0,
+        "answer_cell_weight": 20.0, "from": "/runs/a/avery-tiny.safetensors",
+    });
+    let b = finished_run(dir.path(), "b", tuned.clone(), evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87), 600.0);
+    let full = dir.path().join("full.json");
+    std::fs::write(&full, evaluation(300, 0.755, [0.745, 0.735, 0.715], 0.86).to_string()).unwrap();
+    let args = [b.to_str().unwrap(), slice.to_str().unwrap(), cmd_b, "v2", full.to_str().unwrap(), "1800", "command 1"];
+    let out = update_card(dir.path(), &args);
+    assert!(out.status.success(), "{}", text(&out));
+    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
+    assert_eq!(card["command"], format!("{cmd_a} && {cmd_b}"));
+    assert_eq!(card["from_runs"][0]["command"], cmd_b);
+    assert_eq!(card["train_seconds"], 2400.0);
+    assert_eq!(card["eval"]["scenes"], 300);
+    assert!(card["status"].as_str().unwrap().starts_with("meets"), "{}", card["status"]);
+    assert!(card["recipe"]["from_runs"][0].as_str().unwrap().ends_with("at batch 4"), "{}", card["recipe"]["from_runs"]);
+
+    // Weights from outside the chain: refused, the card as it was.
+    let before = std::fs::read_to_string(&card_path).unwrap();
+    let mut stray = tuned;
+    stray["from"] = "/runs/elsewhere/avery-tiny.safetensors".into();
+    let c = finished_run(dir.path(), "c", stray, evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87), 600.0);
+    let out = update_card(dir.path(), &[c.to_str().unwrap(), slice.to_str().unwrap(), "avery train --out /runs/c", "v3"]);
+    assert!(!out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("is none of the chain's weights"), "{}", text(&out));
+    assert_eq!(std::fs::read_to_string(&card_path).unwrap(), before);
 }
