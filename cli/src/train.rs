@@ -103,6 +103,18 @@ pub struct TrainArgs {
     /// (repeatable; `uncompressed` or a tier's name; a path not named takes 1).
     #[arg(long = "mask-paths-weight", value_parser = tier_steps, value_name = "PATH=N")]
     mask_paths_weights: Vec<(String, u64)>,
+    /// Insight requests drawn from each scene in the every-path mask phase (default: the
+    /// `--per-scene` number). A scene lists 3 to 6 of its own; above 6 it draws that many.
+    #[arg(long, value_name = "N")]
+    mask_paths_requests: Option<usize>,
+    /// Insight requests drawn from each scene in the answers phase (default: the `--per-scene`
+    /// number): fewer make its steps cheaper, the `<SEG>` hold then covering fewer requests.
+    #[arg(long, value_name = "N")]
+    answer_requests: Option<usize>,
+    /// Context questions drawn from each scene in the answers phase (default: the `--per-scene`
+    /// number). A scene lists 3 to 6 of its own; above 6 it asks more while it has any left.
+    #[arg(long, value_name = "N")]
+    answer_questions: Option<usize>,
     /// Start from a finished model's weights (e.g. model/weights/avery-tiny.safetensors) and
     /// run the answers phase and the every-path mask phase only (those given steps): every
     /// other phase is the base model's, so their flags do not apply.
@@ -193,6 +205,18 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             anyhow::bail!("--later-batch ({later}) must be at least 1 and a multiple of --shards ({})", args.shards);
         }
     }
+    if args.mask_paths_requests == Some(0) {
+        anyhow::bail!("--mask-paths-requests must be at least 1");
+    }
+    if args.answer_requests == Some(0) || args.answer_questions == Some(0) {
+        anyhow::bail!("--answer-requests and --answer-questions must be at least 1");
+    }
+    if (args.answer_requests.is_some() || args.answer_questions.is_some()) && args.answer_steps == 0 {
+        anyhow::bail!("--answer-requests and --answer-questions apply to the answers phase: give --answer-steps too");
+    }
+    if args.mask_paths_requests.is_some() && args.mask_paths_steps == 0 {
+        anyhow::bail!("--mask-paths-requests applies to the every-path mask phase: give --mask-paths-steps too");
+    }
     let mut cfg = TrainConfig {
         seed: args.seed,
         batch: args.batch,
@@ -220,6 +244,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         mask_paths_steps: args.mask_paths_steps,
         mask_paths_lr: if args.mask_paths_steps > 0 { args.mask_paths_lr } else { 0.0 },
         mask_paths_weights: args.mask_paths_weights,
+        // Equal to --per-scene it is the recipe without the flag, saved as runs before it were.
+        mask_paths_requests: args.mask_paths_requests.filter(|&n| n != args.per_scene).unwrap_or(0),
+        answer_requests: args.answer_requests.filter(|&n| n != args.per_scene).unwrap_or(0),
+        answer_questions: args.answer_questions.filter(|&n| n != args.per_scene).unwrap_or(0),
         ..TrainConfig::default()
     };
     if let Some(base) = args.from {

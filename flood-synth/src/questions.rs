@@ -264,11 +264,18 @@ impl Scene {
     /// 85% have a non-empty target). The prompt, query and ignore rule do not depend on the
     /// resolution; the masks are at the scene's resolution.
     pub fn insight_requests(&self) -> Vec<InsightRequest> {
+        self.insight_requests_at_least(0)
+    }
+
+    /// [`Scene::insight_requests`], drawing at least `min` of them while the scene has queries
+    /// left: the first are the scene's usual requests, the rest more of the same draw. Training
+    /// asks for more than a scene's 3 to 6 where the frame's encoder costs more than a request.
+    pub fn insight_requests_at_least(&self, min: usize) -> Vec<InsightRequest> {
         let analysis = Analysis::new(&self.instances);
         let cands = candidates(self, &analysis);
         let mut used = vec![false; cands.len()];
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(self.seed, INSIGHT_STREAM));
-        let n = rng.random_range(3..=6);
+        let n = rng.random_range(3..=6).max(min);
         let labels = self.index_map();
         let mut out = Vec::with_capacity(n);
         for _ in 0..n {
@@ -357,11 +364,18 @@ impl Scene {
     /// Deterministic context questions of this scene (3 to 6, kinds mixed evenly, presence
     /// questions about half yes / half no).
     pub fn context_questions(&self) -> Vec<ContextQuestion> {
+        self.context_questions_at_least(0)
+    }
+
+    /// [`Scene::context_questions`], asking at least `min` while the scene has questions left
+    /// (a question already asked is not asked again, so a scene may give fewer): the first are
+    /// the scene's usual questions, the rest more of the same draw, kinds still in turn.
+    pub fn context_questions_at_least(&self, min: usize) -> Vec<ContextQuestion> {
         let analysis = Analysis::new(&self.instances);
         let cands = candidates(self, &analysis);
         let mut used = vec![false; cands.len()];
         let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(self.seed, CONTEXT_STREAM));
-        let n = rng.random_range(3..=6);
+        let n = rng.random_range(3..=6).max(min);
         let mut kinds = QuestionKind::ALL;
         for i in (1..kinds.len()).rev() {
             kinds.swap(i, rng.random_range(0..=i));

@@ -295,3 +295,26 @@ fn query_serde_round_trip() {
     assert_eq!(Quadrant::of_point(0.49, 0.5), Quadrant::SouthWest);
     assert_eq!(Quadrant::of_point(0.5, 0.1), Quadrant::NorthEast);
 }
+
+#[test]
+fn more_requests_extend_the_scenes_own() {
+    let mut extended = 0;
+    for seed in 0..40u64 {
+        let scene = Scene::generate(seed, &cfg(128, 128));
+        let own = scene.insight_requests();
+        assert!((3..=6).contains(&own.len()), "seed {seed}: {} requests", own.len());
+        assert_eq!(scene.insight_requests_at_least(2), own, "seed {seed}: a smaller minimum changes nothing");
+        let more = scene.insight_requests_at_least(12);
+        assert_eq!(&more[..own.len()], &own[..], "seed {seed}: the scene's own requests come first");
+        assert!(more.len() <= 12);
+        let mut queries: Vec<_> = more.iter().map(|r| format!("{:?}", r.query)).collect();
+        queries.sort();
+        queries.dedup();
+        assert_eq!(queries.len(), more.len(), "seed {seed}: every query is asked once");
+        for r in &more {
+            assert_eq!(r, &scene.insight_request(r.prompt.clone(), r.query), "seed {seed}: the masks are the query's");
+        }
+        extended += (more.len() == 12) as usize;
+    }
+    assert!(extended >= 36, "only {extended} of 40 scenes had 12 queries to ask");
+}

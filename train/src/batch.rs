@@ -9,6 +9,10 @@ use flood_synth::{scene_seed, ContextAnswer, Query, Scene, SceneConfig, Split, D
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The most Insight requests or Context questions a scene lists of its own
+/// ([`Scene::insight_requests`], [`Scene::context_questions`]: 3 to 6 of each).
+pub const SCENE_PROMPTS: usize = 6;
+
 /// One batch of `B` scenes with `R` Insight requests and `Q` Context questions drawn from them.
 pub struct Batch {
     /// `[B, 3, S, S]` Insight encoder input.
@@ -119,6 +123,24 @@ pub fn train_batch(
     per_scene: usize,
     device: &Device,
 ) -> candle_core::Result<Batch> {
+    train_batch_drawing(model, base_seed, train_scenes, step, batch, per_scene, per_scene, device)
+}
+
+/// [`train_batch`] with up to `requests` Insight requests and `questions` Context questions of
+/// each scene. Up to [`SCENE_PROMPTS`] of either are drawn from the scene's own 3 to 6; more ask
+/// the scene for that many ([`Scene::insight_requests_at_least`],
+/// [`Scene::context_questions_at_least`]), which it gives while it has queries left.
+#[allow(clippy::too_many_arguments)]
+pub fn train_batch_drawing(
+    model: &ModelConfig,
+    base_seed: u64,
+    train_scenes: u64,
+    step: u64,
+    batch: usize,
+    requests: usize,
+    questions: usize,
+    device: &Device,
+) -> candle_core::Result<Batch> {
     let s = model.image.img_size;
     let scene_cfg = SceneConfig { width: s as u32, height: s as u32 };
     let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));
@@ -129,13 +151,14 @@ pub fn train_batch(
     let grid = model.context.image_size / model.context.patch_size;
     let (mut insight_rows, mut context_rows) = (Rows::new(), Rows::new());
     let (mut request_scene, mut question_scene) = (vec![], vec![]);
-    let per_scene = per_scene.max(1);
+    let (requests, questions) = (requests.max(1), questions.max(1));
     let mut index = step.wrapping_mul(batch as u64);
     while pixels.len() < batch {
         let scene = Scene::generate(scene_seed(Split::Train, base_seed, index % train_scenes.max(1)), &scene_cfg);
         index += 1;
-        let (requests, questions) = (scene.insight_requests(), scene.context_questions());
-        if requests.is_empty() || questions.is_empty() {
+        let scene_requests = if requests > SCENE_PROMPTS { scene.insight_requests_at_least(requests) } else { scene.insight_requests() };
+        let scene_questions = if questions > SCENE_PROMPTS { scene.context_questions_at_least(questions) } else { scene.context_questions() };
+        if scene_requests.is_empty() || scene_questions.is_empty() {
             continue;
         }
         let scene_row = pixels.len() as u32;
@@ -143,16 +166,16 @@ pub fn train_batch(
         context_pixels.push(clip_pixels(&scene.image, model.context.image_size, device)?);
         dense.extend(pool_labels(&scene.dense_labels(), s, dense_side));
         cells.extend(scene.cell_labels(grid));
-        for i in pick(&mut rng, requests.len(), per_scene) {
-            let r = &requests[i];
+        for i in pick(&mut rng, scene_requests.len(), requests) {
+            let r = &scene_requests[i];
             targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
             valid.push(Tensor::from_vec(r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
             insight_prompts.push(r.prompt.clone());
             insight_rows.push(true, &r.query, None);
             request_scene.push(scene_row);
         }
-        for i in pick(&mut rng, questions.len(), per_scene) {
-            let q = &questions[i];
+        for i in pick(&mut rng, scene_questions.len(), questions) {
+            let q = &scene_questions[i];
             context_prompts.push(q.prompt.clone());
             context_rows.push(false, &q.answer.query, Some(&q.answer));
             question_scene.push(scene_row);

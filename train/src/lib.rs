@@ -27,7 +27,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 pub use aux::{AuxHeads, AUX_PREFIX};
-pub use batch::{train_batch, Batch};
+pub use batch::{train_batch, train_batch_drawing, Batch, SCENE_PROMPTS};
 pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
 pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
@@ -211,6 +211,22 @@ pub struct TrainConfig {
     /// the uncompressed split first, as runs saved before the field did.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub mask_paths_weights: Vec<(String, u64)>,
+    /// Insight requests drawn from each scene in the every-path mask phase (0: `per_scene`).
+    /// The phase's frame costs (synthesis, the frozen encoder head and path, the trained tail)
+    /// are per scene and its decoder's per request, so more requests per scene buy more masks
+    /// per second; above [`SCENE_PROMPTS`] the scenes draw more than their own.
+    #[serde(default, skip_serializing_if = "is_zero_size")]
+    pub mask_paths_requests: usize,
+    /// Insight requests drawn from each scene in the answers phase (0: `per_scene`). The phase
+    /// needs them only for the `<SEG>` hold and the intent rows, and each costs the reasoner
+    /// twice (the starting weights' pass and the trained one), so fewer make its steps cheaper.
+    #[serde(default, skip_serializing_if = "is_zero_size")]
+    pub answer_requests: usize,
+    /// Context questions drawn from each scene in the answers phase (0: `per_scene`). Its
+    /// per-scene work (synthesis, both Context encoder passes, the requests) is shared by a
+    /// scene's questions; above [`SCENE_PROMPTS`] the scenes ask more than their own.
+    #[serde(default, skip_serializing_if = "is_zero_size")]
+    pub answer_questions: usize,
     /// A finished model's weights (safetensors, any float type) this run starts from instead of
     /// seeded ones: then it runs the answers phase and the every-path mask phase only (those with
     /// steps, in that order), every other phase being the base model's. Read when the run starts;
@@ -226,6 +242,23 @@ impl TrainConfig {
             Phase::Stage0 => self.batch,
             _ if self.later_batch > 0 => self.later_batch,
             _ => self.batch,
+        }
+    }
+
+    /// Insight requests drawn from each scene of `phase`'s batches.
+    fn requests_of(&self, phase: &Phase) -> usize {
+        match phase {
+            Phase::MaskPaths if self.mask_paths_requests > 0 => self.mask_paths_requests,
+            Phase::Answers if self.answer_requests > 0 => self.answer_requests,
+            _ => self.per_scene,
+        }
+    }
+
+    /// Context questions drawn from each scene of `phase`'s batches.
+    fn questions_of(&self, phase: &Phase) -> usize {
+        match phase {
+            Phase::Answers if self.answer_questions > 0 => self.answer_questions,
+            _ => self.per_scene,
         }
     }
 
@@ -245,8 +278,13 @@ impl TrainConfig {
     /// so. Only the every-path mask phase ([`TrainConfig::mask_paths_steps`]) comes last.
     pub fn extends(&self, saved: &TrainConfig) -> bool {
         let appended = saved.mask_paths_steps == 0 && self.mask_paths_steps > 0;
-        let without =
-            TrainConfig { mask_paths_steps: 0, mask_paths_lr: saved.mask_paths_lr, mask_paths_weights: saved.mask_paths_weights.clone(), ..self.clone() };
+        let without = TrainConfig {
+            mask_paths_steps: 0,
+            mask_paths_lr: saved.mask_paths_lr,
+            mask_paths_weights: saved.mask_paths_weights.clone(),
+            mask_paths_requests: saved.mask_paths_requests,
+            ..self.clone()
+        };
         appended && without == *saved
     }
 
@@ -331,6 +369,9 @@ impl Default for TrainConfig {
             mask_paths_steps: 0,
             mask_paths_lr: 0.0,
             mask_paths_weights: vec![],
+            mask_paths_requests: 0,
+            answer_requests: 0,
+            answer_questions: 0,
             from: None,
         }
     }
@@ -673,7 +714,7 @@ fn shard_pass(
     let shards = shard_count(cfg, phase);
     let size = (cfg.batch_of(phase) / shards).max(1);
     let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
-    let batch = train_batch(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.per_scene, device)?;
+    let batch = train_batch_drawing(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.requests_of(phase), cfg.questions_of(phase), device)?;
     let loss = phase_loss(nets, phase, &batch, cfg, global)?;
     Ok((loss.to_scalar::<f32>()?, loss.backward()?))
 }

@@ -93,6 +93,53 @@ fn a_later_batch_leaves_stage_0_alone_and_trains_the_later_phases_on_it() {
     assert!(matches!(train(&model, &one_batch, a.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
 }
 
+/// The every-path mask phase and the answers phase can draw their own numbers of requests and
+/// questions per scene: only those phases see them, a stopped run resumes to the same weights,
+/// and a recipe without them saves none of the fields.
+#[test]
+fn the_later_phases_draw_their_own_prompts_and_leave_the_others_alone() {
+    let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+    for field in ["mask_paths_requests", "answer_requests", "answer_questions"] {
+        assert!(saved.get(field).is_none(), "{field}: {saved}");
+    }
+    let base = TrainConfig { answer_steps: 2, answer_lr: 1e-3, answer_seg_weight: 10.0, mask_paths_steps: 2, mask_paths_lr: 1e-3, ..tiny_run() };
+    let drawn = TrainConfig { mask_paths_requests: 9, answer_requests: 1, answer_questions: 9, ..base.clone() };
+    // 3 stage-0 steps, 6 of stage 1, 2 answers steps: the stops fall in the answers and the every-path phase.
+    stopped_at_and_resumed_equal_uninterrupted(drawn.clone(), &[10, 2]);
+    let model = plain_tiny();
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let with = train(&model, &drawn, a.path(), &NoProgress).unwrap();
+    let without = train(&model, &base, b.path(), &NoProgress).unwrap();
+    for ((name, x), (_, y)) in with.final_losses.iter().zip(&without.final_losses) {
+        if name == "answers" || name == "mask-paths" {
+            assert_ne!(x, y, "{name} must train on its own draw");
+        } else {
+            assert_eq!(x, y, "{name} must not see the later phases' draws");
+        }
+    }
+    assert!(matches!(train(&model, &base, a.path(), &NoProgress), Err(avery_train::Error::Mismatch(_))));
+}
+
+/// More requests or questions than a scene lists come from the scene itself; up to its own
+/// number the batch is the one [`train_batch`] draws.
+#[test]
+fn a_batch_draws_more_prompts_from_each_scene_when_asked() {
+    let cfg = plain_tiny();
+    let dev = Device::Cpu;
+    let prompts = |b: &avery_train::Batch| (b.requests, b.prompts.clone());
+    let plain = avery_train::train_batch(&cfg, 3, 100, 7, 4, 6, &dev).unwrap();
+    assert_eq!(prompts(&avery_train::train_batch_drawing(&cfg, 3, 100, 7, 4, 6, 6, &dev).unwrap()), prompts(&plain));
+    assert!(plain.requests <= 4 * avery_train::SCENE_PROMPTS);
+    let more = avery_train::train_batch_drawing(&cfg, 3, 100, 7, 4, 12, 10, &dev).unwrap();
+    assert!(more.requests > 4 * avery_train::SCENE_PROMPTS && more.requests <= 48, "{} requests", more.requests);
+    let questions = more.prompts.len() - more.requests;
+    assert!(questions > plain.prompts.len() - plain.requests && questions <= 40, "{questions} questions");
+    assert_eq!(more.targets.dims()[0], more.requests);
+    let fewer = avery_train::train_batch_drawing(&cfg, 3, 100, 7, 4, 1, 6, &dev).unwrap();
+    assert_eq!(fewer.requests, 4);
+    assert_eq!(fewer.prompts.len() - fewer.requests, plain.prompts.len() - plain.requests, "the questions are drawn as before");
+}
+
 /// The mask phase comes right after stage 0 and resumes exactly; it moves the decoder (its
 /// refining convolution too, which stage 0 leaves at zero) and the shared encoder tail, and
 /// nothing the drone runs or the Context answers depend on. A decoder with the convolution
