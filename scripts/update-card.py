@@ -84,6 +84,8 @@ if sys.argv[1:2] == ["--re-evaluate"]:
     print("card re-evaluated:", [round(t["latent_bytes_mean"]) for t in full["tiers"]])
     sys.exit(0)
 
+if len(sys.argv) < 5:
+    sys.exit("usage: scripts/update-card.py RUN_DIR SLICE_JSON \"COMMAND\" VERSION [FULL_EVAL_JSON [PRIOR_SECONDS \"PRIOR_NOTE\"]] (see the file's docstring)")
 run, slice_path, cmd, version = sys.argv[1:5]
 rep = json.load(open(f"{run}/train-report.json"))
 card_path = "model/weights/avery-tiny.card.json"
@@ -164,6 +166,22 @@ def weights_text(c):
     return ", ".join(f"{p.replace(chr(95), chr(32))} {named.get(p, 1)}" for p in ["uncompressed"] + [t["name"] for t in e["tiers"]])
 
 
+def draws_text(c, phase):
+    """The prompts per scene a phase draws when they are not the run's `per_scene` (left out of a
+    configuration at 0), as text after a comma; empty otherwise."""
+    per = c.get("per_scene", 1)
+    if phase == "answers":
+        r, q = c.get("answer_requests") or per, c.get("answer_questions") or per
+        return "" if (r, q) == (per, per) else f", each scene giving it {r} Insight request{'s' if r != 1 else ''} (for the `<SEG>` MSE) and up to {q} Context questions"
+    r = c.get("mask_paths_requests") or per
+    return "" if r == per else f", up to {r} Insight requests per scene"
+
+
+def path_weights_text(c):
+    """The every-path phase's path weights, as text after a comma; empty at equal weights."""
+    return f", each turn's batches weighed by path ({weights_text(c)}), interleaved" if c.get("mask_paths_weights") else ""
+
+
 def from_run_text(c):
     """What one `--from` run trains, as text."""
     batch = c.get("later_batch") or c["batch"]
@@ -177,9 +195,10 @@ def from_run_parts(c):
         parts.append(
             f"{c['answer_steps']} steps of the answers phase, lr {c['answer_lr']:g}, {c.get('answer_cell_weight', 1.0):g} times the per-cell Context loss, "
             f"{c['answer_seg_weight']:g} times the `<SEG>` MSE to the weights it starts from (the auxiliary Context head, which a shipped model does not hold, from its seeded start)"
+            + draws_text(c, "answers")
         )
     if c.get("mask_paths_steps"):
-        parts.append(f"{c['mask_paths_steps']} steps of the every-path mask phase, lr {c['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(c)}), interleaved")
+        parts.append(f"{c['mask_paths_steps']} steps of the every-path mask phase, lr {c['mask_paths_lr']:g}, each turn's batches weighed by path ({weights_text(c)}), interleaved" + draws_text(c, "mask_paths"))
     return parts
 
 
@@ -235,8 +254,8 @@ card = {
         "stage0": "all but bottlenecks: LISA mask loss (2*BCE + 0.5*Dice) + answer loss + IoU-head MSE + dense auxiliary losses (image embedding -> 64x64 labels of 24 channels; Context patch tokens -> per-cell labels); AdamW, warmup + cosine" + (f"; ends on the weights' moving average (decay {cfg['ema']})" if cfg.get("ema") else ""),
         **({"mask": f"{cfg['mask_steps']} steps: the mask decoder" + (f" with its {refine}x{refine} refining convolution (zero at the start; stage 0 trains the decoder without it)" if refine else "") + f" and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE (encoder head, first tail block and Context path frozen), lr {cfg['mask_lr']:g}"} if cfg.get("mask_steps") else {}),
         "stage1": "per tier: initialise the bottleneck as the PCA projection of the split activation and the tier's own first tail block as a copy of the shared one, distill both (MSE to the split activation + to the unsplit image embedding, quantizer in the loop), then fine-tune the decoder and the tail block on the mask loss + the dense image loss",
-        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}"} if cfg.get("mask_paths_steps") else {}),
-        **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}"} if cfg.get("answer_steps") else {}),
+        **({"mask_paths": f"{cfg['mask_paths_steps']} steps, last: the mask decoder and the shared encoder tail after the split's first block on the mask loss + IoU-head MSE of every path in turn (the uncompressed split, then each tier's restored latent through its own frozen bottleneck and tail block), lr {cfg['mask_paths_lr']:g}" + path_weights_text(cfg) + draws_text(cfg, "mask_paths")} if cfg.get("mask_paths_steps") else {}),
+        **({"answers": f"{cfg['answer_steps']} steps: the Context encoder, text encoder and reasoner on the answer loss + {cell_prefix}the per-cell Context loss + {cfg['answer_seg_weight']:g} * MSE of each Insight request's <SEG> embedding to the phase's starting weights' (image encoder, decoder and bottlenecks frozen), lr {cfg['answer_lr']:g}" + draws_text(cfg, "answers")} if cfg.get("answer_steps") else {}),
         **({"from_runs": [f"then, from the weights before (`--from`): {from_run_text(r['config'])}" for r in from_runs]} if from_runs else {}),
     },
     "command": cmd,
@@ -306,17 +325,24 @@ if over:
 
 if total_seconds > 3600:
     status += f" The run took {total_seconds / 60:.1f} min here, over the issue's 60 (see the command below)."
+else:
+    status += f" The run took {total_seconds / 60:.1f} min here, within the issue's 60"
+    if not over:
+        status += " and no tier loses over 5 points (" + " / ".join(f"{loss:.2f}" for _, loss in tier_losses) + ")"
+    status += "."
 answers_note = (
     f"\n- Answers ({cfg['answer_steps']} steps, lr {cfg['answer_lr']:g}): the Context encoder, text encoder and reasoner train on the\n"
     f"  answer loss and {cell_term}, plus {cfg['answer_seg_weight']:g} times the MSE between each Insight request's `<SEG>`\n"
-    "  embedding and the one the phase's starting weights give; the image encoder, decoder and bottlenecks are frozen."
+    "  embedding and the one the phase's starting weights give; the image encoder, decoder and bottlenecks are frozen"
+    + draws_text(cfg, "answers") + "."
     if cfg.get("answer_steps")
     else ""
 )
 mask_paths_note = (
     f"\n- Every path's masks, last ({cfg['mask_paths_steps']} steps, lr {cfg['mask_paths_lr']:g}): the mask decoder and the shared encoder\n"
     "  tail after the split's first block train on the mask loss and the IoU-head MSE, each step on one path in turn: the\n"
-    "  uncompressed split, then each tier's latent as the server restores it (its bottleneck and own tail block frozen)."
+    "  uncompressed split, then each tier's latent as the server restores it (its bottleneck and own tail block frozen)"
+    + path_weights_text(cfg) + draws_text(cfg, "mask_paths") + "."
     if cfg.get("mask_paths_steps")
     else ""
 )

@@ -196,7 +196,7 @@ fn update_card_writes_the_card_from_the_runs_reports() {
         "seed": 1, "batch": 8, "later_batch": 4, "stage0_steps": 0, "distill_steps": 0, "finetune_steps": 0, "lr": 0.0,
         "lr_bottleneck": 0.0, "weight_decay": 0.01, "warmup": 100, "train_scenes": 50000, "checkpoint_every": 250,
         "eval_scenes": 20, "per_scene": 6, "shards": 2, "answer_steps": 3000, "answer_lr": 0.0015, "answer_seg_weight": 10.0,
-        "answer_cell_weight": 20.0, "from": "/runs/a/avery-tiny.safetensors",
+        "answer_cell_weight": 20.0, "answer_requests": 1, "answer_questions": 12, "from": "/runs/a/avery-tiny.safetensors",
     });
     let b = finished_run(dir.path(), "b", tuned.clone(), evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87), 600.0);
     let full = dir.path().join("full.json");
@@ -210,7 +210,11 @@ fn update_card_writes_the_card_from_the_runs_reports() {
     assert_eq!(card["train_seconds"], 2400.0);
     assert_eq!(card["eval"]["scenes"], 300);
     assert!(card["status"].as_str().unwrap().starts_with("meets"), "{}", card["status"]);
-    assert!(card["recipe"]["from_runs"][0].as_str().unwrap().ends_with("at batch 4"), "{}", card["recipe"]["from_runs"]);
+    let from_run = card["recipe"]["from_runs"][0].as_str().unwrap();
+    assert!(from_run.ends_with("up to 12 Context questions, at batch 4"), "{from_run}");
+    assert!(from_run.contains("each scene giving it 1 Insight request (for the `<SEG>` MSE)"), "{from_run}");
+    let readme = std::fs::read_to_string(weights.join("README.md")).unwrap();
+    assert!(readme.contains("The run took 40.0 min here, within the issue's 60 and no tier loses over 5 points (1.00 / 2.00 / 4.00)."), "{readme}");
 
     // Weights from outside the chain: refused, the card as it was.
     let before = std::fs::read_to_string(&card_path).unwrap();
