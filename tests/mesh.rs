@@ -1,4 +1,4 @@
-//! End to end over loopback TCP through the embedded router: real agents, workers and the
+//! End to end over loopback mutual TLS through the embedded router (access control on): real agents, workers and the
 //! dashboard, each with its own Zenoh client session, exactly as `avery demo` runs them.
 
 use std::collections::BTreeMap;
@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use avery_agent::{AgentConfig, FrameSource, LinkConfig};
+use avery_dashboard::auth::{Security, Users};
 use avery_e2e::{init_logs, iou, lut, model, serial, wait_until, Mesh, Observer};
 use avery_mesh::Stream;
 use avery_protocol::{keys, AnswerBody, Goal, InsightPacket, Intent, Level, Message, Target};
@@ -35,6 +36,7 @@ fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
         min_fidelity: None,
         issued_at_ms: avery_mesh::now_ms(),
         duration_s: None,
+        operator: "test-operator".into(),
     }
 }
 
@@ -54,8 +56,8 @@ fn a_context_question_gets_text_and_an_insight_request_a_mask_identical_to_one_p
     init_logs();
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
-    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
-    let agent = avery_agent::spawn(drone("uav-a", "north", 16.0), mesh.client(), model(), lut()).unwrap();
+    let worker = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
+    let agent = avery_agent::spawn(drone("uav-a", "north", 16.0), mesh.client_as("uav-a"), model(), lut()).unwrap();
     assert!(alive(&obs, "avery/v1/alive/**", 2), "agent and worker tokens");
 
     publish(&obs, &intent("q-1", Target::Uav("uav-a".into()), "How many people are on the roofs?", Level::Context));
@@ -121,9 +123,9 @@ fn intents_reach_exactly_the_drones_they_address() {
     init_logs();
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
-    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let worker = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
     let drones = [("uav-n1", "north"), ("uav-n2", "north"), ("uav-s1", "south"), ("uav-s2", "south")];
-    let agents: Vec<_> = drones.iter().map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client(), model(), lut()).unwrap()).collect();
+    let agents: Vec<_> = drones.iter().map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client_as(id), model(), lut()).unwrap()).collect();
     assert!(alive(&obs, "avery/v1/alive/uav/*", 4));
 
     let cases = [
@@ -156,16 +158,16 @@ fn with_two_workers_every_packet_is_answered_exactly_once_and_a_new_worker_takes
     init_logs();
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
-    let w1 = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
-    let w2 = avery_worker::spawn("w-2", mesh.client(), model()).unwrap();
+    let w1 = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
+    let w2 = avery_worker::spawn("w-2", mesh.client_as("w-2"), model()).unwrap();
     // A fast link: several Insight packets per second.
     let mut cfg = drone("uav-a", "north", 200.0);
     cfg.max_insight_pps = 8.0;
-    let agent = avery_agent::spawn(cfg, mesh.client(), model(), lut()).unwrap();
+    let agent = avery_agent::spawn(cfg.clone(), mesh.client_as(&cfg.id), model(), lut()).unwrap();
     assert!(alive(&obs, "avery/v1/alive/**", 3));
     publish(&obs, &intent("m-1", Target::Fleet, "Highlight the boats", Level::Insight));
     assert!(wait_until(T, || obs.answers().len() >= 12), "only {} answers", obs.answers().len());
-    let w3 = avery_worker::spawn("w-3", mesh.client(), model()).unwrap();
+    let w3 = avery_worker::spawn("w-3", mesh.client_as("w-3"), model()).unwrap();
     let before = obs.answers().len();
     assert!(wait_until(T, || obs.answers().iter().filter(|a| a.worker == "w-3").count() >= 2), "the new worker got no load");
     assert!(obs.answers().len() > before);
@@ -208,7 +210,7 @@ fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
     init_logs();
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
-    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let worker = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
     let lut = lut();
     // The paper's units: 16 Mbps (above 11.68), then halfway between High Accuracy's line (11.68 by
     // the bandwidth scale) and Balanced's own (where our LUT's Balanced packets put it), then 16;
@@ -227,7 +229,7 @@ fn the_agent_switches_between_high_accuracy_and_balanced_across_11_68_mbps() {
         cfg.link = LinkConfig { trace: Trace::from_per_second(&per_second), time_scale: 2.0, bandwidth_scale: lut.paper_bandwidth_scale() };
         cfg.bandwidth = mode;
         let id = cfg.id.clone();
-        let agent = avery_agent::spawn(cfg, mesh.client(), model(), lut.clone()).unwrap();
+        let agent = avery_agent::spawn(cfg.clone(), mesh.client_as(&cfg.id), model(), lut.clone()).unwrap();
         // The token is declared after the subscriptions: once the router has it, they are in place.
         assert!(alive(&obs, &keys::alive_uav(&id), 1));
         publish(&obs, &intent(&format!("m-{id}"), Target::Uav(id.clone()), "Highlight the people on the roofs", Level::Insight));
@@ -270,7 +272,7 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
     init_logs();
     let mesh = Mesh::start();
     let obs = Observer::new(&mesh);
-    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let worker = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
     assert!(alive(&obs, "avery/v1/alive/worker/w-1", 1));
 
     // A valid Insight packet, built as a drone would.
@@ -316,13 +318,16 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
         encode(&wrong_latent),
         avery_protocol::encode(&Message::Intent(intent("x", Target::Fleet, "hi", Level::Context))).unwrap(),
     ];
+    // Sent as the drones whose keys they use: the routers let no one else put there.
+    let uav_x = avery_mesh::open(mesh.client_as("uav-x")).unwrap();
+    let uav_y = avery_mesh::open(mesh.client_as("uav-y")).unwrap();
     let key = keys::insight_work("uav-x", "w-1");
     for b in &bad {
-        avery_mesh::put(obs.session(), &key, b.clone(), Stream::Insight).unwrap();
+        avery_mesh::put(&uav_x, &key, b.clone(), Stream::Insight).unwrap();
     }
     // A packet whose key names another drone than the packet does.
-    avery_mesh::put(obs.session(), &keys::insight_work("uav-y", "w-1"), good_bytes.clone(), Stream::Insight).unwrap();
-    avery_mesh::put(obs.session(), &key, good_bytes, Stream::Insight).unwrap();
+    avery_mesh::put(&uav_y, &keys::insight_work("uav-y", "w-1"), good_bytes.clone(), Stream::Insight).unwrap();
+    avery_mesh::put(&uav_x, &key, good_bytes, Stream::Insight).unwrap();
     assert!(wait_until(T, || obs.answers().iter().any(|a| a.uav == "uav-x" && a.frame_id == 1)), "the valid packet after the garbage was not answered");
     let refused = worker.stats().malformed.load(std::sync::atomic::Ordering::Relaxed);
     assert_eq!(refused, bad.len() as u64 + 1, "every bad packet counted");
@@ -337,9 +342,9 @@ fn processes_start_in_any_order_and_survive_a_router_restart() {
     init_logs();
     let mut mesh = Mesh::unstarted();
     // The agent and the worker come up before the router does.
-    let client = mesh.client();
+    let client = mesh.client_as("uav-a");
     let agent = std::thread::spawn(move || avery_agent::spawn(drone("uav-a", "north", 16.0), client, model(), lut()).unwrap());
-    let client = mesh.client();
+    let client = mesh.client_as("w-1");
     let worker = std::thread::spawn(move || avery_worker::spawn("w-1", client, model()).unwrap());
     std::thread::sleep(Duration::from_secs(1));
     mesh.restart();
@@ -361,31 +366,42 @@ fn processes_start_in_any_order_and_survive_a_router_restart() {
     worker.stop();
 }
 
-fn dashboard(mesh: &Mesh, rt: &tokio::runtime::Runtime) -> (Arc<avery_dashboard::Dashboard>, SocketAddr) {
-    let config = mesh.client();
-    rt.block_on(async move {
+/// The dashboard with one operator (`ops`), logged in: its address and the session token.
+fn dashboard(mesh: &Mesh, rt: &tokio::runtime::Runtime, security: impl FnOnce(Security) -> Security) -> (Arc<avery_dashboard::Dashboard>, SocketAddr, String) {
+    let config = mesh.client_as("dashboard");
+    let http: SocketAddr = "127.0.0.1:0".parse().unwrap();
+    let (users, password) = Users::generated_operator("ops");
+    let security = security(Security::new(users, http));
+    let (dash, addr) = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.unwrap();
         let dash = avery_dashboard::Dashboard::start(session).await.unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel();
-        tokio::spawn(avery_dashboard::serve(dash.clone(), "127.0.0.1:0".parse().unwrap(), Some(tx), std::future::pending()));
+        tokio::spawn(avery_dashboard::serve(dash.clone(), security, http, Some(tx), std::future::pending()));
         (dash, rx.await.unwrap())
-    })
+    });
+    let token = avery_dashboard::client::login(addr, "ops", &password).unwrap();
+    (dash, addr, token)
 }
 
 #[test]
 fn the_dashboard_api_fans_intents_out_and_refuses_bad_input() {
-    use avery_dashboard::client::{get, post_json, request};
+    use avery_dashboard::client::{get_auth, post_json_auth, request_with};
     use serde_json::json;
     let _s = serial();
     init_logs();
     let mesh = Mesh::start();
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let (_dash, addr) = dashboard(&mesh, &rt);
+    let (_dash, addr, token) = dashboard(&mesh, &rt, |s| s);
+    let bearer = format!("Bearer {token}");
+    let get = |addr, path: &str| get_auth(addr, path, &token);
+    let post_json = |addr, path: &str, body: &serde_json::Value| post_json_auth(addr, path, body, &token);
+    let request =
+        |addr, method: &str, path: &str, ct: Option<&str>, body: &[u8]| request_with(addr, method, path, ct, body, &[("Authorization", bearer.as_str())]);
     let obs = Observer::new(&mesh);
-    let worker = avery_worker::spawn("w-1", mesh.client(), model()).unwrap();
+    let worker = avery_worker::spawn("w-1", mesh.client_as("w-1"), model()).unwrap();
     let agents: Vec<_> = [("uav-1", "north"), ("uav-2", "north"), ("uav-3", "south")]
         .iter()
-        .map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client(), model(), lut()).unwrap())
+        .map(|(id, g)| avery_agent::spawn(drone(id, g, 16.0), mesh.client_as(id), model(), lut()).unwrap())
         .collect();
     assert!(wait_until(T, || {
         let f = get(addr, "/api/fleet").unwrap().json();
@@ -426,9 +442,10 @@ fn the_dashboard_api_fans_intents_out_and_refuses_bad_input() {
     assert!(agents.iter().all(|a| a.stats().intents.load(std::sync::atomic::Ordering::Relaxed) == 0));
 
     // One drone, a group, the fleet; a Context question and an Insight request.
+    let sse_token = token.clone();
     let sse = std::thread::spawn(move || {
         let mut kinds = BTreeMap::<String, usize>::new();
-        avery_dashboard::client::sse(addr, "/api/events", Duration::from_secs(50), |kind, _| {
+        avery_dashboard::client::sse_auth(addr, "/api/events", &sse_token, Duration::from_secs(50), |kind, _| {
             *kinds.entry(kind.to_string()).or_default() += 1;
             kinds.get("answer").copied().unwrap_or(0) < 6
         })
@@ -490,5 +507,54 @@ fn the_dashboard_api_fans_intents_out_and_refuses_bad_input() {
         a.stop();
     }
     worker.stop();
+    rt.shutdown_background();
+}
+
+#[test]
+fn the_dashboard_needs_a_login_and_a_flood_of_intents_reaches_the_drones_at_the_allowed_rate() {
+    use avery_dashboard::client::{get, post_json, post_json_auth, request_with};
+    use serde_json::json;
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let (per_minute, burst) = (60, 5);
+    let (_dash, addr, token) = dashboard(&mesh, &rt, |s| s.with_intent_rate(per_minute, burst));
+    let agent = avery_agent::spawn(drone("uav-1", "north", 16.0), mesh.client_as("uav-1"), model(), lut()).unwrap();
+    let obs = Observer::new(&mesh);
+    assert!(alive(&obs, &keys::alive_uav("uav-1"), 1));
+
+    // No token, a wrong token, a rebinding Host: refused, nothing published.
+    let body = json!({"target": "uav:uav-1", "prompt": "Highlight the people on the roofs"});
+    assert_eq!(post_json(addr, "/api/intents", &body).unwrap().status, 401);
+    assert_eq!(get(addr, "/api/fleet").unwrap().status, 401);
+    assert_eq!(get(addr, "/api/answers").unwrap().status, 401);
+    assert_eq!(post_json_auth(addr, "/api/intents", &body, "not-a-token").unwrap().status, 401);
+    let rebound =
+        request_with(addr, "GET", "/api/fleet", None, &[], &[("Host", "attacker.example:80"), ("Authorization", &format!("Bearer {token}"))]).unwrap();
+    assert_eq!(rebound.status, 421);
+    assert_eq!(post_json(addr, "/api/login", &json!({"user": "ops", "password": "wrong password"})).unwrap().status, 401);
+
+    // A flood: the burst passes, then 429s with a message, and the drone hears only what passed.
+    let started = std::time::Instant::now();
+    let (mut ok, mut limited) = (0u64, 0u64);
+    for i in 0..200 {
+        let r = post_json_auth(addr, "/api/intents", &json!({"target": "uav:uav-1", "prompt": format!("How many boats are there? ({i})")}), &token).unwrap();
+        match r.status {
+            200 => ok += 1,
+            429 => {
+                assert!(r.json()["error"].as_str().is_some_and(|m| m.len() > 10), "a 429 says why");
+                limited += 1;
+            }
+            s => panic!("unexpected {s}: {}", String::from_utf8_lossy(&r.body)),
+        }
+    }
+    let allowed = burst as f64 + per_minute as f64 * started.elapsed().as_secs_f64() / 60.0;
+    assert!(limited > 0, "200 intents in {:.2} s and none limited", started.elapsed().as_secs_f64());
+    assert!(ok as f64 <= allowed.ceil(), "{ok} intents passed, at most {allowed:.1} allowed");
+    std::thread::sleep(Duration::from_secs(2));
+    let heard = agent.stats().intents.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(heard, ok, "the drone received {heard} intents; the dashboard let {ok} through");
+    agent.stop();
     rt.shutdown_background();
 }

@@ -222,23 +222,34 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
 /// dashboard delivers against what the fleet offered, in the same window.
 fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Result<()> {
     anyhow::ensure!(uavs > 0 && seconds > 0.0 && seconds <= 600.0, "--uavs must be > 0 and --seconds in (0, 600]");
-    let endpoint = format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port()?);
-    let router = avery_mesh::Router::start(avery_mesh::router_config(&endpoint)?)?;
-    let client = || avery_mesh::client_config(std::slice::from_ref(&endpoint));
+    // The mesh as deployed: mutual TLS and access control, with a throwaway CA.
+    let fleet = avery_mesh::acl::Fleet {
+        dashboards: vec!["dashboard".into()],
+        simulators: vec![avery_mesh::acl::SimulatorEntry { id: "sim".into(), prefix: "sim".into(), group: "sim".into() }],
+        ..Default::default()
+    };
+    let pki = avery_mesh::local::LocalPki::new(fleet)?;
+    let endpoint = format!("tls/127.0.0.1:{}", avery_mesh::free_loopback_port()?);
+    let router = avery_mesh::Router::start(pki.router_config(&endpoint)?)?;
+    let client = |id: &str| pki.client_config(id, &endpoint);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let config = client()?;
+    let config = client("dashboard")?;
+    let http: std::net::SocketAddr = "127.0.0.1:0".parse()?;
+    let (users, password) = avery_dashboard::auth::Users::generated_operator("bench");
+    let security = avery_dashboard::auth::Security::new(users, http);
     let addr = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let dash = avery_dashboard::Dashboard::start(session).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
-        tokio::spawn(avery_dashboard::serve(dash, "127.0.0.1:0".parse()?, Some(tx), std::future::pending()));
+        tokio::spawn(avery_dashboard::serve(dash, security, http, Some(tx), std::future::pending()));
         anyhow::Ok(rx.await?)
     })?;
-    let sim = avery_agent::sim::spawn_fleet(uavs, "sim", hz, client()?)?;
+    let token = avery_dashboard::client::login(addr, "bench", &password)?;
+    let sim = avery_agent::sim::spawn_fleet(uavs, "sim", hz, client("sim")?)?;
     std::thread::sleep(std::time::Duration::from_secs(1)); // warm-up: tokens and first samples
     let started = Instant::now();
     let mut per_second: Vec<u64> = vec![0; seconds.ceil() as usize + 1];
-    let seen = avery_dashboard::client::sse(addr, "/api/events", std::time::Duration::from_secs_f64(seconds), |kind, _| {
+    let seen = avery_dashboard::client::sse_auth(addr, "/api/events", &token, std::time::Duration::from_secs_f64(seconds), |kind, _| {
         if kind == "telemetry" {
             let s = started.elapsed().as_secs() as usize;
             if let Some(c) = per_second.get_mut(s) {

@@ -11,6 +11,7 @@ mod lut;
 mod mesh;
 mod report;
 mod train;
+mod trust;
 
 use clap::{Parser, Subcommand};
 
@@ -59,6 +60,21 @@ enum Command {
     Dashboard(mesh::DashboardArgs),
     /// An embedded Zenoh router from a router-config/ file.
     Router(mesh::RouterArgs),
+    /// The mesh's certificate authority and identities (mutual TLS).
+    Pki {
+        #[command(subcommand)]
+        command: trust::PkiCommand,
+    },
+    /// The routers' configurations, generated from the fleet description.
+    RouterConfig {
+        #[command(subcommand)]
+        command: trust::RouterConfigCommand,
+    },
+    /// The dashboard's operators and viewers.
+    Users {
+        #[command(subcommand)]
+        command: trust::UsersCommand,
+    },
     /// Reports reproducing the paper's characterization on our model.
     Report {
         #[command(subcommand)]
@@ -112,6 +128,9 @@ fn main() -> std::process::ExitCode {
         Command::Worker(args) => mesh::worker(args),
         Command::Dashboard(args) => mesh::dashboard(args),
         Command::Router(args) => mesh::router(args),
+        Command::Pki { command } => trust::pki(command),
+        Command::RouterConfig { command } => trust::router_config(command),
+        Command::Users { command } => trust::users(command),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -8,27 +8,75 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use avery_agent::{AgentConfig, FrameSource, LinkConfig};
+use avery_dashboard::auth::{Security, Users};
 use avery_lut::Lut;
+use avery_mesh::acl::{Fleet, SimulatorEntry, UavEntry};
+use avery_mesh::local::LocalPki;
+use avery_mesh::Transport;
 use avery_model::{AveryModel, ModelConfig};
 use avery_uplink::{BandwidthMode, Trace};
 use clap::{Args, ValueEnum};
 
+/// How a process proves who it is: mutual TLS with an identity of a PKI folder, or (only
+/// when asked for) plain TCP.
+#[derive(Args, Clone)]
+pub struct TrustArgs {
+    /// PKI folder (`avery pki init --dir DIR`): every link is mutual TLS as this process's identity.
+    #[arg(long, env = "AVERY_PKI")]
+    pki: Option<PathBuf>,
+    /// Plain TCP with no authentication and no access control (prints a warning on every start).
+    #[arg(long)]
+    insecure: bool,
+}
+
+impl TrustArgs {
+    fn transport(&self, id: &str) -> anyhow::Result<Transport> {
+        match (&self.pki, self.insecure) {
+            (Some(_), true) => bail!("--pki and --insecure exclude each other"),
+            (Some(dir), false) => Transport::from_pki(dir, id).with_context(|| format!("the identity {id} in {}", dir.display())),
+            (None, true) => {
+                warn_insecure();
+                Ok(Transport::InsecureTcp)
+            }
+            (None, false) => bail!(
+                "no --pki DIR: the mesh runs over mutual TLS (make a CA and identities with `avery pki init --dir DIR`), or give --insecure for plain TCP without authentication"
+            ),
+        }
+    }
+}
+
+/// The warning every insecure start prints.
+pub fn warn_insecure() {
+    eprintln!(
+        "WARNING: --insecure: plain TCP with no authentication and no access control; anyone who reaches the router can read every packet and command the fleet. Use --pki DIR."
+    );
+}
+
 /// Where a process finds the routers.
 #[derive(Args, Clone)]
 pub struct MeshArgs {
-    /// Router endpoint to connect to (repeat for several).
-    #[arg(long = "router", default_value = "tcp/127.0.0.1:7447")]
+    /// Router endpoint to connect to (repeat for several; default tls/127.0.0.1:7447, or tcp/ with --insecure).
+    #[arg(long = "router")]
     routers: Vec<String>,
-    /// A zenoh client configuration (e.g. router-config/agent-client.json5) instead of --router.
+    /// A zenoh client configuration (e.g. router-config/agent-client.json5) instead of --router;
+    /// its TLS files are replaced by --pki's.
     #[arg(long)]
     zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    trust: TrustArgs,
 }
 
 impl MeshArgs {
-    fn config(&self) -> anyhow::Result<avery_mesh::zenoh::Config> {
+    fn config(&self, id: &str) -> anyhow::Result<avery_mesh::zenoh::Config> {
+        let transport = self.trust.transport(id)?;
         Ok(match &self.zenoh_config {
-            Some(p) => avery_mesh::load_config(p)?,
-            None => avery_mesh::client_config(&self.routers)?,
+            Some(p) => {
+                let mut config = avery_mesh::load_config(p)?;
+                transport.apply(&mut config).with_context(|| p.display().to_string())?;
+                config
+            }
+            None if self.routers.is_empty() => avery_mesh::client_config(&[transport.loopback(7447)], &transport)?,
+            None => avery_mesh::client_config(&self.routers, &transport)?,
         })
     }
 }
@@ -132,6 +180,11 @@ pub struct RouterArgs {
     /// Listen on this endpoint instead of the file's.
     #[arg(long)]
     listen: Option<String>,
+    /// This router's identity in --pki (its certificate's common name).
+    #[arg(long, default_value = "router")]
+    id: String,
+    #[command(flatten)]
+    trust: TrustArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -166,9 +219,9 @@ pub struct AgentArgs {
 /// Flags of `avery worker`.
 #[derive(Args)]
 pub struct WorkerArgs {
-    /// Worker id (default: worker-<pid>).
-    #[arg(long)]
-    id: Option<String>,
+    /// Worker id (its identity in --pki, which the routers' access control must name).
+    #[arg(long, default_value = "worker-1")]
+    id: String,
     #[command(flatten)]
     mesh: MeshArgs,
     #[command(flatten)]
@@ -184,11 +237,58 @@ pub struct DashboardArgs {
     /// HTTP address of the page and API.
     #[arg(long, default_value = "127.0.0.1:8080")]
     http: SocketAddr,
+    /// The dashboard's identity in --pki.
+    #[arg(long, default_value = "dashboard")]
+    id: String,
     #[command(flatten)]
     mesh: MeshArgs,
+    #[command(flatten)]
+    login: LoginArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
+}
+
+/// The dashboard's operators.
+#[derive(Args, Clone)]
+pub struct LoginArgs {
+    /// Users file (`avery users add --file F ...`); without one, an operator `operator` with a generated password.
+    #[arg(long)]
+    users: Option<PathBuf>,
+    /// Another name the dashboard is reached by (the Host header it accepts besides its own address; repeatable).
+    #[arg(long = "public-host")]
+    public_hosts: Vec<String>,
+    /// Intents each operator may post per minute (after a burst of --intent-burst).
+    #[arg(long, default_value_t = 30)]
+    intents_per_minute: u32,
+    /// Intents an operator may post at once before the per-minute rate applies.
+    #[arg(long, default_value_t = 10)]
+    intent_burst: u32,
+    /// Append the audit log (who posted which intent, when, to whom) to this JSON-lines file.
+    #[arg(long)]
+    audit: Option<PathBuf>,
+}
+
+impl LoginArgs {
+    /// The security settings, and the generated operator's password when there is no users file.
+    fn security(&self, http: SocketAddr) -> anyhow::Result<(Security, Option<(String, String)>)> {
+        let (users, generated) = match &self.users {
+            Some(p) => (Users::load(p).with_context(|| format!("the users file {}", p.display()))?, None),
+            None => {
+                let (users, password) = Users::generated_operator("operator");
+                (users, Some(("operator".to_string(), password)))
+            }
+        };
+        let mut security = Security::new(users, http);
+        for h in &self.public_hosts {
+            security = security.with_host(h);
+        }
+        security = security.with_intent_rate(self.intents_per_minute, self.intent_burst);
+        if let Some(p) = &self.audit {
+            security = security.with_audit_file(p);
+        }
+        Ok((security, generated))
+    }
 }
 
 /// Flags of `avery demo`.
@@ -215,6 +315,11 @@ pub struct DemoArgs {
     /// Telemetry rate of each simulated drone, Hz.
     #[arg(long, default_value_t = 1.0)]
     sim_hz: f64,
+    /// Plain TCP with no authentication and no access control, instead of a throwaway CA (warns).
+    #[arg(long)]
+    insecure: bool,
+    #[command(flatten)]
+    login: LoginArgs,
     #[command(flatten)]
     model: ModelArgs,
     #[command(flatten)]
@@ -253,6 +358,7 @@ pub fn router(args: RouterArgs) -> anyhow::Result<()> {
     if let Some(l) = &args.listen {
         config.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).map_err(|e| anyhow::anyhow!("--listen {l}: {e}"))?;
     }
+    args.trust.transport(&args.id)?.apply(&mut config).with_context(|| path.display().to_string())?;
     let router = avery_mesh::Router::start(config).with_context(|| format!("starting the router from {}", path.display()))?;
     println!("router up ({}); Ctrl-C to stop", path.display());
     wait(args.duration)?;
@@ -276,7 +382,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     let mut cfg = AgentConfig::new(&args.id, &args.group, source(&args.source, args.seed, 0), link);
     args.uplink.apply(&mut cfg);
     print_scales(&cfg);
-    let handle = avery_agent::spawn(cfg, args.mesh.config()?, model, lut)?;
+    let handle = avery_agent::spawn(cfg, args.mesh.config(&args.id)?, model, lut)?;
     wait(args.duration)?;
     handle.stop();
     Ok(())
@@ -292,8 +398,8 @@ fn print_scales(cfg: &AgentConfig) {
 /// Runs `avery worker`.
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     let model = args.model.load()?;
-    let id = args.id.unwrap_or_else(|| format!("worker-{}", std::process::id()));
-    let handle = avery_worker::spawn(&id, args.mesh.config()?, model)?;
+    let id = args.id;
+    let handle = avery_worker::spawn(&id, args.mesh.config(&id)?, model)?;
     println!("worker {id} up");
     wait(args.duration)?;
     handle.stop();
@@ -303,15 +409,19 @@ pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
 /// Runs `avery dashboard`.
 pub fn dashboard(args: DashboardArgs) -> anyhow::Result<()> {
     let rt = runtime()?;
-    let config = args.mesh.config()?;
+    let config = args.mesh.config(&args.id)?;
+    let (security, generated) = args.login.security(args.http)?;
     rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let dash = avery_dashboard::Dashboard::start(session.clone()).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let duration = args.duration;
-        let server = tokio::spawn(avery_dashboard::serve(dash, args.http, Some(tx), shutdown(duration)));
+        let server = tokio::spawn(avery_dashboard::serve(dash, security, args.http, Some(tx), shutdown(duration)));
         if let Ok(addr) = rx.await {
             println!("dashboard: http://{addr}/");
+            if let Some((user, password)) = &generated {
+                println!("login: {user} {password}");
+            }
         }
         server.await??;
         let _ = session.close().await;
@@ -337,51 +447,87 @@ async fn shutdown(duration: Option<f64>) {
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let port = if args.router_port == 0 { avery_mesh::free_loopback_port()? } else { args.router_port };
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let router = avery_mesh::Router::start(avery_mesh::router_config(&endpoint)?).with_context(|| format!("starting the embedded router on {endpoint}"))?;
-    println!("router: {endpoint} (embedded, loopback only, no scouting)");
-    let client = || avery_mesh::client_config(std::slice::from_ref(&endpoint));
+    let groups = ["north", "north", "south"];
+    let fleet = Fleet {
+        uavs: (0..args.uavs).map(|i| UavEntry { id: format!("uav-{}", i + 1), group: groups[i % groups.len()].into() }).collect(),
+        workers: (0..args.workers).map(|i| format!("worker-{}", i + 1)).collect(),
+        dashboards: vec!["dashboard".into()],
+        simulators: if args.sim_uavs > 0 { vec![SimulatorEntry { id: "sim".into(), prefix: "sim".into(), group: "sim".into() }] } else { Vec::new() },
+        ..Fleet::default()
+    };
+    // A throwaway CA and every identity, removed when the demo ends.
+    let local = if args.insecure {
+        warn_insecure();
+        None
+    } else {
+        Some(LocalPki::new(fleet.clone()).context("making the demo's throwaway PKI")?)
+    };
+    let transport = |id: &str| -> anyhow::Result<Transport> {
+        Ok(match &local {
+            Some(l) => l.transport(id)?,
+            None => Transport::InsecureTcp,
+        })
+    };
+    let endpoint = transport("router")?.loopback(port);
+    let router_config = match &local {
+        Some(l) => l.router_config(&endpoint)?,
+        None => avery_mesh::router_config(&endpoint, &Transport::InsecureTcp, None)?,
+    };
+    let router = avery_mesh::Router::start(router_config).with_context(|| format!("starting the embedded router on {endpoint}"))?;
+    match &local {
+        Some(l) => {
+            println!("router: {endpoint} (embedded, loopback only, mutual TLS, access control for {} identities)", fleet.identities().len());
+            println!("pki: {}", l.dir().display());
+        }
+        None => println!("router: {endpoint} (embedded, loopback only, INSECURE: no TLS, no access control)"),
+    }
+    let client = |id: &str| avery_mesh::client_config(std::slice::from_ref(&endpoint), &transport(id)?).map_err(anyhow::Error::from);
 
     let model = args.model.load()?;
     let lut = args.uplink.lut(&model.config().name)?;
     let mut workers = Vec::new();
-    for i in 0..args.workers {
-        workers.push(avery_worker::spawn(&format!("worker-{}", i + 1), client()?, model.clone())?);
+    for id in &fleet.workers {
+        workers.push(avery_worker::spawn(id, client(id)?, model.clone())?);
     }
-    let groups = ["north", "north", "south"];
     let mut agents = Vec::new();
-    for i in 0..args.uavs {
-        let id = format!("uav-{}", i + 1);
+    for (i, uav) in fleet.uavs.iter().enumerate() {
         let link = args.uplink.link(&lut, i as u64)?;
-        let mut cfg =
-            AgentConfig::new(&id, groups[i % groups.len()], FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 1000 * i as u64 }, link);
+        let mut cfg = AgentConfig::new(&uav.id, &uav.group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 1000 * i as u64 }, link);
         args.uplink.apply(&mut cfg);
         if i == 0 {
             print_scales(&cfg);
         }
-        agents.push(avery_agent::spawn(cfg, client()?, model.clone(), lut.clone())?);
+        agents.push(avery_agent::spawn(cfg, client(&uav.id)?, model.clone(), lut.clone())?);
     }
     println!("{} drones (groups north, south), {} workers, model {}", args.uavs, args.workers, model.config().name);
     let sim = if args.sim_uavs > 0 {
         println!("{} simulated telemetry-only drones at {} Hz", args.sim_uavs, args.sim_hz);
-        Some(avery_agent::sim::spawn_fleet(args.sim_uavs, "sim", args.sim_hz, client()?)?)
+        Some(avery_agent::sim::spawn_fleet(args.sim_uavs, "sim", args.sim_hz, client("sim")?)?)
     } else {
         None
     };
 
     let rt = runtime()?;
     let (tx, rx) = tokio::sync::oneshot::channel();
-    let dash_config = client()?;
+    let dash_config = client("dashboard")?;
     let http = args.http;
     let duration = args.duration;
+    let (security, generated) = args.login.security(http)?;
     let (dash, server) = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(dash_config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let dash = avery_dashboard::Dashboard::start(session).await?;
-        let server = tokio::spawn(avery_dashboard::serve(dash.clone(), http, Some(tx), shutdown(duration.map(|d| (d - 0.5).max(0.0)))));
+        let server = tokio::spawn(avery_dashboard::serve(dash.clone(), security, http, Some(tx), shutdown(duration.map(|d| (d - 0.5).max(0.0)))));
         anyhow::Ok((dash, server))
     })?;
     let addr = rt.block_on(rx).context("the dashboard did not start (is the --http port free?)")?;
     println!("dashboard: http://{addr}/   (API: /api/fleet, /api/answers, /api/events)");
+    let token = match &generated {
+        Some((user, password)) => {
+            println!("login: {user} {password}");
+            avery_dashboard::client::login(addr, user, password).context("logging in to the dashboard")?
+        }
+        None => bail!("the demo posts its intents as the generated operator: give no --users file"),
+    };
 
     // Print answers as they arrive.
     let mut events = dash.subscribe();
@@ -413,7 +559,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(100));
     }
     let post = |body: serde_json::Value| -> anyhow::Result<()> {
-        let r = avery_dashboard::client::post_json(addr, "/api/intents", &body)?;
+        let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
         let v = r.json();
         anyhow::ensure!(r.status == 200, "POST /api/intents {body}: {} {v}", r.status);
         println!(

@@ -7,38 +7,79 @@ use std::sync::Arc;
 
 use avery_protocol::{AnswerBody, Goal, Intent, Level, Message, Target};
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{Path, Query, State};
+use axum::extract::{FromRef, Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
-use axum::{Json, Router};
+use axum::{Extension, Json, Router};
 use serde::Deserialize;
 use serde_json::{json, Value};
 use tokio_stream::wrappers::BroadcastStream;
 use tokio_stream::{Stream, StreamExt};
 
-use crate::state::{level, SentIntent};
+use crate::auth::{self, Guard, Operator, Role, Security};
+use crate::state::{level, AuditEntry, SentIntent};
 use crate::Dashboard;
 
-/// An API error: a status and a message for the operator or integrator.
-pub struct ApiError(StatusCode, String);
+/// An API error: a status and a message for the operator or integrator (and, for 429, when
+/// to retry).
+pub struct ApiError {
+    status: StatusCode,
+    message: String,
+    retry_after_s: Option<u64>,
+}
+
+impl ApiError {
+    /// A status and what to fix.
+    pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
+        Self { status, message: message.into(), retry_after_s: None }
+    }
+
+    /// 429, with `Retry-After`.
+    pub fn limited(retry_after_s: u64, message: impl Into<String>) -> Self {
+        Self { status: StatusCode::TOO_MANY_REQUESTS, message: message.into(), retry_after_s: Some(retry_after_s) }
+    }
+}
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        (self.0, Json(json!({"error": self.1}))).into_response()
+        match self.retry_after_s {
+            Some(s) => (self.status, [(header::RETRY_AFTER, s.to_string())], Json(json!({"error": self.message, "retry_after_s": s}))).into_response(),
+            None => (self.status, Json(json!({"error": self.message}))).into_response(),
+        }
     }
 }
 
 fn bad(msg: impl Into<String>) -> ApiError {
-    ApiError(StatusCode::BAD_REQUEST, msg.into())
+    ApiError::new(StatusCode::BAD_REQUEST, msg)
 }
 
-/// Every route.
-pub fn router(dash: Arc<Dashboard>) -> Router {
+/// What every handler sees: the mesh view, the settings, the sessions and rates.
+#[derive(Clone)]
+pub(crate) struct App {
+    pub dash: Arc<Dashboard>,
+    pub security: Arc<Security>,
+    pub guard: Arc<Guard>,
+}
+
+impl FromRef<App> for Arc<Dashboard> {
+    fn from_ref(app: &App) -> Self {
+        app.dash.clone()
+    }
+}
+
+/// Every route, behind the `Host` check, and `/api/*` (but login and this document) behind a
+/// session.
+pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
+    let app = App { dash, security, guard: Arc::new(Guard::new()) };
     Router::new()
         .route("/", get(|| async { Html(crate::page::INDEX_HTML) }))
+        .route("/api/login", post(auth::login))
+        .route("/api/logout", post(auth::logout))
+        .route("/api/session", get(auth::session))
         .route("/api/intents", post(post_intent).get(list_intents))
+        .route("/api/audit", get(audit))
         .route("/api/classify", get(classify))
         .route("/api/fleet", get(fleet))
         .route("/api/uavs/{id}", get(uav))
@@ -48,8 +89,9 @@ pub fn router(dash: Arc<Dashboard>) -> Router {
         .route("/api/answers/{id}/preview.jpg", get(preview_jpg))
         .route("/api/events", get(events))
         .route("/api/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], crate::page::OPENAPI_JSON) }))
-        .fallback(|| async { ApiError(StatusCode::NOT_FOUND, "no such route; see /api/fleet, /api/answers, /api/intents, /api/events".into()) })
-        .with_state(dash)
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/fleet, /api/answers, /api/intents, /api/events") })
+        .layer(axum::middleware::from_fn_with_state(app.clone(), auth::guard))
+        .with_state(app)
 }
 
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
@@ -93,9 +135,62 @@ pub struct IntentRequest {
 
 static NEXT_INTENT: AtomicU64 = AtomicU64::new(1);
 
-async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRequest>, JsonRejection>) -> Result<Json<Value>, ApiError> {
+/// `s` cut to at most `max` bytes, on a character boundary (what the audit log keeps of a
+/// refused prompt, which nothing else bounded).
+fn clip(s: &str, max: usize) -> String {
+    let mut end = s.len().min(max);
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    s[..end].to_string()
+}
+
+impl App {
+    /// Records an intent decision: in the state, in the log, in the audit file.
+    fn audit(&self, entry: AuditEntry) {
+        tracing::info!(
+            target: "audit",
+            user = %entry.user, outcome = entry.outcome, to = %entry.target, level = ?entry.level, intent = ?entry.intent_id,
+            replaces = ?entry.replaces, prompt = %entry.prompt, "intent"
+        );
+        self.guard.append_audit(&self.security, &entry);
+        self.dash.state.lock().expect("state lock").record_audit(entry);
+    }
+}
+
+fn audit_entry(op: &Operator, target: &str, prompt: &str, lvl: Option<Level>, outcome: &'static str) -> AuditEntry {
+    AuditEntry {
+        at_ms: avery_mesh::now_ms(),
+        user: op.user.clone(),
+        role: op.role,
+        target: clip(target, 256),
+        prompt: clip(prompt, avery_protocol::MAX_TEXT_BYTES),
+        level: lvl.map(level),
+        intent_id: None,
+        key: None,
+        outcome,
+        replaces: None,
+        detail: None,
+    }
+}
+
+async fn post_intent(
+    State(app): State<App>,
+    Extension(op): Extension<Operator>,
+    body: Result<Json<IntentRequest>, JsonRejection>,
+) -> Result<Json<Value>, ApiError> {
+    if op.role != Role::Operator {
+        let (target, prompt) = body.as_ref().map(|Json(r)| (r.target.trim(), clip(r.prompt.trim(), avery_protocol::MAX_TEXT_BYTES))).unwrap_or_default();
+        let lvl = (!prompt.is_empty()).then(|| avery_intent::classify(&prompt).level);
+        app.audit(audit_entry(&op, target, &prompt, lvl, "forbidden"));
+        return Err(ApiError::new(
+            StatusCode::FORBIDDEN,
+            format!("{} is a viewer: viewers see the fleet and the answers but cannot send intents; log in as an operator", op.user),
+        ));
+    }
+    let d = &app.dash;
     let Json(req) = body.map_err(|r| {
-        ApiError(r.status(), format!("{}: send JSON like {{\"target\": \"fleet\", \"prompt\": \"are there people on the roofs?\"}}", r.body_text()))
+        ApiError::new(r.status(), format!("{}: send JSON like {{\"target\": \"fleet\", \"prompt\": \"are there people on the roofs?\"}}", r.body_text()))
     })?;
     let target = Target::parse(req.target.trim()).map_err(|e| bad(e.to_string()))?;
     let prompt = req.prompt.trim().to_string();
@@ -103,7 +198,10 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
         return Err(bad("prompt is empty: say what you want to know or see"));
     }
     if prompt.len() > avery_protocol::MAX_TEXT_BYTES {
-        return Err(ApiError(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is {} bytes; keep it under {}", prompt.len(), avery_protocol::MAX_TEXT_BYTES)));
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("prompt is {} bytes; keep it under {}", prompt.len(), avery_protocol::MAX_TEXT_BYTES),
+        ));
     }
     if let Some(r) = req.min_rate_pps {
         if !(r.is_finite() && (0.0..=1000.0).contains(&r)) {
@@ -132,7 +230,7 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
             let mut groups: Vec<&str> = s.uavs.values().map(|u| u.group.as_str()).filter(|g| !g.is_empty()).collect();
             groups.sort();
             groups.dedup();
-            return Err(ApiError(StatusCode::NOT_FOUND, format!("unknown target {target}: drones {uavs:?}, groups {groups:?}")));
+            return Err(ApiError::new(StatusCode::NOT_FOUND, format!("unknown target {target}: drones {uavs:?}, groups {groups:?}")));
         }
     }
     let detected = avery_intent::classify(&prompt).level;
@@ -141,6 +239,18 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
         Some(LevelArg::Insight) => Level::Insight,
         None => detected,
     };
+    // Only a valid intent takes from the bucket: a typo costs the operator nothing.
+    if let Err(wait) = app.guard.take_intent(&op.user, &app.security, std::time::Instant::now()) {
+        let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
+        app.audit(audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "rate_limited"));
+        return Err(ApiError::limited(
+            secs,
+            format!(
+                "too many intents: {} may send {} a minute (bursts of {}); nothing was sent, retry in {secs} s",
+                op.user, app.security.intents_per_minute, app.security.intent_burst
+            ),
+        ));
+    }
     let issued_at_ms = avery_mesh::now_ms();
     let id = format!("i{:x}-{}", issued_at_ms, NEXT_INTENT.fetch_add(1, Ordering::Relaxed));
     let intent = Intent {
@@ -156,24 +266,58 @@ async fn post_intent(State(d): State<Arc<Dashboard>>, body: Result<Json<IntentRe
         min_fidelity: req.min_fidelity,
         issued_at_ms,
         duration_s: req.duration_s,
+        // The logged-in user: drones and workers can tell who asked.
+        operator: "operator".into(),
     };
-    let bytes = avery_protocol::encode(&Message::Intent(intent)).map_err(|e| bad(e.to_string()))?;
     let key = target.key();
-    avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent)
-        .await
-        .map_err(|e| ApiError(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")))?;
-    let ev = d.state.lock().expect("state lock").sent(SentIntent {
-        id: id.clone(),
-        target: target.to_string(),
-        prompt,
-        level: level(level_used),
-        issued_at: issued_at_ms,
-    });
+    let mut entry = audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "accepted");
+    entry.intent_id = Some(id.clone());
+    entry.key = Some(key.clone());
+    let bytes = avery_protocol::encode(&Message::Intent(intent)).map_err(|e| bad(e.to_string()))?;
+    if let Err(e) = avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent).await {
+        entry.outcome = "failed";
+        entry.detail = Some(e.to_string());
+        app.audit(entry);
+        return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")));
+    }
+    let (ev, replaces) = {
+        let mut s = d.state.lock().expect("state lock");
+        // A new intent on a key is the standing one there: drones drop the one before.
+        let replaces = s.standing.insert(key.clone(), id.clone());
+        let ev = s.sent(SentIntent {
+            id: id.clone(),
+            target: target.to_string(),
+            prompt,
+            level: level(level_used),
+            issued_at: issued_at_ms,
+            operator: op.user.clone(),
+            replaces: replaces.clone(),
+        });
+        (ev, replaces)
+    };
+    entry.replaces = replaces.clone();
+    app.audit(entry);
     let _ = d.events.send(ev);
     Ok(Json(json!({
         "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),
-        "target": target.to_string(), "key": key, "issued_at": issued_at_ms,
+        "target": target.to_string(), "key": key, "issued_at": issued_at_ms, "operator": op.user, "replaces": replaces,
     })))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AuditQuery {
+    user: Option<String>,
+    limit: Option<usize>,
+}
+
+/// The audit log, newest first.
+async fn audit(State(d): State<Arc<Dashboard>>, q: Result<Query<AuditQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
+    let Query(q) = q.map_err(|r| bad(format!("{}: use ?user=NAME&limit=N", r.body_text())))?;
+    let limit = q.limit.unwrap_or(200).min(crate::state::MAX_AUDIT);
+    let s = d.state.lock().expect("state lock");
+    let list: Vec<&AuditEntry> = s.audit.iter().rev().filter(|e| q.user.as_ref().is_none_or(|u| &e.user == u)).take(limit).collect();
+    Ok(Json(json!({"audit": list, "total": s.audit.len()})))
 }
 
 #[derive(Debug, Deserialize)]
@@ -185,7 +329,7 @@ struct ClassifyQuery {
 async fn classify(q: Result<Query<ClassifyQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
     let Query(q) = q.map_err(|r| bad(format!("{}: use ?prompt=TEXT", r.body_text())))?;
     if q.prompt.len() > avery_protocol::MAX_TEXT_BYTES {
-        return Err(ApiError(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES)));
+        return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES)));
     }
     let c = avery_intent::classify(&q.prompt);
     Ok(Json(json!({"level": level(c.level), "cues": c.cues, "insight_score": c.insight_score, "context_score": c.context_score})))
@@ -203,12 +347,13 @@ async fn fleet(State(d): State<Arc<Dashboard>>) -> Json<Value> {
         "workers": s.workers.values().collect::<Vec<_>>(),
         "answers_total": s.answers.len(),
         "malformed_messages": d.malformed.load(Ordering::Relaxed),
+        "forged_answers": d.forged.load(Ordering::Relaxed),
     }))
 }
 
 async fn uav(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Json<Value>, ApiError> {
     let s = d.state.lock().expect("state lock");
-    let u = s.uavs.get(&id).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("no drone {id:?} is known")))?;
+    let u = s.uavs.get(&id).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no drone {id:?} is known")))?;
     let mut v = serde_json::to_value(u).unwrap_or(Value::Null);
     v["history"] = Value::Array(u.history());
     let answers: Vec<Value> = s.answers.iter().rev().filter(|a| a.answer.uav == id).take(20).map(|a| a.to_json()).collect();
@@ -244,8 +389,8 @@ async fn answers(State(d): State<Arc<Dashboard>>, q: Result<Query<AnswerQuery>, 
 
 fn find_answer<T>(d: &Dashboard, id: &str, f: impl FnOnce(&avery_protocol::Answer) -> Option<T>) -> Result<T, ApiError> {
     let s = d.state.lock().expect("state lock");
-    let a = s.answers.iter().rev().find(|a| a.answer.id == id).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("no answer {id:?}")))?;
-    f(&a.answer).ok_or_else(|| ApiError(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image")))
+    let a = s.answers.iter().rev().find(|a| a.answer.id == id).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no answer {id:?}")))?;
+    f(&a.answer).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image")))
 }
 
 fn mask_of(a: &avery_protocol::Answer) -> Option<(u32, u32, Vec<u8>)> {
@@ -257,14 +402,14 @@ fn mask_of(a: &avery_protocol::Answer) -> Option<(u32, u32, Vec<u8>)> {
 
 fn png(img: image::DynamicImage) -> Result<Response, ApiError> {
     let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
     Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], out.into_inner()).into_response())
 }
 
 async fn mask_png(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let (w, h, m) = find_answer(&d, &id, mask_of)?;
     let pixels: Vec<u8> = m.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    let img = image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| ApiError(StatusCode::INTERNAL_SERVER_ERROR, "mask size".into()))?;
+    let img = image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "mask size"))?;
     png(image::DynamicImage::ImageLuma8(img))
 }
 

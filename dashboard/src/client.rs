@@ -5,13 +5,15 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::time::Duration;
 
-/// A response: status and body.
+/// A response: status, headers and body.
 #[derive(Debug, Clone)]
 pub struct Response {
     /// HTTP status.
     pub status: u16,
     /// `Content-Type`, if any.
     pub content_type: Option<String>,
+    /// Every header, names in lowercase, in order.
+    pub headers: Vec<(String, String)>,
     /// Body bytes.
     pub body: Vec<u8>,
 }
@@ -21,15 +23,37 @@ impl Response {
     pub fn json(&self) -> serde_json::Value {
         serde_json::from_slice(&self.body).unwrap_or(serde_json::Value::Null)
     }
+
+    /// The first header called `name` (any case).
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers.iter().find(|(k, _)| k.eq_ignore_ascii_case(name)).map(|(_, v)| v.as_str())
+    }
 }
 
 /// Sends one request (`Connection: close`) and reads the whole response.
 pub fn request(addr: SocketAddr, method: &str, path: &str, content_type: Option<&str>, body: &[u8]) -> std::io::Result<Response> {
+    request_with(addr, method, path, content_type, body, &[])
+}
+
+/// [`request`] with extra headers (`Authorization`, `Cookie`, ...); a `Host` among them
+/// replaces the default (`addr`).
+pub fn request_with(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    content_type: Option<&str>,
+    body: &[u8],
+    headers: &[(&str, &str)],
+) -> std::io::Result<Response> {
     let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
     s.set_read_timeout(Some(Duration::from_secs(30)))?;
-    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    let host = headers.iter().find(|(k, _)| k.eq_ignore_ascii_case("host")).map_or_else(|| addr.to_string(), |(_, v)| v.to_string());
+    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
     if let Some(ct) = content_type {
         head.push_str(&format!("Content-Type: {ct}\r\n"));
+    }
+    for (k, v) in headers.iter().filter(|(k, _)| !k.eq_ignore_ascii_case("host")) {
+        head.push_str(&format!("{k}: {v}\r\n"));
     }
     head.push_str("\r\n");
     s.write_all(head.as_bytes())?;
@@ -56,7 +80,7 @@ pub fn request(addr: SocketAddr, method: &str, path: &str, content_type: Option<
     } else {
         r.read_to_end(&mut body)?;
     }
-    Ok(Response { status, content_type, body })
+    Ok(Response { status, content_type, headers, body })
 }
 
 /// `GET path`.
@@ -67,6 +91,34 @@ pub fn get(addr: SocketAddr, path: &str) -> std::io::Result<Response> {
 /// `POST path` with a JSON body.
 pub fn post_json(addr: SocketAddr, path: &str, body: &serde_json::Value) -> std::io::Result<Response> {
     request(addr, "POST", path, Some("application/json"), body.to_string().as_bytes())
+}
+
+fn bearer(token: &str) -> String {
+    format!("Bearer {token}")
+}
+
+/// `GET path` with a session token.
+pub fn get_auth(addr: SocketAddr, path: &str, token: &str) -> std::io::Result<Response> {
+    request_with(addr, "GET", path, None, &[], &[("Authorization", &bearer(token))])
+}
+
+/// `POST path` with a JSON body and a session token.
+pub fn post_json_auth(addr: SocketAddr, path: &str, body: &serde_json::Value, token: &str) -> std::io::Result<Response> {
+    request_with(addr, "POST", path, Some("application/json"), body.to_string().as_bytes(), &[("Authorization", &bearer(token))])
+}
+
+/// Logs in (`POST /api/login`) and returns the session token; an error says why not (the
+/// server's message: wrong password, too many attempts).
+pub fn login(addr: SocketAddr, user: &str, password: &str) -> std::io::Result<String> {
+    let r = post_json(addr, "/api/login", &serde_json::json!({"user": user, "password": password}))?;
+    let v = r.json();
+    match v["token"].as_str() {
+        Some(token) if r.status == 200 => Ok(token.to_string()),
+        _ => Err(std::io::Error::new(
+            std::io::ErrorKind::PermissionDenied,
+            format!("login as {user}: {} {}", r.status, v["error"].as_str().unwrap_or("no token in the answer")),
+        )),
+    }
 }
 
 fn bad(what: &str) -> std::io::Error {
@@ -96,10 +148,20 @@ fn header(headers: &[(String, String)], name: &str) -> Option<String> {
 
 /// Server-Sent Events from `path`: calls `on_event(kind, data)` until it returns `false` or
 /// `timeout` passes. Returns the number of events seen.
-pub fn sse(addr: SocketAddr, path: &str, timeout: Duration, mut on_event: impl FnMut(&str, &str) -> bool) -> std::io::Result<usize> {
+pub fn sse(addr: SocketAddr, path: &str, timeout: Duration, on_event: impl FnMut(&str, &str) -> bool) -> std::io::Result<usize> {
+    sse_with(addr, path, None, timeout, on_event)
+}
+
+/// [`sse`] with a session token (`/api/events` wants one).
+pub fn sse_auth(addr: SocketAddr, path: &str, token: &str, timeout: Duration, on_event: impl FnMut(&str, &str) -> bool) -> std::io::Result<usize> {
+    sse_with(addr, path, Some(token), timeout, on_event)
+}
+
+fn sse_with(addr: SocketAddr, path: &str, token: Option<&str>, timeout: Duration, mut on_event: impl FnMut(&str, &str) -> bool) -> std::io::Result<usize> {
     let deadline = std::time::Instant::now() + timeout;
     let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(5))?;
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n").as_bytes())?;
+    let auth = token.map(|t| format!("Authorization: {}\r\n", bearer(t))).unwrap_or_default();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n{auth}\r\n").as_bytes())?;
     s.set_read_timeout(Some(Duration::from_millis(200)))?;
     let mut r = BufReader::new(s);
     let (status, _) = read_head(&mut r)?;

@@ -10,7 +10,11 @@ pub const OPENAPI_JSON: &str = include_str!("../assets/openapi.json");
 /// Every route of [`crate::router`], as OpenAPI spells it (kept in step by the test below).
 #[cfg(test)]
 const ROUTES: &[&str] = &[
+    "/api/login",
+    "/api/logout",
+    "/api/session",
     "/api/intents",
+    "/api/audit",
     "/api/classify",
     "/api/fleet",
     "/api/uavs/{id}",

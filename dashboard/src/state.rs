@@ -3,12 +3,15 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
+use crate::auth::Role;
 use avery_protocol::{Answer, AnswerBody, Level, Telemetry, WorkerStatus};
 use serde::Serialize;
 use serde_json::{json, Value};
 
 /// Answers kept for `/api/answers`.
 pub const MAX_ANSWERS: usize = 2000;
+/// Audit entries kept for `/api/audit`.
+pub const MAX_AUDIT: usize = 10_000;
 /// Telemetry samples kept per drone (the timeline).
 pub const HISTORY: usize = 600;
 
@@ -160,6 +163,37 @@ pub struct SentIntent {
     pub level: &'static str,
     /// When, ms since the epoch.
     pub issued_at: u64,
+    /// The logged-in user who sent it.
+    pub operator: String,
+    /// The intent it replaced on the same key, if any.
+    pub replaces: Option<String>,
+}
+
+/// One intent an operator (or a viewer) tried to send, and what became of it.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditEntry {
+    /// When, ms since the epoch.
+    pub at_ms: u64,
+    /// Who (the logged-in user).
+    pub user: String,
+    /// Their role.
+    pub role: Role,
+    /// Target as text (`fleet`, `group:g`, `uav:id`).
+    pub target: String,
+    /// The prompt (clipped to the protocol's text limit).
+    pub prompt: String,
+    /// `"context"` or `"insight"` (the level sent, or detected for a refused one).
+    pub level: Option<&'static str>,
+    /// The intent's id (accepted ones).
+    pub intent_id: Option<String>,
+    /// The key it was published on (accepted ones).
+    pub key: Option<String>,
+    /// `accepted`, `forbidden` (a viewer), `rate_limited`, or `failed` (the mesh refused it).
+    pub outcome: &'static str,
+    /// The standing intent on the same key that this one replaced.
+    pub replaces: Option<String>,
+    /// Why it failed, for `failed`.
+    pub detail: Option<String>,
 }
 
 /// The dashboard's whole view.
@@ -175,6 +209,10 @@ pub struct FleetState {
     pub intents: VecDeque<SentIntent>,
     /// Duplicate answers dropped (a packet re-sent after a worker left).
     pub duplicate_answers: u64,
+    /// Every intent decision, oldest first (bounded by [`MAX_AUDIT`]).
+    pub audit: VecDeque<AuditEntry>,
+    /// The standing intent of each intent key (the last accepted one).
+    pub standing: BTreeMap<String, String>,
 }
 
 /// A change worth telling the page about (SSE).
@@ -283,5 +321,13 @@ impl FleetState {
         }
         self.intents.push_back(i);
         Event { kind: "intent", data }
+    }
+
+    /// Keeps an audit entry (the oldest go first past [`MAX_AUDIT`]).
+    pub fn record_audit(&mut self, e: AuditEntry) {
+        if self.audit.len() == MAX_AUDIT {
+            self.audit.pop_front();
+        }
+        self.audit.push_back(e);
     }
 }

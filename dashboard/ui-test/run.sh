@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The dashboard's browser test: installs what it needs (Debian chromium, playwright-core from
-# npm), starts `avery demo` with simulated drones on free ports, drives the page headless.
+# npm), starts `avery demo` with simulated drones on free ports, logs in with the operator the
+# demo prints, drives the page headless.
 # Usage: dashboard/ui-test/run.sh [path/to/avery]   (screenshots and report: $UI_OUT)
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
@@ -24,6 +25,10 @@ mkdir -p "$UI_OUT"
 "$avery" demo --duration 240 --router-port 0 --http "127.0.0.1:$port" --sim-uavs "$SIM_UAVS" --sim-hz 1 > "$log" 2>&1 &
 demo=$!
 trap 'kill $demo 2>/dev/null || true; wait $demo 2>/dev/null || true' EXIT
-for _ in $(seq 1 120); do grep -q '^dashboard: ' "$log" && break; sleep 0.5; done
+# The demo prints `dashboard: URL` and `login: USER PASSWORD` (a generated operator).
+for _ in $(seq 1 120); do grep -q '^dashboard: ' "$log" && grep -q '^login: ' "$log" && break; sleep 0.5; done
 grep -q '^dashboard: ' "$log" || { cat "$log"; echo "the demo did not start"; exit 1; }
-(cd "$here" && node ui.test.mjs "http://127.0.0.1:$port/")
+read -r _ user password _ < <(grep -m1 '^login: ' "$log") || true
+[ -n "${user:-}" ] && [ -n "${password:-}" ] || { cat "$log"; echo "the demo printed no 'login: USER PASSWORD' line"; exit 1; }
+# Through the environment, not argv: the password stays out of `ps`.
+(cd "$here" && AVERY_USER="$user" AVERY_PASSWORD="$password" node ui.test.mjs "http://127.0.0.1:$port/")

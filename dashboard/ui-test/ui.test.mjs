@@ -1,16 +1,19 @@
-// Headless Chromium against a running `avery demo`: load the page, type a prompt, send it to the
-// fleet, and see the text answer and the mask appear; then measure render time under the load of
-// the demo's simulated drones. Screenshots and a JSON report go to $UI_OUT.
+// Headless Chromium against a running `avery demo`: load the page, see the API refuse it before
+// login, log in through the page's form, type a prompt, send it to the fleet, and see the text
+// answer and the mask appear; then measure render time under the load of the demo's simulated
+// drones, and log out. Screenshots and a JSON report go to $UI_OUT.
 //
-//   node ui.test.mjs http://127.0.0.1:PORT
+//   AVERY_USER=operator AVERY_PASSWORD=... node ui.test.mjs http://127.0.0.1:PORT
 import { chromium } from "playwright-core";
 import { mkdirSync, writeFileSync } from "node:fs";
 
 const url = process.argv[2];
 const out = process.env.UI_OUT || "/tmp/avery-ui";
 const sims = Number(process.env.SIM_UAVS || "0");
+const user = process.env.AVERY_USER, password = process.env.AVERY_PASSWORD;
 mkdirSync(out, { recursive: true });
 const fail = (msg) => { console.error("ui test: FAIL: " + msg); process.exit(1); };
+if (!user || !password) fail("set AVERY_USER and AVERY_PASSWORD (run.sh takes them from the demo's `login:` line)");
 
 const browser = await chromium.launch({ executablePath: process.env.CHROMIUM || "/usr/bin/chromium", args: ["--no-sandbox", "--disable-gpu"] });
 try {
@@ -20,6 +23,24 @@ try {
   const t0 = Date.now();
   await page.goto(url, { waitUntil: "load" });
   const loadMs = Date.now() - t0;
+
+  // Before login: the form is shown and the API answers 401.
+  await page.waitForSelector("#login-form", { state: "visible", timeout: 10000 });
+  const before = await page.evaluate(() => Promise.all(["/api/fleet", "/api/answers", "/api/intents"].map((p) => fetch(p).then((r) => r.status))));
+  if (before.some((s) => s !== 401)) fail(`before login the API answered ${before} (want 401)`);
+  await page.screenshot({ path: `${out}/00-login.png` });
+  // A wrong password: the server's message, and still no session.
+  await page.fill("#login-user", user);
+  await page.fill("#login-password", password + "-wrong");
+  await page.click("#login-submit");
+  await page.waitForFunction(() => /wrong/i.test(document.querySelector("#login-error").textContent), null, { timeout: 10000 });
+  // The right one: the form goes, the user and role show, the API answers through the cookie.
+  await page.fill("#login-password", password);
+  await page.click("#login-submit");
+  await page.waitForSelector("#login", { state: "hidden", timeout: 10000 });
+  await page.waitForFunction((u) => document.querySelector("#whoami").textContent.startsWith(u + " · operator"), user, { timeout: 5000 });
+  if ((await page.evaluate(() => fetch("/api/fleet").then((r) => r.status))) !== 200) fail("after login /api/fleet is not 200");
+  if (await page.isDisabled("#send")) fail("an operator's composer is disabled");
   // The fleet is live: the three real drones' cards, online.
   await page.waitForFunction(() => ["uav-1", "uav-2", "uav-3"].every((id) => document.querySelector(`#card-${id} .dot.on`)), null, { timeout: 60000 });
   await page.screenshot({ path: `${out}/01-fleet.png` });
@@ -72,6 +93,13 @@ try {
   if (errors.length) fail("page errors: " + errors.join("; "));
   if (m.cards < 3 + sims) fail(`${m.cards} cards for ${3 + sims} drones`);
   if (report.render_ms_p95 != null && report.render_ms_p95 > 50) fail(`render p95 ${report.render_ms_p95} ms`);
+
+  // The intents carry who sent them; logging out brings the form back and the API refuses again.
+  const mine = await page.evaluate(() => fetch("/api/intents").then((r) => r.json()));
+  if (!mine.intents.length || mine.intents.some((i) => i.operator !== window.document.querySelector("#whoami").textContent.split(" · ")[0])) fail("intents without their operator: " + JSON.stringify(mine.intents.slice(0, 3)));
+  await page.click("#logout");
+  await page.waitForSelector("#login-form", { state: "visible", timeout: 10000 });
+  if ((await page.evaluate(() => fetch("/api/fleet").then((r) => r.status))) !== 401) fail("after logout /api/fleet is not 401");
   console.log(`ui test: ok (screenshots in ${out})`);
 } finally {
   await browser.close();

@@ -5,6 +5,9 @@
 //! Everything here is blocking (zenoh's `Wait`), so agents and workers are plain threads; the
 //! dashboard uses the same sessions from tokio.
 
+pub mod acl;
+pub mod local;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
@@ -28,6 +31,15 @@ pub enum Error {
     /// A zenoh operation failed.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// A link would not be mutual TLS (or `--insecure` was mixed with TLS).
+    #[error("{0}")]
+    Insecure(String),
+    /// The PKI folder or identity.
+    #[error(transparent)]
+    Pki(#[from] avery_pki::Error),
+    /// The fleet description.
+    #[error(transparent)]
+    Fleet(#[from] acl::FleetError),
 }
 
 fn zerr(e: impl std::fmt::Display) -> Error {
@@ -48,20 +60,111 @@ fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), Error> 
     config.insert_json5(key, json5).map_err(|e| Error::Config { path: PathBuf::from("<built-in>"), message: format!("{key}: {e}") })
 }
 
-/// The embedded router of one machine: listens on `endpoint` (e.g. `tcp/127.0.0.1:7447`),
-/// no multicast or gossip scouting.
-pub fn router_config(endpoint: &str) -> Result<zenoh::Config, Error> {
+/// How a process's links are secured.
+#[derive(Debug, Clone)]
+pub enum Transport {
+    /// Mutual TLS with an identity of the mesh's PKI: the default, and the only mode in which
+    /// routers enforce access control.
+    Tls(avery_pki::IdentityFiles),
+    /// Plain TCP with no authentication or access control: only with an explicit `--insecure`.
+    InsecureTcp,
+}
+
+impl Transport {
+    /// Mutual TLS as `id`, from the PKI folder `dir` (`avery pki init`).
+    pub fn from_pki(dir: &Path, id: &str) -> Result<Self, Error> {
+        Ok(Transport::Tls(avery_pki::Pki::open(dir)?.identity(id)?))
+    }
+
+    /// The locator scheme of this transport's endpoints: `tls` or `tcp`.
+    pub fn scheme(&self) -> &'static str {
+        match self {
+            Transport::Tls(_) => "tls",
+            Transport::InsecureTcp => "tcp",
+        }
+    }
+
+    /// `SCHEME/127.0.0.1:PORT`.
+    pub fn loopback(&self, port: u16) -> String {
+        format!("{}/127.0.0.1:{port}", self.scheme())
+    }
+
+    /// Refuses an endpoint of the other scheme (plain `tcp/` under TLS above all).
+    pub fn check_endpoint(&self, endpoint: &str) -> Result<(), Error> {
+        let scheme = endpoint.split_once('/').map(|(s, _)| s).unwrap_or("");
+        match (self, scheme) {
+            (Transport::Tls(_), "tls") | (Transport::InsecureTcp, "tcp") => Ok(()),
+            (Transport::Tls(_), _) => {
+                Err(Error::Insecure(format!("endpoint {endpoint:?} is not mutual TLS: use tls/HOST:PORT (plain tcp/ only with --insecure)")))
+            }
+            (Transport::InsecureTcp, _) => {
+                Err(Error::Insecure(format!("endpoint {endpoint:?}: --insecure speaks plain tcp/ only; drop --insecure and give --pki for tls/")))
+            }
+        }
+    }
+
+    /// Applies this transport to `config`: checks every listen and connect endpoint's scheme
+    /// and, for TLS, points Zenoh at the identity's files with mutual authentication.
+    pub fn apply(&self, config: &mut zenoh::Config) -> Result<(), Error> {
+        let mode: String = config.get_json("mode").ok().and_then(|m| serde_json::from_str(&m).ok()).unwrap_or_else(|| "peer".into());
+        for key in ["listen/endpoints", "connect/endpoints"] {
+            let json = config.get_json(key).map_err(|e| Error::Config { path: PathBuf::from("<config>"), message: format!("{key}: {e}") })?;
+            let mut value: serde_json::Value = serde_json::from_str(&json).unwrap_or(serde_json::Value::Null);
+            // Zenoh's defaults differ by mode ({router: [...], peer: [...]}): only this mode's count.
+            if value.is_object() {
+                value = value.get(&mode).cloned().unwrap_or(serde_json::Value::Null);
+            }
+            for endpoint in strings(&value) {
+                self.check_endpoint(&endpoint)?;
+            }
+        }
+        match self {
+            Transport::Tls(id) => {
+                let path = |p: &Path| serde_json::to_string(&p.display().to_string()).expect("strings serialize");
+                set(config, "transport/link/tls/root_ca_certificate", &path(&id.ca))?;
+                for side in ["listen", "connect"] {
+                    set(config, &format!("transport/link/tls/{side}_certificate"), &path(&id.cert))?;
+                    set(config, &format!("transport/link/tls/{side}_private_key"), &path(&id.key))?;
+                }
+                set(config, "transport/link/tls/enable_mtls", "true")?;
+                set(config, "transport/link/tls/verify_name_on_connect", "true")?;
+            }
+            Transport::InsecureTcp => {
+                tracing::warn!("INSECURE: plain TCP, no authentication, no access control: anyone who reaches the router can read and command the mesh");
+                set(config, "access_control/enabled", "false")?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn strings(v: &serde_json::Value) -> Vec<String> {
+    match v {
+        serde_json::Value::String(s) => vec![s.clone()],
+        serde_json::Value::Array(a) => a.iter().flat_map(strings).collect(),
+        serde_json::Value::Object(o) => o.values().flat_map(strings).collect(),
+        _ => Vec::new(),
+    }
+}
+
+/// The embedded router of one machine: listens on `endpoint` (e.g. `tls/127.0.0.1:7447`),
+/// no multicast or gossip scouting, and, under TLS, `fleet`'s access control.
+pub fn router_config(endpoint: &str, transport: &Transport, fleet: Option<&acl::Fleet>) -> Result<zenoh::Config, Error> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"router\"")?;
     set(&mut c, "listen/endpoints", &serde_json::to_string(&[endpoint]).expect("strings serialize"))?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     set(&mut c, "scouting/gossip/enabled", "false")?;
+    if let (Transport::Tls(_), Some(fleet)) = (transport, fleet) {
+        set(&mut c, "access_control", &fleet.access_control().to_string())?;
+    }
+    transport.apply(&mut c)?;
     Ok(c)
 }
 
 /// A client of the routers at `endpoints`. It waits for a router that is not up yet and
 /// reconnects after a router restart, so processes start in any order.
-pub fn client_config(endpoints: &[String]) -> Result<zenoh::Config, Error> {
+pub fn client_config(endpoints: &[String], transport: &Transport) -> Result<zenoh::Config, Error> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"client\"")?;
     set(&mut c, "connect/endpoints", &serde_json::to_string(endpoints).expect("strings serialize"))?;
@@ -69,6 +172,7 @@ pub fn client_config(endpoints: &[String]) -> Result<zenoh::Config, Error> {
     set(&mut c, "connect/exit_on_failure", "false")?;
     set(&mut c, "connect/retry", "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}")?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
+    transport.apply(&mut c)?;
     Ok(c)
 }
 

@@ -7,7 +7,7 @@ use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it (4: the Insight latent range-coded
 /// under a context model, `crate::latent`; 3 sent it zstd-compressed).
-pub const VERSION: u16 = 4;
+pub const VERSION: u16 = 5;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -96,6 +96,7 @@ fn validate(m: &Message) -> Result<(), Error> {
     match m {
         Message::Intent(i) => {
             keys::check_id("intent", &i.id)?;
+            keys::check_id("operator", &i.operator)?;
             i.target.check()?;
             check_text("prompt", &i.prompt)?;
             if i.prompt.trim().is_empty() {

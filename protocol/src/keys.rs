@@ -9,7 +9,7 @@
 //! avery/v1/intent/fleet                intents for every drone
 //! avery/v1/intent/group/{group}        intents for one group
 //! avery/v1/intent/uav/{uav}            intents for one drone
-//! avery/v1/answer/{uav}/{intent}       answers (text or mask)
+//! avery/v1/answer/{uav}/{intent}/{worker}  answers (text or mask), on the answering worker's chunk
 //! avery/v1/alive/uav/{uav}             liveliness tokens of drones
 //! avery/v1/alive/worker/{worker}       liveliness tokens of workers
 //! ```
@@ -66,9 +66,9 @@ pub const ALL_CONTEXT_ANY: &str = "avery/v1/uav/*/context/**";
 /// Every Insight packet, for observers.
 pub const ALL_INSIGHT_ANY: &str = "avery/v1/uav/*/insight/*";
 
-/// `avery/v1/answer/{uav}/*`: the answers to one drone's packets.
+/// `avery/v1/answer/{uav}/*/*`: the answers to one drone's packets, from any worker.
 pub fn answers_of(uav: &str) -> String {
-    format!("{ROOT}/answer/{uav}/*")
+    format!("{ROOT}/answer/{uav}/*/*")
 }
 
 /// `avery/v1/uav/{uav}/telemetry`.
@@ -101,9 +101,22 @@ pub fn intent_uav(uav: &str) -> String {
     format!("{ROOT}/intent/uav/{uav}")
 }
 
-/// `avery/v1/answer/{uav}/{intent}`.
-pub fn answer(uav: &str, intent: &str) -> String {
-    format!("{ROOT}/answer/{uav}/{intent}")
+/// `avery/v1/answer/{uav}/{intent}/{worker}`: the worker's chunk is last, so access control can
+/// let each worker put only on its own (and a reader knows who answered from the key alone).
+pub fn answer(uav: &str, intent: &str, worker: &str) -> String {
+    format!("{ROOT}/answer/{uav}/{intent}/{worker}")
+}
+
+/// The worker an answer key names (its last chunk), if the key is an answer key.
+pub fn answer_worker(key: &str) -> Option<String> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/answer/")?;
+    let mut chunks = rest.split('/');
+    let (_uav, _intent, worker) = (chunks.next()?, chunks.next()?, chunks.next()?);
+    if chunks.next().is_some() {
+        return None;
+    }
+    check_id("worker", worker).ok()?;
+    Some(worker.to_string())
 }
 
 /// `avery/v1/alive/uav/{uav}`.
@@ -181,3 +194,24 @@ impl std::fmt::Display for Target {
 pub fn intent_subscriptions(uav: &str, group: &str) -> [String; 3] {
     [INTENT_FLEET.to_string(), intent_group(group), intent_uav(uav)]
 }
+
+/// Everything a drone publishes: `avery/v1/uav/{uav}/**`.
+pub fn uav_all(uav: &str) -> String {
+    format!("{ROOT}/uav/{uav}/**")
+}
+
+/// `avery/v1/answer/*/*/{worker}`: every answer one worker may give.
+pub fn answers_by(worker: &str) -> String {
+    format!("{ROOT}/answer/*/*/{worker}")
+}
+
+/// An id chunk that matches every id `{prefix}-...` (Zenoh's sub-chunk wildcard), for an
+/// identity that speaks for a family of ids (the demo's simulated drones).
+pub fn ids_with_prefix(prefix: &str) -> String {
+    format!("{prefix}-$*")
+}
+
+/// The whole key space (`avery/v1/**`).
+pub const ALL: &str = "avery/v1/**";
+/// Every liveliness token (drones' and workers').
+pub const ALL_ALIVE: &str = "avery/v1/alive/**";

@@ -45,6 +45,8 @@ pub struct Intent {
     pub issued_at_ms: u64,
     /// Insight intents: stream for this long, then stop (None: until replaced).
     pub duration_s: Option<f32>,
+    /// The operator who issued it (the dashboard's logged-in user; version 5).
+    pub operator: String,
 }
 
 /// CLIP-style features of one frame, one byte per value (per-row 8-bit codes).

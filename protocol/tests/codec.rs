@@ -18,6 +18,7 @@ fn intent() -> Intent {
         min_fidelity: Some(0.7),
         issued_at_ms: 1,
         duration_s: Some(30.0),
+        operator: "op-1".into(),
     }
 }
 
@@ -257,12 +258,12 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
         let _ = decode(&bytes); // must not panic
     }
     // Every earlier version is refused by number: version 2's latent bytes were channel-major,
-    // version 3's zstd-compressed.
-    assert_eq!(VERSION, 4);
-    for old in [1u8, 2, 3] {
+    // version 3's zstd-compressed, version 4's intents had no operator.
+    assert_eq!(VERSION, 5);
+    for old in [1u8, 2, 3, 4] {
         let mut earlier = good.clone();
         earlier[0] = old;
-        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 4 }) if got == old as u16));
+        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 5 }) if got == old as u16));
     }
     assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
 }
@@ -295,6 +296,8 @@ fn bad_content_is_refused() {
     let empty = Intent { prompt: "  ".into(), ..intent() };
     assert!(matches!(decode(&encode(&Message::Intent(empty)).unwrap()), Err(Error::Content(_))));
     let nan = Intent { min_rate_pps: f32::NAN, ..intent() };
+    let nobody = Intent { operator: String::new(), ..intent() };
+    assert!(matches!(decode(&encode(&Message::Intent(nobody)).unwrap()), Err(Error::BadId { .. })), "an intent names its operator");
     assert!(decode(&encode(&Message::Intent(nan)).unwrap()).is_err());
     let big_preview = InsightPacket { preview_jpeg: Some(vec![0; MAX_PREVIEW_BYTES + 1]), ..insight() };
     assert!(matches!(decode(&encode(&Message::Insight(big_preview)).unwrap()), Err(Error::TooLarge { what: "preview", .. })));
@@ -333,6 +336,12 @@ fn targets_and_keys() {
     assert_eq!(keys::id_after("avery/v1/alive/worker/w-2", "avery/v1/alive/worker").as_deref(), Some("w-2"));
     assert_eq!(keys::id_after("avery/v1/uav/u-1/insight", "avery/v1/uav").as_deref(), Some("u-1"));
     assert_eq!(keys::id_after("elsewhere/x", "avery/v1/uav"), None);
+    // An answer's key names its author last; nothing else is an answer key.
+    assert_eq!(keys::answer("uav-1", "i-1", "w-2"), "avery/v1/answer/uav-1/i-1/w-2");
+    assert_eq!(keys::answer_worker(&keys::answer("uav-1", "i-1", "w-2")).as_deref(), Some("w-2"));
+    assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1"), None);
+    assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1/w-2/x"), None);
+    assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1/*"), None);
 }
 
 #[test]

@@ -171,7 +171,7 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
         let started = Instant::now();
         match answer(model, id, &received.key, &received.bytes) {
             Ok(answer) => {
-                let key = keys::answer(&answer.uav, &answer.intent_id);
+                let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
                 match avery_protocol::encode(&Message::Answer(answer)) {
                     Ok(bytes) => match avery_mesh::put(session, &key, bytes, Stream::Answer) {
                         Ok(()) => {

@@ -1,10 +1,13 @@
-//! Shared harness of the end-to-end tests: an embedded router on a free loopback port, the
+//! Shared harness of the end-to-end tests: an embedded router on a free loopback port, with
+//! mutual TLS and access control for the tests' fleet (a throwaway CA and every identity), the
 //! shipped model loaded once, and an observer session that records what crosses the mesh.
 
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 use avery_lut::Lut;
+use avery_mesh::acl::{Fleet, RouterEntry, UavEntry};
+use avery_mesh::local::LocalPki;
 use avery_mesh::zenoh::{Session, Wait};
 use avery_model::{AveryModel, ModelConfig};
 use avery_protocol::{keys, Answer, Message, Telemetry};
@@ -39,32 +42,70 @@ pub fn lut() -> Lut {
     Lut::load(&Lut::default_path("avery-tiny")).expect("shipped LUT loads")
 }
 
-/// An embedded router on a free loopback port.
+/// The fleet every end-to-end test's router admits: each id a test gives a drone or a worker.
+pub fn test_fleet() -> Fleet {
+    let uav = |id: &str, group: &str| UavEntry { id: id.into(), group: group.into() };
+    Fleet {
+        uavs: vec![
+            uav("uav-a", "north"),
+            uav("uav-n1", "north"),
+            uav("uav-n2", "north"),
+            uav("uav-s1", "south"),
+            uav("uav-s2", "south"),
+            uav("uav-o", "north"),
+            uav("uav-e", "north"),
+            uav("uav-x", "north"),
+            uav("uav-y", "north"),
+            uav("uav-1", "north"),
+            uav("uav-2", "north"),
+            uav("uav-3", "south"),
+        ],
+        workers: ["w-1", "w-2", "w-3"].map(String::from).to_vec(),
+        dashboards: vec!["dashboard".into(), OBSERVER.into()],
+        // The observer's wiretap on the Insight packets holds a router's identity: routers relay
+        // everything, and no member's role may read other members' work.
+        routers: [avery_mesh::local::LOCAL_ROUTER, TAP].map(router).to_vec(),
+        ..Fleet::default()
+    }
+}
+
+fn router(id: &str) -> RouterEntry {
+    RouterEntry { id: id.into(), file: String::new(), about: String::new(), listen: Vec::new(), connect: Vec::new(), gossip: false }
+}
+
+/// The identity of the observer's wiretap (a router's role).
+pub const TAP: &str = "tap";
+
+/// The observer's identity: a dashboard (it reads answers and telemetry, and puts intents).
+pub const OBSERVER: &str = "observer";
+
+/// An embedded router on a free loopback port, mutual TLS with [`test_fleet`]'s access control.
 pub struct Mesh {
-    /// `tcp/127.0.0.1:PORT`.
+    /// `tls/127.0.0.1:PORT`.
     pub endpoint: String,
     router: Option<avery_mesh::Router>,
+    pki: LocalPki,
 }
 
 impl Mesh {
     /// Starts the router.
     pub fn start() -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port"));
-        let mut m = Self { endpoint, router: None };
+        let mut m = Self::unstarted();
         m.restart();
         m
     }
 
     /// A mesh whose router is not started yet.
     pub fn unstarted() -> Self {
-        Self { endpoint: format!("tcp/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port")), router: None }
+        let pki = LocalPki::new(test_fleet()).expect("a throwaway PKI");
+        Self { endpoint: format!("tls/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port")), router: None, pki }
     }
 
     /// (Re)starts the router on the same endpoint.
     pub fn restart(&mut self) {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
-            match avery_mesh::Router::start(avery_mesh::router_config(&self.endpoint).expect("router config")) {
+            match avery_mesh::Router::start(self.pki.router_config(&self.endpoint).expect("router config")) {
                 Ok(r) => {
                     self.router = Some(r);
                     return;
@@ -85,9 +126,14 @@ impl Mesh {
         }
     }
 
-    /// A client configuration for this router.
-    pub fn client(&self) -> avery_mesh::zenoh::Config {
-        avery_mesh::client_config(std::slice::from_ref(&self.endpoint)).expect("client config")
+    /// A client configuration for this router, as the identity `id` of [`test_fleet`].
+    pub fn client_as(&self, id: &str) -> avery_mesh::zenoh::Config {
+        self.pki.client_config(id, &self.endpoint).expect("client config")
+    }
+
+    /// The throwaway PKI (to issue an identity the fleet does not name).
+    pub fn pki(&self) -> &LocalPki {
+        &self.pki
     }
 }
 
@@ -107,18 +153,18 @@ pub struct Observer {
     pub answers: Seen<Answer>,
     /// Every telemetry sample.
     pub telemetry: Seen<Telemetry>,
-    /// Every Insight work packet: (key, bytes).
+    /// Every Insight work packet: (key, bytes), seen through a router's identity.
     pub insight: Seen<(String, Vec<u8>)>,
+    _tap: Session,
     _subs: Vec<Box<dyn std::any::Any>>,
 }
 
 impl Observer {
     /// Subscribes through its own session.
     pub fn new(mesh: &Mesh) -> Self {
-        let session = avery_mesh::open(mesh.client()).expect("observer session");
+        let session = avery_mesh::open(mesh.client_as(OBSERVER)).expect("observer session");
         let answers = Arc::new(Mutex::new(Vec::new()));
         let telemetry = Arc::new(Mutex::new(Vec::new()));
-        let insight = Arc::new(Mutex::new(Vec::new()));
         let mut subs: Vec<Box<dyn std::any::Any>> = Vec::new();
         let a = answers.clone();
         subs.push(Box::new(
@@ -144,15 +190,16 @@ impl Observer {
                 .wait()
                 .unwrap(),
         ));
+        let tap = avery_mesh::open(mesh.client_as(TAP)).expect("wiretap session");
+        let insight = Arc::new(Mutex::new(Vec::new()));
         let i = insight.clone();
         subs.push(Box::new(
-            session
-                .declare_subscriber(keys::ALL_INSIGHT_ANY)
+            tap.declare_subscriber(keys::ALL_INSIGHT_ANY)
                 .callback(move |s| i.lock().unwrap().push((s.key_expr().to_string(), s.payload().to_bytes().into_owned())))
                 .wait()
                 .unwrap(),
         ));
-        Self { session, answers, telemetry, insight, _subs: subs }
+        Self { session, answers, telemetry, insight, _tap: tap, _subs: subs }
     }
 
     /// The observer's session (to publish from a test).

@@ -19,6 +19,21 @@ pub struct Job {
 }
 
 /// Where a job should go now.
+/// How many answered packets the dispatcher remembers the workers of.
+const RECENT: usize = 256;
+
+/// What an answer did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Answered {
+    /// The first answer to a pending packet, from a worker it was sent to.
+    Accepted,
+    /// The packet was answered already, and this worker had it too: a duplicate.
+    Duplicate,
+    /// The packet was never sent to this worker (or never sent at all): a forged or misrouted answer.
+    NotAddressed,
+}
+
+/// A packet handed to a worker.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Assignment {
     /// Frame.
@@ -32,6 +47,10 @@ pub struct Assignment {
 pub struct Dispatcher {
     workers: BTreeMap<String, usize>,
     pending: BTreeMap<u64, (Job, Option<String>)>,
+    /// Every worker each pending packet was ever sent to: only they may answer it.
+    addressed: BTreeMap<u64, Vec<String>>,
+    /// The same for the last [`RECENT`] answered packets, to tell a duplicate from a forgery.
+    recent: VecDeque<(u64, Vec<String>)>,
     waiting: VecDeque<u64>,
     turn: usize,
     max_waiting: usize,
@@ -84,30 +103,45 @@ impl Dispatcher {
             if self.waiting.len() >= self.max_waiting {
                 if let Some(old) = self.waiting.pop_front() {
                     self.pending.remove(&old);
+                    self.addressed.remove(&old);
                     self.dropped += 1;
                 }
             }
             self.waiting.push_back(frame_id);
         }
+        if let Some(w) = &worker {
+            self.addressed.entry(frame_id).or_default().push(w.clone());
+        }
         self.pending.insert(frame_id, (job, worker.clone()));
         worker.map(|worker| Assignment { frame_id, worker })
     }
 
-    /// The answer to `frame_id` came back; `false` if it was not pending (a duplicate).
-    pub fn answered(&mut self, frame_id: u64) -> bool {
-        match self.pending.remove(&frame_id) {
-            Some((_, Some(w))) => {
+    /// Worker `worker` answered `frame_id`: accepted only from a worker the packet was sent to.
+    pub fn answered(&mut self, frame_id: u64, worker: &str) -> Answered {
+        let Some((_, current)) = self.pending.get(&frame_id) else {
+            // Answered already: a duplicate if this worker had it, else refused (so is an
+            // answer to a packet never sent, or one too old to remember).
+            let had_it = self.recent.iter().any(|(f, ws)| *f == frame_id && ws.iter().any(|w| w == worker));
+            return if had_it { Answered::Duplicate } else { Answered::NotAddressed };
+        };
+        let addressed = current.as_deref() == Some(worker) || self.addressed.get(&frame_id).is_some_and(|ws| ws.iter().any(|w| w == worker));
+        if !addressed {
+            return Answered::NotAddressed;
+        }
+        let (_, current) = self.pending.remove(&frame_id).expect("looked up above");
+        if self.recent.len() >= RECENT {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((frame_id, self.addressed.remove(&frame_id).unwrap_or_default()));
+        match current {
+            Some(w) => {
                 if let Some(n) = self.workers.get_mut(&w) {
                     *n = n.saturating_sub(1);
                 }
-                true
             }
-            Some((_, None)) => {
-                self.waiting.retain(|&f| f != frame_id);
-                true
-            }
-            None => false,
+            None => self.waiting.retain(|&f| f != frame_id),
         }
+        Answered::Accepted
     }
 
     /// A worker's token appeared: it takes load at once, starting with the waiting jobs.
@@ -140,6 +174,7 @@ impl Dispatcher {
             let Some(worker) = self.choose() else { break };
             if let Some(entry) = self.pending.get_mut(&frame_id) {
                 entry.1 = Some(worker.clone());
+                self.addressed.entry(frame_id).or_default().push(worker.clone());
                 out.push(Assignment { frame_id, worker });
             }
         }
@@ -163,8 +198,8 @@ mod tests {
         let a1 = d.submit(job(1)).unwrap();
         let a2 = d.submit(job(2)).unwrap();
         assert_ne!(a1.worker, a2.worker, "least outstanding first");
-        assert!(d.answered(1));
-        assert!(!d.answered(1), "a second answer is a duplicate");
+        assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
+        assert_eq!(d.answered(1, &a1.worker), Answered::Duplicate, "a second answer is a duplicate");
         let a3 = d.submit(job(3)).unwrap();
         assert_eq!(a3.worker, a1.worker, "the idle worker takes the next job");
         assert_eq!(d.unanswered(), 2);
@@ -194,5 +229,25 @@ mod tests {
         let got = d.worker_joined("w");
         assert_eq!(got.iter().map(|a| a.frame_id).collect::<Vec<_>>(), vec![2, 3]);
         assert!(d.job(1).is_none());
+    }
+
+    #[test]
+    fn only_a_worker_the_packet_was_sent_to_may_answer_it() {
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a");
+        d.worker_joined("b");
+        let a1 = d.submit(job(1)).unwrap();
+        let other = if a1.worker == "a" { "b" } else { "a" };
+        assert_eq!(d.answered(1, other), Answered::NotAddressed, "a worker that never got the packet");
+        assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "a worker nobody knows");
+        assert_eq!(d.answered(99, &a1.worker), Answered::NotAddressed, "a packet never sent");
+        assert_eq!(d.unanswered(), 1, "a refused answer leaves the packet pending");
+        // Handed over when its worker leaves: the new worker may answer, and so may the first
+        // (it got the packet too, and may only have been partitioned).
+        let moved = d.worker_left(&a1.worker);
+        assert_eq!(moved[0].worker, other);
+        assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
+        assert_eq!(d.answered(1, other), Answered::Duplicate, "the second worker's answer, once answered");
+        assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "still refused once answered");
     }
 }

@@ -28,7 +28,7 @@ use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::{BandwidthMode, Estimator, Link, Trace};
 
 pub use camera::{preview_jpeg, Camera, FrameSource};
-pub use dispatch::{Assignment, Dispatcher, Job};
+pub use dispatch::{Answered, Assignment, Dispatcher, Job};
 
 /// Why an agent could not start.
 #[derive(Debug, thiserror::Error)]
@@ -126,6 +126,8 @@ pub struct AgentStats {
     pub answers: AtomicU64,
     /// Answers to packets already answered.
     pub duplicate_answers: AtomicU64,
+    /// Answers refused: not from a worker the packet was sent to, or malformed.
+    pub refused_answers: AtomicU64,
     /// Insight tier changes.
     pub tier_switches: AtomicU64,
     /// Events dropped because the control thread fell behind.
@@ -166,7 +168,14 @@ impl AgentHandle {
 
 enum Event {
     Intent(Box<Intent>),
-    Answered(u64),
+    /// An answer whose key names `worker` as its author.
+    Answered {
+        frame: u64,
+        worker: String,
+    },
+    /// An answer that could not be attributed (malformed, another drone's, or a body naming
+    /// another worker than its key).
+    BadAnswer(String),
     WorkerUp(String),
     WorkerDown(String),
     Sent(Sent),
@@ -239,11 +248,13 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
     let answers = session
         .declare_subscriber(keys::answers_of(&config.id))
         .callback(move |sample| {
-            if let Ok(Message::Answer(a)) = avery_protocol::decode(&sample.payload().to_bytes()) {
-                if a.uav == me {
-                    ev.offer(Event::Answered(a.frame_id));
-                }
-            }
+            // The routers let worker `w` put only on answer keys ending in `w`, so the key says
+            // who answered; the dispatcher then accepts it only from a worker it addressed.
+            let worker = keys::answer_worker(sample.key_expr().as_str());
+            match (avery_protocol::decode(&sample.payload().to_bytes()), worker) {
+                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => ev.offer(Event::Answered { frame: a.frame_id, worker: w }),
+                _ => ev.offer(Event::BadAnswer(sample.key_expr().to_string())),
+            };
         })
         .wait()
         .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
@@ -376,6 +387,27 @@ struct Control {
     next_context_s: f64,
     next_insight_s: f64,
     next_telemetry_s: f64,
+    refusals: Refusals,
+}
+
+/// Logs refused answers at most once a second, with how many were not logged, so a flood of
+/// forged messages cannot flood the log.
+#[derive(Default)]
+struct Refusals {
+    last: Option<Instant>,
+    quiet: u64,
+}
+
+impl Refusals {
+    fn note(&mut self, uav: &str, what: &str) {
+        if self.last.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
+            self.quiet += 1;
+            return;
+        }
+        tracing::warn!(uav = %uav, "refused {what} ({} more refused since the last line)", self.quiet);
+        self.last = Some(Instant::now());
+        self.quiet = 0;
+    }
 }
 
 impl Control {
@@ -401,6 +433,7 @@ impl Control {
             next_context_s: 0.0,
             next_insight_s: 0.0,
             next_telemetry_s: 1.0,
+            refusals: Refusals::default(),
         }
     }
 
@@ -450,12 +483,21 @@ impl Control {
                     }
                 }
             }
-            Event::Answered(frame) => {
-                if self.dispatcher.answered(frame) {
+            Event::Answered { frame, worker } => match self.dispatcher.answered(frame, &worker) {
+                Answered::Accepted => {
                     stats.answers.fetch_add(1, Ordering::Relaxed);
-                } else {
+                }
+                Answered::Duplicate => {
                     stats.duplicate_answers.fetch_add(1, Ordering::Relaxed);
                 }
+                Answered::NotAddressed => {
+                    stats.refused_answers.fetch_add(1, Ordering::Relaxed);
+                    self.refusals.note(&self.cfg.id, &format!("an answer to frame {frame} from {worker}, which was never sent it"));
+                }
+            },
+            Event::BadAnswer(key) => {
+                stats.refused_answers.fetch_add(1, Ordering::Relaxed);
+                self.refusals.note(&self.cfg.id, &format!("a malformed or misattributed answer on {key}"));
             }
             Event::WorkerUp(w) => {
                 tracing::info!(uav = %self.cfg.id, worker = %w, "worker joined");

@@ -1,0 +1,310 @@
+//! The attacks of issue 36, each against the routers `router-config/` ships (generated from
+//! `fleet.json`) with the identities `avery pki init` makes for that fleet, and each shown to
+//! fail: no certificate, another CA, plain TCP; a drone's or a worker's certificate used to
+//! command the fleet, impersonate a worker, eavesdrop or forge answers.
+
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use avery_agent::{AgentConfig, FrameSource, LinkConfig};
+use avery_e2e::{init_logs, lut, model, serial, wait_until};
+use avery_mesh::acl::Fleet;
+use avery_mesh::zenoh::{Config, Session, Wait};
+use avery_mesh::{Stream, Transport};
+use avery_pki::{Pki, Request, Role};
+use avery_protocol::{keys, Answer, AnswerBody, Goal, Intent, Level, Message, Target};
+use avery_uplink::Trace;
+
+const T: Duration = Duration::from_secs(60);
+
+/// A router started from a shipped `router-config/` file, on a free loopback port, with a PKI
+/// for the shipped fleet.
+struct Shipped {
+    pki: tempfile::TempDir,
+    endpoint: String,
+    router: Option<avery_mesh::Router>,
+}
+
+/// A PKI folder with every identity of the shipped fleet, as `avery pki init` makes it.
+fn shipped_pki() -> tempfile::TempDir {
+    let fleet = Fleet::load(&avery_mesh::router_config_dir().join("fleet.json")).unwrap();
+    let pki = tempfile::tempdir().unwrap();
+    let requests: Vec<Request> = fleet.identities().into_iter().map(|(role, id)| Request::new(role, &id)).collect();
+    Pki::init(pki.path(), &requests).unwrap();
+    pki
+}
+
+/// The shipped router file `file` as `router_id` of `pki`, listening on `endpoint` (its
+/// placeholder addresses replaced by loopback ones) and connecting to `upstream`.
+fn shipped_router(pki: &Path, file: &str, router_id: &str, endpoint: &str, upstream: &[String]) -> avery_mesh::Router {
+    let mut config = avery_mesh::load_config(&avery_mesh::router_config_dir().join(file)).unwrap();
+    config.insert_json5("listen/endpoints", &serde_json::to_string(&[endpoint]).unwrap()).unwrap();
+    config.insert_json5("connect/endpoints", &serde_json::to_string(upstream).unwrap()).unwrap();
+    Transport::from_pki(pki, router_id).unwrap().apply(&mut config).unwrap();
+    avery_mesh::Router::start(config).unwrap()
+}
+
+fn loopback() -> String {
+    format!("tls/127.0.0.1:{}", avery_mesh::free_loopback_port().unwrap())
+}
+
+impl Shipped {
+    fn start(file: &str, router_id: &str) -> Self {
+        let pki = shipped_pki();
+        let endpoint = loopback();
+        let router = Some(shipped_router(pki.path(), file, router_id, &endpoint, &[]));
+        Self { pki, endpoint, router }
+    }
+
+    fn dir(&self) -> &Path {
+        self.pki.path()
+    }
+
+    fn client(&self, id: &str) -> Config {
+        avery_mesh::client_config(std::slice::from_ref(&self.endpoint), &Transport::from_pki(self.dir(), id).unwrap()).unwrap()
+    }
+
+    fn open(&self, id: &str) -> Session {
+        avery_mesh::open(self.client(id)).unwrap()
+    }
+}
+
+impl Drop for Shipped {
+    fn drop(&mut self) {
+        if let Some(r) = self.router.take() {
+            let _ = r.close();
+        }
+    }
+}
+
+/// A client that gives up after 3 s instead of retrying forever.
+fn one_try(mut c: Config) -> Config {
+    c.insert_json5("connect/timeout_ms", "3000").unwrap();
+    c.insert_json5("connect/exit_on_failure", "true").unwrap();
+    c
+}
+
+#[test]
+fn without_a_certificate_of_the_mesh_no_session_opens() {
+    let _s = serial();
+    init_logs();
+    let mesh = Shipped::start("embedded-loopback.json5", "router");
+    // The positive control: a member's certificate opens a session.
+    let member = avery_mesh::open(one_try(mesh.client("uav-1"))).expect("a member connects");
+    drop(member);
+
+    // TLS that trusts the CA but shows no certificate of its own.
+    let mut anonymous = one_try(avery_mesh::client_config(std::slice::from_ref(&mesh.endpoint), &Transport::InsecureTcp).unwrap_or_else(|_| Config::default()));
+    anonymous.insert_json5("mode", "\"client\"").unwrap();
+    anonymous.insert_json5("connect/endpoints", &serde_json::to_string(&[&mesh.endpoint]).unwrap()).unwrap();
+    anonymous.insert_json5("transport/link/tls/root_ca_certificate", &serde_json::to_string(&mesh.dir().join("ca.pem")).unwrap()).unwrap();
+    anonymous.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    assert!(avery_mesh::open(anonymous).is_err(), "a client without a certificate opened a session");
+
+    // A certificate of another CA, with a member's name.
+    let rogue = tempfile::tempdir().unwrap();
+    Pki::init(rogue.path(), &[Request::new(Role::Dashboard, "dashboard")]).unwrap();
+    let mut impostor =
+        one_try(avery_mesh::client_config(std::slice::from_ref(&mesh.endpoint), &Transport::from_pki(rogue.path(), "dashboard").unwrap()).unwrap());
+    // It trusts the real CA (so the failure is the router refusing it, not the other way round).
+    impostor.insert_json5("transport/link/tls/root_ca_certificate", &serde_json::to_string(&mesh.dir().join("ca.pem")).unwrap()).unwrap();
+    assert!(avery_mesh::open(impostor).is_err(), "a certificate of another CA opened a session");
+
+    // Plain TCP to the TLS port.
+    let port = mesh.endpoint.rsplit(':').next().unwrap();
+    let plain = one_try(avery_mesh::client_config(&[format!("tcp/127.0.0.1:{port}")], &Transport::InsecureTcp).unwrap());
+    assert!(avery_mesh::open(plain).is_err(), "plain TCP opened a session");
+}
+
+fn drone(id: &str, group: &str) -> AgentConfig {
+    let lut = lut();
+    let link = LinkConfig { trace: Trace::from_per_second(&[16.0; 600]), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
+    AgentConfig::new(id, group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 0 }, link)
+}
+
+fn intent(id: &str, target: Target, prompt: &str, level: Level, duration_s: Option<f32>) -> Intent {
+    Intent {
+        id: id.into(),
+        target,
+        prompt: prompt.into(),
+        level,
+        goal: Goal::PrioritizeAccuracy,
+        min_rate_pps: if level == Level::Insight { 0.5 } else { 0.0 },
+        min_fidelity: None,
+        issued_at_ms: avery_mesh::now_ms(),
+        duration_s,
+        operator: "mallory".into(),
+    }
+}
+
+fn put_intent(session: &Session, i: &Intent) {
+    let bytes = avery_protocol::encode(&Message::Intent(i.clone())).unwrap();
+    avery_mesh::put(session, &i.target.key(), bytes, Stream::Intent).unwrap();
+}
+
+/// Counts what a session receives on `key` (nothing, when the router refuses it the subscription).
+fn count(session: &Session, key: &str) -> (Arc<AtomicU64>, Box<dyn std::any::Any>) {
+    let n = Arc::new(AtomicU64::new(0));
+    let c = n.clone();
+    let sub = session.declare_subscriber(key).callback(move |_| {
+        c.fetch_add(1, Ordering::Relaxed);
+    });
+    (n, Box::new(sub.wait().unwrap()))
+}
+
+fn alive_workers(session: &Session) -> Vec<String> {
+    let replies = session.liveliness().get(keys::ALL_ALIVE_WORKERS).timeout(Duration::from_secs(2)).wait().unwrap();
+    let mut out: Vec<String> = std::iter::from_fn(|| replies.recv().ok()).filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string())).collect();
+    out.sort();
+    out
+}
+
+fn forged_answer(uav: &str, intent: &str, frame_id: u64, worker: &str) -> Vec<u8> {
+    avery_protocol::encode(&Message::Answer(Answer {
+        id: format!("forged-{frame_id}"),
+        uav: uav.into(),
+        intent_id: intent.into(),
+        frame_id,
+        worker: worker.into(),
+        tier: None,
+        body: AnswerBody::Text("FORGED: the roofs are empty".into()),
+        captured_at_ms: 0,
+        answered_at_ms: avery_mesh::now_ms(),
+        server_ms: 0.0,
+        preview_jpeg: None,
+    }))
+    .unwrap()
+}
+
+#[test]
+fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdrop() {
+    let _s = serial();
+    init_logs();
+    let mesh = Shipped::start("embedded-loopback.json5", "router");
+    let dashboard = mesh.open("dashboard");
+    let answers = Arc::new(Mutex::new(Vec::<(String, Answer)>::new()));
+    let a = answers.clone();
+    let _answers = dashboard
+        .declare_subscriber(keys::ALL_ANSWERS)
+        .callback(move |s| {
+            if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
+                a.lock().unwrap().push((s.key_expr().to_string(), x));
+            }
+        })
+        .wait()
+        .unwrap();
+    let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
+    let victim = avery_agent::spawn(drone("uav-1", "north"), mesh.client("uav-1"), model(), lut()).unwrap();
+    assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
+
+    let attacker = mesh.open("uav-2");
+    // Eavesdropping (on a session of its own: a session also hears its own puts): everything,
+    // and the victim's packets in particular.
+    let spy = mesh.open("uav-2");
+    let (everything, _s1) = count(&spy, "avery/v1/**");
+    let (victims, _s2) = count(&spy, &keys::uav_all("uav-1"));
+    let (answers_to_victim, _s3) = count(&spy, &keys::answers_of("uav-1"));
+    // A worker token of its own, to draw the victim's packets.
+    let _evil = attacker.liveliness().declare_token(keys::alive_worker("evil")).wait().unwrap();
+    // A forged intent to the fleet, and one to the victim.
+    put_intent(&attacker, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
+    put_intent(&attacker, &intent("forged-2", Target::Uav("uav-1".into()), "Highlight every boat", Level::Insight, None));
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 0, "the drone acted on an intent from a drone's certificate");
+    assert_eq!(alive_workers(&dashboard), vec![keys::alive_worker("worker-1")], "a drone declared a worker token");
+
+    // The operator's own intent still works, and its packets and answers flow...
+    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight, None));
+    assert!(wait_until(T, || answers.lock().unwrap().len() >= 3), "no answers to the operator's intent");
+    assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 1);
+    // ...while the attacker saw none of them, and no packet went to its fake worker.
+    assert_eq!(everything.load(Ordering::Relaxed), 0, "a drone's certificate read the mesh");
+    assert_eq!(victims.load(Ordering::Relaxed), 0, "a drone's certificate read another drone's packets");
+    assert_eq!(answers_to_victim.load(Ordering::Relaxed), 0, "a drone's certificate read another drone's answers");
+    assert!(answers.lock().unwrap().iter().all(|(_, a)| a.worker == "worker-1"));
+
+    // A forged answer on the real worker's key: the router drops it.
+    let before = victim.stats().refused_answers.load(Ordering::Relaxed);
+    avery_mesh::put(&attacker, &keys::answer("uav-1", "real-1", "worker-1"), forged_answer("uav-1", "real-1", 1, "worker-1"), Stream::Answer).unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(answers.lock().unwrap().iter().all(|(_, a)| !a.id.starts_with("forged")), "a forged answer reached the dashboard");
+    assert_eq!(victim.stats().refused_answers.load(Ordering::Relaxed), before, "the router should have dropped it before the drone");
+    victim.stop();
+    worker.stop();
+}
+
+#[test]
+fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
+    let _s = serial();
+    init_logs();
+    let mesh = Shipped::start("embedded-loopback.json5", "router");
+    let dashboard = mesh.open("dashboard");
+    let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
+    let victim = avery_agent::spawn(drone("uav-1", "north"), mesh.client("uav-1"), model(), lut()).unwrap();
+    assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
+
+    let rogue = mesh.open("worker-2");
+    put_intent(&rogue, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
+    // A worker may not subscribe to another worker's work either.
+    let (stolen, _s) = count(&rogue, &keys::work_for("worker-1")[1]);
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 0, "the drone acted on an intent from a worker's certificate");
+
+    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight, None));
+    assert!(wait_until(T, || victim.stats().answers.load(Ordering::Relaxed) >= 2), "no answers to the operator's intent");
+    assert_eq!(stolen.load(Ordering::Relaxed), 0, "a worker read another worker's packets");
+
+    // Answers for packets sent to worker-1: on worker-1's key the router drops them; on its own
+    // key the drone refuses them, since it never sent worker-2 those packets.
+    let refused = victim.stats().refused_answers.load(Ordering::Relaxed);
+    let sent = victim.stats().insight_sent.load(Ordering::Relaxed);
+    for frame in 0..sent + 5 {
+        avery_mesh::put(&rogue, &keys::answer("uav-1", "real-1", "worker-1"), forged_answer("uav-1", "real-1", frame, "worker-1"), Stream::Answer).unwrap();
+        avery_mesh::put(&rogue, &keys::answer("uav-1", "real-1", "worker-2"), forged_answer("uav-1", "real-1", frame, "worker-2"), Stream::Answer).unwrap();
+        // A body that names worker-1 on worker-2's key.
+        avery_mesh::put(&rogue, &keys::answer("uav-1", "real-1", "worker-2"), forged_answer("uav-1", "real-1", frame, "worker-1"), Stream::Answer).unwrap();
+    }
+    assert!(
+        wait_until(Duration::from_secs(10), || victim.stats().refused_answers.load(Ordering::Relaxed) >= refused + 2 * (sent + 5)),
+        "the drone accepted answers from a worker it never sent the packets to ({} refused)",
+        victim.stats().refused_answers.load(Ordering::Relaxed) - refused
+    );
+    victim.stop();
+    worker.stop();
+}
+
+#[test]
+fn the_shipped_cloud_and_ground_station_routers_carry_intents_down_and_answers_up() {
+    let _s = serial();
+    init_logs();
+    let pki = shipped_pki();
+    let (cloud, ground) = (loopback(), loopback());
+    let _cloud = shipped_router(pki.path(), "cloud-router.json5", "cloud", &cloud, &[]);
+    let _ground = shipped_router(pki.path(), "ground-station-router.json5", "gs-1", &ground, std::slice::from_ref(&cloud));
+    let at = |id: &str, endpoint: &String| avery_mesh::client_config(std::slice::from_ref(endpoint), &Transport::from_pki(pki.path(), id).unwrap()).unwrap();
+    // Workers and the dashboard at the cloud, the drones at the ground station.
+    let dashboard = avery_mesh::open(at("dashboard", &cloud)).unwrap();
+    let worker = avery_worker::spawn("worker-1", at("worker-1", &cloud), model()).unwrap();
+    let drone_1 = avery_agent::spawn(drone("uav-1", "north"), at("uav-1", &ground), model(), lut()).unwrap();
+    assert!(wait_until(T, || drone_1.stats().frames.load(Ordering::Relaxed) > 0 && alive_workers(&dashboard).len() == 1));
+    let uavs = || {
+        let r = dashboard.liveliness().get(keys::ALL_ALIVE_UAVS).timeout(Duration::from_secs(2)).wait().unwrap();
+        std::iter::from_fn(|| r.recv().ok()).count()
+    };
+    assert!(wait_until(T, || uavs() == 1), "the cloud's dashboard does not see the ground station's drone");
+
+    // A drone at the ground station may not command its neighbours through either router.
+    let rogue = avery_mesh::open(at("uav-2", &ground)).unwrap();
+    put_intent(&rogue, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
+    std::thread::sleep(Duration::from_secs(2));
+    assert_eq!(drone_1.stats().intents.load(Ordering::Relaxed), 0, "an intent from a drone's certificate crossed the routers");
+
+    put_intent(&dashboard, &intent("real-1", Target::Group("north".into()), "Highlight the people on the roofs", Level::Insight, None));
+    assert!(wait_until(T, || drone_1.stats().answers.load(Ordering::Relaxed) >= 2), "no answers came back down to the drone");
+    assert_eq!(drone_1.stats().intents.load(Ordering::Relaxed), 1);
+    assert_eq!(drone_1.stats().refused_answers.load(Ordering::Relaxed), 0);
+    drone_1.stop();
+    worker.stop();
+}
