@@ -184,6 +184,10 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     init_logs();
     let mesh = Shipped::start("embedded-loopback.json5", "router");
     let dashboard = mesh.open("dashboard");
+    // The real dashboard too, as `avery dashboard` runs it.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dash_session = mesh.open("dashboard");
+    let dash = rt.block_on(avery_dashboard::Dashboard::start(dash_session)).unwrap();
     let answers = Arc::new(Mutex::new(Vec::<(String, Answer)>::new()));
     let a = answers.clone();
     let _answers = dashboard
@@ -229,10 +233,13 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     let before = victim.stats().refused_answers.load(Ordering::Relaxed);
     avery_mesh::put(&attacker, &keys::answer("uav-1", "real-1", "worker-1"), forged_answer("uav-1", "real-1", 1, "worker-1"), Stream::Answer).unwrap();
     std::thread::sleep(Duration::from_secs(1));
-    assert!(answers.lock().unwrap().iter().all(|(_, a)| !a.id.starts_with("forged")), "a forged answer reached the dashboard");
+    assert!(answers.lock().unwrap().iter().all(|(_, a)| !a.id.starts_with("forged")), "a forged answer reached the dashboard's session");
+    let (shown, forged) = dash.with_state(|s| (s.answers.len(), s.answers.iter().filter(|a| a.answer.id.starts_with("forged")).count()));
+    assert!(shown >= 3 && forged == 0, "the dashboard shows {shown} answers, {forged} of them forged");
     assert_eq!(victim.stats().refused_answers.load(Ordering::Relaxed), before, "the router should have dropped it before the drone");
     victim.stop();
     worker.stop();
+    rt.shutdown_background();
 }
 
 #[test]
@@ -241,6 +248,8 @@ fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
     init_logs();
     let mesh = Shipped::start("embedded-loopback.json5", "router");
     let dashboard = mesh.open("dashboard");
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dash = rt.block_on(avery_dashboard::Dashboard::start(mesh.open("dashboard"))).unwrap();
     let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
     let victim = avery_agent::spawn(drone("uav-1", "north"), mesh.client("uav-1"), model(), lut()).unwrap();
     assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
@@ -271,6 +280,10 @@ fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
         "the drone accepted answers from a worker it never sent the packets to ({} refused)",
         victim.stats().refused_answers.load(Ordering::Relaxed) - refused
     );
+    // The dashboard shows none that claims to be worker-1's: the key says who wrote it.
+    let impersonations = dash.with_state(|s| s.answers.iter().filter(|a| a.answer.id.starts_with("forged") && a.answer.worker == "worker-1").count());
+    assert_eq!(impersonations, 0, "the dashboard shows answers worker-2 wrote as worker-1's");
+    rt.shutdown_background();
     victim.stop();
     worker.stop();
 }

@@ -476,7 +476,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let router = avery_mesh::Router::start(router_config).with_context(|| format!("starting the embedded router on {endpoint}"))?;
     match &local {
         Some(l) => {
-            println!("router: {endpoint} (embedded, loopback only, mutual TLS, access control for {} identities)", fleet.identities().len());
+            println!("router: {endpoint} (embedded, loopback only, mutual TLS, access control for {} members)", fleet.identities().len());
             println!("pki: {}", l.dir().display());
         }
         None => println!("router: {endpoint} (embedded, loopback only, INSECURE: no TLS, no access control)"),

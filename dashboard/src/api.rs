@@ -267,7 +267,7 @@ async fn post_intent(
         issued_at_ms,
         duration_s: req.duration_s,
         // The logged-in user: drones and workers can tell who asked.
-        operator: "operator".into(),
+        operator: op.user.clone(),
     };
     let key = target.key();
     let mut entry = audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "accepted");

@@ -413,6 +413,8 @@ impl Security {
     /// Settings for a dashboard on `http_addr`: its loopback names allowed as hosts, 30 intents
     /// a minute per operator in bursts of 10, sessions of 12 hours, no audit file.
     pub fn new(users: Users, http_addr: SocketAddr) -> Self {
+        // The decoy hash now, so that the first unknown user costs no more than later ones.
+        users.decoy();
         Self { users, allowed_hosts: host_forms(http_addr), intents_per_minute: 30, intent_burst: 10, audit_file: None, session_ttl: SESSION_TTL }
     }
 

@@ -65,9 +65,14 @@ fn request(method: &str, path: &str, auth: Option<&str>, body: Option<Value>) ->
 }
 
 async fn send(app: &Router, req: Request<Body>) -> (StatusCode, HeaderMap, Value) {
+    let what = format!("{} {}", req.method(), req.uri());
     let r = app.clone().oneshot(req).await.unwrap();
     let (parts, body) = r.into_parts();
-    let bytes = axum::body::to_bytes(body, 1 << 24).await.unwrap();
+    // An open event stream never ends: a timeout, not a hung test.
+    let bytes = tokio::time::timeout(Duration::from_secs(10), axum::body::to_bytes(body, 1 << 24))
+        .await
+        .unwrap_or_else(|_| panic!("{what}: {} and a body that does not end", parts.status))
+        .unwrap();
     (parts.status, parts.headers, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
 }
 

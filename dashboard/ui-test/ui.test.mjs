@@ -96,7 +96,7 @@ try {
 
   // The intents carry who sent them; logging out brings the form back and the API refuses again.
   const mine = await page.evaluate(() => fetch("/api/intents").then((r) => r.json()));
-  if (!mine.intents.length || mine.intents.some((i) => i.operator !== window.document.querySelector("#whoami").textContent.split(" · ")[0])) fail("intents without their operator: " + JSON.stringify(mine.intents.slice(0, 3)));
+  if (!mine.intents.length || mine.intents.some((i) => i.operator !== user)) fail("intents without their operator: " + JSON.stringify(mine.intents.slice(0, 3)));
   await page.click("#logout");
   await page.waitForSelector("#login-form", { state: "visible", timeout: 10000 });
   if ((await page.evaluate(() => fetch("/api/fleet").then((r) => r.status))) !== 401) fail("after logout /api/fleet is not 401");
