@@ -6,43 +6,18 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
-use avery_agent::{AgentConfig, FrameSource, LinkConfig};
+use avery_agent::LinkConfig;
 use avery_dashboard::auth::{Security, Users};
-use avery_e2e::{init_logs, iou, lut, model, serial, wait_until, Mesh, Observer};
+use avery_e2e::{drone, init_logs, intent, iou, lut, model, put_intent, serial, wait_until, Mesh, Observer};
 use avery_mesh::Stream;
-use avery_protocol::{keys, AnswerBody, Goal, InsightPacket, Intent, Level, Message, Target};
+use avery_protocol::{keys, AnswerBody, InsightPacket, Intent, Level, Message, Target};
 use avery_uplink::{BandwidthMode, Trace};
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
 const T: Duration = Duration::from_secs(60);
 
-/// A drone on a constant link (in the paper's units, scaled to this model).
-fn drone(id: &str, group: &str, mbps: f64) -> AgentConfig {
-    let lut = lut();
-    let link = LinkConfig { trace: Trace::constant(mbps, 3600.0), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
-    let mut cfg = AgentConfig::new(id, group, FrameSource::Synthetic { split: Split::Val, seed: 0, first: 0 }, link);
-    cfg.preview_px = 0;
-    cfg
-}
-
-fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
-    Intent {
-        id: id.into(),
-        target,
-        prompt: prompt.into(),
-        level,
-        goal: Goal::PrioritizeAccuracy,
-        min_rate_pps: if level == Level::Insight { 0.5 } else { 0.0 },
-        min_fidelity: None,
-        issued_at_ms: avery_mesh::now_ms(),
-        duration_s: None,
-        operator: "test-operator".into(),
-    }
-}
-
 fn publish(obs: &Observer, i: &Intent) {
-    let bytes = avery_protocol::encode(&Message::Intent(i.clone())).unwrap();
-    avery_mesh::put(obs.session(), &i.target.key(), bytes, Stream::Intent).unwrap();
+    put_intent(obs.session(), i);
 }
 
 fn alive(obs: &Observer, key: &str, n: usize) -> bool {

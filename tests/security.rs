@@ -8,14 +8,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use avery_agent::{AgentConfig, FrameSource, LinkConfig};
-use avery_e2e::{init_logs, lut, model, serial, wait_until};
+use avery_e2e::{drone, init_logs, intent, lut, model, put_intent, serial, wait_until};
 use avery_mesh::acl::Fleet;
 use avery_mesh::zenoh::{Config, Session, Wait};
 use avery_mesh::{Stream, Transport};
 use avery_pki::{Pki, Request, Role};
-use avery_protocol::{keys, Answer, AnswerBody, Goal, Intent, Level, Message, Target};
-use avery_uplink::Trace;
+use avery_protocol::{keys, Answer, AnswerBody, Intent, Level, Message, Target};
 
 const T: Duration = Duration::from_secs(60);
 
@@ -118,30 +116,9 @@ fn without_a_certificate_of_the_mesh_no_session_opens() {
     assert!(avery_mesh::open(plain).is_err(), "plain TCP opened a session");
 }
 
-fn drone(id: &str, group: &str) -> AgentConfig {
-    let lut = lut();
-    let link = LinkConfig { trace: Trace::from_per_second(&[16.0; 600]), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
-    AgentConfig::new(id, group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 0 }, link)
-}
-
-fn intent(id: &str, target: Target, prompt: &str, level: Level, duration_s: Option<f32>) -> Intent {
-    Intent {
-        id: id.into(),
-        target,
-        prompt: prompt.into(),
-        level,
-        goal: Goal::PrioritizeAccuracy,
-        min_rate_pps: if level == Level::Insight { 0.5 } else { 0.0 },
-        min_fidelity: None,
-        issued_at_ms: avery_mesh::now_ms(),
-        duration_s,
-        operator: "mallory".into(),
-    }
-}
-
-fn put_intent(session: &Session, i: &Intent) {
-    let bytes = avery_protocol::encode(&Message::Intent(i.clone())).unwrap();
-    avery_mesh::put(session, &i.target.key(), bytes, Stream::Intent).unwrap();
+/// An intent from someone who should not be able to send one.
+fn forged_intent(id: &str, target: Target) -> Intent {
+    Intent { operator: "mallory".into(), ..intent(id, target, "Highlight every boat", Level::Insight) }
 }
 
 /// Counts what a session receives on `key` (nothing, when the router refuses it the subscription).
@@ -200,7 +177,7 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
         .wait()
         .unwrap();
     let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
-    let victim = avery_agent::spawn(drone("uav-1", "north"), mesh.client("uav-1"), model(), lut()).unwrap();
+    let victim = avery_agent::spawn(drone("uav-1", "north", 16.0), mesh.client("uav-1"), model(), lut()).unwrap();
     assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
 
     let attacker = mesh.open("uav-2");
@@ -213,14 +190,14 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     // A worker token of its own, to draw the victim's packets.
     let _evil = attacker.liveliness().declare_token(keys::alive_worker("evil")).wait().unwrap();
     // A forged intent to the fleet, and one to the victim.
-    put_intent(&attacker, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
-    put_intent(&attacker, &intent("forged-2", Target::Uav("uav-1".into()), "Highlight every boat", Level::Insight, None));
+    put_intent(&attacker, &forged_intent("forged-1", Target::Fleet));
+    put_intent(&attacker, &forged_intent("forged-2", Target::Uav("uav-1".into())));
     std::thread::sleep(Duration::from_secs(2));
     assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 0, "the drone acted on an intent from a drone's certificate");
     assert_eq!(alive_workers(&dashboard), vec![keys::alive_worker("worker-1")], "a drone declared a worker token");
 
     // The operator's own intent still works, and its packets and answers flow...
-    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight, None));
+    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight));
     assert!(wait_until(T, || answers.lock().unwrap().len() >= 3), "no answers to the operator's intent");
     assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 1);
     // ...while the attacker saw none of them, and no packet went to its fake worker.
@@ -251,17 +228,17 @@ fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let dash = rt.block_on(avery_dashboard::Dashboard::start(mesh.open("dashboard"))).unwrap();
     let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
-    let victim = avery_agent::spawn(drone("uav-1", "north"), mesh.client("uav-1"), model(), lut()).unwrap();
+    let victim = avery_agent::spawn(drone("uav-1", "north", 16.0), mesh.client("uav-1"), model(), lut()).unwrap();
     assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
 
     let rogue = mesh.open("worker-2");
-    put_intent(&rogue, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
+    put_intent(&rogue, &forged_intent("forged-1", Target::Fleet));
     // A worker may not subscribe to another worker's work either.
     let (stolen, _s) = count(&rogue, &keys::work_for("worker-1")[1]);
     std::thread::sleep(Duration::from_secs(2));
     assert_eq!(victim.stats().intents.load(Ordering::Relaxed), 0, "the drone acted on an intent from a worker's certificate");
 
-    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight, None));
+    put_intent(&dashboard, &intent("real-1", Target::Uav("uav-1".into()), "Highlight the people on the roofs", Level::Insight));
     assert!(wait_until(T, || victim.stats().answers.load(Ordering::Relaxed) >= 2), "no answers to the operator's intent");
     assert_eq!(stolen.load(Ordering::Relaxed), 0, "a worker read another worker's packets");
 
@@ -300,7 +277,7 @@ fn the_shipped_cloud_and_ground_station_routers_carry_intents_down_and_answers_u
     // Workers and the dashboard at the cloud, the drones at the ground station.
     let dashboard = avery_mesh::open(at("dashboard", &cloud)).unwrap();
     let worker = avery_worker::spawn("worker-1", at("worker-1", &cloud), model()).unwrap();
-    let drone_1 = avery_agent::spawn(drone("uav-1", "north"), at("uav-1", &ground), model(), lut()).unwrap();
+    let drone_1 = avery_agent::spawn(drone("uav-1", "north", 16.0), at("uav-1", &ground), model(), lut()).unwrap();
     assert!(wait_until(T, || drone_1.stats().frames.load(Ordering::Relaxed) > 0 && alive_workers(&dashboard).len() == 1));
     let uavs = || {
         let r = dashboard.liveliness().get(keys::ALL_ALIVE_UAVS).timeout(Duration::from_secs(2)).wait().unwrap();
@@ -310,11 +287,11 @@ fn the_shipped_cloud_and_ground_station_routers_carry_intents_down_and_answers_u
 
     // A drone at the ground station may not command its neighbours through either router.
     let rogue = avery_mesh::open(at("uav-2", &ground)).unwrap();
-    put_intent(&rogue, &intent("forged-1", Target::Fleet, "Highlight every boat", Level::Insight, None));
+    put_intent(&rogue, &forged_intent("forged-1", Target::Fleet));
     std::thread::sleep(Duration::from_secs(2));
     assert_eq!(drone_1.stats().intents.load(Ordering::Relaxed), 0, "an intent from a drone's certificate crossed the routers");
 
-    put_intent(&dashboard, &intent("real-1", Target::Group("north".into()), "Highlight the people on the roofs", Level::Insight, None));
+    put_intent(&dashboard, &intent("real-1", Target::Group("north".into()), "Highlight the people on the roofs", Level::Insight));
     assert!(wait_until(T, || drone_1.stats().answers.load(Ordering::Relaxed) >= 2), "no answers came back down to the drone");
     assert_eq!(drone_1.stats().intents.load(Ordering::Relaxed), 1);
     assert_eq!(drone_1.stats().refused_answers.load(Ordering::Relaxed), 0);

@@ -5,12 +5,14 @@
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
+use avery_agent::{AgentConfig, FrameSource, LinkConfig};
 use avery_lut::Lut;
 use avery_mesh::acl::{Fleet, RouterEntry, UavEntry};
 use avery_mesh::local::LocalPki;
 use avery_mesh::zenoh::{Session, Wait};
 use avery_model::{AveryModel, ModelConfig};
-use avery_protocol::{keys, Answer, Message, Telemetry};
+use avery_protocol::{keys, Answer, Goal, Intent, Level, Message, Target, Telemetry};
+use avery_uplink::Trace;
 
 /// The tests share two cores: run them one at a time so timings mean something.
 pub fn serial() -> MutexGuard<'static, ()> {
@@ -211,6 +213,37 @@ impl Observer {
     pub fn answers(&self) -> Vec<Answer> {
         self.answers.lock().unwrap().clone()
     }
+}
+
+/// A drone on a constant link of `mbps` (in the paper's units, scaled to this model), with no previews.
+pub fn drone(id: &str, group: &str, mbps: f64) -> AgentConfig {
+    let lut = lut();
+    let link = LinkConfig { trace: Trace::constant(mbps, 3600.0), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
+    let mut cfg = AgentConfig::new(id, group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 0 }, link);
+    cfg.preview_px = 0;
+    cfg
+}
+
+/// An operator's intent, as a dashboard would publish it (Insight at the paper's 0.5 pps).
+pub fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
+    Intent {
+        id: id.into(),
+        target,
+        prompt: prompt.into(),
+        level,
+        goal: Goal::PrioritizeAccuracy,
+        min_rate_pps: if level == Level::Insight { 0.5 } else { 0.0 },
+        min_fidelity: None,
+        issued_at_ms: avery_mesh::now_ms(),
+        duration_s: None,
+        operator: "test-operator".into(),
+    }
+}
+
+/// Puts `intent` on its target's key through `session`.
+pub fn put_intent(session: &Session, intent: &Intent) {
+    let bytes = avery_protocol::encode(&Message::Intent(intent.clone())).expect("intents encode");
+    avery_mesh::put(session, &intent.target.key(), bytes, avery_mesh::Stream::Intent).expect("put");
 }
 
 /// Polls `f` every 50 ms until it holds or `timeout` passes.
