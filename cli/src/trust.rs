@@ -140,17 +140,14 @@ pub fn users(command: UsersCommand) -> anyhow::Result<()> {
     let password = if password_stdin {
         let mut line = String::new();
         std::io::stdin().lock().read_line(&mut line)?;
-        let p = line.trim_end_matches(['\r', '\n']).to_string();
-        anyhow::ensure!(p.len() >= 12, "the password on standard input must be at least 12 characters");
-        p
+        line.trim_end_matches(['\r', '\n']).to_string()
     } else {
-        let (_, generated) = Users::generated_operator(&user);
-        generated
+        avery_dashboard::auth::generate_password()?
     };
     users.add(&user, role, &password)?;
     users.save(&file)?;
     if password_stdin {
-        println!("added {user} ({role:?}) to {}", file.display());
+        println!("added {user} ({role}) to {}", file.display());
     } else {
         println!("login: {user} {password}");
     }
