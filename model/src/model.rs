@@ -295,7 +295,69 @@ impl AveryModel {
         let s = self.config.image.img_size;
         let mask = logits.i(0)?.gt(0.0)?.to_dtype(DType::U8)?.flatten_all()?.to_vec1::<u8>()?;
         let predicted_iou = iou.i(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        let text = format!("Highlighted: {}.", decoded.answer.query.subject.phrase(true, decoded.answer.query.roof_colour));
+        let text = describe_mask(&decoded.answer.query.subject.phrase(true, decoded.answer.query.roof_colour), &mask, s, s);
         Ok((MaskPrediction { width: s, height: s, mask, predicted_iou }, TextAnswer { text, decoded }))
+    }
+}
+
+/// The sentence that goes with a mask of `phrase`: what it holds, so an empty mask never reads
+/// as found. "Found no people on the red roof." or "Highlighted: boats (3 regions, 1.2% of the
+/// frame)."
+pub fn describe_mask(phrase: &str, mask: &[u8], width: usize, height: usize) -> String {
+    let regions = count_regions(mask, width, height);
+    if regions == 0 {
+        return format!("Found no {phrase}.");
+    }
+    let share = 100.0 * mask.iter().filter(|&&m| m != 0).count() as f64 / (width * height).max(1) as f64;
+    let plural = if regions == 1 { "" } else { "s" };
+    format!("Highlighted: {phrase} ({regions} region{plural}, {share:.1}% of the frame).")
+}
+
+/// Connected regions of a 0/1 mask (8-connected).
+fn count_regions(mask: &[u8], width: usize, height: usize) -> usize {
+    let mut seen = vec![false; mask.len()];
+    let mut stack = Vec::new();
+    let mut regions = 0;
+    for start in 0..mask.len().min(width * height) {
+        if mask[start] == 0 || seen[start] {
+            continue;
+        }
+        regions += 1;
+        seen[start] = true;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            let (x, y) = ((i % width) as isize, (i / width) as isize);
+            for (dx, dy) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
+                    continue;
+                }
+                let j = ny as usize * width + nx as usize;
+                if mask[j] != 0 && !seen[j] {
+                    seen[j] = true;
+                    stack.push(j);
+                }
+            }
+        }
+    }
+    regions
+}
+
+#[cfg(test)]
+mod describe_tests {
+    use super::describe_mask;
+
+    #[test]
+    fn an_empty_mask_says_nothing_was_found_and_others_count_regions() {
+        assert_eq!(describe_mask("people on the red roof", &[0; 16], 4, 4), "Found no people on the red roof.");
+        #[rustfmt::skip]
+        let two = [1, 1, 0, 0,
+                   1, 0, 0, 1,
+                   0, 0, 0, 1,
+                   0, 0, 0, 1];
+        assert_eq!(describe_mask("boats", &two, 4, 4), "Highlighted: boats (2 regions, 37.5% of the frame).");
+        // Diagonal neighbours are one region.
+        let diagonal = [1, 0, 0, 1];
+        assert_eq!(describe_mask("a car", &diagonal, 2, 2), "Highlighted: a car (1 region, 50.0% of the frame).");
     }
 }

@@ -34,7 +34,13 @@ fn insight_packet_crosses_as_bytes_and_gives_a_full_size_mask() {
         let (mask, reply) = model.segment("highlight the people on the grey roof", &ctx, &embedding).unwrap();
         assert_eq!((mask.width, mask.height, mask.mask.len()), (128, 128, 128 * 128));
         assert!(mask.mask.iter().all(|&m| m <= 1));
-        assert!(reply.text.starts_with("Highlighted: "));
+        // The sentence says what the mask holds: nothing, or how many regions.
+        let empty = mask.mask.iter().all(|&m| m == 0);
+        assert!(
+            if empty { reply.text.starts_with("Found no ") } else { reply.text.starts_with("Highlighted: ") && reply.text.contains("% of the frame") },
+            "{}",
+            reply.text
+        );
     }
     let sizes: Vec<usize> = ["high_accuracy", "balanced", "high_throughput"].iter().map(|t| model.insight_head(&img, t).unwrap().wire_len()).collect();
     assert!(sizes[0] > sizes[1] && sizes[1] > sizes[2], "{sizes:?}");
