@@ -466,7 +466,7 @@ impl Control {
         match ev {
             Event::Intent(i) => {
                 stats.intents.fetch_add(1, Ordering::Relaxed);
-                tracing::info!(uav = %self.cfg.id, intent = %i.id, level = ?i.level, prompt = %i.prompt, "intent");
+                tracing::info!(uav = %self.cfg.id, intent = %i.id, operator = %i.operator, level = ?i.level, prompt = %i.prompt, "intent");
                 match i.level {
                     Level::Context => {
                         // Each question gets its own answer; a burst of them waits in line.
@@ -477,6 +477,10 @@ impl Control {
                         self.questions.push_back(*i);
                     }
                     Level::Insight => {
+                        if let Some(old) = &self.insight {
+                            // Ending or replacing a standing intent is an operator's act: say whose.
+                            tracing::info!(uav = %self.cfg.id, replaced = %old.intent.id, by = %i.id, operator = %i.operator, "standing Insight intent replaced");
+                        }
                         let until_s = i.duration_s.map(|d| self.now() + d as f64);
                         self.insight = Some(ActiveInsight { intent: *i, until_s });
                         self.next_insight_s = 0.0;
