@@ -289,6 +289,48 @@ impl<T: Send + 'static> Inbox<T> {
     }
 }
 
+/// Lets one log line through per period and counts the ones held back, so a flood of bad or
+/// forged messages (each refused and counted) cannot flood the log. Shared by callbacks.
+#[derive(Debug)]
+pub struct LogLimit {
+    every: std::time::Duration,
+    state: std::sync::Mutex<(Option<std::time::Instant>, u64)>,
+}
+
+impl LogLimit {
+    /// At most one line a second.
+    pub fn per_second() -> Self {
+        Self::every(std::time::Duration::from_secs(1))
+    }
+
+    /// At most one line per `every`.
+    pub fn every(every: std::time::Duration) -> Self {
+        Self { every, state: std::sync::Mutex::new((None, 0)) }
+    }
+
+    /// `Some(n)` when this event may be logged (`n` events were held back since the last
+    /// line), `None` when it is held back.
+    pub fn admit(&self) -> Option<u64> {
+        self.admit_at(std::time::Instant::now())
+    }
+
+    /// [`LogLimit::admit`] at `now` (tests).
+    pub fn admit_at(&self, now: std::time::Instant) -> Option<u64> {
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        match st.0 {
+            Some(last) if now.saturating_duration_since(last) < self.every => {
+                st.1 += 1;
+                None
+            }
+            _ => {
+                let held = st.1;
+                *st = (Some(now), 0);
+                Some(held)
+            }
+        }
+    }
+}
+
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
@@ -303,4 +345,21 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
 pub async fn put_async(session: &Session, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
     let (cc, prio, express) = stream.qos();
     session.put(key, payload).congestion_control(cc).priority(prio).express(express).await.map_err(zerr)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::LogLimit;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn one_line_a_period_and_a_count_of_the_rest() {
+        let limit = LogLimit::per_second();
+        let t0 = Instant::now();
+        assert_eq!(limit.admit_at(t0), Some(0));
+        let held = (1..1000).filter(|i| limit.admit_at(t0 + Duration::from_micros(*i)).is_some()).count();
+        assert_eq!(held, 0, "a burst inside the second logs nothing more");
+        assert_eq!(limit.admit_at(t0 + Duration::from_secs(1)), Some(999), "the next line says how many were held back");
+        assert_eq!(limit.admit_at(t0 + Duration::from_millis(1500)), None);
+    }
 }

@@ -13,7 +13,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avery_mesh::zenoh::{Session, Wait};
-use avery_mesh::{Inbox, Stream};
+use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
 use avery_protocol::{keys, Answer, AnswerBody, ContextPacket, InsightPacket, MaskRle, Message, WorkerStatus};
 
@@ -104,8 +104,9 @@ pub fn spawn(id: &str, zenoh_config: avery_mesh::zenoh::Config, model: Arc<Avery
     // Drones keep at most a few packets in flight per worker; the bound is a safety net.
     let (inbox, rx) = Inbox::<Received>::bounded(256);
     let mut subscribers = Vec::new();
+    let dropped_log = Arc::new(LogLimit::per_second());
     for key in keys::work_for(id) {
-        let (inbox, stats) = (inbox.clone(), stats.clone());
+        let (inbox, stats, log) = (inbox.clone(), stats.clone(), dropped_log.clone());
         let sub = session
             .declare_subscriber(key)
             .callback(move |sample| {
@@ -113,7 +114,9 @@ pub fn spawn(id: &str, zenoh_config: avery_mesh::zenoh::Config, model: Arc<Avery
                 if !inbox.offer(Received { key: sample.key_expr().to_string(), bytes: sample.payload().to_bytes().into_owned() }) {
                     stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
                     stats.dropped.fetch_add(1, Ordering::Relaxed);
-                    tracing::error!("worker queue full: dropped a packet on {}", sample.key_expr());
+                    if let Some(held) = log.admit() {
+                        tracing::error!("worker queue full: dropped a packet on {} ({held} more dropped since the last line)", sample.key_expr());
+                    }
                 }
             })
             .wait()

@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use avery_lut::{decide, Decision, Inputs, Lut, MissionGoal};
 use avery_mesh::zenoh::sample::SampleKind;
 use avery_mesh::zenoh::{Session, Wait};
-use avery_mesh::{Inbox, Stream};
+use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::{BandwidthMode, Estimator, Link, Trace};
@@ -223,8 +223,9 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
 
     // Subscriptions first, the liveliness token last: whoever sees the token can reach us.
     let mut subscribers = Vec::new();
+    let refused_log = Arc::new(LogLimit::per_second());
     for key in keys::intent_subscriptions(&config.id, &config.group) {
-        let (ev, st, me, group) = (events.clone(), stats.clone(), config.id.clone(), config.group.clone());
+        let (ev, st, me, group, log) = (events.clone(), stats.clone(), config.id.clone(), config.group.clone(), refused_log.clone());
         let sub = session
             .declare_subscriber(key)
             .callback(move |sample| match avery_protocol::decode(&sample.payload().to_bytes()) {
@@ -233,11 +234,15 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
                 }
                 Ok(other) => {
                     st.intents_refused.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!(uav = %me, "refused a message on {}: {}", sample.key_expr(), kind_name(&other));
+                    if let Some(held) = log.admit() {
+                        tracing::warn!(uav = %me, "refused a message on {}: {} ({held} more refused since the last line)", sample.key_expr(), kind_name(&other));
+                    }
                 }
                 Err(e) => {
                     st.intents_refused.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!(uav = %me, "refused a malformed intent on {}: {e}", sample.key_expr());
+                    if let Some(held) = log.admit() {
+                        tracing::warn!(uav = %me, "refused a malformed intent on {}: {e} ({held} more refused since the last line)", sample.key_expr());
+                    }
                 }
             })
             .wait()
@@ -390,23 +395,20 @@ struct Control {
     refusals: Refusals,
 }
 
-/// Logs refused answers at most once a second, with how many were not logged, so a flood of
-/// forged messages cannot flood the log.
-#[derive(Default)]
-struct Refusals {
-    last: Option<Instant>,
-    quiet: u64,
+/// Logs refused answers at most once a second, with how many were not logged.
+struct Refusals(LogLimit);
+
+impl Default for Refusals {
+    fn default() -> Self {
+        Self(LogLimit::per_second())
+    }
 }
 
 impl Refusals {
     fn note(&mut self, uav: &str, what: &str) {
-        if self.last.is_some_and(|t| t.elapsed() < Duration::from_secs(1)) {
-            self.quiet += 1;
-            return;
+        if let Some(held) = self.0.admit() {
+            tracing::warn!(uav = %uav, "refused {what} ({held} more refused since the last line)");
         }
-        tracing::warn!(uav = %uav, "refused {what} ({} more refused since the last line)", self.quiet);
-        self.last = Some(Instant::now());
-        self.quiet = 0;
     }
 }
 
