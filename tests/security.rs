@@ -94,7 +94,7 @@ fn without_a_certificate_of_the_mesh_no_session_opens() {
     drop(member);
 
     // TLS that trusts the CA but shows no certificate of its own.
-    let mut anonymous = one_try(avery_mesh::client_config(std::slice::from_ref(&mesh.endpoint), &Transport::InsecureTcp).unwrap_or_else(|_| Config::default()));
+    let mut anonymous = one_try(Config::default());
     anonymous.insert_json5("mode", "\"client\"").unwrap();
     anonymous.insert_json5("connect/endpoints", &serde_json::to_string(&[&mesh.endpoint]).unwrap()).unwrap();
     anonymous.insert_json5("transport/link/tls/root_ca_certificate", &serde_json::to_string(&mesh.dir().join("ca.pem")).unwrap()).unwrap();

@@ -65,6 +65,13 @@ pub struct RouterEntry {
     pub gossip: bool,
 }
 
+impl RouterEntry {
+    /// A router known by its id alone (one whose file is not shipped: the demo's, the tests').
+    pub fn named(id: &str) -> Self {
+        Self { id: id.into(), file: String::new(), about: String::new(), listen: Vec::new(), connect: Vec::new(), gossip: false }
+    }
+}
+
 /// Every identity of a deployment, by role: the one description the routers' access control
 /// is generated from (`router-config/fleet.json`).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -157,7 +164,7 @@ impl Fleet {
     pub fn access_control(&self) -> Value {
         let mut acl = Acl::default();
         for u in &self.uavs {
-            acl.uav(&u.id, &u.id, &u.group);
+            acl.uav(&u.id, &u.group);
         }
         for s in &self.simulators {
             // A simulator only sends telemetry and liveliness for its family of ids.
@@ -294,10 +301,10 @@ impl Acl {
         self.role(&[id.to_string()], tag, grants)
     }
 
-    fn uav(&mut self, cn: &str, id: &str, group: &str) {
+    fn uav(&mut self, id: &str, group: &str) {
         let hears: Vec<String> = keys::intent_subscriptions(id, group).into_iter().chain([keys::answers_of(id)]).collect();
         self.member(
-            cn,
+            id,
             "uav",
             &[
                 (IN, &["put"], vec![keys::uav_all(id)]),

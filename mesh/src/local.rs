@@ -23,14 +23,7 @@ impl LocalPki {
     /// Makes the CA and issues every identity of `fleet` (plus a router `router` if it has none).
     pub fn new(mut fleet: Fleet) -> Result<Self, Error> {
         if fleet.routers.is_empty() {
-            fleet.routers.push(RouterEntry {
-                id: LOCAL_ROUTER.into(),
-                file: String::new(),
-                about: "the embedded router".into(),
-                listen: Vec::new(),
-                connect: Vec::new(),
-                gossip: false,
-            });
+            fleet.routers.push(RouterEntry::named(LOCAL_ROUTER));
         }
         fleet.check()?;
         let dir = tempfile::Builder::new().prefix("avery-pki-").tempdir().map_err(|e| Error::Zenoh(format!("a temporary PKI folder: {e}")))?;

@@ -66,13 +66,9 @@ pub fn test_fleet() -> Fleet {
         dashboards: vec!["dashboard".into(), OBSERVER.into()],
         // The observer's wiretap on the Insight packets holds a router's identity: routers relay
         // everything, and no member's role may read other members' work.
-        routers: [avery_mesh::local::LOCAL_ROUTER, TAP].map(router).to_vec(),
+        routers: [avery_mesh::local::LOCAL_ROUTER, TAP].map(RouterEntry::named).to_vec(),
         ..Fleet::default()
     }
-}
-
-fn router(id: &str) -> RouterEntry {
-    RouterEntry { id: id.into(), file: String::new(), about: String::new(), listen: Vec::new(), connect: Vec::new(), gossip: false }
 }
 
 /// The identity of the observer's wiretap (a router's role).

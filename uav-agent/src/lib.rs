@@ -392,24 +392,8 @@ struct Control {
     next_context_s: f64,
     next_insight_s: f64,
     next_telemetry_s: f64,
-    refusals: Refusals,
-}
-
-/// Logs refused answers at most once a second, with how many were not logged.
-struct Refusals(LogLimit);
-
-impl Default for Refusals {
-    fn default() -> Self {
-        Self(LogLimit::per_second())
-    }
-}
-
-impl Refusals {
-    fn note(&mut self, uav: &str, what: &str) {
-        if let Some(held) = self.0.admit() {
-            tracing::warn!(uav = %uav, "refused {what} ({held} more refused since the last line)");
-        }
-    }
+    /// Refused answers log one line a second, with a count of the rest.
+    refusals: LogLimit,
 }
 
 impl Control {
@@ -435,7 +419,7 @@ impl Control {
             next_context_s: 0.0,
             next_insight_s: 0.0,
             next_telemetry_s: 1.0,
-            refusals: Refusals::default(),
+            refusals: LogLimit::per_second(),
         }
     }
 
@@ -498,12 +482,16 @@ impl Control {
                 }
                 Answered::NotAddressed => {
                     stats.refused_answers.fetch_add(1, Ordering::Relaxed);
-                    self.refusals.note(&self.cfg.id, &format!("an answer to frame {frame} from {worker}, which was never sent it"));
+                    if let Some(held) = self.refusals.admit() {
+                        tracing::warn!(uav = %self.cfg.id, "refused an answer to frame {frame} from {worker}, which was never sent it ({held} more refused since the last line)");
+                    }
                 }
             },
             Event::BadAnswer(key) => {
                 stats.refused_answers.fetch_add(1, Ordering::Relaxed);
-                self.refusals.note(&self.cfg.id, &format!("a malformed or misattributed answer on {key}"));
+                if let Some(held) = self.refusals.admit() {
+                    tracing::warn!(uav = %self.cfg.id, "refused a malformed or misattributed answer on {key} ({held} more refused since the last line)");
+                }
             }
             Event::WorkerUp(w) => {
                 tracing::info!(uav = %self.cfg.id, worker = %w, "worker joined");
