@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use avery_agent::LinkConfig;
 use avery_dashboard::auth::{Security, Users};
-use avery_e2e::{drone, init_logs, intent, iou, lut, model, put_intent, serial, wait_until, Mesh, Observer};
+use avery_e2e::{drone, init_logs, intent, iou, lut, memory_store, model, put_intent, serial, wait_until, Mesh, Observer};
 use avery_mesh::Stream;
 use avery_protocol::{keys, AnswerBody, InsightPacket, Intent, Level, Message, Target};
 use avery_uplink::{BandwidthMode, Trace};
@@ -155,19 +155,24 @@ fn with_two_workers_every_packet_is_answered_exactly_once_and_a_new_worker_takes
         .unwrap()
         .iter()
         .map(|(k, b)| match avery_protocol::decode(b) {
-            Ok(Message::Insight(p)) => (k.rsplit('/').next().unwrap().to_string(), p.frame_id),
+            Ok(Message::Insight(p)) => (k.rsplit('/').next().unwrap().to_string(), p.packet_id),
             other => panic!("{other:?}"),
         })
         .collect();
     let answers = obs.answers();
-    let mut per_frame: BTreeMap<u64, Vec<String>> = BTreeMap::new();
+    let mut per_packet: BTreeMap<u64, Vec<String>> = BTreeMap::new();
     for a in &answers {
-        per_frame.entry(a.frame_id).or_default().push(a.worker.clone());
+        per_packet.entry(a.packet_id).or_default().push(a.worker.clone());
     }
-    for (worker, frame) in &sent {
-        assert_eq!(per_frame.get(frame).map(Vec::as_slice), Some(std::slice::from_ref(worker)), "frame {frame} sent to {worker}");
+    // One answer per packet, from a worker it was sent to (a packet whose worker missed its
+    // deadline under load is sent to a second one; the first then drops its late copy).
+    for (worker, packet) in &sent {
+        let by = per_packet.get(packet).unwrap_or_else(|| panic!("packet {packet} sent to {worker} was never answered"));
+        assert_eq!(by.len(), 1, "packet {packet} answered {} times: {by:?}", by.len());
+        assert!(sent.iter().any(|(w, p)| p == packet && w == &by[0]), "packet {packet} answered by {} which never got it", by[0]);
     }
-    assert_eq!(per_frame.len(), sent.len(), "every answer answers a sent packet");
+    let distinct: std::collections::BTreeSet<u64> = sent.iter().map(|(_, p)| *p).collect();
+    assert_eq!(per_packet.len(), distinct.len(), "every answer answers a sent packet");
     let mut load: BTreeMap<&str, usize> = BTreeMap::new();
     for a in &answers {
         *load.entry(a.worker.as_str()).or_default() += 1;
@@ -349,7 +354,7 @@ fn dashboard(mesh: &Mesh, rt: &tokio::runtime::Runtime, security: impl FnOnce(Se
     let security = security(Security::new(users, http));
     let (dash, addr) = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.unwrap();
-        let dash = avery_dashboard::Dashboard::start(session).await.unwrap();
+        let dash = avery_dashboard::Dashboard::start(session, "dashboard", memory_store()).await.unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel();
         tokio::spawn(avery_dashboard::serve(dash.clone(), security, http, Some(tx), std::future::pending()));
         (dash, rx.await.unwrap())

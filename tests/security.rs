@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use avery_e2e::{drone, init_logs, intent, lut, model, put_intent, serial, wait_until};
+use avery_e2e::{drone, init_logs, intent, lut, memory_store, model, put_intent, serial, wait_until};
 use avery_mesh::acl::Fleet;
 use avery_mesh::zenoh::{Config, Session, Wait};
 use avery_mesh::{Stream, Transport};
@@ -151,6 +151,7 @@ fn forged_answer(uav: &str, intent: &str, frame_id: u64, worker: &str) -> Vec<u8
         answered_at_ms: avery_mesh::now_ms(),
         server_ms: 0.0,
         preview_jpeg: None,
+        packet_id: frame_id,
     }))
     .unwrap()
 }
@@ -164,7 +165,7 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     // The real dashboard too, as `avery dashboard` runs it.
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     let dash_session = mesh.open("dashboard");
-    let dash = rt.block_on(avery_dashboard::Dashboard::start(dash_session)).unwrap();
+    let dash = rt.block_on(avery_dashboard::Dashboard::start(dash_session, "dashboard", memory_store())).unwrap();
     let answers = Arc::new(Mutex::new(Vec::<(String, Answer)>::new()));
     let a = answers.clone();
     let _answers = dashboard
@@ -226,7 +227,7 @@ fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
     let mesh = Shipped::start("embedded-loopback.json5", "router");
     let dashboard = mesh.open("dashboard");
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let dash = rt.block_on(avery_dashboard::Dashboard::start(mesh.open("dashboard"))).unwrap();
+    let dash = rt.block_on(avery_dashboard::Dashboard::start(mesh.open("dashboard"), "dashboard", memory_store())).unwrap();
     let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
     let victim = avery_agent::spawn(drone("uav-1", "north", 16.0), mesh.client("uav-1"), model(), lut()).unwrap();
     assert!(wait_until(T, || alive_workers(&dashboard).len() == 1));
@@ -297,4 +298,59 @@ fn the_shipped_cloud_and_ground_station_routers_carry_intents_down_and_answers_u
     assert_eq!(drone_1.stats().refused_answers.load(Ordering::Relaxed), 0);
     drone_1.stop();
     worker.stop();
+}
+
+#[test]
+fn only_a_dashboard_can_replay_standing_intents_and_a_drone_gets_only_its_own() {
+    let _s = serial();
+    init_logs();
+    let mesh = Shipped::start("embedded-loopback.json5", "router");
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let dash = rt.block_on(avery_dashboard::Dashboard::start(mesh.open("dashboard"), "dashboard", memory_store())).unwrap();
+    let (users, password) = avery_dashboard::Users::generated_operator("op");
+    let security = avery_dashboard::Security::new(users, "127.0.0.1:0".parse().unwrap());
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    rt.spawn(avery_dashboard::serve(dash.clone(), security, "127.0.0.1:0".parse().unwrap(), Some(tx), std::future::pending()));
+    let addr = rt.block_on(rx).unwrap();
+    let token = avery_dashboard::client::login(addr, "op", &password).unwrap();
+    // A drone the dashboard knows, so it takes an intent for uav-3; then the drone goes.
+    let early = avery_agent::spawn(drone("uav-3", "south", 16.0), mesh.client("uav-3"), model(), lut()).unwrap();
+    assert!(wait_until(T, || dash.with_state(|s| s.uavs.get("uav-3").is_some_and(|u| u.online))));
+    let body = serde_json::json!({"target": "uav:uav-3", "prompt": "Highlight the people on the roofs", "level": "insight"});
+    let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token).unwrap();
+    assert_eq!(r.status, 200, "{}", r.json());
+    early.stop();
+
+    // A worker's certificate poses as a dashboard: a queryable on the intent keys that serves a
+    // forged intent, and a dashboard's liveliness token. The routers refuse both.
+    let rogue = mesh.open("worker-1");
+    let forged = avery_protocol::encode(&Message::Intent(forged_intent("forged-1", Target::Fleet))).unwrap();
+    let queryable = rogue
+        .declare_queryable(keys::ALL_INTENTS)
+        .callback(move |q| {
+            let _ = q.reply(keys::INTENT_FLEET, forged.clone()).wait();
+        })
+        .wait();
+    let token = rogue.liveliness().declare_token(keys::alive_dashboard("evil")).wait();
+
+    // A drone that starts now gets nothing forged, and uav-1 cannot read uav-3's standing intent.
+    let late = avery_agent::spawn(drone("uav-1", "north", 16.0), mesh.client("uav-1"), model(), lut()).unwrap();
+    let uav1 = mesh.open("uav-1");
+    let replies = uav1.get(keys::intent_uav("uav-3")).timeout(Duration::from_secs(2)).wait().unwrap();
+    let got: Vec<_> = std::iter::from_fn(|| replies.recv().ok()).filter(|r| r.result().is_ok()).collect();
+    assert!(got.is_empty(), "a drone read another drone's standing intent");
+    std::thread::sleep(Duration::from_secs(3));
+    assert_eq!(late.stats().intents.load(Ordering::Relaxed), 0, "the drone took an intent served by a worker's certificate");
+
+    // uav-3 comes back and resumes its intent from the real dashboard.
+    let worker = avery_worker::spawn("worker-2", mesh.client("worker-2"), model()).unwrap();
+    let back = avery_agent::spawn(drone("uav-3", "south", 16.0), mesh.client("uav-3"), model(), lut()).unwrap();
+    assert!(wait_until(T, || back.stats().intents_replayed.load(Ordering::Relaxed) == 1), "uav-3 did not get its standing intent back");
+    assert!(wait_until(T, || back.stats().insight_sent.load(Ordering::Relaxed) >= 2), "uav-3 did not resume streaming");
+    drop((queryable, token));
+    for a in [late, back] {
+        a.stop();
+    }
+    worker.stop();
+    rt.shutdown_background();
 }

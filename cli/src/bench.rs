@@ -14,6 +14,20 @@ use serde::Serialize;
 /// Subcommands of `avery bench`.
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// The mesh as separate processes for minutes (3 drones, 2 workers, the router and the
+    /// dashboard), a worker killed and restarted every minute and the router restarted once:
+    /// packets sent, answered once, duplicated, lost, the longest answer gap, and memory.
+    Soak {
+        /// Minutes to run (at least 1).
+        #[arg(long, default_value_t = 5.0)]
+        minutes: f64,
+        /// Insight packets per second each drone sends at most.
+        #[arg(long, default_value_t = 4.0)]
+        max_insight_pps: f64,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Edge time of the Insight head at the split against the whole encoder on the drone.
     Split {
         /// Configurations to measure (default: avery-tiny and sam-vit-b at 1024x1024).
@@ -180,6 +194,7 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
+        BenchCommand::Soak { minutes, max_insight_pps, json } => crate::soak::run(minutes, max_insight_pps, json),
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
         BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
         BenchCommand::TrainPhase { phase, repeats, json } => bench_train_phase(phase, repeats, json),
@@ -239,7 +254,9 @@ fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Re
     let security = avery_dashboard::auth::Security::new(users, http);
     let addr = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-        let dash = avery_dashboard::Dashboard::start(session).await?;
+        // A store on disk, as a deployment has: its writes are part of what is measured.
+        let store = avery_dashboard::Store::temporary(avery_dashboard::store::Retention::new(30, 100_000))?;
+        let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         tokio::spawn(avery_dashboard::serve(dash, security, http, Some(tx), std::future::pending()));
         anyhow::Ok(rx.await?)

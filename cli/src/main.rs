@@ -7,9 +7,12 @@ mod data;
 mod eval;
 mod infer;
 mod intent;
+#[allow(dead_code)] // shared with cli/tests/faults.rs, which uses the rest
+mod lab;
 mod lut;
 mod mesh;
 mod report;
+mod soak;
 mod train;
 mod trust;
 

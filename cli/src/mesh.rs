@@ -211,6 +211,9 @@ pub struct AgentArgs {
     model: ModelArgs,
     #[command(flatten)]
     uplink: UplinkArgs,
+    /// Insight packets per second at most (the link and the controller usually bind first).
+    #[arg(long, default_value_t = 10.0)]
+    max_insight_pps: f64,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -222,6 +225,9 @@ pub struct WorkerArgs {
     /// Worker id (its identity in --pki, which the routers' access control must name).
     #[arg(long, default_value = "worker-1")]
     id: String,
+    /// Packets waiting at most; past it a packet gets a busy reply and the drone sends it elsewhere.
+    #[arg(long, default_value_t = 32)]
+    queue: usize,
     #[command(flatten)]
     mesh: MeshArgs,
     #[command(flatten)]
@@ -237,9 +243,14 @@ pub struct DashboardArgs {
     /// HTTP address of the page and API.
     #[arg(long, default_value = "127.0.0.1:8080")]
     http: SocketAddr,
-    /// The dashboard's identity in --pki.
+    /// The dashboard's identity in --pki (also its liveliness token, which drones ask for the standing intents).
     #[arg(long, default_value = "dashboard")]
     id: String,
+    /// Directory of the history database (answers, intents, audit log, fleet events) [default: the user's data directory/avery/dashboard].
+    #[arg(long, value_name = "DIR")]
+    data: Option<PathBuf>,
+    #[command(flatten)]
+    retention: RetentionArgs,
     #[command(flatten)]
     mesh: MeshArgs,
     #[command(flatten)]
@@ -247,6 +258,23 @@ pub struct DashboardArgs {
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
+}
+
+/// How much history the dashboard keeps.
+#[derive(Args, Clone, Copy)]
+pub struct RetentionArgs {
+    /// Forget answers, intents, audit entries and fleet events older than this many days.
+    #[arg(long, value_name = "N", default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..))]
+    keep_days: u32,
+    /// Keep at most this many answers (the oldest go first).
+    #[arg(long, value_name = "N", default_value_t = 100_000, value_parser = clap::value_parser!(u64).range(1..))]
+    max_answers: u64,
+}
+
+impl RetentionArgs {
+    fn retention(self) -> avery_dashboard::Retention {
+        avery_dashboard::Retention::new(self.keep_days, self.max_answers)
+    }
 }
 
 /// The dashboard's operators.
@@ -297,6 +325,11 @@ pub struct DemoArgs {
     /// HTTP address of the dashboard.
     #[arg(long, default_value = "127.0.0.1:8080")]
     http: SocketAddr,
+    /// Directory of the dashboard's history database [default: a temporary one, removed at exit].
+    #[arg(long, value_name = "DIR")]
+    data: Option<PathBuf>,
+    #[command(flatten)]
+    retention: RetentionArgs,
     /// Port of the embedded router on 127.0.0.1 (0: any free port).
     #[arg(long, default_value_t = 7447)]
     router_port: u16,
@@ -381,6 +414,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     let link = args.uplink.link(&lut, args.seed)?;
     let mut cfg = AgentConfig::new(&args.id, &args.group, source(&args.source, args.seed, 0), link);
     args.uplink.apply(&mut cfg);
+    cfg.max_insight_pps = args.max_insight_pps;
     print_scales(&cfg);
     let handle = avery_agent::spawn(cfg, args.mesh.config(&args.id)?, model, lut)?;
     wait(args.duration)?;
@@ -399,7 +433,8 @@ fn print_scales(cfg: &AgentConfig) {
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     let model = args.model.load()?;
     let id = args.id;
-    let handle = avery_worker::spawn(&id, args.mesh.config(&id)?, model)?;
+    let config = avery_worker::WorkerConfig { queue: args.queue, ..avery_worker::WorkerConfig::new(&id) };
+    let handle = avery_worker::spawn_with(config, args.mesh.config(&id)?, model)?;
     println!("worker {id} up");
     wait(args.duration)?;
     handle.stop();
@@ -411,20 +446,29 @@ pub fn dashboard(args: DashboardArgs) -> anyhow::Result<()> {
     let rt = runtime()?;
     let config = args.mesh.config(&args.id)?;
     let (security, generated) = args.login.security(args.http)?;
+    let data = match &args.data {
+        Some(d) => d.clone(),
+        None => avery_dashboard::Store::default_dir()?,
+    };
+    let store = avery_dashboard::Store::open(&data, args.retention.retention())?;
+    println!("dashboard data: {}", data.display());
     rt.block_on(async move {
         let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-        let dash = avery_dashboard::Dashboard::start(session.clone()).await?;
+        let dash = avery_dashboard::Dashboard::start(session.clone(), &args.id, store).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let duration = args.duration;
-        let server = tokio::spawn(avery_dashboard::serve(dash, security, args.http, Some(tx), shutdown(duration)));
+        let server = tokio::spawn(avery_dashboard::serve(dash.clone(), security, args.http, Some(tx), shutdown(duration)));
         if let Ok(addr) = rx.await {
             println!("dashboard: http://{addr}/");
             if let Some((user, password)) = &generated {
                 println!("login: {user} {password}");
             }
         }
-        server.await??;
+        let served = server.await?;
+        // Everything queued reaches the disk before the process ends.
+        dash.close().await?;
         let _ = session.close().await;
+        served?;
         anyhow::Ok(())
     })
 }
@@ -513,9 +557,16 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let http = args.http;
     let duration = args.duration;
     let (security, generated) = args.login.security(http)?;
+    let store = match &args.data {
+        Some(d) => avery_dashboard::Store::open(d, args.retention.retention())?,
+        None => avery_dashboard::Store::temporary(args.retention.retention())?,
+    };
+    if let Some(p) = store.path() {
+        println!("dashboard data: {}{}", p.display(), if args.data.is_none() { " (temporary)" } else { "" });
+    }
     let (dash, server) = rt.block_on(async move {
         let session = avery_mesh::zenoh::open(dash_config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-        let dash = avery_dashboard::Dashboard::start(session).await?;
+        let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
         let server = tokio::spawn(avery_dashboard::serve(dash.clone(), security, http, Some(tx), shutdown(duration.map(|d| (d - 0.5).max(0.0)))));
         anyhow::Ok((dash, server))
     })?;
@@ -587,6 +638,10 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         sim.stop();
     }
     let _ = rt.block_on(server);
+    // Commits what is queued and closes the store (a temporary one is removed).
+    if let Err(e) = rt.block_on(dash.close()) {
+        eprintln!("dashboard store: {e}");
+    }
     let (answers, uavs) = dash.with_state(|s| (s.answers.len(), s.uavs.len()));
     rt.shutdown_timeout(Duration::from_secs(2));
     router.close()?;

@@ -146,15 +146,23 @@ fn clip(s: &str, max: usize) -> String {
 }
 
 impl App {
-    /// Records an intent decision: in the state, in the log, in the audit file.
+    /// Records a refused intent decision: in the state, the store, the log, the audit file.
     fn audit(&self, entry: AuditEntry) {
+        self.log_audit(&entry);
+        let mut s = self.dash.state.lock().expect("state lock");
+        let r = self.dash.store.put_audit(&entry);
+        self.dash.stored(r);
+        s.record_audit(entry);
+    }
+
+    /// The log line and the audit file's line of a decision.
+    fn log_audit(&self, entry: &AuditEntry) {
         tracing::info!(
             target: "audit",
             user = %entry.user, outcome = entry.outcome, to = %entry.target, level = ?entry.level, intent = ?entry.intent_id,
             replaces = ?entry.replaces, prompt = %entry.prompt, "intent"
         );
-        self.guard.append_audit(&self.security, &entry);
-        self.dash.state.lock().expect("state lock").record_audit(entry);
+        self.guard.append_audit(&self.security, entry);
     }
 }
 
@@ -273,31 +281,43 @@ async fn post_intent(
     let mut entry = audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "accepted");
     entry.intent_id = Some(id.clone());
     entry.key = Some(key.clone());
-    let bytes = avery_protocol::encode(&Message::Intent(intent)).map_err(|e| bad(e.to_string()))?;
+    let bytes = avery_protocol::encode(&Message::Intent(intent.clone())).map_err(|e| bad(e.to_string()))?;
+    // An Insight intent stands for drones that join later (the queryable serves it): from
+    // before it is published, so a drone that joins meanwhile gets it one way or the other.
+    let before = (level_used == Level::Insight).then(|| d.state.lock().expect("state lock").standing_insight.insert(key.clone(), intent.clone()));
     if let Err(e) = avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent).await {
+        if let Some(before) = before {
+            let mut s = d.state.lock().expect("state lock");
+            match before {
+                Some(i) => s.standing_insight.insert(key.clone(), i),
+                None => s.standing_insight.remove(&key),
+            };
+        }
         entry.outcome = "failed";
         entry.detail = Some(e.to_string());
         app.audit(entry);
         return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")));
     }
-    let (ev, replaces) = {
+    let (ev, replaces, committed) = {
         let mut s = d.state.lock().expect("state lock");
         // A new intent on a key is the standing one there: drones drop the one before.
         let replaces = s.standing.insert(key.clone(), id.clone());
-        let ev = s.sent(SentIntent {
-            id: id.clone(),
-            target: target.to_string(),
-            prompt,
-            level: level(level_used),
-            issued_at: issued_at_ms,
-            operator: op.user.clone(),
-            replaces: replaces.clone(),
-        });
-        (ev, replaces)
+        let ev = s.sent(SentIntent::of(&intent, replaces.clone()));
+        entry.replaces = replaces.clone();
+        // The intent and its audit entry, then a commit point: the 200 waits for the disk.
+        let queued = d.store.put_intent(&intent, replaces.clone()).and_then(|()| d.store.put_audit(&entry));
+        let committed = d.store.committed();
+        s.record_audit(entry.clone());
+        (ev, replaces, queued.map(|()| committed))
     };
-    entry.replaces = replaces.clone();
-    app.audit(entry);
+    app.log_audit(&entry);
     let _ = d.events.send(ev);
+    if let Err(e) = async { committed?.await }.await {
+        return Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            format!("intent {id} was sent to the mesh but could not be recorded: {e}; check the dashboard's --data"),
+        ));
+    }
     Ok(Json(json!({
         "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),
         "target": target.to_string(), "key": key, "issued_at": issued_at_ms, "operator": op.user, "replaces": replaces,
@@ -348,6 +368,9 @@ async fn fleet(State(d): State<Arc<Dashboard>>) -> Json<Value> {
         "answers_total": s.answers.len(),
         "malformed_messages": d.malformed.load(Ordering::Relaxed),
         "forged_answers": d.forged.load(Ordering::Relaxed),
+        "duplicate_answers": s.duplicate_answers,
+        "busy_replies": s.busy_replies,
+        "store": d.store.stats(),
     }))
 }
 
@@ -387,10 +410,20 @@ async fn answers(State(d): State<Arc<Dashboard>>, q: Result<Query<AnswerQuery>, 
     Ok(Json(json!({"answers": list})))
 }
 
+/// `f` of the answer `id`: from memory, else from the store (an older one).
 fn find_answer<T>(d: &Dashboard, id: &str, f: impl FnOnce(&avery_protocol::Answer) -> Option<T>) -> Result<T, ApiError> {
-    let s = d.state.lock().expect("state lock");
-    let a = s.answers.iter().rev().find(|a| a.answer.id == id).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no answer {id:?}")))?;
-    f(&a.answer).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image")))
+    let no_image = || ApiError::new(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image"));
+    {
+        let s = d.state.lock().expect("state lock");
+        if let Some(a) = s.answers.iter().rev().find(|a| a.answer.id == id) {
+            return f(&a.answer).ok_or_else(no_image);
+        }
+    }
+    match d.store.answer(id) {
+        Ok(Some(a)) => f(&a.answer).ok_or_else(no_image),
+        Ok(None) => Err(ApiError::new(StatusCode::NOT_FOUND, format!("no answer {id:?}"))),
+        Err(e) => Err(ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())),
+    }
 }
 
 fn mask_of(a: &avery_protocol::Answer) -> Option<(u32, u32, Vec<u8>)> {

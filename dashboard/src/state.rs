@@ -1,15 +1,19 @@
 //! What the dashboard knows of the mesh, built only from what the mesh publishes: liveliness
-//! tokens (who is online), telemetry, worker status and answers. Bounded everywhere.
+//! tokens (who is online), telemetry, worker status and answers (and, at start, what the
+//! store kept of them). Bounded everywhere.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashSet, VecDeque};
 
 use crate::auth::Role;
-use avery_protocol::{Answer, AnswerBody, Level, Telemetry, WorkerStatus};
+use crate::store::{Retention, Snapshot};
+use avery_protocol::{Answer, AnswerBody, Busy, Intent, Level, Telemetry, WorkerStatus};
 use serde::Serialize;
 use serde_json::{json, Value};
 
 /// Answers kept for `/api/answers`.
 pub const MAX_ANSWERS: usize = 2000;
+/// Intents kept for `/api/intents`.
+pub const MAX_INTENTS: usize = 500;
 /// Audit entries kept for `/api/audit`.
 pub const MAX_AUDIT: usize = 10_000;
 /// Telemetry samples kept per drone (the timeline).
@@ -46,6 +50,11 @@ pub struct UavView {
     pub intent_id: Option<String>,
     /// Packets sent and not answered.
     pub unanswered: u32,
+    /// Messages the drone refused since it started (malformed, or answers from a worker it
+    /// never sent the packet to).
+    pub refused: u64,
+    /// Busy replies the drone got from workers since it started.
+    pub busy_replies: u64,
     /// Last telemetry, ms since the epoch.
     pub last_telemetry_ms: Option<u64>,
     /// The newest answer to this drone.
@@ -71,6 +80,8 @@ impl UavView {
             needed_mbps: None,
             intent_id: None,
             unanswered: 0,
+            refused: 0,
+            busy_replies: 0,
             last_telemetry_ms: None,
             last_answer: None,
             history: VecDeque::new(),
@@ -103,13 +114,31 @@ pub struct WorkerView {
     pub busy: f32,
     /// Median server time, ms.
     pub server_ms: f32,
+    /// Packets it refused for want of room (its status).
+    pub busy_refusals: u64,
+    /// Packets it dropped past their deadline (its status).
+    pub expired: u64,
+    /// Busy replies seen from it on the answer keys since this dashboard started.
+    pub busy_replies: u64,
     /// Last status, ms since the epoch.
     pub last_status_ms: Option<u64>,
 }
 
 impl WorkerView {
     fn new(id: &str) -> Self {
-        Self { id: id.to_string(), online: false, processed: 0, malformed: 0, queue_depth: 0, busy: 0.0, server_ms: 0.0, last_status_ms: None }
+        Self {
+            id: id.to_string(),
+            online: false,
+            processed: 0,
+            malformed: 0,
+            queue_depth: 0,
+            busy: 0.0,
+            server_ms: 0.0,
+            busy_refusals: 0,
+            expired: 0,
+            busy_replies: 0,
+            last_status_ms: None,
+        }
     }
 }
 
@@ -169,6 +198,74 @@ pub struct SentIntent {
     pub replaces: Option<String>,
 }
 
+impl SentIntent {
+    /// What the API shows of `intent`, which replaced `replaces`.
+    pub fn of(intent: &Intent, replaces: Option<String>) -> Self {
+        Self {
+            id: intent.id.clone(),
+            target: intent.target.to_string(),
+            prompt: intent.prompt.clone(),
+            level: level(intent.level),
+            issued_at: intent.issued_at_ms,
+            operator: intent.operator.clone(),
+            replaces,
+        }
+    }
+}
+
+/// Whether `intent` still stands at `now_ms`: no duration stands until replaced.
+pub fn intent_live(intent: &Intent, now_ms: u64) -> bool {
+    match intent.duration_s {
+        None => true,
+        Some(d) => intent.issued_at_ms.saturating_add((f64::from(d) * 1000.0) as u64) > now_ms,
+    }
+}
+
+/// The (uav, packet id) of every answer kept, with the store's retention, so a second answer
+/// to a packet is dropped even across a restart.
+#[derive(Debug)]
+pub(crate) struct AnswerKeys {
+    set: HashSet<(String, u64)>,
+    order: VecDeque<(String, u64, u64)>,
+    retention: Retention,
+}
+
+impl Default for AnswerKeys {
+    fn default() -> Self {
+        Self::new(Retention::default())
+    }
+}
+
+impl AnswerKeys {
+    pub(crate) fn new(retention: Retention) -> Self {
+        Self { set: HashSet::new(), order: VecDeque::new(), retention }
+    }
+
+    fn contains(&self, uav: &str, packet_id: u64) -> bool {
+        self.set.contains(&(uav.to_string(), packet_id))
+    }
+
+    fn insert(&mut self, uav: &str, packet_id: u64, at_ms: u64, now_ms: u64) {
+        if !self.set.insert((uav.to_string(), packet_id)) {
+            return;
+        }
+        self.order.push_back((uav.to_string(), packet_id, at_ms));
+        let cutoff = now_ms.saturating_sub(u64::try_from(self.retention.keep.as_millis()).unwrap_or(u64::MAX));
+        while let Some((u, p, at)) = self.order.front() {
+            if *at >= cutoff && self.order.len() as u64 <= self.retention.max_answers {
+                break;
+            }
+            self.set.remove(&(u.clone(), *p));
+            self.order.pop_front();
+        }
+    }
+
+    /// How many packets are known to be answered.
+    pub(crate) fn len(&self) -> usize {
+        self.order.len()
+    }
+}
+
 /// One intent an operator (or a viewer) tried to send, and what became of it.
 #[derive(Debug, Clone, Serialize)]
 pub struct AuditEntry {
@@ -207,12 +304,19 @@ pub struct FleetState {
     pub answers: VecDeque<StoredAnswer>,
     /// Intents sent, oldest first (bounded).
     pub intents: VecDeque<SentIntent>,
-    /// Duplicate answers dropped (a packet re-sent after a worker left).
+    /// Duplicate answers dropped (a second answer to one packet: re-sent after its deadline or
+    /// after its worker left, or a worker that resumed).
     pub duplicate_answers: u64,
+    /// Busy replies seen (every worker).
+    pub busy_replies: u64,
     /// Every intent decision, oldest first (bounded by [`MAX_AUDIT`]).
     pub audit: VecDeque<AuditEntry>,
-    /// The standing intent of each intent key (the last accepted one).
+    /// The last accepted intent of each intent key, any level (what a new one `replaces`).
     pub standing: BTreeMap<String, String>,
+    /// The last accepted Insight intent of each intent key: what the dashboard's queryable
+    /// serves to a drone that joins late (while it has not expired).
+    pub standing_insight: BTreeMap<String, Intent>,
+    answer_keys: AnswerKeys,
 }
 
 /// A change worth telling the page about (SSE).
@@ -270,6 +374,8 @@ impl FleetState {
         u.needed_mbps = t.needed_mbps;
         u.intent_id = t.intent_id.clone();
         u.unanswered = t.unanswered;
+        u.refused = t.refused;
+        u.busy_replies = t.busy_replies;
         u.last_telemetry_ms = Some(t.at_ms);
         let data = json!({
             "uav": t.uav, "group": t.group, "stream": level(t.stream), "tier": t.tier, "bandwidth_mbps": t.bandwidth_mbps,
@@ -292,16 +398,26 @@ impl FleetState {
         w.queue_depth = s.queue_depth;
         w.busy = s.busy;
         w.server_ms = s.server_ms;
+        w.busy_refusals = s.busy_refusals;
+        w.expired = s.expired;
         w.last_status_ms = Some(s.at_ms);
         Event { kind: "worker_status", data: serde_json::to_value(&*w).unwrap_or(Value::Null) }
     }
 
-    /// An answer; `None` for a duplicate of one already stored.
+    /// A worker's busy reply.
+    pub fn busy(&mut self, b: &Busy) {
+        self.workers.entry(b.worker.clone()).or_insert_with(|| WorkerView::new(&b.worker)).busy_replies += 1;
+        self.busy_replies += 1;
+    }
+
+    /// An answer; `None` for a second answer to the same packet (`uav`, `packet_id`), from any
+    /// worker, kept or stored since.
     pub fn answer(&mut self, a: Answer, now_ms: u64) -> Option<Event> {
-        if self.answers.iter().rev().take(256).any(|s| s.answer.id == a.id) {
+        if self.answer_keys.contains(&a.uav, a.packet_id) {
             self.duplicate_answers += 1;
             return None;
         }
+        self.answer_keys.insert(&a.uav, a.packet_id, now_ms, now_ms);
         let stored = StoredAnswer { answer: a, received_at_ms: now_ms };
         let json = stored.to_json();
         let u = self.uavs.entry(stored.answer.uav.clone()).or_insert_with(|| UavView::new(&stored.answer.uav));
@@ -316,7 +432,7 @@ impl FleetState {
     /// Remembers an intent sent from here.
     pub fn sent(&mut self, i: SentIntent) -> Event {
         let data = serde_json::to_value(&i).unwrap_or(Value::Null);
-        if self.intents.len() == 500 {
+        if self.intents.len() == MAX_INTENTS {
             self.intents.pop_front();
         }
         self.intents.push_back(i);
@@ -329,5 +445,55 @@ impl FleetState {
             self.audit.pop_front();
         }
         self.audit.push_back(e);
+    }
+}
+
+impl FleetState {
+    /// The view a dashboard starts from: what its store kept (members offline until their
+    /// tokens reappear), bounded as the live view is.
+    pub(crate) fn restore(&mut self, snap: Snapshot, retention: Retention, now_ms: u64) {
+        self.answer_keys = AnswerKeys::new(retention);
+        for (uav, packet_id, at) in &snap.answer_keys {
+            self.answer_keys.insert(uav, *packet_id, *at, now_ms);
+        }
+        for (id, group) in snap.uavs {
+            self.uavs.entry(id.clone()).or_insert_with(|| UavView::new(&id)).group = group;
+        }
+        for id in snap.workers {
+            self.workers.entry(id.clone()).or_insert_with(|| WorkerView::new(&id));
+        }
+        for stored in snap.answers {
+            let u = self.uavs.entry(stored.answer.uav.clone()).or_insert_with(|| UavView::new(&stored.answer.uav));
+            u.last_answer = Some(stored.to_json());
+            if self.answers.len() == MAX_ANSWERS {
+                self.answers.pop_front();
+            }
+            self.answers.push_back(stored);
+        }
+        for (intent, replaces) in snap.intents {
+            let key = intent.target.key();
+            self.standing.insert(key.clone(), intent.id.clone());
+            let sent = SentIntent::of(&intent, replaces);
+            if intent.level == Level::Insight {
+                self.standing_insight.insert(key, intent);
+            }
+            if self.intents.len() == MAX_INTENTS {
+                self.intents.pop_front();
+            }
+            self.intents.push_back(sent);
+        }
+        for e in snap.audit {
+            self.record_audit(e);
+        }
+    }
+
+    /// The standing Insight intents at `now_ms` on the intent keys `matches` accepts.
+    pub fn standing_for(&self, now_ms: u64, mut matches: impl FnMut(&str) -> bool) -> Vec<(String, Intent)> {
+        self.standing_insight.iter().filter(|(k, i)| intent_live(i, now_ms) && matches(k)).map(|(k, i)| (k.clone(), i.clone())).collect()
+    }
+
+    /// Packets known to be answered (kept in the store's retention).
+    pub fn answered_packets(&self) -> usize {
+        self.answer_keys.len()
     }
 }

@@ -17,12 +17,12 @@ use tower::ServiceExt;
 use crate::auth::{Guard, Role, Security, Users};
 use crate::Dashboard;
 
-const HOST: &str = "127.0.0.1:8080";
-const ALICE: (&str, &str) = ("alice", "alice-password-1");
-const VICTOR: (&str, &str) = ("victor", "victor-password-1");
+pub(crate) const HOST: &str = "127.0.0.1:8080";
+pub(crate) const ALICE: (&str, &str) = ("alice", "alice-password-1");
+pub(crate) const VICTOR: (&str, &str) = ("victor", "victor-password-1");
 
 /// An operator and a viewer, hashed once for every test (argon2 is slow on purpose).
-fn users() -> Users {
+pub(crate) fn users() -> Users {
     static USERS: OnceLock<Users> = OnceLock::new();
     USERS
         .get_or_init(|| {
@@ -34,18 +34,23 @@ fn users() -> Users {
         .clone()
 }
 
-fn security() -> Security {
+pub(crate) fn security() -> Security {
     Security::new(users(), HOST.parse().unwrap())
 }
 
-/// A dashboard on a Zenoh peer that knows nobody (no scouting, no endpoints).
-async fn dashboard() -> Arc<Dashboard> {
+/// A Zenoh peer that knows nobody (no scouting, no endpoints).
+pub(crate) async fn lonely_session() -> zenoh::Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
     c.insert_json5("listen/endpoints", "[]").unwrap();
     c.insert_json5("connect/endpoints", "[]").unwrap();
-    let session = zenoh::open(c).await.unwrap();
-    Dashboard::start(session).await.unwrap()
+    zenoh::open(c).await.unwrap()
+}
+
+/// A dashboard on a Zenoh peer that knows nobody, with a store in memory.
+async fn dashboard() -> Arc<Dashboard> {
+    let store = crate::Store::in_memory(crate::Retention::default()).unwrap();
+    Dashboard::start(lonely_session().await, "dashboard", store).await.unwrap()
 }
 
 async fn app(security: Security) -> (Arc<Dashboard>, Router) {
@@ -53,7 +58,7 @@ async fn app(security: Security) -> (Arc<Dashboard>, Router) {
     (dash.clone(), crate::router(dash, Arc::new(security)))
 }
 
-fn request(method: &str, path: &str, auth: Option<&str>, body: Option<Value>) -> Request<Body> {
+pub(crate) fn request(method: &str, path: &str, auth: Option<&str>, body: Option<Value>) -> Request<Body> {
     let mut r = Request::builder().method(method).uri(path).header(header::HOST, HOST);
     if let Some(token) = auth {
         r = r.header(header::AUTHORIZATION, format!("Bearer {token}"));
@@ -64,7 +69,7 @@ fn request(method: &str, path: &str, auth: Option<&str>, body: Option<Value>) ->
     }
 }
 
-async fn send(app: &Router, req: Request<Body>) -> (StatusCode, HeaderMap, Value) {
+pub(crate) async fn send(app: &Router, req: Request<Body>) -> (StatusCode, HeaderMap, Value) {
     let what = format!("{} {}", req.method(), req.uri());
     let r = app.clone().oneshot(req).await.unwrap();
     let (parts, body) = r.into_parts();
@@ -76,7 +81,7 @@ async fn send(app: &Router, req: Request<Body>) -> (StatusCode, HeaderMap, Value
     (parts.status, parts.headers, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
 }
 
-async fn login(app: &Router, (user, password): (&str, &str)) -> String {
+pub(crate) async fn login(app: &Router, (user, password): (&str, &str)) -> String {
     let (status, _, v) = send(app, request("POST", "/api/login", None, Some(json!({"user": user, "password": password})))).await;
     assert_eq!(status, StatusCode::OK, "{v}");
     v["token"].as_str().unwrap().to_string()
@@ -384,6 +389,7 @@ async fn serve_on_port_0_answers_for_the_bound_port_and_the_client_logs_in() {
 
 fn answer(worker: &str, id: &str) -> Vec<u8> {
     let a = Answer {
+        packet_id: id.bytes().map(u64::from).sum(),
         id: id.into(),
         uav: "uav-1".into(),
         intent_id: "i1".into(),
@@ -404,31 +410,18 @@ async fn answers_count_only_on_their_own_workers_key() {
     let dash = dashboard().await;
     let mut events = dash.subscribe();
     // Another worker's key, no worker chunk, a key that is not an answer key: refused.
-    dash.on_message(&answer("w-1", "a1"), &keys::answer("uav-1", "i1", "w-2"));
-    dash.on_message(&answer("w-1", "a2"), "avery/v1/answer/uav-1/i1");
-    dash.on_message(&answer("w-1", "a3"), &keys::telemetry("uav-1"));
+    dash.ingest(&keys::answer("uav-1", "i1", "w-2"), &answer("w-1", "a1"));
+    dash.ingest("avery/v1/answer/uav-1/i1", &answer("w-1", "a2"));
+    dash.ingest(&keys::telemetry("uav-1"), &answer("w-1", "a3"));
     assert_eq!(dash.refused(), (0, 3));
     assert!(dash.with_state(|s| s.answers.is_empty() && s.uavs.is_empty()), "not stored, no drone invented");
     assert!(events.try_recv().is_err(), "not shown");
     // Its own key: stored and shown.
-    dash.on_message(&answer("w-1", "a4"), &keys::answer("uav-1", "i1", "w-1"));
+    dash.ingest(&keys::answer("uav-1", "i1", "w-1"), &answer("w-1", "a4"));
     assert_eq!(dash.with_state(|s| s.answers.iter().map(|a| a.answer.id.clone()).collect::<Vec<_>>()), ["a4"]);
     assert_eq!(events.try_recv().unwrap().kind, "answer");
-    dash.on_message(b"junk", &keys::answer("uav-1", "i1", "w-1"));
+    dash.ingest(&keys::answer("uav-1", "i1", "w-1"), b"junk");
     assert_eq!(dash.refused(), (1, 3));
-}
-
-#[test]
-fn warnings_are_limited_to_one_a_second_with_a_count() {
-    let limit = crate::LogLimit::new(Duration::from_secs(1));
-    let t0 = Instant::now();
-    assert_eq!(limit.allow(t0), Some(0));
-    for i in 1..=3 {
-        assert_eq!(limit.allow(t0 + Duration::from_millis(200 * i)), None);
-    }
-    assert_eq!(limit.allow(t0 + Duration::from_millis(1001)), Some(3));
-    assert_eq!(limit.allow(t0 + Duration::from_millis(1500)), None);
-    assert_eq!(limit.allow(t0 + Duration::from_millis(2500)), Some(1));
 }
 
 mod users_file {

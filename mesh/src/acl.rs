@@ -5,11 +5,13 @@
 //! Least privilege per role (the ingress side is what a member may send, the egress side what
 //! its router may deliver to it):
 //! - a drone puts only under `avery/v1/uav/<id>/**` and declares only `avery/v1/alive/uav/<id>`;
-//!   it subscribes only to its three intent keys and its own answers, and watches the workers'
-//!   liveliness;
+//!   it subscribes only to its three intent keys and its own answers (and busy replies), queries
+//!   only its intent keys (a dashboard replies with the intents standing there), and watches the
+//!   workers' and dashboards' liveliness;
 //! - a worker subscribes only to work addressed to it, puts only answers on its own chunk
 //!   (`avery/v1/answer/*/*/<id>`) and its status, and declares only `avery/v1/alive/worker/<id>`;
-//! - a dashboard alone puts intents, and reads telemetry, answers, worker status, previews and
+//! - a dashboard alone puts intents and answers queries for them, declares a token under
+//!   `avery/v1/alive/dashboard/*`, and reads telemetry, answers, worker status, previews and
 //!   liveliness;
 //! - routers are infrastructure: they relay the whole `avery/v1/**` space for their members,
 //!   whose own router already enforced the rules above.
@@ -191,6 +193,10 @@ impl Fleet {
             "dashboard",
             &[
                 (IN, &["put"], vec![keys::ALL_INTENTS.into()]),
+                // It answers drones' queries for the standing intents, and says it is up.
+                (IN, &["declare_queryable", "reply"], vec![keys::ALL_INTENTS.into()]),
+                (OUT, &["query"], vec![keys::ALL_INTENTS.into()]),
+                (IN, &["liveliness_token"], vec![keys::ALL_ALIVE_DASHBOARDS.into()]),
                 (IN, &["declare_subscriber"], reads.clone()),
                 (OUT, &["put"], reads),
                 (IN, &["declare_liveliness_subscriber", "liveliness_query"], vec![keys::ALL_ALIVE.into()]),
@@ -302,7 +308,8 @@ impl Acl {
     }
 
     fn uav(&mut self, id: &str, group: &str) {
-        let hears: Vec<String> = keys::intent_subscriptions(id, group).into_iter().chain([keys::answers_of(id)]).collect();
+        let intents: Vec<String> = keys::intent_subscriptions(id, group).to_vec();
+        let hears: Vec<String> = intents.iter().cloned().chain([keys::answers_of(id)]).collect();
         self.member(
             id,
             "uav",
@@ -311,8 +318,11 @@ impl Acl {
                 (IN, &["liveliness_token"], vec![keys::alive_uav(id)]),
                 (IN, &["declare_subscriber"], hears.clone()),
                 (OUT, &["put"], hears),
-                (IN, &["declare_liveliness_subscriber", "liveliness_query"], vec![keys::ALL_ALIVE_WORKERS.into()]),
-                (OUT, &["liveliness_token"], vec![keys::ALL_ALIVE_WORKERS.into()]),
+                // A drone that joins late asks a dashboard for the intents standing on its keys.
+                (IN, &["query"], intents.clone()),
+                (OUT, &["reply"], intents),
+                (IN, &["declare_liveliness_subscriber", "liveliness_query"], vec![keys::ALL_ALIVE_WORKERS.into(), keys::ALL_ALIVE_DASHBOARDS.into()]),
+                (OUT, &["liveliness_token"], vec![keys::ALL_ALIVE_WORKERS.into(), keys::ALL_ALIVE_DASHBOARDS.into()]),
             ],
         );
     }

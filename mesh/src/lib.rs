@@ -218,6 +218,8 @@ pub enum Stream {
     Insight,
     /// Answers.
     Answer,
+    /// A worker's busy reply, sent from Zenoh's receive thread: it must never block.
+    Busy,
     /// Telemetry and worker status: the next one replaces a lost one.
     Telemetry,
 }
@@ -230,6 +232,7 @@ impl Stream {
             Stream::Question => (CongestionControl::Block, Priority::InteractiveLow, true),
             Stream::Insight => (CongestionControl::Block, Priority::DataHigh, false),
             Stream::Answer => (CongestionControl::Block, Priority::Data, false),
+            Stream::Busy => (CongestionControl::Drop, Priority::InteractiveLow, true),
             Stream::Telemetry => (CongestionControl::Drop, Priority::DataLow, false),
         }
     }
@@ -279,6 +282,18 @@ impl<T: Send + 'static> Inbox<T> {
             Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                 self.dropped.0.fetch_add(1, Ordering::Relaxed);
                 false
+            }
+        }
+    }
+
+    /// Hands `item` over without blocking, or gives it back when the queue is full or closed
+    /// (counted as a drop), so the caller can say no to its sender.
+    pub fn offer_or_return(&self, item: T) -> Option<T> {
+        match self.tx.try_send(item) {
+            Ok(()) => None,
+            Err(TrySendError::Full(item)) | Err(TrySendError::Disconnected(item)) => {
+                self.dropped.0.fetch_add(1, Ordering::Relaxed);
+                Some(item)
             }
         }
     }

@@ -78,6 +78,9 @@ pub fn insight_packet(
         features: features_to_wire(features)?,
         preview_jpeg: None,
         edge_ms,
+        // The agent numbers its packets and sets the deadline when it addresses one.
+        packet_id: 0,
+        deadline_ms: None,
     })
 }
 
@@ -99,6 +102,9 @@ pub fn context_packet(
         features: features_to_wire(features)?,
         preview_jpeg: None,
         edge_ms,
+        // The agent numbers its packets and sets the deadline when it addresses one.
+        packet_id: 0,
+        deadline_ms: None,
     })
 }
 

@@ -2,12 +2,13 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::messages::{Answer, AnswerBody, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
+use crate::messages::{Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
 use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it (4: the Insight latent range-coded
-/// under a context model, `crate::latent`; 3 sent it zstd-compressed).
-pub const VERSION: u16 = 5;
+/// under a context model, `crate::latent`; 3 sent it zstd-compressed; 5 added the operator; 6
+/// packet ids, deadlines, [`Busy`] and refusal counters).
+pub const VERSION: u16 = 6;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,6 +25,8 @@ pub enum Message {
     Telemetry(Telemetry),
     /// A worker's load.
     WorkerStatus(WorkerStatus),
+    /// A worker's refusal of one packet for want of room.
+    Busy(Busy),
 }
 
 #[derive(Serialize, Deserialize)]
@@ -157,6 +160,10 @@ fn validate(m: &Message) -> Result<(), Error> {
             keys::check_id("group", &t.group)?;
         }
         Message::WorkerStatus(w) => keys::check_id("worker", &w.worker)?,
+        Message::Busy(b) => {
+            keys::check_id("uav", &b.uav)?;
+            keys::check_id("worker", &b.worker)?;
+        }
     }
     Ok(())
 }

@@ -12,6 +12,8 @@
 //! avery/v1/answer/{uav}/{intent}/{worker}  answers (text or mask), on the answering worker's chunk
 //! avery/v1/alive/uav/{uav}             liveliness tokens of drones
 //! avery/v1/alive/worker/{worker}       liveliness tokens of workers
+//! avery/v1/alive/dashboard/{dashboard} liveliness tokens of dashboards (which answer queries
+//!                                      for the standing intents)
 //! ```
 //! A drone subscribes to the three intent keys that name it, so the routers, not the sender,
 //! fan an intent out to one drone, a group or the fleet. Work is addressed: the drone picks one
@@ -90,6 +92,14 @@ pub const ALL_ANSWERS: &str = "avery/v1/answer/**";
 pub const ALL_ALIVE_UAVS: &str = "avery/v1/alive/uav/*";
 /// Liveliness of every worker.
 pub const ALL_ALIVE_WORKERS: &str = "avery/v1/alive/worker/*";
+/// Liveliness of every dashboard.
+pub const ALL_ALIVE_DASHBOARDS: &str = "avery/v1/alive/dashboard/*";
+
+/// `avery/v1/alive/dashboard/{dashboard}`: a dashboard is up and answers queries on the intent
+/// keys with the intents standing there, so a drone that joins late (or restarts) gets them.
+pub fn alive_dashboard(dashboard: &str) -> String {
+    format!("{ROOT}/alive/dashboard/{dashboard}")
+}
 
 /// `avery/v1/intent/group/{group}`.
 pub fn intent_group(group: &str) -> String {

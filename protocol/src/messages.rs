@@ -77,6 +77,12 @@ pub struct ContextPacket {
     pub preview_jpeg: Option<Vec<u8>>,
     /// Edge compute time for this packet, ms.
     pub edge_ms: f32,
+    /// Unique among this drone's packets, across restarts (version 6): what an answer names,
+    /// so a drone and a dashboard keep exactly one answer per packet.
+    pub packet_id: u64,
+    /// Addressed packets: answer before this (ms since the Unix epoch) or not at all; past it
+    /// the drone has handed the packet to another worker (version 6).
+    pub deadline_ms: Option<u64>,
 }
 
 /// Insight stream: compressed split activation plus CLIP features.
@@ -104,6 +110,10 @@ pub struct InsightPacket {
     pub preview_jpeg: Option<Vec<u8>>,
     /// Edge compute time for this packet, ms.
     pub edge_ms: f32,
+    /// Unique among this drone's packets, across restarts (version 6).
+    pub packet_id: u64,
+    /// Answer before this (ms since the Unix epoch) or not at all (version 6).
+    pub deadline_ms: Option<u64>,
 }
 
 /// What an answer carries.
@@ -145,6 +155,24 @@ pub struct Answer {
     pub server_ms: f32,
     /// The answered frame's preview, passed on from the packet (so a mask can be drawn over it).
     pub preview_jpeg: Option<Vec<u8>>,
+    /// The packet answered ([`ContextPacket::packet_id`], version 6).
+    pub packet_id: u64,
+}
+
+/// A worker's "not now" for one packet, on the packet's answer key: its queue is full, so the
+/// drone hands the packet to another worker at once instead of waiting for its deadline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Busy {
+    /// Drone whose packet this is.
+    pub uav: String,
+    /// The packet refused.
+    pub packet_id: u64,
+    /// Worker that refused it.
+    pub worker: String,
+    /// Packets waiting at that worker.
+    pub queue_depth: u32,
+    /// When, ms since the Unix epoch.
+    pub at_ms: u64,
 }
 
 /// A drone's state, about once a second.
@@ -180,8 +208,13 @@ pub struct Telemetry {
     pub workers: u32,
     /// Packets sent and not answered yet.
     pub unanswered: u32,
-    /// Packets handed to another worker because theirs left.
+    /// Packets handed to another worker because theirs left, missed its deadline or was busy.
     pub redispatched: u64,
+    /// Messages refused since start (malformed intents or answers, answers from a worker the
+    /// packet was never sent to), version 6.
+    pub refused: u64,
+    /// Busy replies from workers since start (version 6).
+    pub busy_replies: u64,
 }
 
 /// A tail worker's load, about once a second.
@@ -201,4 +234,8 @@ pub struct WorkerStatus {
     pub busy: f32,
     /// Median server compute time over recent packets, ms.
     pub server_ms: f32,
+    /// Packets refused because the queue was full, each answered with [`Busy`] (version 6).
+    pub busy_refusals: u64,
+    /// Packets dropped unanswered because their deadline had passed (the drone re-sent them).
+    pub expired: u64,
 }

@@ -129,6 +129,10 @@ impl Q8Rows {
         if let Some(s) = self.steps.iter().find(|s| **s < 0.0) {
             return Err(Error::Content(format!("negative quantization step {s}")));
         }
+        // Finite parameters can still overflow at the top code: refuse a row that would.
+        if let Some((o, s)) = self.offsets.iter().zip(&self.steps).find(|(o, s)| !(**o + 255.0 * **s).is_finite()) {
+            return Err(Error::Content(format!("quantization offset {o} and step {s} overflow at code 255")));
+        }
         Ok(())
     }
 

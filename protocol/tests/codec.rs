@@ -61,11 +61,24 @@ fn insight() -> InsightPacket {
         features: features(),
         preview_jpeg: Some(vec![0xff; 100]),
         edge_ms: 3.5,
+        packet_id: 7,
+        deadline_ms: None,
     }
 }
 
 fn context() -> ContextPacket {
-    ContextPacket { uav: "uav-1".into(), frame_id: 1, captured_at_ms: 5, intent_id: None, prompt: None, features: features(), preview_jpeg: None, edge_ms: 1.0 }
+    ContextPacket {
+        uav: "uav-1".into(),
+        frame_id: 1,
+        captured_at_ms: 5,
+        intent_id: None,
+        prompt: None,
+        features: features(),
+        preview_jpeg: None,
+        edge_ms: 1.0,
+        packet_id: 1,
+        deadline_ms: Some(9),
+    }
 }
 
 #[test]
@@ -87,6 +100,7 @@ fn every_message_round_trips() {
             answered_at_ms: 9,
             server_ms: 12.0,
             preview_jpeg: Some(vec![1, 2, 3]),
+            packet_id: 7,
         }),
         Message::Telemetry(Telemetry {
             uav: "uav-1".into(),
@@ -105,8 +119,21 @@ fn every_message_round_trips() {
             workers: 2,
             unanswered: 1,
             redispatched: 0,
+            refused: 3,
+            busy_replies: 1,
         }),
-        Message::WorkerStatus(WorkerStatus { worker: "w-1".into(), at_ms: 4, processed: 10, malformed: 1, queue_depth: 0, busy: 0.25, server_ms: 31.0 }),
+        Message::Busy(Busy { uav: "uav-1".into(), packet_id: 7, worker: "w-1".into(), queue_depth: 32, at_ms: 5 }),
+        Message::WorkerStatus(WorkerStatus {
+            worker: "w-1".into(),
+            at_ms: 4,
+            processed: 10,
+            malformed: 1,
+            queue_depth: 0,
+            busy: 0.25,
+            server_ms: 31.0,
+            busy_refusals: 2,
+            expired: 1,
+        }),
     ];
     for m in messages {
         let bytes = encode(&m).unwrap();
@@ -125,6 +152,7 @@ fn every_message_round_trips() {
             answered_at_ms: 0,
             server_ms: 0.0,
             preview_jpeg: None,
+            packet_id: 0,
         }))
         .unwrap(),
     )
@@ -258,12 +286,13 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
         let _ = decode(&bytes); // must not panic
     }
     // Every earlier version is refused by number: version 2's latent bytes were channel-major,
-    // version 3's zstd-compressed, version 4's intents had no operator.
-    assert_eq!(VERSION, 5);
-    for old in [1u8, 2, 3, 4] {
+    // version 3's zstd-compressed, version 4's intents had no operator, version 5's packets no
+    // packet id or deadline.
+    assert_eq!(VERSION, 6);
+    for old in [1u8, 2, 3, 4, 5] {
         let mut earlier = good.clone();
         earlier[0] = old;
-        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 5 }) if got == old as u16));
+        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 6 }) if got == old as u16));
     }
     assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
 }
@@ -313,6 +342,11 @@ fn bad_content_is_refused() {
     let mut negative = features();
     negative.pooled.steps[0] = -1.0;
     assert!(matches!(decode(&encode(&Message::Context(ContextPacket { features: negative, ..context() })).unwrap()), Err(Error::Content(_))));
+    // Finite parameters whose top code overflows (the fuzz run found these).
+    let mut overflow = features();
+    overflow.pooled.offsets[0] = f32::MAX;
+    overflow.pooled.steps[0] = f32::MAX / 100.0;
+    assert!(matches!(decode(&encode(&Message::Context(ContextPacket { features: overflow, ..context() })).unwrap()), Err(Error::Content(_))));
     assert!(Q8Rows::encode(&[3], &[1.0, 2.0]).is_err());
     assert!(Q8Rows::encode(&[2], &[1.0, f32::INFINITY]).is_err());
     let runs = MaskRle { width: 4, height: 4, runs: vec![3, 3] };

@@ -1,9 +1,12 @@
 //! The tail worker: stateless, start as many as you like. It subscribes to the packets drones
 //! address to it (`avery/v1/uav/*/{context,insight}/{worker}`), finishes the split model (the
 //! encoder's tail after the bottleneck, the reasoner, the mask decoder) and publishes a text or
-//! mask answer on `avery/v1/answer/{uav}/{intent}`. Its liveliness token, declared after its
+//! mask answer on `avery/v1/answer/{uav}/{intent}/{worker}`. Its liveliness token, declared after its
 //! subscriptions, is how drones learn it can take work. Malformed packets are counted, logged
-//! and skipped: one bad packet never stops a worker.
+//! and skipped: one bad packet never stops a worker. A full queue answers a packet with a
+//! `Busy` reply (the drone hands it to another worker at once), and a packet past its deadline
+//! is dropped unanswered (the drone has re-sent it elsewhere), so a worker that hangs and
+//! resumes adds no duplicate answer.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -15,7 +18,7 @@ use std::time::{Duration, Instant};
 use avery_mesh::zenoh::{Session, Wait};
 use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
-use avery_protocol::{keys, Answer, AnswerBody, ContextPacket, InsightPacket, MaskRle, Message, WorkerStatus};
+use avery_protocol::{keys, Answer, AnswerBody, Busy, ContextPacket, InsightPacket, MaskRle, Message, WorkerStatus};
 
 /// Why a worker could not start.
 #[derive(Debug, thiserror::Error)]
@@ -52,10 +55,29 @@ pub struct WorkerStats {
     pub processed: AtomicU64,
     /// Packets refused (malformed, wrong shape, wrong key).
     pub malformed: AtomicU64,
-    /// Packets dropped because the queue was full.
-    pub dropped: AtomicU64,
+    /// Packets refused because the queue was full, each answered with a [`Busy`] reply.
+    pub busy_refusals: AtomicU64,
+    /// Packets dropped unanswered because their deadline passed (the drone re-sent them).
+    pub expired: AtomicU64,
     /// Packets waiting.
     pub queue_depth: AtomicUsize,
+}
+
+/// A worker's settings.
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// Worker id (a key chunk, and its identity's common name).
+    pub id: String,
+    /// Packets waiting at most; past it a packet is refused with a [`Busy`] reply.
+    pub queue: usize,
+}
+
+impl WorkerConfig {
+    /// Defaults for worker `id`.
+    pub fn new(id: &str) -> Self {
+        // Drones keep a few packets in flight per worker; a longer line only adds latency.
+        Self { id: id.to_string(), queue: 32 }
+    }
 }
 
 /// A running worker.
@@ -90,33 +112,59 @@ impl WorkerHandle {
     }
 }
 
+/// A decoded packet waiting for the model.
 struct Received {
     key: String,
-    bytes: Vec<u8>,
+    bytes: usize,
+    message: Message,
 }
 
-/// Starts worker `id` with its own session from `zenoh_config`.
+/// Starts worker `id` with its own session from `zenoh_config`, with the default settings.
 pub fn spawn(id: &str, zenoh_config: avery_mesh::zenoh::Config, model: Arc<AveryModel>) -> Result<WorkerHandle, Error> {
+    spawn_with(WorkerConfig::new(id), zenoh_config, model)
+}
+
+/// Starts a worker with `config`.
+pub fn spawn_with(config: WorkerConfig, zenoh_config: avery_mesh::zenoh::Config, model: Arc<AveryModel>) -> Result<WorkerHandle, Error> {
+    let id = config.id.as_str();
     keys::check_id("worker", id).map_err(|e| Error::Config(e.to_string()))?;
+    if config.queue == 0 {
+        return Err(Error::Config("the queue must hold at least one packet".into()));
+    }
     let session = avery_mesh::open(zenoh_config)?;
     let stats = Arc::new(WorkerStats::default());
     let stop = Arc::new(AtomicBool::new(false));
-    // Drones keep at most a few packets in flight per worker; the bound is a safety net.
-    let (inbox, rx) = Inbox::<Received>::bounded(256);
+    let (inbox, rx) = Inbox::<Received>::bounded(config.queue);
     let mut subscribers = Vec::new();
-    let dropped_log = Arc::new(LogLimit::per_second());
+    let logs = Arc::new(Logs::default());
     for key in keys::work_for(id) {
-        let (inbox, stats, log) = (inbox.clone(), stats.clone(), dropped_log.clone());
+        let (inbox, stats, logs, session, me) = (inbox.clone(), stats.clone(), logs.clone(), session.clone(), id.to_string());
         let sub = session
+            .clone()
             .declare_subscriber(key)
             .callback(move |sample| {
+                let key = sample.key_expr().to_string();
+                let bytes = sample.payload().to_bytes();
+                let message = match avery_protocol::decode(&bytes) {
+                    Ok(m @ (Message::Context(_) | Message::Insight(_))) => m,
+                    Ok(other) => return refuse(&stats, &logs, &key, bytes.len(), &format!("a {} message on a work key", message_kind(&other))),
+                    Err(e) => return refuse(&stats, &logs, &key, bytes.len(), &e.to_string()),
+                };
                 stats.queue_depth.fetch_add(1, Ordering::SeqCst);
-                if !inbox.offer(Received { key: sample.key_expr().to_string(), bytes: sample.payload().to_bytes().into_owned() }) {
-                    stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
-                    stats.dropped.fetch_add(1, Ordering::Relaxed);
-                    if let Some(held) = log.admit() {
-                        tracing::error!("worker queue full: dropped a packet on {} ({held} more dropped since the last line)", sample.key_expr());
+                let Some(Received { message, .. }) = inbox.offer_or_return(Received { key: key.clone(), bytes: bytes.len(), message }) else { return };
+                stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
+                // Full: say so to the drone, which hands the packet to another worker at once.
+                let n = stats.busy_refusals.fetch_add(1, Ordering::Relaxed) + 1;
+                let depth = stats.queue_depth.load(Ordering::SeqCst) as u32;
+                if let Some((uav, intent, packet_id)) = work_of(&message) {
+                    let busy = Busy { uav: uav.to_string(), packet_id, worker: me.clone(), queue_depth: depth, at_ms: avery_mesh::now_ms() };
+                    if let Ok(bytes) = avery_protocol::encode(&Message::Busy(busy)) {
+                        // Never block Zenoh's receive thread: a lost reply costs the drone its deadline, no more.
+                        let _ = avery_mesh::put(&session, &keys::answer(uav, intent, &me), bytes, Stream::Busy);
                     }
+                }
+                if let Some(held) = logs.busy.admit() {
+                    tracing::warn!(worker = %me, busy_refusals = n, "queue full ({depth} waiting): refused a packet on {key} with a busy reply ({held} more since the last line)");
                 }
             })
             .wait()
@@ -131,19 +179,63 @@ pub fn spawn(id: &str, zenoh_config: avery_mesh::zenoh::Config, model: Arc<Avery
             .name(format!("worker-{id}"))
             .spawn(move || {
                 let _keep = (subscribers, token);
-                serve(&session, &id, &model, &rx, &stats, &stop);
+                serve(&session, &id, &model, &rx, &stats, &logs, &stop);
             })
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
-    tracing::info!(worker = %id, "worker up");
+    tracing::info!(worker = %id, queue = config.queue, "worker up");
     Ok(WorkerHandle { id: id.to_string(), stop, thread: Some(thread), stats, session })
 }
 
-fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received>, stats: &WorkerStats, stop: &AtomicBool) {
+/// One log line a second per kind of trouble, with a count of the rest.
+#[derive(Debug)]
+struct Logs {
+    refused: LogLimit,
+    busy: LogLimit,
+    expired: LogLimit,
+}
+
+impl Default for Logs {
+    fn default() -> Self {
+        Self { refused: LogLimit::per_second(), busy: LogLimit::per_second(), expired: LogLimit::per_second() }
+    }
+}
+
+fn refuse(stats: &WorkerStats, logs: &Logs, key: &str, bytes: usize, why: &str) {
+    let n = stats.malformed.fetch_add(1, Ordering::Relaxed) + 1;
+    if let Some(held) = logs.refused.admit() {
+        tracing::warn!(refused = n, "refused a packet on {key} ({bytes} bytes): {why} ({held} more refused since the last line)");
+    }
+}
+
+/// The drone, intent and packet id of a work packet.
+fn work_of(m: &Message) -> Option<(&str, &str, u64)> {
+    match m {
+        Message::Context(p) => Some((&p.uav, p.intent_id.as_deref()?, p.packet_id)),
+        Message::Insight(p) => Some((&p.uav, &p.intent_id, p.packet_id)),
+        _ => None,
+    }
+}
+
+fn deadline_of(m: &Message) -> Option<u64> {
+    match m {
+        Message::Context(p) => p.deadline_ms,
+        Message::Insight(p) => p.deadline_ms,
+        _ => None,
+    }
+}
+
+fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received>, stats: &WorkerStats, logs: &Logs, stop: &AtomicBool) {
     let mut next_status = Instant::now();
     let mut busy = Duration::ZERO;
     let mut window_start = Instant::now();
     let mut recent_ms: VecDeque<f32> = VecDeque::new();
+    let expired = |key: &str, when: &str| {
+        let n = stats.expired.fetch_add(1, Ordering::Relaxed) + 1;
+        if let Some(held) = logs.expired.admit() {
+            tracing::warn!(worker = %id, expired = n, "dropped a packet on {key} {when} its deadline: the drone has re-sent it ({held} more since the last line)");
+        }
+    };
     while !stop.load(Ordering::Relaxed) {
         if Instant::now() >= next_status {
             let elapsed = window_start.elapsed().as_secs_f32().max(1e-3);
@@ -157,6 +249,8 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
                 queue_depth: stats.queue_depth.load(Ordering::SeqCst) as u32,
                 busy: (busy.as_secs_f32() / elapsed).min(1.0),
                 server_ms: sorted.get(sorted.len() / 2).copied().unwrap_or(0.0),
+                busy_refusals: stats.busy_refusals.load(Ordering::Relaxed),
+                expired: stats.expired.load(Ordering::Relaxed),
             };
             if let Ok(bytes) = avery_protocol::encode(&Message::WorkerStatus(status)) {
                 let _ = avery_mesh::put(session, &keys::worker_status(id), bytes, Stream::Telemetry);
@@ -171,8 +265,16 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
             Err(RecvTimeoutError::Disconnected) => break,
         };
         stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
+        // Past its deadline the drone has handed the packet to another worker: answering it
+        // too would only make a duplicate (a worker that was stopped, or fell far behind).
+        let deadline = deadline_of(&received.message);
+        if deadline.is_some_and(|d| avery_mesh::now_ms() > d) {
+            expired(&received.key, "past");
+            continue;
+        }
         let started = Instant::now();
-        match answer(model, id, &received.key, &received.bytes) {
+        match answer_message(model, id, &received.key, received.message) {
+            Ok(_) if deadline.is_some_and(|d| avery_mesh::now_ms() > d) => expired(&received.key, "finished after"),
             Ok(answer) => {
                 let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
                 match avery_protocol::encode(&Message::Answer(answer)) {
@@ -185,13 +287,7 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
                     Err(e) => tracing::error!(worker = %id, "encoding the answer: {e}"),
                 }
             }
-            Err(e) => {
-                let n = stats.malformed.fetch_add(1, Ordering::Relaxed) + 1;
-                // Every refusal is counted; the log stays readable under a flood of garbage.
-                if n <= 20 || n.is_power_of_two() {
-                    tracing::warn!(worker = %id, refused = n, "refused a packet on {} ({} bytes): {e}", received.key, received.bytes.len());
-                }
-            }
+            Err(e) => refuse(stats, logs, &received.key, received.bytes, &e.to_string()),
         }
         let spent = started.elapsed();
         busy += spent;
@@ -205,10 +301,10 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
 
 /// A stable answer id for one packet (a re-sent packet gets the same id, so consumers can
 /// drop the duplicate).
-pub fn answer_id(uav: &str, intent: &str, frame_id: u64) -> String {
+pub fn answer_id(uav: &str, intent: &str, packet_id: u64) -> String {
     // FNV-1a: stable across builds and platforms.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in uav.bytes().chain([0]).chain(intent.bytes()).chain([0]).chain(frame_id.to_le_bytes()) {
+    for b in uav.bytes().chain([0]).chain(intent.bytes()).chain([0]).chain(packet_id.to_le_bytes()) {
         h ^= b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
@@ -217,25 +313,29 @@ pub fn answer_id(uav: &str, intent: &str, frame_id: u64) -> String {
 
 /// Finishes the model on one received packet: the answer to publish, or why not.
 pub fn answer(model: &AveryModel, worker: &str, key: &str, bytes: &[u8]) -> Result<Answer, PacketError> {
+    answer_message(model, worker, key, avery_protocol::decode(bytes)?)
+}
+
+/// [`answer`] on a decoded message.
+pub fn answer_message(model: &AveryModel, worker: &str, key: &str, message: Message) -> Result<Answer, PacketError> {
     let started = Instant::now();
-    let message = avery_protocol::decode(bytes)?;
     let key_uav = keys::id_after(key, &format!("{}/uav", keys::ROOT));
-    let (uav, intent_id, frame_id, tier, captured_at_ms, body, preview) = match message {
+    let (uav, intent_id, frame_id, packet_id, tier, captured_at_ms, body, preview) = match message {
         Message::Context(p) => {
             check_sender(&key_uav, &p.uav)?;
             let body = context_answer(model, &p)?;
             let intent = p.intent_id.clone().ok_or_else(|| PacketError::Unexpected("a Context packet with no question was addressed to a worker".into()))?;
-            (p.uav, intent, p.frame_id, None, p.captured_at_ms, body, p.preview_jpeg)
+            (p.uav, intent, p.frame_id, p.packet_id, None, p.captured_at_ms, body, p.preview_jpeg)
         }
         Message::Insight(p) => {
             check_sender(&key_uav, &p.uav)?;
             let body = insight_answer(model, &p)?;
-            (p.uav, p.intent_id, p.frame_id, Some(p.tier), p.captured_at_ms, body, p.preview_jpeg)
+            (p.uav, p.intent_id, p.frame_id, p.packet_id, Some(p.tier), p.captured_at_ms, body, p.preview_jpeg)
         }
         other => return Err(PacketError::Unexpected(format!("a {} message on a work key", message_kind(&other)))),
     };
     Ok(Answer {
-        id: answer_id(&uav, &intent_id, frame_id),
+        id: answer_id(&uav, &intent_id, packet_id),
         uav,
         intent_id,
         frame_id,
@@ -246,6 +346,7 @@ pub fn answer(model: &AveryModel, worker: &str, key: &str, bytes: &[u8]) -> Resu
         answered_at_ms: avery_mesh::now_ms(),
         server_ms: started.elapsed().as_secs_f32() * 1e3,
         preview_jpeg: preview,
+        packet_id,
     })
 }
 
@@ -264,6 +365,7 @@ fn message_kind(m: &Message) -> &'static str {
         Message::Answer(_) => "answer",
         Message::Telemetry(_) => "telemetry",
         Message::WorkerStatus(_) => "worker status",
+        Message::Busy(_) => "busy reply",
     }
 }
 

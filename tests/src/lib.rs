@@ -268,3 +268,8 @@ pub fn iou(a: &[u8], b: &[u8]) -> f64 {
         inter as f64 / union as f64
     }
 }
+
+/// A dashboard store in memory (nothing outlives the test).
+pub fn memory_store() -> avery_dashboard::Store {
+    avery_dashboard::Store::in_memory(avery_dashboard::Retention::new(30, 100_000)).expect("an in-memory store")
+}

@@ -111,6 +111,8 @@ fn insight_stub() -> avery_protocol::InsightPacket {
         features,
         preview_jpeg: None,
         edge_ms: 0.0,
+        packet_id: 0,
+        deadline_ms: None,
     }
 }
 

@@ -1,8 +1,15 @@
 //! Which worker gets each packet. Zenoh has no consumer groups, so the drone addresses one live
-//! worker per packet (least outstanding, then round robin), remembers the packet until its
-//! answer comes back, and hands it to another worker when the first one's liveliness token
-//! disappears. Exactly one worker gets each packet while workers stay up; none is lost when
-//! one crashes.
+//! worker per packet (least outstanding among the workers in good standing, then round robin),
+//! remembers the packet until its answer comes back, and hands it to another worker when the
+//! first one leaves (its liveliness token goes), says it is busy, or misses the packet's
+//! deadline: a worker that hangs costs a deadline (about a second), not a Zenoh lease (about
+//! ten). The worker drops a packet whose deadline has passed, so the one that hung and resumes
+//! adds no duplicate answer; one that slipped through anyway is counted as a duplicate, never
+//! accepted twice. Exactly one answer is accepted per packet, and none is lost while some
+//! worker is up.
+//!
+//! Times are seconds on the agent's clock, passed in, so the policy is a pure function of its
+//! inputs (and tested that way).
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
@@ -10,17 +17,23 @@ use std::sync::Arc;
 /// A packet waiting for its answer.
 #[derive(Debug, Clone)]
 pub struct Job {
-    /// Frame the packet carries (unique per drone).
-    pub frame_id: u64,
+    /// The packet's id (unique per drone, across restarts).
+    pub packet_id: u64,
     /// Insight (true) or Context packet.
     pub insight: bool,
-    /// The encoded message.
-    pub payload: Arc<Vec<u8>>,
+    /// The packet; the uplink stamps its deadline each time it is sent.
+    pub message: Arc<avery_protocol::Message>,
 }
 
-/// Where a job should go now.
 /// How many answered packets the dispatcher remembers the workers of.
 const RECENT: usize = 256;
+
+/// A worker that missed a deadline or said it was busy is passed over for this long (while
+/// another worker is in good standing).
+const SUSPECT_S: f64 = 2.0;
+
+/// A packet refused as busy by every worker is offered again after this long.
+const BUSY_RETRY_S: f64 = 0.25;
 
 /// What an answer did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,17 +49,32 @@ pub enum Answered {
 /// A packet handed to a worker.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Assignment {
-    /// Frame.
-    pub frame_id: u64,
+    /// Packet.
+    pub packet_id: u64,
     /// Worker chosen.
     pub worker: String,
+}
+
+#[derive(Debug)]
+struct Pending {
+    job: Job,
+    worker: Option<String>,
+    /// Past this (agent seconds) the packet goes to another worker; `None` until sent.
+    deadline_s: Option<f64>,
+}
+
+#[derive(Debug, Default)]
+struct WorkerState {
+    outstanding: usize,
+    /// Passed over until then (agent seconds).
+    suspect_until_s: f64,
 }
 
 /// Live workers and the jobs each holds.
 #[derive(Debug, Default)]
 pub struct Dispatcher {
-    workers: BTreeMap<String, usize>,
-    pending: BTreeMap<u64, (Job, Option<String>)>,
+    workers: BTreeMap<String, WorkerState>,
+    pending: BTreeMap<u64, Pending>,
     /// Every worker each pending packet was ever sent to: only they may answer it.
     addressed: BTreeMap<u64, Vec<String>>,
     /// The same for the last [`RECENT`] answered packets, to tell a duplicate from a forgery.
@@ -54,8 +82,12 @@ pub struct Dispatcher {
     waiting: VecDeque<u64>,
     turn: usize,
     max_waiting: usize,
-    /// Jobs given to a second worker because the first left.
+    /// Jobs given to a second worker: theirs left, missed the deadline or was busy.
     pub redispatched: u64,
+    /// Deadlines missed.
+    pub deadlines_missed: u64,
+    /// Busy replies received.
+    pub busy_replies: u64,
     /// Jobs dropped because no worker was up and the waiting line was full.
     pub dropped: u64,
 }
@@ -78,105 +110,193 @@ impl Dispatcher {
 
     /// Jobs currently held by workers.
     pub fn in_flight(&self) -> usize {
-        self.pending.values().filter(|(_, w)| w.is_some()).count()
+        self.pending.values().filter(|p| p.worker.is_some()).count()
     }
 
-    /// The job of a frame, if still pending.
-    pub fn job(&self, frame_id: u64) -> Option<&Job> {
-        self.pending.get(&frame_id).map(|(j, _)| j)
+    /// This drone's packets `worker` holds.
+    pub fn outstanding(&self, worker: &str) -> usize {
+        self.workers.get(worker).map_or(0, |s| s.outstanding)
     }
 
-    fn choose(&mut self) -> Option<String> {
-        let least = *self.workers.values().min()?;
-        let tied: Vec<&String> = self.workers.iter().filter(|(_, &n)| n == least).map(|(w, _)| w).collect();
+    /// The job of a packet, if still pending.
+    pub fn job(&self, packet_id: u64) -> Option<&Job> {
+        self.pending.get(&packet_id).map(|p| &p.job)
+    }
+
+    /// Least outstanding among the workers in good standing at `now` (all of them if none
+    /// is), never `except`, round robin among ties.
+    fn choose(&mut self, now: f64, except: Option<&str>) -> Option<String> {
+        let eligible = |w: &str| except != Some(w);
+        let good: Vec<&String> = self.workers.iter().filter(|(w, s)| eligible(w) && s.suspect_until_s <= now).map(|(w, _)| w).collect();
+        let pool: Vec<&String> = if good.is_empty() { self.workers.keys().filter(|w| eligible(w)).collect() } else { good };
+        let least = pool.iter().map(|w| self.workers[*w].outstanding).min()?;
+        let tied: Vec<&String> = pool.into_iter().filter(|w| self.workers[*w].outstanding == least).collect();
         let w = tied[self.turn % tied.len()].clone();
         self.turn = self.turn.wrapping_add(1);
-        *self.workers.get_mut(&w).expect("chosen from the map") += 1;
+        self.workers.get_mut(&w).expect("chosen from the map").outstanding += 1;
         Some(w)
     }
 
-    /// A new job: where to send it, or `None` if it waits for a worker.
-    pub fn submit(&mut self, job: Job) -> Option<Assignment> {
-        let frame_id = job.frame_id;
-        let worker = self.choose();
-        if worker.is_none() {
-            if self.waiting.len() >= self.max_waiting {
-                if let Some(old) = self.waiting.pop_front() {
-                    self.pending.remove(&old);
-                    self.addressed.remove(&old);
-                    self.dropped += 1;
-                }
-            }
-            self.waiting.push_back(frame_id);
+    fn release(&mut self, worker: &str) {
+        if let Some(s) = self.workers.get_mut(worker) {
+            s.outstanding = s.outstanding.saturating_sub(1);
         }
-        if let Some(w) = &worker {
-            self.addressed.entry(frame_id).or_default().push(w.clone());
-        }
-        self.pending.insert(frame_id, (job, worker.clone()));
-        worker.map(|worker| Assignment { frame_id, worker })
     }
 
-    /// Worker `worker` answered `frame_id`: accepted only from a worker the packet was sent to.
-    pub fn answered(&mut self, frame_id: u64, worker: &str) -> Answered {
-        let Some((_, current)) = self.pending.get(&frame_id) else {
+    fn assign(&mut self, packet_id: u64, worker: String) -> Assignment {
+        if let Some(p) = self.pending.get_mut(&packet_id) {
+            p.worker = Some(worker.clone());
+            p.deadline_s = None;
+        }
+        let to = self.addressed.entry(packet_id).or_default();
+        if !to.contains(&worker) {
+            to.push(worker.clone());
+        }
+        Assignment { packet_id, worker }
+    }
+
+    /// A new job: where to send it, or `None` if it waits for a worker.
+    pub fn submit(&mut self, job: Job, now: f64) -> Option<Assignment> {
+        let packet_id = job.packet_id;
+        self.pending.insert(packet_id, Pending { job, worker: None, deadline_s: None });
+        match self.choose(now, None) {
+            Some(w) => Some(self.assign(packet_id, w)),
+            None => {
+                if self.waiting.len() >= self.max_waiting {
+                    if let Some(old) = self.waiting.pop_front() {
+                        self.pending.remove(&old);
+                        self.addressed.remove(&old);
+                        self.dropped += 1;
+                    }
+                }
+                self.waiting.push_back(packet_id);
+                None
+            }
+        }
+    }
+
+    /// The packet went out to `worker`; it must be answered by `deadline_s`.
+    pub fn sent(&mut self, packet_id: u64, worker: &str, deadline_s: f64) {
+        if let Some(p) = self.pending.get_mut(&packet_id) {
+            if p.worker.as_deref() == Some(worker) {
+                p.deadline_s = Some(deadline_s);
+            }
+        }
+    }
+
+    /// Worker `worker` answered `packet_id`: accepted only from a worker the packet was sent to.
+    pub fn answered(&mut self, packet_id: u64, worker: &str) -> Answered {
+        let Some(p) = self.pending.get(&packet_id) else {
             // Answered already: a duplicate if this worker had it, else refused (so is an
             // answer to a packet never sent, or one too old to remember).
-            let had_it = self.recent.iter().any(|(f, ws)| *f == frame_id && ws.iter().any(|w| w == worker));
+            let had_it = self.recent.iter().any(|(f, ws)| *f == packet_id && ws.iter().any(|w| w == worker));
             return if had_it { Answered::Duplicate } else { Answered::NotAddressed };
         };
-        let addressed = current.as_deref() == Some(worker) || self.addressed.get(&frame_id).is_some_and(|ws| ws.iter().any(|w| w == worker));
+        let addressed = p.worker.as_deref() == Some(worker) || self.addressed.get(&packet_id).is_some_and(|ws| ws.iter().any(|w| w == worker));
         if !addressed {
             return Answered::NotAddressed;
         }
-        let (_, current) = self.pending.remove(&frame_id).expect("looked up above");
+        let p = self.pending.remove(&packet_id).expect("looked up above");
         if self.recent.len() >= RECENT {
             self.recent.pop_front();
         }
-        self.recent.push_back((frame_id, self.addressed.remove(&frame_id).unwrap_or_default()));
-        match current {
-            Some(w) => {
-                if let Some(n) = self.workers.get_mut(&w) {
-                    *n = n.saturating_sub(1);
-                }
-            }
-            None => self.waiting.retain(|&f| f != frame_id),
+        self.recent.push_back((packet_id, self.addressed.remove(&packet_id).unwrap_or_default()));
+        match p.worker {
+            Some(w) => self.release(&w),
+            None => self.waiting.retain(|&f| f != packet_id),
+        }
+        // It answers: whatever it missed before, it is working.
+        if let Some(s) = self.workers.get_mut(worker) {
+            s.suspect_until_s = 0.0;
         }
         Answered::Accepted
     }
 
+    /// `worker` has no room for `packet_id`: another worker gets it now, or, when every worker
+    /// is busy, the packet is offered again shortly.
+    pub fn busy(&mut self, packet_id: u64, worker: &str, now: f64) -> Option<Assignment> {
+        let holds = self.pending.get(&packet_id).is_some_and(|p| p.worker.as_deref() == Some(worker));
+        if !holds {
+            return None;
+        }
+        self.busy_replies += 1;
+        if let Some(s) = self.workers.get_mut(worker) {
+            s.suspect_until_s = now + SUSPECT_S / 4.0;
+        }
+        self.move_job(packet_id, worker, now, now + BUSY_RETRY_S)
+    }
+
+    /// Packets whose deadline has passed at `now`: each goes to another worker (or, with no
+    /// other, to the same one again with a fresh deadline, since it drops the late copy).
+    pub fn expire(&mut self, now: f64) -> Vec<Assignment> {
+        let late: Vec<(u64, String)> =
+            self.pending.iter().filter(|(_, p)| p.deadline_s.is_some_and(|d| d <= now)).filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w))).collect();
+        let mut out = Vec::new();
+        for (packet_id, worker) in late {
+            self.deadlines_missed += 1;
+            if let Some(s) = self.workers.get_mut(&worker) {
+                s.suspect_until_s = now + SUSPECT_S;
+            }
+            out.extend(self.move_job(packet_id, &worker, now, now));
+        }
+        out
+    }
+
+    /// Takes `packet_id` from `from` and gives it to another worker; with no other worker, to
+    /// `from` again, but not before `retry_at`.
+    fn move_job(&mut self, packet_id: u64, from: &str, now: f64, retry_at: f64) -> Option<Assignment> {
+        self.release(from);
+        if let Some(w) = self.choose(now, Some(from)) {
+            self.redispatched += 1;
+            return Some(self.assign(packet_id, w));
+        }
+        if retry_at <= now {
+            let w = self.choose(now, None)?;
+            return Some(self.assign(packet_id, w));
+        }
+        // Nobody else: keep it with `from` and look again at `retry_at`.
+        if let Some(s) = self.workers.get_mut(from) {
+            s.outstanding += 1;
+        }
+        if let Some(p) = self.pending.get_mut(&packet_id) {
+            p.deadline_s = Some(retry_at);
+        }
+        None
+    }
+
     /// A worker's token appeared: it takes load at once, starting with the waiting jobs.
-    pub fn worker_joined(&mut self, worker: &str) -> Vec<Assignment> {
-        self.workers.entry(worker.to_string()).or_insert(0);
-        self.assign_waiting()
+    pub fn worker_joined(&mut self, worker: &str, now: f64) -> Vec<Assignment> {
+        self.workers.entry(worker.to_string()).or_default();
+        self.assign_waiting(now)
     }
 
     /// A worker's token disappeared: its jobs go to the others (or wait).
-    pub fn worker_left(&mut self, worker: &str) -> Vec<Assignment> {
+    pub fn worker_left(&mut self, worker: &str, now: f64) -> Vec<Assignment> {
         if self.workers.remove(worker).is_none() {
             return Vec::new();
         }
-        let orphans: Vec<u64> = self.pending.iter().filter(|(_, (_, w))| w.as_deref() == Some(worker)).map(|(&f, _)| f).collect();
+        let orphans: Vec<u64> = self.pending.iter().filter(|(_, p)| p.worker.as_deref() == Some(worker)).map(|(&f, _)| f).collect();
         // Oldest first, ahead of anything that was already waiting.
         for &f in orphans.iter().rev() {
-            if let Some(entry) = self.pending.get_mut(&f) {
-                entry.1 = None;
+            if let Some(p) = self.pending.get_mut(&f) {
+                p.worker = None;
+                p.deadline_s = None;
             }
             self.waiting.push_front(f);
             self.redispatched += 1;
         }
-        self.assign_waiting()
+        self.assign_waiting(now)
     }
 
-    fn assign_waiting(&mut self) -> Vec<Assignment> {
+    fn assign_waiting(&mut self, now: f64) -> Vec<Assignment> {
         let mut out = Vec::new();
         while !self.workers.is_empty() {
-            let Some(frame_id) = self.waiting.pop_front() else { break };
-            let Some(worker) = self.choose() else { break };
-            if let Some(entry) = self.pending.get_mut(&frame_id) {
-                entry.1 = Some(worker.clone());
-                self.addressed.entry(frame_id).or_default().push(worker.clone());
-                out.push(Assignment { frame_id, worker });
+            let Some(packet_id) = self.waiting.pop_front() else { break };
+            if !self.pending.contains_key(&packet_id) {
+                continue;
             }
+            let Some(worker) = self.choose(now, None) else { break };
+            out.push(self.assign(packet_id, worker));
         }
         out
     }
@@ -185,22 +305,24 @@ impl Dispatcher {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use avery_protocol::{Busy, Message};
 
     fn job(f: u64) -> Job {
-        Job { frame_id: f, insight: true, payload: Arc::new(vec![f as u8]) }
+        let stub = Busy { uav: "u".into(), packet_id: f, worker: "w".into(), queue_depth: 0, at_ms: 0 };
+        Job { packet_id: f, insight: true, message: Arc::new(Message::Busy(stub)) }
     }
 
     #[test]
     fn spreads_over_workers_and_acks() {
         let mut d = Dispatcher::new(4);
-        d.worker_joined("a");
-        d.worker_joined("b");
-        let a1 = d.submit(job(1)).unwrap();
-        let a2 = d.submit(job(2)).unwrap();
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let a1 = d.submit(job(1), 0.0).unwrap();
+        let a2 = d.submit(job(2), 0.0).unwrap();
         assert_ne!(a1.worker, a2.worker, "least outstanding first");
         assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
         assert_eq!(d.answered(1, &a1.worker), Answered::Duplicate, "a second answer is a duplicate");
-        let a3 = d.submit(job(3)).unwrap();
+        let a3 = d.submit(job(3), 0.0).unwrap();
         assert_eq!(a3.worker, a1.worker, "the idle worker takes the next job");
         assert_eq!(d.unanswered(), 2);
     }
@@ -208,12 +330,12 @@ mod tests {
     #[test]
     fn a_leaving_worker_hands_its_jobs_over() {
         let mut d = Dispatcher::new(4);
-        d.worker_joined("a");
-        d.worker_joined("b");
-        let jobs: Vec<Assignment> = (0..4).map(|f| d.submit(job(f)).unwrap()).collect();
-        let of_a: Vec<u64> = jobs.iter().filter(|a| a.worker == "a").map(|a| a.frame_id).collect();
-        let moved = d.worker_left("a");
-        assert_eq!(moved.iter().map(|a| a.frame_id).collect::<Vec<_>>(), of_a);
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let jobs: Vec<Assignment> = (0..4).map(|f| d.submit(job(f), 0.0).unwrap()).collect();
+        let of_a: Vec<u64> = jobs.iter().filter(|a| a.worker == "a").map(|a| a.packet_id).collect();
+        let moved = d.worker_left("a", 0.0);
+        assert_eq!(moved.iter().map(|a| a.packet_id).collect::<Vec<_>>(), of_a);
         assert!(moved.iter().all(|a| a.worker == "b"));
         assert_eq!(d.redispatched, of_a.len() as u64);
         assert_eq!(d.unanswered(), 4);
@@ -222,21 +344,21 @@ mod tests {
     #[test]
     fn jobs_wait_for_the_first_worker_and_the_line_is_bounded() {
         let mut d = Dispatcher::new(2);
-        assert!(d.submit(job(1)).is_none());
-        assert!(d.submit(job(2)).is_none());
-        assert!(d.submit(job(3)).is_none());
+        assert!(d.submit(job(1), 0.0).is_none());
+        assert!(d.submit(job(2), 0.0).is_none());
+        assert!(d.submit(job(3), 0.0).is_none());
         assert_eq!(d.dropped, 1, "the oldest waiting job is dropped and counted");
-        let got = d.worker_joined("w");
-        assert_eq!(got.iter().map(|a| a.frame_id).collect::<Vec<_>>(), vec![2, 3]);
+        let got = d.worker_joined("w", 0.0);
+        assert_eq!(got.iter().map(|a| a.packet_id).collect::<Vec<_>>(), vec![2, 3]);
         assert!(d.job(1).is_none());
     }
 
     #[test]
     fn only_a_worker_the_packet_was_sent_to_may_answer_it() {
         let mut d = Dispatcher::new(4);
-        d.worker_joined("a");
-        d.worker_joined("b");
-        let a1 = d.submit(job(1)).unwrap();
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let a1 = d.submit(job(1), 0.0).unwrap();
         let other = if a1.worker == "a" { "b" } else { "a" };
         assert_eq!(d.answered(1, other), Answered::NotAddressed, "a worker that never got the packet");
         assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "a worker nobody knows");
@@ -244,10 +366,72 @@ mod tests {
         assert_eq!(d.unanswered(), 1, "a refused answer leaves the packet pending");
         // Handed over when its worker leaves: the new worker may answer, and so may the first
         // (it got the packet too, and may only have been partitioned).
-        let moved = d.worker_left(&a1.worker);
+        let moved = d.worker_left(&a1.worker, 0.0);
         assert_eq!(moved[0].worker, other);
         assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
         assert_eq!(d.answered(1, other), Answered::Duplicate, "the second worker's answer, once answered");
         assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "still refused once answered");
+    }
+
+    #[test]
+    fn a_missed_deadline_moves_the_packet_and_the_hung_worker_is_passed_over() {
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let first = d.submit(job(1), 0.0).unwrap();
+        let other = if first.worker == "a" { "b" } else { "a" };
+        d.sent(1, &first.worker, 1.0);
+        assert!(d.expire(0.9).is_empty(), "not before its deadline");
+        let moved = d.expire(1.0);
+        assert_eq!(moved, vec![Assignment { packet_id: 1, worker: other.to_string() }]);
+        assert_eq!((d.deadlines_missed, d.redispatched), (1, 1));
+        assert!(d.expire(5.0).is_empty(), "no deadline until the new copy is sent");
+        // New work avoids the worker that hung, while the other is in good standing.
+        for f in 2..6 {
+            assert_eq!(d.submit(job(f), 1.5).unwrap().worker, other);
+        }
+        // One answer per packet: the second worker's is accepted, a late one from the first is a duplicate.
+        assert_eq!(d.answered(1, other), Answered::Accepted);
+        assert_eq!(d.answered(1, &first.worker), Answered::Duplicate);
+        // Its standing comes back with time.
+        let later = d.submit(job(9), 10.0).unwrap();
+        assert_eq!(later.worker, first.worker, "least outstanding again once the suspicion lapsed");
+    }
+
+    #[test]
+    fn with_one_worker_a_missed_deadline_resends_to_it() {
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.submit(job(1), 0.0).unwrap();
+        d.sent(1, "a", 1.0);
+        assert_eq!(d.expire(1.0), vec![Assignment { packet_id: 1, worker: "a".into() }], "it dropped the late copy, so it gets a fresh one");
+        assert_eq!(d.redispatched, 0);
+        assert_eq!(d.in_flight(), 1);
+    }
+
+    #[test]
+    fn busy_hands_over_at_once_or_retries_shortly() {
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let first = d.submit(job(1), 0.0).unwrap();
+        let other = if first.worker == "a" { "b" } else { "a" };
+        assert_eq!(d.busy(1, other, 0.0), None, "a busy reply from a worker that does not hold the packet is ignored");
+        assert_eq!(d.busy(1, &first.worker, 0.0), Some(Assignment { packet_id: 1, worker: other.to_string() }));
+        // Now both say busy: it stays put and is offered again after a short wait.
+        assert_eq!(
+            d.busy(1, other, 0.1),
+            Some(Assignment { packet_id: 1, worker: first.worker.clone() }),
+            "the first one's short suspicion is not over, but it is the only other"
+        );
+        assert_eq!(d.busy(1, &first.worker, 0.2), Some(Assignment { packet_id: 1, worker: other.to_string() }));
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.submit(job(1), 0.0).unwrap();
+        assert_eq!(d.busy(1, "a", 0.0), None, "the only worker is busy: wait");
+        assert!(d.expire(0.1).is_empty());
+        assert_eq!(d.expire(0.3), vec![Assignment { packet_id: 1, worker: "a".into() }], "offered again");
+        assert_eq!(d.busy_replies, 1);
+        assert_eq!(d.unanswered(), 1, "nothing is dropped");
     }
 }

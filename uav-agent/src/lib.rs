@@ -7,6 +7,11 @@
 //!
 //! Threads: a control thread (camera, model head, controller, dispatch) and an uplink thread
 //! (link model, then Zenoh). Zenoh callbacks only hand events over through a bounded [`Inbox`].
+//!
+//! Nothing is lost to timing: when a dashboard's liveliness token appears (at start, too) the
+//! drone asks it for the intents standing on its three intent keys, so a drone that joins or
+//! restarts late resumes what the fleet is doing; every addressed packet has a deadline, and
+//! one a worker misses goes to another worker.
 
 mod camera;
 mod dispatch;
@@ -29,6 +34,30 @@ use avery_uplink::{BandwidthMode, Estimator, Link, Trace};
 
 pub use camera::{preview_jpeg, Camera, FrameSource};
 pub use dispatch::{Answered, Assignment, Dispatcher, Job};
+
+/// Why a message on an intent key was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum IntentRefusal {
+    /// It did not decode.
+    #[error("a malformed intent: {0}")]
+    Malformed(#[from] avery_protocol::Error),
+    /// It decoded as something else.
+    #[error("{0} on an intent key")]
+    NotAnIntent(&'static str),
+    /// An intent for another drone or group.
+    #[error("an intent for {0}, not this drone")]
+    NotAddressed(String),
+}
+
+/// What a drone makes of the bytes on one of its intent keys: the intent, if it is one for
+/// drone `uav` of `group` (the routers deliver only those keys, but a key is not a promise).
+pub fn accept_intent(bytes: &[u8], uav: &str, group: &str) -> Result<Intent, IntentRefusal> {
+    match avery_protocol::decode(bytes)? {
+        Message::Intent(i) if addressed_to(&i.target, uav, group) => Ok(i),
+        Message::Intent(i) => Err(IntentRefusal::NotAddressed(i.target.to_string())),
+        other => Err(IntentRefusal::NotAnIntent(kind_name(&other))),
+    }
+}
 
 /// Why an agent could not start.
 #[derive(Debug, thiserror::Error)]
@@ -130,6 +159,14 @@ pub struct AgentStats {
     pub refused_answers: AtomicU64,
     /// Insight tier changes.
     pub tier_switches: AtomicU64,
+    /// Standing intents received from a dashboard's replay (late join, restart).
+    pub intents_replayed: AtomicU64,
+    /// Packets handed to another worker (theirs left, was busy or missed the deadline).
+    pub redispatched: AtomicU64,
+    /// Deadlines workers missed.
+    pub deadlines_missed: AtomicU64,
+    /// Busy replies from workers.
+    pub busy_replies: AtomicU64,
     /// Events dropped because the control thread fell behind.
     pub events_dropped: AtomicU64,
 }
@@ -167,15 +204,25 @@ impl AgentHandle {
 }
 
 enum Event {
-    Intent(Box<Intent>),
+    /// An intent, live or replayed by a dashboard (`replayed`).
+    Intent(Box<Intent>, bool),
     /// An answer whose key names `worker` as its author.
     Answered {
-        frame: u64,
+        packet_id: u64,
         worker: String,
     },
+    /// A worker had no room for a packet.
+    Busy {
+        packet_id: u64,
+        worker: String,
+    },
+    /// A dashboard's token appeared: ask it for the standing intents.
+    DashboardUp(String),
     /// An answer that could not be attributed (malformed, another drone's, or a body naming
     /// another worker than its key).
     BadAnswer(String),
+    /// A reply to a query for standing intents that was not an intent for this drone.
+    BadIntent(String),
     WorkerUp(String),
     WorkerDown(String),
     Sent(Sent),
@@ -192,14 +239,27 @@ struct Sent {
     bytes: usize,
     seconds: f64,
     done_s: f64,
+    /// An addressed packet: its id, worker and deadline (agent seconds).
+    work: Option<(u64, String, f64)>,
+}
+
+enum Payload {
+    /// Ready to send.
+    Encoded(Vec<u8>),
+    /// An addressed packet: the uplink stamps its deadline, `budget_s` after it leaves the link.
+    Work { message: Arc<Message>, packet_id: u64, worker: String, budget_s: f64 },
 }
 
 struct Outgoing {
     key: String,
-    payload: Arc<Vec<u8>>,
+    payload: Payload,
     stream: Stream,
     kind: Kind,
 }
+
+/// The deadline the worker sees is this much earlier than the one the drone acts on, so an
+/// answer published just in time is not raced by a re-sent copy.
+const DEADLINE_GUARD_S: f64 = 0.25;
 
 /// Starts a drone: opens its own Zenoh session with `zenoh_config` (a client of the routers),
 /// announces it, and runs until [`AgentHandle::stop`].
@@ -228,20 +288,14 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
         let (ev, st, me, group, log) = (events.clone(), stats.clone(), config.id.clone(), config.group.clone(), refused_log.clone());
         let sub = session
             .declare_subscriber(key)
-            .callback(move |sample| match avery_protocol::decode(&sample.payload().to_bytes()) {
-                Ok(Message::Intent(i)) if addressed_to(&i.target, &me, &group) => {
-                    ev.offer(Event::Intent(Box::new(i)));
-                }
-                Ok(other) => {
-                    st.intents_refused.fetch_add(1, Ordering::Relaxed);
-                    if let Some(held) = log.admit() {
-                        tracing::warn!(uav = %me, "refused a message on {}: {} ({held} more refused since the last line)", sample.key_expr(), kind_name(&other));
-                    }
+            .callback(move |sample| match accept_intent(&sample.payload().to_bytes(), &me, &group) {
+                Ok(i) => {
+                    ev.offer(Event::Intent(Box::new(i), false));
                 }
                 Err(e) => {
                     st.intents_refused.fetch_add(1, Ordering::Relaxed);
                     if let Some(held) = log.admit() {
-                        tracing::warn!(uav = %me, "refused a malformed intent on {}: {e} ({held} more refused since the last line)", sample.key_expr());
+                        tracing::warn!(uav = %me, "refused {e} on {} ({held} more refused since the last line)", sample.key_expr());
                     }
                 }
             })
@@ -257,7 +311,8 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
             // who answered; the dispatcher then accepts it only from a worker it addressed.
             let worker = keys::answer_worker(sample.key_expr().as_str());
             match (avery_protocol::decode(&sample.payload().to_bytes()), worker) {
-                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => ev.offer(Event::Answered { frame: a.frame_id, worker: w }),
+                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => ev.offer(Event::Answered { packet_id: a.packet_id, worker: w }),
+                (Ok(Message::Busy(b)), Some(w)) if b.uav == me && b.worker == w => ev.offer(Event::Busy { packet_id: b.packet_id, worker: w }),
                 _ => ev.offer(Event::BadAnswer(sample.key_expr().to_string())),
             };
         })
@@ -277,6 +332,20 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
         })
         .wait()
         .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+    let ev = events.clone();
+    let dashboards = session
+        .liveliness()
+        .declare_subscriber(keys::ALL_ALIVE_DASHBOARDS)
+        .history(true)
+        .callback(move |sample| {
+            if sample.kind() == SampleKind::Put {
+                if let Some(d) = keys::id_after(sample.key_expr().as_str(), &format!("{}/alive/dashboard", keys::ROOT)) {
+                    ev.offer(Event::DashboardUp(d));
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
     let token = session.liveliness().declare_token(keys::alive_uav(&config.id)).wait().map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
 
     let id = config.id.clone();
@@ -293,11 +362,11 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
     let control = {
         let (session, stop, stats) = (session.clone(), stop.clone(), stats.clone());
         let dropped = events.dropped();
-        let mut ctl = Control::new(config, model, lut, link, camera, clock);
+        let mut ctl = Control::new(config, model, lut, link, camera, clock, events.clone());
         std::thread::Builder::new()
             .name(format!("agent-{}", ctl.cfg.id))
             .spawn(move || {
-                let _keep = (subscribers, answers, workers, token);
+                let _keep = (subscribers, answers, workers, dashboards, token);
                 ctl.run(&session, &event_rx, &out_tx, &queued, &stats, &stop);
                 stats.events_dropped.store(dropped.get(), Ordering::Relaxed);
             })
@@ -322,6 +391,7 @@ fn kind_name(m: &Message) -> &'static str {
         Message::Answer(_) => "an answer",
         Message::Telemetry(_) => "telemetry",
         Message::WorkerStatus(_) => "a worker status",
+        Message::Busy(_) => "a busy reply",
     }
 }
 
@@ -343,7 +413,32 @@ fn uplink_loop(
             Err(_) => return,
         };
         let now = clock.elapsed().as_secs_f64();
-        let (start, done) = link.send(out.payload.len(), now);
+        let (mut bytes, work) = match out.payload {
+            Payload::Encoded(b) => (b, None),
+            Payload::Work { message, packet_id, worker, budget_s } => {
+                let mut m = (*message).clone();
+                // A provisional deadline for the size (a timestamp's varint is 6 bytes until 2109).
+                set_deadline(&mut m, avery_mesh::now_ms());
+                match avery_protocol::encode(&m) {
+                    Ok(b) => (b, Some((m, packet_id, worker, budget_s))),
+                    Err(e) => {
+                        tracing::error!(uav = %id, "encoding packet {packet_id}: {e}");
+                        queued.fetch_sub(1, Ordering::SeqCst);
+                        continue;
+                    }
+                }
+            }
+        };
+        let (start, done) = link.send(bytes.len(), now);
+        // The deadline counts from when the packet leaves the link (the link model knows when).
+        let work = work.map(|(mut m, packet_id, worker, budget_s)| {
+            let deadline_s = done + budget_s;
+            set_deadline(&mut m, avery_mesh::now_ms() + ((deadline_s - now - DEADLINE_GUARD_S).max(0.0) * 1e3) as u64);
+            if let Ok(b) = avery_protocol::encode(&m) {
+                bytes = b;
+            }
+            (packet_id, worker, deadline_s)
+        });
         // Hold the packet for as long as the radio would take to carry it.
         while clock.elapsed().as_secs_f64() < done {
             if stop.load(Ordering::Relaxed) {
@@ -352,11 +447,20 @@ fn uplink_loop(
             let left = done - clock.elapsed().as_secs_f64();
             std::thread::sleep(Duration::from_secs_f64(left.clamp(0.0, 0.05)));
         }
-        if let Err(e) = avery_mesh::put(session, &out.key, out.payload.to_vec(), out.stream) {
+        let len = bytes.len();
+        if let Err(e) = avery_mesh::put(session, &out.key, bytes, out.stream) {
             tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
         }
         queued.fetch_sub(1, Ordering::SeqCst);
-        events.offer(Event::Sent(Sent { kind: out.kind, bytes: out.payload.len(), seconds: done - start, done_s: done }));
+        events.offer(Event::Sent(Sent { kind: out.kind, bytes: len, seconds: done - start, done_s: done, work }));
+    }
+}
+
+fn set_deadline(m: &mut Message, deadline_ms: u64) {
+    match m {
+        Message::Context(p) => p.deadline_ms = Some(deadline_ms),
+        Message::Insight(p) => p.deadline_ms = Some(deadline_ms),
+        _ => {}
     }
 }
 
@@ -394,10 +498,25 @@ struct Control {
     next_telemetry_s: f64,
     /// Refused answers log one line a second, with a count of the rest.
     refusals: LogLimit,
+    /// Where replies to this drone's queries land.
+    events: Inbox<Event>,
+    /// Packet ids are `boot_ms * 1e6 + n`: unique across restarts (a restart takes far longer
+    /// than a millisecond per million packets).
+    boot_ms: u64,
+    next_packet: u64,
+    /// The last intents seen (one arrives live and replayed, or from two dashboards).
+    seen_intents: VecDeque<String>,
+    /// When each pending packet last left the link (agent seconds), for the latency estimate.
+    sent_at: std::collections::BTreeMap<u64, f64>,
+    /// Smoothed time from a packet leaving the link to its answer, seconds.
+    latency_s: Option<f64>,
 }
 
+/// An intent seen this recently is not applied twice.
+const SEEN_INTENTS: usize = 256;
+
 impl Control {
-    fn new(cfg: AgentConfig, model: Arc<AveryModel>, lut: Lut, oracle: Link, camera: Camera, clock: Instant) -> Self {
+    fn new(cfg: AgentConfig, model: Arc<AveryModel>, lut: Lut, oracle: Link, camera: Camera, clock: Instant, events: Inbox<Event>) -> Self {
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
         Self {
             cfg,
@@ -420,6 +539,12 @@ impl Control {
             next_insight_s: 0.0,
             next_telemetry_s: 1.0,
             refusals: LogLimit::per_second(),
+            events,
+            boot_ms: avery_mesh::now_ms(),
+            next_packet: 0,
+            seen_intents: VecDeque::new(),
+            sent_at: Default::default(),
+            latency_s: None,
         }
     }
 
@@ -432,9 +557,9 @@ impl Control {
         while !stop.load(Ordering::Relaxed) {
             match events.recv_timeout(Duration::from_millis(10)) {
                 Ok(ev) => {
-                    self.handle(ev, out, queued, stats);
+                    self.handle(ev, session, out, queued, stats);
                     while let Ok(ev) = events.try_recv() {
-                        self.handle(ev, out, queued, stats);
+                        self.handle(ev, session, out, queued, stats);
                     }
                 }
                 Err(RecvTimeoutError::Timeout) => {}
@@ -448,34 +573,17 @@ impl Control {
         tracing::info!(uav = %self.cfg.id, "agent stopped");
     }
 
-    fn handle(&mut self, ev: Event, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats) {
+    fn handle(&mut self, ev: Event, session: &Session, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats) {
         match ev {
-            Event::Intent(i) => {
-                stats.intents.fetch_add(1, Ordering::Relaxed);
-                tracing::info!(uav = %self.cfg.id, intent = %i.id, operator = %i.operator, level = ?i.level, prompt = %i.prompt, "intent");
-                match i.level {
-                    Level::Context => {
-                        // Each question gets its own answer; a burst of them waits in line.
-                        if self.questions.len() == MAX_QUESTIONS {
-                            let old = self.questions.pop_front().expect("full");
-                            tracing::warn!(uav = %self.cfg.id, intent = %old.id, "too many questions waiting: dropped the oldest");
-                        }
-                        self.questions.push_back(*i);
-                    }
-                    Level::Insight => {
-                        if let Some(old) = &self.insight {
-                            // Ending or replacing a standing intent is an operator's act: say whose.
-                            tracing::info!(uav = %self.cfg.id, replaced = %old.intent.id, by = %i.id, operator = %i.operator, "standing Insight intent replaced");
-                        }
-                        let until_s = i.duration_s.map(|d| self.now() + d as f64);
-                        self.insight = Some(ActiveInsight { intent: *i, until_s });
-                        self.next_insight_s = 0.0;
-                    }
-                }
-            }
-            Event::Answered { frame, worker } => match self.dispatcher.answered(frame, &worker) {
+            Event::Intent(i, replayed) => self.intent(*i, replayed, stats),
+            Event::DashboardUp(dashboard) => self.ask_for_standing_intents(session, &dashboard),
+            Event::Answered { packet_id, worker } => match self.dispatcher.answered(packet_id, &worker) {
                 Answered::Accepted => {
                     stats.answers.fetch_add(1, Ordering::Relaxed);
+                    if let Some(sent) = self.sent_at.remove(&packet_id) {
+                        let took = (self.now() - sent).max(0.0);
+                        self.latency_s = Some(self.latency_s.map_or(took, |l| 0.8 * l + 0.2 * took));
+                    }
                 }
                 Answered::Duplicate => {
                     stats.duplicate_answers.fetch_add(1, Ordering::Relaxed);
@@ -483,29 +591,49 @@ impl Control {
                 Answered::NotAddressed => {
                     stats.refused_answers.fetch_add(1, Ordering::Relaxed);
                     if let Some(held) = self.refusals.admit() {
-                        tracing::warn!(uav = %self.cfg.id, "refused an answer to frame {frame} from {worker}, which was never sent it ({held} more refused since the last line)");
+                        tracing::warn!(uav = %self.cfg.id, "refused an answer to packet {packet_id} from {worker}, which was never sent it ({held} more refused since the last line)");
                     }
                 }
             },
+            Event::Busy { packet_id, worker } => {
+                let now = self.now();
+                let before = self.dispatcher.busy_replies;
+                let moved = self.dispatcher.busy(packet_id, &worker, now);
+                if self.dispatcher.busy_replies > before {
+                    stats.busy_replies.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!(uav = %self.cfg.id, %worker, packet_id, "worker busy: packet handed over");
+                }
+                self.resend(moved.into_iter().collect(), out, queued);
+            }
             Event::BadAnswer(key) => {
                 stats.refused_answers.fetch_add(1, Ordering::Relaxed);
                 if let Some(held) = self.refusals.admit() {
                     tracing::warn!(uav = %self.cfg.id, "refused a malformed or misattributed answer on {key} ({held} more refused since the last line)");
                 }
             }
+            Event::BadIntent(why) => {
+                stats.intents_refused.fetch_add(1, Ordering::Relaxed);
+                if let Some(held) = self.refusals.admit() {
+                    tracing::warn!(uav = %self.cfg.id, "refused a replayed intent: {why} ({held} more refused since the last line)");
+                }
+            }
             Event::WorkerUp(w) => {
                 tracing::info!(uav = %self.cfg.id, worker = %w, "worker joined");
-                let moves = self.dispatcher.worker_joined(&w);
+                let moves = self.dispatcher.worker_joined(&w, self.now());
                 self.resend(moves, out, queued);
             }
             Event::WorkerDown(w) => {
                 tracing::warn!(uav = %self.cfg.id, worker = %w, "worker left; handing its packets to the others");
-                let moves = self.dispatcher.worker_left(&w);
+                let moves = self.dispatcher.worker_left(&w, self.now());
                 self.resend(moves, out, queued);
             }
             Event::Sent(s) => {
                 self.estimator.record_at(s.bytes, s.seconds, s.done_s);
                 self.delivered.push_back((s.done_s, s.kind));
+                if let Some((packet_id, worker, deadline_s)) = s.work {
+                    self.dispatcher.sent(packet_id, &worker, deadline_s);
+                    self.sent_at.insert(packet_id, s.done_s);
+                }
                 match s.kind {
                     Kind::Context => stats.context_sent.fetch_add(1, Ordering::Relaxed),
                     Kind::Insight => stats.insight_sent.fetch_add(1, Ordering::Relaxed),
@@ -514,16 +642,101 @@ impl Control {
         }
     }
 
-    fn resend(&self, moves: Vec<Assignment>, out: &SyncSender<Outgoing>, queued: &AtomicUsize) {
+    /// A live or replayed intent. Each intent applies once; an Insight intent replaces the
+    /// standing one only if it was issued later (a replay may arrive after a newer live one).
+    fn intent(&mut self, i: Intent, replayed: bool, stats: &AgentStats) {
+        if self.seen_intents.contains(&i.id) {
+            return;
+        }
+        if self.seen_intents.len() == SEEN_INTENTS {
+            self.seen_intents.pop_front();
+        }
+        self.seen_intents.push_back(i.id.clone());
+        stats.intents.fetch_add(1, Ordering::Relaxed);
+        if replayed {
+            stats.intents_replayed.fetch_add(1, Ordering::Relaxed);
+        }
+        tracing::info!(uav = %self.cfg.id, intent = %i.id, operator = %i.operator, level = ?i.level, replayed, prompt = %i.prompt, "intent");
+        match i.level {
+            // A question is asked once, of the drones up when it is asked; dashboards do not replay them.
+            Level::Context if replayed => {}
+            Level::Context => {
+                // Each question gets its own answer; a burst of them waits in line.
+                if self.questions.len() == MAX_QUESTIONS {
+                    let old = self.questions.pop_front().expect("full");
+                    tracing::warn!(uav = %self.cfg.id, intent = %old.id, "too many questions waiting: dropped the oldest");
+                }
+                self.questions.push_back(i);
+            }
+            Level::Insight => {
+                if let Some(old) = &self.insight {
+                    if old.intent.issued_at_ms > i.issued_at_ms {
+                        tracing::info!(uav = %self.cfg.id, intent = %i.id, standing = %old.intent.id, "an older intent than the standing one: ignored");
+                        return;
+                    }
+                    // Ending or replacing a standing intent is an operator's act: say whose.
+                    tracing::info!(uav = %self.cfg.id, replaced = %old.intent.id, by = %i.id, operator = %i.operator, "standing Insight intent replaced");
+                }
+                // A replayed intent has run for a while already: only what is left of it.
+                let age_s = if replayed { avery_mesh::now_ms().saturating_sub(i.issued_at_ms) as f64 / 1e3 } else { 0.0 };
+                let left_s = i.duration_s.map(|d| d as f64 - age_s);
+                if left_s.is_some_and(|l| l <= 0.0) {
+                    tracing::info!(uav = %self.cfg.id, intent = %i.id, "a replayed intent that has ended: ignored");
+                    return;
+                }
+                let until_s = left_s.map(|l| self.now() + l);
+                self.insight = Some(ActiveInsight { intent: i, until_s });
+                self.next_insight_s = 0.0;
+            }
+        }
+    }
+
+    /// Asks `dashboard` (whose token just appeared) for the intents standing on this drone's
+    /// three intent keys; the replies arrive as events.
+    fn ask_for_standing_intents(&self, session: &Session, dashboard: &str) {
+        tracing::debug!(uav = %self.cfg.id, %dashboard, "asking for the standing intents");
+        for key in keys::intent_subscriptions(&self.cfg.id, &self.cfg.group) {
+            let (ev, me, group) = (self.events.clone(), self.cfg.id.clone(), self.cfg.group.clone());
+            let asked = session
+                .get(&key)
+                .timeout(Duration::from_secs(5))
+                .callback(move |reply| {
+                    if let Ok(sample) = reply.result() {
+                        match accept_intent(&sample.payload().to_bytes(), &me, &group) {
+                            Ok(i) => ev.offer(Event::Intent(Box::new(i), true)),
+                            Err(e) => ev.offer(Event::BadIntent(e.to_string())),
+                        };
+                    }
+                })
+                .wait();
+            if let Err(e) = asked {
+                tracing::warn!(uav = %self.cfg.id, "asking {dashboard} for the intents on {key}: {e}");
+            }
+        }
+    }
+
+    /// How long a worker has to answer a packet once it leaves the link: twice what the last
+    /// answers took, or (before any) the tier's profiled tail time for each packet ahead of it
+    /// at that worker, plus the network's share; never less than half a second.
+    fn budget_s(&self, job: &Job, worker: &str) -> f64 {
+        let tail_s = if job.insight { self.lut.tiers.iter().filter_map(|t| t.tail_ms).fold(0.0, f64::max) / 1e3 } else { 0.05 };
+        let ahead = self.dispatcher.outstanding(worker).max(1) as f64;
+        let expected = self.latency_s.unwrap_or(0.0).max(tail_s * ahead);
+        (0.25 + 2.0 * expected).clamp(0.5, 10.0)
+    }
+
+    fn resend(&mut self, moves: Vec<Assignment>, out: &SyncSender<Outgoing>, queued: &AtomicUsize) {
         for a in moves {
-            let Some(job) = self.dispatcher.job(a.frame_id) else { continue };
+            let Some(job) = self.dispatcher.job(a.packet_id) else { continue };
             let (key, stream, kind) = if job.insight {
                 (keys::insight_work(&self.cfg.id, &a.worker), Stream::Insight, Kind::Insight)
             } else {
                 (keys::context_work(&self.cfg.id, &a.worker), Stream::Question, Kind::Context)
             };
+            let budget_s = self.budget_s(job, &a.worker);
+            let payload = Payload::Work { message: job.message.clone(), packet_id: a.packet_id, worker: a.worker, budget_s };
             queued.fetch_add(1, Ordering::SeqCst);
-            if out.send(Outgoing { key, payload: job.payload.clone(), stream, kind }).is_err() {
+            if out.send(Outgoing { key, payload, stream, kind }).is_err() {
                 queued.fetch_sub(1, Ordering::SeqCst);
             }
         }
@@ -567,6 +780,18 @@ impl Control {
         while self.delivered.front().is_some_and(|&(t, _)| t < now - PPS_WINDOW_S) {
             self.delivered.pop_front();
         }
+        let late = self.dispatcher.expire(now);
+        if !late.is_empty() {
+            tracing::debug!(uav = %self.cfg.id, packets = late.len(), "deadline missed: handed over");
+            self.resend(late, out, queued);
+        }
+        stats.redispatched.store(self.dispatcher.redispatched, Ordering::Relaxed);
+        stats.deadlines_missed.store(self.dispatcher.deadlines_missed, Ordering::Relaxed);
+        // Forget send times of packets long gone (answered by nobody, dropped while waiting).
+        if self.sent_at.len() > 4 * SEEN_INTENTS {
+            let dispatcher = &self.dispatcher;
+            self.sent_at.retain(|f, _| dispatcher.job(*f).is_some());
+        }
         if self.insight.as_ref().is_some_and(|a| a.until_s.is_some_and(|u| now >= u)) {
             let done = self.insight.take().expect("checked");
             tracing::info!(uav = %self.cfg.id, intent = %done.intent.id, "Insight intent ended");
@@ -603,8 +828,8 @@ impl Control {
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             self.note_edge(packet.edge_ms);
-            let payload = Arc::new(avery_protocol::encode(&Message::Context(packet)).map_err(model_err)?);
-            self.submit(Job { frame_id, insight: false, payload }, out, queued);
+            packet.packet_id = self.packet_id();
+            self.submit(Job { packet_id: packet.packet_id, insight: false, message: Arc::new(Message::Context(packet)) }, out, queued);
         }
 
         // The standing Context stream, thinned to a tenth of the bandwidth while Insight runs.
@@ -616,6 +841,7 @@ impl Control {
             let mut packet = avery_packets::context_packet(&self.cfg.id, frame_id, avery_mesh::now_ms(), None, &features, 0.0).map_err(model_err)?;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
+            packet.packet_id = self.packet_id();
             let payload = avery_protocol::encode(&Message::Context(packet)).map_err(model_err)?;
             self.last_context_bytes = payload.len();
             let mut interval = 1.0 / self.cfg.context_pps;
@@ -626,7 +852,7 @@ impl Control {
             }
             self.next_context_s = now + interval;
             queued.fetch_add(1, Ordering::SeqCst);
-            let o = Outgoing { key: keys::context(&self.cfg.id), payload: Arc::new(payload), stream: Stream::Context, kind: Kind::Context };
+            let o = Outgoing { key: keys::context(&self.cfg.id), payload: Payload::Encoded(payload), stream: Stream::Context, kind: Kind::Context };
             if out.send(o).is_err() {
                 queued.fetch_sub(1, Ordering::SeqCst);
             }
@@ -657,14 +883,22 @@ impl Control {
                 )
                 .map_err(model_err)?;
                 packet.preview_jpeg = self.preview(&frame);
+                packet.packet_id = self.packet_id();
+                // Its size with a deadline set, as it will travel.
+                packet.deadline_ms = Some(avery_mesh::now_ms());
                 self.note_edge(edge);
-                let payload = avery_protocol::encode(&Message::Insight(packet)).map_err(model_err)?;
+                let message = Message::Insight(packet);
+                let payload = avery_protocol::encode(&message).map_err(model_err)?;
                 if let Some(row) = self.lut.tier(&tier) {
                     let extra = payload.len() as f64 - row.payload_bytes_mean;
                     self.overhead_bytes = if self.overhead_bytes == 0.0 { extra.max(0.0) } else { 0.8 * self.overhead_bytes + 0.2 * extra.max(0.0) };
                 }
                 self.next_insight_s = now + 1.0 / self.cfg.max_insight_pps;
-                self.submit(Job { frame_id, insight: true, payload: Arc::new(payload) }, out, queued);
+                let packet_id = match &message {
+                    Message::Insight(p) => p.packet_id,
+                    _ => unreachable!("built above"),
+                };
+                self.submit(Job { packet_id, insight: true, message: Arc::new(message) }, out, queued);
             }
         }
 
@@ -684,12 +918,17 @@ impl Control {
     }
 
     fn submit(&mut self, job: Job, out: &SyncSender<Outgoing>, queued: &AtomicUsize) {
-        let frame_id = job.frame_id;
-        if let Some(a) = self.dispatcher.submit(job) {
+        let packet_id = job.packet_id;
+        if let Some(a) = self.dispatcher.submit(job, self.now()) {
             self.resend(vec![a], out, queued);
         } else {
-            tracing::debug!(uav = %self.cfg.id, frame_id, "no worker up; the packet waits");
+            tracing::debug!(uav = %self.cfg.id, packet_id, "no worker up; the packet waits");
         }
+    }
+
+    fn packet_id(&mut self) -> u64 {
+        self.next_packet += 1;
+        self.boot_ms.saturating_mul(1_000_000).saturating_add(self.next_packet)
     }
 
     fn preview(&self, frame: &image::RgbImage) -> Option<Vec<u8>> {
@@ -715,7 +954,6 @@ impl Control {
             Some(Decision::NoFeasibleTier { needed_mbps, .. }) => needed_mbps.map(|m| m as f32),
             _ => None,
         };
-        let _ = stats;
         Telemetry {
             uav: self.cfg.id.clone(),
             group: self.cfg.group.clone(),
@@ -733,6 +971,8 @@ impl Control {
             workers: self.dispatcher.workers() as u32,
             unanswered: self.dispatcher.unanswered() as u32,
             redispatched: self.dispatcher.redispatched,
+            refused: stats.intents_refused.load(Ordering::Relaxed) + stats.refused_answers.load(Ordering::Relaxed),
+            busy_replies: self.dispatcher.busy_replies,
         }
     }
 }

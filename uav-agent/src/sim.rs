@@ -91,6 +91,8 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
                             workers: 0,
                             unanswered: 0,
                             redispatched: 0,
+                            refused: 0,
+                            busy_replies: 0,
                         };
                         if let Ok(bytes) = avery_protocol::encode(&Message::Telemetry(tele)) {
                             if avery_mesh::put(&session, &keys::telemetry(id), bytes, Stream::Telemetry).is_ok() {
