@@ -467,6 +467,10 @@ fn set_deadline(m: &mut Message, deadline_ms: u64) {
 /// Achieved packets per second are averaged over this many seconds.
 const PPS_WINDOW_S: f64 = 4.0;
 
+/// Questions sent and not answered at most (with the Insight stream's, within the dispatcher's
+/// line of 16, so none is dropped there); the rest wait for a frame.
+const QUESTIONS_IN_FLIGHT: usize = 12;
+
 /// Context questions waiting for a frame, at most.
 const MAX_QUESTIONS: usize = 32;
 
@@ -817,7 +821,7 @@ impl Control {
         self.decision = decision;
 
         // A question rides on the next Context frame, addressed to a worker.
-        if !self.questions.is_empty() && queued.load(Ordering::SeqCst) < 2 {
+        if !self.questions.is_empty() && queued.load(Ordering::SeqCst) < 2 && self.dispatcher.unanswered() < QUESTIONS_IN_FLIGHT {
             let q = self.questions.pop_front().expect("checked");
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
@@ -860,7 +864,9 @@ impl Control {
 
         // The Insight stream: one frame at a time on the link, so what is sent is fresh.
         if let (Some(Decision::Insight { tier, .. }), Some(active)) = (&self.decision, &self.insight) {
-            let ready = now >= self.next_insight_s && queued.load(Ordering::SeqCst) == 0 && self.dispatcher.in_flight() < self.cfg.max_in_flight;
+            // Unanswered, not just in flight: while no worker is reachable (a router restart)
+            // the camera waits rather than line up packets the dispatcher would have to drop.
+            let ready = now >= self.next_insight_s && queued.load(Ordering::SeqCst) == 0 && self.dispatcher.unanswered() < self.cfg.max_in_flight;
             if ready {
                 let (tier, intent) = (tier.clone(), active.intent.clone());
                 let (frame_id, frame) = self.camera.capture()?;
