@@ -600,13 +600,8 @@ impl Control {
                 }
             },
             Event::Busy { packet_id, worker } => {
-                let now = self.now();
-                let before = self.dispatcher.busy_replies;
-                let moved = self.dispatcher.busy(packet_id, &worker, now);
-                if self.dispatcher.busy_replies > before {
-                    stats.busy_replies.fetch_add(1, Ordering::Relaxed);
-                    tracing::debug!(uav = %self.cfg.id, %worker, packet_id, "worker busy: packet handed over");
-                }
+                let moved = self.dispatcher.busy(packet_id, &worker, self.now());
+                tracing::debug!(uav = %self.cfg.id, %worker, packet_id, to = ?moved.as_ref().map(|a| &a.worker), "worker busy");
                 self.resend(moved.into_iter().collect(), out, queued);
             }
             Event::BadAnswer(key) => {
@@ -791,6 +786,7 @@ impl Control {
         }
         stats.redispatched.store(self.dispatcher.redispatched, Ordering::Relaxed);
         stats.deadlines_missed.store(self.dispatcher.deadlines_missed, Ordering::Relaxed);
+        stats.busy_replies.store(self.dispatcher.busy_replies, Ordering::Relaxed);
         // Forget send times of packets long gone (answered by nobody, dropped while waiting).
         if self.sent_at.len() > 4 * SEEN_INTENTS {
             let dispatcher = &self.dispatcher;
