@@ -241,7 +241,8 @@ async fn post_intent(
             return Err(ApiError::new(StatusCode::NOT_FOUND, format!("unknown target {target}: drones {uavs:?}, groups {groups:?}")));
         }
     }
-    let detected = avery_intent::classify(&prompt).level;
+    let classified = avery_intent::classify(&prompt);
+    let detected = classified.level;
     let level_used = match req.level {
         Some(LevelArg::Context) => Level::Context,
         Some(LevelArg::Insight) => Level::Insight,
@@ -319,7 +320,8 @@ async fn post_intent(
         ));
     }
     Ok(Json(json!({
-        "id": id, "level": level(level_used), "detected_level": level(detected), "overridden": req.level.is_some(),
+        "id": id, "level": level(level_used), "detected_level": level(detected), "detected_confidence": classified.confidence,
+        "detected_unsure": classified.unsure, "overridden": req.level.is_some(),
         "target": target.to_string(), "key": key, "issued_at": issued_at_ms, "operator": op.user, "replaces": replaces,
     })))
 }
@@ -352,7 +354,16 @@ async fn classify(q: Result<Query<ClassifyQuery>, axum::extract::rejection::Quer
         return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES)));
     }
     let c = avery_intent::classify(&q.prompt);
-    Ok(Json(json!({"level": level(c.level), "cues": c.cues, "insight_score": c.insight_score, "context_score": c.context_score})))
+    let why: Vec<Value> = c.reasons.iter().take(4).map(|r| json!({"why": r.describe(), "pull": r.pull})).collect();
+    Ok(Json(json!({
+        "level": level(c.level),
+        "confidence": c.confidence,
+        "unsure": c.unsure,
+        "why": why,
+        "cues": c.cues,
+        "insight_score": c.insight_score,
+        "context_score": c.context_score,
+    })))
 }
 
 async fn list_intents(State(d): State<Arc<Dashboard>>) -> Json<Value> {

@@ -225,6 +225,23 @@ async fn a_viewer_cannot_post_intents_and_the_refusal_is_audited() {
     assert_eq!(audit["total"], 2);
 }
 
+/// The composer shows the level with a confidence, and says when it is unsure, before sending.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn classify_gives_a_confidence_and_flags_a_doubtful_prompt() {
+    let (_dash, app) = app(security()).await;
+    let token = login(&app, VICTOR).await;
+    let get = |prompt: &str| request("GET", &format!("/api/classify?prompt={}", prompt.replace(' ', "%20")), Some(&token), None);
+    let (status, _, sure) = send(&app, get("highlight the people on the red roof")).await;
+    assert_eq!(status, StatusCode::OK, "{sure}");
+    assert_eq!((sure["level"].as_str(), sure["unsure"].as_bool()), (Some("insight"), Some(false)), "{sure}");
+    assert!(sure["confidence"].as_f64().unwrap() >= f64::from(avery_intent::UNSURE_BELOW), "{sure}");
+    assert!(!sure["why"].as_array().unwrap().is_empty(), "{sure}");
+    // A prompt with nothing either way is a guess, and is shown as one.
+    let (_, _, doubt) = send(&app, get("hello")).await;
+    assert_eq!(doubt["unsure"].as_bool(), Some(true), "{doubt}");
+    assert!(doubt["confidence"].as_f64().unwrap() < f64::from(avery_intent::UNSURE_BELOW), "{doubt}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_operators_flood_is_429_past_the_burst_publishes_nothing_more_and_is_audited() {
     let audit_dir = tempfile::tempdir().unwrap();

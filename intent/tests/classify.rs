@@ -1,21 +1,10 @@
 //! The classifier on prompts it was never tuned on, and on everything flood-synth asks.
 
-use avery_intent::{classify, level_name};
+use avery_intent::{classify, classify_with, corpus, level_name, parse_labelled, Model, TrainOptions};
 use avery_protocol::Level;
 
 fn labelled(text: &str) -> Vec<(Level, String)> {
-    text.lines()
-        .filter(|l| !l.trim().is_empty() && !l.starts_with('#'))
-        .map(|l| {
-            let (label, prompt) = l.split_once('\t').expect("label<TAB>prompt");
-            let level = match label {
-                "insight" => Level::Insight,
-                "context" => Level::Context,
-                other => panic!("bad label {other}"),
-            };
-            (level, prompt.to_string())
-        })
-        .collect()
+    parse_labelled("test set", text).expect("label<TAB>prompt")
 }
 
 fn accuracy(set: &[(Level, String)]) -> (f64, Vec<String>) {
@@ -87,4 +76,89 @@ fn negations_and_indirect_requests() {
     ] {
         assert_eq!(classify(p).level, want, "{p:?}: {:?}", classify(p));
     }
+}
+
+/// Every labelled test set, for the checks that no test prompt is in the training corpus.
+const ALL_TEST_SETS: &[&str] = &[
+    include_str!("data/held_out.tsv"),
+    include_str!("data/blind.tsv"),
+    include_str!("data/blind2.tsv"),
+    include_str!("data/blind3.tsv"),
+    include_str!("data/blind4.tsv"),
+    include_str!("data/blind5.tsv"),
+];
+
+fn normalised(p: &str) -> String {
+    p.to_lowercase().split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).collect::<Vec<_>>().join(" ")
+}
+
+/// A test prompt in the training corpus would make its set seen.
+#[test]
+fn no_test_prompt_is_in_the_training_corpus() {
+    let trained: std::collections::HashSet<String> = corpus().into_iter().flat_map(|(_, s)| s).map(|(_, p)| normalised(&p)).collect();
+    let leaked: Vec<String> = ALL_TEST_SETS.iter().flat_map(|t| labelled(t)).map(|(_, p)| p).filter(|p| trained.contains(&normalised(p))).collect();
+    assert!(leaked.is_empty(), "test prompts in the corpus: {leaked:#?}");
+}
+
+#[test]
+fn the_corpus_is_labelled_and_balanced() {
+    for (name, set) in corpus() {
+        let insight = set.iter().filter(|(l, _)| *l == Level::Insight).count();
+        assert!(set.len() >= 50, "{name}: {} prompts", set.len());
+        let share = insight as f64 / set.len() as f64;
+        assert!((0.35..=0.65).contains(&share), "{name}: {insight} of {} are insight", set.len());
+    }
+}
+
+/// Leave one author's set out, train on the rest, score it: what a new operator's words should
+/// get. The shipped model is trained on all of them.
+#[test]
+fn an_unseen_authors_prompts() {
+    let sets = corpus();
+    let mut scores = vec![];
+    for (name, held) in sets.iter().filter(|(n, _)| !matches!(*n, "generated" | "hard")) {
+        let train: Vec<_> = sets.iter().filter(|(n, _)| n != name).flat_map(|(_, s)| s.clone()).collect();
+        let model = Model::train(&train, TrainOptions::default());
+        let correct = held.iter().filter(|(l, p)| classify_with(&model, p).level == *l).count();
+        scores.push((*name, correct as f64 / held.len() as f64));
+    }
+    let mean = scores.iter().map(|s| s.1).sum::<f64>() / scores.len() as f64;
+    assert!(scores.iter().all(|s| s.1 >= 0.88) && mean >= 0.95, "leave-one-author-out accuracy: {scores:?}, mean {mean:.3}");
+}
+
+/// `unsure` means something: the verdicts it leaves alone are right more often than the ones it
+/// flags.
+#[test]
+fn unsure_verdicts_are_the_doubtful_ones() {
+    let (mut sure, mut unsure) = ((0, 0), (0, 0));
+    for (want, prompt) in ALL_TEST_SETS.iter().flat_map(|t| labelled(t)) {
+        let c = classify(&prompt);
+        let tally = if c.unsure { &mut unsure } else { &mut sure };
+        tally.0 += usize::from(c.level == want);
+        tally.1 += 1;
+    }
+    let (sure_acc, unsure_acc) = (sure.0 as f64 / sure.1 as f64, unsure.0 as f64 / unsure.1.max(1) as f64);
+    assert!(sure_acc >= 0.98 && sure_acc > unsure_acc, "sure {sure:?} ({sure_acc:.3}), unsure {unsure:?} ({unsure_acc:.3})");
+    assert!(unsure.1 * 10 < sure.1, "too many unsure: {unsure:?} of {}", sure.1 + unsure.1);
+}
+
+#[test]
+fn training_is_deterministic_and_explains_itself() {
+    let examples: Vec<_> = corpus().into_iter().flat_map(|(_, s)| s).collect();
+    let (a, b) = (Model::train(&examples, TrainOptions::default()), Model::train(&examples, TrainOptions::default()));
+    for (_, p) in ALL_TEST_SETS.iter().flat_map(|t| labelled(t)).take(100) {
+        assert_eq!(classify_with(&a, &p), classify_with(&b, &p), "{p:?}");
+    }
+    let c = classify("Which boats are adrift? Point them out.");
+    assert_eq!(c.level, Level::Insight, "{c:?}");
+    assert!((0.5..=1.0).contains(&c.confidence) && !c.reasons.is_empty() && c.reasons.len() <= 8, "{c:?}");
+    assert!(c.reasons.windows(2).all(|w| w[0].pull.abs() >= w[1].pull.abs()), "strongest first: {:?}", c.reasons);
+    assert!(c.reasons.iter().all(|r| !r.describe().is_empty()));
+}
+
+#[test]
+fn a_malformed_set_names_its_line() {
+    let e = parse_labelled("x.tsv", "# c\ninsight\tok\nmaybe\twhat\n").unwrap_err();
+    assert_eq!((e.line, e.set.as_str()), (3, "x.tsv"), "{e}");
+    assert!(parse_labelled("x.tsv", "no tab here").is_err());
 }
