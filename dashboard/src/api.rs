@@ -72,6 +72,8 @@ impl FromRef<App> for Arc<Dashboard> {
 /// Every route, behind the `Host` check, and `/api/*` (but login and this document) behind a
 /// session.
 pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
+    // The intent model trains when first used (well under a second): now, off the request path.
+    std::thread::spawn(avery_intent::shipped_model);
     let app = App { dash, security, guard: Arc::new(Guard::new()) };
     Router::new()
         .route("/", get(|| async { Html(crate::page::INDEX_HTML) }))

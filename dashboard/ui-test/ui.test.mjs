@@ -72,6 +72,12 @@ try {
   if (!(await page.textContent("#detected")).startsWith("insight")) fail("the override did not switch the level");
   await page.click("#override");
 
+  // A prompt the classifier cannot call is flagged before sending; a clear one is not.
+  await page.fill("#prompt", "hello");
+  await page.waitForFunction(() => document.querySelector("#confidence").classList.contains("unsure") && /unsure \(\d+%\)/.test(document.querySelector("#confidence").textContent), null, { timeout: 5000 });
+  await page.fill("#prompt", "Highlight the people on the red roof");
+  await page.waitForFunction(() => document.querySelector("#detected").textContent.startsWith("insight") && /^\d+% sure$/.test(document.querySelector("#confidence").textContent), null, { timeout: 5000 });
+
   // Bad input: an empty prompt gets a message, nothing is sent.
   await page.fill("#prompt", "   ");
   await page.click("#send");

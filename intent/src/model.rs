@@ -1,5 +1,5 @@
 //! A logistic regression over `features.rs`, trained on the corpus in `data/corpus/` when first
-//! used (about a thousand prompts: milliseconds), so the shipped model is always the corpus's and
+//! used (2,400 prompts: well under a second), so the shipped model is always the corpus's and
 //! there is no weight file to keep in step. Training is deterministic: a fixed order and no
 //! threads.
 

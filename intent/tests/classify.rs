@@ -41,15 +41,23 @@ fn labelled_disaster_prompts() {
     }
 }
 
-/// The never-tuned set (200 prompts, 100 per level, by an author who never saw the classifier
-/// or the other sets): scored once as it arrived, 195 of 200 (97.5%). Tuning on it would make it
-/// seen: write a new blind set first.
+/// The never-tuned sets (200 prompts each, 100 per level, each by an author who never saw the
+/// classifier or the other sets). Scored once as they arrived:
+/// - `blind5`: 195 of 200 (97.5%) with the cue rules alone;
+/// - `blind6` and `blind7` (issue 41, flood, fire and earthquake voices, written before the
+///   learned model existed and sealed until it was committed): 200 and 199 of 200 (100% and
+///   99.5%) with it at first pass; the cue rules alone score 186 and 184 (93.0%, 92.0%) on them.
+///
+/// Tuning on one would make it seen: write a new blind set first.
 #[test]
 fn never_tuned_prompts() {
-    let set = labelled(include_str!("data/blind5.tsv"));
-    assert_eq!(set.len(), 200);
-    let (acc, wrong) = accuracy(&set);
-    assert!(acc >= 0.95, "accuracy {acc:.3} on the never-tuned set; wrong: {wrong:#?}");
+    for (name, text) in [("blind5", include_str!("data/blind5.tsv")), ("blind6", include_str!("data/blind6.tsv")), ("blind7", include_str!("data/blind7.tsv"))]
+    {
+        let set = labelled(text);
+        assert_eq!(set.len(), 200, "{name}");
+        let (acc, wrong) = accuracy(&set);
+        assert!(acc >= 0.95, "{name}: accuracy {acc:.3} on a never-tuned set; wrong: {wrong:#?}");
+    }
 }
 
 #[test]
@@ -86,6 +94,8 @@ const ALL_TEST_SETS: &[&str] = &[
     include_str!("data/blind3.tsv"),
     include_str!("data/blind4.tsv"),
     include_str!("data/blind5.tsv"),
+    include_str!("data/blind6.tsv"),
+    include_str!("data/blind7.tsv"),
 ];
 
 fn normalised(p: &str) -> String {
