@@ -154,14 +154,21 @@ fn time<T>(f: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<f64> {
 fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<SplitRow> {
     let cfg = ModelConfig::by_name(name).with_context(|| format!("unknown config {name:?}"))?;
     let (encoder, context) = seeded_inference(7, device, |vb| {
-        Ok((ImageEncoder::new(&cfg.image, vb.pp("image_encoder"))?, ContextEncoder::new(&cfg.context, cfg.context_backend, vb)?))
+        Ok((
+            ImageEncoder::new(&cfg.image, vb.pp("image_encoder"))?,
+            ContextEncoder::new(&cfg.context, cfg.context_backend, vb)?,
+        ))
     })?;
     let s = cfg.image.img_size;
     let pixels = Tensor::randn(0f32, 1f32, (1, 3, s, s), device)?;
     let cs = cfg.context.image_size;
     let context_pixels = Tensor::randn(0f32, 1f32, (1, 3, cs, cs), device)?;
     let k = cfg.split_block;
-    let repeats = if name == "avery-tiny" { repeats } else { (repeats / 3).max(3) };
+    let repeats = if name == "avery-tiny" {
+        repeats
+    } else {
+        (repeats / 3).max(3)
+    };
 
     // Warm up allocators and caches once on each path.
     encoder.head(&pixels, k)?;
@@ -193,13 +200,39 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 /// Runs a bench subcommand.
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
-        BenchCommand::Dashboard { uavs, hz, seconds, json } => bench_dashboard(uavs, hz, seconds, json),
-        BenchCommand::Soak { minutes, max_insight_pps, json } => crate::soak::run(minutes, max_insight_pps, json),
+        BenchCommand::Dashboard {
+            uavs,
+            hz,
+            seconds,
+            json,
+        } => bench_dashboard(uavs, hz, seconds, json),
+        BenchCommand::Soak {
+            minutes,
+            max_insight_pps,
+            json,
+        } => crate::soak::run(minutes, max_insight_pps, json),
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
-        BenchCommand::TrainStep { shards, repeats, json } => bench_train_step(shards, repeats, json),
-        BenchCommand::TrainPhase { phase, repeats, json } => bench_train_phase(phase, repeats, json),
-        BenchCommand::Backprop { phase, patch, repeats, json } => bench_backprop(phase, &patch, repeats, json),
-        BenchCommand::Split { configs, repeats, json } => {
+        BenchCommand::TrainStep {
+            shards,
+            repeats,
+            json,
+        } => bench_train_step(shards, repeats, json),
+        BenchCommand::TrainPhase {
+            phase,
+            repeats,
+            json,
+        } => bench_train_phase(phase, repeats, json),
+        BenchCommand::Backprop {
+            phase,
+            patch,
+            repeats,
+            json,
+        } => bench_backprop(phase, &patch, repeats, json),
+        BenchCommand::Split {
+            configs,
+            repeats,
+            json,
+        } => {
             if repeats == 0 {
                 anyhow::bail!("--repeats must be at least 1");
             }
@@ -236,29 +269,48 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
 /// A router, the dashboard and `uavs` simulated drones at `hz`; an SSE client counts what the
 /// dashboard delivers against what the fleet offered, in the same window.
 fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Result<()> {
-    anyhow::ensure!(uavs > 0 && seconds > 0.0 && seconds <= 600.0, "--uavs must be > 0 and --seconds in (0, 600]");
+    anyhow::ensure!(
+        uavs > 0 && seconds > 0.0 && seconds <= 600.0,
+        "--uavs must be > 0 and --seconds in (0, 600]"
+    );
     // The mesh as deployed: mutual TLS and access control, with a throwaway CA.
     let fleet = avery_mesh::acl::Fleet {
         dashboards: vec!["dashboard".into()],
-        simulators: vec![avery_mesh::acl::SimulatorEntry { id: "sim".into(), prefix: "sim".into(), group: "sim".into() }],
+        simulators: vec![avery_mesh::acl::SimulatorEntry {
+            id: "sim".into(),
+            prefix: "sim".into(),
+            group: "sim".into(),
+        }],
         ..Default::default()
     };
     let pki = avery_mesh::local::LocalPki::new(fleet)?;
     let endpoint = format!("tls/127.0.0.1:{}", avery_mesh::free_loopback_port()?);
     let router = avery_mesh::Router::start(pki.router_config(&endpoint)?)?;
     let client = |id: &str| pki.client_config(id, &endpoint);
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
     let config = client("dashboard")?;
     let http: std::net::SocketAddr = "127.0.0.1:0".parse()?;
     let (users, password) = avery_dashboard::auth::Users::generated_operator("bench");
     let security = avery_dashboard::auth::Security::new(users, http);
     let addr = rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::zenoh::open(config)
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         // A store on disk, as a deployment has: its writes are part of what is measured.
-        let store = avery_dashboard::Store::temporary(avery_dashboard::store::Retention::new(30, 100_000))?;
+        let store =
+            avery_dashboard::Store::temporary(avery_dashboard::store::Retention::new(30, 100_000))?;
         let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
-        tokio::spawn(avery_dashboard::serve(dash, security, http, Some(tx), std::future::pending()));
+        tokio::spawn(avery_dashboard::serve(
+            dash,
+            security,
+            http,
+            Some(tx),
+            std::future::pending(),
+        ));
         anyhow::Ok(rx.await?)
     })?;
     let token = avery_dashboard::client::login(addr, "bench", &password)?;
@@ -266,15 +318,21 @@ fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Re
     std::thread::sleep(std::time::Duration::from_secs(1)); // warm-up: tokens and first samples
     let started = Instant::now();
     let mut per_second: Vec<u64> = vec![0; seconds.ceil() as usize + 1];
-    let seen = avery_dashboard::client::sse_auth(addr, "/api/events", &token, std::time::Duration::from_secs_f64(seconds), |kind, _| {
-        if kind == "telemetry" {
-            let s = started.elapsed().as_secs() as usize;
-            if let Some(c) = per_second.get_mut(s) {
-                *c += 1;
+    let seen = avery_dashboard::client::sse_auth(
+        addr,
+        "/api/events",
+        &token,
+        std::time::Duration::from_secs_f64(seconds),
+        |kind, _| {
+            if kind == "telemetry" {
+                let s = started.elapsed().as_secs() as usize;
+                if let Some(c) = per_second.get_mut(s) {
+                    *c += 1;
+                }
             }
-        }
-        true
-    })?;
+            true
+        },
+    )?;
     let elapsed = started.elapsed().as_secs_f64();
     let published = sim.stop();
     rt.shutdown_background();
@@ -314,7 +372,9 @@ fn time_op(
     fused: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
     composed: impl Fn(&Tensor) -> candle_core::Result<Tensor>,
 ) -> anyhow::Result<OpRow> {
-    let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>| -> anyhow::Result<f64> { time(|| Ok(f(x.as_tensor())?.sqr()?.sum_all()?.backward()?)) };
+    let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<Tensor>| -> anyhow::Result<f64> {
+        time(|| Ok(f(x.as_tensor())?.sqr()?.sum_all()?.backward()?))
+    };
     run(&fused)?;
     run(&composed)?;
     let (mut a, mut b) = (Vec::new(), Vec::new());
@@ -323,19 +383,43 @@ fn time_op(
         b.push(run(&composed)?);
     }
     let (a, b) = (median(a), median(b));
-    Ok(OpRow { op, shape: x.dims().to_vec(), fused_seconds: a, composed_seconds: b, speedup: b / a })
+    Ok(OpRow {
+        op,
+        shape: x.dims().to_vec(),
+        fused_seconds: a,
+        composed_seconds: b,
+        speedup: b / a,
+    })
 }
 
 fn bench_train_step(shards: usize, repeats: usize, json: bool) -> anyhow::Result<()> {
-    let base = avery_train::TrainConfig { per_scene: 3, shards: 1, ..avery_train::TrainConfig::default() };
+    let base = avery_train::TrainConfig {
+        per_scene: 3,
+        shards: 1,
+        ..avery_train::TrainConfig::default()
+    };
     if repeats == 0 || shards == 0 || !base.batch.is_multiple_of(shards) {
-        anyhow::bail!("--repeats must be at least 1 and --shards must divide the batch ({})", base.batch);
+        anyhow::bail!(
+            "--repeats must be at least 1 and --shards must divide the batch ({})",
+            base.batch
+        );
     }
-    let sharded = avery_train::TrainConfig { shards, ..base.clone() };
-    let seconds = avery_train::time_stage0_steps(&avery_model::ModelConfig::avery_tiny(), &[base.clone(), sharded.clone()], repeats)?;
+    let sharded = avery_train::TrainConfig {
+        shards,
+        ..base.clone()
+    };
+    let seconds = avery_train::time_stage0_steps(
+        &avery_model::ModelConfig::avery_tiny(),
+        &[base.clone(), sharded.clone()],
+        repeats,
+    )?;
     let (one, many) = (median(seconds[0].clone()), median(seconds[1].clone()));
     // Each shard alone, paired with the sharded step: the part of it that is its slowest shard's own work.
-    let shard_times = avery_train::time_stage0_shards(&avery_model::ModelConfig::avery_tiny(), &sharded, repeats)?;
+    let shard_times = avery_train::time_stage0_shards(
+        &avery_model::ModelConfig::avery_tiny(),
+        &sharded,
+        repeats,
+    )?;
     let alone: Vec<f64> = shard_times.alone.iter().cloned().map(median).collect();
     let slowest_share = median(shard_times.slowest_shares());
     let threads = std::env::var("RAYON_NUM_THREADS").unwrap_or_default();
@@ -396,11 +480,22 @@ fn bench_backprop(phase: usize, patch: &str, repeats: usize, json: bool) -> anyh
         "gradient-seeding" => &[CandlePatch::GradientSeeding],
         "reduce-sum" => &[CandlePatch::ReduceSum],
         "exp-lanes" => &[CandlePatch::ExpLanes],
-        other => anyhow::bail!("--patch {other:?}: expected all, gradient-seeding, reduce-sum or exp-lanes"),
+        other => anyhow::bail!(
+            "--patch {other:?}: expected all, gradient-seeding, reduce-sum or exp-lanes"
+        ),
     };
     // As the shipped recipe trains (`--fused-mask-loss`).
-    let cfg = avery_train::TrainConfig { mask_loss: avery_model::losses::MaskLossKernel::Fused, ..phase_bench_config() };
-    let [upstream, patched] = avery_train::time_candle_patches(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats, patches)?;
+    let cfg = avery_train::TrainConfig {
+        mask_loss: avery_model::losses::MaskLossKernel::Fused,
+        ..phase_bench_config()
+    };
+    let [upstream, patched] = avery_train::time_candle_patches(
+        &avery_model::ModelConfig::avery_tiny(),
+        &cfg,
+        phase,
+        repeats,
+        patches,
+    )?;
     // Each repeat's two steps ran back to back: the median of their ratios is the least
     // disturbed by a machine whose speed drifts between repeats.
     let paired = median(upstream.iter().zip(&patched).map(|(u, p)| u / p).collect());
@@ -434,7 +529,12 @@ fn bench_train_phase(phase: usize, repeats: usize, json: bool) -> anyhow::Result
         anyhow::bail!("--repeats must be at least 1");
     }
     let cfg = phase_bench_config();
-    let [full, view] = avery_train::time_phase_views(&avery_model::ModelConfig::avery_tiny(), &cfg, phase, repeats)?;
+    let [full, view] = avery_train::time_phase_views(
+        &avery_model::ModelConfig::avery_tiny(),
+        &cfg,
+        phase,
+        repeats,
+    )?;
     let (full, view) = (median(full), median(view));
     if json {
         println!(
@@ -466,16 +566,41 @@ fn time_reasoner_prefix(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
     cfg.reasoner.vision_prefix = false;
     let mixed = avery_model::AveryModel::new(&cfg, vars.builder(dev))?;
     let (frames, per_frame) = (4usize, 12usize);
-    let tokens = candle_core::Var::randn(0f32, 1f32, (frames, cfg.context.num_tokens(), cfg.context.embed_dim), dev)?;
+    let tokens = candle_core::Var::randn(
+        0f32,
+        1f32,
+        (frames, cfg.context.num_tokens(), cfg.context.embed_dim),
+        dev,
+    )?;
     let pooled = Tensor::randn(0f32, 1f32, (frames, cfg.context.projection_dim), dev)?;
-    let prompts: Vec<String> = (0..frames * per_frame).map(|i| format!("how many people are on the roofs in the north {i}?")).collect();
+    let prompts: Vec<String> = (0..frames * per_frame)
+        .map(|i| format!("how many people are on the roofs in the north {i}?"))
+        .collect();
     let prompts: Vec<&str> = prompts.iter().map(String::as_str).collect();
-    let frame_of = Tensor::from_vec((0..frames * per_frame).map(|i| (i / per_frame) as u32).collect::<Vec<_>>(), frames * per_frame, dev)?;
+    let frame_of = Tensor::from_vec(
+        (0..frames * per_frame)
+            .map(|i| (i / per_frame) as u32)
+            .collect::<Vec<_>>(),
+        frames * per_frame,
+        dev,
+    )?;
     let run = |model: &avery_model::AveryModel, x: &Tensor| -> candle_core::Result<Tensor> {
-        let ctx = avery_model::ContextFeatures { pooled: pooled.clone(), tokens: x.clone() };
-        model.reason_grouped(&prompts, &ctx, &frame_of).map(|o| o.answer_logits).map_err(|e| candle_core::Error::Msg(e.to_string()))
+        let ctx = avery_model::ContextFeatures {
+            pooled: pooled.clone(),
+            tokens: x.clone(),
+        };
+        model
+            .reason_grouped(&prompts, &ctx, &frame_of)
+            .map(|o| o.answer_logits)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))
     };
-    time_op("reasoner_prefix", &tokens, repeats, |x| run(&prefixed, x), |x| run(&mixed, x))
+    time_op(
+        "reasoner_prefix",
+        &tokens,
+        repeats,
+        |x| run(&prefixed, x),
+        |x| run(&mixed, x),
+    )
 }
 
 /// One AdamW step over avery-tiny's stage-0 variables (the model and its auxiliary heads, one
@@ -486,7 +611,14 @@ fn time_adamw_step(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
     let cfg = ModelConfig::avery_tiny();
     avery_model::AveryModel::new(&cfg, vars.builder(dev))?;
     avery_train::AuxHeads::new(&cfg, vars.builder(dev))?;
-    let all: Vec<(String, candle_core::Var)> = vars.varmap().data().lock().expect("var map").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+    let all: Vec<(String, candle_core::Var)> = vars
+        .varmap()
+        .data()
+        .lock()
+        .expect("var map")
+        .iter()
+        .map(|(n, v)| (n.clone(), v.clone()))
+        .collect();
     // d/dv sum(v * g) is g, so this backward pass is a store of the gradients g.
     let mut loss = Tensor::zeros((), candle_core::DType::F32, dev)?;
     for (_, v) in &all {
@@ -508,7 +640,13 @@ fn time_adamw_step(repeats: usize, dev: &Device) -> anyhow::Result<OpRow> {
         }
     }
     let (a, b) = (median(a), median(b));
-    Ok(OpRow { op: "adamw_step", shape: vec![all.len(), elements], fused_seconds: a, composed_seconds: b, speedup: b / a })
+    Ok(OpRow {
+        op: "adamw_step",
+        shape: vec![all.len(), elements],
+        fused_seconds: a,
+        composed_seconds: b,
+        speedup: b / a,
+    })
 }
 
 fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
@@ -530,36 +668,90 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
             |x| avery_model::layer_norm(x, &gamma, &beta, 1e-6),
             |x| candle_nn::ops::layer_norm_slow(x, &gamma, &beta, 1e-6),
         )?,
-        time_op("bias_add", &hidden, repeats, |x| avery_model::add_rows(x, &bias), |x| x.broadcast_add(&bias))?,
-        time_op("gelu", &hidden, repeats, avery_model::gelu, |x| x.gelu_erf())?,
+        time_op(
+            "bias_add",
+            &hidden,
+            repeats,
+            |x| avery_model::add_rows(x, &bias),
+            |x| x.broadcast_add(&bias),
+        )?,
+        time_op("gelu", &hidden, repeats, avery_model::gelu, |x| {
+            x.gelu_erf()
+        })?,
         // The same op with the forward's erf kept for the backward against computed again.
-        time_op("gelu_kept_erf", &hidden, repeats, avery_model::gelu, avery_model::gelu_recomputing)?,
+        time_op(
+            "gelu_kept_erf",
+            &hidden,
+            repeats,
+            avery_model::gelu,
+            avery_model::gelu_recomputing,
+        )?,
     ];
     // The convolutions at one shard's batch (4): the Context stem's three stride-2 3x3s and the
     // encoder neck's 3x3, im2col + gemm against candle's conv2d.
-    let halving = avery_model::ConvGeometry { kernel: 3, stride: 2, padding: 1 };
-    let same = avery_model::ConvGeometry { kernel: 3, stride: 1, padding: 1 };
-    let convs =
-        [("stem_conv1", 3, 16, 128, halving), ("stem_conv2", 16, 32, 64, halving), ("stem_conv3", 32, 64, 32, halving), ("neck_conv3x3", 64, 64, 16, same)];
+    let halving = avery_model::ConvGeometry {
+        kernel: 3,
+        stride: 2,
+        padding: 1,
+    };
+    let same = avery_model::ConvGeometry {
+        kernel: 3,
+        stride: 1,
+        padding: 1,
+    };
+    let convs = [
+        ("stem_conv1", 3, 16, 128, halving),
+        ("stem_conv2", 16, 32, 64, halving),
+        ("stem_conv3", 32, 64, 32, halving),
+        ("neck_conv3x3", 64, 64, 16, same),
+    ];
     let mut rows = rows;
     for (op, cin, cout, side, geometry) in convs {
-        let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+        let vb = candle_nn::VarBuilder::from_varmap(
+            &candle_nn::VarMap::new(),
+            candle_core::DType::F32,
+            &dev,
+        );
         let conv = avery_model::Conv2d::new(cin, cout, geometry, true, vb)?;
         let reference = conv.to_candle();
         let x = candle_core::Var::randn(0f32, 1f32, (4, cin, side, side), &dev)?;
-        rows.push(time_op(op, &x, repeats, |x| conv.forward(x), |x| candle_core::Module::forward(&reference, x))?);
+        rows.push(time_op(
+            op,
+            &x,
+            repeats,
+            |x| conv.forward(x),
+            |x| candle_core::Module::forward(&reference, x),
+        )?);
     }
     // The mask decoder's first upscaling at one shard's requests (4 scenes x 6): per token,
     // channels last, against candle's transposed conv on the NCHW map it needed before.
-    let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+    let vb = candle_nn::VarBuilder::from_varmap(
+        &candle_nn::VarMap::new(),
+        candle_core::DType::F32,
+        &dev,
+    );
     let upscale = avery_model::PixelUpscale::new(64, 32, vb)?;
     let reference = upscale.to_candle();
     let keys = candle_core::Var::randn(0f32, 1f32, (24 * 256, 64), &dev)?;
-    let nchw = |x: &Tensor| x.reshape((24, 256, 64))?.transpose(1, 2)?.reshape((24, 64, 16, 16));
-    rows.push(time_op("decoder_upscale", &keys, repeats, |x| upscale.forward(x), |x| candle_core::Module::forward(&reference, &nchw(x)?))?);
+    let nchw = |x: &Tensor| {
+        x.reshape((24, 256, 64))?
+            .transpose(1, 2)?
+            .reshape((24, 64, 16, 16))
+    };
+    rows.push(time_op(
+        "decoder_upscale",
+        &keys,
+        repeats,
+        |x| upscale.forward(x),
+        |x| candle_core::Module::forward(&reference, &nchw(x)?),
+    )?);
     // The decoder's refining 3x3 convolution at one shard's requests (4 scenes x 6), 16 channels
     // at 64 px: the request's weights folded into the kernel against convolving every channel.
-    let vb = candle_nn::VarBuilder::from_varmap(&candle_nn::VarMap::new(), candle_core::DType::F32, &dev);
+    let vb = candle_nn::VarBuilder::from_varmap(
+        &candle_nn::VarMap::new(),
+        candle_core::DType::F32,
+        &dev,
+    );
     let refine = avery_model::Conv2d::new(16, 16, same, true, vb.pp("refine"))?;
     let up = candle_core::Var::randn(0f32, 1f32, (24, 16 * 256, 16), &dev)?;
     let weights = Tensor::randn(0f32, 1f32, (24, 16), &dev)?;
@@ -574,11 +766,21 @@ fn bench_train_ops(repeats: usize, json: bool) -> anyhow::Result<()> {
     // The mask loss at one shard's requests (4 scenes x 6) on the 128 px logits, about 10% of
     // them ignored; the dense loss has as many pixels (4 scenes x 24 subjects x 64 x 64).
     let logits = candle_core::Var::randn(0f32, 3f32, (24, 128, 128), &dev)?;
-    let targets = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?.ge(0.9)?.to_dtype(candle_core::DType::F32)?;
-    let valid = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?.ge(0.1)?.to_dtype(candle_core::DType::F32)?;
+    let targets = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?
+        .ge(0.9)?
+        .to_dtype(candle_core::DType::F32)?;
+    let valid = Tensor::rand(0f32, 1f32, (24, 128, 128), &dev)?
+        .ge(0.1)?
+        .to_dtype(candle_core::DType::F32)?;
     use avery_model::losses::MaskLossKernel;
     let (t, v) = (&targets, &valid);
-    rows.push(time_op("mask_loss", &logits, repeats, |x| MaskLossKernel::Fused.loss(x, t, v), |x| MaskLossKernel::Composed.loss(x, t, v))?);
+    rows.push(time_op(
+        "mask_loss",
+        &logits,
+        repeats,
+        |x| MaskLossKernel::Fused.loss(x, t, v),
+        |x| MaskLossKernel::Composed.loss(x, t, v),
+    )?);
     rows.push(time_adamw_step(repeats, &dev)?);
     if json {
         println!(

@@ -66,7 +66,18 @@ pub enum Bandwidth {
 
 /// Runs a controller subcommand.
 pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
-    let ControllerCommand::Replay { trace, lut, goal, min_rate, min_fidelity, bandwidth, time_scale, bandwidth_scale, context_pps, json } = command;
+    let ControllerCommand::Replay {
+        trace,
+        lut,
+        goal,
+        min_rate,
+        min_fidelity,
+        bandwidth,
+        time_scale,
+        bandwidth_scale,
+        context_pps,
+        json,
+    } = command;
     let trace = Trace::load(&trace)?;
     let lut = match lut {
         Some(p) => Lut::load(&p)?,
@@ -75,10 +86,15 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
     let bandwidth_scale = if bandwidth_scale == "auto" {
         lut.paper_bandwidth_scale()
     } else {
-        bandwidth_scale.parse::<f64>().with_context(|| format!("--bandwidth-scale {bandwidth_scale:?} is not a number or `auto`"))?
+        bandwidth_scale.parse::<f64>().with_context(|| {
+            format!("--bandwidth-scale {bandwidth_scale:?} is not a number or `auto`")
+        })?
     };
     if let Some(q) = min_fidelity {
-        anyhow::ensure!((0.0..=1.0).contains(&q), "--min-fidelity {q} must be in [0, 1]");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&q),
+            "--min-fidelity {q} must be in [0, 1]"
+        );
     }
     let cfg = ReplayConfig {
         goal: match goal {
@@ -105,7 +121,8 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
                 "{:>5}s {:>7.2} Mbps  estimate {:>7}  tier {:<16} {:.0} pps",
                 s.t_s,
                 s.bandwidth_mbps,
-                s.estimate_mbps.map_or("-".to_string(), |e| format!("{e:.2}")),
+                s.estimate_mbps
+                    .map_or("-".to_string(), |e| format!("{e:.2}")),
                 s.tier.as_deref().unwrap_or("(none feasible)"),
                 s.pps
             );

@@ -38,13 +38,21 @@ pub enum DataCommand {
 /// Runs a data subcommand.
 pub fn run(command: DataCommand) -> anyhow::Result<()> {
     match command {
-        DataCommand::Generate { out, split, count, seed, width, height, json } => {
+        DataCommand::Generate {
+            out,
+            split,
+            count,
+            seed,
+            width,
+            height,
+            json,
+        } => {
             if width < 32 || height < 32 {
                 anyhow::bail!("--width and --height must be at least 32 (got {width}x{height})");
             }
             let config = SceneConfig { width, height };
-            let summary =
-                flood_synth::export_reasonseg(&out, split, count, seed, &config).with_context(|| format!("writing {split} split to {}", out.display()))?;
+            let summary = flood_synth::export_reasonseg(&out, split, count, seed, &config)
+                .with_context(|| format!("writing {split} split to {}", out.display()))?;
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {

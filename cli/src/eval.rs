@@ -36,9 +36,17 @@ pub struct EvalArgs {
 
 /// Runs `avery eval`.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let config = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?}", args.config))?;
-    let path = args.weights.clone().unwrap_or_else(|| avery_model::default_weights_path(&config.name));
-    anyhow::ensure!(path.exists(), "no weights at {}: pass --weights FILE or train them with `avery train`", path.display());
+    let config = ModelConfig::by_name(&args.config)
+        .with_context(|| format!("unknown --config {:?}", args.config))?;
+    let path = args
+        .weights
+        .clone()
+        .unwrap_or_else(|| avery_model::default_weights_path(&config.name));
+    anyhow::ensure!(
+        path.exists(),
+        "no weights at {}: pass --weights FILE or train them with `avery train`",
+        path.display()
+    );
     let model = AveryModel::load(&config, &[path], &Device::Cpu)?;
     let report = avery_train::evaluate(&model, args.split, args.seed, args.scenes, !args.no_tiers)?;
     if args.json {

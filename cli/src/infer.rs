@@ -52,19 +52,33 @@ enum Intent {
 }
 
 fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
-    let config = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)", args.config))?;
+    let config = ModelConfig::by_name(&args.config).with_context(|| {
+        format!(
+            "unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)",
+            args.config
+        )
+    })?;
     if args.random_weights {
         tracing::warn!("running with seeded random weights: answers and masks are meaningless");
-        return Ok(avery_model::weights::seeded_inference(0, device, |vb| AveryModel::new(&config, vb))?);
+        return Ok(avery_model::weights::seeded_inference(0, device, |vb| {
+            AveryModel::new(&config, vb)
+        })?);
     }
-    let paths = if args.weights.is_empty() { vec![avery_model::default_weights_path(&config.name)] } else { args.weights.clone() };
+    let paths = if args.weights.is_empty() {
+        vec![avery_model::default_weights_path(&config.name)]
+    } else {
+        args.weights.clone()
+    };
     if let Some(p) = paths.iter().find(|p| !p.exists()) {
         bail!("no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline", p.display());
     }
     if args.allow_missing {
         let (model, filled) = AveryModel::load_partial(&config, &paths, device, 0)?;
         if !filled.is_empty() {
-            let mut parts: Vec<&str> = filled.iter().map(|n| n.split('.').next().unwrap_or(n)).collect();
+            let mut parts: Vec<&str> = filled
+                .iter()
+                .map(|n| n.split('.').next().unwrap_or(n))
+                .collect();
             parts.dedup();
             tracing::warn!(tensors = filled.len(), parts = ?parts, "not in the weights: filled with seeded random values (untrained)");
         }
@@ -78,7 +92,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     if args.prompt.trim().is_empty() {
         bail!("--prompt is empty: say what you want to know or see");
     }
-    let frame = image::open(&args.image).with_context(|| format!("reading {}", args.image.display()))?.to_rgb8();
+    let frame = image::open(&args.image)
+        .with_context(|| format!("reading {}", args.image.display()))?
+        .to_rgb8();
     let device = Device::Cpu;
     let model = load_model(&args, &device)?;
     model.bottleneck(&args.tier)?;
@@ -91,20 +107,28 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     };
     if !insight {
         if args.json {
-            println!("{}", serde_json::json!({"intent": "context", "text": answer.text, "insight_probability": answer.decoded.insight_probability}));
+            println!(
+                "{}",
+                serde_json::json!({"intent": "context", "text": answer.text, "insight_probability": answer.decoded.insight_probability})
+            );
         } else {
             println!("{}", answer.text);
         }
         return Ok(());
     }
-    let out = args.out.as_ref().context("this is an Insight request (a mask): pass --out FILE.png")?;
+    let out = args
+        .out
+        .as_ref()
+        .context("this is an Insight request (a mask): pass --out FILE.png")?;
     let latent = model.insight_head(&frame, &args.tier)?;
     // What the Insight packet carries: the `QP` layout, range-coded.
     let wire_bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())?.len();
     let embedding = model.insight_tail(&latent, &args.tier)?;
     let (mask, reply) = model.segment(&args.prompt, &context, &embedding)?;
     let overlay = overlay(&frame, &mask);
-    overlay.save(out).with_context(|| format!("writing {}", out.display()))?;
+    overlay
+        .save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
     let pixels = mask.mask.iter().filter(|&&m| m != 0).count();
     if args.json {
         println!(
@@ -116,17 +140,33 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
             })
         );
     } else {
-        println!("{} ({} mask pixels, tier {}, {} bytes on the link) -> {}", reply.text, pixels, args.tier, wire_bytes, out.display());
+        println!(
+            "{} ({} mask pixels, tier {}, {} bytes on the link) -> {}",
+            reply.text,
+            pixels,
+            args.tier,
+            wire_bytes,
+            out.display()
+        );
     }
     Ok(())
 }
 
 /// The frame at mask resolution with the mask tinted red.
 fn overlay(frame: &image::RgbImage, mask: &avery_model::MaskPrediction) -> image::RgbImage {
-    let mut img = image::imageops::resize(frame, mask.width as u32, mask.height as u32, image::imageops::FilterType::Triangle);
+    let mut img = image::imageops::resize(
+        frame,
+        mask.width as u32,
+        mask.height as u32,
+        image::imageops::FilterType::Triangle,
+    );
     for (i, p) in img.pixels_mut().enumerate() {
         if mask.mask[i] != 0 {
-            p.0 = [((p.0[0] as u16 + 255 * 2) / 3) as u8, (p.0[1] as u16 / 3) as u8, (p.0[2] as u16 / 3) as u8];
+            p.0 = [
+                ((p.0[0] as u16 + 255 * 2) / 3) as u8,
+                (p.0[1] as u16 / 3) as u8,
+                (p.0[2] as u16 / 3) as u8,
+            ];
         }
     }
     img

@@ -44,9 +44,19 @@ pub fn run(command: IntentCommand) -> anyhow::Result<()> {
                 if json {
                     writeln!(out, "{}", classification_json(&line, &c))?;
                 } else if explain {
-                    let pulls: Vec<String> = c.reasons.iter().map(|r| format!("{:+.2} {}", r.pull, r.describe())).collect();
+                    let pulls: Vec<String> = c
+                        .reasons
+                        .iter()
+                        .map(|r| format!("{:+.2} {}", r.pull, r.describe()))
+                        .collect();
                     let sure = if c.unsure { "unsure" } else { "sure" };
-                    writeln!(out, "{level}\t{:.2}\t{sure}\t{}\tcues: {}", c.confidence, pulls.join("; "), c.cues.join(","))?;
+                    writeln!(
+                        out,
+                        "{level}\t{:.2}\t{sure}\t{}\tcues: {}",
+                        c.confidence,
+                        pulls.join("; "),
+                        c.cues.join(",")
+                    )?;
                 } else {
                     writeln!(out, "{level}")?;
                 }
@@ -55,19 +65,43 @@ pub fn run(command: IntentCommand) -> anyhow::Result<()> {
         IntentCommand::Score { files, json } => {
             let mut sets = Vec::new();
             for file in &files {
-                let text = std::fs::read_to_string(file).with_context(|| format!("reading {}", file.display()))?;
+                let text = std::fs::read_to_string(file)
+                    .with_context(|| format!("reading {}", file.display()))?;
                 let set = avery_intent::parse_labelled(&file.display().to_string(), &text)?;
-                anyhow::ensure!(!set.is_empty(), "{} has no labelled prompts", file.display());
-                let verdicts: Vec<_> = set.iter().map(|(want, prompt)| (*want, prompt, avery_intent::classify(prompt))).collect();
-                let wrong: Vec<_> = verdicts.iter().filter(|(want, _, c)| c.level != *want).collect();
+                anyhow::ensure!(
+                    !set.is_empty(),
+                    "{} has no labelled prompts",
+                    file.display()
+                );
+                let verdicts: Vec<_> = set
+                    .iter()
+                    .map(|(want, prompt)| (*want, prompt, avery_intent::classify(prompt)))
+                    .collect();
+                let wrong: Vec<_> = verdicts
+                    .iter()
+                    .filter(|(want, _, c)| c.level != *want)
+                    .collect();
                 let unsure = verdicts.iter().filter(|(_, _, c)| c.unsure).count();
                 let correct = set.len() - wrong.len();
                 let accuracy = correct as f64 / set.len() as f64;
                 if !json {
-                    writeln!(out, "{}: {correct}/{} ({:.1}%), {unsure} unsure", file.display(), set.len(), 100.0 * accuracy)?;
+                    writeln!(
+                        out,
+                        "{}: {correct}/{} ({:.1}%), {unsure} unsure",
+                        file.display(),
+                        set.len(),
+                        100.0 * accuracy
+                    )?;
                     for (want, prompt, c) in &wrong {
-                        let (want, got) = (avery_intent::level_name(*want), avery_intent::level_name(c.level));
-                        writeln!(out, "  want {want}, got {got} ({:.2}): {prompt}", c.confidence)?;
+                        let (want, got) = (
+                            avery_intent::level_name(*want),
+                            avery_intent::level_name(c.level),
+                        );
+                        writeln!(
+                            out,
+                            "  want {want}, got {got} ({:.2}): {prompt}",
+                            c.confidence
+                        )?;
                     }
                 }
                 let wrong: Vec<_> =

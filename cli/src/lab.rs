@@ -72,7 +72,12 @@ pub struct Totals {
 impl TapLog {
     /// Totals over packets first seen in `[from_s, to_s)` and their answers (at any time).
     pub fn totals(&self, from_s: f64, to_s: f64) -> Totals {
-        let window: BTreeSet<&(String, u64)> = self.packets.iter().filter(|(_, p)| p.first_s >= from_s && p.first_s < to_s).map(|(k, _)| k).collect();
+        let window: BTreeSet<&(String, u64)> = self
+            .packets
+            .iter()
+            .filter(|(_, p)| p.first_s >= from_s && p.first_s < to_s)
+            .map(|(k, _)| k)
+            .collect();
         let mut answered: BTreeMap<(String, u64), usize> = BTreeMap::new();
         for a in &self.answers {
             let k = (a.uav.clone(), a.packet_id);
@@ -83,31 +88,57 @@ impl TapLog {
         let duplicate = answered.values().map(|n| n - 1).sum();
         let mut by_uav: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
         // From a little before the window, so a gap that starts with it (a router going down) counts.
-        for a in self.answers.iter().filter(|a| a.at_s >= from_s - 5.0 && a.at_s < to_s) {
+        for a in self
+            .answers
+            .iter()
+            .filter(|a| a.at_s >= from_s - 5.0 && a.at_s < to_s)
+        {
             by_uav.entry(&a.uav).or_default().push(a.at_s);
         }
-        let max_gap_s = by_uav.values().flat_map(|t| t.windows(2).map(|w| w[1] - w[0])).fold(0.0, f64::max);
-        Totals { packets_sent: window.len(), answers_unique: answered.len(), answers_duplicate: duplicate, lost: window.len() - answered.len(), max_gap_s }
+        let max_gap_s = by_uav
+            .values()
+            .flat_map(|t| t.windows(2).map(|w| w[1] - w[0]))
+            .fold(0.0, f64::max);
+        Totals {
+            packets_sent: window.len(),
+            answers_unique: answered.len(),
+            answers_duplicate: duplicate,
+            lost: window.len() - answered.len(),
+            max_gap_s,
+        }
     }
 
     /// The packets first seen in `[from_s, to_s)` that no answer names: (drone, id, first seen, sends).
     pub fn unanswered(&self, from_s: f64, to_s: f64) -> Vec<(String, u64, f64, u32)> {
-        let answered: BTreeSet<(&str, u64)> = self.answers.iter().map(|a| (a.uav.as_str(), a.packet_id)).collect();
+        let answered: BTreeSet<(&str, u64)> = self
+            .answers
+            .iter()
+            .map(|a| (a.uav.as_str(), a.packet_id))
+            .collect();
         self.packets
             .iter()
-            .filter(|((u, id), p)| p.first_s >= from_s && p.first_s < to_s && !answered.contains(&(u.as_str(), *id)))
+            .filter(|((u, id), p)| {
+                p.first_s >= from_s && p.first_s < to_s && !answered.contains(&(u.as_str(), *id))
+            })
             .map(|((u, id), p)| (u.clone(), *id, p.first_s, p.sends))
             .collect()
     }
 
     /// Answers from `uav` seen after `from_s`.
     pub fn answers_after(&self, uav: &str, from_s: f64) -> usize {
-        self.answers.iter().filter(|a| a.uav == uav && a.at_s >= from_s).count()
+        self.answers
+            .iter()
+            .filter(|a| a.uav == uav && a.at_s >= from_s)
+            .count()
     }
 
     /// The first packet of `uav` seen at or after `from_s`.
     pub fn first_packet_after(&self, uav: &str, from_s: f64) -> Option<f64> {
-        self.packets.iter().filter(|((u, _), p)| u == uav && p.first_s >= from_s).map(|(_, p)| p.first_s).reduce(f64::min)
+        self.packets
+            .iter()
+            .filter(|((u, _), p)| u == uav && p.first_s >= from_s)
+            .map(|(_, p)| p.first_s)
+            .reduce(f64::min)
     }
 }
 
@@ -126,7 +157,10 @@ pub struct Lab {
     /// The router's endpoint, `tls/127.0.0.1:PORT`.
     pub endpoint: String,
     procs: BTreeMap<String, Proc>,
-    tap: Option<(avery_mesh::zenoh::Session, Vec<Box<dyn std::any::Any + Send>>)>,
+    tap: Option<(
+        avery_mesh::zenoh::Session,
+        Vec<Box<dyn std::any::Any + Send>>,
+    )>,
     log: Arc<Mutex<TapLog>>,
 }
 
@@ -146,7 +180,12 @@ impl Lab {
         let dir = tempfile::Builder::new().prefix("avery-lab-").tempdir()?;
         let fleet = avery_mesh::router_config_dir().join("fleet.json");
         let pki = dir.path().join("pki");
-        let out = Command::new(bin).args(["pki", "init", "--dir"]).arg(&pki).arg("--fleet").arg(&fleet).output()?;
+        let out = Command::new(bin)
+            .args(["pki", "init", "--dir"])
+            .arg(&pki)
+            .arg("--fleet")
+            .arg(&fleet)
+            .output()?;
         if !out.status.success() {
             bail!("avery pki init: {}", String::from_utf8_lossy(&out.stderr));
         }
@@ -184,33 +223,63 @@ impl Lab {
                 bail!("{name} is running already");
             }
         }
-        let log = std::fs::OpenOptions::new().create(true).append(true).open(self.dir.path().join("logs").join(format!("{name}.log")))?;
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(self.dir.path().join("logs").join(format!("{name}.log")))?;
         let child = Command::new(&self.bin)
             .args(args)
-            .env("RUST_LOG", std::env::var("AVERY_LAB_LOG").unwrap_or_else(|_| "warn".into()))
+            .env(
+                "RUST_LOG",
+                std::env::var("AVERY_LAB_LOG").unwrap_or_else(|_| "warn".into()),
+            )
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
             .with_context(|| format!("starting {name}"))?;
         let started_s = self.now();
-        self.procs.insert(name.to_string(), Proc { child, args: args.to_vec(), started_s });
+        self.procs.insert(
+            name.to_string(),
+            Proc {
+                child,
+                args: args.to_vec(),
+                started_s,
+            },
+        );
         Ok(())
     }
 
     /// Starts `name` again with the arguments it last ran with.
     pub fn restart(&mut self, name: &str) -> anyhow::Result<()> {
-        let args = self.procs.get(name).map(|p| p.args.clone()).with_context(|| format!("{name} never ran"))?;
+        let args = self
+            .procs
+            .get(name)
+            .map(|p| p.args.clone())
+            .with_context(|| format!("{name} never ran"))?;
         self.spawn(name, &args)
     }
 
     fn mesh_args(&self, id: &str) -> Vec<String> {
-        vec!["--pki".into(), self.pki().display().to_string(), "--router".into(), self.endpoint.clone(), "--id".into(), id.into()]
+        vec![
+            "--pki".into(),
+            self.pki().display().to_string(),
+            "--router".into(),
+            self.endpoint.clone(),
+            "--id".into(),
+            id.into(),
+        ]
     }
 
     /// Starts the router (the shipped `embedded-loopback.json5`, on this lab's port).
     pub fn router(&mut self) -> anyhow::Result<()> {
-        let args = vec!["router".into(), "--pki".into(), self.pki().display().to_string(), "--listen".into(), self.endpoint.clone()];
+        let args = vec![
+            "router".into(),
+            "--pki".into(),
+            self.pki().display().to_string(),
+            "--listen".into(),
+            self.endpoint.clone(),
+        ];
         self.spawn("router", &args)
     }
 
@@ -231,7 +300,14 @@ impl Lab {
         }
         let mut args = vec!["agent".to_string()];
         args.extend(self.mesh_args(id));
-        args.extend(["--group".into(), group.into(), "--trace".into(), trace.display().to_string(), "--bandwidth-scale".into(), "1".into()]);
+        args.extend([
+            "--group".into(),
+            group.into(),
+            "--trace".into(),
+            trace.display().to_string(),
+            "--bandwidth-scale".into(),
+            "1".into(),
+        ]);
         args.extend(extra.iter().map(|s| s.to_string()));
         self.spawn(id, &args)
     }
@@ -244,16 +320,30 @@ impl Lab {
         let skip = std::fs::read_to_string(&log).map(|s| s.len()).unwrap_or(0);
         let mut args = vec!["dashboard".to_string()];
         args.extend(self.mesh_args(name));
-        args.extend(["--http".into(), "127.0.0.1:0".into(), "--data".into(), data.display().to_string()]);
+        args.extend([
+            "--http".into(),
+            "127.0.0.1:0".into(),
+            "--data".into(),
+            data.display().to_string(),
+        ]);
         self.spawn(name, &args)?;
         let deadline = Instant::now() + Duration::from_secs(60);
         while Instant::now() < deadline {
             let text = std::fs::read_to_string(&log).unwrap_or_default();
             let text = &text[skip.min(text.len())..];
-            let addr = text.lines().find_map(|l| l.strip_prefix("dashboard: http://")).map(|a| a.trim_end_matches('/').to_string());
-            let login = text.lines().find_map(|l| l.strip_prefix("login: ")).and_then(|l| l.split_once(' ')).map(|(u, p)| (u.to_string(), p.to_string()));
+            let addr = text
+                .lines()
+                .find_map(|l| l.strip_prefix("dashboard: http://"))
+                .map(|a| a.trim_end_matches('/').to_string());
+            let login = text
+                .lines()
+                .find_map(|l| l.strip_prefix("login: "))
+                .and_then(|l| l.split_once(' '))
+                .map(|(u, p)| (u.to_string(), p.to_string()));
             if let (Some(addr), Some((user, password))) = (addr, login) {
-                let addr: SocketAddr = addr.parse().with_context(|| format!("the dashboard's address {addr:?}"))?;
+                let addr: SocketAddr = addr
+                    .parse()
+                    .with_context(|| format!("the dashboard's address {addr:?}"))?;
                 let token = avery_dashboard::client::login(addr, &user, &password)?;
                 return Ok(DashboardAt { addr, token });
             }
@@ -262,21 +352,34 @@ impl Lab {
             }
             std::thread::sleep(Duration::from_millis(100));
         }
-        bail!("the dashboard did not come up in 60 s (log: {})", log.display())
+        bail!(
+            "the dashboard did not come up in 60 s (log: {})",
+            log.display()
+        )
     }
 
     /// Whether `name` runs (stopped counts as running).
     pub fn running(&mut self, name: &str) -> bool {
-        self.procs.get_mut(name).is_some_and(|p| matches!(p.child.try_wait(), Ok(None)))
+        self.procs
+            .get_mut(name)
+            .is_some_and(|p| matches!(p.child.try_wait(), Ok(None)))
     }
 
     fn pid(&self, name: &str) -> anyhow::Result<u32> {
-        Ok(self.procs.get(name).with_context(|| format!("no process {name}"))?.child.id())
+        Ok(self
+            .procs
+            .get(name)
+            .with_context(|| format!("no process {name}"))?
+            .child
+            .id())
     }
 
     /// Sends `signal` (`INT`, `KILL`, `STOP`, `CONT`) to `name`.
     pub fn signal(&self, name: &str, signal: &str) -> anyhow::Result<()> {
-        let status = Command::new("kill").arg(format!("-{signal}")).arg(self.pid(name)?.to_string()).status()?;
+        let status = Command::new("kill")
+            .arg(format!("-{signal}"))
+            .arg(self.pid(name)?.to_string())
+            .status()?;
         anyhow::ensure!(status.success(), "kill -{signal} {name} failed");
         Ok(())
     }
@@ -299,8 +402,16 @@ impl Lab {
 
     /// Resident memory of `name`, MiB.
     pub fn rss_mb(&self, name: &str) -> Option<f64> {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.pid(name).ok()?)).ok()?;
-        let kb: f64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+        let status =
+            std::fs::read_to_string(format!("/proc/{}/status", self.pid(name).ok()?)).ok()?;
+        let kb: f64 = status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))?
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()?;
         Some(kb / 1024.0)
     }
 
@@ -311,7 +422,9 @@ impl Lab {
 
     /// The last `lines` lines of `name`'s log (for failure messages).
     pub fn log_tail(&self, name: &str, lines: usize) -> String {
-        let text = std::fs::read_to_string(self.dir.path().join("logs").join(format!("{name}.log"))).unwrap_or_default();
+        let text =
+            std::fs::read_to_string(self.dir.path().join("logs").join(format!("{name}.log")))
+                .unwrap_or_default();
         let all: Vec<&str> = text.lines().collect();
         all[all.len().saturating_sub(lines)..].join("\n")
     }
@@ -319,13 +432,23 @@ impl Lab {
     /// Opens the wiretap: every addressed packet and every answer, by packet id.
     pub fn tap(&mut self) -> anyhow::Result<()> {
         let transport = avery_mesh::Transport::from_pki(&self.pki(), TAP)?;
-        let mut config = avery_mesh::client_config(std::slice::from_ref(&self.endpoint), &transport)?;
+        let mut config =
+            avery_mesh::client_config(std::slice::from_ref(&self.endpoint), &transport)?;
         // Back on a restarted router before the processes it watches (they back off to 2 s),
         // so it misses none of their traffic.
-        config.insert_json5("connect/retry", "{period_init_ms: 50, period_max_ms: 100, period_increase_factor: 1}").map_err(|e| anyhow::anyhow!("{e}"))?;
+        config
+            .insert_json5(
+                "connect/retry",
+                "{period_init_ms: 50, period_max_ms: 100, period_increase_factor: 1}",
+            )
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         let session = avery_mesh::open(config)?;
         let mut subs: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
-        for key in ["avery/v1/uav/*/insight/*", "avery/v1/uav/*/context/*", keys::ALL_ANSWERS] {
+        for key in [
+            "avery/v1/uav/*/insight/*",
+            "avery/v1/uav/*/context/*",
+            keys::ALL_ANSWERS,
+        ] {
             let (log, clock) = (self.log.clone(), self.clock);
             let sub = session
                 .declare_subscriber(key)
@@ -335,7 +458,12 @@ impl Lab {
                     match avery_protocol::decode(&sample.payload().to_bytes()) {
                         Ok(Message::Insight(p)) => note_packet(&mut log, p.uav, p.packet_id, at_s),
                         Ok(Message::Context(p)) => note_packet(&mut log, p.uav, p.packet_id, at_s),
-                        Ok(Message::Answer(a)) => log.answers.push(AnswerSeen { at_s, uav: a.uav, packet_id: a.packet_id, worker: a.worker }),
+                        Ok(Message::Answer(a)) => log.answers.push(AnswerSeen {
+                            at_s,
+                            uav: a.uav,
+                            packet_id: a.packet_id,
+                            worker: a.worker,
+                        }),
                         Ok(Message::Busy(_)) => log.busy += 1,
                         Ok(_) => {}
                         Err(_) => log.malformed += 1,
@@ -370,7 +498,13 @@ impl Lab {
 }
 
 fn note_packet(log: &mut TapLog, uav: String, packet_id: u64, at_s: f64) {
-    log.packets.entry((uav, packet_id)).or_insert(PacketSeen { first_s: at_s, sends: 0 }).sends += 1;
+    log.packets
+        .entry((uav, packet_id))
+        .or_insert(PacketSeen {
+            first_s: at_s,
+            sends: 0,
+        })
+        .sends += 1;
 }
 
 impl Drop for Lab {
@@ -381,7 +515,10 @@ impl Drop for Lab {
         }
         for (name, p) in &mut self.procs {
             if matches!(p.child.try_wait(), Ok(None)) {
-                let _ = Command::new("kill").arg("-CONT").arg(p.child.id().to_string()).status();
+                let _ = Command::new("kill")
+                    .arg("-CONT")
+                    .arg(p.child.id().to_string())
+                    .status();
                 if let Err(e) = p.child.kill() {
                     eprintln!("lab: stopping {name}: {e}");
                 }
@@ -395,7 +532,11 @@ impl Drop for Lab {
 pub fn post_intent(dash: &DashboardAt, body: &serde_json::Value) -> anyhow::Result<String> {
     let r = avery_dashboard::client::post_json_auth(dash.addr, "/api/intents", body, &dash.token)?;
     let v = r.json();
-    anyhow::ensure!(r.status == 200, "POST /api/intents {body}: {} {v}", r.status);
+    anyhow::ensure!(
+        r.status == 200,
+        "POST /api/intents {body}: {} {v}",
+        r.status
+    );
     Ok(v["id"].as_str().unwrap_or_default().to_string())
 }
 

@@ -63,24 +63,43 @@ pub enum LutCommand {
 }
 
 fn load_model(config: &str, weights: Option<PathBuf>) -> anyhow::Result<AveryModel> {
-    let cfg = ModelConfig::by_name(config).with_context(|| format!("unknown --config {config:?}"))?;
+    let cfg =
+        ModelConfig::by_name(config).with_context(|| format!("unknown --config {config:?}"))?;
     let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&cfg.name));
-    anyhow::ensure!(path.exists(), "no weights at {}: train them with `avery train` or pass --weights", path.display());
+    anyhow::ensure!(
+        path.exists(),
+        "no weights at {}: train them with `avery train` or pass --weights",
+        path.display()
+    );
     Ok(AveryModel::load(&cfg, &[path], &Device::Cpu)?)
 }
 
 fn commit() -> Option<String> {
-    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
-    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    let out = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
 }
 
 /// Runs a LUT subcommand.
 pub fn run(command: LutCommand) -> anyhow::Result<()> {
     match command {
-        LutCommand::Profile { weights, config, scenes, out, json } => {
+        LutCommand::Profile {
+            weights,
+            config,
+            scenes,
+            out,
+            json,
+        } => {
             anyhow::ensure!(scenes > 0, "--scenes must be at least 1");
             let model = load_model(&config, weights)?;
-            let cmd = format!("avery {}", std::env::args().skip(1).collect::<Vec<_>>().join(" "));
+            let cmd = format!(
+                "avery {}",
+                std::env::args().skip(1).collect::<Vec<_>>().join(" ")
+            );
             let lut = avery_train::profile_lut(&model, scenes, Some(cmd), commit())?;
             let path = out.unwrap_or_else(|| Lut::default_path(&model.config().name));
             lut.save(&path)?;
@@ -101,22 +120,43 @@ pub fn run(command: LutCommand) -> anyhow::Result<()> {
                 print_lut(&lut);
             }
         }
-        LutCommand::Verify { lut, weights, config, scenes, tolerance } => {
+        LutCommand::Verify {
+            lut,
+            weights,
+            config,
+            scenes,
+            tolerance,
+        } => {
             let model = load_model(&config, weights)?;
             let path = lut.unwrap_or_else(|| Lut::default_path(&model.config().name));
             let lut = Lut::load(&path)?;
             lut.check_model(&model.config().name)?;
-            let n = scenes.or(lut.val_scenes.map(|n| n as usize)).context("the LUT does not say how many scenes it was measured on: pass --scenes")?;
+            let n = scenes.or(lut.val_scenes.map(|n| n as usize)).context(
+                "the LUT does not say how many scenes it was measured on: pass --scenes",
+            )?;
             let report = avery_train::evaluate(&model, flood_synth::Split::Val, 0, n, true)?;
             let mut worst = 0f64;
             for t in &lut.tiers {
-                let got = report.tiers.iter().find(|r| r.name == t.name).with_context(|| format!("model has no tier {}", t.name))?;
+                let got = report
+                    .tiers
+                    .iter()
+                    .find(|r| r.name == t.name)
+                    .with_context(|| format!("model has no tier {}", t.name))?;
                 let d = (got.scores.avg_iou - t.avg_iou).abs();
                 worst = worst.max(d);
-                println!("{:<16} LUT {:.4}  recomputed {:.4}  |diff| {:.4}", t.name, t.avg_iou, got.scores.avg_iou, d);
+                println!(
+                    "{:<16} LUT {:.4}  recomputed {:.4}  |diff| {:.4}",
+                    t.name, t.avg_iou, got.scores.avg_iou, d
+                );
             }
-            anyhow::ensure!(worst <= tolerance, "LUT and weights disagree by {worst:.4} Average IoU (> {tolerance})");
-            println!("ok: {} agrees with the weights within {tolerance} on {n} val scenes", path.display());
+            anyhow::ensure!(
+                worst <= tolerance,
+                "LUT and weights disagree by {worst:.4} Average IoU (> {tolerance})"
+            );
+            println!(
+                "ok: {} agrees with the weights within {tolerance} on {n} val scenes",
+                path.display()
+            );
         }
     }
     Ok(())

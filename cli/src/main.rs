@@ -19,7 +19,11 @@ mod trust;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "avery", version, about = "AVERY mesh: intent-driven split VLM for disaster-response drones")]
+#[command(
+    name = "avery",
+    version,
+    about = "AVERY mesh: intent-driven split VLM for disaster-response drones"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -103,7 +107,10 @@ fn one_thread_per_kernel() {
 
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
@@ -112,7 +119,11 @@ fn main() -> std::process::ExitCode {
         cli.command,
         Command::Train(_)
             | Command::Eval(_)
-            | Command::Bench { command: bench::BenchCommand::TrainStep { .. } | bench::BenchCommand::TrainPhase { .. } | bench::BenchCommand::Backprop { .. } }
+            | Command::Bench {
+                command: bench::BenchCommand::TrainStep { .. }
+                    | bench::BenchCommand::TrainPhase { .. }
+                    | bench::BenchCommand::Backprop { .. }
+            }
     ) {
         one_thread_per_kernel();
     }

@@ -72,10 +72,14 @@ impl MeshArgs {
         Ok(match &self.zenoh_config {
             Some(p) => {
                 let mut config = avery_mesh::load_config(p)?;
-                transport.apply(&mut config).with_context(|| p.display().to_string())?;
+                transport
+                    .apply(&mut config)
+                    .with_context(|| p.display().to_string())?;
                 config
             }
-            None if self.routers.is_empty() => avery_mesh::client_config(&[transport.loopback(7447)], &transport)?,
+            None if self.routers.is_empty() => {
+                avery_mesh::client_config(&[transport.loopback(7447)], &transport)?
+            }
             None => avery_mesh::client_config(&self.routers, &transport)?,
         })
     }
@@ -94,12 +98,24 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     fn load(&self) -> anyhow::Result<Arc<AveryModel>> {
-        let config = ModelConfig::by_name(&self.config).with_context(|| format!("unknown --config {:?}", self.config))?;
-        let paths = if self.weights.is_empty() { vec![avery_model::default_weights_path(&config.name)] } else { self.weights.clone() };
+        let config = ModelConfig::by_name(&self.config)
+            .with_context(|| format!("unknown --config {:?}", self.config))?;
+        let paths = if self.weights.is_empty() {
+            vec![avery_model::default_weights_path(&config.name)]
+        } else {
+            self.weights.clone()
+        };
         if let Some(p) = paths.iter().find(|p| !p.exists()) {
-            bail!("no weights at {}: pass --weights FILE or train them with `avery train`", p.display());
+            bail!(
+                "no weights at {}: pass --weights FILE or train them with `avery train`",
+                p.display()
+            );
         }
-        Ok(Arc::new(AveryModel::load(&config, &paths, &candle_core::Device::Cpu)?))
+        Ok(Arc::new(AveryModel::load(
+            &config,
+            &paths,
+            &candle_core::Device::Cpu,
+        )?))
     }
 }
 
@@ -141,8 +157,10 @@ pub struct UplinkArgs {
 impl UplinkArgs {
     fn lut(&self, model: &str) -> anyhow::Result<Lut> {
         let path = self.lut.clone().unwrap_or_else(|| Lut::default_path(model));
-        let lut = Lut::load(&path).with_context(|| format!("loading the LUT {}", path.display()))?;
-        lut.check_model(model).with_context(|| format!("the LUT {} is for another model", path.display()))?;
+        let lut =
+            Lut::load(&path).with_context(|| format!("loading the LUT {}", path.display()))?;
+        lut.check_model(model)
+            .with_context(|| format!("the LUT {} is for another model", path.display()))?;
         Ok(lut)
     }
 
@@ -154,11 +172,26 @@ impl UplinkArgs {
         let bandwidth_scale = if self.bandwidth_scale == "auto" {
             lut.paper_bandwidth_scale()
         } else {
-            self.bandwidth_scale.parse::<f64>().with_context(|| format!("--bandwidth-scale {:?} is not a number or `auto`", self.bandwidth_scale))?
+            self.bandwidth_scale.parse::<f64>().with_context(|| {
+                format!(
+                    "--bandwidth-scale {:?} is not a number or `auto`",
+                    self.bandwidth_scale
+                )
+            })?
         };
-        anyhow::ensure!(self.time_scale.is_finite() && self.time_scale > 0.0, "--time-scale must be > 0");
-        anyhow::ensure!(bandwidth_scale.is_finite() && bandwidth_scale > 0.0, "--bandwidth-scale must be > 0");
-        Ok(LinkConfig { trace, time_scale: self.time_scale, bandwidth_scale })
+        anyhow::ensure!(
+            self.time_scale.is_finite() && self.time_scale > 0.0,
+            "--time-scale must be > 0"
+        );
+        anyhow::ensure!(
+            bandwidth_scale.is_finite() && bandwidth_scale > 0.0,
+            "--bandwidth-scale must be > 0"
+        );
+        Ok(LinkConfig {
+            trace,
+            time_scale: self.time_scale,
+            bandwidth_scale,
+        })
     }
 
     fn apply(&self, cfg: &mut AgentConfig) {
@@ -301,7 +334,10 @@ impl LoginArgs {
     /// The security settings, and the generated operator's password when there is no users file.
     fn security(&self, http: SocketAddr) -> anyhow::Result<(Security, Option<(String, String)>)> {
         let (users, generated) = match &self.users {
-            Some(p) => (Users::load(p).with_context(|| format!("the users file {}", p.display()))?, None),
+            Some(p) => (
+                Users::load(p).with_context(|| format!("the users file {}", p.display()))?,
+                None,
+            ),
             None => {
                 let (users, password) = Users::generated_operator("operator");
                 (users, Some(("operator".to_string(), password)))
@@ -360,7 +396,10 @@ pub struct DemoArgs {
 }
 
 fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(2).build()?)
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .worker_threads(2)
+        .build()?)
 }
 
 /// Waits for Ctrl-C or the duration.
@@ -386,13 +425,21 @@ fn wait(duration: Option<f64>) -> anyhow::Result<()> {
 
 /// Runs `avery router`.
 pub fn router(args: RouterArgs) -> anyhow::Result<()> {
-    let path = args.config.unwrap_or_else(|| avery_mesh::router_config_dir().join("embedded-loopback.json5"));
+    let path = args
+        .config
+        .unwrap_or_else(|| avery_mesh::router_config_dir().join("embedded-loopback.json5"));
     let mut config = avery_mesh::load_config(&path)?;
     if let Some(l) = &args.listen {
-        config.insert_json5("listen/endpoints", &serde_json::to_string(&[l])?).map_err(|e| anyhow::anyhow!("--listen {l}: {e}"))?;
+        config
+            .insert_json5("listen/endpoints", &serde_json::to_string(&[l])?)
+            .map_err(|e| anyhow::anyhow!("--listen {l}: {e}"))?;
     }
-    args.trust.transport(&args.id)?.apply(&mut config).with_context(|| path.display().to_string())?;
-    let router = avery_mesh::Router::start(config).with_context(|| format!("starting the router from {}", path.display()))?;
+    args.trust
+        .transport(&args.id)?
+        .apply(&mut config)
+        .with_context(|| path.display().to_string())?;
+    let router = avery_mesh::Router::start(config)
+        .with_context(|| format!("starting the router from {}", path.display()))?;
     println!("router up ({}); Ctrl-C to stop", path.display());
     wait(args.duration)?;
     router.close()?;
@@ -401,7 +448,11 @@ pub fn router(args: RouterArgs) -> anyhow::Result<()> {
 
 fn source(s: &str, seed: u64, first: u64) -> FrameSource {
     if s == "synthetic" {
-        FrameSource::Synthetic { split: flood_synth::Split::Val, seed, first }
+        FrameSource::Synthetic {
+            split: flood_synth::Split::Val,
+            seed,
+            first,
+        }
     } else {
         FrameSource::Folder(PathBuf::from(s))
     }
@@ -412,7 +463,12 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     let model = args.model.load()?;
     let lut = args.uplink.lut(&model.config().name)?;
     let link = args.uplink.link(&lut, args.seed)?;
-    let mut cfg = AgentConfig::new(&args.id, &args.group, source(&args.source, args.seed, 0), link);
+    let mut cfg = AgentConfig::new(
+        &args.id,
+        &args.group,
+        source(&args.source, args.seed, 0),
+        link,
+    );
     args.uplink.apply(&mut cfg);
     cfg.max_insight_pps = args.max_insight_pps;
     print_scales(&cfg);
@@ -433,7 +489,10 @@ fn print_scales(cfg: &AgentConfig) {
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     let model = args.model.load()?;
     let id = args.id;
-    let config = avery_worker::WorkerConfig { queue: args.queue, ..avery_worker::WorkerConfig::new(&id) };
+    let config = avery_worker::WorkerConfig {
+        queue: args.queue,
+        ..avery_worker::WorkerConfig::new(&id)
+    };
     let handle = avery_worker::spawn_with(config, args.mesh.config(&id)?, model)?;
     println!("worker {id} up");
     wait(args.duration)?;
@@ -453,11 +512,19 @@ pub fn dashboard(args: DashboardArgs) -> anyhow::Result<()> {
     let store = avery_dashboard::Store::open(&data, args.retention.retention())?;
     println!("dashboard data: {}", data.display());
     rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::zenoh::open(config)
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let dash = avery_dashboard::Dashboard::start(session.clone(), &args.id, store).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let duration = args.duration;
-        let server = tokio::spawn(avery_dashboard::serve(dash.clone(), security, args.http, Some(tx), shutdown(duration)));
+        let server = tokio::spawn(avery_dashboard::serve(
+            dash.clone(),
+            security,
+            args.http,
+            Some(tx),
+            shutdown(duration),
+        ));
         if let Ok(addr) = rx.await {
             println!("dashboard: http://{addr}/");
             if let Some((user, password)) = &generated {
@@ -490,13 +557,32 @@ async fn shutdown(duration: Option<f64>) {
 /// Runs `avery demo`: the whole mesh on this machine.
 pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    let port = if args.router_port == 0 { avery_mesh::free_loopback_port()? } else { args.router_port };
+    let port = if args.router_port == 0 {
+        avery_mesh::free_loopback_port()?
+    } else {
+        args.router_port
+    };
     let groups = ["north", "north", "south"];
     let fleet = Fleet {
-        uavs: (0..args.uavs).map(|i| UavEntry { id: format!("uav-{}", i + 1), group: groups[i % groups.len()].into() }).collect(),
-        workers: (0..args.workers).map(|i| format!("worker-{}", i + 1)).collect(),
+        uavs: (0..args.uavs)
+            .map(|i| UavEntry {
+                id: format!("uav-{}", i + 1),
+                group: groups[i % groups.len()].into(),
+            })
+            .collect(),
+        workers: (0..args.workers)
+            .map(|i| format!("worker-{}", i + 1))
+            .collect(),
         dashboards: vec!["dashboard".into()],
-        simulators: if args.sim_uavs > 0 { vec![SimulatorEntry { id: "sim".into(), prefix: "sim".into(), group: "sim".into() }] } else { Vec::new() },
+        simulators: if args.sim_uavs > 0 {
+            vec![SimulatorEntry {
+                id: "sim".into(),
+                prefix: "sim".into(),
+                group: "sim".into(),
+            }]
+        } else {
+            Vec::new()
+        },
         ..Fleet::default()
     };
     // A throwaway CA and every identity, removed when the demo ends.
@@ -517,15 +603,21 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         Some(l) => l.router_config(&endpoint)?,
         None => avery_mesh::router_config(&endpoint, &Transport::InsecureTcp, None)?,
     };
-    let router = avery_mesh::Router::start(router_config).with_context(|| format!("starting the embedded router on {endpoint}"))?;
+    let router = avery_mesh::Router::start(router_config)
+        .with_context(|| format!("starting the embedded router on {endpoint}"))?;
     match &local {
         Some(l) => {
             println!("router: {endpoint} (embedded, loopback only, mutual TLS, access control for {} members)", fleet.identities().len());
             println!("pki: {}", l.dir().display());
         }
-        None => println!("router: {endpoint} (embedded, loopback only, INSECURE: no TLS, no access control)"),
+        None => println!(
+            "router: {endpoint} (embedded, loopback only, INSECURE: no TLS, no access control)"
+        ),
     }
-    let client = |id: &str| avery_mesh::client_config(std::slice::from_ref(&endpoint), &transport(id)?).map_err(anyhow::Error::from);
+    let client = |id: &str| {
+        avery_mesh::client_config(std::slice::from_ref(&endpoint), &transport(id)?)
+            .map_err(anyhow::Error::from)
+    };
 
     let model = args.model.load()?;
     let lut = args.uplink.lut(&model.config().name)?;
@@ -536,17 +628,44 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let mut agents = Vec::new();
     for (i, uav) in fleet.uavs.iter().enumerate() {
         let link = args.uplink.link(&lut, i as u64)?;
-        let mut cfg = AgentConfig::new(&uav.id, &uav.group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 1000 * i as u64 }, link);
+        let mut cfg = AgentConfig::new(
+            &uav.id,
+            &uav.group,
+            FrameSource::Synthetic {
+                split: flood_synth::Split::Val,
+                seed: 0,
+                first: 1000 * i as u64,
+            },
+            link,
+        );
         args.uplink.apply(&mut cfg);
         if i == 0 {
             print_scales(&cfg);
         }
-        agents.push(avery_agent::spawn(cfg, client(&uav.id)?, model.clone(), lut.clone())?);
+        agents.push(avery_agent::spawn(
+            cfg,
+            client(&uav.id)?,
+            model.clone(),
+            lut.clone(),
+        )?);
     }
-    println!("{} drones (groups north, south), {} workers, model {}", args.uavs, args.workers, model.config().name);
+    println!(
+        "{} drones (groups north, south), {} workers, model {}",
+        args.uavs,
+        args.workers,
+        model.config().name
+    );
     let sim = if args.sim_uavs > 0 {
-        println!("{} simulated telemetry-only drones at {} Hz", args.sim_uavs, args.sim_hz);
-        Some(avery_agent::sim::spawn_fleet(args.sim_uavs, "sim", args.sim_hz, client("sim")?)?)
+        println!(
+            "{} simulated telemetry-only drones at {} Hz",
+            args.sim_uavs, args.sim_hz
+        );
+        Some(avery_agent::sim::spawn_fleet(
+            args.sim_uavs,
+            "sim",
+            args.sim_hz,
+            client("sim")?,
+        )?)
     } else {
         None
     };
@@ -562,20 +681,39 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         None => avery_dashboard::Store::temporary(args.retention.retention())?,
     };
     if let Some(p) = store.path() {
-        println!("dashboard data: {}{}", p.display(), if args.data.is_none() { " (temporary)" } else { "" });
+        println!(
+            "dashboard data: {}{}",
+            p.display(),
+            if args.data.is_none() {
+                " (temporary)"
+            } else {
+                ""
+            }
+        );
     }
     let (dash, server) = rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(dash_config).await.map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::zenoh::open(dash_config)
+            .await
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
         let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
-        let server = tokio::spawn(avery_dashboard::serve(dash.clone(), security, http, Some(tx), shutdown(duration.map(|d| (d - 0.5).max(0.0)))));
+        let server = tokio::spawn(avery_dashboard::serve(
+            dash.clone(),
+            security,
+            http,
+            Some(tx),
+            shutdown(duration.map(|d| (d - 0.5).max(0.0))),
+        ));
         anyhow::Ok((dash, server))
     })?;
-    let addr = rt.block_on(rx).context("the dashboard did not start (is the --http port free?)")?;
+    let addr = rt
+        .block_on(rx)
+        .context("the dashboard did not start (is the --http port free?)")?;
     println!("dashboard: http://{addr}/   (API: /api/fleet, /api/answers, /api/events)");
     let token = match &generated {
         Some((user, password)) => {
             println!("login: {user} {password}");
-            avery_dashboard::client::login(addr, user, password).context("logging in to the dashboard")?
+            avery_dashboard::client::login(addr, user, password)
+                .context("logging in to the dashboard")?
         }
         None => bail!("the demo posts its intents as the generated operator: give no --users file"),
     };
@@ -591,10 +729,19 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
                     e.data["worker"].as_str().unwrap_or("?"),
                     e.data["text"].as_str().unwrap_or(""),
                     e.data["kind"].as_str().unwrap_or(""),
-                    e.data["mask_url"].as_str().map(|u| format!(", mask {u}")).unwrap_or_default(),
+                    e.data["mask_url"]
+                        .as_str()
+                        .map(|u| format!(", mask {u}"))
+                        .unwrap_or_default(),
                 ),
-                "tier_switch" => println!("tier    {}: {} -> {} at {:.3} Mbps", e.data["uav"], e.data["from"], e.data["to"], e.data["bandwidth_mbps"]),
-                "no_feasible_tier" => println!("warning {}: no feasible Insight tier ({} Mbps)", e.data["uav"], e.data["bandwidth_mbps"]),
+                "tier_switch" => println!(
+                    "tier    {}: {} -> {} at {:.3} Mbps",
+                    e.data["uav"], e.data["from"], e.data["to"], e.data["bandwidth_mbps"]
+                ),
+                "no_feasible_tier" => println!(
+                    "warning {}: no feasible Insight tier ({} Mbps)",
+                    e.data["uav"], e.data["bandwidth_mbps"]
+                ),
                 _ => {}
             }
         }
@@ -604,7 +751,8 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let deadline = Instant::now() + Duration::from_secs(30);
     while Instant::now() < deadline
         && dash.with_state(|s| {
-            s.uavs.values().filter(|u| u.online).count() < args.uavs + args.sim_uavs || s.workers.values().filter(|w| w.online).count() < args.workers
+            s.uavs.values().filter(|u| u.online).count() < args.uavs + args.sim_uavs
+                || s.workers.values().filter(|w| w.online).count() < args.workers
         })
     {
         std::thread::sleep(Duration::from_millis(100));
@@ -612,7 +760,11 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let post = |body: serde_json::Value| -> anyhow::Result<()> {
         let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
         let v = r.json();
-        anyhow::ensure!(r.status == 200, "POST /api/intents {body}: {} {v}", r.status);
+        anyhow::ensure!(
+            r.status == 200,
+            "POST /api/intents {body}: {} {v}",
+            r.status
+        );
         println!(
             "intent  {} -> {}: {:?} ({})",
             v["id"].as_str().unwrap_or("?"),
@@ -622,10 +774,16 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         );
         Ok(())
     };
-    post(serde_json::json!({"target": "fleet", "prompt": "How many people are stranded on the roofs?"}))?;
-    post(serde_json::json!({"target": "uav:uav-1", "prompt": "Highlight the people on the red roof", "min_rate_pps": 0.5}))?;
+    post(
+        serde_json::json!({"target": "fleet", "prompt": "How many people are stranded on the roofs?"}),
+    )?;
+    post(
+        serde_json::json!({"target": "uav:uav-1", "prompt": "Highlight the people on the red roof", "min_rate_pps": 0.5}),
+    )?;
 
-    let left = args.duration.map(|d| (d - started.elapsed().as_secs_f64()).max(0.0));
+    let left = args
+        .duration
+        .map(|d| (d - started.elapsed().as_secs_f64()).max(0.0));
     wait(left)?;
     println!("stopping");
     for a in agents {
@@ -645,6 +803,9 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     let (answers, uavs) = dash.with_state(|s| (s.answers.len(), s.uavs.len()));
     rt.shutdown_timeout(Duration::from_secs(2));
     router.close()?;
-    println!("done: {answers} answers from {uavs} drones in {:.1} s", started.elapsed().as_secs_f64());
+    println!(
+        "done: {answers} answers from {uavs} drones in {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -41,43 +41,71 @@ pub enum ReportCommand {
 
 /// Runs `avery report`.
 pub fn run(command: ReportCommand) -> anyhow::Result<()> {
-    let ReportCommand::Static { out, scenes, repeats, sweep_steps, sweep_scenes, weights, json } = command;
-    anyhow::ensure!(scenes > 0 && repeats > 0, "--scenes and --repeats must be at least 1");
+    let ReportCommand::Static {
+        out,
+        scenes,
+        repeats,
+        sweep_steps,
+        sweep_scenes,
+        weights,
+        json,
+    } = command;
+    anyhow::ensure!(
+        scenes > 0 && repeats > 0,
+        "--scenes and --repeats must be at least 1"
+    );
     let config = ModelConfig::avery_tiny();
     let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&config.name));
     anyhow::ensure!(path.exists(), "no weights at {}", path.display());
     let model = AveryModel::load(&config, &[path], &Device::Cpu)?;
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
 
-    let bar = indicatif::ProgressBar::new_spinner().with_message(format!("equal-bytes baseline on {scenes} val scenes"));
+    let bar = indicatif::ProgressBar::new_spinner()
+        .with_message(format!("equal-bytes baseline on {scenes} val scenes"));
     bar.enable_steady_tick(std::time::Duration::from_millis(200));
     let rows = avery_train::equal_bytes_baseline(&model, scenes)?;
     bar.set_message(format!("edge cost, {repeats} repeats"));
     let edge = avery_train::edge_cost(&model, repeats)?;
     bar.finish_and_clear();
-    let ratio = config.tiers.iter().find(|t| t.name == "balanced").map_or(0.1, |t| t.ratio);
+    let ratio = config
+        .tiers
+        .iter()
+        .find(|t| t.name == "balanced")
+        .map_or(0.1, |t| t.ratio);
     let sweep = if sweep_steps > 0 {
         anyhow::ensure!(sweep_scenes > 0, "--sweep-scenes must be at least 1");
         let bar = indicatif::ProgressBar::new(sweep_steps * config.image.depth as u64);
         bar.set_style(
-            indicatif::ProgressStyle::with_template("split sweep {msg} [{bar:30}] {pos}/{len} eta {eta}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "split sweep {msg} [{bar:30}] {pos}/{len} eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-        let rows = avery_train::split_sweep(&model, ratio, sweep_steps, sweep_scenes, 0, |k, _| {
-            bar.set_message(format!("k={k}"));
-            bar.inc(1);
-        })?;
+        let rows =
+            avery_train::split_sweep(&model, ratio, sweep_steps, sweep_scenes, 0, |k, _| {
+                bar.set_message(format!("k={k}"));
+                bar.inc(1);
+            })?;
         bar.finish_and_clear();
         rows
     } else {
         Vec::new()
     };
-    let mut scsv = String::from("k,edge_ms,edge_fraction,avg_iou,giou,ciou,latent_bytes_mean,final_distill_loss\n");
+    let mut scsv = String::from(
+        "k,edge_ms,edge_fraction,avg_iou,giou,ciou,latent_bytes_mean,final_distill_loss\n",
+    );
     for r in &sweep {
         writeln!(
             scsv,
             "{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5}",
-            r.k, r.edge_ms, r.edge_fraction, r.scores.avg_iou, r.scores.giou, r.scores.ciou, r.latent_bytes_mean, r.final_loss
+            r.k,
+            r.edge_ms,
+            r.edge_fraction,
+            r.scores.avg_iou,
+            r.scores.giou,
+            r.scores.ciou,
+            r.latent_bytes_mean,
+            r.final_loss
         )?;
     }
     if !sweep.is_empty() {
@@ -128,7 +156,10 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         "split_sweep": {"ratio": ratio, "distill_steps": sweep_steps, "scenes": sweep_scenes, "rows": sweep},
         "files": ["equal-bytes.csv", "equal-bytes.svg", "edge-cost.csv", "edge-cost.svg", "split-sweep.csv", "split-sweep.svg", "report.json"],
     });
-    write(&out.join("report.json"), &serde_json::to_string_pretty(&report)?)?;
+    write(
+        &out.join("report.json"),
+        &serde_json::to_string_pretty(&report)?,
+    )?;
     if json {
         println!("{report}");
     } else {
@@ -185,9 +216,16 @@ fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow:
     let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     let n = rows.len() as f64;
-    let top = rows.iter().flat_map(|r| [r.bottleneck.avg_iou, r.raw_jpeg.avg_iou]).fold(0.05, f64::max) * 1.2;
+    let top = rows
+        .iter()
+        .flat_map(|r| [r.bottleneck.avg_iou, r.raw_jpeg.avg_iou])
+        .fold(0.05, f64::max)
+        * 1.2;
     let mut chart = ChartBuilder::on(&root)
-        .caption("Average IoU at equal bytes: bottleneck tier vs raw JPEG", ("sans-serif", 18))
+        .caption(
+            "Average IoU at equal bytes: bottleneck tier vs raw JPEG",
+            ("sans-serif", 18),
+        )
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(50)
@@ -197,23 +235,48 @@ fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow:
         .configure_mesh()
         .disable_x_mesh()
         .x_labels(rows.len())
-        .x_label_formatter(&|x| rows.get(x.floor() as usize).map(|r| format!("{} ({:.0} B)", r.tier, r.budget_bytes)).unwrap_or_default())
+        .x_label_formatter(&|x| {
+            rows.get(x.floor() as usize)
+                .map(|r| format!("{} ({:.0} B)", r.tier, r.budget_bytes))
+                .unwrap_or_default()
+        })
         .y_desc("Average IoU")
         .draw()
         .map_err(plot_err)?;
     let blue = RGBColor(10, 88, 202);
     let grey = RGBColor(150, 150, 150);
     chart
-        .draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.15, 0.0), (i as f64 + 0.48, r.bottleneck.avg_iou)], blue.filled())))
+        .draw_series(rows.iter().enumerate().map(|(i, r)| {
+            Rectangle::new(
+                [
+                    (i as f64 + 0.15, 0.0),
+                    (i as f64 + 0.48, r.bottleneck.avg_iou),
+                ],
+                blue.filled(),
+            )
+        }))
         .map_err(plot_err)?
         .label("bottleneck (split@1)")
         .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], blue.filled()));
     chart
-        .draw_series(rows.iter().enumerate().map(|(i, r)| Rectangle::new([(i as f64 + 0.52, 0.0), (i as f64 + 0.85, r.raw_jpeg.avg_iou)], grey.filled())))
+        .draw_series(rows.iter().enumerate().map(|(i, r)| {
+            Rectangle::new(
+                [
+                    (i as f64 + 0.52, 0.0),
+                    (i as f64 + 0.85, r.raw_jpeg.avg_iou),
+                ],
+                grey.filled(),
+            )
+        }))
         .map_err(plot_err)?
         .label("raw JPEG, unsplit image encoder")
         .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], grey.filled()));
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(plot_err)?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }
@@ -222,7 +285,11 @@ fn plot_edge(path: &Path, edge: &avery_train::EdgeCost) -> anyhow::Result<()> {
     let root = SVGBackend::new(path, (720, 380)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
     let mut bars: Vec<(String, f64)> = vec![("context".into(), edge.context_ms)];
-    bars.extend(edge.insight_ms.iter().map(|(t, ms)| (format!("insight {t}"), *ms)));
+    bars.extend(
+        edge.insight_ms
+            .iter()
+            .map(|(t, ms)| (format!("insight {t}"), *ms)),
+    );
     let top = bars.iter().map(|b| b.1).fold(0.1, f64::max) * 1.2;
     let mut chart = ChartBuilder::on(&root)
         .caption("Edge compute per packet (median ms)", ("sans-serif", 18))
@@ -235,13 +302,22 @@ fn plot_edge(path: &Path, edge: &avery_train::EdgeCost) -> anyhow::Result<()> {
         .configure_mesh()
         .disable_x_mesh()
         .x_labels(bars.len())
-        .x_label_formatter(&|x| bars.get(x.floor() as usize).map(|b| b.0.clone()).unwrap_or_default())
+        .x_label_formatter(&|x| {
+            bars.get(x.floor() as usize)
+                .map(|b| b.0.clone())
+                .unwrap_or_default()
+        })
         .y_desc("ms")
         .draw()
         .map_err(plot_err)?;
     let colour = RGBColor(106, 27, 154);
     chart
-        .draw_series(bars.iter().enumerate().map(|(i, b)| Rectangle::new([(i as f64 + 0.2, 0.0), (i as f64 + 0.8, b.1)], colour.filled())))
+        .draw_series(bars.iter().enumerate().map(|(i, b)| {
+            Rectangle::new(
+                [(i as f64 + 0.2, 0.0), (i as f64 + 0.8, b.1)],
+                colour.filled(),
+            )
+        }))
         .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
@@ -253,30 +329,65 @@ fn plot_sweep(path: &Path, rows: &[avery_train::SplitRow], ratio: f64) -> anyhow
     let kmax = rows.iter().map(|r| r.k).max().unwrap_or(1) as f64;
     let top = rows.iter().map(|r| r.scores.avg_iou).fold(0.05, f64::max) * 1.2;
     let mut chart = ChartBuilder::on(&root)
-        .caption(format!("Split point sweep (bottleneck r = {ratio})"), ("sans-serif", 18))
+        .caption(
+            format!("Split point sweep (bottleneck r = {ratio})"),
+            ("sans-serif", 18),
+        )
         .margin(12)
         .x_label_area_size(40)
         .y_label_area_size(50)
         .right_y_label_area_size(50)
         .build_cartesian_2d(0.5..kmax + 0.5, 0.0..top)
         .map_err(plot_err)?
-        .set_secondary_coord(0.5..kmax + 0.5, 0.0..rows.iter().map(|r| r.edge_fraction * 1.1).fold(1.05, f64::max));
-    chart.configure_mesh().x_desc("encoder blocks on the drone (k)").y_desc("Average IoU").x_labels(rows.len()).draw().map_err(plot_err)?;
-    chart.configure_secondary_axes().y_desc("edge compute / full encoder").draw().map_err(plot_err)?;
+        .set_secondary_coord(
+            0.5..kmax + 0.5,
+            0.0..rows
+                .iter()
+                .map(|r| r.edge_fraction * 1.1)
+                .fold(1.05, f64::max),
+        );
+    chart
+        .configure_mesh()
+        .x_desc("encoder blocks on the drone (k)")
+        .y_desc("Average IoU")
+        .x_labels(rows.len())
+        .draw()
+        .map_err(plot_err)?;
+    chart
+        .configure_secondary_axes()
+        .y_desc("edge compute / full encoder")
+        .draw()
+        .map_err(plot_err)?;
     let blue = RGBColor(10, 88, 202);
     let orange = RGBColor(239, 108, 0);
     chart
-        .draw_series(LineSeries::new(rows.iter().map(|r| (r.k as f64, r.scores.avg_iou)), blue.stroke_width(2)))
+        .draw_series(LineSeries::new(
+            rows.iter().map(|r| (r.k as f64, r.scores.avg_iou)),
+            blue.stroke_width(2),
+        ))
         .map_err(plot_err)?
         .label("Average IoU")
         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], blue.stroke_width(2)));
-    chart.draw_series(rows.iter().map(|r| Circle::new((r.k as f64, r.scores.avg_iou), 4, blue.filled()))).map_err(plot_err)?;
     chart
-        .draw_secondary_series(LineSeries::new(rows.iter().map(|r| (r.k as f64, r.edge_fraction)), orange.stroke_width(2)))
+        .draw_series(
+            rows.iter()
+                .map(|r| Circle::new((r.k as f64, r.scores.avg_iou), 4, blue.filled())),
+        )
+        .map_err(plot_err)?;
+    chart
+        .draw_secondary_series(LineSeries::new(
+            rows.iter().map(|r| (r.k as f64, r.edge_fraction)),
+            orange.stroke_width(2),
+        ))
         .map_err(plot_err)?
         .label("edge compute fraction")
         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], orange.stroke_width(2)));
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw().map_err(plot_err)?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()
+        .map_err(plot_err)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }

@@ -12,7 +12,10 @@ const WORKERS: [&str; 2] = ["worker-1", "worker-2"];
 
 /// Runs the soak for `minutes` and prints its totals (one JSON object with `json`).
 pub fn run(minutes: f64, max_insight_pps: f64, json: bool) -> anyhow::Result<()> {
-    anyhow::ensure!(minutes.is_finite() && minutes >= 1.0, "--minutes must be at least 1 (a worker is killed once a minute)");
+    anyhow::ensure!(
+        minutes.is_finite() && minutes >= 1.0,
+        "--minutes must be at least 1 (a worker is killed once a minute)"
+    );
     let bin = std::env::current_exe().context("finding the avery binary")?;
     let mut lab = Lab::new(&bin)?;
     let data = lab.dir().join("dashboard-data");
@@ -27,8 +30,14 @@ pub fn run(minutes: f64, max_insight_pps: f64, json: bool) -> anyhow::Result<()>
         lab.agent(uav, group, &["--max-insight-pps", &rate])?;
     }
     let deadline = Instant::now() + Duration::from_secs(120);
-    while lab::get(&dash, "/api/fleet").map(|f| f["uavs"].as_array().map_or(0, Vec::len) < UAVS.len()).unwrap_or(true) {
-        anyhow::ensure!(Instant::now() < deadline, "the drones did not come online in 120 s");
+    while lab::get(&dash, "/api/fleet")
+        .map(|f| f["uavs"].as_array().map_or(0, Vec::len) < UAVS.len())
+        .unwrap_or(true)
+    {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "the drones did not come online in 120 s"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     let seconds = minutes * 60.0;
@@ -37,7 +46,11 @@ pub fn run(minutes: f64, max_insight_pps: f64, json: bool) -> anyhow::Result<()>
         &serde_json::json!({"target": "fleet", "prompt": "Highlight the people on the red roof", "level": "insight", "min_rate_pps": 0.5, "duration_s": seconds}),
     )?;
     let from = lab.now();
-    let names: Vec<&str> = ["router", "dashboard"].into_iter().chain(WORKERS).chain(UAVS.map(|(u, _)| u)).collect();
+    let names: Vec<&str> = ["router", "dashboard"]
+        .into_iter()
+        .chain(WORKERS)
+        .chain(UAVS.map(|(u, _)| u))
+        .collect();
     // Memory after the first ten seconds (allocators and caches warm), and at the end.
     std::thread::sleep(Duration::from_secs(10));
     let start_rss: Vec<Option<f64>> = names.iter().map(|n| lab.rss_mb(n)).collect();
@@ -70,11 +83,17 @@ pub fn run(minutes: f64, max_insight_pps: f64, json: bool) -> anyhow::Result<()>
     lab.wait_log(Duration::from_secs(30), |l| l.totals(from, to).lost == 0);
     let totals = lab.with_log(|l| l.totals(from, to));
     for (uav, id, at, sends) in lab.with_log(|l| l.unanswered(from, to)) {
-        eprintln!("soak: never answered: {uav} packet {id}, first seen at {:.1} s, put {sends} times", at - from);
+        eprintln!(
+            "soak: never answered: {uav} packet {id}, first seen at {:.1} s, put {sends} times",
+            at - from
+        );
     }
     let busy = lab.with_log(|l| l.busy);
-    let processes: Vec<serde_json::Value> =
-        names.iter().zip(start_rss.iter().zip(&end_rss)).map(|(n, (s, e))| serde_json::json!({"name": n, "rss_mb_start": s, "rss_mb_end": e})).collect();
+    let processes: Vec<serde_json::Value> = names
+        .iter()
+        .zip(start_rss.iter().zip(&end_rss))
+        .map(|(n, (s, e))| serde_json::json!({"name": n, "rss_mb_start": s, "rss_mb_end": e}))
+        .collect();
     let report = serde_json::json!({
         "minutes": minutes,
         "uavs": UAVS.len(),

@@ -129,8 +129,12 @@ pub struct TrainArgs {
 }
 
 fn tier_steps(s: &str) -> Result<(String, u64), String> {
-    let (name, steps) = s.split_once('=').ok_or_else(|| format!("{s:?} is not TIER=STEPS"))?;
-    let steps = steps.parse().map_err(|_| format!("{steps:?} is not a number of steps"))?;
+    let (name, steps) = s
+        .split_once('=')
+        .ok_or_else(|| format!("{s:?} is not TIER=STEPS"))?;
+    let steps = steps
+        .parse()
+        .map_err(|_| format!("{steps:?} is not a number of steps"))?;
     Ok((name.to_string(), steps))
 }
 
@@ -141,11 +145,15 @@ struct Bars {
 
 impl Progress for Bars {
     fn phase(&self, name: &str, done: u64, total: u64) {
-        let bar = ProgressBar::new(total).with_position(done).with_message(name.to_string());
+        let bar = ProgressBar::new(total)
+            .with_position(done)
+            .with_message(name.to_string());
         bar.set_style(
-            ProgressStyle::with_template("{msg:>24} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {prefix}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar())
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{msg:>24} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {prefix}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
         );
         tracing::info!(phase = name, done, total, "phase");
         self.smoothed.set(f32::NAN);
@@ -153,7 +161,11 @@ impl Progress for Bars {
     }
     fn step(&self, loss: f32) {
         let s = self.smoothed.get();
-        let s = if s.is_nan() { loss } else { 0.95 * s + 0.05 * loss };
+        let s = if s.is_nan() {
+            loss
+        } else {
+            0.95 * s + 0.05 * loss
+        };
         self.smoothed.set(s);
         if let Some(bar) = self.bar.borrow().as_ref() {
             bar.set_prefix(format!("loss {s:.4}"));
@@ -172,21 +184,36 @@ impl Progress for Bars {
 
 /// Runs `avery train`.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let model = ModelConfig::by_name(&args.config).with_context(|| format!("unknown --config {:?}", args.config))?;
+    let model = ModelConfig::by_name(&args.config)
+        .with_context(|| format!("unknown --config {:?}", args.config))?;
     if args.batch == 0 || args.per_scene == 0 || args.shards == 0 {
         anyhow::bail!("--batch, --per-scene and --shards must be at least 1");
     }
     if !(0.0..1.0).contains(&args.ema) {
         anyhow::bail!("--ema must be in [0, 1), not {}", args.ema);
     }
-    if args.answer_steps > 0 && !(args.answer_lr > 0.0 && args.answer_seg_weight >= 0.0 && args.answer_seg_weight.is_finite()) {
-        anyhow::bail!("--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})", args.answer_lr, args.answer_seg_weight);
+    if args.answer_steps > 0
+        && !(args.answer_lr > 0.0
+            && args.answer_seg_weight >= 0.0
+            && args.answer_seg_weight.is_finite())
+    {
+        anyhow::bail!(
+            "--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})",
+            args.answer_lr,
+            args.answer_seg_weight
+        );
     }
     if args.mask_steps > 0 && !(args.mask_lr > 0.0 && args.mask_lr.is_finite()) {
-        anyhow::bail!("--mask-lr must be a finite number above 0 (got {})", args.mask_lr);
+        anyhow::bail!(
+            "--mask-lr must be a finite number above 0 (got {})",
+            args.mask_lr
+        );
     }
     if args.mask_paths_steps > 0 && !(args.mask_paths_lr > 0.0 && args.mask_paths_lr.is_finite()) {
-        anyhow::bail!("--mask-paths-lr must be a finite number above 0 (got {})", args.mask_paths_lr);
+        anyhow::bail!(
+            "--mask-paths-lr must be a finite number above 0 (got {})",
+            args.mask_paths_lr
+        );
     }
     if args.from.is_some() && args.mask_paths_steps == 0 && args.answer_steps == 0 {
         anyhow::bail!("--from trains the answers phase and the every-path mask phase only: give --answer-steps or --mask-paths-steps (e.g. 2000)");
@@ -195,14 +222,24 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);
     }
     if !(args.answer_cell_weight >= 0.0 && args.answer_cell_weight.is_finite()) {
-        anyhow::bail!("--answer-cell-weight must be a finite number at least 0 (got {})", args.answer_cell_weight);
+        anyhow::bail!(
+            "--answer-cell-weight must be a finite number at least 0 (got {})",
+            args.answer_cell_weight
+        );
     }
     if !args.batch.is_multiple_of(args.shards) {
-        anyhow::bail!("--batch ({}) must be a multiple of --shards ({})", args.batch, args.shards);
+        anyhow::bail!(
+            "--batch ({}) must be a multiple of --shards ({})",
+            args.batch,
+            args.shards
+        );
     }
     if let Some(later) = args.later_batch {
         if later == 0 || !later.is_multiple_of(args.shards) {
-            anyhow::bail!("--later-batch ({later}) must be at least 1 and a multiple of --shards ({})", args.shards);
+            anyhow::bail!(
+                "--later-batch ({later}) must be at least 1 and a multiple of --shards ({})",
+                args.shards
+            );
         }
     }
     if args.mask_paths_requests == Some(0) {
@@ -211,7 +248,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.answer_requests == Some(0) || args.answer_questions == Some(0) {
         anyhow::bail!("--answer-requests and --answer-questions must be at least 1");
     }
-    if (args.answer_requests.is_some() || args.answer_questions.is_some()) && args.answer_steps == 0 {
+    if (args.answer_requests.is_some() || args.answer_questions.is_some()) && args.answer_steps == 0
+    {
         anyhow::bail!("--answer-requests and --answer-questions apply to the answers phase: give --answer-steps too");
     }
     if args.mask_paths_requests.is_some() && args.mask_paths_steps == 0 {
@@ -233,21 +271,54 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         tier_distill_steps: args.tier_distill_steps,
         tier_finetune_steps: args.tier_finetune_steps,
         ema: args.ema,
-        mask_loss: if args.fused_mask_loss { avery_model::losses::MaskLossKernel::Fused } else { avery_model::losses::MaskLossKernel::Composed },
+        mask_loss: if args.fused_mask_loss {
+            avery_model::losses::MaskLossKernel::Fused
+        } else {
+            avery_model::losses::MaskLossKernel::Composed
+        },
         // Without the phase its settings stay out of the run's state, as in runs saved before it.
         answer_steps: args.answer_steps,
-        answer_lr: if args.answer_steps > 0 { args.answer_lr } else { 0.0 },
-        answer_seg_weight: if args.answer_steps > 0 { args.answer_seg_weight } else { 0.0 },
-        answer_cell_weight: if args.answer_steps > 0 { args.answer_cell_weight } else { 1.0 },
+        answer_lr: if args.answer_steps > 0 {
+            args.answer_lr
+        } else {
+            0.0
+        },
+        answer_seg_weight: if args.answer_steps > 0 {
+            args.answer_seg_weight
+        } else {
+            0.0
+        },
+        answer_cell_weight: if args.answer_steps > 0 {
+            args.answer_cell_weight
+        } else {
+            1.0
+        },
         mask_steps: args.mask_steps,
-        mask_lr: if args.mask_steps > 0 { args.mask_lr } else { 0.0 },
+        mask_lr: if args.mask_steps > 0 {
+            args.mask_lr
+        } else {
+            0.0
+        },
         mask_paths_steps: args.mask_paths_steps,
-        mask_paths_lr: if args.mask_paths_steps > 0 { args.mask_paths_lr } else { 0.0 },
+        mask_paths_lr: if args.mask_paths_steps > 0 {
+            args.mask_paths_lr
+        } else {
+            0.0
+        },
         mask_paths_weights: args.mask_paths_weights,
         // Equal to --per-scene it is the recipe without the flag, saved as runs before it were.
-        mask_paths_requests: args.mask_paths_requests.filter(|&n| n != args.per_scene).unwrap_or(0),
-        answer_requests: args.answer_requests.filter(|&n| n != args.per_scene).unwrap_or(0),
-        answer_questions: args.answer_questions.filter(|&n| n != args.per_scene).unwrap_or(0),
+        mask_paths_requests: args
+            .mask_paths_requests
+            .filter(|&n| n != args.per_scene)
+            .unwrap_or(0),
+        answer_requests: args
+            .answer_requests
+            .filter(|&n| n != args.per_scene)
+            .unwrap_or(0),
+        answer_questions: args
+            .answer_questions
+            .filter(|&n| n != args.per_scene)
+            .unwrap_or(0),
         ..TrainConfig::default()
     };
     if let Some(base) = args.from {
@@ -255,16 +326,35 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             anyhow::bail!("--from {}: no such file", base.display());
         }
         // The earlier phases are the base model's: none of their settings is this run's.
-        cfg = TrainConfig { stage0_steps: 0, distill_steps: 0, finetune_steps: 0, lr: 0.0, lr_bottleneck: 0.0, from: Some(base), ..cfg };
+        cfg = TrainConfig {
+            stage0_steps: 0,
+            distill_steps: 0,
+            finetune_steps: 0,
+            lr: 0.0,
+            lr_bottleneck: 0.0,
+            from: Some(base),
+            ..cfg
+        };
     }
     cfg.check(&model)?;
-    for (name, _) in cfg.tier_distill_steps.iter().chain(&cfg.tier_finetune_steps) {
+    for (name, _) in cfg
+        .tier_distill_steps
+        .iter()
+        .chain(&cfg.tier_finetune_steps)
+    {
         if !model.tiers.iter().any(|t| &t.name == name) {
             let known: Vec<&str> = model.tiers.iter().map(|t| t.name.as_str()).collect();
-            anyhow::bail!("no tier {name:?} in {} (tiers: {})", model.name, known.join(", "));
+            anyhow::bail!(
+                "no tier {name:?} in {} (tiers: {})",
+                model.name,
+                known.join(", ")
+            );
         }
     }
-    let bars = Bars { bar: Default::default(), smoothed: std::cell::Cell::new(f32::NAN) };
+    let bars = Bars {
+        bar: Default::default(),
+        smoothed: std::cell::Cell::new(f32::NAN),
+    };
     let report = avery_train::train(&model, &cfg, &args.out, &bars)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
@@ -276,7 +366,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             e.scenes, e.uncompressed.avg_iou, e.uncompressed.giou, e.uncompressed.ciou, e.answer_accuracy, e.answer_questions, e.intent_accuracy
         );
         for t in &e.tiers {
-            println!("  {:<16} r={:.2} Average IoU {:.4}, {:.0} B per latent", t.name, t.ratio, t.scores.avg_iou, t.latent_bytes_mean);
+            println!(
+                "  {:<16} r={:.2} Average IoU {:.4}, {:.0} B per latent",
+                t.name, t.ratio, t.scores.avg_iou, t.latent_bytes_mean
+            );
         }
         println!("{:.0} s", report.seconds);
     }

@@ -83,12 +83,20 @@ pub enum UsersCommand {
 /// Runs `avery pki`.
 pub fn pki(command: PkiCommand) -> anyhow::Result<()> {
     match command {
-        PkiCommand::Init { dir, fleet, ca_only } => {
+        PkiCommand::Init {
+            dir,
+            fleet,
+            ca_only,
+        } => {
             let requests: Vec<Request> = if ca_only {
                 Vec::new()
             } else {
                 let fleet = Fleet::load(&fleet)?;
-                fleet.identities().into_iter().map(|(role, id)| Request::new(role, &id)).collect()
+                fleet
+                    .identities()
+                    .into_iter()
+                    .map(|(role, id)| Request::new(role, &id))
+                    .collect()
             };
             Pki::init(&dir, &requests)?;
             println!("pki: {} (CA ca.pem; keys mode 0600)", dir.display());
@@ -97,12 +105,21 @@ pub fn pki(command: PkiCommand) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        PkiCommand::Issue { dir, role, id, sans } => {
+        PkiCommand::Issue {
+            dir,
+            role,
+            id,
+            sans,
+        } => {
             let role: Role = role.parse()?;
             let mut request = Request::new(role, &id);
             request.sans.extend(sans);
             let files = Pki::open(&dir)?.issue(&request)?;
-            println!("{role} {id}: {} {}", files.cert.display(), files.key.display());
+            println!(
+                "{role} {id}: {} {}",
+                files.cert.display(),
+                files.key.display()
+            );
             Ok(())
         }
     }
@@ -110,7 +127,11 @@ pub fn pki(command: PkiCommand) -> anyhow::Result<()> {
 
 /// Runs `avery router-config`.
 pub fn router_config(command: RouterConfigCommand) -> anyhow::Result<()> {
-    let RouterConfigCommand::Generate { fleet: path, out, check } = command;
+    let RouterConfigCommand::Generate {
+        fleet: path,
+        out,
+        check,
+    } = command;
     let fleet = Fleet::load(&path)?;
     let out = out.unwrap_or_else(|| path.parent().map(PathBuf::from).unwrap_or_default());
     let mut stale = Vec::new();
@@ -127,16 +148,31 @@ pub fn router_config(command: RouterConfigCommand) -> anyhow::Result<()> {
         }
     }
     if !stale.is_empty() {
-        bail!("these differ from {}: {} (run `avery router-config generate`)", path.display(), stale.join(", "));
+        bail!(
+            "these differ from {}: {} (run `avery router-config generate`)",
+            path.display(),
+            stale.join(", ")
+        );
     }
     Ok(())
 }
 
 /// Runs `avery users`.
 pub fn users(command: UsersCommand) -> anyhow::Result<()> {
-    let UsersCommand::Add { file, user, role, password_stdin } = command;
-    let role: UserRole = role.parse().map_err(|e| anyhow::anyhow!("--role {role:?}: {e}"))?;
-    let mut users = if file.exists() { Users::load(&file)? } else { Users::default() };
+    let UsersCommand::Add {
+        file,
+        user,
+        role,
+        password_stdin,
+    } = command;
+    let role: UserRole = role
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--role {role:?}: {e}"))?;
+    let mut users = if file.exists() {
+        Users::load(&file)?
+    } else {
+        Users::default()
+    };
     let password = if password_stdin {
         let mut line = String::new();
         std::io::stdin().lock().read_line(&mut line)?;

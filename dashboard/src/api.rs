@@ -33,19 +33,32 @@ pub struct ApiError {
 impl ApiError {
     /// A status and what to fix.
     pub fn new(status: StatusCode, message: impl Into<String>) -> Self {
-        Self { status, message: message.into(), retry_after_s: None }
+        Self {
+            status,
+            message: message.into(),
+            retry_after_s: None,
+        }
     }
 
     /// 429, with `Retry-After`.
     pub fn limited(retry_after_s: u64, message: impl Into<String>) -> Self {
-        Self { status: StatusCode::TOO_MANY_REQUESTS, message: message.into(), retry_after_s: Some(retry_after_s) }
+        Self {
+            status: StatusCode::TOO_MANY_REQUESTS,
+            message: message.into(),
+            retry_after_s: Some(retry_after_s),
+        }
     }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         match self.retry_after_s {
-            Some(s) => (self.status, [(header::RETRY_AFTER, s.to_string())], Json(json!({"error": self.message, "retry_after_s": s}))).into_response(),
+            Some(s) => (
+                self.status,
+                [(header::RETRY_AFTER, s.to_string())],
+                Json(json!({"error": self.message, "retry_after_s": s})),
+            )
+                .into_response(),
             None => (self.status, Json(json!({"error": self.message}))).into_response(),
         }
     }
@@ -74,7 +87,11 @@ impl FromRef<App> for Arc<Dashboard> {
 pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
     // The intent model trains when first used (well under a second): now, off the request path.
     std::thread::spawn(avery_intent::shipped_model);
-    let app = App { dash, security, guard: Arc::new(Guard::new()) };
+    let app = App {
+        dash,
+        security,
+        guard: Arc::new(Guard::new()),
+    };
     Router::new()
         .route("/", get(|| async { Html(crate::page::INDEX_HTML) }))
         .route("/api/login", post(auth::login))
@@ -90,9 +107,25 @@ pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
         .route("/api/answers/{id}/overlay.png", get(overlay_png))
         .route("/api/answers/{id}/preview.jpg", get(preview_jpg))
         .route("/api/events", get(events))
-        .route("/api/openapi.json", get(|| async { ([(header::CONTENT_TYPE, "application/json")], crate::page::OPENAPI_JSON) }))
-        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/fleet, /api/answers, /api/intents, /api/events") })
-        .layer(axum::middleware::from_fn_with_state(app.clone(), auth::guard))
+        .route(
+            "/api/openapi.json",
+            get(|| async {
+                (
+                    [(header::CONTENT_TYPE, "application/json")],
+                    crate::page::OPENAPI_JSON,
+                )
+            }),
+        )
+        .fallback(|| async {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "no such route; see /api/fleet, /api/answers, /api/intents, /api/events",
+            )
+        })
+        .layer(axum::middleware::from_fn_with_state(
+            app.clone(),
+            auth::guard,
+        ))
         .with_state(app)
 }
 
@@ -168,7 +201,13 @@ impl App {
     }
 }
 
-fn audit_entry(op: &Operator, target: &str, prompt: &str, lvl: Option<Level>, outcome: &'static str) -> AuditEntry {
+fn audit_entry(
+    op: &Operator,
+    target: &str,
+    prompt: &str,
+    lvl: Option<Level>,
+    outcome: &'static str,
+) -> AuditEntry {
     AuditEntry {
         at_ms: avery_mesh::now_ms(),
         user: op.user.clone(),
@@ -190,7 +229,15 @@ async fn post_intent(
     body: Result<Json<IntentRequest>, JsonRejection>,
 ) -> Result<Json<Value>, ApiError> {
     if op.role != Role::Operator {
-        let (target, prompt) = body.as_ref().map(|Json(r)| (r.target.trim(), clip(r.prompt.trim(), avery_protocol::MAX_TEXT_BYTES))).unwrap_or_default();
+        let (target, prompt) = body
+            .as_ref()
+            .map(|Json(r)| {
+                (
+                    r.target.trim(),
+                    clip(r.prompt.trim(), avery_protocol::MAX_TEXT_BYTES),
+                )
+            })
+            .unwrap_or_default();
         let lvl = (!prompt.is_empty()).then(|| avery_intent::classify(&prompt).level);
         app.audit(audit_entry(&op, target, &prompt, lvl, "forbidden"));
         return Err(ApiError::new(
@@ -210,22 +257,32 @@ async fn post_intent(
     if prompt.len() > avery_protocol::MAX_TEXT_BYTES {
         return Err(ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
-            format!("prompt is {} bytes; keep it under {}", prompt.len(), avery_protocol::MAX_TEXT_BYTES),
+            format!(
+                "prompt is {} bytes; keep it under {}",
+                prompt.len(),
+                avery_protocol::MAX_TEXT_BYTES
+            ),
         ));
     }
     if let Some(r) = req.min_rate_pps {
         if !(r.is_finite() && (0.0..=1000.0).contains(&r)) {
-            return Err(bad(format!("min_rate_pps {r} must be between 0 and 1000 packets per second")));
+            return Err(bad(format!(
+                "min_rate_pps {r} must be between 0 and 1000 packets per second"
+            )));
         }
     }
     if let Some(q) = req.min_fidelity {
         if !(0.0..=1.0).contains(&q) {
-            return Err(bad(format!("min_fidelity {q} must be in [0, 1] (an Average IoU)")));
+            return Err(bad(format!(
+                "min_fidelity {q} must be in [0, 1] (an Average IoU)"
+            )));
         }
     }
     if let Some(s) = req.duration_s {
         if !(s.is_finite() && s > 0.0) {
-            return Err(bad(format!("duration_s {s} must be a number of seconds > 0")));
+            return Err(bad(format!(
+                "duration_s {s} must be a number of seconds > 0"
+            )));
         }
     }
     {
@@ -237,10 +294,18 @@ async fn post_intent(
         };
         if !known {
             let uavs: Vec<&str> = s.uavs.keys().map(String::as_str).collect();
-            let mut groups: Vec<&str> = s.uavs.values().map(|u| u.group.as_str()).filter(|g| !g.is_empty()).collect();
+            let mut groups: Vec<&str> = s
+                .uavs
+                .values()
+                .map(|u| u.group.as_str())
+                .filter(|g| !g.is_empty())
+                .collect();
             groups.sort();
             groups.dedup();
-            return Err(ApiError::new(StatusCode::NOT_FOUND, format!("unknown target {target}: drones {uavs:?}, groups {groups:?}")));
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("unknown target {target}: drones {uavs:?}, groups {groups:?}"),
+            ));
         }
     }
     let classified = avery_intent::classify(&prompt);
@@ -251,9 +316,18 @@ async fn post_intent(
         None => detected,
     };
     // Only a valid intent takes from the bucket: a typo costs the operator nothing.
-    if let Err(wait) = app.guard.take_intent(&op.user, &app.security, std::time::Instant::now()) {
+    if let Err(wait) = app
+        .guard
+        .take_intent(&op.user, &app.security, std::time::Instant::now())
+    {
         let secs = wait.as_secs_f64().ceil().max(1.0) as u64;
-        app.audit(audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "rate_limited"));
+        app.audit(audit_entry(
+            &op,
+            &target.to_string(),
+            &prompt,
+            Some(level_used),
+            "rate_limited",
+        ));
         return Err(ApiError::limited(
             secs,
             format!(
@@ -263,7 +337,11 @@ async fn post_intent(
         ));
     }
     let issued_at_ms = avery_mesh::now_ms();
-    let id = format!("i{:x}-{}", issued_at_ms, NEXT_INTENT.fetch_add(1, Ordering::Relaxed));
+    let id = format!(
+        "i{:x}-{}",
+        issued_at_ms,
+        NEXT_INTENT.fetch_add(1, Ordering::Relaxed)
+    );
     let intent = Intent {
         id: id.clone(),
         target: target.clone(),
@@ -273,7 +351,11 @@ async fn post_intent(
             GoalArg::Accuracy => Goal::PrioritizeAccuracy,
             GoalArg::Throughput => Goal::PrioritizeThroughput,
         },
-        min_rate_pps: req.min_rate_pps.unwrap_or(if level_used == Level::Insight { 0.5 } else { 0.0 }),
+        min_rate_pps: req.min_rate_pps.unwrap_or(if level_used == Level::Insight {
+            0.5
+        } else {
+            0.0
+        }),
         min_fidelity: req.min_fidelity,
         issued_at_ms,
         duration_s: req.duration_s,
@@ -281,14 +363,28 @@ async fn post_intent(
         operator: op.user.clone(),
     };
     let key = target.key();
-    let mut entry = audit_entry(&op, &target.to_string(), &prompt, Some(level_used), "accepted");
+    let mut entry = audit_entry(
+        &op,
+        &target.to_string(),
+        &prompt,
+        Some(level_used),
+        "accepted",
+    );
     entry.intent_id = Some(id.clone());
     entry.key = Some(key.clone());
-    let bytes = avery_protocol::encode(&Message::Intent(intent.clone())).map_err(|e| bad(e.to_string()))?;
+    let bytes =
+        avery_protocol::encode(&Message::Intent(intent.clone())).map_err(|e| bad(e.to_string()))?;
     // An Insight intent stands for drones that join later (the queryable serves it): from
     // before it is published, so a drone that joins meanwhile gets it one way or the other.
-    let before = (level_used == Level::Insight).then(|| d.state.lock().expect("state lock").standing_insight.insert(key.clone(), intent.clone()));
-    if let Err(e) = avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent).await {
+    let before = (level_used == Level::Insight).then(|| {
+        d.state
+            .lock()
+            .expect("state lock")
+            .standing_insight
+            .insert(key.clone(), intent.clone())
+    });
+    if let Err(e) = avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent).await
+    {
         if let Some(before) = before {
             let mut s = d.state.lock().expect("state lock");
             match before {
@@ -299,7 +395,10 @@ async fn post_intent(
         entry.outcome = "failed";
         entry.detail = Some(e.to_string());
         app.audit(entry);
-        return Err(ApiError::new(StatusCode::SERVICE_UNAVAILABLE, format!("the mesh refused the intent: {e}")));
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("the mesh refused the intent: {e}"),
+        ));
     }
     let (ev, replaces, committed) = {
         let mut s = d.state.lock().expect("state lock");
@@ -308,7 +407,10 @@ async fn post_intent(
         let ev = s.sent(SentIntent::of(&intent, replaces.clone()));
         entry.replaces = replaces.clone();
         // The intent and its audit entry, then a commit point: the 200 waits for the disk.
-        let queued = d.store.put_intent(&intent, replaces.clone()).and_then(|()| d.store.put_audit(&entry));
+        let queued = d
+            .store
+            .put_intent(&intent, replaces.clone())
+            .and_then(|()| d.store.put_audit(&entry));
         let committed = d.store.committed();
         s.record_audit(entry.clone());
         (ev, replaces, queued.map(|()| committed))
@@ -336,11 +438,20 @@ struct AuditQuery {
 }
 
 /// The audit log, newest first.
-async fn audit(State(d): State<Arc<Dashboard>>, q: Result<Query<AuditQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
+async fn audit(
+    State(d): State<Arc<Dashboard>>,
+    q: Result<Query<AuditQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<Value>, ApiError> {
     let Query(q) = q.map_err(|r| bad(format!("{}: use ?user=NAME&limit=N", r.body_text())))?;
     let limit = q.limit.unwrap_or(200).min(crate::state::MAX_AUDIT);
     let s = d.state.lock().expect("state lock");
-    let list: Vec<&AuditEntry> = s.audit.iter().rev().filter(|e| q.user.as_ref().is_none_or(|u| &e.user == u)).take(limit).collect();
+    let list: Vec<&AuditEntry> = s
+        .audit
+        .iter()
+        .rev()
+        .filter(|e| q.user.as_ref().is_none_or(|u| &e.user == u))
+        .take(limit)
+        .collect();
     Ok(Json(json!({"audit": list, "total": s.audit.len()})))
 }
 
@@ -350,13 +461,23 @@ struct ClassifyQuery {
 }
 
 /// The level the composer shows before sending (nothing is published).
-async fn classify(q: Result<Query<ClassifyQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
+async fn classify(
+    q: Result<Query<ClassifyQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<Value>, ApiError> {
     let Query(q) = q.map_err(|r| bad(format!("{}: use ?prompt=TEXT", r.body_text())))?;
     if q.prompt.len() > avery_protocol::MAX_TEXT_BYTES {
-        return Err(ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES)));
+        return Err(ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("prompt is over {} bytes", avery_protocol::MAX_TEXT_BYTES),
+        ));
     }
     let c = avery_intent::classify(&q.prompt);
-    let why: Vec<Value> = c.reasons.iter().take(4).map(|r| json!({"why": r.describe(), "pull": r.pull})).collect();
+    let why: Vec<Value> = c
+        .reasons
+        .iter()
+        .take(4)
+        .map(|r| json!({"why": r.describe(), "pull": r.pull}))
+        .collect();
     Ok(Json(json!({
         "level": level(c.level),
         "confidence": c.confidence,
@@ -387,12 +508,25 @@ async fn fleet(State(d): State<Arc<Dashboard>>) -> Json<Value> {
     }))
 }
 
-async fn uav(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Json<Value>, ApiError> {
+async fn uav(
+    State(d): State<Arc<Dashboard>>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, ApiError> {
     let s = d.state.lock().expect("state lock");
-    let u = s.uavs.get(&id).ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no drone {id:?} is known")))?;
+    let u = s
+        .uavs
+        .get(&id)
+        .ok_or_else(|| ApiError::new(StatusCode::NOT_FOUND, format!("no drone {id:?} is known")))?;
     let mut v = serde_json::to_value(u).unwrap_or(Value::Null);
     v["history"] = Value::Array(u.history());
-    let answers: Vec<Value> = s.answers.iter().rev().filter(|a| a.answer.uav == id).take(20).map(|a| a.to_json()).collect();
+    let answers: Vec<Value> = s
+        .answers
+        .iter()
+        .rev()
+        .filter(|a| a.answer.uav == id)
+        .take(20)
+        .map(|a| a.to_json())
+        .collect();
     v["answers"] = Value::Array(answers);
     Ok(Json(v))
 }
@@ -406,8 +540,16 @@ struct AnswerQuery {
     limit: Option<usize>,
 }
 
-async fn answers(State(d): State<Arc<Dashboard>>, q: Result<Query<AnswerQuery>, axum::extract::rejection::QueryRejection>) -> Result<Json<Value>, ApiError> {
-    let Query(q) = q.map_err(|r| bad(format!("{}: use ?uav=ID&intent=ID&since=MS&limit=N", r.body_text())))?;
+async fn answers(
+    State(d): State<Arc<Dashboard>>,
+    q: Result<Query<AnswerQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<Value>, ApiError> {
+    let Query(q) = q.map_err(|r| {
+        bad(format!(
+            "{}: use ?uav=ID&intent=ID&since=MS&limit=N",
+            r.body_text()
+        ))
+    })?;
     let limit = q.limit.unwrap_or(100).min(crate::state::MAX_ANSWERS);
     let s = d.state.lock().expect("state lock");
     let list: Vec<Value> = s
@@ -424,8 +566,17 @@ async fn answers(State(d): State<Arc<Dashboard>>, q: Result<Query<AnswerQuery>, 
 }
 
 /// `f` of the answer `id`: from memory, else from the store (an older one).
-fn find_answer<T>(d: &Dashboard, id: &str, f: impl FnOnce(&avery_protocol::Answer) -> Option<T>) -> Result<T, ApiError> {
-    let no_image = || ApiError::new(StatusCode::NOT_FOUND, format!("answer {id:?} has no such image"));
+fn find_answer<T>(
+    d: &Dashboard,
+    id: &str,
+    f: impl FnOnce(&avery_protocol::Answer) -> Option<T>,
+) -> Result<T, ApiError> {
+    let no_image = || {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("answer {id:?} has no such image"),
+        )
+    };
     {
         let s = d.state.lock().expect("state lock");
         if let Some(a) = s.answers.iter().rev().find(|a| a.answer.id == id) {
@@ -434,8 +585,14 @@ fn find_answer<T>(d: &Dashboard, id: &str, f: impl FnOnce(&avery_protocol::Answe
     }
     match d.store.answer(id) {
         Ok(Some(a)) => f(&a.answer).ok_or_else(no_image),
-        Ok(None) => Err(ApiError::new(StatusCode::NOT_FOUND, format!("no answer {id:?}"))),
-        Err(e) => Err(ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())),
+        Ok(None) => Err(ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("no answer {id:?}"),
+        )),
+        Err(e) => Err(ApiError::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            e.to_string(),
+        )),
     }
 }
 
@@ -448,40 +605,76 @@ fn mask_of(a: &avery_protocol::Answer) -> Option<(u32, u32, Vec<u8>)> {
 
 fn png(img: image::DynamicImage) -> Result<Response, ApiError> {
     let mut out = std::io::Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
-    Ok(([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], out.into_inner()).into_response())
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/png"),
+            (header::CACHE_CONTROL, "max-age=3600"),
+        ],
+        out.into_inner(),
+    )
+        .into_response())
 }
 
-async fn mask_png(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn mask_png(
+    State(d): State<Arc<Dashboard>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let (w, h, m) = find_answer(&d, &id, mask_of)?;
     let pixels: Vec<u8> = m.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    let img = image::GrayImage::from_raw(w, h, pixels).ok_or_else(|| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "mask size"))?;
+    let img = image::GrayImage::from_raw(w, h, pixels)
+        .ok_or_else(|| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "mask size"))?;
     png(image::DynamicImage::ImageLuma8(img))
 }
 
-async fn overlay_png(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
-    let ((w, h, m), preview) = find_answer(&d, &id, |a| Some((mask_of(a)?, a.preview_jpeg.clone())))?;
+async fn overlay_png(
+    State(d): State<Arc<Dashboard>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let ((w, h, m), preview) =
+        find_answer(&d, &id, |a| Some((mask_of(a)?, a.preview_jpeg.clone())))?;
     let mut base = match preview.and_then(|p| image::load_from_memory(&p).ok()) {
-        Some(img) => image::imageops::resize(&img.to_rgb8(), w, h, image::imageops::FilterType::Triangle),
+        Some(img) => {
+            image::imageops::resize(&img.to_rgb8(), w, h, image::imageops::FilterType::Triangle)
+        }
         None => image::RgbImage::from_pixel(w, h, image::Rgb([40, 40, 40])),
     };
     for (i, p) in base.pixels_mut().enumerate() {
         if m.get(i).is_some_and(|&v| v != 0) {
-            p.0 = [((p.0[0] as u16 + 255 * 2) / 3) as u8, (p.0[1] as u16 / 3) as u8, (p.0[2] as u16 / 3) as u8];
+            p.0 = [
+                ((p.0[0] as u16 + 255 * 2) / 3) as u8,
+                (p.0[1] as u16 / 3) as u8,
+                (p.0[2] as u16 / 3) as u8,
+            ];
         }
     }
     png(image::DynamicImage::ImageRgb8(base))
 }
 
-async fn preview_jpg(State(d): State<Arc<Dashboard>>, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn preview_jpg(
+    State(d): State<Arc<Dashboard>>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
     let jpeg = find_answer(&d, &id, |a| a.preview_jpeg.clone())?;
-    Ok(([(header::CONTENT_TYPE, "image/jpeg"), (header::CACHE_CONTROL, "max-age=3600")], jpeg).into_response())
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/jpeg"),
+            (header::CACHE_CONTROL, "max-age=3600"),
+        ],
+        jpeg,
+    )
+        .into_response())
 }
 
-async fn events(State(d): State<Arc<Dashboard>>) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
+async fn events(
+    State(d): State<Arc<Dashboard>>,
+) -> Sse<impl Stream<Item = Result<SseEvent, Infallible>>> {
     let stream = BroadcastStream::new(d.subscribe()).filter_map(|r| {
         let e = r.ok()?;
-        Some(Ok(SseEvent::default().event(e.kind).data(e.data.to_string())))
+        Some(Ok(SseEvent::default()
+            .event(e.kind)
+            .data(e.data.to_string())))
     });
     Sse::new(stream).keep_alive(KeepAlive::default())
 }

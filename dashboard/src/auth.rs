@@ -188,7 +188,10 @@ pub struct User {
 impl fmt::Debug for User {
     // The hash stays out of logs.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("User").field("user", &self.user).field("role", &self.role).finish_non_exhaustive()
+        f.debug_struct("User")
+            .field("user", &self.user)
+            .field("role", &self.role)
+            .finish_non_exhaustive()
     }
 }
 
@@ -221,11 +224,16 @@ pub struct Users {
 }
 
 fn check_name(user: &str) -> Result<(), Error> {
-    avery_protocol::keys::check_id("user", user).map_err(|_| Error::UserName { user: user.chars().take(80).collect() })
+    avery_protocol::keys::check_id("user", user).map_err(|_| Error::UserName {
+        user: user.chars().take(80).collect(),
+    })
 }
 
 fn check_hash(user: &str, hash: &str) -> Result<(), Error> {
-    let bad = |reason: String| Error::Hash { user: user.to_string(), reason };
+    let bad = |reason: String| Error::Hash {
+        user: user.to_string(),
+        reason,
+    };
     let parsed = PasswordHash::new(hash).map_err(|e| bad(e.to_string()))?;
     if parsed.algorithm != argon2::Algorithm::Argon2id.ident() {
         return Err(bad(format!("algorithm {}", parsed.algorithm)));
@@ -249,13 +257,20 @@ pub fn hash_password(password: &str) -> Result<String, Error> {
 }
 
 fn hash_with(argon: &Argon2<'_>, password: &str) -> Result<String, Error> {
-    let salt = SaltString::encode_b64(&random_bytes::<16>()?).map_err(|e| Error::Hashing(e.to_string()))?;
-    Ok(argon.hash_password(password.as_bytes(), &salt).map_err(|e| Error::Hashing(e.to_string()))?.to_string())
+    let salt = SaltString::encode_b64(&random_bytes::<16>()?)
+        .map_err(|e| Error::Hashing(e.to_string()))?;
+    Ok(argon
+        .hash_password(password.as_bytes(), &salt)
+        .map_err(|e| Error::Hashing(e.to_string()))?
+        .to_string())
 }
 
 /// A random password of 20 symbols from 32 (100 bits), easy to read and type.
 pub fn generate_password() -> Result<String, Error> {
-    Ok(random_bytes::<PASSWORD_LEN>()?.iter().map(|b| PASSWORD_ALPHABET[(b & 31) as usize] as char).collect())
+    Ok(random_bytes::<PASSWORD_LEN>()?
+        .iter()
+        .map(|b| PASSWORD_ALPHABET[(b & 31) as usize] as char)
+        .collect())
 }
 
 impl Users {
@@ -264,23 +279,45 @@ impl Users {
     pub fn load(path: impl AsRef<Path>) -> Result<Users, Error> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|source| match source.kind() {
-            std::io::ErrorKind::NotFound => Error::Missing { path: path.to_path_buf() },
-            _ => Error::Io { path: path.to_path_buf(), source },
+            std::io::ErrorKind::NotFound => Error::Missing {
+                path: path.to_path_buf(),
+            },
+            _ => Error::Io {
+                path: path.to_path_buf(),
+                source,
+            },
         })?;
-        let file: FileIn = serde_json::from_str(&text).map_err(|source| Error::Json { path: path.to_path_buf(), source })?;
-        let entry = |problem: Error| Error::Entry { path: path.to_path_buf(), problem: Box::new(problem) };
+        let file: FileIn = serde_json::from_str(&text).map_err(|source| Error::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let entry = |problem: Error| Error::Entry {
+            path: path.to_path_buf(),
+            problem: Box::new(problem),
+        };
         let mut users = Users::default();
         for u in file.users {
             check_name(&u.user).map_err(entry)?;
-            let role = u.role.parse().map_err(|_| entry(Error::Role { user: u.user.clone(), role: u.role.clone() }))?;
+            let role = u.role.parse().map_err(|_| {
+                entry(Error::Role {
+                    user: u.user.clone(),
+                    role: u.role.clone(),
+                })
+            })?;
             check_hash(&u.user, &u.password_hash).map_err(entry)?;
             if users.get(&u.user).is_some() {
                 return Err(entry(Error::Duplicate { user: u.user }));
             }
-            users.users.push(User { user: u.user, role, password_hash: u.password_hash });
+            users.users.push(User {
+                user: u.user,
+                role,
+                password_hash: u.password_hash,
+            });
         }
         if users.users.is_empty() {
-            return Err(Error::NoUsers { path: path.to_path_buf() });
+            return Err(Error::NoUsers {
+                path: path.to_path_buf(),
+            });
         }
         Ok(users)
     }
@@ -288,14 +325,23 @@ impl Users {
     /// Writes the file (readable by its owner only), replacing it whole.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<(), Error> {
         let path = path.as_ref();
-        let io = |source| Error::Io { path: path.to_path_buf(), source };
-        let mut text = serde_json::to_string_pretty(&FileOut { users: &self.users }).map_err(|e| io(e.into()))?;
+        let io = |source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut text = serde_json::to_string_pretty(&FileOut { users: &self.users })
+            .map_err(|e| io(e.into()))?;
         text.push('\n');
         // Written beside it and renamed, so a reader never sees half a file.
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "users.json".into());
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "users.json".into());
         let tmp = path.with_file_name(format!(".{name}.tmp"));
         let mut f = private_file(&tmp, false).map_err(io)?;
-        f.write_all(text.as_bytes()).and_then(|_| f.sync_all()).map_err(io)?;
+        f.write_all(text.as_bytes())
+            .and_then(|_| f.sync_all())
+            .map_err(io)?;
         drop(f);
         std::fs::rename(&tmp, path).map_err(io)
     }
@@ -304,13 +350,22 @@ impl Users {
     pub fn add(&mut self, user: &str, role: Role, password: &str) -> Result<(), Error> {
         check_name(user)?;
         if self.get(user).is_some() {
-            return Err(Error::Duplicate { user: user.to_string() });
+            return Err(Error::Duplicate {
+                user: user.to_string(),
+            });
         }
         if password.chars().count() < 8 {
-            return Err(Error::Password { user: user.to_string(), reason: "use at least 8 characters".into() });
+            return Err(Error::Password {
+                user: user.to_string(),
+                reason: "use at least 8 characters".into(),
+            });
         }
         let password_hash = hash_password(password)?;
-        self.users.push(User { user: user.to_string(), role, password_hash });
+        self.users.push(User {
+            user: user.to_string(),
+            role,
+            password_hash,
+        });
         Ok(())
     }
 
@@ -322,7 +377,9 @@ impl Users {
     pub fn generated_operator(user: &str) -> (Users, String) {
         let password = generate_password().expect("the OS random number generator");
         let mut users = Users::default();
-        users.add(user, Role::Operator, &password).unwrap_or_else(|e| panic!("generated operator: {e}"));
+        users
+            .add(user, Role::Operator, &password)
+            .unwrap_or_else(|e| panic!("generated operator: {e}"));
         (users, password)
     }
 
@@ -355,14 +412,26 @@ impl Users {
             Some(u) => u.password_hash.as_str(),
             None => self.decoy(),
         };
-        let ok = PasswordHash::new(hash).is_ok_and(|h| Argon2::default().verify_password(password.as_bytes(), &h).is_ok());
+        let ok = PasswordHash::new(hash).is_ok_and(|h| {
+            Argon2::default()
+                .verify_password(password.as_bytes(), &h)
+                .is_ok()
+        });
         found.filter(|_| ok).map(|u| u.role)
     }
 
     fn decoy(&self) -> &str {
         self.decoy.get_or_init(|| {
-            let params = self.users.first().and_then(|u| PasswordHash::new(&u.password_hash).ok()).and_then(|h| argon2::Params::try_from(&h).ok());
-            let argon = Argon2::new(argon2::Algorithm::Argon2id, argon2::Version::V0x13, params.unwrap_or_default());
+            let params = self
+                .users
+                .first()
+                .and_then(|u| PasswordHash::new(&u.password_hash).ok())
+                .and_then(|h| argon2::Params::try_from(&h).ok());
+            let argon = Argon2::new(
+                argon2::Algorithm::Argon2id,
+                argon2::Version::V0x13,
+                params.unwrap_or_default(),
+            );
             let password = generate_password().unwrap_or_default();
             hash_with(&argon, &password).unwrap_or_default()
         })
@@ -415,7 +484,14 @@ impl Security {
     pub fn new(users: Users, http_addr: SocketAddr) -> Self {
         // The decoy hash now, so that the first unknown user costs no more than later ones.
         users.decoy();
-        Self { users, allowed_hosts: host_forms(http_addr), intents_per_minute: 30, intent_burst: 10, audit_file: None, session_ttl: SESSION_TTL }
+        Self {
+            users,
+            allowed_hosts: host_forms(http_addr),
+            intents_per_minute: 30,
+            intent_burst: 10,
+            audit_file: None,
+            session_ttl: SESSION_TTL,
+        }
     }
 
     /// Also serves `host` (e.g. `"dashboard.example.org"` or `"10.0.0.5:8080"`).
@@ -525,22 +601,35 @@ impl Guard {
 
     fn failure_keys(user: &str, ip: Option<IpAddr>) -> Vec<String> {
         // Names are clipped so that long junk names cannot grow the table's keys.
-        let mut keys = vec![format!("user:{}", user.chars().take(64).collect::<String>())];
+        let mut keys = vec![format!(
+            "user:{}",
+            user.chars().take(64).collect::<String>()
+        )];
         keys.extend(ip.map(|ip| format!("ip:{ip}")));
         keys
     }
 
     /// How long until the next attempt may be made, if `user` or `ip` failed too often.
-    pub(crate) fn login_blocked(&self, user: &str, ip: Option<IpAddr>, now: Instant) -> Option<Duration> {
+    pub(crate) fn login_blocked(
+        &self,
+        user: &str,
+        ip: Option<IpAddr>,
+        now: Instant,
+    ) -> Option<Duration> {
         let mut f = self.failures.lock().expect("failures lock");
         Self::failure_keys(user, ip)
             .iter()
             .filter_map(|k| {
                 let q = f.get_mut(k)?;
-                while q.front().is_some_and(|t| now.duration_since(*t) >= LOGIN_WINDOW) {
+                while q
+                    .front()
+                    .is_some_and(|t| now.duration_since(*t) >= LOGIN_WINDOW)
+                {
                     q.pop_front();
                 }
-                (q.len() >= LOGIN_FAILURES).then(|| LOGIN_WINDOW.saturating_sub(now.duration_since(q[q.len() - LOGIN_FAILURES])))
+                (q.len() >= LOGIN_FAILURES).then(|| {
+                    LOGIN_WINDOW.saturating_sub(now.duration_since(q[q.len() - LOGIN_FAILURES]))
+                })
             })
             .max()
     }
@@ -548,7 +637,10 @@ impl Guard {
     pub(crate) fn login_failed(&self, user: &str, ip: Option<IpAddr>, now: Instant) {
         let mut f = self.failures.lock().expect("failures lock");
         if f.len() >= MAX_TRACKED {
-            f.retain(|_, q| q.back().is_some_and(|t| now.duration_since(*t) < LOGIN_WINDOW));
+            f.retain(|_, q| {
+                q.back()
+                    .is_some_and(|t| now.duration_since(*t) < LOGIN_WINDOW)
+            });
         }
         for k in Self::failure_keys(user, ip) {
             let q = f.entry(k).or_default();
@@ -560,21 +652,42 @@ impl Guard {
     }
 
     pub(crate) fn login_succeeded(&self, user: &str) {
-        self.failures.lock().expect("failures lock").remove(&Self::failure_keys(user, None)[0]);
+        self.failures
+            .lock()
+            .expect("failures lock")
+            .remove(&Self::failure_keys(user, None)[0]);
     }
 
-    pub(crate) fn open_session(&self, user: &str, role: Role, ttl: Duration) -> Result<String, Error> {
-        let token: String = random_bytes::<32>()?.iter().map(|b| format!("{b:02x}")).collect();
+    pub(crate) fn open_session(
+        &self,
+        user: &str,
+        role: Role,
+        ttl: Duration,
+    ) -> Result<String, Error> {
+        let token: String = random_bytes::<32>()?
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
         let now = Instant::now();
         let mut s = self.sessions.lock().expect("sessions lock");
         if s.len() >= MAX_SESSIONS {
             s.retain(|_, v| v.expires > now);
             if s.len() >= MAX_SESSIONS {
-                let oldest = s.iter().min_by_key(|(_, v)| v.expires).map(|(k, _)| k.clone());
+                let oldest = s
+                    .iter()
+                    .min_by_key(|(_, v)| v.expires)
+                    .map(|(k, _)| k.clone());
                 s.remove(&oldest.unwrap_or_default());
             }
         }
-        s.insert(token.clone(), Session { user: user.to_string(), role, expires: now + ttl });
+        s.insert(
+            token.clone(),
+            Session {
+                user: user.to_string(),
+                role,
+                expires: now + ttl,
+            },
+        );
         Ok(token)
     }
 
@@ -586,20 +699,35 @@ impl Guard {
             s.remove(&token);
             return None;
         }
-        Some(Operator { user: session.user.clone(), role: session.role })
+        Some(Operator {
+            user: session.user.clone(),
+            role: session.role,
+        })
     }
 
     pub(crate) fn close_session(&self, headers: &HeaderMap) -> Option<String> {
         let token = token_of(headers)?;
-        self.sessions.lock().expect("sessions lock").remove(&token).map(|s| s.user)
+        self.sessions
+            .lock()
+            .expect("sessions lock")
+            .remove(&token)
+            .map(|s| s.user)
     }
 
     /// Takes one intent from `user`'s bucket, or says how long until one is there.
-    pub(crate) fn take_intent(&self, user: &str, security: &Security, now: Instant) -> Result<(), Duration> {
+    pub(crate) fn take_intent(
+        &self,
+        user: &str,
+        security: &Security,
+        now: Instant,
+    ) -> Result<(), Duration> {
         let cap = f64::from(security.intent_burst.max(1));
         let rate = f64::from(security.intents_per_minute) / 60.0;
         let mut buckets = self.buckets.lock().expect("buckets lock");
-        let b = buckets.entry(user.to_string()).or_insert(Bucket { tokens: cap, at: now });
+        let b = buckets.entry(user.to_string()).or_insert(Bucket {
+            tokens: cap,
+            at: now,
+        });
         b.tokens = (b.tokens + rate * now.duration_since(b.at).as_secs_f64()).min(cap);
         b.at = now;
         if b.tokens >= 1.0 {
@@ -614,7 +742,9 @@ impl Guard {
 
     /// Appends an audit entry to the audit file, if there is one.
     pub(crate) fn append_audit(&self, security: &Security, entry: &AuditEntry) {
-        let Some(path) = &security.audit_file else { return };
+        let Some(path) = &security.audit_file else {
+            return;
+        };
         let mut f = self.audit_file.lock().expect("audit file lock");
         if f.is_none() {
             match private_file(path, true) {
@@ -636,17 +766,28 @@ impl Guard {
 
 /// The session token of a request: `Authorization: Bearer TOKEN`, else the session cookie.
 fn token_of(headers: &HeaderMap) -> Option<String> {
-    let bearer = headers.get_all(header::AUTHORIZATION).iter().filter_map(|v| v.to_str().ok()).find_map(|v| {
-        let (scheme, token) = v.trim().split_once(' ')?;
-        scheme.eq_ignore_ascii_case("bearer").then(|| token.trim().to_string())
-    });
+    let bearer = headers
+        .get_all(header::AUTHORIZATION)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .find_map(|v| {
+            let (scheme, token) = v.trim().split_once(' ')?;
+            scheme
+                .eq_ignore_ascii_case("bearer")
+                .then(|| token.trim().to_string())
+        });
     bearer.or_else(|| {
         headers
             .get_all(header::COOKIE)
             .iter()
             .filter_map(|v| v.to_str().ok())
             .flat_map(|v| v.split(';'))
-            .find_map(|c| c.trim().strip_prefix(COOKIE)?.strip_prefix('=').map(str::to_string))
+            .find_map(|c| {
+                c.trim()
+                    .strip_prefix(COOKIE)?
+                    .strip_prefix('=')
+                    .map(str::to_string)
+            })
     })
 }
 
@@ -656,19 +797,31 @@ pub(crate) struct ClientIp(pub Option<IpAddr>);
 impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
     type Rejection = Infallible;
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Infallible> {
-        Ok(Self(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip())))
+        Ok(Self(
+            parts
+                .extensions
+                .get::<ConnectInfo<SocketAddr>>()
+                .map(|c| c.0.ip()),
+        ))
     }
 }
 
 /// In front of every route: the `Host` check (421), then, for `/api/*` but login and the
 /// OpenAPI document, the session (401); the handlers find the user as an [`Operator`].
 pub(crate) async fn guard(State(app): State<App>, mut req: Request, next: Next) -> Response {
-    let host = req.headers().get(header::HOST).and_then(|h| h.to_str().ok());
+    let host = req
+        .headers()
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok());
     if !app.security.host_allowed(host) {
         let msg = format!(
             "this dashboard does not answer for host {:?}; open it at http://{}/",
             host.unwrap_or(""),
-            app.security.allowed_hosts.iter().find(|h| h.contains(':')).map_or("127.0.0.1", |h| h.as_str())
+            app.security
+                .allowed_hosts
+                .iter()
+                .find(|h| h.contains(':'))
+                .map_or("127.0.0.1", |h| h.as_str())
         );
         return ApiError::new(StatusCode::MISDIRECTED_REQUEST, msg).into_response();
     }
@@ -684,7 +837,10 @@ pub(crate) async fn guard(State(app): State<App>, mut req: Request, next: Next) 
                     "log in first: POST /api/login {\"user\": ..., \"password\": ...}, then send Authorization: Bearer TOKEN (or the session cookie); a session lasts 12 h",
                 )
                 .into_response();
-                r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer realm=\"avery\""));
+                r.headers_mut().insert(
+                    header::WWW_AUTHENTICATE,
+                    HeaderValue::from_static("Bearer realm=\"avery\""),
+                );
                 return r;
             }
         }
@@ -701,14 +857,34 @@ pub(crate) struct LoginRequest {
 }
 
 fn cookie(token: &str, max_age_s: u64) -> HeaderValue {
-    HeaderValue::from_str(&format!("{COOKIE}={token}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age_s}")).expect("hex token")
+    HeaderValue::from_str(&format!(
+        "{COOKIE}={token}; Path=/; HttpOnly; SameSite=Strict; Max-Age={max_age_s}"
+    ))
+    .expect("hex token")
 }
 
 /// `POST /api/login`.
-pub(crate) async fn login(State(app): State<App>, ClientIp(ip): ClientIp, body: Result<Json<LoginRequest>, JsonRejection>) -> Result<Response, ApiError> {
-    let Json(req) = body.map_err(|r| ApiError::new(r.status(), format!("{}: send JSON like {{\"user\": \"alice\", \"password\": \"...\"}}", r.body_text())))?;
+pub(crate) async fn login(
+    State(app): State<App>,
+    ClientIp(ip): ClientIp,
+    body: Result<Json<LoginRequest>, JsonRejection>,
+) -> Result<Response, ApiError> {
+    let Json(req) = body.map_err(|r| {
+        ApiError::new(
+            r.status(),
+            format!(
+                "{}: send JSON like {{\"user\": \"alice\", \"password\": \"...\"}}",
+                r.body_text()
+            ),
+        )
+    })?;
     // The check runs under the permit, so no more than that many attempts pass it at once.
-    let _permit = app.guard.verifying.acquire().await.map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
+    let _permit = app
+        .guard
+        .verifying
+        .acquire()
+        .await
+        .map_err(|e| ApiError::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
     if let Some(wait) = app.guard.login_blocked(&req.user, ip, Instant::now()) {
         let secs = wait.as_secs().max(1);
         tracing::warn!(user = %req.user.chars().take(64).collect::<String>(), ?ip, "dashboard: login refused, too many failures");
@@ -726,13 +902,21 @@ pub(crate) async fn login(State(app): State<App>, ClientIp(ip): ClientIp, body: 
     let Some(role) = role else {
         app.guard.login_failed(&req.user, ip, Instant::now());
         tracing::warn!(user = %req.user.chars().take(64).collect::<String>(), ?ip, "dashboard: failed login");
-        return Err(ApiError::new(StatusCode::UNAUTHORIZED, "wrong user or password"));
+        return Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "wrong user or password",
+        ));
     };
     app.guard.login_succeeded(&req.user);
     let ttl = app.security.session_ttl;
-    let token = app.guard.open_session(&req.user, role, ttl).map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    let token = app
+        .guard
+        .open_session(&req.user, role, ttl)
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
     tracing::info!(target: "audit", user = %req.user, %role, ?ip, "login");
-    let body = Json(json!({"token": token, "user": req.user, "role": role, "expires_in_s": ttl.as_secs()}));
+    let body = Json(
+        json!({"token": token, "user": req.user, "role": role, "expires_in_s": ttl.as_secs()}),
+    );
     Ok(([(header::SET_COOKIE, cookie(&token, ttl.as_secs()))], body).into_response())
 }
 
@@ -741,7 +925,11 @@ pub(crate) async fn logout(State(app): State<App>, headers: HeaderMap) -> Respon
     if let Some(user) = app.guard.close_session(&headers) {
         tracing::info!(target: "audit", %user, "logout");
     }
-    ([(header::SET_COOKIE, cookie("", 0))], Json(json!({"ok": true}))).into_response()
+    (
+        [(header::SET_COOKIE, cookie("", 0))],
+        Json(json!({"ok": true})),
+    )
+        .into_response()
 }
 
 /// `GET /api/session`: who is logged in.

@@ -67,7 +67,14 @@ struct Declared {
 }
 
 /// Fleet events kept in the store.
-const STORED_EVENTS: &[&str] = &["uav_online", "uav_offline", "worker_joined", "worker_left", "tier_switch", "no_feasible_tier"];
+const STORED_EVENTS: &[&str] = &[
+    "uav_online",
+    "uav_offline",
+    "worker_joined",
+    "worker_left",
+    "tier_switch",
+    "no_feasible_tier",
+];
 
 /// The shared state behind every handler.
 pub struct Dashboard {
@@ -107,7 +114,11 @@ impl Dashboard {
         });
         let z = |e: avery_mesh::zenoh::Error| Error::Mesh(avery_mesh::Error::Zenoh(e.to_string()));
         let mut declared = Declared::default();
-        for key in [keys::ALL_TELEMETRY, keys::ALL_ANSWERS, keys::ALL_WORKER_STATUS] {
+        for key in [
+            keys::ALL_TELEMETRY,
+            keys::ALL_ANSWERS,
+            keys::ALL_WORKER_STATUS,
+        ] {
             let d = Arc::downgrade(&dash);
             let sub = session
                 .declare_subscriber(key)
@@ -120,7 +131,10 @@ impl Dashboard {
                 .map_err(z)?;
             declared.subscribers.push(sub);
         }
-        for (key, uav) in [(keys::ALL_ALIVE_UAVS, true), (keys::ALL_ALIVE_WORKERS, false)] {
+        for (key, uav) in [
+            (keys::ALL_ALIVE_UAVS, true),
+            (keys::ALL_ALIVE_WORKERS, false),
+        ] {
             let d = Arc::downgrade(&dash);
             let prefix = key.trim_end_matches("/*").to_string();
             let sub = session
@@ -128,7 +142,12 @@ impl Dashboard {
                 .declare_subscriber(key)
                 .history(true)
                 .callback(move |sample| {
-                    let (Some(d), Some(id)) = (d.upgrade(), keys::id_after(sample.key_expr().as_str(), &prefix)) else { return };
+                    let (Some(d), Some(id)) = (
+                        d.upgrade(),
+                        keys::id_after(sample.key_expr().as_str(), &prefix),
+                    ) else {
+                        return;
+                    };
                     d.alive(&id, uav, sample.kind() == SampleKind::Put);
                 })
                 .await
@@ -144,14 +163,22 @@ impl Dashboard {
                     let Some(d) = d.upgrade() else { return };
                     for (key, bytes) in d.standing_replies(query.key_expr().as_str()) {
                         if let Err(e) = query.reply(key.as_str(), bytes).wait() {
-                            d.warn(format_args!("dashboard: could not reply with the intent standing on {key}: {e}"));
+                            d.warn(format_args!(
+                                "dashboard: could not reply with the intent standing on {key}: {e}"
+                            ));
                         }
                     }
                 })
                 .await
                 .map_err(z)?,
         );
-        declared.token = Some(session.liveliness().declare_token(keys::alive_dashboard(id)).await.map_err(z)?);
+        declared.token = Some(
+            session
+                .liveliness()
+                .declare_token(keys::alive_dashboard(id))
+                .await
+                .map_err(z)?,
+        );
         *dash.declared.lock().expect("declarations lock") = declared;
         Ok(dash)
     }
@@ -170,10 +197,22 @@ impl Dashboard {
     /// expression): for each key, its last accepted Insight intent, while it has not expired.
     /// Context questions are one-shot and never replayed.
     pub fn standing_replies(&self, selector: &str) -> Vec<(String, Vec<u8>)> {
-        let Ok(asked) = KeyExpr::try_from(selector) else { return Vec::new() };
-        let standing =
-            self.state.lock().expect("state lock").standing_for(avery_mesh::now_ms(), |key| KeyExpr::try_from(key).is_ok_and(|k| asked.intersects(&k)));
-        standing.into_iter().filter_map(|(key, intent)| Some((key, avery_protocol::encode(&Message::Intent(intent)).ok()?))).collect()
+        let Ok(asked) = KeyExpr::try_from(selector) else {
+            return Vec::new();
+        };
+        let standing = self
+            .state
+            .lock()
+            .expect("state lock")
+            .standing_for(avery_mesh::now_ms(), |key| {
+                KeyExpr::try_from(key).is_ok_and(|k| asked.intersects(&k))
+            });
+        standing
+            .into_iter()
+            .filter_map(|(key, intent)| {
+                Some((key, avery_protocol::encode(&Message::Intent(intent)).ok()?))
+            })
+            .collect()
     }
 
     /// A drone's (`uav`) or a worker's token appeared (`online`) or went away.
@@ -183,11 +222,17 @@ impl Dashboard {
             let mut s = self.state.lock().expect("state lock");
             let (ev, group) = if uav {
                 let ev = s.uav_alive(id, online);
-                (ev, s.uavs.get(id).map(|u| u.group.clone()).unwrap_or_default())
+                (
+                    ev,
+                    s.uavs.get(id).map(|u| u.group.clone()).unwrap_or_default(),
+                )
             } else {
                 (s.worker_alive(id, online), String::new())
             };
-            let stored = self.store.put_member(if uav { "uav" } else { "worker" }, id, &group, now).and_then(|()| self.store.put_event(now, &ev));
+            let stored = self
+                .store
+                .put_member(if uav { "uav" } else { "worker" }, id, &group, now)
+                .and_then(|()| self.store.put_event(now, &ev));
             self.stored(stored);
             ev
         };
@@ -202,7 +247,10 @@ impl Dashboard {
             Ok(m) => m,
             Err(e) => {
                 self.malformed.fetch_add(1, Ordering::Relaxed);
-                self.warn(format_args!("dashboard: refused a message on {}: {e}", clip(key)));
+                self.warn(format_args!(
+                    "dashboard: refused a message on {}: {e}",
+                    clip(key)
+                ));
                 return;
             }
         };
@@ -225,14 +273,25 @@ impl Dashboard {
         // a body that names someone else is refused, so no one can add drones or workers to
         // the view (and the store) by the thousand.
         let owner = match &message {
-            Message::Telemetry(t) => Some(("telemetry", t.uav.as_str(), keys::id_after(key, &format!("{}/uav", keys::ROOT)))),
-            Message::WorkerStatus(w) => Some(("a worker status", w.worker.as_str(), keys::id_after(key, &format!("{}/worker", keys::ROOT)))),
+            Message::Telemetry(t) => Some((
+                "telemetry",
+                t.uav.as_str(),
+                keys::id_after(key, &format!("{}/uav", keys::ROOT)),
+            )),
+            Message::WorkerStatus(w) => Some((
+                "a worker status",
+                w.worker.as_str(),
+                keys::id_after(key, &format!("{}/worker", keys::ROOT)),
+            )),
             _ => None,
         };
         if let Some((what, named, by_key)) = owner {
             if by_key.as_deref() != Some(named) {
                 self.forged.fetch_add(1, Ordering::Relaxed);
-                self.warn(format_args!("dashboard: refused {what} for {named:?} on {}: the key names another", clip(key)));
+                self.warn(format_args!(
+                    "dashboard: refused {what} for {named:?} on {}: the key names another",
+                    clip(key)
+                ));
                 return;
             }
         }
@@ -261,7 +320,9 @@ impl Dashboard {
                     let ev = s.answer(a, now);
                     if ev.is_some() {
                         // The bytes as they came: the answer, its mask and preview, exactly.
-                        let r = self.store.put_answer(now, uav, packet_id, id, bytes.to_vec());
+                        let r = self
+                            .store
+                            .put_answer(now, uav, packet_id, id, bytes.to_vec());
                         self.stored(r);
                     }
                     ev.into_iter().collect()
@@ -302,7 +363,10 @@ impl Dashboard {
     /// Messages refused since the start: undecodable, and answers or busy replies on another
     /// worker's key.
     pub fn refused(&self) -> (u64, u64) {
-        (self.malformed.load(Ordering::Relaxed), self.forged.load(Ordering::Relaxed))
+        (
+            self.malformed.load(Ordering::Relaxed),
+            self.forged.load(Ordering::Relaxed),
+        )
     }
 
     /// A snapshot of the state (tests, the demo's printout).
@@ -361,16 +425,35 @@ pub async fn serve(
     bound: Option<tokio::sync::oneshot::Sender<SocketAddr>>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), Error> {
-    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| Error::Http { addr: addr.to_string(), source })?;
-    let local = listener.local_addr().map_err(|source| Error::Http { addr: addr.to_string(), source })?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|source| Error::Http {
+            addr: addr.to_string(),
+            source,
+        })?;
+    let local = listener.local_addr().map_err(|source| Error::Http {
+        addr: addr.to_string(),
+        source,
+    })?;
     security.bound_to(local);
     if let Some(tx) = bound {
         let _ = tx.send(local);
     }
-    tracing::info!("dashboard on http://{local}/ (hosts {:?}, {} users)", security.allowed_hosts, security.users.len());
+    tracing::info!(
+        "dashboard on http://{local}/ (hosts {:?}, {} users)",
+        security.allowed_hosts,
+        security.users.len()
+    );
     // The peer address feeds the per-address login limit.
-    let app = router(dash.clone(), Arc::new(security)).into_make_service_with_connect_info::<SocketAddr>();
-    let served = axum::serve(listener, app).with_graceful_shutdown(shutdown).await.map_err(|source| Error::Http { addr: local.to_string(), source });
+    let app = router(dash.clone(), Arc::new(security))
+        .into_make_service_with_connect_info::<SocketAddr>();
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(shutdown)
+        .await
+        .map_err(|source| Error::Http {
+            addr: local.to_string(),
+            source,
+        });
     // Whatever was queued when the server stopped reaches the disk.
     if let Err(e) = dash.flush().await {
         tracing::error!("dashboard: the last records may not be saved: {e}");

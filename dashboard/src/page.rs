@@ -31,16 +31,29 @@ mod tests {
     #[test]
     fn the_openapi_document_lists_exactly_the_routes() {
         let doc: serde_json::Value = serde_json::from_str(super::OPENAPI_JSON).expect("valid JSON");
-        let mut paths: Vec<&str> = doc["paths"].as_object().expect("paths").keys().map(String::as_str).collect();
+        let mut paths: Vec<&str> = doc["paths"]
+            .as_object()
+            .expect("paths")
+            .keys()
+            .map(String::as_str)
+            .collect();
         let mut routes = super::ROUTES.to_vec();
         paths.sort();
         routes.sort();
         assert_eq!(paths, routes);
-        let api = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/src/api.rs")).unwrap();
+        let api =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/src/api.rs")).unwrap();
         let declared = api.matches(".route(\"/api/").count();
-        assert_eq!(declared, routes.len(), "a route was added to api.rs without its OpenAPI entry");
+        assert_eq!(
+            declared,
+            routes.len(),
+            "a route was added to api.rs without its OpenAPI entry"
+        );
         for r in routes {
-            assert!(api.contains(&format!(".route(\"{r}\"")), "{r} is in the document but not served");
+            assert!(
+                api.contains(&format!(".route(\"{r}\"")),
+                "{r} is in the document but not served"
+            );
         }
     }
 }

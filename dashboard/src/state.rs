@@ -162,7 +162,10 @@ impl StoredAnswer {
         let mask_url = (kind == "mask").then(|| format!("/api/answers/{}/mask.png", a.id));
         let (mask_width, mask_height, mask_pixels) = match &a.body {
             AnswerBody::Mask { mask, .. } => {
-                let on = mask.decode().map(|m| m.iter().filter(|&&v| v != 0).count()).unwrap_or(0);
+                let on = mask
+                    .decode()
+                    .map(|m| m.iter().filter(|&&v| v != 0).count())
+                    .unwrap_or(0);
                 (Some(mask.width), Some(mask.height), Some(on))
             }
             AnswerBody::Text(_) => (None, None, None),
@@ -217,7 +220,12 @@ impl SentIntent {
 pub fn intent_live(intent: &Intent, now_ms: u64) -> bool {
     match intent.duration_s {
         None => true,
-        Some(d) => intent.issued_at_ms.saturating_add((f64::from(d) * 1000.0) as u64) > now_ms,
+        Some(d) => {
+            intent
+                .issued_at_ms
+                .saturating_add((f64::from(d) * 1000.0) as u64)
+                > now_ms
+        }
     }
 }
 
@@ -238,7 +246,11 @@ impl Default for AnswerKeys {
 
 impl AnswerKeys {
     pub(crate) fn new(retention: Retention) -> Self {
-        Self { set: HashSet::new(), order: VecDeque::new(), retention }
+        Self {
+            set: HashSet::new(),
+            order: VecDeque::new(),
+            retention,
+        }
     }
 
     fn contains(&self, uav: &str, packet_id: u64) -> bool {
@@ -250,7 +262,8 @@ impl AnswerKeys {
             return;
         }
         self.order.push_back((uav.to_string(), packet_id, at_ms));
-        let cutoff = now_ms.saturating_sub(u64::try_from(self.retention.keep.as_millis()).unwrap_or(u64::MAX));
+        let cutoff = now_ms
+            .saturating_sub(u64::try_from(self.retention.keep.as_millis()).unwrap_or(u64::MAX));
         while let Some((u, p, at)) = self.order.front() {
             if *at >= cutoff && self.order.len() as u64 <= self.retention.max_answers {
                 break;
@@ -339,19 +352,38 @@ pub(crate) fn level(l: Level) -> &'static str {
 impl FleetState {
     /// A drone's token appeared or went away.
     pub fn uav_alive(&mut self, id: &str, online: bool) -> Event {
-        self.uavs.entry(id.to_string()).or_insert_with(|| UavView::new(id)).online = online;
-        Event { kind: if online { "uav_online" } else { "uav_offline" }, data: json!({"uav": id}) }
+        self.uavs
+            .entry(id.to_string())
+            .or_insert_with(|| UavView::new(id))
+            .online = online;
+        Event {
+            kind: if online { "uav_online" } else { "uav_offline" },
+            data: json!({"uav": id}),
+        }
     }
 
     /// A worker's token appeared or went away.
     pub fn worker_alive(&mut self, id: &str, online: bool) -> Event {
-        self.workers.entry(id.to_string()).or_insert_with(|| WorkerView::new(id)).online = online;
-        Event { kind: if online { "worker_joined" } else { "worker_left" }, data: json!({"worker": id}) }
+        self.workers
+            .entry(id.to_string())
+            .or_insert_with(|| WorkerView::new(id))
+            .online = online;
+        Event {
+            kind: if online {
+                "worker_joined"
+            } else {
+                "worker_left"
+            },
+            data: json!({"worker": id}),
+        }
     }
 
     /// A telemetry sample; also reports tier switches and feasibility changes.
     pub fn telemetry(&mut self, t: Telemetry) -> Vec<Event> {
-        let u = self.uavs.entry(t.uav.clone()).or_insert_with(|| UavView::new(&t.uav));
+        let u = self
+            .uavs
+            .entry(t.uav.clone())
+            .or_insert_with(|| UavView::new(&t.uav));
         let mut events = Vec::new();
         if u.last_telemetry_ms.is_some() && u.tier != t.tier && t.tier.is_some() {
             events.push(Event { kind: "tier_switch", data: json!({"uav": t.uav, "from": u.tier, "to": t.tier, "bandwidth_mbps": t.bandwidth_mbps}) });
@@ -386,13 +418,19 @@ impl FleetState {
             u.history.pop_front();
         }
         u.history.push_back(t);
-        events.push(Event { kind: "telemetry", data });
+        events.push(Event {
+            kind: "telemetry",
+            data,
+        });
         events
     }
 
     /// A worker's status.
     pub fn worker_status(&mut self, s: WorkerStatus) -> Event {
-        let w = self.workers.entry(s.worker.clone()).or_insert_with(|| WorkerView::new(&s.worker));
+        let w = self
+            .workers
+            .entry(s.worker.clone())
+            .or_insert_with(|| WorkerView::new(&s.worker));
         w.processed = s.processed;
         w.malformed = s.malformed;
         w.queue_depth = s.queue_depth;
@@ -401,12 +439,18 @@ impl FleetState {
         w.busy_refusals = s.busy_refusals;
         w.expired = s.expired;
         w.last_status_ms = Some(s.at_ms);
-        Event { kind: "worker_status", data: serde_json::to_value(&*w).unwrap_or(Value::Null) }
+        Event {
+            kind: "worker_status",
+            data: serde_json::to_value(&*w).unwrap_or(Value::Null),
+        }
     }
 
     /// A worker's busy reply.
     pub fn busy(&mut self, b: &Busy) {
-        self.workers.entry(b.worker.clone()).or_insert_with(|| WorkerView::new(&b.worker)).busy_replies += 1;
+        self.workers
+            .entry(b.worker.clone())
+            .or_insert_with(|| WorkerView::new(&b.worker))
+            .busy_replies += 1;
         self.busy_replies += 1;
     }
 
@@ -418,15 +462,24 @@ impl FleetState {
             return None;
         }
         self.answer_keys.insert(&a.uav, a.packet_id, now_ms, now_ms);
-        let stored = StoredAnswer { answer: a, received_at_ms: now_ms };
+        let stored = StoredAnswer {
+            answer: a,
+            received_at_ms: now_ms,
+        };
         let json = stored.to_json();
-        let u = self.uavs.entry(stored.answer.uav.clone()).or_insert_with(|| UavView::new(&stored.answer.uav));
+        let u = self
+            .uavs
+            .entry(stored.answer.uav.clone())
+            .or_insert_with(|| UavView::new(&stored.answer.uav));
         u.last_answer = Some(json.clone());
         if self.answers.len() == MAX_ANSWERS {
             self.answers.pop_front();
         }
         self.answers.push_back(stored);
-        Some(Event { kind: "answer", data: json })
+        Some(Event {
+            kind: "answer",
+            data: json,
+        })
     }
 
     /// Remembers an intent sent from here.
@@ -436,7 +489,10 @@ impl FleetState {
             self.intents.pop_front();
         }
         self.intents.push_back(i);
-        Event { kind: "intent", data }
+        Event {
+            kind: "intent",
+            data,
+        }
     }
 
     /// Keeps an audit entry (the oldest go first past [`MAX_AUDIT`]).
@@ -457,13 +513,21 @@ impl FleetState {
             self.answer_keys.insert(uav, *packet_id, *at, now_ms);
         }
         for (id, group) in snap.uavs {
-            self.uavs.entry(id.clone()).or_insert_with(|| UavView::new(&id)).group = group;
+            self.uavs
+                .entry(id.clone())
+                .or_insert_with(|| UavView::new(&id))
+                .group = group;
         }
         for id in snap.workers {
-            self.workers.entry(id.clone()).or_insert_with(|| WorkerView::new(&id));
+            self.workers
+                .entry(id.clone())
+                .or_insert_with(|| WorkerView::new(&id));
         }
         for stored in snap.answers {
-            let u = self.uavs.entry(stored.answer.uav.clone()).or_insert_with(|| UavView::new(&stored.answer.uav));
+            let u = self
+                .uavs
+                .entry(stored.answer.uav.clone())
+                .or_insert_with(|| UavView::new(&stored.answer.uav));
             u.last_answer = Some(stored.to_json());
             if self.answers.len() == MAX_ANSWERS {
                 self.answers.pop_front();
@@ -488,8 +552,16 @@ impl FleetState {
     }
 
     /// The standing Insight intents at `now_ms` on the intent keys `matches` accepts.
-    pub fn standing_for(&self, now_ms: u64, mut matches: impl FnMut(&str) -> bool) -> Vec<(String, Intent)> {
-        self.standing_insight.iter().filter(|(k, i)| intent_live(i, now_ms) && matches(k)).map(|(k, i)| (k.clone(), i.clone())).collect()
+    pub fn standing_for(
+        &self,
+        now_ms: u64,
+        mut matches: impl FnMut(&str) -> bool,
+    ) -> Vec<(String, Intent)> {
+        self.standing_insight
+            .iter()
+            .filter(|(k, i)| intent_live(i, now_ms) && matches(k))
+            .map(|(k, i)| (k.clone(), i.clone()))
+            .collect()
     }
 
     /// Packets known to be answered (kept in the store's retention).

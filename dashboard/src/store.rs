@@ -20,7 +20,9 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avery_protocol::{Answer, Intent, Message};
-use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition, TableHandle};
+use redb::{
+    Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition, TableHandle,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::auth::Role;
@@ -45,9 +47,11 @@ const META: TableDefinition<&str, &str> = TableDefinition::new("meta");
 /// seq → (received at, `avery_protocol::encode(&Message::Answer(..))`).
 const ANSWERS: TableDefinition<u64, (u64, &[u8])> = TableDefinition::new("answers");
 /// seq → (received at, uav, packet id, answer id): what retention and the start read.
-const ANSWER_META: TableDefinition<u64, (u64, &str, u64, &str)> = TableDefinition::new("answer_meta");
+const ANSWER_META: TableDefinition<u64, (u64, &str, u64, &str)> =
+    TableDefinition::new("answer_meta");
 /// (uav, packet id) → seq: one answer per packet.
-const ANSWER_BY_PACKET: TableDefinition<(&str, u64), u64> = TableDefinition::new("answer_by_packet");
+const ANSWER_BY_PACKET: TableDefinition<(&str, u64), u64> =
+    TableDefinition::new("answer_by_packet");
 /// answer id → seq (the newest with that id).
 const ANSWER_BY_ID: TableDefinition<&str, u64> = TableDefinition::new("answer_by_id");
 /// seq → (issued at, JSON `{intent, replaces}`).
@@ -71,7 +75,10 @@ pub struct Retention {
 impl Retention {
     /// `keep_days` days and `max_answers` answers.
     pub fn new(keep_days: u32, max_answers: u64) -> Self {
-        Self { keep: Duration::from_secs(u64::from(keep_days) * 86_400), max_answers }
+        Self {
+            keep: Duration::from_secs(u64::from(keep_days) * 86_400),
+            max_answers,
+        }
     }
 
     fn cutoff(&self, now_ms: u64) -> u64 {
@@ -177,11 +184,30 @@ struct Counters {
 
 /// One thing to write.
 enum Record {
-    Answer { received_at_ms: u64, uav: String, packet_id: u64, id: String, bytes: Vec<u8> },
-    Intent { at_ms: u64, json: String },
-    Audit { at_ms: u64, json: String },
-    Event { at_ms: u64, json: String },
-    Member { key: String, at_ms: u64, group: String },
+    Answer {
+        received_at_ms: u64,
+        uav: String,
+        packet_id: u64,
+        id: String,
+        bytes: Vec<u8>,
+    },
+    Intent {
+        at_ms: u64,
+        json: String,
+    },
+    Audit {
+        at_ms: u64,
+        json: String,
+    },
+    Event {
+        at_ms: u64,
+        json: String,
+    },
+    Member {
+        key: String,
+        at_ms: u64,
+        group: String,
+    },
 }
 
 type Ack = Box<dyn FnOnce(Result<(), StoreError>) + Send>;
@@ -220,8 +246,14 @@ struct AuditRecord {
 
 impl AuditRecord {
     fn entry(self) -> AuditEntry {
-        let level = self.level.as_deref().map(|l| if l == "insight" { "insight" } else { "context" });
-        let outcome = ["accepted", "forbidden", "rate_limited", "failed"].into_iter().find(|o| *o == self.outcome).unwrap_or("unknown");
+        let level = self
+            .level
+            .as_deref()
+            .map(|l| if l == "insight" { "insight" } else { "context" });
+        let outcome = ["accepted", "forbidden", "rate_limited", "failed"]
+            .into_iter()
+            .find(|o| *o == self.outcome)
+            .unwrap_or("unknown");
         AuditEntry {
             at_ms: self.at_ms,
             user: self.user,
@@ -278,7 +310,10 @@ pub struct Store {
 
 impl std::fmt::Debug for Store {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Store").field("path", &self.path).field("retention", &self.retention).finish()
+        f.debug_struct("Store")
+            .field("path", &self.path)
+            .field("retention", &self.retention)
+            .finish()
     }
 }
 
@@ -286,13 +321,19 @@ impl Store {
     /// The default data directory: `avery/dashboard` under the user's data directory
     /// (`$XDG_DATA_HOME`, else `~/.local/share` on Linux).
     pub fn default_dir() -> Result<PathBuf, StoreError> {
-        Ok(dirs::data_dir().ok_or(StoreError::NoDataDir)?.join("avery").join("dashboard"))
+        Ok(dirs::data_dir()
+            .ok_or(StoreError::NoDataDir)?
+            .join("avery")
+            .join("dashboard"))
     }
 
     /// Opens (or creates) the store in `dir` (made if missing, mode 0700), applies retention,
     /// and starts the writer.
     pub fn open(dir: &Path, retention: Retention) -> Result<Self, StoreError> {
-        let io = |e: std::io::Error| StoreError::Io { path: dir.to_path_buf(), detail: e.to_string() };
+        let io = |e: std::io::Error| StoreError::Io {
+            path: dir.to_path_buf(),
+            detail: e.to_string(),
+        };
         let mut builder = std::fs::DirBuilder::new();
         builder.recursive(true);
         #[cfg(unix)]
@@ -309,20 +350,42 @@ impl Store {
         });
         let db = match opened {
             Ok(Ok(db)) => db,
-            Ok(Err(redb::DatabaseError::DatabaseAlreadyOpen)) => return Err(StoreError::InUse { path }),
-            Ok(Err(redb::DatabaseError::Storage(redb::StorageError::Io(e)))) if path.is_dir() || e.kind() == std::io::ErrorKind::PermissionDenied => {
-                return Err(StoreError::Io { path, detail: e.to_string() });
+            Ok(Err(redb::DatabaseError::DatabaseAlreadyOpen)) => {
+                return Err(StoreError::InUse { path })
             }
-            Ok(Err(e)) => return Err(StoreError::Unreadable { path, detail: e.to_string() }),
-            Err(_) => return Err(StoreError::Unreadable { path, detail: "redb could not read it".into() }),
+            Ok(Err(redb::DatabaseError::Storage(redb::StorageError::Io(e))))
+                if path.is_dir() || e.kind() == std::io::ErrorKind::PermissionDenied =>
+            {
+                return Err(StoreError::Io {
+                    path,
+                    detail: e.to_string(),
+                });
+            }
+            Ok(Err(e)) => {
+                return Err(StoreError::Unreadable {
+                    path,
+                    detail: e.to_string(),
+                })
+            }
+            Err(_) => {
+                return Err(StoreError::Unreadable {
+                    path,
+                    detail: "redb could not read it".into(),
+                })
+            }
         };
         Self::start(db, Some(path), retention)
     }
 
     /// A store in a new temporary directory, removed when the store closes (the demo's).
     pub fn temporary(retention: Retention) -> Result<Self, StoreError> {
-        let tmp =
-            tempfile::Builder::new().prefix("avery-dashboard-").tempdir().map_err(|e| StoreError::Io { path: std::env::temp_dir(), detail: e.to_string() })?;
+        let tmp = tempfile::Builder::new()
+            .prefix("avery-dashboard-")
+            .tempdir()
+            .map_err(|e| StoreError::Io {
+                path: std::env::temp_dir(),
+                detail: e.to_string(),
+            })?;
         let store = Self::open(tmp.path(), retention)?;
         *store.tmp.lock().expect("store lock") = Some(tmp);
         Ok(store)
@@ -330,25 +393,43 @@ impl Store {
 
     /// A store in memory only (tests, benchmarks): nothing survives the process.
     pub fn in_memory(retention: Retention) -> Result<Self, StoreError> {
-        let db = redb::Builder::new().create_with_backend(redb::backends::InMemoryBackend::new()).map_err(db_err)?;
+        let db = redb::Builder::new()
+            .create_with_backend(redb::backends::InMemoryBackend::new())
+            .map_err(db_err)?;
         Self::start(db, None, retention)
     }
 
-    fn start(db: Database, path: Option<PathBuf>, retention: Retention) -> Result<Self, StoreError> {
+    fn start(
+        db: Database,
+        path: Option<PathBuf>,
+        retention: Retention,
+    ) -> Result<Self, StoreError> {
         let shown = path.clone().unwrap_or_else(|| PathBuf::from("(memory)"));
-        let checked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<Seqs, StoreError> {
-            init(&db, &shown)?;
-            let pruned = prune(&db, retention, avery_mesh::now_ms())?;
-            if pruned > 0 {
-                tracing::info!("dashboard store: retention removed {pruned} records");
-            }
-            seqs(&db)
-        }));
+        let checked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(
+            || -> Result<Seqs, StoreError> {
+                init(&db, &shown)?;
+                let pruned = prune(&db, retention, avery_mesh::now_ms())?;
+                if pruned > 0 {
+                    tracing::info!("dashboard store: retention removed {pruned} records");
+                }
+                seqs(&db)
+            },
+        ));
         let seqs = match checked {
             Ok(Ok(s)) => s,
-            Ok(Err(StoreError::Db(detail))) => return Err(StoreError::Unreadable { path: shown, detail }),
+            Ok(Err(StoreError::Db(detail))) => {
+                return Err(StoreError::Unreadable {
+                    path: shown,
+                    detail,
+                })
+            }
             Ok(Err(e)) => return Err(e),
-            Err(_) => return Err(StoreError::Unreadable { path: shown, detail: "redb could not read it".into() }),
+            Err(_) => {
+                return Err(StoreError::Unreadable {
+                    path: shown,
+                    detail: "redb could not read it".into(),
+                })
+            }
         };
         let db = Arc::new(db);
         let counters = Arc::new(Counters::default());
@@ -358,9 +439,20 @@ impl Store {
             std::thread::Builder::new()
                 .name("dashboard-store".into())
                 .spawn(move || write_loop(&db, &rx, retention, seqs, &counters))
-                .map_err(|e| StoreError::Io { path: shown.clone(), detail: format!("starting the writer thread: {e}") })?
+                .map_err(|e| StoreError::Io {
+                    path: shown.clone(),
+                    detail: format!("starting the writer thread: {e}"),
+                })?
         };
-        Ok(Self { path, retention, db: RwLock::new(Some(db)), tx: Mutex::new(Some(tx)), writer: Mutex::new(Some(writer)), counters, tmp: Mutex::new(None) })
+        Ok(Self {
+            path,
+            retention,
+            db: RwLock::new(Some(db)),
+            tx: Mutex::new(Some(tx)),
+            writer: Mutex::new(Some(writer)),
+            counters,
+            tmp: Mutex::new(None),
+        })
     }
 
     /// The database file (`None` in memory).
@@ -408,36 +500,73 @@ impl Store {
     }
 
     /// Queues an answer (`bytes`: its encoded message, as it came from the mesh).
-    pub(crate) fn put_answer(&self, received_at_ms: u64, uav: String, packet_id: u64, id: String, bytes: Vec<u8>) -> Result<(), StoreError> {
-        self.offer(Op::Put(Record::Answer { received_at_ms, uav, packet_id, id, bytes }))
+    pub(crate) fn put_answer(
+        &self,
+        received_at_ms: u64,
+        uav: String,
+        packet_id: u64,
+        id: String,
+        bytes: Vec<u8>,
+    ) -> Result<(), StoreError> {
+        self.offer(Op::Put(Record::Answer {
+            received_at_ms,
+            uav,
+            packet_id,
+            id,
+            bytes,
+        }))
     }
 
     /// Queues an intent sent, with the one it replaced.
-    pub(crate) fn put_intent(&self, intent: &Intent, replaces: Option<String>) -> Result<(), StoreError> {
+    pub(crate) fn put_intent(
+        &self,
+        intent: &Intent,
+        replaces: Option<String>,
+    ) -> Result<(), StoreError> {
         let at_ms = intent.issued_at_ms;
-        let json = serde_json::to_string(&IntentRecord { intent: intent.clone(), replaces }).map_err(|e| StoreError::Db(e.to_string()))?;
+        let json = serde_json::to_string(&IntentRecord {
+            intent: intent.clone(),
+            replaces,
+        })
+        .map_err(|e| StoreError::Db(e.to_string()))?;
         self.offer(Op::Put(Record::Intent { at_ms, json }))
     }
 
     /// Queues an audit entry.
     pub(crate) fn put_audit(&self, e: &AuditEntry) -> Result<(), StoreError> {
         let json = serde_json::to_string(e).map_err(|e| StoreError::Db(e.to_string()))?;
-        self.offer(Op::Put(Record::Audit { at_ms: e.at_ms, json }))
+        self.offer(Op::Put(Record::Audit {
+            at_ms: e.at_ms,
+            json,
+        }))
     }
 
     /// Queues a fleet event.
     pub(crate) fn put_event(&self, at_ms: u64, ev: &Event) -> Result<(), StoreError> {
-        let json = serde_json::json!({"at_ms": at_ms, "kind": ev.kind, "data": ev.data}).to_string();
+        let json =
+            serde_json::json!({"at_ms": at_ms, "kind": ev.kind, "data": ev.data}).to_string();
         self.offer(Op::Put(Record::Event { at_ms, json }))
     }
 
     /// Queues a member seen (`kind`: `uav` or `worker`).
-    pub(crate) fn put_member(&self, kind: &str, id: &str, group: &str, at_ms: u64) -> Result<(), StoreError> {
-        self.offer(Op::Put(Record::Member { key: format!("{kind}/{id}"), at_ms, group: group.to_string() }))
+    pub(crate) fn put_member(
+        &self,
+        kind: &str,
+        id: &str,
+        group: &str,
+        at_ms: u64,
+    ) -> Result<(), StoreError> {
+        self.offer(Op::Put(Record::Member {
+            key: format!("{kind}/{id}"),
+            at_ms,
+            group: group.to_string(),
+        }))
     }
 
     /// Resolves once everything queued before this call is committed (or its commit failed).
-    pub fn committed(&self) -> impl std::future::Future<Output = Result<(), StoreError>> + Send + 'static {
+    pub fn committed(
+        &self,
+    ) -> impl std::future::Future<Output = Result<(), StoreError>> + Send + 'static {
         let (tx, rx) = tokio::sync::oneshot::channel();
         let queued = self.offer(Op::Flush(Box::new(move |r| {
             let _ = tx.send(r);
@@ -471,7 +600,12 @@ impl Store {
     }
 
     fn send_blocking(&self, op: Op) -> Result<(), StoreError> {
-        let tx = self.tx.lock().expect("store queue lock").clone().ok_or(StoreError::Closed)?;
+        let tx = self
+            .tx
+            .lock()
+            .expect("store queue lock")
+            .clone()
+            .ok_or(StoreError::Closed)?;
         tx.send(op).map_err(|_| StoreError::Closed)
     }
 
@@ -490,7 +624,10 @@ impl Store {
         if let Some(tmp) = self.tmp.lock().expect("store lock").take() {
             let path = tmp.path().to_path_buf();
             if let Err(e) = tmp.close() {
-                tracing::warn!("dashboard store: could not remove the temporary {}: {e}", path.display());
+                tracing::warn!(
+                    "dashboard store: could not remove the temporary {}: {e}",
+                    path.display()
+                );
             }
         }
     }
@@ -498,29 +635,59 @@ impl Store {
     fn read<T>(&self, f: impl FnOnce(&Database) -> Result<T, StoreError>) -> Result<T, StoreError> {
         let db = self.db.read().expect("store lock");
         let db = db.as_ref().ok_or(StoreError::Closed)?;
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(db))).unwrap_or_else(|_| Err(StoreError::Db("redb could not read a page".into())))
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(db)))
+            .unwrap_or_else(|_| Err(StoreError::Db("redb could not read a page".into())))
     }
 
     /// The stored answer with this id (the newest, if several), for one no longer in memory.
     pub fn answer(&self, id: &str) -> Result<Option<StoredAnswer>, StoreError> {
         self.read(|db| {
             let r = db.begin_read().map_err(db_err)?;
-            let Some(seq) = r.open_table(ANSWER_BY_ID).map_err(db_err)?.get(id).map_err(db_err)?.map(|g| g.value()) else { return Ok(None) };
+            let Some(seq) = r
+                .open_table(ANSWER_BY_ID)
+                .map_err(db_err)?
+                .get(id)
+                .map_err(db_err)?
+                .map(|g| g.value())
+            else {
+                return Ok(None);
+            };
             let answers = r.open_table(ANSWERS).map_err(db_err)?;
-            let Some(g) = answers.get(seq).map_err(db_err)? else { return Ok(None) };
+            let Some(g) = answers.get(seq).map_err(db_err)? else {
+                return Ok(None);
+            };
             let (received_at_ms, bytes) = g.value();
-            Ok(decode_answer(bytes).map(|answer| StoredAnswer { answer, received_at_ms }))
+            Ok(decode_answer(bytes).map(|answer| StoredAnswer {
+                answer,
+                received_at_ms,
+            }))
         })
     }
 
     /// Whether the store has an answer to this packet.
     pub fn has_answer(&self, uav: &str, packet_id: u64) -> Result<bool, StoreError> {
-        self.read(|db| Ok(db.begin_read().map_err(db_err)?.open_table(ANSWER_BY_PACKET).map_err(db_err)?.get((uav, packet_id)).map_err(db_err)?.is_some()))
+        self.read(|db| {
+            Ok(db
+                .begin_read()
+                .map_err(db_err)?
+                .open_table(ANSWER_BY_PACKET)
+                .map_err(db_err)?
+                .get((uav, packet_id))
+                .map_err(db_err)?
+                .is_some())
+        })
     }
 
     /// How many answers are stored.
     pub fn answer_count(&self) -> Result<u64, StoreError> {
-        self.read(|db| db.begin_read().map_err(db_err)?.open_table(ANSWER_META).map_err(db_err)?.len().map_err(db_err))
+        self.read(|db| {
+            db.begin_read()
+                .map_err(db_err)?
+                .open_table(ANSWER_META)
+                .map_err(db_err)?
+                .len()
+                .map_err(db_err)
+        })
     }
 
     /// The newest `limit` fleet events (`{at_ms, kind, data}`), newest first.
@@ -548,24 +715,44 @@ impl Store {
                 let (_, v) = item.map_err(db_err)?;
                 let (received_at_ms, bytes) = v.value();
                 match decode_answer(bytes) {
-                    Some(answer) => s.answers.push(StoredAnswer { answer, received_at_ms }),
+                    Some(answer) => s.answers.push(StoredAnswer {
+                        answer,
+                        received_at_ms,
+                    }),
                     None => unreadable += 1,
                 }
             }
             s.answers.reverse();
-            for item in r.open_table(ANSWER_META).map_err(db_err)?.iter().map_err(db_err)? {
+            for item in r
+                .open_table(ANSWER_META)
+                .map_err(db_err)?
+                .iter()
+                .map_err(db_err)?
+            {
                 let (_, v) = item.map_err(db_err)?;
                 let (at, uav, packet_id, _) = v.value();
                 s.answer_keys.push((uav.to_string(), packet_id, at));
             }
-            for item in r.open_table(INTENTS).map_err(db_err)?.iter().map_err(db_err)? {
+            for item in r
+                .open_table(INTENTS)
+                .map_err(db_err)?
+                .iter()
+                .map_err(db_err)?
+            {
                 let (_, v) = item.map_err(db_err)?;
                 match serde_json::from_str::<IntentRecord>(v.value().1) {
                     Ok(i) => s.intents.push((i.intent, i.replaces)),
                     Err(_) => unreadable += 1,
                 }
             }
-            for item in r.open_table(AUDIT).map_err(db_err)?.iter().map_err(db_err)?.rev().take(MAX_AUDIT) {
+            for item in r
+                .open_table(AUDIT)
+                .map_err(db_err)?
+                .iter()
+                .map_err(db_err)?
+                .rev()
+                .take(MAX_AUDIT)
+            {
                 let (_, v) = item.map_err(db_err)?;
                 match serde_json::from_str::<AuditRecord>(v.value().1) {
                     Ok(a) => s.audit.push(a.entry()),
@@ -573,7 +760,12 @@ impl Store {
                 }
             }
             s.audit.reverse();
-            for item in r.open_table(MEMBERS).map_err(db_err)?.iter().map_err(db_err)? {
+            for item in r
+                .open_table(MEMBERS)
+                .map_err(db_err)?
+                .iter()
+                .map_err(db_err)?
+            {
                 let (k, v) = item.map_err(db_err)?;
                 let (_, group) = v.value();
                 match k.value().split_once('/') {
@@ -585,8 +777,12 @@ impl Store {
             Ok(s)
         })?;
         if unreadable > 0 {
-            tracing::warn!("dashboard store: {unreadable} stored records could not be read back (skipped)");
-            self.counters.unreadable.fetch_add(unreadable, Ordering::Relaxed);
+            tracing::warn!(
+                "dashboard store: {unreadable} stored records could not be read back (skipped)"
+            );
+            self.counters
+                .unreadable
+                .fetch_add(unreadable, Ordering::Relaxed);
         }
         Ok(snap)
     }
@@ -609,13 +805,30 @@ fn decode_answer(bytes: &[u8]) -> Option<Answer> {
 fn init(db: &Database, path: &Path) -> Result<(), StoreError> {
     let w = db.begin_write().map_err(db_err)?;
     {
-        let tables: Vec<String> = w.list_tables().map_err(db_err)?.map(|t| t.name().to_string()).collect();
+        let tables: Vec<String> = w
+            .list_tables()
+            .map_err(db_err)?
+            .map(|t| t.name().to_string())
+            .collect();
         let mut meta = w.open_table(META).map_err(db_err)?;
-        let format = meta.get("format").map_err(db_err)?.map(|g| g.value().to_string());
+        let format = meta
+            .get("format")
+            .map_err(db_err)?
+            .map(|g| g.value().to_string());
         match format {
             Some(f) if f == FORMAT => {}
-            Some(found) => return Err(StoreError::Format { path: path.to_path_buf(), found }),
-            None if !tables.is_empty() => return Err(StoreError::Foreign { path: path.to_path_buf(), tables }),
+            Some(found) => {
+                return Err(StoreError::Format {
+                    path: path.to_path_buf(),
+                    found,
+                })
+            }
+            None if !tables.is_empty() => {
+                return Err(StoreError::Foreign {
+                    path: path.to_path_buf(),
+                    tables,
+                })
+            }
             None => {
                 meta.insert("format", FORMAT).map_err(db_err)?;
             }
@@ -636,10 +849,22 @@ fn seqs(db: &Database) -> Result<Seqs, StoreError> {
     let r = db.begin_read().map_err(db_err)?;
     let next = |t: Option<u64>| t.map_or(0, |k| k + 1);
     let last2 = |d: TableDefinition<u64, (u64, &str)>| -> Result<u64, StoreError> {
-        Ok(next(r.open_table(d).map_err(db_err)?.last().map_err(db_err)?.map(|(k, _)| k.value())))
+        Ok(next(
+            r.open_table(d)
+                .map_err(db_err)?
+                .last()
+                .map_err(db_err)?
+                .map(|(k, _)| k.value()),
+        ))
     };
     Ok(Seqs {
-        answers: next(r.open_table(ANSWERS).map_err(db_err)?.last().map_err(db_err)?.map(|(k, _)| k.value())),
+        answers: next(
+            r.open_table(ANSWERS)
+                .map_err(db_err)?
+                .last()
+                .map_err(db_err)?
+                .map(|(k, _)| k.value()),
+        ),
         intents: last2(INTENTS)?,
         audit: last2(AUDIT)?,
         events: last2(EVENTS)?,
@@ -671,15 +896,26 @@ fn prune(db: &Database, retention: Retention, now_ms: u64) -> Result<u64, StoreE
             meta.remove(seq).map_err(db_err)?;
             answers.remove(seq).map_err(db_err)?;
             // The indexes may already point at a newer answer with the same key.
-            if by_packet.get((uav.as_str(), packet_id)).map_err(db_err)?.map(|g| g.value()) == Some(seq) {
-                by_packet.remove((uav.as_str(), packet_id)).map_err(db_err)?;
+            if by_packet
+                .get((uav.as_str(), packet_id))
+                .map_err(db_err)?
+                .map(|g| g.value())
+                == Some(seq)
+            {
+                by_packet
+                    .remove((uav.as_str(), packet_id))
+                    .map_err(db_err)?;
             }
             if by_id.get(id.as_str()).map_err(db_err)?.map(|g| g.value()) == Some(seq) {
                 by_id.remove(id.as_str()).map_err(db_err)?;
             }
             removed += 1;
         }
-        for (def, max) in [(INTENTS, u64::MAX), (AUDIT, u64::MAX), (EVENTS, retention.max_answers)] {
+        for (def, max) in [
+            (INTENTS, u64::MAX),
+            (AUDIT, u64::MAX),
+            (EVENTS, retention.max_answers),
+        ] {
             let mut t = w.open_table(def).map_err(db_err)?;
             let mut left = t.len().map_err(db_err)?;
             let mut doomed = Vec::new();
@@ -730,28 +966,52 @@ fn commit(db: &Database, batch: &[Record], seqs: &mut Seqs) -> Result<u64, Store
         let mut latest_member: BTreeMap<&str, (u64, &str)> = BTreeMap::new();
         for r in batch {
             match r {
-                Record::Answer { received_at_ms, uav, packet_id, id, bytes } => {
-                    if by_packet.get((uav.as_str(), *packet_id)).map_err(db_err)?.is_some() {
+                Record::Answer {
+                    received_at_ms,
+                    uav,
+                    packet_id,
+                    id,
+                    bytes,
+                } => {
+                    if by_packet
+                        .get((uav.as_str(), *packet_id))
+                        .map_err(db_err)?
+                        .is_some()
+                    {
                         duplicates += 1;
                         continue;
                     }
                     let seq = next.answers;
                     next.answers += 1;
-                    answers.insert(seq, (*received_at_ms, bytes.as_slice())).map_err(db_err)?;
-                    meta.insert(seq, (*received_at_ms, uav.as_str(), *packet_id, id.as_str())).map_err(db_err)?;
-                    by_packet.insert((uav.as_str(), *packet_id), seq).map_err(db_err)?;
+                    answers
+                        .insert(seq, (*received_at_ms, bytes.as_slice()))
+                        .map_err(db_err)?;
+                    meta.insert(
+                        seq,
+                        (*received_at_ms, uav.as_str(), *packet_id, id.as_str()),
+                    )
+                    .map_err(db_err)?;
+                    by_packet
+                        .insert((uav.as_str(), *packet_id), seq)
+                        .map_err(db_err)?;
                     by_id.insert(id.as_str(), seq).map_err(db_err)?;
                 }
                 Record::Intent { at_ms, json } => {
-                    intents.insert(next.intents, (*at_ms, json.as_str())).map_err(db_err)?;
+                    intents
+                        .insert(next.intents, (*at_ms, json.as_str()))
+                        .map_err(db_err)?;
                     next.intents += 1;
                 }
                 Record::Audit { at_ms, json } => {
-                    audit.insert(next.audit, (*at_ms, json.as_str())).map_err(db_err)?;
+                    audit
+                        .insert(next.audit, (*at_ms, json.as_str()))
+                        .map_err(db_err)?;
                     next.audit += 1;
                 }
                 Record::Event { at_ms, json } => {
-                    events.insert(next.events, (*at_ms, json.as_str())).map_err(db_err)?;
+                    events
+                        .insert(next.events, (*at_ms, json.as_str()))
+                        .map_err(db_err)?;
                     next.events += 1;
                 }
                 Record::Member { key, at_ms, group } => {
@@ -768,7 +1028,13 @@ fn commit(db: &Database, batch: &[Record], seqs: &mut Seqs) -> Result<u64, Store
     Ok(duplicates)
 }
 
-fn write_loop(db: &Database, rx: &Receiver<Op>, retention: Retention, mut seqs: Seqs, counters: &Counters) {
+fn write_loop(
+    db: &Database,
+    rx: &Receiver<Op>,
+    retention: Retention,
+    mut seqs: Seqs,
+    counters: &Counters,
+) {
     let warnings = avery_mesh::LogLimit::per_second();
     let mut batch: Vec<Record> = Vec::with_capacity(BATCH_RECORDS);
     let mut acks: Vec<Ack> = Vec::new();
@@ -776,7 +1042,10 @@ fn write_loop(db: &Database, rx: &Receiver<Op>, retention: Retention, mut seqs: 
     let mut next_prune = Instant::now() + PRUNE_EVERY;
     let mut open = true;
     while open {
-        let take = |op: Op, batch: &mut Vec<Record>, acks: &mut Vec<Ack>, prunes: &mut Vec<(u64, PruneAck)>| match op {
+        let take = |op: Op,
+                    batch: &mut Vec<Record>,
+                    acks: &mut Vec<Ack>,
+                    prunes: &mut Vec<(u64, PruneAck)>| match op {
             Op::Put(r) => batch.push(r),
             Op::Flush(ack) => acks.push(ack),
             Op::Prune(at, ack) => prunes.push((at, ack)),
@@ -788,7 +1057,12 @@ fn write_loop(db: &Database, rx: &Receiver<Op>, retention: Retention, mut seqs: 
         }
         // Gather for a while after the first record, unless someone waits for the commit.
         let until = Instant::now() + BATCH_WINDOW;
-        while open && !batch.is_empty() && batch.len() < BATCH_RECORDS && acks.is_empty() && prunes.is_empty() {
+        while open
+            && !batch.is_empty()
+            && batch.len() < BATCH_RECORDS
+            && acks.is_empty()
+            && prunes.is_empty()
+        {
             match rx.recv_timeout(until.saturating_duration_since(Instant::now())) {
                 Ok(op) => take(op, &mut batch, &mut acks, &mut prunes),
                 Err(RecvTimeoutError::Timeout) => break,
@@ -799,8 +1073,10 @@ fn write_loop(db: &Database, rx: &Receiver<Op>, retention: Retention, mut seqs: 
             Ok(())
         } else {
             let n = batch.len() as u64;
-            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| commit(db, &batch, &mut seqs)))
-                .unwrap_or_else(|_| Err(StoreError::Db("the commit panicked".into())));
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                commit(db, &batch, &mut seqs)
+            }))
+            .unwrap_or_else(|_| Err(StoreError::Db("the commit panicked".into())));
             batch.clear();
             match r {
                 Ok(dups) => {
@@ -824,8 +1100,9 @@ fn write_loop(db: &Database, rx: &Receiver<Op>, retention: Retention, mut seqs: 
         let due = Instant::now() >= next_prune;
         if due || !prunes.is_empty() {
             let at = prunes.last().map_or_else(avery_mesh::now_ms, |(at, _)| *at);
-            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| prune(db, retention, at)))
-                .unwrap_or_else(|_| Err(StoreError::Db("retention panicked".into())));
+            let r =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| prune(db, retention, at)))
+                    .unwrap_or_else(|_| Err(StoreError::Db("retention panicked".into())));
             match &r {
                 Ok(n) => {
                     counters.pruned.fetch_add(*n, Ordering::Relaxed);

@@ -17,12 +17,18 @@ fn main() {
         for (i, (a, b)) in lanes.iter().zip(&reference).enumerate() {
             if a.to_bits() != b.to_bits() {
                 if mismatches < 10 {
-                    println!("mismatch at {:#010x}: lanes {a:e}, libm {b:e}", base + i as u64);
+                    println!(
+                        "mismatch at {:#010x}: lanes {a:e}, libm {b:e}",
+                        base + i as u64
+                    );
                 }
                 mismatches += 1;
             }
         }
     }
-    println!("{mismatches} mismatches over 2^32 inputs in {:.1} s", start.elapsed().as_secs_f64());
+    println!(
+        "{mismatches} mismatches over 2^32 inputs in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
     std::process::exit(i32::from(mismatches > 0));
 }

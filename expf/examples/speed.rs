@@ -9,7 +9,9 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let values: Vec<f32> = (0..4096).map(|i| -20.0 + 25.0 * ((i * 2654435761u64 as usize) % 4096) as f32 / 4096.0).collect();
+    let values: Vec<f32> = (0..4096)
+        .map(|i| -20.0 + 25.0 * ((i * 2654435761u64 as usize) % 4096) as f32 / 4096.0)
+        .collect();
     let (mut lanes, mut scalar, mut copies) = (vec![], vec![], vec![]);
     let mut buf = values.clone();
     for _ in 0..200 {

@@ -57,14 +57,18 @@ pub fn simd_matches_libm() -> bool {
     static MATCHES: OnceLock<bool> = OnceLock::new();
     *MATCHES.get_or_init(|| {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
             let probes = probe_values();
             let mut lanes = probes.clone();
             // SAFETY: AVX2 and FMA were just detected.
             unsafe { x86::exp_in_place(&mut lanes) };
             let mut reference = probes;
             scalar_exp_in_place(&mut reference);
-            return lanes.iter().zip(&reference).all(|(a, b)| a.to_bits() == b.to_bits());
+            return lanes
+                .iter()
+                .zip(&reference)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
         }
         false
     })
@@ -74,10 +78,32 @@ pub fn simd_matches_libm() -> bool {
 /// patterns (every sign and exponent, NaNs and infinities included) and a dense sweep of the
 /// range the algorithm computes, `|x| < 88`, where the table index and the cubic's rounding vary.
 pub fn probe_values() -> Vec<f32> {
-    let mut v: Vec<f32> = (0..1u64 << 16).map(|i| f32::from_bits((i * 65_537) as u32)).collect();
+    let mut v: Vec<f32> = (0..1u64 << 16)
+        .map(|i| f32::from_bits((i * 65_537) as u32))
+        .collect();
     v.extend((0..1 << 15).map(|i| -104.0 + 193.0 * i as f32 / (1 << 15) as f32));
-    v.extend([0.0, -0.0, 88.0, -88.0, 87.99999, -87.99999, 88.72283, 88.72284, -103.27892, -103.27893, -103.97207, -103.97208, -1e9, -f32::MAX]);
-    v.extend([f32::MIN_POSITIVE, f32::INFINITY, f32::NEG_INFINITY, f32::NAN]);
+    v.extend([
+        0.0,
+        -0.0,
+        88.0,
+        -88.0,
+        87.99999,
+        -87.99999,
+        88.72283,
+        88.72284,
+        -103.27892,
+        -103.27893,
+        -103.97207,
+        -103.97208,
+        -1e9,
+        -f32::MAX,
+    ]);
+    v.extend([
+        f32::MIN_POSITIVE,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NAN,
+    ]);
     v
 }
 
@@ -167,7 +193,10 @@ mod x86 {
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn exp4_or_none(x: __m128) -> Option<__m128> {
-        let ordinary = _mm_and_ps(_mm_cmp_ps::<_CMP_GE_OQ>(x, _mm_set1_ps(ORDINARY_LO)), _mm_cmp_ps::<_CMP_LE_OQ>(x, _mm_set1_ps(ORDINARY_HI)));
+        let ordinary = _mm_and_ps(
+            _mm_cmp_ps::<_CMP_GE_OQ>(x, _mm_set1_ps(ORDINARY_LO)),
+            _mm_cmp_ps::<_CMP_LE_OQ>(x, _mm_set1_ps(ORDINARY_HI)),
+        );
         let zero = _mm_cmp_ps::<_CMP_LT_OQ>(x, _mm_set1_ps(ZERO_BELOW));
         if _mm_movemask_ps(_mm_or_ps(ordinary, zero)) != 0xf {
             return None;
@@ -183,7 +212,12 @@ mod x86 {
         let mut chunks = xs.chunks_exact_mut(8);
         for chunk in &mut chunks {
             // SAFETY: a chunk holds 8 floats; unaligned loads and stores.
-            let (lo, hi) = unsafe { (_mm_loadu_ps(chunk.as_ptr()), _mm_loadu_ps(chunk.as_ptr().add(4))) };
+            let (lo, hi) = unsafe {
+                (
+                    _mm_loadu_ps(chunk.as_ptr()),
+                    _mm_loadu_ps(chunk.as_ptr().add(4)),
+                )
+            };
             let (Some(lo), Some(hi)) = (exp4_or_none(lo), exp4_or_none(hi)) else {
                 super::scalar_exp_in_place(chunk);
                 continue;
@@ -206,7 +240,12 @@ mod tests {
         let mut got = values.to_vec();
         exp_in_place(&mut got);
         for (&v, g) in values.iter().zip(&got) {
-            assert_eq!(g.to_bits(), v.exp().to_bits(), "exp({v:e}) = {g:e}, libm {:e}", v.exp());
+            assert_eq!(
+                g.to_bits(),
+                v.exp().to_bits(),
+                "exp({v:e}) = {g:e}, libm {:e}",
+                v.exp()
+            );
         }
     }
 
@@ -214,7 +253,9 @@ mod tests {
     fn every_probe_and_a_stride_through_every_float_give_libms_bits() {
         check(&probe_values());
         // A second stride, offset from the probes' so it tests values the check never saw.
-        let stride: Vec<f32> = (0..1u64 << 20).map(|i| f32::from_bits((i * 4093 + 7) as u32)).collect();
+        let stride: Vec<f32> = (0..1u64 << 20)
+            .map(|i| f32::from_bits((i * 4093 + 7) as u32))
+            .collect();
         check(&stride);
     }
 
@@ -227,14 +268,37 @@ mod tests {
         // Special lanes inside a chunk of ordinary ones.
         check(&[1.0, 2.0, 100.0, -3.0, f32::NAN, 0.5, -200.0, 7.0, 88.0, 1.5]);
         // Chunks the lanes take whole: ordinary values beside ones that give +0.
-        check(&[-1e9, 0.5, f32::NEG_INFINITY, -104.0, 3.0, -150.0, -90.0, 88.5, -1.0, -103.0, -f32::MAX, 2.0, -0.0, 0.0, -1e-30, 60.0]);
+        check(&[
+            -1e9,
+            0.5,
+            f32::NEG_INFINITY,
+            -104.0,
+            3.0,
+            -150.0,
+            -90.0,
+            88.5,
+            -1.0,
+            -103.0,
+            -f32::MAX,
+            2.0,
+            -0.0,
+            0.0,
+            -1e-30,
+            60.0,
+        ]);
     }
 
     #[test]
     fn the_lanes_are_in_use_where_the_cpu_allows() {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") && cfg!(target_env = "gnu") {
-            assert!(simd_matches_libm(), "AVX2 + FMA and glibc, yet the lanes disagree with libm's expf");
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && cfg!(target_env = "gnu")
+        {
+            assert!(
+                simd_matches_libm(),
+                "AVX2 + FMA and glibc, yet the lanes disagree with libm's expf"
+            );
         }
     }
 }

@@ -6,7 +6,13 @@ fn main() {
     let (mut n, mut over, mut by_count) = (0usize, 0usize, [0usize; 9]);
     let mut over_by = [0usize; 9];
     for i in 0..300 {
-        let s = Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: 128, height: 128 });
+        let s = Scene::generate(
+            scene_seed(Split::Val, 0, i),
+            &SceneConfig {
+                width: 128,
+                height: 128,
+            },
+        );
         for q in s.context_questions() {
             if q.answer.kind != QuestionKind::Count {
                 continue;
@@ -29,6 +35,12 @@ fn main() {
             }
         }
     }
-    println!("count questions {n}, true count > occupied cells in {over} ({:.1}%)", 100.0 * over as f64 / n as f64);
-    println!("by true count: {:?}\ncollided:      {:?}", by_count, over_by);
+    println!(
+        "count questions {n}, true count > occupied cells in {over} ({:.1}%)",
+        100.0 * over as f64 / n as f64
+    );
+    println!(
+        "by true count: {:?}\ncollided:      {:?}",
+        by_count, over_by
+    );
 }

@@ -33,14 +33,24 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let scenes: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(300);
     let factors: Vec<usize> = args.iter().skip(2).filter_map(|s| s.parse().ok()).collect();
-    let factors = if factors.is_empty() { vec![2, 4] } else { factors };
+    let factors = if factors.is_empty() {
+        vec![2, 4]
+    } else {
+        factors
+    };
     let s = 128usize;
     for f in factors {
         let n = s / f;
         // Per subject: (samples, sum of IoU, intersection, union).
         let mut tally = vec![(0u64, 0f64, 0u64, 0u64); SubjectKind::COUNT];
         for index in 0..scenes {
-            let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s as u32, height: s as u32 });
+            let scene = Scene::generate(
+                scene_seed(Split::Val, 0, index),
+                &SceneConfig {
+                    width: s as u32,
+                    height: s as u32,
+                },
+            );
             for r in scene.insight_requests() {
                 let mut pooled = vec![0f32; n * n];
                 for (i, &v) in r.target.iter().enumerate() {
@@ -48,7 +58,9 @@ fn main() {
                 }
                 let back = resize(&pooled, n, s);
                 let (mut inter, mut union) = (0u64, 0u64);
-                for ((&ignore, &target), &b) in r.ignore.iter().zip(&r.target).zip(&back).take(s * s) {
+                for ((&ignore, &target), &b) in
+                    r.ignore.iter().zip(&r.target).zip(&back).take(s * s)
+                {
                     if ignore != 0 {
                         continue;
                     }
@@ -68,10 +80,22 @@ fn main() {
                 continue;
             }
             let (g, c) = (t.1 / t.0 as f64, t.2 as f64 / (t.3 as f64 + 1e-10));
-            println!("  {:<36} {:>5} requests  gIoU {g:.4}  cIoU {c:.4}  Average {:.4}", k.name(), t.0, (g + c) / 2.0);
+            println!(
+                "  {:<36} {:>5} requests  gIoU {g:.4}  cIoU {c:.4}  Average {:.4}",
+                k.name(),
+                t.0,
+                (g + c) / 2.0
+            );
             (all_n, all_iou, all_i, all_u) = (all_n + t.0, all_iou + t.1, all_i + t.2, all_u + t.3);
         }
-        let (g, c) = (all_iou / all_n as f64, all_i as f64 / (all_u as f64 + 1e-10));
-        println!("  {:<36} {all_n:>5} requests  gIoU {g:.4}  cIoU {c:.4}  Average {:.4}", "all", (g + c) / 2.0);
+        let (g, c) = (
+            all_iou / all_n as f64,
+            all_i as f64 / (all_u as f64 + 1e-10),
+        );
+        println!(
+            "  {:<36} {all_n:>5} requests  gIoU {g:.4}  cIoU {c:.4}  Average {:.4}",
+            "all",
+            (g + c) / 2.0
+        );
     }
 }

@@ -2,8 +2,13 @@
 //! per-instance measurements that attributes are computed from, and the strict / exact / lenient
 //! versions of every query predicate that define ambiguity (ignore masks).
 
-use crate::geometry::{centroid, distance_to_polygon, for_each_span, point_in_polygon, spans_until, Pt};
-use crate::ontology::{Category, Quadrant, Query, SubjectKind, FLOODED_THRESHOLD, NEAR_VEHICLE_DISTANCE, PARTIAL_SUBMERSION_THRESHOLD, ROAD_ACCESS_THRESHOLD};
+use crate::geometry::{
+    centroid, distance_to_polygon, for_each_span, point_in_polygon, spans_until, Pt,
+};
+use crate::ontology::{
+    Category, Quadrant, Query, SubjectKind, FLOODED_THRESHOLD, NEAR_VEHICLE_DISTANCE,
+    PARTIAL_SUBMERSION_THRESHOLD, ROAD_ACCESS_THRESHOLD,
+};
 use crate::scene::{Attributes, Instance, ANALYSIS_RESOLUTION};
 use crate::RoofColour;
 
@@ -87,7 +92,13 @@ pub(crate) struct World {
 
 impl World {
     pub fn new() -> World {
-        World { grid: vec![0; N * N], waters: Vec::new(), roads: Vec::new(), buildings: Vec::new(), vehicles: Vec::new() }
+        World {
+            grid: vec![0; N * N],
+            waters: Vec::new(),
+            roads: Vec::new(),
+            buildings: Vec::new(),
+            vehicles: Vec::new(),
+        }
     }
 
     fn paint(&mut self, poly: &[Pt], bits: u16) {
@@ -111,7 +122,11 @@ impl World {
 
     pub fn add_building(&mut self, id: u32, poly: &[Pt]) {
         let slot = self.buildings.len() + 1;
-        let slot_bits = if slot <= MAX_SLOTS { (slot as u16) << SLOT_SHIFT } else { 0 };
+        let slot_bits = if slot <= MAX_SLOTS {
+            (slot as u16) << SLOT_SHIFT
+        } else {
+            0
+        };
         // Buildings do not overlap in generated scenes; where they do, the later slot wins.
         let grid = &mut self.grid;
         for_each_span(poly, N, N, |j, a, b| {
@@ -173,7 +188,11 @@ impl World {
 
     /// Whether any cell of `poly` has one of `bits` set.
     pub fn touches(&self, poly: &[Pt], bits: u16) -> bool {
-        spans_until(poly, N, N, |j, a, b| self.grid[j * N + a..j * N + b].iter().any(|&g| g & bits != 0))
+        spans_until(poly, N, N, |j, a, b| {
+            self.grid[j * N + a..j * N + b]
+                .iter()
+                .any(|&g| g & bits != 0)
+        })
     }
 
     /// Measurements of a polygon of `category` against the current world.
@@ -194,7 +213,12 @@ impl World {
             near: [f32::INFINITY; 3],
         };
         if category == Category::Person {
-            m.roof_building = self.buildings.iter().rev().find(|(_, b)| point_in_polygon(b, c)).map(|(id, _)| *id);
+            m.roof_building = self
+                .buildings
+                .iter()
+                .rev()
+                .find(|(_, b)| point_in_polygon(b, c))
+                .map(|(id, _)| *id);
             let mut best = (0u32, None);
             for (slot, &n) in cover.slots.iter().enumerate().skip(1) {
                 if n > best.0 {
@@ -293,12 +317,23 @@ impl Metrics {
     }
 
     pub fn on_road(&self, mode: Mode) -> bool {
-        let exact = !self.on_roof(Mode::Exact) && !self.in_water(Mode::Exact) && self.centroid_on_road;
+        let exact =
+            !self.on_roof(Mode::Exact) && !self.in_water(Mode::Exact) && self.centroid_on_road;
         let f = self.cover.frac(self.cover.dry_road_open);
         match mode {
-            Mode::Strict => exact && f >= ROAD_STRICT && !self.on_roof(Mode::Lenient) && !self.in_water(Mode::Lenient),
+            Mode::Strict => {
+                exact
+                    && f >= ROAD_STRICT
+                    && !self.on_roof(Mode::Lenient)
+                    && !self.in_water(Mode::Lenient)
+            }
             Mode::Exact => exact,
-            Mode::Lenient => exact || (f >= ROAD_LENIENT && !self.on_roof(Mode::Strict) && !self.in_water(Mode::Strict)),
+            Mode::Lenient => {
+                exact
+                    || (f >= ROAD_LENIENT
+                        && !self.on_roof(Mode::Strict)
+                        && !self.in_water(Mode::Strict))
+            }
         }
     }
 
@@ -312,12 +347,15 @@ impl Metrics {
 
     /// Whether any person predicate is ambiguous.
     pub fn person_ambiguous(&self) -> bool {
-        [Self::on_roof, Self::in_water, Self::on_road, Self::near].iter().any(|p| p(self, Mode::Strict) != p(self, Mode::Lenient))
+        [Self::on_roof, Self::in_water, Self::on_road, Self::near]
+            .iter()
+            .any(|p| p(self, Mode::Strict) != p(self, Mode::Lenient))
     }
 
     /// Whether any vehicle predicate is ambiguous.
     pub fn vehicle_ambiguous(&self) -> bool {
-        self.partial(Mode::Strict) != self.partial(Mode::Lenient) || self.accessible(Mode::Strict) != self.accessible(Mode::Lenient)
+        self.partial(Mode::Strict) != self.partial(Mode::Lenient)
+            || self.accessible(Mode::Strict) != self.accessible(Mode::Lenient)
     }
 
     /// The attributes of an instance with these measurements.
@@ -372,13 +410,19 @@ impl Analysis {
                 _ => {}
             }
         }
-        for inst in instances.iter().filter(|i| i.category == Category::Building) {
+        for inst in instances
+            .iter()
+            .filter(|i| i.category == Category::Building)
+        {
             world.add_building(inst.id, &inst.polygon);
         }
         for inst in instances.iter().filter(|i| i.category == Category::Vehicle) {
             world.add_vehicle(&inst.polygon);
         }
-        let metrics = instances.iter().map(|i| world.metrics(i.category, &i.polygon)).collect();
+        let metrics = instances
+            .iter()
+            .map(|i| world.metrics(i.category, &i.polygon))
+            .collect();
         Analysis { metrics }
     }
 
@@ -392,13 +436,19 @@ impl Analysis {
         if inst.category != query.subject.category() {
             return false;
         }
-        let colour_of = |id: Option<u32>| id.and_then(|b| instances.iter().find(|i| i.id == b)).and_then(|i| i.attributes.roof_colour);
+        let colour_of = |id: Option<u32>| {
+            id.and_then(|b| instances.iter().find(|i| i.id == b))
+                .and_then(|i| i.attributes.roof_colour)
+        };
         let colour = query.effective_colour();
         let ok = match query.subject {
             People | Vehicles | Boats | Debris => true,
             PeopleOnRoofs => {
                 m.on_roof(mode)
-                    && colour.is_none_or(|c| colour_of(m.roof_building) == Some(c) || (mode == Mode::Lenient && colour_of(m.touch_building) == Some(c)))
+                    && colour.is_none_or(|c| {
+                        colour_of(m.roof_building) == Some(c)
+                            || (mode == Mode::Lenient && colour_of(m.touch_building) == Some(c))
+                    })
             }
             PeopleInWater => m.in_water(mode),
             PeopleOnRoads => m.on_road(mode),
@@ -420,6 +470,7 @@ impl Analysis {
 
     /// Whether instance `idx` is ambiguous for `query` (strict and lenient answers differ).
     pub fn ambiguous(&self, instances: &[Instance], query: &Query, idx: usize) -> bool {
-        self.eval(instances, query, idx, Mode::Strict) != self.eval(instances, query, idx, Mode::Lenient)
+        self.eval(instances, query, idx, Mode::Strict)
+            != self.eval(instances, query, idx, Mode::Lenient)
     }
 }

@@ -16,7 +16,10 @@ pub fn dense_queries() -> Vec<Query> {
     let mut q: Vec<Query> = SubjectKind::ALL.iter().map(|&s| Query::new(s)).collect();
     for subject in [SubjectKind::Buildings, SubjectKind::PeopleOnRoofs] {
         for &c in &RoofColour::ALL {
-            q.push(Query { roof_colour: Some(c), ..Query::new(subject) });
+            q.push(Query {
+                roof_colour: Some(c),
+                ..Query::new(subject)
+            });
         }
     }
     q
@@ -116,17 +119,31 @@ mod tests {
                 if r.query.region.is_some() || r.ignore.iter().any(|&v| v != 0) {
                     continue;
                 }
-                let Some(c) = dense_queries().iter().position(|q| q.subject == r.query.subject && q.roof_colour == r.query.effective_colour()) else {
+                let Some(c) = dense_queries().iter().position(|q| {
+                    q.subject == r.query.subject && q.roof_colour == r.query.effective_colour()
+                }) else {
                     continue;
                 };
-                assert_eq!(&dense[c * n..(c + 1) * n], r.target.as_slice(), "seed {seed} {:?}", r.query);
+                assert_eq!(
+                    &dense[c * n..(c + 1) * n],
+                    r.target.as_slice(),
+                    "seed {seed} {:?}",
+                    r.query
+                );
             }
             let cells = scene.cell_labels(8);
             assert_eq!(cells.len(), DENSE_CHANNELS * 64);
             assert!(cells.iter().all(|v| (0.0..=1.0).contains(v)));
             let people = SubjectKind::People.index();
-            let n_people = scene.instances.iter().filter(|i| i.category == Category::Person).count();
-            let marked = cells[people * 64..(people + 1) * 64].iter().filter(|&&v| v > 0.0).count();
+            let n_people = scene
+                .instances
+                .iter()
+                .filter(|i| i.category == Category::Person)
+                .count();
+            let marked = cells[people * 64..(people + 1) * 64]
+                .iter()
+                .filter(|&&v| v > 0.0)
+                .count();
             assert!(marked <= n_people && (n_people == 0) == (marked == 0));
         }
     }

@@ -7,7 +7,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     /// A scene size outside the supported range.
-    #[error("invalid scene size {width}x{height}: each side must be between {min} and {max} pixels")]
+    #[error(
+        "invalid scene size {width}x{height}: each side must be between {min} and {max} pixels"
+    )]
     InvalidSize {
         /// Requested width.
         width: u32,

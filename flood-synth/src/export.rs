@@ -27,7 +27,10 @@ pub struct ExportSummary {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
-    move |source| Error::Io { path: path.to_path_buf(), source }
+    move |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), Error> {
@@ -53,7 +56,16 @@ fn shapes_json(scene: &Scene, req: &InsightRequest, group: usize) -> Vec<serde_j
         if inst.polygon.len() < 3 {
             continue;
         }
-        let points: Vec<[f64; 2]> = inst.polygon.iter().map(|p| [round2((p[0] * w).clamp(0.0, w)), round2((p[1] * h).clamp(0.0, h))]).collect();
+        let points: Vec<[f64; 2]> = inst
+            .polygon
+            .iter()
+            .map(|p| {
+                [
+                    round2((p[0] * w).clamp(0.0, w)),
+                    round2((p[1] * h).clamp(0.0, h)),
+                ]
+            })
+            .collect();
         shapes.push(json!({
             "label": label,
             "labels": [label],
@@ -97,18 +109,29 @@ fn shapes_json(scene: &Scene, req: &InsightRequest, group: usize) -> Vec<serde_j
 /// "answer_struct", "scene", "seed"}` (`answer` is [`ContextAnswer::render`], `answer_struct` the
 /// [`ContextAnswer`]); `split.json` records `{"split", "count", "base_seed", "width", "height",
 /// "generator_version"}`.
-pub fn export_reasonseg(dir: &Path, split: Split, count: usize, base_seed: u64, config: &SceneConfig) -> Result<ExportSummary, Error> {
+pub fn export_reasonseg(
+    dir: &Path,
+    split: Split,
+    count: usize,
+    base_seed: u64,
+    config: &SceneConfig,
+) -> Result<ExportSummary, Error> {
     config.validate()?;
     fs::create_dir_all(dir).map_err(io_err(dir))?;
     let context_path = dir.join("context.jsonl");
     let file = fs::File::create(&context_path).map_err(io_err(&context_path))?;
     let mut context = std::io::BufWriter::new(file);
-    let mut summary = ExportSummary { scenes: 0, insight_samples: 0, context_questions: 0 };
+    let mut summary = ExportSummary {
+        scenes: 0,
+        insight_samples: 0,
+        context_questions: 0,
+    };
     for index in 0..count {
         let seed = scene_seed(split, base_seed, index as u64);
         let scene = Scene::generate(seed, config);
         let mut jpeg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95).encode_image(&scene.image)?;
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 95)
+            .encode_image(&scene.image)?;
         let requests = scene.insight_requests();
         let first_image = format!("{index:06}_00.jpg");
         if requests.is_empty() {
@@ -126,7 +149,10 @@ pub fn export_reasonseg(dir: &Path, split: Split, count: usize, base_seed: u64, 
                 "image_height": scene.height,
                 "image_width": scene.width,
             });
-            write_file(&dir.join(format!("{stem}.json")), &serde_json::to_vec_pretty(&doc)?)?;
+            write_file(
+                &dir.join(format!("{stem}.json")),
+                &serde_json::to_vec_pretty(&doc)?,
+            )?;
             summary.insight_samples += 1;
         }
         for q in scene.context_questions() {

@@ -54,7 +54,12 @@ fn first_at_or_after(x: f32, w: usize) -> usize {
 
 /// Calls `f(row, x0, x1)` for every horizontal run `x0..x1` of pixels of a `w x h` grid whose
 /// centres are inside `polygon`. Runs of one row are disjoint and increasing.
-pub(crate) fn for_each_span(polygon: &[Pt], w: usize, h: usize, mut f: impl FnMut(usize, usize, usize)) {
+pub(crate) fn for_each_span(
+    polygon: &[Pt],
+    w: usize,
+    h: usize,
+    mut f: impl FnMut(usize, usize, usize),
+) {
     spans_until(polygon, w, h, |j, a, b| {
         f(j, a, b);
         false
@@ -62,7 +67,12 @@ pub(crate) fn for_each_span(polygon: &[Pt], w: usize, h: usize, mut f: impl FnMu
 }
 
 /// Like [`for_each_span`], but stops as soon as `f` returns `true`; returns whether it stopped.
-pub(crate) fn spans_until(polygon: &[Pt], w: usize, h: usize, mut f: impl FnMut(usize, usize, usize) -> bool) -> bool {
+pub(crate) fn spans_until(
+    polygon: &[Pt],
+    w: usize,
+    h: usize,
+    mut f: impl FnMut(usize, usize, usize) -> bool,
+) -> bool {
     let n = polygon.len();
     if n < 3 || w == 0 || h == 0 {
         return false;
@@ -156,7 +166,11 @@ pub(crate) fn area(poly: &[Pt]) -> f32 {
 fn segment_distance(p: Pt, a: Pt, b: Pt) -> f32 {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let len2 = dx * dx + dy * dy;
-    let t = if len2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if len2 > 0.0 {
+        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let (ex, ey) = (a[0] + t * dx - p[0], a[1] + t * dy - p[1]);
     (ex * ex + ey * ey).sqrt()
 }
@@ -167,13 +181,20 @@ pub(crate) fn distance_to_polygon(poly: &[Pt], p: Pt) -> f32 {
         return 0.0;
     }
     let n = poly.len();
-    (0..n).map(|i| segment_distance(p, poly[i], poly[(i + 1) % n])).fold(f32::INFINITY, f32::min)
+    (0..n)
+        .map(|i| segment_distance(p, poly[i], poly[(i + 1) % n]))
+        .fold(f32::INFINITY, f32::min)
 }
 
 /// Sutherland–Hodgman clip of a ring to the unit square.
 pub(crate) fn clip_to_unit(poly: &[Pt]) -> Vec<Pt> {
     let mut out: Vec<Pt> = poly.to_vec();
-    for (axis, bound, keep_greater) in [(0, 0.0f32, true), (0, 1.0, false), (1, 0.0, true), (1, 1.0, false)] {
+    for (axis, bound, keep_greater) in [
+        (0, 0.0f32, true),
+        (0, 1.0, false),
+        (1, 0.0, true),
+        (1, 1.0, false),
+    ] {
         let input = std::mem::take(&mut out);
         let n = input.len();
         if n == 0 {
@@ -218,7 +239,12 @@ pub(crate) fn clip_to_unit(poly: &[Pt]) -> Vec<Pt> {
 
 /// Bounding box `[xmin, ymin, xmax, ymax]` of a ring.
 pub(crate) fn bbox(poly: &[Pt]) -> [f32; 4] {
-    let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+    let mut b = [
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    ];
     for p in poly {
         b[0] = b[0].min(p[0]);
         b[1] = b[1].min(p[1]);
@@ -245,28 +271,43 @@ impl Frame {
     }
 
     pub fn to_world(self, l: Pt) -> Pt {
-        [self.c[0] + l[0] * self.cos - l[1] * self.sin, self.c[1] + l[0] * self.sin + l[1] * self.cos]
+        [
+            self.c[0] + l[0] * self.cos - l[1] * self.sin,
+            self.c[1] + l[0] * self.sin + l[1] * self.cos,
+        ]
     }
 
     pub fn to_local(self, p: Pt) -> Pt {
         let (dx, dy) = (p[0] - self.c[0], p[1] - self.c[1]);
-        [dx * self.cos + dy * self.sin, -dx * self.sin + dy * self.cos]
+        [
+            dx * self.cos + dy * self.sin,
+            -dx * self.sin + dy * self.cos,
+        ]
     }
 
     /// Rotates a direction into local axes.
     pub fn dir_to_local(&self, d: Pt) -> Pt {
-        [d[0] * self.cos + d[1] * self.sin, -d[0] * self.sin + d[1] * self.cos]
+        [
+            d[0] * self.cos + d[1] * self.sin,
+            -d[0] * self.sin + d[1] * self.cos,
+        ]
     }
 
     /// The rectangle of this frame.
     pub fn rect(&self) -> Vec<Pt> {
         let [a, b] = self.half;
-        [[a, b], [-a, b], [-a, -b], [a, -b]].iter().map(|&l| self.to_world(l)).collect()
+        [[a, b], [-a, b], [-a, -b], [a, -b]]
+            .iter()
+            .map(|&l| self.to_world(l))
+            .collect()
     }
 
     /// The same frame with half extents grown by `m`.
     pub fn grown(&self, m: f32) -> Frame {
-        Frame { half: [self.half[0] + m, self.half[1] + m], ..*self }
+        Frame {
+            half: [self.half[0] + m, self.half[1] + m],
+            ..*self
+        }
     }
 
     /// Distance of `p` (inside) to the rectangle's edge, in normalized units.
@@ -341,7 +382,11 @@ mod tests {
                 for j in 0..h {
                     for i in 0..w {
                         let c = [(i as f32 + 0.5) / w as f32, (j as f32 + 0.5) / h as f32];
-                        assert_eq!(m[j * w + i] == 1, point_in_polygon(poly, c), "{i},{j} {w}x{h}");
+                        assert_eq!(
+                            m[j * w + i] == 1,
+                            point_in_polygon(poly, c),
+                            "{i},{j} {w}x{h}"
+                        );
                     }
                 }
             }
@@ -353,10 +398,14 @@ mod tests {
         let sq = vec![[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]];
         let c = clip_to_unit(&sq);
         assert!((area(&c) - 0.25).abs() < 1e-6);
-        assert!(c.iter().all(|p| (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1])));
+        assert!(c
+            .iter()
+            .all(|p| (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1])));
         let cen = centroid(&c);
         assert!((cen[0] - 0.25).abs() < 1e-5 && (cen[1] - 0.25).abs() < 1e-5);
         assert!(clip_to_unit(&[[2.0, 2.0], [3.0, 2.0], [3.0, 3.0]]).is_empty());
-        assert!(rasterize_polygon(&[[f32::NAN, 0.0], [1.0, f32::NAN], [0.5, 0.5]], 8, 8).len() == 64);
+        assert!(
+            rasterize_polygon(&[[f32::NAN, 0.0], [1.0, f32::NAN], [0.5, 0.5]], 8, 8).len() == 64
+        );
     }
 }

@@ -19,11 +19,28 @@ const LAYOUT_STREAM: u64 = 0x4c41_594f_5554;
 pub(crate) enum Style {
     Road,
     Water,
-    Building { colour: RoofColour, frame: Frame },
-    Vehicle { rgb: [u8; 3], frame: Frame },
-    Debris { rgb: [u8; 3] },
-    Boat { rgb: [u8; 3], deck: [u8; 3], frame: Frame },
-    Person { cloth: [u8; 3], skin: [u8; 3], centre: Pt, radius: f32 },
+    Building {
+        colour: RoofColour,
+        frame: Frame,
+    },
+    Vehicle {
+        rgb: [u8; 3],
+        frame: Frame,
+    },
+    Debris {
+        rgb: [u8; 3],
+    },
+    Boat {
+        rgb: [u8; 3],
+        deck: [u8; 3],
+        frame: Frame,
+    },
+    Person {
+        cloth: [u8; 3],
+        skin: [u8; 3],
+        centre: Pt,
+        radius: f32,
+    },
 }
 
 /// An instance before attributes: category, outline, style.
@@ -34,9 +51,30 @@ pub(crate) struct Proto {
     pub style: Style,
 }
 
-const CAR_COLOURS: [[u8; 3]; 7] = [[200, 32, 30], [30, 62, 170], [228, 228, 226], [28, 28, 32], [168, 172, 178], [226, 186, 30], [30, 92, 52]];
-const CLOTH_COLOURS: [[u8; 3]; 7] = [[235, 40, 40], [255, 140, 20], [250, 232, 40], [120, 235, 40], [40, 205, 235], [225, 40, 205], [50, 90, 245]];
-const SKIN_TONES: [[u8; 3]; 4] = [[240, 202, 172], [204, 152, 112], [142, 96, 62], [92, 62, 42]];
+const CAR_COLOURS: [[u8; 3]; 7] = [
+    [200, 32, 30],
+    [30, 62, 170],
+    [228, 228, 226],
+    [28, 28, 32],
+    [168, 172, 178],
+    [226, 186, 30],
+    [30, 92, 52],
+];
+const CLOTH_COLOURS: [[u8; 3]; 7] = [
+    [235, 40, 40],
+    [255, 140, 20],
+    [250, 232, 40],
+    [120, 235, 40],
+    [40, 205, 235],
+    [225, 40, 205],
+    [50, 90, 245],
+];
+const SKIN_TONES: [[u8; 3]; 4] = [
+    [240, 202, 172],
+    [204, 152, 112],
+    [142, 96, 62],
+    [92, 62, 42],
+];
 const DEBRIS_COLOURS: [[u8; 3]; 3] = [[72, 52, 36], [58, 56, 54], [104, 78, 46]];
 
 struct Road {
@@ -146,7 +184,13 @@ impl Gen {
 
     /// A random vertex of the main water outline away from the frame border (on the shore).
     fn shore_point(&mut self) -> Option<Pt> {
-        let edge: Vec<Pt> = self.waters.first()?.iter().copied().filter(|p| p.iter().all(|v| (0.05..=0.95).contains(v))).collect();
+        let edge: Vec<Pt> = self
+            .waters
+            .first()?
+            .iter()
+            .copied()
+            .filter(|p| p.iter().all(|v| (0.05..=0.95).contains(v)))
+            .collect();
         if edge.is_empty() {
             None
         } else {
@@ -165,12 +209,20 @@ impl Gen {
         let profile: Vec<(f32, f32)> = (0..n)
             .map(|i| {
                 let t = TAU * i as f32 / n as f32;
-                let r: f32 = 1.0 + terms.iter().map(|&(k, a, ph)| a * (k * t + ph).sin()).sum::<f32>() + self.u(-0.035, 0.035);
+                let r: f32 = 1.0
+                    + terms
+                        .iter()
+                        .map(|&(k, a, ph)| a * (k * t + ph).sin())
+                        .sum::<f32>()
+                    + self.u(-0.035, 0.035);
                 (t, r.max(0.3))
             })
             .collect();
         let make = |s: f32| {
-            let ring: Vec<Pt> = profile.iter().map(|&(t, r)| [centre[0] + s * r * t.cos(), centre[1] + s * r * t.sin()]).collect();
+            let ring: Vec<Pt> = profile
+                .iter()
+                .map(|&(t, r)| [centre[0] + s * r * t.cos(), centre[1] + s * r * t.sin()])
+                .collect();
             clip_to_unit(&ring)
         };
         let (mut lo, mut hi) = (0.005f32, 2.5f32);
@@ -220,8 +272,15 @@ impl Gen {
         let x2 = self.u(0.58, 0.72);
         let y1 = a + (b - a) * x1 + self.u(-0.07, 0.07);
         let y2 = a + (b - a) * x2 + self.u(-0.07, 0.07);
-        let pts = [[-0.2, a - (b - a) * 0.2], [x1, y1], [x2, y2], [1.2, b + (b - a) * 0.2]];
-        pts.iter().map(|&[x, y]| if horizontal { [x, y] } else { [y, x] }).collect()
+        let pts = [
+            [-0.2, a - (b - a) * 0.2],
+            [x1, y1],
+            [x2, y2],
+            [1.2, b + (b - a) * 0.2],
+        ];
+        pts.iter()
+            .map(|&[x, y]| if horizontal { [x, y] } else { [y, x] })
+            .collect()
     }
 
     fn roads(&mut self) {
@@ -254,7 +313,14 @@ impl Gen {
                     score += 1.0;
                 }
                 if best.as_ref().is_none_or(|(s, _)| score < *s) {
-                    best = Some((score, Road { line, half_width, poly }));
+                    best = Some((
+                        score,
+                        Road {
+                            line,
+                            half_width,
+                            poly,
+                        },
+                    ));
                 }
             }
             if let Some((_, road)) = best {
@@ -267,13 +333,20 @@ impl Gen {
     /// A point on a road's centre line inside the frame, and the road direction there.
     fn road_point(&mut self, road: usize) -> Option<(Pt, f32)> {
         let line = self.roads.get(road)?.line.clone();
-        let lens: Vec<f32> = line.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt()).collect();
+        let lens: Vec<f32> = line
+            .windows(2)
+            .map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt())
+            .collect();
         let total: f32 = lens.iter().sum();
         for _ in 0..12 {
             let mut s = self.u(0.0, total);
             for (i, &l) in lens.iter().enumerate() {
                 if s <= l || i == lens.len() - 1 {
-                    let t = if l > 0.0 { (s / l).clamp(0.0, 1.0) } else { 0.0 };
+                    let t = if l > 0.0 {
+                        (s / l).clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    };
                     let (a, b) = (line[i], line[i + 1]);
                     let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])];
                     if (0.06..=0.94).contains(&p[0]) && (0.06..=0.94).contains(&p[1]) {
@@ -303,11 +376,22 @@ impl Gen {
             for attempt in 0..160 {
                 let relaxed = attempt >= 100;
                 let half = [self.u(0.075, 0.13), self.u(0.075, 0.13)];
-                let angle = if self.chance(0.6) { self.u(-0.12, 0.12) } else { self.u(-0.8, 0.8) };
+                let angle = if self.chance(0.6) {
+                    self.u(-0.12, 0.12)
+                } else {
+                    self.u(-0.8, 0.8)
+                };
                 // Flooded buildings are sampled around the water's edge.
-                let shore = if want_flooded && !relaxed { self.shore_point() } else { None };
+                let shore = if want_flooded && !relaxed {
+                    self.shore_point()
+                } else {
+                    None
+                };
                 let c = match shore {
-                    Some(p) => [(p[0] + self.u(-0.1, 0.1)).clamp(0.08, 0.92), (p[1] + self.u(-0.1, 0.1)).clamp(0.08, 0.92)],
+                    Some(p) => [
+                        (p[0] + self.u(-0.1, 0.1)).clamp(0.08, 0.92),
+                        (p[1] + self.u(-0.1, 0.1)).clamp(0.08, 0.92),
+                    ],
                     None => self.point(0.08),
                 };
                 let frame = Frame::new(c, half, angle);
@@ -323,7 +407,10 @@ impl Gen {
                 if !inside_frame(&poly, 0.02) {
                     continue;
                 }
-                if self.world.touches(&frame.grown(0.012).rect(), ROAD | BUILDING) {
+                if self
+                    .world
+                    .touches(&frame.grown(0.012).rect(), ROAD | BUILDING)
+                {
                     continue;
                 }
                 let cov = self.world.cover(&poly);
@@ -385,7 +472,10 @@ impl Gen {
                 if !inside_frame(&poly, 0.02) {
                     continue;
                 }
-                if self.world.touches(&frame.grown(0.008).rect(), BUILDING | OBJECT) {
+                if self
+                    .world
+                    .touches(&frame.grown(0.008).rect(), BUILDING | OBJECT)
+                {
                     continue;
                 }
                 let m = self.world.metrics(Category::Vehicle, &poly);
@@ -428,7 +518,10 @@ impl Gen {
                 if !inside_frame(&poly, 0.02) {
                     continue;
                 }
-                if self.world.touches(&disc(c, r + 0.006, 12), BUILDING | OBJECT) {
+                if self
+                    .world
+                    .touches(&disc(c, r + 0.006, 12), BUILDING | OBJECT)
+                {
                     continue;
                 }
                 let cov = self.world.cover(&poly);
@@ -445,7 +538,11 @@ impl Gen {
         let n = self.weighted(&[0.4, 0.4, 0.2]);
         for _ in 0..n {
             let orange = self.chance(0.5);
-            let (rgb, deck) = if orange { ([245, 122, 22], [70, 70, 76]) } else { ([242, 242, 236], [162, 122, 80]) };
+            let (rgb, deck) = if orange {
+                ([245, 122, 22], [70, 70, 76])
+            } else {
+                ([242, 242, 236], [162, 122, 80])
+            };
             for _ in 0..40 {
                 let Some(c) = self.water_point() else { break };
                 let len = self.u(0.09, 0.13);
@@ -455,13 +552,20 @@ impl Gen {
                 if !inside_frame(&poly, 0.02) {
                     continue;
                 }
-                if self.world.touches(&frame.grown(0.008).rect(), BUILDING | OBJECT) {
+                if self
+                    .world
+                    .touches(&frame.grown(0.008).rect(), BUILDING | OBJECT)
+                {
                     continue;
                 }
                 let cov = self.world.cover(&poly);
                 if cov.cells > 0 && cov.frac(cov.water) >= 0.97 {
                     self.world.add_object(&poly);
-                    self.boats.push(Proto { category: Category::Boat, polygon: poly, style: Style::Boat { rgb, deck, frame } });
+                    self.boats.push(Proto {
+                        category: Category::Boat,
+                        polygon: poly,
+                        style: Style::Boat { rgb, deck, frame },
+                    });
                     break;
                 }
             }
@@ -470,7 +574,9 @@ impl Gen {
 
     fn people(&mut self) {
         let n = self.below(7);
-        let partial: Vec<usize> = (0..self.vehicles.len()).filter(|&i| self.vehicles[i].3 >= crate::PARTIAL_SUBMERSION_THRESHOLD + 0.05).collect();
+        let partial: Vec<usize> = (0..self.vehicles.len())
+            .filter(|&i| self.vehicles[i].3 >= crate::PARTIAL_SUBMERSION_THRESHOLD + 0.05)
+            .collect();
         for _ in 0..n {
             let weights = [
                 if self.buildings.is_empty() { 0.0 } else { 0.3 },
@@ -478,7 +584,12 @@ impl Gen {
                 if self.roads.is_empty() { 0.0 } else { 0.2 },
                 if partial.is_empty() { 0.0 } else { 0.25 },
             ];
-            let kind = [PersonKind::Roof, PersonKind::Water, PersonKind::Road, PersonKind::Near][self.weighted(&weights)];
+            let kind = [
+                PersonKind::Roof,
+                PersonKind::Water,
+                PersonKind::Road,
+                PersonKind::Near,
+            ][self.weighted(&weights)];
             let cloth = CLOTH_COLOURS[self.below(CLOTH_COLOURS.len())];
             let skin = SKIN_TONES[self.below(SKIN_TONES.len())];
             for attempt in 0..90 {
@@ -495,7 +606,10 @@ impl Gen {
                             if f.half[0] <= m || f.half[1] <= m {
                                 None
                             } else {
-                                let l = [self.u(-(f.half[0] - m), f.half[0] - m), self.u(-(f.half[1] - m), f.half[1] - m)];
+                                let l = [
+                                    self.u(-(f.half[0] - m), f.half[0] - m),
+                                    self.u(-(f.half[1] - m), f.half[1] - m),
+                                ];
                                 Some(f.to_world(l))
                             }
                         }
@@ -514,7 +628,8 @@ impl Gen {
                             let phi = self.u(0.0, TAU);
                             let d = [phi.cos(), phi.sin()];
                             let l = f.dir_to_local(d);
-                            let t = (f.half[0] / l[0].abs().max(1e-6)).min(f.half[1] / l[1].abs().max(1e-6));
+                            let t = (f.half[0] / l[0].abs().max(1e-6))
+                                .min(f.half[1] / l[1].abs().max(1e-6));
                             let gap = self.u(0.004, (0.042 - r).max(0.0045));
                             let s = t + r + gap;
                             Some([f.c[0] + d[0] * s, f.c[1] + d[1] * s])
@@ -533,7 +648,11 @@ impl Gen {
                 let m = self.world.metrics(Category::Person, &poly);
                 if !relaxed {
                     let on_roof_fully = m.cover.building == m.cover.cells;
-                    let clear = if kind == PersonKind::Roof { on_roof_fully } else { !self.world.touches(&around_poly, BUILDING) };
+                    let clear = if kind == PersonKind::Roof {
+                        on_roof_fully
+                    } else {
+                        !self.world.touches(&around_poly, BUILDING)
+                    };
                     if !clear {
                         continue;
                     }
@@ -550,7 +669,16 @@ impl Gen {
                     };
                 if ok {
                     self.world.add_object(&poly);
-                    self.people.push(Proto { category: Category::Person, polygon: poly, style: Style::Person { cloth, skin, centre: c, radius: r } });
+                    self.people.push(Proto {
+                        category: Category::Person,
+                        polygon: poly,
+                        style: Style::Person {
+                            cloth,
+                            skin,
+                            centre: c,
+                            radius: r,
+                        },
+                    });
                     break;
                 }
             }
@@ -560,19 +688,39 @@ impl Gen {
     fn into_protos(self) -> (Vec<Proto>, World) {
         let mut out = Vec::new();
         for r in self.roads {
-            out.push(Proto { category: Category::Road, polygon: r.poly, style: Style::Road });
+            out.push(Proto {
+                category: Category::Road,
+                polygon: r.poly,
+                style: Style::Road,
+            });
         }
         for w in self.waters {
-            out.push(Proto { category: Category::Water, polygon: w, style: Style::Water });
+            out.push(Proto {
+                category: Category::Water,
+                polygon: w,
+                style: Style::Water,
+            });
         }
         for (frame, colour, poly) in self.buildings {
-            out.push(Proto { category: Category::Building, polygon: poly, style: Style::Building { colour, frame } });
+            out.push(Proto {
+                category: Category::Building,
+                polygon: poly,
+                style: Style::Building { colour, frame },
+            });
         }
         for (frame, rgb, poly, _) in self.vehicles {
-            out.push(Proto { category: Category::Vehicle, polygon: poly, style: Style::Vehicle { rgb, frame } });
+            out.push(Proto {
+                category: Category::Vehicle,
+                polygon: poly,
+                style: Style::Vehicle { rgb, frame },
+            });
         }
         for (poly, rgb) in self.debris {
-            out.push(Proto { category: Category::Debris, polygon: poly, style: Style::Debris { rgb } });
+            out.push(Proto {
+                category: Category::Debris,
+                polygon: poly,
+                style: Style::Debris { rgb },
+            });
         }
         out.extend(self.boats);
         out.extend(self.people);
@@ -583,8 +731,18 @@ impl Gen {
 /// A pointed hull: flat stern at local `-x`, bow at `+x`.
 fn boat_polygon(f: &Frame) -> Vec<Pt> {
     let [a, b] = f.half;
-    [[-a, -0.8 * b], [-0.4 * a, -b], [0.3 * a, -0.9 * b], [0.7 * a, -0.5 * b], [a, 0.0], [0.7 * a, 0.5 * b], [0.3 * a, 0.9 * b], [-0.4 * a, b], [-a, 0.8 * b]]
-        .iter()
-        .map(|&l| f.to_world(l))
-        .collect()
+    [
+        [-a, -0.8 * b],
+        [-0.4 * a, -b],
+        [0.3 * a, -0.9 * b],
+        [0.7 * a, -0.5 * b],
+        [a, 0.0],
+        [0.7 * a, 0.5 * b],
+        [0.3 * a, 0.9 * b],
+        [-0.4 * a, b],
+        [-a, 0.8 * b],
+    ]
+    .iter()
+    .map(|&l| f.to_world(l))
+    .collect()
 }

@@ -48,8 +48,8 @@ pub use error::Error;
 pub use export::{export_reasonseg, ExportSummary, GENERATOR_VERSION};
 pub use geometry::{point_in_polygon, rasterize_polygon};
 pub use ontology::{
-    Category, Quadrant, Query, QuestionKind, RoofColour, SubjectKind, FLOODED_THRESHOLD, MAX_COUNT, NEAR_VEHICLE_DISTANCE, PARTIAL_SUBMERSION_THRESHOLD,
-    ROAD_ACCESS_THRESHOLD, SUMMARY_SUBJECTS,
+    Category, Quadrant, Query, QuestionKind, RoofColour, SubjectKind, FLOODED_THRESHOLD, MAX_COUNT,
+    NEAR_VEHICLE_DISTANCE, PARTIAL_SUBMERSION_THRESHOLD, ROAD_ACCESS_THRESHOLD, SUMMARY_SUBJECTS,
 };
 pub use questions::{ContextAnswer, ContextQuestion, InsightRequest};
 pub use scene::{Attributes, Instance, Scene, SceneConfig, ANALYSIS_RESOLUTION};

@@ -24,8 +24,12 @@ pub const FLOODED_THRESHOLD: f32 = 0.05;
 pub const NEAR_VEHICLE_DISTANCE: f32 = 0.06;
 
 /// Categories reported by a sector summary, in order.
-pub const SUMMARY_SUBJECTS: [SubjectKind; 4] =
-    [SubjectKind::People, SubjectKind::VehiclesPartiallySubmerged, SubjectKind::Boats, SubjectKind::FloodedBuildings];
+pub const SUMMARY_SUBJECTS: [SubjectKind; 4] = [
+    SubjectKind::People,
+    SubjectKind::VehiclesPartiallySubmerged,
+    SubjectKind::Boats,
+    SubjectKind::FloodedBuildings,
+];
 
 macro_rules! indexed_enum {
     (
@@ -197,8 +201,16 @@ impl Quadrant {
     pub(crate) fn contains_with_margin(self, p: [f32; 2], margin: f32) -> bool {
         let east = matches!(self, Quadrant::NorthEast | Quadrant::SouthEast);
         let south = matches!(self, Quadrant::SouthWest | Quadrant::SouthEast);
-        let x_ok = if east { p[0] >= 0.5 - margin } else { p[0] < 0.5 + margin };
-        let y_ok = if south { p[1] >= 0.5 - margin } else { p[1] < 0.5 + margin };
+        let x_ok = if east {
+            p[0] >= 0.5 - margin
+        } else {
+            p[0] < 0.5 + margin
+        };
+        let y_ok = if south {
+            p[1] >= 0.5 - margin
+        } else {
+            p[1] < 0.5 + margin
+        };
         x_ok && y_ok
     }
 }
@@ -208,8 +220,14 @@ impl SubjectKind {
     pub fn category(self) -> Category {
         use SubjectKind::*;
         match self {
-            People | PeopleOnRoofs | PeopleInWater | PeopleOnRoads | PeopleNearSubmergedVehicles => Category::Person,
-            Vehicles | VehiclesPartiallySubmerged | VehiclesSubmergedButAccessible => Category::Vehicle,
+            People
+            | PeopleOnRoofs
+            | PeopleInWater
+            | PeopleOnRoads
+            | PeopleNearSubmergedVehicles => Category::Person,
+            Vehicles | VehiclesPartiallySubmerged | VehiclesSubmergedButAccessible => {
+                Category::Vehicle
+            }
             Boats => Category::Boat,
             Buildings | FloodedBuildings => Category::Building,
             Debris => Category::Debris,
@@ -237,15 +255,26 @@ impl SubjectKind {
             },
             PeopleInWater => pick("people in the water", "person in the water"),
             PeopleOnRoads => pick("people on roads", "person on a road"),
-            PeopleNearSubmergedVehicles => pick("people near submerged vehicles", "person near a submerged vehicle"),
+            PeopleNearSubmergedVehicles => pick(
+                "people near submerged vehicles",
+                "person near a submerged vehicle",
+            ),
             Vehicles => pick("vehicles", "vehicle"),
-            VehiclesPartiallySubmerged => pick("vehicles partially submerged", "vehicle partially submerged"),
-            VehiclesSubmergedButAccessible => {
-                pick("vehicles partially submerged but still accessible by road", "vehicle partially submerged but still accessible by road")
-            }
+            VehiclesPartiallySubmerged => pick(
+                "vehicles partially submerged",
+                "vehicle partially submerged",
+            ),
+            VehiclesSubmergedButAccessible => pick(
+                "vehicles partially submerged but still accessible by road",
+                "vehicle partially submerged but still accessible by road",
+            ),
             Boats => pick("boats", "boat"),
             Buildings => match colour {
-                Some(c) => format!("{} with a {} roof", if plural { "buildings" } else { "building" }, c.name()),
+                Some(c) => format!(
+                    "{} with a {} roof",
+                    if plural { "buildings" } else { "building" },
+                    c.name()
+                ),
                 None => pick("buildings", "building"),
             },
             FloodedBuildings => pick("flooded buildings", "flooded building"),
@@ -268,7 +297,11 @@ pub struct Query {
 impl Query {
     /// A query on `subject` without colour or region.
     pub fn new(subject: SubjectKind) -> Query {
-        Query { subject, roof_colour: None, region: None }
+        Query {
+            subject,
+            roof_colour: None,
+            region: None,
+        }
     }
 
     /// The roof colour that actually applies (`None` for subjects that take none).
@@ -304,7 +337,9 @@ impl Query {
             PeopleOnRoads => a.on_road,
             PeopleNearSubmergedVehicles => a.near_submerged_vehicle,
             VehiclesPartiallySubmerged => a.submerged_fraction >= PARTIAL_SUBMERSION_THRESHOLD,
-            VehiclesSubmergedButAccessible => a.submerged_fraction >= PARTIAL_SUBMERSION_THRESHOLD && a.accessible_by_road,
+            VehiclesSubmergedButAccessible => {
+                a.submerged_fraction >= PARTIAL_SUBMERSION_THRESHOLD && a.accessible_by_road
+            }
             Buildings => colour.is_none() || a.roof_colour == colour,
             FloodedBuildings => a.flooded,
         };

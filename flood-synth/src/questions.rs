@@ -6,7 +6,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::analysis::Analysis;
-use crate::ontology::{Quadrant, Query, QuestionKind, RoofColour, SubjectKind, MAX_COUNT, SUMMARY_SUBJECTS};
+use crate::ontology::{
+    Quadrant, Query, QuestionKind, RoofColour, SubjectKind, MAX_COUNT, SUMMARY_SUBJECTS,
+};
 use crate::scene::{Scene, NO_INSTANCE};
 use crate::split::stream_seed;
 use crate::text::{self, COUNT_WORDS};
@@ -102,12 +104,21 @@ fn join_and(items: &[&str]) -> String {
 
 fn counted(n: u8, noun_plural: &str, noun_singular: &str) -> String {
     let n = (n as usize).min(MAX_COUNT);
-    format!("{} {}", COUNT_WORDS[n], if n == 1 { noun_singular } else { noun_plural })
+    format!(
+        "{} {}",
+        COUNT_WORDS[n],
+        if n == 1 { noun_singular } else { noun_plural }
+    )
 }
 
 fn summary_noun(s: SubjectKind, plural: bool) -> String {
     match s {
-        SubjectKind::VehiclesPartiallySubmerged => if plural { "partially submerged vehicles" } else { "partially submerged vehicle" }.to_string(),
+        SubjectKind::VehiclesPartiallySubmerged => if plural {
+            "partially submerged vehicles"
+        } else {
+            "partially submerged vehicle"
+        }
+        .to_string(),
         _ => s.phrase(plural, None),
     }
 }
@@ -125,7 +136,11 @@ impl ContextAnswer {
         let singular = subject.phrase(false, colour);
         let in_region = |q: Quadrant| format!(" in the {} quadrant", q.name());
         let quadrant_list = || {
-            let names: Vec<&str> = Quadrant::ALL.iter().filter(|q| self.quadrants[q.index()]).map(|q| q.name()).collect();
+            let names: Vec<&str> = Quadrant::ALL
+                .iter()
+                .filter(|q| self.quadrants[q.index()])
+                .map(|q| q.name())
+                .collect();
             match names.len() {
                 0 => None,
                 1 => Some(format!("{} quadrant", names[0])),
@@ -147,14 +162,21 @@ impl ContextAnswer {
             }
             QuestionKind::Count => {
                 let place = self.query.region.map_or(String::new(), in_region);
-                capitalise(&format!("{}{place}.", counted(self.count, &plural, &singular)))
+                capitalise(&format!(
+                    "{}{place}.",
+                    counted(self.count, &plural, &singular)
+                ))
             }
             QuestionKind::Where => match quadrant_list() {
                 Some(l) => format!("{}: {l}.", capitalise(&plural)),
                 None => format!("{}: none in view.", capitalise(&plural)),
             },
             QuestionKind::WhichRoof => {
-                let names: Vec<&str> = RoofColour::ALL.iter().filter(|c| self.roof_colours[c.index()]).map(|c| c.name()).collect();
+                let names: Vec<&str> = RoofColour::ALL
+                    .iter()
+                    .filter(|c| self.roof_colours[c.index()])
+                    .map(|c| c.name())
+                    .collect();
                 match names.len() {
                     0 => "No people on roofs.".to_string(),
                     1 => format!("On the {} roof.", names[0]),
@@ -166,8 +188,11 @@ impl ContextAnswer {
                     Some(q) => format!("{} sector", capitalise(q.name())),
                     None => "Whole view".to_string(),
                 };
-                let parts: Vec<String> =
-                    SUMMARY_SUBJECTS.iter().zip(self.summary).map(|(&s, n)| counted(n, &summary_noun(s, true), &summary_noun(s, false))).collect();
+                let parts: Vec<String> = SUMMARY_SUBJECTS
+                    .iter()
+                    .zip(self.summary)
+                    .map(|(&s, n)| counted(n, &summary_noun(s, true), &summary_noun(s, false)))
+                    .collect();
                 format!("{head}: {}.", parts.join(", "))
             }
         }
@@ -195,7 +220,11 @@ struct Candidate {
 }
 
 fn candidates(scene: &Scene, analysis: &Analysis) -> Vec<Candidate> {
-    let mut present: Vec<RoofColour> = scene.instances.iter().filter_map(|i| i.attributes.roof_colour).collect();
+    let mut present: Vec<RoofColour> = scene
+        .instances
+        .iter()
+        .filter_map(|i| i.attributes.roof_colour)
+        .collect();
     present.sort();
     present.dedup();
     let mut out = Vec::new();
@@ -206,7 +235,11 @@ fn candidates(scene: &Scene, analysis: &Analysis) -> Vec<Candidate> {
         }
         for &roof_colour in &colours {
             for region in std::iter::once(None).chain(Quadrant::ALL.map(Some)) {
-                let query = Query { subject, roof_colour, region };
+                let query = Query {
+                    subject,
+                    roof_colour,
+                    region,
+                };
                 let mut count = 0;
                 let mut ambiguous = false;
                 for (k, inst) in scene.instances.iter().enumerate() {
@@ -216,7 +249,11 @@ fn candidates(scene: &Scene, analysis: &Analysis) -> Vec<Candidate> {
                     count += query.matches(scene, inst) as usize;
                     ambiguous |= analysis.ambiguous(&scene.instances, &query, k);
                 }
-                out.push(Candidate { query, count, ambiguous });
+                out.push(Candidate {
+                    query,
+                    count,
+                    ambiguous,
+                });
             }
         }
     }
@@ -225,15 +262,26 @@ fn candidates(scene: &Scene, analysis: &Analysis) -> Vec<Candidate> {
 
 /// Picks an unused candidate passing `filter`: a subject uniformly among those available, then
 /// a variant by `weight`.
-fn pick<R: Rng>(rng: &mut R, cands: &[Candidate], used: &[bool], filter: impl Fn(&Candidate) -> bool, weight: impl Fn(&Candidate) -> f64) -> Option<usize> {
-    let pool: Vec<usize> = (0..cands.len()).filter(|&i| !used[i] && filter(&cands[i])).collect();
+fn pick<R: Rng>(
+    rng: &mut R,
+    cands: &[Candidate],
+    used: &[bool],
+    filter: impl Fn(&Candidate) -> bool,
+    weight: impl Fn(&Candidate) -> f64,
+) -> Option<usize> {
+    let pool: Vec<usize> = (0..cands.len())
+        .filter(|&i| !used[i] && filter(&cands[i]))
+        .collect();
     let mut subjects: Vec<SubjectKind> = pool.iter().map(|&i| cands[i].query.subject).collect();
     subjects.dedup();
     if subjects.is_empty() {
         return None;
     }
     let s = subjects[rng.random_range(0..subjects.len())];
-    let sub: Vec<usize> = pool.into_iter().filter(|&i| cands[i].query.subject == s).collect();
+    let sub: Vec<usize> = pool
+        .into_iter()
+        .filter(|&i| cands[i].query.subject == s)
+        .collect();
     let total: f64 = sub.iter().map(|&i| weight(&cands[i])).sum();
     let mut x = rng.random::<f64>() * total;
     for &i in &sub {
@@ -248,14 +296,22 @@ fn pick<R: Rng>(rng: &mut R, cands: &[Candidate], used: &[bool], filter: impl Fn
 
 fn insight_weight(c: &Candidate) -> f64 {
     let r = if c.query.region.is_none() { 6.0 } else { 1.0 };
-    let col = if c.query.roof_colour.is_some() { 2.0 } else { 1.0 };
+    let col = if c.query.roof_colour.is_some() {
+        2.0
+    } else {
+        1.0
+    };
     let amb = if c.ambiguous { 0.25 } else { 1.0 };
     r * col * amb
 }
 
 fn context_weight(c: &Candidate) -> f64 {
     let r = if c.query.region.is_none() { 5.0 } else { 1.0 };
-    let col = if c.query.roof_colour.is_some() { 1.5 } else { 1.0 };
+    let col = if c.query.roof_colour.is_some() {
+        1.5
+    } else {
+        1.0
+    };
     r * col
 }
 
@@ -280,14 +336,32 @@ impl Scene {
         let mut out = Vec::with_capacity(n);
         for _ in 0..n {
             let nonempty = rng.random_bool(0.85);
-            let Some(i) = pick(&mut rng, &cands, &used, |c| (c.count > 0) == nonempty, insight_weight)
-                .or_else(|| pick(&mut rng, &cands, &used, |c| (c.count > 0) != nonempty, insight_weight))
-            else {
+            let Some(i) = pick(
+                &mut rng,
+                &cands,
+                &used,
+                |c| (c.count > 0) == nonempty,
+                insight_weight,
+            )
+            .or_else(|| {
+                pick(
+                    &mut rng,
+                    &cands,
+                    &used,
+                    |c| (c.count > 0) != nonempty,
+                    insight_weight,
+                )
+            }) else {
                 break;
             };
             used[i] = true;
             let query = cands[i].query;
-            let prompt = text::insight_prompt(&mut rng, query.subject, query.effective_colour(), query.region);
+            let prompt = text::insight_prompt(
+                &mut rng,
+                query.subject,
+                query.effective_colour(),
+                query.region,
+            );
             out.push(self.insight_for(&analysis, &labels, prompt, query));
         }
         out
@@ -300,25 +374,59 @@ impl Scene {
         self.insight_for(&analysis, &self.index_map(), prompt, query)
     }
 
-    fn insight_for(&self, analysis: &Analysis, labels: &[u32], prompt: String, query: Query) -> InsightRequest {
+    fn insight_for(
+        &self,
+        analysis: &Analysis,
+        labels: &[u32],
+        prompt: String,
+        query: Query,
+    ) -> InsightRequest {
         let n = self.instances.len();
-        let matching: Vec<bool> = self.instances.iter().map(|i| query.matches(self, i)).collect();
-        let ambiguous: Vec<bool> = (0..n).map(|k| analysis.ambiguous(&self.instances, &query, k)).collect();
-        let lookup =
-            |flags: &[bool]| -> Vec<u8> { labels.iter().map(|&l| (l != NO_INSTANCE && flags.get(l as usize).copied().unwrap_or(false)) as u8).collect() };
-        InsightRequest { prompt, query, target: lookup(&matching), ignore: lookup(&ambiguous) }
+        let matching: Vec<bool> = self
+            .instances
+            .iter()
+            .map(|i| query.matches(self, i))
+            .collect();
+        let ambiguous: Vec<bool> = (0..n)
+            .map(|k| analysis.ambiguous(&self.instances, &query, k))
+            .collect();
+        let lookup = |flags: &[bool]| -> Vec<u8> {
+            labels
+                .iter()
+                .map(|&l| {
+                    (l != NO_INSTANCE && flags.get(l as usize).copied().unwrap_or(false)) as u8
+                })
+                .collect()
+        };
+        InsightRequest {
+            prompt,
+            query,
+            target: lookup(&matching),
+            ignore: lookup(&ambiguous),
+        }
     }
 
     /// Ids of the instances ambiguous for `query` (the rule documented on [`InsightRequest`]).
     pub fn ambiguous_instances(&self, query: &Query) -> Vec<u32> {
         let analysis = Analysis::new(&self.instances);
-        (0..self.instances.len()).filter(|&k| analysis.ambiguous(&self.instances, query, k)).map(|k| self.instances[k].id).collect()
+        (0..self.instances.len())
+            .filter(|&k| analysis.ambiguous(&self.instances, query, k))
+            .map(|k| self.instances[k].id)
+            .collect()
     }
 
     /// Alternative wordings of an insight request (deterministic per scene and request index),
     /// different from `request.prompt`; at most `n`.
-    pub(crate) fn paraphrases(&self, index: usize, request: &InsightRequest, n: usize) -> Vec<String> {
-        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(self.seed ^ (index as u64).wrapping_mul(0x9E37_79B9), PARAPHRASE_STREAM));
+    pub(crate) fn paraphrases(
+        &self,
+        index: usize,
+        request: &InsightRequest,
+        n: usize,
+    ) -> Vec<String> {
+        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(
+            self.seed ^ (index as u64).wrapping_mul(0x9E37_79B9),
+            PARAPHRASE_STREAM,
+        ));
         let q = request.query;
         let mut out: Vec<String> = Vec::new();
         for _ in 0..4 * n {
@@ -345,7 +453,12 @@ impl Scene {
             count += 1;
             quadrants[inst.attributes.quadrant.index()] = true;
             if kind == QuestionKind::WhichRoof {
-                if let Some(c) = inst.attributes.on_roof_of.and_then(|b| self.instance(b)).and_then(|b| b.attributes.roof_colour) {
+                if let Some(c) = inst
+                    .attributes
+                    .on_roof_of
+                    .and_then(|b| self.instance(b))
+                    .and_then(|b| b.attributes.roof_colour)
+                {
                     roof_colours[c.index()] = true;
                 }
             }
@@ -353,12 +466,23 @@ impl Scene {
         let mut summary = [0u8; 4];
         if kind == QuestionKind::Summary {
             for (slot, &s) in summary.iter_mut().zip(SUMMARY_SUBJECTS.iter()) {
-                let q = Query { subject: s, roof_colour: None, region: query.region };
+                let q = Query {
+                    subject: s,
+                    roof_colour: None,
+                    region: query.region,
+                };
                 let n = self.instances.iter().filter(|i| q.matches(self, i)).count();
                 *slot = n.min(MAX_COUNT) as u8;
             }
         }
-        ContextAnswer { kind, query, count: count.min(MAX_COUNT) as u8, quadrants, roof_colours, summary }
+        ContextAnswer {
+            kind,
+            query,
+            count: count.min(MAX_COUNT) as u8,
+            quadrants,
+            roof_colours,
+            summary,
+        }
     }
 
     /// Deterministic context questions of this scene (3 to 6, kinds mixed evenly, presence
@@ -392,9 +516,15 @@ impl Scene {
                         _ => 0.8,
                     };
                     let nonzero = rng.random_bool(p_nonzero);
-                    let ok = |c: &Candidate, nz: bool| !c.ambiguous && (c.count > 0) == nz && (kind != QuestionKind::Where || c.query.region.is_none());
+                    let ok = |c: &Candidate, nz: bool| {
+                        !c.ambiguous
+                            && (c.count > 0) == nz
+                            && (kind != QuestionKind::Where || c.query.region.is_none())
+                    };
                     let Some(i) = pick(&mut rng, &cands, &used, |c| ok(c, nonzero), context_weight)
-                        .or_else(|| pick(&mut rng, &cands, &used, |c| ok(c, !nonzero), context_weight))
+                        .or_else(|| {
+                            pick(&mut rng, &cands, &used, |c| ok(c, !nonzero), context_weight)
+                        })
                     else {
                         continue;
                     };
@@ -403,16 +533,33 @@ impl Scene {
                 }
                 QuestionKind::WhichRoof => Query::new(SubjectKind::PeopleOnRoofs),
                 QuestionKind::Summary => {
-                    let region = if rng.random_bool(0.85) { Quadrant::from_index(rng.random_range(0..Quadrant::COUNT)) } else { None };
-                    Query { subject: SubjectKind::People, roof_colour: None, region }
+                    let region = if rng.random_bool(0.85) {
+                        Quadrant::from_index(rng.random_range(0..Quadrant::COUNT))
+                    } else {
+                        None
+                    };
+                    Query {
+                        subject: SubjectKind::People,
+                        roof_colour: None,
+                        region,
+                    }
                 }
             };
             if asked.contains(&(kind, query)) {
                 continue;
             }
             asked.push((kind, query));
-            let prompt = text::context_prompt(&mut rng, kind, query.subject, query.effective_colour(), query.region);
-            out.push(ContextQuestion { prompt, answer: self.answer(kind, query) });
+            let prompt = text::context_prompt(
+                &mut rng,
+                kind,
+                query.subject,
+                query.effective_colour(),
+                query.region,
+            );
+            out.push(ContextQuestion {
+                prompt,
+                answer: self.answer(kind, query),
+            });
         }
         out
     }

@@ -26,7 +26,9 @@ fn roof_rgb(c: RoofColour) -> [f32; 3] {
 
 #[inline]
 fn hash(x: i32, y: i32, s: u32) -> u32 {
-    let mut h = (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ s.wrapping_mul(0xcb1a_b31f);
+    let mut h = (x as u32).wrapping_mul(0x8da6_b343)
+        ^ (y as u32).wrapping_mul(0xd816_3841)
+        ^ s.wrapping_mul(0xcb1a_b31f);
     h ^= h >> 13;
     h = h.wrapping_mul(0x5bd1_e995);
     h ^= h >> 15;
@@ -56,7 +58,11 @@ fn value_noise(u: f32, v: f32, freq: f32, s: u32) -> f32 {
 }
 
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 
 fn scale(a: [f32; 3], k: f32) -> [f32; 3] {
@@ -89,7 +95,11 @@ impl Palette {
         let soil = [u(92.0, 110.0), u(80.0, 94.0), u(48.0, 60.0)];
         let muddy = [u(140.0, 158.0), u(114.0, 128.0), u(72.0, 86.0)];
         let bluish = [u(52.0, 68.0), u(88.0, 104.0), u(124.0, 146.0)];
-        let t = if u(0.0, 1.0) < 0.5 { u(0.0, 0.3) } else { u(0.7, 1.0) };
+        let t = if u(0.0, 1.0) < 0.5 {
+            u(0.0, 0.3)
+        } else {
+            u(0.7, 1.0)
+        };
         let water = mix(muddy, bluish, t);
         let asphalt = [u(70.0, 86.0); 3];
         let a = u(0.0, std::f32::consts::TAU);
@@ -126,7 +136,10 @@ impl Palette {
     }
 
     fn asphalt(&self, u: f32, v: f32) -> [f32; 3] {
-        scale(self.asphalt, 0.92 + 0.16 * value_noise(u, v, 40.0, self.noise_seed ^ 0x99))
+        scale(
+            self.asphalt,
+            0.92 + 0.16 * value_noise(u, v, 40.0, self.noise_seed ^ 0x99),
+        )
     }
 }
 
@@ -139,16 +152,46 @@ fn raster_union<'a>(polys: impl Iterator<Item = &'a [Pt]>, w: usize, h: usize) -
 }
 
 /// Renders `protos` given the label map (index of the visible proto per pixel).
-pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, height: u32) -> RgbImage {
+pub(crate) fn render(
+    seed: u64,
+    protos: &[Proto],
+    labels: &[u32],
+    width: u32,
+    height: u32,
+) -> RgbImage {
     let (w, h) = (width as usize, height as usize);
     let pal = Palette::new(seed);
-    let water_raw = raster_union(protos.iter().filter(|p| matches!(p.style, Style::Water)).map(|p| p.polygon.as_slice()), w, h);
-    let road_raw = raster_union(protos.iter().filter(|p| matches!(p.style, Style::Road)).map(|p| p.polygon.as_slice()), w, h);
+    let water_raw = raster_union(
+        protos
+            .iter()
+            .filter(|p| matches!(p.style, Style::Water))
+            .map(|p| p.polygon.as_slice()),
+        w,
+        h,
+    );
+    let road_raw = raster_union(
+        protos
+            .iter()
+            .filter(|p| matches!(p.style, Style::Road))
+            .map(|p| p.polygon.as_slice()),
+        w,
+        h,
+    );
     let shadows: Vec<Vec<Pt>> = protos
         .iter()
         .filter_map(|p| match &p.style {
-            Style::Building { .. } => Some(p.polygon.iter().map(|q| [q[0] + 0.014, q[1] + 0.018]).collect()),
-            Style::Boat { .. } | Style::Vehicle { .. } => Some(p.polygon.iter().map(|q| [q[0] + 0.005, q[1] + 0.006]).collect()),
+            Style::Building { .. } => Some(
+                p.polygon
+                    .iter()
+                    .map(|q| [q[0] + 0.014, q[1] + 0.018])
+                    .collect(),
+            ),
+            Style::Boat { .. } | Style::Vehicle { .. } => Some(
+                p.polygon
+                    .iter()
+                    .map(|q| [q[0] + 0.005, q[1] + 0.006])
+                    .collect(),
+            ),
             _ => None,
         })
         .collect();
@@ -158,7 +201,10 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
         .filter_map(|p| match p.style {
             Style::Person { centre, radius, .. }
                 if water_raw_at(&water_raw, centre, w, h)
-                    && !protos.iter().any(|b| matches!(b.style, Style::Building { .. }) && point_in_polygon(&b.polygon, centre)) =>
+                    && !protos.iter().any(|b| {
+                        matches!(b.style, Style::Building { .. })
+                            && point_in_polygon(&b.polygon, centre)
+                    }) =>
             {
                 Some((centre, radius))
             }
@@ -174,7 +220,11 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
             let u = (i as f32 + 0.5) / wf;
             let k = j * w + i;
             let label = labels[k];
-            let style = if label == NO_INSTANCE { None } else { protos.get(label as usize).map(|p| &p.style) };
+            let style = if label == NO_INSTANCE {
+                None
+            } else {
+                protos.get(label as usize).map(|p| &p.style)
+            };
             let p = [u, v];
             let mut col = match style {
                 None => pal.land(u, v),
@@ -199,7 +249,11 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
                         scale(base, 0.6 * n)
                     } else {
                         let l = frame.to_local(p);
-                        let ridge = if frame.half[0] >= frame.half[1] { l[1] } else { l[0] };
+                        let ridge = if frame.half[0] >= frame.half[1] {
+                            l[1]
+                        } else {
+                            l[0]
+                        };
                         scale(base, if ridge >= 0.0 { 1.04 * n } else { 0.9 * n })
                     }
                 }
@@ -218,8 +272,15 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
                     }
                     c
                 }
-                Some(Style::Debris { rgb: c }) => scale(rgb(*c), 0.8 + 0.4 * value_noise(u, v, 90.0, pal.noise_seed ^ 0x4242)),
-                Some(Style::Boat { rgb: c, deck, frame }) => {
+                Some(Style::Debris { rgb: c }) => scale(
+                    rgb(*c),
+                    0.8 + 0.4 * value_noise(u, v, 90.0, pal.noise_seed ^ 0x4242),
+                ),
+                Some(Style::Boat {
+                    rgb: c,
+                    deck,
+                    frame,
+                }) => {
                     let l = frame.to_local(p);
                     let [a, b] = frame.half;
                     if l[1].abs() < 0.45 * b && l[0] > -0.7 * a && l[0] < 0.4 * a {
@@ -228,7 +289,12 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
                         rgb(*c)
                     }
                 }
-                Some(Style::Person { cloth, skin, centre, radius }) => {
+                Some(Style::Person {
+                    cloth,
+                    skin,
+                    centre,
+                    radius,
+                }) => {
                     let d = ((u - centre[0]).powi(2) + (v - centre[1]).powi(2)).sqrt();
                     if d < 0.45 * radius {
                         rgb(*skin)
@@ -240,7 +306,8 @@ pub(crate) fn render(seed: u64, protos: &[Proto], labels: &[u32], width: u32, he
             if shadow[k] && matches!(style, None | Some(Style::Road) | Some(Style::Water)) {
                 col = scale(col, 0.66);
             }
-            let grain = (unit(hash(i as i32, j as i32, pal.noise_seed ^ 0xfeed)) - 0.5) * 2.0 * pal.grain;
+            let grain =
+                (unit(hash(i as i32, j as i32, pal.noise_seed ^ 0xfeed)) - 0.5) * 2.0 * pal.grain;
             for ((out, c), gain) in px.0.iter_mut().zip(col).zip(pal.gain) {
                 let x = ((c - 128.0) * pal.contrast + 128.0) * pal.brightness * gain + grain;
                 *out = (x.clamp(0.0, 255.0) + 0.5) as u8;

@@ -73,7 +73,10 @@ pub struct SceneConfig {
 
 impl Default for SceneConfig {
     fn default() -> Self {
-        SceneConfig { width: 128, height: 128 }
+        SceneConfig {
+            width: 128,
+            height: 128,
+        }
     }
 }
 
@@ -94,12 +97,20 @@ impl SceneConfig {
         if ok(self.width) && ok(self.height) {
             Ok(())
         } else {
-            Err(Error::InvalidSize { width: self.width, height: self.height, min: Self::MIN_SIDE, max: Self::MAX_SIDE })
+            Err(Error::InvalidSize {
+                width: self.width,
+                height: self.height,
+                min: Self::MIN_SIDE,
+                max: Self::MAX_SIDE,
+            })
         }
     }
 
     fn clamped(&self) -> (u32, u32) {
-        (self.width.clamp(Self::MIN_SIDE, Self::MAX_SIDE), self.height.clamp(Self::MIN_SIDE, Self::MAX_SIDE))
+        (
+            self.width.clamp(Self::MIN_SIDE, Self::MAX_SIDE),
+            self.height.clamp(Self::MIN_SIDE, Self::MAX_SIDE),
+        )
     }
 }
 
@@ -166,7 +177,13 @@ impl Scene {
         }
         let labels = index_map(&instances, width, height);
         let image = render::render(seed, &protos, &labels, width, height);
-        Scene { seed, width, height, image, instances }
+        Scene {
+            seed,
+            width,
+            height,
+            image,
+            instances,
+        }
     }
 
     /// Like [`Scene::generate`], but rejects an out-of-range size.
@@ -177,13 +194,25 @@ impl Scene {
 
     /// The instance with identifier `id`.
     pub fn instance(&self, id: u32) -> Option<&Instance> {
-        self.instances.get(id as usize).filter(|i| i.id == id).or_else(|| self.instances.iter().find(|i| i.id == id))
+        self.instances
+            .get(id as usize)
+            .filter(|i| i.id == id)
+            .or_else(|| self.instances.iter().find(|i| i.id == id))
     }
 
     /// Per pixel (`width * height`, row-major) the id of the visible instance (the last one in
     /// draw order whose polygon covers the pixel centre), `u32::MAX` where none.
     pub fn instance_id_map(&self) -> Vec<u32> {
-        index_map(&self.instances, self.width, self.height).into_iter().map(|k| if k == NO_INSTANCE { k } else { self.instances[k as usize].id }).collect()
+        index_map(&self.instances, self.width, self.height)
+            .into_iter()
+            .map(|k| {
+                if k == NO_INSTANCE {
+                    k
+                } else {
+                    self.instances[k as usize].id
+                }
+            })
+            .collect()
     }
 
     /// Mask (`width * height`, row-major, 0/1) of instance `id` at the scene's resolution: the
@@ -205,7 +234,9 @@ pub(crate) fn index_map(instances: &[Instance], width: u32, height: u32) -> Vec<
     let (w, h) = (width as usize, height as usize);
     let mut map = vec![NO_INSTANCE; w * h];
     for (k, inst) in instances.iter().enumerate() {
-        for_each_span(&inst.polygon, w, h, |j, a, b| map[j * w + a..j * w + b].fill(k as u32));
+        for_each_span(&inst.polygon, w, h, |j, a, b| {
+            map[j * w + a..j * w + b].fill(k as u32)
+        });
     }
     map
 }

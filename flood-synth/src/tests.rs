@@ -7,11 +7,20 @@ use crate::{Quadrant, Query, RoofColour, Scene, SceneConfig, SubjectKind};
 fn all_queries() -> Vec<Query> {
     let mut out = Vec::new();
     for subject in SubjectKind::ALL {
-        let colours: Vec<Option<RoofColour>> =
-            if subject.takes_roof_colour() { std::iter::once(None).chain(RoofColour::ALL.map(Some)).collect() } else { vec![None] };
+        let colours: Vec<Option<RoofColour>> = if subject.takes_roof_colour() {
+            std::iter::once(None)
+                .chain(RoofColour::ALL.map(Some))
+                .collect()
+        } else {
+            vec![None]
+        };
         for roof_colour in colours {
             for region in std::iter::once(None).chain(Quadrant::ALL.map(Some)) {
-                out.push(Query { subject, roof_colour, region });
+                out.push(Query {
+                    subject,
+                    roof_colour,
+                    region,
+                });
             }
         }
     }
@@ -24,7 +33,12 @@ fn attributes_equal_reanalysis() {
         let scene = Scene::generate(seed, &SceneConfig::new(32, 32));
         let analysis = Analysis::new(&scene.instances);
         for (inst, m) in scene.instances.iter().zip(&analysis.metrics) {
-            assert_eq!(m.attributes(inst.category, inst.attributes.roof_colour), inst.attributes, "seed {seed} instance {}", inst.id);
+            assert_eq!(
+                m.attributes(inst.category, inst.attributes.roof_colour),
+                inst.attributes,
+                "seed {seed} instance {}",
+                inst.id
+            );
         }
     }
 }

@@ -8,11 +8,25 @@ use crate::ontology::{Quadrant, QuestionKind, RoofColour, SubjectKind};
 /// Splits `text` the way the model's tokenizer does: lowercase, split on every
 /// non-alphanumeric character, drop empty pieces.
 pub fn tokenize(text: &str) -> Vec<String> {
-    text.to_lowercase().split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(str::to_string).collect()
+    text.to_lowercase()
+        .split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .map(str::to_string)
+        .collect()
 }
 
 /// Number words for counts `0..=MAX_COUNT` as used in answers (`8` is "eight or more").
-pub(crate) const COUNT_WORDS: [&str; 9] = ["no", "one", "two", "three", "four", "five", "six", "seven", "eight or more"];
+pub(crate) const COUNT_WORDS: [&str; 9] = [
+    "no",
+    "one",
+    "two",
+    "three",
+    "four",
+    "five",
+    "six",
+    "seven",
+    "eight or more",
+];
 
 /// Insight prompts with a plural noun phrase `{p}` and an optional region suffix `{r}`.
 pub(crate) const INSIGHT_PLURAL: &[&str] = &[
@@ -31,19 +45,37 @@ pub(crate) const INSIGHT_PLURAL: &[&str] = &[
 ];
 
 /// Insight prompts with a singular noun phrase `{s}`.
-pub(crate) const INSIGHT_SINGULAR: &[&str] =
-    &["mark every {s}{r}", "highlight each {s}{r}", "segment any {s}{r} you can find", "mark each {s}{r} in the image"];
+pub(crate) const INSIGHT_SINGULAR: &[&str] = &[
+    "mark every {s}{r}",
+    "highlight each {s}{r}",
+    "segment any {s}{r} you can find",
+    "mark each {s}{r} in the image",
+];
 
 /// Presence questions with a plural noun phrase.
-pub(crate) const PRESENCE: &[&str] =
-    &["are there any {p}{r}?", "do you see any {p}{r}?", "can you spot any {p}{r}?", "is there any sign of {p}{r}?", "report whether there are {p}{r}"];
+pub(crate) const PRESENCE: &[&str] = &[
+    "are there any {p}{r}?",
+    "do you see any {p}{r}?",
+    "can you spot any {p}{r}?",
+    "is there any sign of {p}{r}?",
+    "report whether there are {p}{r}",
+];
 
 /// Presence questions about people with a location phrase `{a}`.
-pub(crate) const PRESENCE_ANYONE: &[&str] = &["is anyone {a}{r}?", "is there anyone {a}{r}?", "can you see anyone {a}{r}?"];
+pub(crate) const PRESENCE_ANYONE: &[&str] = &[
+    "is anyone {a}{r}?",
+    "is there anyone {a}{r}?",
+    "can you see anyone {a}{r}?",
+];
 
 /// Count questions.
-pub(crate) const COUNT: &[&str] =
-    &["how many {p} are there{r}?", "count the {p}{r}", "how many {p} can you see{r}?", "what is the number of {p}{r}?", "give me a count of the {p}{r}"];
+pub(crate) const COUNT: &[&str] = &[
+    "how many {p} are there{r}?",
+    "count the {p}{r}",
+    "how many {p} can you see{r}?",
+    "what is the number of {p}{r}?",
+    "give me a count of the {p}{r}",
+];
 
 /// Where questions (no region).
 pub(crate) const WHERE: &[&str] = &[
@@ -73,10 +105,19 @@ pub(crate) const SUMMARY_REGION: &[&str] = &[
 ];
 
 /// Whole-view summaries.
-pub(crate) const SUMMARY_ALL: &[&str] = &["give me a short summary of the scene", "summarise what you see", "status report for the whole view"];
+pub(crate) const SUMMARY_ALL: &[&str] = &[
+    "give me a short summary of the scene",
+    "summarise what you see",
+    "status report for the whole view",
+];
 
 /// Region suffixes.
-pub(crate) const REGION: &[&str] = &[" in the {q} quadrant", " in the {q} sector", " in the {alt} of the image", " in the {alt} part of the frame"];
+pub(crate) const REGION: &[&str] = &[
+    " in the {q} quadrant",
+    " in the {q} sector",
+    " in the {alt} of the image",
+    " in the {alt} part of the frame",
+];
 
 /// Fixed words of rendered answers.
 const ANSWER_WORDS: &str = "yes no in view the quadrant quadrants and on roof roofs sector \
@@ -85,10 +126,27 @@ const ANSWER_WORDS: &str = "yes no in view the quadrant quadrants and on roof ro
 
 /// Paraphrases of a subject: plural noun phrases, singular noun phrases and, for people, the
 /// location used after "anyone" (`{c}` is the roof colour).
-fn variants(subject: SubjectKind, colour: bool) -> (&'static [&'static str], &'static [&'static str], Option<&'static str>) {
+fn variants(
+    subject: SubjectKind,
+    colour: bool,
+) -> (
+    &'static [&'static str],
+    &'static [&'static str],
+    Option<&'static str>,
+) {
     use SubjectKind::*;
     match (subject, colour) {
-        (People, _) => (&["people", "persons", "individuals", "survivors", "living beings"], &["person", "individual", "survivor"], Some("visible")),
+        (People, _) => (
+            &[
+                "people",
+                "persons",
+                "individuals",
+                "survivors",
+                "living beings",
+            ],
+            &["person", "individual", "survivor"],
+            Some("visible"),
+        ),
         (PeopleOnRoofs, false) => (
             &[
                 "people on roofs",
@@ -123,7 +181,12 @@ fn variants(subject: SubjectKind, colour: bool) -> (&'static [&'static str], &'s
             Some("in the water"),
         ),
         (PeopleOnRoads, _) => (
-            &["people on roads", "people standing on a road", "pedestrians on the road", "individuals on a dry road"],
+            &[
+                "people on roads",
+                "people standing on a road",
+                "pedestrians on the road",
+                "individuals on a dry road",
+            ],
             &["person on a road", "pedestrian on the road"],
             Some("on the road"),
         ),
@@ -135,10 +198,17 @@ fn variants(subject: SubjectKind, colour: bool) -> (&'static [&'static str], &'s
                 "people standing close to stranded vehicles",
                 "survivors beside submerged cars",
             ],
-            &["person near a submerged vehicle", "individual next to a flooded car"],
+            &[
+                "person near a submerged vehicle",
+                "individual next to a flooded car",
+            ],
             Some("near a submerged vehicle"),
         ),
-        (Vehicles, _) => (&["vehicles", "cars", "automobiles", "motor vehicles"], &["vehicle", "car"], None),
+        (Vehicles, _) => (
+            &["vehicles", "cars", "automobiles", "motor vehicles"],
+            &["vehicle", "car"],
+            None,
+        ),
         (VehiclesPartiallySubmerged, _) => (
             &[
                 "vehicles partially submerged",
@@ -147,7 +217,10 @@ fn variants(subject: SubjectKind, colour: bool) -> (&'static [&'static str], &'s
                 "stranded cars partly under water",
                 "vehicles that are partly under water",
             ],
-            &["partially submerged vehicle", "car stuck in the flood water"],
+            &[
+                "partially submerged vehicle",
+                "car stuck in the flood water",
+            ],
             None,
         ),
         (VehiclesSubmergedButAccessible, _) => (
@@ -157,22 +230,53 @@ fn variants(subject: SubjectKind, colour: bool) -> (&'static [&'static str], &'s
                 "partly flooded vehicles reachable by road",
                 "submerged cars next to a dry road",
             ],
-            &["partially submerged vehicle still accessible by road", "stranded car that rescue trucks can still reach"],
+            &[
+                "partially submerged vehicle still accessible by road",
+                "stranded car that rescue trucks can still reach",
+            ],
             None,
         ),
-        (Boats, _) => (&["boats", "rescue boats", "watercraft", "small boats"], &["boat", "rescue boat"], None),
-        (Buildings, false) => (&["buildings", "houses", "structures", "rooftops"], &["building", "house", "rooftop"], None),
+        (Boats, _) => (
+            &["boats", "rescue boats", "watercraft", "small boats"],
+            &["boat", "rescue boat"],
+            None,
+        ),
+        (Buildings, false) => (
+            &["buildings", "houses", "structures", "rooftops"],
+            &["building", "house", "rooftop"],
+            None,
+        ),
         (Buildings, true) => (
-            &["buildings with a {c} roof", "houses with a {c} roof", "{c} roofs", "buildings whose roof is {c}"],
+            &[
+                "buildings with a {c} roof",
+                "houses with a {c} roof",
+                "{c} roofs",
+                "buildings whose roof is {c}",
+            ],
             &["building with a {c} roof", "{c} roof"],
             None,
         ),
         (FloodedBuildings, _) => (
-            &["flooded buildings", "buildings surrounded by water", "houses hit by the flood", "buildings the water has reached", "inundated houses"],
+            &[
+                "flooded buildings",
+                "buildings surrounded by water",
+                "houses hit by the flood",
+                "buildings the water has reached",
+                "inundated houses",
+            ],
             &["flooded building", "inundated house"],
             None,
         ),
-        (Debris, _) => (&["debris", "floating debris", "pieces of debris", "wreckage in the water"], &["piece of debris", "piece of floating wreckage"], None),
+        (Debris, _) => (
+            &[
+                "debris",
+                "floating debris",
+                "pieces of debris",
+                "wreckage in the water",
+            ],
+            &["piece of debris", "piece of floating wreckage"],
+            None,
+        ),
     }
 }
 
@@ -200,18 +304,30 @@ pub(crate) fn fill(template: &str, pairs: &[(&str, &str)]) -> String {
 fn region_suffix<R: Rng>(rng: &mut R, region: Option<Quadrant>) -> String {
     match region {
         None => String::new(),
-        Some(q) => fill(choose(rng, REGION), &[("q", q.name()), ("alt", q.image_position())]),
+        Some(q) => fill(
+            choose(rng, REGION),
+            &[("q", q.name()), ("alt", q.image_position())],
+        ),
     }
 }
 
 /// A plural paraphrase of a subject.
-pub(crate) fn plural_phrase<R: Rng>(rng: &mut R, subject: SubjectKind, colour: Option<RoofColour>) -> String {
+pub(crate) fn plural_phrase<R: Rng>(
+    rng: &mut R,
+    subject: SubjectKind,
+    colour: Option<RoofColour>,
+) -> String {
     let (p, _, _) = variants(subject, colour.is_some());
     fill(choose(rng, p), &[("c", colour_name(colour))])
 }
 
 /// An insight prompt for a subject, colour and region.
-pub(crate) fn insight_prompt<R: Rng>(rng: &mut R, subject: SubjectKind, colour: Option<RoofColour>, region: Option<Quadrant>) -> String {
+pub(crate) fn insight_prompt<R: Rng>(
+    rng: &mut R,
+    subject: SubjectKind,
+    colour: Option<RoofColour>,
+    region: Option<Quadrant>,
+) -> String {
     let (p, s, _) = variants(subject, colour.is_some());
     let c = colour_name(colour);
     let r = region_suffix(rng, region);
@@ -225,7 +341,13 @@ pub(crate) fn insight_prompt<R: Rng>(rng: &mut R, subject: SubjectKind, colour: 
 }
 
 /// A context question prompt.
-pub(crate) fn context_prompt<R: Rng>(rng: &mut R, kind: QuestionKind, subject: SubjectKind, colour: Option<RoofColour>, region: Option<Quadrant>) -> String {
+pub(crate) fn context_prompt<R: Rng>(
+    rng: &mut R,
+    kind: QuestionKind,
+    subject: SubjectKind,
+    colour: Option<RoofColour>,
+    region: Option<Quadrant>,
+) -> String {
     let (_, _, anyone) = variants(subject, colour.is_some());
     let c = colour_name(colour);
     match kind {
@@ -253,7 +375,10 @@ pub(crate) fn context_prompt<R: Rng>(rng: &mut R, kind: QuestionKind, subject: S
         }
         QuestionKind::WhichRoof => choose(rng, WHICH_ROOF).to_string(),
         QuestionKind::Summary => match region {
-            Some(q) => fill(choose(rng, SUMMARY_REGION), &[("q", q.name()), ("alt", q.image_position())]),
+            Some(q) => fill(
+                choose(rng, SUMMARY_REGION),
+                &[("q", q.name()), ("alt", q.image_position())],
+            ),
             None => choose(rng, SUMMARY_ALL).to_string(),
         },
     }
@@ -281,7 +406,19 @@ fn strip_placeholders(t: &str) -> String {
 pub fn vocabulary() -> Vec<String> {
     let mut words: Vec<String> = Vec::new();
     let mut add = |t: &str| words.extend(tokenize(&strip_placeholders(t)));
-    for list in [INSIGHT_PLURAL, INSIGHT_SINGULAR, PRESENCE, PRESENCE_ANYONE, COUNT, WHERE, WHICH_ROOF, SUMMARY_REGION, SUMMARY_ALL, REGION, &COUNT_WORDS] {
+    for list in [
+        INSIGHT_PLURAL,
+        INSIGHT_SINGULAR,
+        PRESENCE,
+        PRESENCE_ANYONE,
+        COUNT,
+        WHERE,
+        WHICH_ROOF,
+        SUMMARY_REGION,
+        SUMMARY_ALL,
+        REGION,
+        &COUNT_WORDS,
+    ] {
         for t in list {
             add(t);
         }

@@ -1,9 +1,19 @@
 //! Context answers: rendering, key matching, and the vocabulary.
 
-use flood_synth::{tokenize, vocabulary, ContextAnswer, Quadrant, Query, QuestionKind, RoofColour, Scene, SceneConfig, SubjectKind, MAX_COUNT};
+use flood_synth::{
+    tokenize, vocabulary, ContextAnswer, Quadrant, Query, QuestionKind, RoofColour, Scene,
+    SceneConfig, SubjectKind, MAX_COUNT,
+};
 
 fn answer(kind: QuestionKind, query: Query) -> ContextAnswer {
-    ContextAnswer { kind, query, count: 0, quadrants: [false; 4], roof_colours: [false; 5], summary: [0; 4] }
+    ContextAnswer {
+        kind,
+        query,
+        count: 0,
+        quadrants: [false; 4],
+        roof_colours: [false; 5],
+        summary: [0; 4],
+    }
 }
 
 fn q(subject: SubjectKind) -> Query {
@@ -12,23 +22,46 @@ fn q(subject: SubjectKind) -> Query {
 
 #[test]
 fn render_examples() {
-    let mut a = answer(QuestionKind::Presence, Query { subject: SubjectKind::PeopleOnRoofs, roof_colour: Some(RoofColour::Grey), region: None });
+    let mut a = answer(
+        QuestionKind::Presence,
+        Query {
+            subject: SubjectKind::PeopleOnRoofs,
+            roof_colour: Some(RoofColour::Grey),
+            region: None,
+        },
+    );
     a.count = 2;
     a.quadrants[Quadrant::NorthEast.index()] = true;
-    assert_eq!(a.render(), "Yes: two people on the grey roof, north-east quadrant.");
+    assert_eq!(
+        a.render(),
+        "Yes: two people on the grey roof, north-east quadrant."
+    );
     a.count = 1;
-    assert_eq!(a.render(), "Yes: one person on the grey roof, north-east quadrant.");
+    assert_eq!(
+        a.render(),
+        "Yes: one person on the grey roof, north-east quadrant."
+    );
 
     let a = answer(QuestionKind::Presence, q(SubjectKind::PeopleOnRoofs));
     assert_eq!(a.render(), "No: no people on roofs in view.");
 
-    let mut a = answer(QuestionKind::Presence, Query { subject: SubjectKind::Boats, roof_colour: None, region: Some(Quadrant::SouthWest) });
+    let mut a = answer(
+        QuestionKind::Presence,
+        Query {
+            subject: SubjectKind::Boats,
+            roof_colour: None,
+            region: Some(Quadrant::SouthWest),
+        },
+    );
     assert_eq!(a.render(), "No: no boats in the south-west quadrant.");
     a.count = 3;
     a.quadrants[Quadrant::SouthWest.index()] = true;
     assert_eq!(a.render(), "Yes: three boats in the south-west quadrant.");
 
-    let mut a = answer(QuestionKind::Count, q(SubjectKind::VehiclesPartiallySubmerged));
+    let mut a = answer(
+        QuestionKind::Count,
+        q(SubjectKind::VehiclesPartiallySubmerged),
+    );
     a.count = 3;
     assert_eq!(a.render(), "Three vehicles partially submerged.");
     a.count = 1;
@@ -40,17 +73,29 @@ fn render_examples() {
     let mut a = answer(QuestionKind::Count, q(SubjectKind::Debris));
     a.count = 2;
     a.query.region = Some(Quadrant::NorthWest);
-    assert_eq!(a.render(), "Two pieces of debris in the north-west quadrant.");
-    let mut a = answer(QuestionKind::Count, q(SubjectKind::VehiclesSubmergedButAccessible));
+    assert_eq!(
+        a.render(),
+        "Two pieces of debris in the north-west quadrant."
+    );
+    let mut a = answer(
+        QuestionKind::Count,
+        q(SubjectKind::VehiclesSubmergedButAccessible),
+    );
     a.count = 2;
-    assert_eq!(a.render(), "Two vehicles partially submerged but still accessible by road.");
+    assert_eq!(
+        a.render(),
+        "Two vehicles partially submerged but still accessible by road."
+    );
 
     let mut a = answer(QuestionKind::Where, q(SubjectKind::Boats));
     assert_eq!(a.render(), "Boats: none in view.");
     a.quadrants = [true, false, false, true];
     assert_eq!(a.render(), "Boats: north-west and south-east quadrants.");
     a.quadrants = [true, true, false, true];
-    assert_eq!(a.render(), "Boats: north-west, north-east and south-east quadrants.");
+    assert_eq!(
+        a.render(),
+        "Boats: north-west, north-east and south-east quadrants."
+    );
     a.quadrants = [false, false, true, false];
     assert_eq!(a.render(), "Boats: south-west quadrant.");
 
@@ -61,7 +106,14 @@ fn render_examples() {
     a.roof_colours[RoofColour::Red.index()] = true;
     assert_eq!(a.render(), "On the grey and red roofs.");
 
-    let mut a = answer(QuestionKind::Summary, Query { subject: SubjectKind::People, roof_colour: None, region: Some(Quadrant::NorthEast) });
+    let mut a = answer(
+        QuestionKind::Summary,
+        Query {
+            subject: SubjectKind::People,
+            roof_colour: None,
+            region: Some(Quadrant::NorthEast),
+        },
+    );
     a.summary = [2, 1, 0, 3];
     assert_eq!(a.render(), "North-east sector: two people, one partially submerged vehicle, no boats, three flooded buildings.");
     a.query.region = None;
@@ -71,10 +123,22 @@ fn render_examples() {
 
 #[test]
 fn phrases() {
-    assert_eq!(SubjectKind::PeopleOnRoofs.phrase(true, Some(RoofColour::Grey)), "people on the grey roof");
-    assert_eq!(SubjectKind::VehiclesSubmergedButAccessible.phrase(true, None), "vehicles partially submerged but still accessible by road");
-    assert_eq!(SubjectKind::Buildings.phrase(false, Some(RoofColour::Red)), "building with a red roof");
-    assert_eq!(SubjectKind::Boats.phrase(true, Some(RoofColour::Red)), "boats");
+    assert_eq!(
+        SubjectKind::PeopleOnRoofs.phrase(true, Some(RoofColour::Grey)),
+        "people on the grey roof"
+    );
+    assert_eq!(
+        SubjectKind::VehiclesSubmergedButAccessible.phrase(true, None),
+        "vehicles partially submerged but still accessible by road"
+    );
+    assert_eq!(
+        SubjectKind::Buildings.phrase(false, Some(RoofColour::Red)),
+        "building with a red roof"
+    );
+    assert_eq!(
+        SubjectKind::Boats.phrase(true, Some(RoofColour::Red)),
+        "boats"
+    );
 }
 
 #[test]
@@ -121,7 +185,11 @@ fn all_queries() -> Vec<Query> {
     for subject in SubjectKind::ALL {
         for roof_colour in std::iter::once(None).chain(RoofColour::ALL.map(Some)) {
             for region in std::iter::once(None).chain(Quadrant::ALL.map(Some)) {
-                out.push(Query { subject, roof_colour, region });
+                out.push(Query {
+                    subject,
+                    roof_colour,
+                    region,
+                });
             }
         }
     }
@@ -132,11 +200,19 @@ fn all_queries() -> Vec<Query> {
 fn vocabulary_covers_everything() {
     let vocab = vocabulary();
     assert!(vocab.len() < 400, "{} words", vocab.len());
-    assert!(vocab.windows(2).all(|w| w[0] < w[1]), "sorted and deduplicated");
-    assert!(vocab.iter().all(|w| !w.is_empty() && *w == w.to_lowercase() && w.chars().all(char::is_alphanumeric)));
+    assert!(
+        vocab.windows(2).all(|w| w[0] < w[1]),
+        "sorted and deduplicated"
+    );
+    assert!(vocab
+        .iter()
+        .all(|w| !w.is_empty() && *w == w.to_lowercase() && w.chars().all(char::is_alphanumeric)));
     let check = |text: &str| {
         for w in tokenize(text) {
-            assert!(vocab.binary_search(&w).is_ok(), "{w:?} of {text:?} not in the vocabulary");
+            assert!(
+                vocab.binary_search(&w).is_ok(),
+                "{w:?} of {text:?} not in the vocabulary"
+            );
         }
     };
     for seed in 0..200u64 {
@@ -166,5 +242,8 @@ fn vocabulary_covers_everything() {
 
 #[test]
 fn tokenizer() {
-    assert_eq!(tokenize("Yes: two people, north-east quadrant."), ["yes", "two", "people", "north", "east", "quadrant"]);
+    assert_eq!(
+        tokenize("Yes: two people, north-east quadrant."),
+        ["yes", "two", "people", "north", "east", "quadrant"]
+    );
 }

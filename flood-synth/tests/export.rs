@@ -19,7 +19,9 @@ fn export_writes_reasonseg_layout() {
             let stem = format!("{s:06}_{r:02}");
             let img = image::open(out.join(format!("{stem}.jpg"))).unwrap();
             assert_eq!((img.width(), img.height()), (96, 80));
-            let doc: Value = serde_json::from_slice(&std::fs::read(out.join(format!("{stem}.json"))).unwrap()).unwrap();
+            let doc: Value =
+                serde_json::from_slice(&std::fs::read(out.join(format!("{stem}.json"))).unwrap())
+                    .unwrap();
             assert_eq!(doc["is_sentence"], Value::Bool(true));
             assert_eq!(doc["image_width"], 96);
             assert_eq!(doc["image_height"], 80);
@@ -27,7 +29,11 @@ fn export_writes_reasonseg_layout() {
             assert_eq!(text[0].as_str().unwrap(), req.prompt);
             assert!(!text.is_empty() && text.len() <= 3);
             let shapes = doc["shapes"].as_array().unwrap();
-            let matching = scene.instances.iter().filter(|i| req.query.matches(&scene, i)).count();
+            let matching = scene
+                .instances
+                .iter()
+                .filter(|i| req.query.matches(&scene, i))
+                .count();
             let ambiguous = scene.ambiguous_instances(&req.query).len();
             let targets = shapes.iter().filter(|s| s["label"] == "target").count();
             let ignores = shapes.iter().filter(|s| s["label"] == "ignore").count();
@@ -42,7 +48,10 @@ fn export_writes_reasonseg_layout() {
                 assert!(pts.len() >= 3);
                 for p in pts {
                     let (x, y) = (p[0].as_f64().unwrap(), p[1].as_f64().unwrap());
-                    assert!((0.0..=96.0).contains(&x) && (0.0..=80.0).contains(&y), "{x},{y}");
+                    assert!(
+                        (0.0..=96.0).contains(&x) && (0.0..=80.0).contains(&y),
+                        "{x},{y}"
+                    );
                 }
             }
             samples += 1;
@@ -62,7 +71,8 @@ fn export_writes_reasonseg_layout() {
         assert_eq!(a.render(), v["answer"].as_str().unwrap());
     }
 
-    let meta: Value = serde_json::from_slice(&std::fs::read(out.join("split.json")).unwrap()).unwrap();
+    let meta: Value =
+        serde_json::from_slice(&std::fs::read(out.join("split.json")).unwrap()).unwrap();
     assert_eq!(meta["split"], "val");
     assert_eq!(meta["count"], 4);
     assert_eq!(meta["base_seed"], 9);

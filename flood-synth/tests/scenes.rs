@@ -1,8 +1,9 @@
 //! Scene generation: determinism, masks, attributes, resolutions, splits, question statistics.
 
 use flood_synth::{
-    point_in_polygon, rasterize_polygon, scene_seed, Category, Instance, Quadrant, Query, QuestionKind, Scene, SceneConfig, Split, SubjectKind,
-    NEAR_VEHICLE_DISTANCE, PARTIAL_SUBMERSION_THRESHOLD,
+    point_in_polygon, rasterize_polygon, scene_seed, Category, Instance, Quadrant, Query,
+    QuestionKind, Scene, SceneConfig, Split, SubjectKind, NEAR_VEHICLE_DISTANCE,
+    PARTIAL_SUBMERSION_THRESHOLD,
 };
 
 fn cfg(w: u32, h: u32) -> SceneConfig {
@@ -30,7 +31,10 @@ fn sizes_are_validated_or_clamped() {
     assert!(Scene::try_generate(1, &cfg(16, 64)).is_err());
     assert!(Scene::try_generate(1, &cfg(64, 100_000)).is_err());
     let s = Scene::generate(1, &cfg(0, 10));
-    assert_eq!((s.width, s.height), (SceneConfig::MIN_SIDE, SceneConfig::MIN_SIDE));
+    assert_eq!(
+        (s.width, s.height),
+        (SceneConfig::MIN_SIDE, SceneConfig::MIN_SIDE)
+    );
     assert_eq!(s.image.dimensions(), (s.width, s.height));
     assert_eq!(SceneConfig::default(), cfg(128, 128));
 }
@@ -114,7 +118,11 @@ fn union256<'a>(polys: impl Iterator<Item = &'a Instance>) -> Vec<u8> {
 fn seg_dist(p: [f32; 2], a: [f32; 2], b: [f32; 2]) -> f32 {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let l2 = dx * dx + dy * dy;
-    let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if l2 > 0.0 {
+        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     ((a[0] + t * dx - p[0]).powi(2) + (a[1] + t * dy - p[1]).powi(2)).sqrt()
 }
 
@@ -122,7 +130,9 @@ fn dist_to_poly(poly: &[[f32; 2]], p: [f32; 2]) -> f32 {
     if point_in_polygon(poly, p) {
         return 0.0;
     }
-    (0..poly.len()).map(|i| seg_dist(p, poly[i], poly[(i + 1) % poly.len()])).fold(f32::INFINITY, f32::min)
+    (0..poly.len())
+        .map(|i| seg_dist(p, poly[i], poly[(i + 1) % poly.len()]))
+        .fold(f32::INFINITY, f32::min)
 }
 
 #[test]
@@ -135,16 +145,25 @@ fn attributes_agree_with_geometry() {
         let road = union256(of(Category::Road));
         let in_water = |p: [f32; 2]| of(Category::Water).any(|w| point_in_polygon(&w.polygon, p));
         let on_road = |p: [f32; 2]| of(Category::Road).any(|w| point_in_polygon(&w.polygon, p));
-        let mut roof_colours: Vec<_> = of(Category::Building).map(|b| b.attributes.roof_colour).collect();
+        let mut roof_colours: Vec<_> = of(Category::Building)
+            .map(|b| b.attributes.roof_colour)
+            .collect();
         let nb = roof_colours.len();
         roof_colours.sort();
         roof_colours.dedup();
-        assert_eq!(roof_colours.len(), nb, "roof colours of a scene are distinct");
+        assert_eq!(
+            roof_colours.len(),
+            nb,
+            "roof colours of a scene are distinct"
+        );
         for inst in &scene.instances {
             let a = &inst.attributes;
             let c = inst.centroid();
             assert_eq!(a.quadrant, Quadrant::of_point(c[0], c[1]));
-            assert!(inst.polygon.iter().all(|p| (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1])));
+            assert!(inst
+                .polygon
+                .iter()
+                .all(|p| (0.0..=1.0).contains(&p[0]) && (0.0..=1.0).contains(&p[1])));
             match inst.category {
                 Category::Person => {
                     if let Some(b) = a.on_roof_of {
@@ -166,14 +185,27 @@ fn attributes_agree_with_geometry() {
                         .filter(|v| v.attributes.submerged_fraction >= PARTIAL_SUBMERSION_THRESHOLD)
                         .map(|v| dist_to_poly(&v.polygon, c))
                         .fold(f32::INFINITY, f32::min);
-                    assert_eq!(a.near_submerged_vehicle, d <= NEAR_VEHICLE_DISTANCE, "seed {seed}");
+                    assert_eq!(
+                        a.near_submerged_vehicle,
+                        d <= NEAR_VEHICLE_DISTANCE,
+                        "seed {seed}"
+                    );
                     seen[3] += a.near_submerged_vehicle as usize;
                 }
                 Category::Vehicle => {
                     let m = raster256(&inst.polygon);
                     let cells = m.iter().filter(|&&v| v == 1).count() as f32;
-                    let wet = m.iter().zip(&water).filter(|(&v, &w)| v == 1 && w == 1).count() as f32;
-                    let dry_road = m.iter().zip(&water).zip(&road).filter(|((&v, &w), &r)| v == 1 && w == 0 && r == 1).count() as f32;
+                    let wet = m
+                        .iter()
+                        .zip(&water)
+                        .filter(|(&v, &w)| v == 1 && w == 1)
+                        .count() as f32;
+                    let dry_road = m
+                        .iter()
+                        .zip(&water)
+                        .zip(&road)
+                        .filter(|((&v, &w), &r)| v == 1 && w == 0 && r == 1)
+                        .count() as f32;
                     assert!((a.submerged_fraction - wet / cells).abs() < 1e-6);
                     assert_eq!(a.accessible_by_road, dry_road / cells >= 0.05);
                     if (0.2..0.8).contains(&a.submerged_fraction) {
@@ -183,7 +215,11 @@ fn attributes_agree_with_geometry() {
                 Category::Building => {
                     let m = raster256(&inst.polygon);
                     let cells = m.iter().filter(|&&v| v == 1).count() as f32;
-                    let wet = m.iter().zip(&water).filter(|(&v, &w)| v == 1 && w == 1).count() as f32;
+                    let wet = m
+                        .iter()
+                        .zip(&water)
+                        .filter(|(&v, &w)| v == 1 && w == 1)
+                        .count() as f32;
                     assert_eq!(a.flooded, wet / cells >= 0.05);
                     assert!(a.roof_colour.is_some());
                     seen[5] += a.flooded as usize;
@@ -193,18 +229,32 @@ fn attributes_agree_with_geometry() {
             }
         }
     }
-    assert!(seen.iter().all(|&n| n > 5), "every attribute occurs: {seen:?}");
+    assert!(
+        seen.iter().all(|&n| n > 5),
+        "every attribute occurs: {seen:?}"
+    );
 }
 
 #[test]
 fn any_resolution_same_layout() {
     for seed in 100..110u64 {
-        let scenes: Vec<Scene> = [(64, 48), (128, 128), (257, 193), (32, 32)].iter().map(|&(w, h)| Scene::generate(seed, &cfg(w, h))).collect();
+        let scenes: Vec<Scene> = [(64, 48), (128, 128), (257, 193), (32, 32)]
+            .iter()
+            .map(|&(w, h)| Scene::generate(seed, &cfg(w, h)))
+            .collect();
         for s in &scenes[1..] {
             assert_eq!(s.instances, scenes[0].instances);
             assert_eq!(s.context_questions(), scenes[0].context_questions());
-            let a: Vec<_> = s.insight_requests().into_iter().map(|r| (r.prompt, r.query)).collect();
-            let b: Vec<_> = scenes[0].insight_requests().into_iter().map(|r| (r.prompt, r.query)).collect();
+            let a: Vec<_> = s
+                .insight_requests()
+                .into_iter()
+                .map(|r| (r.prompt, r.query))
+                .collect();
+            let b: Vec<_> = scenes[0]
+                .insight_requests()
+                .into_iter()
+                .map(|r| (r.prompt, r.query))
+                .collect();
             assert_eq!(a, b);
         }
         for s in &scenes {
@@ -219,7 +269,10 @@ fn any_resolution_same_layout() {
 
 #[test]
 fn splits_are_disjoint() {
-    let mut seeds: Vec<u64> = Split::ALL.iter().flat_map(|&s| (0..1000).map(move |i| scene_seed(s, 42, i))).collect();
+    let mut seeds: Vec<u64> = Split::ALL
+        .iter()
+        .flat_map(|&s| (0..1000).map(move |i| scene_seed(s, 42, i)))
+        .collect();
     seeds.sort();
     seeds.dedup();
     assert_eq!(seeds.len(), 3000);
@@ -249,7 +302,12 @@ fn scene_and_question_statistics() {
         assert!(count(Category::Person) <= 6);
         assert!(count(Category::Boat) <= 2);
         assert!(count(Category::Debris) <= 4);
-        let water = union256(scene.instances.iter().filter(|i| i.category == Category::Water));
+        let water = union256(
+            scene
+                .instances
+                .iter()
+                .filter(|i| i.category == Category::Water),
+        );
         water_cover += water.iter().map(|&v| v as f64).sum::<f64>() / (256.0 * 256.0);
         let reqs = scene.insight_requests();
         assert!((1..=6).contains(&reqs.len()));
@@ -271,7 +329,10 @@ fn scene_and_question_statistics() {
         }
     }
     let frac = nonempty as f64 / requests as f64;
-    assert!((0.75..=0.95).contains(&frac), "non-empty insight targets {frac}");
+    assert!(
+        (0.75..=0.95).contains(&frac),
+        "non-empty insight targets {frac}"
+    );
     let yes_frac = yes as f64 / presence as f64;
     assert!((0.35..=0.65).contains(&yes_frac), "presence yes {yes_frac}");
     let total: usize = kinds.iter().sum();
@@ -283,12 +344,22 @@ fn scene_and_question_statistics() {
 
 #[test]
 fn query_serde_round_trip() {
-    let q = Query { subject: SubjectKind::PeopleOnRoofs, roof_colour: Some(flood_synth::RoofColour::Grey), region: Some(Quadrant::NorthEast) };
+    let q = Query {
+        subject: SubjectKind::PeopleOnRoofs,
+        roof_colour: Some(flood_synth::RoofColour::Grey),
+        region: Some(Quadrant::NorthEast),
+    };
     let s = serde_json::to_string(&q).unwrap();
-    assert_eq!(s, r#"{"subject":"people-on-roofs","roof_colour":"grey","region":"north-east"}"#);
+    assert_eq!(
+        s,
+        r#"{"subject":"people-on-roofs","roof_colour":"grey","region":"north-east"}"#
+    );
     assert_eq!(serde_json::from_str::<Query>(&s).unwrap(), q);
     for k in SubjectKind::ALL {
-        assert_eq!(serde_json::to_string(&k).unwrap(), format!("\"{}\"", k.name()));
+        assert_eq!(
+            serde_json::to_string(&k).unwrap(),
+            format!("\"{}\"", k.name())
+        );
         assert_eq!(SubjectKind::from_index(k.index()), Some(k));
     }
     assert_eq!(SubjectKind::from_index(SubjectKind::COUNT), None);
@@ -302,19 +373,42 @@ fn more_requests_extend_the_scenes_own() {
     for seed in 0..40u64 {
         let scene = Scene::generate(seed, &cfg(128, 128));
         let own = scene.insight_requests();
-        assert!((3..=6).contains(&own.len()), "seed {seed}: {} requests", own.len());
-        assert_eq!(scene.insight_requests_at_least(2), own, "seed {seed}: a smaller minimum changes nothing");
+        assert!(
+            (3..=6).contains(&own.len()),
+            "seed {seed}: {} requests",
+            own.len()
+        );
+        assert_eq!(
+            scene.insight_requests_at_least(2),
+            own,
+            "seed {seed}: a smaller minimum changes nothing"
+        );
         let more = scene.insight_requests_at_least(12);
-        assert_eq!(&more[..own.len()], &own[..], "seed {seed}: the scene's own requests come first");
+        assert_eq!(
+            &more[..own.len()],
+            &own[..],
+            "seed {seed}: the scene's own requests come first"
+        );
         assert!(more.len() <= 12);
         let mut queries: Vec<_> = more.iter().map(|r| format!("{:?}", r.query)).collect();
         queries.sort();
         queries.dedup();
-        assert_eq!(queries.len(), more.len(), "seed {seed}: every query is asked once");
+        assert_eq!(
+            queries.len(),
+            more.len(),
+            "seed {seed}: every query is asked once"
+        );
         for r in &more {
-            assert_eq!(r, &scene.insight_request(r.prompt.clone(), r.query), "seed {seed}: the masks are the query's");
+            assert_eq!(
+                r,
+                &scene.insight_request(r.prompt.clone(), r.query),
+                "seed {seed}: the masks are the query's"
+            );
         }
         extended += (more.len() == 12) as usize;
     }
-    assert!(extended >= 36, "only {extended} of 40 scenes had 12 queries to ask");
+    assert!(
+        extended >= 36,
+        "only {extended} of 40 scenes had 12 queries to ask"
+    );
 }

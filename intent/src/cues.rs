@@ -138,21 +138,44 @@ const CONTEXT_CUES: &[(&str, f32)] = &[
 
 /// The mask verbs themselves: when one is asked for and not negated, a mask is wanted even if
 /// the operator also asks for a count ("count the people and highlight them").
-const EXPLICIT_INSIGHT: &[&str] =
-    &["highlight", "hilite", "hilight", "segment", "mask", "outline", "delineate", "delimit", "pinpoint", "overlay", "colour in", "color in"];
+const EXPLICIT_INSIGHT: &[&str] = &[
+    "highlight",
+    "hilite",
+    "hilight",
+    "segment",
+    "mask",
+    "outline",
+    "delineate",
+    "delimit",
+    "pinpoint",
+    "overlay",
+    "colour in",
+    "color in",
+];
 
 /// What negates a cue from after it ("highlighting not needed").
-const POST_NEGATORS: &[&[&str]] =
-    &[&["not", "needed"], &["not", "necessary"], &["unnecessary"], &["not", "required"], &["isnt", "needed"], &["isnt", "necessary"], &["not", "wanted"]];
+const POST_NEGATORS: &[&[&str]] = &[
+    &["not", "needed"],
+    &["not", "necessary"],
+    &["unnecessary"],
+    &["not", "required"],
+    &["isnt", "needed"],
+    &["isnt", "necessary"],
+    &["not", "wanted"],
+];
 
 /// Words that negate a following Insight cue.
-const NEGATORS: &[&str] = &["no", "not", "without", "never", "skip", "nor", "neither", "forget"];
+const NEGATORS: &[&str] = &[
+    "no", "not", "without", "never", "skip", "nor", "neither", "forget",
+];
 
 /// Words after which a cue word is a noun, not a request ("that mark on the hillside").
 const DETERMINERS: &[&str] = &["the", "a", "an", "that", "this", "x", "those", "these"];
 
 /// Cue words that are also common nouns.
-const NOUN_LIKE: &[&str] = &["mark", "trace", "circle", "shade", "layer", "box", "tag", "flag"];
+const NOUN_LIKE: &[&str] = &[
+    "mark", "trace", "circle", "shade", "layer", "box", "tag", "flag",
+];
 
 /// Inflections a cue word may carry ("highlighting", "outlined", "draws").
 const SUFFIXES: &[&str] = &["", "s", "es", "ed", "d", "ing", "ation", "ion", "er", "ly"];
@@ -162,7 +185,10 @@ const SUFFIXES: &[&str] = &["", "s", "es", "ed", "d", "ing", "ation", "ion", "er
 fn words(prompt: &str) -> (Vec<String>, Vec<usize>) {
     let (mut tokens, mut clauses) = (Vec::new(), Vec::new());
     for (clause, part) in prompt.split([',', '.', ';', ':', '?', '!']).enumerate() {
-        for w in part.split(|c: char| !(c.is_alphanumeric() || c == '\'' || c == '\u{2019}')).filter(|w| !w.is_empty()) {
+        for w in part
+            .split(|c: char| !(c.is_alphanumeric() || c == '\'' || c == '\u{2019}'))
+            .filter(|w| !w.is_empty())
+        {
             tokens.push(w.to_lowercase().replace(['\'', '\u{2019}'], ""));
             clauses.push(clause);
         }
@@ -171,8 +197,13 @@ fn words(prompt: &str) -> (Vec<String>, Vec<usize>) {
 }
 
 fn word_matches(token: &str, cue: &str) -> bool {
-    token.strip_prefix(cue).is_some_and(|rest| SUFFIXES.contains(&rest))
-        || (cue.ends_with('e') && token.strip_prefix(&cue[..cue.len() - 1]).is_some_and(|rest| rest == "ing"))
+    token
+        .strip_prefix(cue)
+        .is_some_and(|rest| SUFFIXES.contains(&rest))
+        || (cue.ends_with('e')
+            && token
+                .strip_prefix(&cue[..cue.len() - 1])
+                .is_some_and(|rest| rest == "ing"))
 }
 
 /// Start indices where `cue` (one or more words) occurs.
@@ -181,22 +212,41 @@ fn find(tokens: &[String], cue: &str) -> Vec<usize> {
     if tokens.len() < parts.len() {
         return vec![];
     }
-    (0..=tokens.len() - parts.len()).filter(|&i| parts.iter().enumerate().all(|(j, p)| word_matches(&tokens[i + j], p))).collect()
+    (0..=tokens.len() - parts.len())
+        .filter(|&i| {
+            parts
+                .iter()
+                .enumerate()
+                .all(|(j, p)| word_matches(&tokens[i + j], p))
+        })
+        .collect()
 }
 
 fn negated(tokens: &[String], clauses: &[usize], at: usize) -> bool {
     let after = POST_NEGATORS.iter().any(|neg| {
-        (at + 1..(at + 4).min(tokens.len()))
-            .any(|i| neg.iter().enumerate().all(|(j, w)| tokens.get(i + j).is_some_and(|t| t == w && clauses[i + j] == clauses[at])))
+        (at + 1..(at + 4).min(tokens.len())).any(|i| {
+            neg.iter().enumerate().all(|(j, w)| {
+                tokens
+                    .get(i + j)
+                    .is_some_and(|t| t == w && clauses[i + j] == clauses[at])
+            })
+        })
     });
     after
         || (at.saturating_sub(4)..at)
             .filter(|&i| clauses[i] == clauses[at])
-            .any(|i| NEGATORS.contains(&tokens[i].as_str()) || (tokens[i].ends_with("nt") && tokens[i].len() > 3 && NT_WORDS.contains(&tokens[i].as_str())))
+            .any(|i| {
+                NEGATORS.contains(&tokens[i].as_str())
+                    || (tokens[i].ends_with("nt")
+                        && tokens[i].len() > 3
+                        && NT_WORDS.contains(&tokens[i].as_str()))
+            })
 }
 
 /// Contractions that negate ("don't" is read as "dont").
-const NT_WORDS: &[&str] = &["dont", "doesnt", "didnt", "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt", "neednt"];
+const NT_WORDS: &[&str] = &[
+    "dont", "doesnt", "didnt", "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt", "neednt",
+];
 
 /// Weighs the cues in one prompt.
 pub(crate) fn weigh(prompt: &str) -> Evidence {
@@ -206,7 +256,10 @@ pub(crate) fn weigh(prompt: &str) -> Evidence {
     let mut explicit = false;
     for (cue, w) in INSIGHT_CUES {
         for at in find(&tokens, cue) {
-            let noun = NOUN_LIKE.contains(cue) && at > 0 && clauses[at - 1] == clauses[at] && DETERMINERS.contains(&tokens[at - 1].as_str());
+            let noun = NOUN_LIKE.contains(cue)
+                && at > 0
+                && clauses[at - 1] == clauses[at]
+                && DETERMINERS.contains(&tokens[at - 1].as_str());
             if noun && *cue != "layer" {
                 continue;
             }
@@ -233,5 +286,10 @@ pub(crate) fn weigh(prompt: &str) -> Evidence {
         }
     }
     cues.sort();
-    Evidence { insight, context, explicit, cues: cues.into_iter().map(|c| c.1).collect() }
+    Evidence {
+        insight,
+        context,
+        explicit,
+        cues: cues.into_iter().map(|c| c.1).collect(),
+    }
 }

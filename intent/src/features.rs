@@ -15,15 +15,17 @@ use crate::cues::Evidence;
 
 /// Words that put the next few words of their clause under a negation.
 const NEGATORS: &[&str] = &[
-    "no", "not", "without", "never", "skip", "nor", "neither", "forget", "dont", "doesnt", "didnt", "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt",
-    "neednt", "instead", "rather", "nothing",
+    "no", "not", "without", "never", "skip", "nor", "neither", "forget", "dont", "doesnt", "didnt",
+    "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt", "neednt", "instead", "rather",
+    "nothing",
 ];
 
 /// Words too common to mean anything on their own: no `w:` feature, though they still open
 /// clauses and pair with their neighbours. Without this, a long preamble outweighs its request.
 const FUNCTION_WORDS: &[&str] = &[
-    "the", "a", "an", "of", "to", "and", "in", "on", "we", "i", "is", "are", "it", "this", "that", "for", "with", "at", "be", "was", "have", "has", "my",
-    "our", "from", "there", "they", "some", "so", "as", "by", "or", "but", "if", "me", "you", "us", "them",
+    "the", "a", "an", "of", "to", "and", "in", "on", "we", "i", "is", "are", "it", "this", "that",
+    "for", "with", "at", "be", "was", "have", "has", "my", "our", "from", "there", "they", "some",
+    "so", "as", "by", "or", "but", "if", "me", "you", "us", "them",
 ];
 
 /// The words of a prompt weigh at most this much together (an L2 norm), for the same reason.
@@ -47,7 +49,11 @@ fn split(prompt: &str) -> Text {
     let (mut words, mut questions) = (Vec::new(), Vec::new());
     let (mut clause, mut sentence, mut word) = (0, 0, String::new());
     let mut sentence_has_words = false;
-    let flush = |word: &mut String, words: &mut Vec<(String, usize, usize)>, clause, sentence, has: &mut bool| {
+    let flush = |word: &mut String,
+                 words: &mut Vec<(String, usize, usize)>,
+                 clause,
+                 sentence,
+                 has: &mut bool| {
         if !word.is_empty() {
             words.push((std::mem::take(word), clause, sentence));
             *has = true;
@@ -55,11 +61,20 @@ fn split(prompt: &str) -> Text {
     };
     for c in prompt.chars().chain(std::iter::once('\n')) {
         if c.is_alphanumeric() {
-            word.extend(c.to_lowercase().map(|c| if c.is_ascii_digit() { '#' } else { c }));
+            word.extend(
+                c.to_lowercase()
+                    .map(|c| if c.is_ascii_digit() { '#' } else { c }),
+            );
         } else if c == '\'' || c == '\u{2019}' {
             // "don't" reads as "dont".
         } else {
-            flush(&mut word, &mut words, clause, sentence, &mut sentence_has_words);
+            flush(
+                &mut word,
+                &mut words,
+                clause,
+                sentence,
+                &mut sentence_has_words,
+            );
             match c {
                 '.' | '?' | '!' | '\n' => {
                     if sentence_has_words {
@@ -78,7 +93,11 @@ fn split(prompt: &str) -> Text {
             }
         }
     }
-    Text { words, sentences: sentence, questions }
+    Text {
+        words,
+        sentences: sentence,
+        questions,
+    }
 }
 
 /// The features of one prompt, each name once.
@@ -86,12 +105,19 @@ pub(crate) fn extract(prompt: &str, rules: &Evidence) -> Vec<(String, f32)> {
     let stemmer = Stemmer::create(Algorithm::English);
     let text = split(prompt);
     let mut out: Vec<(String, f32)> = Vec::new();
-    let stems: Vec<String> = text.words.iter().map(|(w, _, _)| stemmer.stem(w).into_owned()).collect();
+    let stems: Vec<String> = text
+        .words
+        .iter()
+        .map(|(w, _, _)| stemmer.stem(w).into_owned())
+        .collect();
     let mut negated_until: Option<(usize, usize)> = None; // (clause, last index)
     for (i, ((word, clause, sentence), stem)) in text.words.iter().zip(&stems).enumerate() {
         let under_negation = negated_until.is_some_and(|(c, last)| c == *clause && i <= last);
         if !FUNCTION_WORDS.contains(&word.as_str()) {
-            out.push((format!("{}:{stem}", if under_negation { "n" } else { "w" }), 1.0));
+            out.push((
+                format!("{}:{stem}", if under_negation { "n" } else { "w" }),
+                1.0,
+            ));
         }
         if NEGATORS.contains(&word.as_str()) {
             negated_until = Some((*clause, i + NEGATION_REACH));
@@ -109,7 +135,10 @@ pub(crate) fn extract(prompt: &str, rules: &Evidence) -> Vec<(String, f32)> {
         let padded: Vec<char> = format!("<{word}>").chars().collect();
         if padded.len() <= 12 {
             for t in padded.windows(3) {
-                out.push((format!("c:{}", t.iter().collect::<String>()), TRIGRAM_WEIGHT));
+                out.push((
+                    format!("c:{}", t.iter().collect::<String>()),
+                    TRIGRAM_WEIGHT,
+                ));
             }
         }
     }
@@ -122,7 +151,10 @@ pub(crate) fn extract(prompt: &str, rules: &Evidence) -> Vec<(String, f32)> {
     out.push(("rule:insight".into(), rules.insight.min(9.0) / 3.0));
     out.push(("rule:context".into(), rules.context.min(9.0) / 3.0));
     out.push(("rule:explicit".into(), f32::from(u8::from(rules.explicit))));
-    out.push(("rule:verdict".into(), if rules.says_insight() { 1.0 } else { -1.0 }));
+    out.push((
+        "rule:verdict".into(),
+        if rules.says_insight() { 1.0 } else { -1.0 },
+    ));
     if text.questions.last() == Some(&true) {
         out.push(("shape:ends-with-question".into(), 1.0));
     }
@@ -147,8 +179,17 @@ mod tests {
     use super::*;
 
     fn names(prompt: &str) -> Vec<String> {
-        let rules = Evidence { insight: 0.0, context: 0.0, explicit: false, cues: vec![] };
-        extract(prompt, &rules).into_iter().map(|f| f.0).filter(|n| !n.starts_with("c:")).collect()
+        let rules = Evidence {
+            insight: 0.0,
+            context: 0.0,
+            explicit: false,
+            cues: vec![],
+        };
+        extract(prompt, &rules)
+            .into_iter()
+            .map(|f| f.0)
+            .filter(|n| !n.starts_with("c:"))
+            .collect()
     }
 
     #[test]
@@ -162,8 +203,14 @@ mod tests {
     fn a_later_sentence_and_its_opening_word() {
         let n = names("Which boats are adrift? Point them out.");
         assert!(n.contains(&"later:point".to_string()), "{n:?}");
-        assert!(n.contains(&"shape:question-then-request".to_string()), "{n:?}");
-        assert!(!n.contains(&"shape:ends-with-question".to_string()), "{n:?}");
+        assert!(
+            n.contains(&"shape:question-then-request".to_string()),
+            "{n:?}"
+        );
+        assert!(
+            !n.contains(&"shape:ends-with-question".to_string()),
+            "{n:?}"
+        );
     }
 
     #[test]

@@ -46,7 +46,8 @@ pub struct Classification {
 pub fn shipped_model() -> &'static Model {
     static MODEL: OnceLock<Model> = OnceLock::new();
     MODEL.get_or_init(|| {
-        let examples: Vec<(Level, String)> = corpus().into_iter().flat_map(|(_, set)| set).collect();
+        let examples: Vec<(Level, String)> =
+            corpus().into_iter().flat_map(|(_, set)| set).collect();
         Model::train(&examples, TrainOptions::default())
     })
 }
@@ -66,11 +67,23 @@ pub fn classify_with(model: &Model, prompt: &str) -> Classification {
     let rules = cues::weigh(prompt);
     if !features::has_words(prompt) {
         // Nothing to go on: the cheap stream, and no doubt about it.
-        return Classification { level: Level::Context, confidence: 1.0, unsure: false, reasons: vec![], insight_score: 0.0, context_score: 0.0, cues: vec![] };
+        return Classification {
+            level: Level::Context,
+            confidence: 1.0,
+            unsure: false,
+            reasons: vec![],
+            insight_score: 0.0,
+            context_score: 0.0,
+            cues: vec![],
+        };
     }
     let (p, mut reasons) = model.score(&features::extract(prompt, &rules));
     reasons.truncate(8);
-    let (level, confidence) = if p > 0.5 { (Level::Insight, p) } else { (Level::Context, 1.0 - p) };
+    let (level, confidence) = if p > 0.5 {
+        (Level::Insight, p)
+    } else {
+        (Level::Context, 1.0 - p)
+    };
     Classification {
         level,
         confidence,

@@ -40,12 +40,22 @@ pub fn parse_labelled(set: &str, text: &str) -> Result<Vec<(Level, String)>, Cor
         if line.trim().is_empty() || line.starts_with('#') {
             continue;
         }
-        let err = |why: String| CorpusError { set: set.to_string(), line: n + 1, why };
-        let (label, prompt) = line.split_once('\t').ok_or_else(|| err("expected label<TAB>prompt".into()))?;
+        let err = |why: String| CorpusError {
+            set: set.to_string(),
+            line: n + 1,
+            why,
+        };
+        let (label, prompt) = line
+            .split_once('\t')
+            .ok_or_else(|| err("expected label<TAB>prompt".into()))?;
         let level = match label.trim() {
             "insight" => Level::Insight,
             "context" => Level::Context,
-            other => return Err(err(format!("label {other:?} is neither insight nor context"))),
+            other => {
+                return Err(err(format!(
+                    "label {other:?} is neither insight nor context"
+                )))
+            }
         };
         out.push((level, prompt.trim().to_string()));
     }
@@ -54,7 +64,15 @@ pub fn parse_labelled(set: &str, text: &str) -> Result<Vec<(Level, String)>, Cor
 
 /// The shipped corpus, by set.
 pub fn corpus() -> Vec<(&'static str, Vec<(Level, String)>)> {
-    CORPUS.iter().map(|(name, text)| (*name, parse_labelled(name, text).expect("the shipped corpus parses (a unit test checks)"))).collect()
+    CORPUS
+        .iter()
+        .map(|(name, text)| {
+            (
+                *name,
+                parse_labelled(name, text).expect("the shipped corpus parses (a unit test checks)"),
+            )
+        })
+        .collect()
 }
 
 /// How the model is trained.
@@ -75,7 +93,13 @@ pub struct TrainOptions {
 
 impl Default for TrainOptions {
     fn default() -> Self {
-        Self { epochs: 40, step: 0.3, l2: 1e-3, min_count: 2, nb_interpolation: 0.5 }
+        Self {
+            epochs: 40,
+            step: 0.3,
+            l2: 1e-3,
+            min_count: 2,
+            nb_interpolation: 0.5,
+        }
     }
 }
 
@@ -125,20 +149,44 @@ impl Reason {
 impl Model {
     /// Trains on labelled prompts.
     pub fn train(examples: &[(Level, String)], options: TrainOptions) -> Model {
-        let featurised: Vec<(f32, Vec<(String, f32)>)> =
-            examples.iter().map(|(level, p)| (if *level == Level::Insight { 1.0 } else { 0.0 }, crate::features_of(p))).collect();
+        let featurised: Vec<(f32, Vec<(String, f32)>)> = examples
+            .iter()
+            .map(|(level, p)| {
+                (
+                    if *level == Level::Insight { 1.0 } else { 0.0 },
+                    crate::features_of(p),
+                )
+            })
+            .collect();
         let mut counts: HashMap<&str, usize> = HashMap::new();
         for (_, f) in &featurised {
             for (name, _) in f {
                 *counts.entry(name.as_str()).or_default() += 1;
             }
         }
-        let mut names: Vec<&str> = counts.iter().filter(|(n, c)| **c >= options.min_count || n.starts_with("rule:")).map(|(n, _)| *n).collect();
+        let mut names: Vec<&str> = counts
+            .iter()
+            .filter(|(n, c)| **c >= options.min_count || n.starts_with("rule:"))
+            .map(|(n, _)| *n)
+            .collect();
         names.sort_unstable();
-        let index: HashMap<String, usize> = names.iter().enumerate().map(|(i, n)| (n.to_string(), i)).collect();
+        let index: HashMap<String, usize> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| (n.to_string(), i))
+            .collect();
         let ratio = log_count_ratios(&featurised, &index, options.nb_interpolation);
-        let rows: Vec<(f32, Vec<(usize, f32)>)> =
-            featurised.iter().map(|(y, f)| (*y, f.iter().filter_map(|(n, v)| index.get(n).map(|i| (*i, *v * ratio[*i]))).collect())).collect();
+        let rows: Vec<(f32, Vec<(usize, f32)>)> = featurised
+            .iter()
+            .map(|(y, f)| {
+                (
+                    *y,
+                    f.iter()
+                        .filter_map(|(n, v)| index.get(n).map(|i| (*i, *v * ratio[*i])))
+                        .collect(),
+                )
+            })
+            .collect();
         let (mut weights, mut bias) = (vec![0f32; index.len()], 0f32);
         let (mut g2, mut gb2) = (vec![1e-6f32; index.len()], 1e-6f32);
         let mut order: Vec<usize> = (0..rows.len()).collect();
@@ -146,7 +194,9 @@ impl Model {
         for _ in 0..options.epochs {
             // Fisher-Yates with a fixed LCG: the same model on every machine.
             for i in (1..order.len()).rev() {
-                seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                seed = seed
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
                 order.swap(i, (seed >> 33) as usize % (i + 1));
             }
             for &r in &order {
@@ -164,7 +214,11 @@ impl Model {
         }
         // Scoring multiplies by the raw values: fold the ratios into the weights.
         let weights = weights.iter().zip(&ratio).map(|(w, r)| w * r).collect();
-        Model { index, weights, bias }
+        Model {
+            index,
+            weights,
+            bias,
+        }
     }
 
     /// The probability that a prompt with these features wants a mask, and every feature's pull,
@@ -172,11 +226,22 @@ impl Model {
     pub fn score(&self, features: &[(String, f32)]) -> (f32, Vec<Reason>) {
         let mut reasons: Vec<Reason> = features
             .iter()
-            .filter_map(|(n, v)| self.index.get(n).map(|i| Reason { feature: n.clone(), value: *v, pull: self.weights[*i] * v }))
+            .filter_map(|(n, v)| {
+                self.index.get(n).map(|i| Reason {
+                    feature: n.clone(),
+                    value: *v,
+                    pull: self.weights[*i] * v,
+                })
+            })
             .filter(|r| r.pull != 0.0)
             .collect();
         let z = self.bias + reasons.iter().map(|r| r.pull).sum::<f32>();
-        reasons.sort_by(|a, b| b.pull.abs().total_cmp(&a.pull.abs()).then_with(|| a.feature.cmp(&b.feature)));
+        reasons.sort_by(|a, b| {
+            b.pull
+                .abs()
+                .total_cmp(&a.pull.abs())
+                .then_with(|| a.feature.cmp(&b.feature))
+        });
         (sigmoid(z), reasons)
     }
 
@@ -193,7 +258,11 @@ impl Model {
 
 /// Per feature: `1 - beta + beta·|ln((p_i/|p|) / (q_i/|q|))|`, where p and q count it in Insight
 /// and Context prompts (plus one). The rules' and shape features stay as they are.
-fn log_count_ratios(featurised: &[(f32, Vec<(String, f32)>)], index: &HashMap<String, usize>, beta: f32) -> Vec<f32> {
+fn log_count_ratios(
+    featurised: &[(f32, Vec<(String, f32)>)],
+    index: &HashMap<String, usize>,
+    beta: f32,
+) -> Vec<f32> {
     let (mut p, mut q) = (vec![1f32; index.len()], vec![1f32; index.len()]);
     for (y, features) in featurised {
         for (name, v) in features {

@@ -1,6 +1,8 @@
 //! The classifier on prompts it was never tuned on, and on everything flood-synth asks.
 
-use avery_intent::{classify, classify_with, corpus, level_name, parse_labelled, Model, TrainOptions};
+use avery_intent::{
+    classify, classify_with, corpus, level_name, parse_labelled, Model, TrainOptions,
+};
 use avery_protocol::Level;
 
 fn labelled(text: &str) -> Vec<(Level, String)> {
@@ -12,7 +14,11 @@ fn accuracy(set: &[(Level, String)]) -> (f64, Vec<String>) {
     for (want, prompt) in set {
         let got = classify(prompt);
         if got.level != *want {
-            wrong.push(format!("{} <- {prompt:?} {:?}", level_name(*want), got.cues));
+            wrong.push(format!(
+                "{} <- {prompt:?} {:?}",
+                level_name(*want),
+                got.cues
+            ));
         }
     }
     (1.0 - wrong.len() as f64 / set.len() as f64, wrong)
@@ -37,7 +43,11 @@ fn labelled_disaster_prompts() {
         let set = labelled(text);
         assert!(set.len() >= 40, "{name}");
         let (acc, wrong) = accuracy(&set);
-        assert!(acc >= 0.95, "{name}: accuracy {acc:.3} on {} prompts; wrong: {wrong:#?}", set.len());
+        assert!(
+            acc >= 0.95,
+            "{name}: accuracy {acc:.3} on {} prompts; wrong: {wrong:#?}",
+            set.len()
+        );
     }
 }
 
@@ -51,12 +61,18 @@ fn labelled_disaster_prompts() {
 /// Tuning on one would make it seen: write a new blind set first.
 #[test]
 fn never_tuned_prompts() {
-    for (name, text) in [("blind5", include_str!("data/blind5.tsv")), ("blind6", include_str!("data/blind6.tsv")), ("blind7", include_str!("data/blind7.tsv"))]
-    {
+    for (name, text) in [
+        ("blind5", include_str!("data/blind5.tsv")),
+        ("blind6", include_str!("data/blind6.tsv")),
+        ("blind7", include_str!("data/blind7.tsv")),
+    ] {
         let set = labelled(text);
         assert_eq!(set.len(), 200, "{name}");
         let (acc, wrong) = accuracy(&set);
-        assert!(acc >= 0.95, "{name}: accuracy {acc:.3} on a never-tuned set; wrong: {wrong:#?}");
+        assert!(
+            acc >= 0.95,
+            "{name}: accuracy {acc:.3} on a never-tuned set; wrong: {wrong:#?}"
+        );
     }
 }
 
@@ -64,18 +80,42 @@ fn never_tuned_prompts() {
 fn every_generated_request_and_question() {
     let mut set = vec![];
     for seed in 0..300 {
-        let scene = flood_synth::Scene::generate(seed, &flood_synth::SceneConfig { width: 32, height: 32 });
-        set.extend(scene.insight_requests().into_iter().map(|r| (Level::Insight, r.prompt)));
-        set.extend(scene.context_questions().into_iter().map(|q| (Level::Context, q.prompt)));
+        let scene = flood_synth::Scene::generate(
+            seed,
+            &flood_synth::SceneConfig {
+                width: 32,
+                height: 32,
+            },
+        );
+        set.extend(
+            scene
+                .insight_requests()
+                .into_iter()
+                .map(|r| (Level::Insight, r.prompt)),
+        );
+        set.extend(
+            scene
+                .context_questions()
+                .into_iter()
+                .map(|q| (Level::Context, q.prompt)),
+        );
     }
     let (acc, wrong) = accuracy(&set);
-    assert!(acc >= 0.95, "accuracy {acc:.3} on {} generated prompts; first wrong: {:#?}", set.len(), &wrong[..wrong.len().min(15)]);
+    assert!(
+        acc >= 0.95,
+        "accuracy {acc:.3} on {} generated prompts; first wrong: {:#?}",
+        set.len(),
+        &wrong[..wrong.len().min(15)]
+    );
 }
 
 #[test]
 fn negations_and_indirect_requests() {
     for (p, want) in [
-        ("no mask needed, just tell me how many people", Level::Context),
+        (
+            "no mask needed, just tell me how many people",
+            Level::Context,
+        ),
         ("don't highlight them, are they safe?", Level::Context),
         ("show me where the boats are", Level::Insight),
         ("highlight the people on that roof", Level::Insight),
@@ -99,14 +139,27 @@ const ALL_TEST_SETS: &[&str] = &[
 ];
 
 fn normalised(p: &str) -> String {
-    p.to_lowercase().split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).collect::<Vec<_>>().join(" ")
+    p.to_lowercase()
+        .split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 /// A test prompt in the training corpus would make its set seen.
 #[test]
 fn no_test_prompt_is_in_the_training_corpus() {
-    let trained: std::collections::HashSet<String> = corpus().into_iter().flat_map(|(_, s)| s).map(|(_, p)| normalised(&p)).collect();
-    let leaked: Vec<String> = ALL_TEST_SETS.iter().flat_map(|t| labelled(t)).map(|(_, p)| p).filter(|p| trained.contains(&normalised(p))).collect();
+    let trained: std::collections::HashSet<String> = corpus()
+        .into_iter()
+        .flat_map(|(_, s)| s)
+        .map(|(_, p)| normalised(&p))
+        .collect();
+    let leaked: Vec<String> = ALL_TEST_SETS
+        .iter()
+        .flat_map(|t| labelled(t))
+        .map(|(_, p)| p)
+        .filter(|p| trained.contains(&normalised(p)))
+        .collect();
     assert!(leaked.is_empty(), "test prompts in the corpus: {leaked:#?}");
 }
 
@@ -116,7 +169,11 @@ fn the_corpus_is_labelled_and_balanced() {
         let insight = set.iter().filter(|(l, _)| *l == Level::Insight).count();
         assert!(set.len() >= 50, "{name}: {} prompts", set.len());
         let share = insight as f64 / set.len() as f64;
-        assert!((0.35..=0.65).contains(&share), "{name}: {insight} of {} are insight", set.len());
+        assert!(
+            (0.35..=0.65).contains(&share),
+            "{name}: {insight} of {} are insight",
+            set.len()
+        );
     }
 }
 
@@ -126,14 +183,27 @@ fn the_corpus_is_labelled_and_balanced() {
 fn an_unseen_authors_prompts() {
     let sets = corpus();
     let mut scores = vec![];
-    for (name, held) in sets.iter().filter(|(n, _)| !matches!(*n, "generated" | "hard")) {
-        let train: Vec<_> = sets.iter().filter(|(n, _)| n != name).flat_map(|(_, s)| s.clone()).collect();
+    for (name, held) in sets
+        .iter()
+        .filter(|(n, _)| !matches!(*n, "generated" | "hard"))
+    {
+        let train: Vec<_> = sets
+            .iter()
+            .filter(|(n, _)| n != name)
+            .flat_map(|(_, s)| s.clone())
+            .collect();
         let model = Model::train(&train, TrainOptions::default());
-        let correct = held.iter().filter(|(l, p)| classify_with(&model, p).level == *l).count();
+        let correct = held
+            .iter()
+            .filter(|(l, p)| classify_with(&model, p).level == *l)
+            .count();
         scores.push((*name, correct as f64 / held.len() as f64));
     }
     let mean = scores.iter().map(|s| s.1).sum::<f64>() / scores.len() as f64;
-    assert!(scores.iter().all(|s| s.1 >= 0.88) && mean >= 0.95, "leave-one-author-out accuracy: {scores:?}, mean {mean:.3}");
+    assert!(
+        scores.iter().all(|s| s.1 >= 0.88) && mean >= 0.95,
+        "leave-one-author-out accuracy: {scores:?}, mean {mean:.3}"
+    );
 }
 
 /// `unsure` means something: the verdicts it leaves alone are right more often than the ones it
@@ -147,22 +217,44 @@ fn unsure_verdicts_are_the_doubtful_ones() {
         tally.0 += usize::from(c.level == want);
         tally.1 += 1;
     }
-    let (sure_acc, unsure_acc) = (sure.0 as f64 / sure.1 as f64, unsure.0 as f64 / unsure.1.max(1) as f64);
-    assert!(sure_acc >= 0.98 && sure_acc > unsure_acc, "sure {sure:?} ({sure_acc:.3}), unsure {unsure:?} ({unsure_acc:.3})");
-    assert!(unsure.1 * 10 < sure.1, "too many unsure: {unsure:?} of {}", sure.1 + unsure.1);
+    let (sure_acc, unsure_acc) = (
+        sure.0 as f64 / sure.1 as f64,
+        unsure.0 as f64 / unsure.1.max(1) as f64,
+    );
+    assert!(
+        sure_acc >= 0.98 && sure_acc > unsure_acc,
+        "sure {sure:?} ({sure_acc:.3}), unsure {unsure:?} ({unsure_acc:.3})"
+    );
+    assert!(
+        unsure.1 * 10 < sure.1,
+        "too many unsure: {unsure:?} of {}",
+        sure.1 + unsure.1
+    );
 }
 
 #[test]
 fn training_is_deterministic_and_explains_itself() {
     let examples: Vec<_> = corpus().into_iter().flat_map(|(_, s)| s).collect();
-    let (a, b) = (Model::train(&examples, TrainOptions::default()), Model::train(&examples, TrainOptions::default()));
+    let (a, b) = (
+        Model::train(&examples, TrainOptions::default()),
+        Model::train(&examples, TrainOptions::default()),
+    );
     for (_, p) in ALL_TEST_SETS.iter().flat_map(|t| labelled(t)).take(100) {
         assert_eq!(classify_with(&a, &p), classify_with(&b, &p), "{p:?}");
     }
     let c = classify("Which boats are adrift? Point them out.");
     assert_eq!(c.level, Level::Insight, "{c:?}");
-    assert!((0.5..=1.0).contains(&c.confidence) && !c.reasons.is_empty() && c.reasons.len() <= 8, "{c:?}");
-    assert!(c.reasons.windows(2).all(|w| w[0].pull.abs() >= w[1].pull.abs()), "strongest first: {:?}", c.reasons);
+    assert!(
+        (0.5..=1.0).contains(&c.confidence) && !c.reasons.is_empty() && c.reasons.len() <= 8,
+        "{c:?}"
+    );
+    assert!(
+        c.reasons
+            .windows(2)
+            .all(|w| w[0].pull.abs() >= w[1].pull.abs()),
+        "strongest first: {:?}",
+        c.reasons
+    );
     assert!(c.reasons.iter().all(|r| !r.describe().is_empty()));
 }
 

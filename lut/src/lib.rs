@@ -91,13 +91,17 @@ impl Lut {
 
     /// Reads and validates a LUT file.
     pub fn load(path: &std::path::Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::from_json(&text)
     }
 
     /// The paper's LISA-7B table, shipped as `lut/paper-lisa7b.json`.
     pub fn paper_lisa7b() -> Self {
-        Self::from_json(include_str!("../paper-lisa7b.json")).expect("the shipped paper LUT is valid")
+        Self::from_json(include_str!("../paper-lisa7b.json"))
+            .expect("the shipped paper LUT is valid")
     }
 
     /// Where the LUT for a model lives in the repository (`lut/<model>.json`): the one the agent
@@ -109,13 +113,19 @@ impl Lut {
     /// Writes the LUT as pretty JSON.
     pub fn save(&self, path: &std::path::Path) -> Result<(), Error> {
         let text = serde_json::to_string_pretty(self)?;
-        std::fs::write(path, text + "\n").map_err(|source| Error::Io { path: path.to_path_buf(), source })
+        std::fs::write(path, text + "\n").map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 
     /// Refuses a LUT measured on another model.
     pub fn check_model(&self, model: &str) -> Result<(), Error> {
         if self.model != model {
-            return Err(Error::WrongModel { lut: self.model.clone(), model: model.to_string() });
+            return Err(Error::WrongModel {
+                lut: self.model.clone(),
+                model: model.to_string(),
+            });
         }
         Ok(())
     }
@@ -130,12 +140,21 @@ impl Lut {
                 return Err(Error::Invalid(format!("tier {} appears twice", t.name)));
             }
             if !(t.ratio > 0.0 && t.ratio <= 1.0) {
-                return Err(Error::Invalid(format!("tier {}: ratio {} outside (0, 1]", t.name, t.ratio)));
+                return Err(Error::Invalid(format!(
+                    "tier {}: ratio {} outside (0, 1]",
+                    t.name, t.ratio
+                )));
             }
             if !(0.0..=1.0).contains(&t.avg_iou) {
-                return Err(Error::Invalid(format!("tier {}: avg_iou {} outside [0, 1] (fractions, not percent)", t.name, t.avg_iou)));
+                return Err(Error::Invalid(format!(
+                    "tier {}: avg_iou {} outside [0, 1] (fractions, not percent)",
+                    t.name, t.avg_iou
+                )));
             }
-            if !(t.payload_bytes_mean.is_finite() && t.payload_bytes_mean > 0.0 && t.payload_bytes_max >= t.payload_bytes_mean) {
+            if !(t.payload_bytes_mean.is_finite()
+                && t.payload_bytes_mean > 0.0
+                && t.payload_bytes_max >= t.payload_bytes_mean)
+            {
                 return Err(Error::Invalid(format!(
                     "tier {}: payload sizes {} / {} are not positive with max >= mean",
                     t.name, t.payload_bytes_mean, t.payload_bytes_max
@@ -149,8 +168,16 @@ impl Lut {
     /// its largest tier over LISA-7B's High Accuracy (2.92 MB), so a trace in the paper's units
     /// drives a model with smaller packets.
     pub fn paper_bandwidth_scale(&self) -> f64 {
-        let largest = self.tiers.iter().map(|t| t.payload_bytes_mean).fold(0.0, f64::max);
-        let paper = Self::paper_lisa7b().tiers.iter().map(|t| t.payload_bytes_mean).fold(0.0, f64::max);
+        let largest = self
+            .tiers
+            .iter()
+            .map(|t| t.payload_bytes_mean)
+            .fold(0.0, f64::max);
+        let paper = Self::paper_lisa7b()
+            .tiers
+            .iter()
+            .map(|t| t.payload_bytes_mean)
+            .fold(0.0, f64::max);
         largest / paper
     }
 

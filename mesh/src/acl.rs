@@ -70,7 +70,14 @@ pub struct RouterEntry {
 impl RouterEntry {
     /// A router known by its id alone (one whose file is not shipped: the demo's, the tests').
     pub fn named(id: &str) -> Self {
-        Self { id: id.into(), file: String::new(), about: String::new(), listen: Vec::new(), connect: Vec::new(), gossip: false }
+        Self {
+            id: id.into(),
+            file: String::new(),
+            about: String::new(),
+            listen: Vec::new(),
+            connect: Vec::new(),
+            gossip: false,
+        }
     }
 }
 
@@ -125,8 +132,14 @@ pub enum FleetError {
 impl Fleet {
     /// Reads a fleet description (JSON).
     pub fn load(path: &std::path::Path) -> Result<Self, FleetError> {
-        let text = std::fs::read_to_string(path).map_err(|e| FleetError::Parse { path: path.display().to_string(), message: e.to_string() })?;
-        let fleet: Fleet = serde_json::from_str(&text).map_err(|e| FleetError::Parse { path: path.display().to_string(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| FleetError::Parse {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let fleet: Fleet = serde_json::from_str(&text).map_err(|e| FleetError::Parse {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         fleet.check()?;
         Ok(fleet)
     }
@@ -134,7 +147,11 @@ impl Fleet {
     /// Every id (certificate common name) with its role.
     pub fn identities(&self) -> Vec<(avery_pki::Role, String)> {
         use avery_pki::Role;
-        let mut out: Vec<(Role, String)> = self.uavs.iter().map(|u| (Role::Uav, u.id.clone())).collect();
+        let mut out: Vec<(Role, String)> = self
+            .uavs
+            .iter()
+            .map(|u| (Role::Uav, u.id.clone()))
+            .collect();
         out.extend(self.simulators.iter().map(|s| (Role::Uav, s.id.clone())));
         out.extend(self.workers.iter().map(|w| (Role::Worker, w.clone())));
         out.extend(self.dashboards.iter().map(|d| (Role::Dashboard, d.clone())));
@@ -171,7 +188,14 @@ impl Fleet {
         for s in &self.simulators {
             // A simulator only sends telemetry and liveliness for its family of ids.
             let ids = keys::ids_with_prefix(&s.prefix);
-            acl.member(&s.id, "sim", &[(IN, &["put"], vec![keys::telemetry(&ids)]), (IN, &["liveliness_token"], vec![keys::alive_uav(&ids)])]);
+            acl.member(
+                &s.id,
+                "sim",
+                &[
+                    (IN, &["put"], vec![keys::telemetry(&ids)]),
+                    (IN, &["liveliness_token"], vec![keys::alive_uav(&ids)]),
+                ],
+            );
         }
         for w in &self.workers {
             let work = keys::work_for(w).to_vec();
@@ -181,25 +205,48 @@ impl Fleet {
                 &[
                     (IN, &["declare_subscriber"], work.clone()),
                     (OUT, &["put"], work),
-                    (IN, &["put"], vec![keys::answers_by(w), keys::worker_status(w)]),
+                    (
+                        IN,
+                        &["put"],
+                        vec![keys::answers_by(w), keys::worker_status(w)],
+                    ),
                     (IN, &["liveliness_token"], vec![keys::alive_worker(w)]),
                 ],
             );
         }
-        let reads: Vec<String> =
-            [keys::ALL_TELEMETRY, keys::ALL_ANSWERS, keys::ALL_WORKER_STATUS, keys::ALL_CONTEXT, keys::ALL_INTENTS].map(String::from).to_vec();
+        let reads: Vec<String> = [
+            keys::ALL_TELEMETRY,
+            keys::ALL_ANSWERS,
+            keys::ALL_WORKER_STATUS,
+            keys::ALL_CONTEXT,
+            keys::ALL_INTENTS,
+        ]
+        .map(String::from)
+        .to_vec();
         acl.role(
             &self.dashboards,
             "dashboard",
             &[
                 (IN, &["put"], vec![keys::ALL_INTENTS.into()]),
                 // It answers drones' queries for the standing intents, and says it is up.
-                (IN, &["declare_queryable", "reply"], vec![keys::ALL_INTENTS.into()]),
+                (
+                    IN,
+                    &["declare_queryable", "reply"],
+                    vec![keys::ALL_INTENTS.into()],
+                ),
                 (OUT, &["query"], vec![keys::ALL_INTENTS.into()]),
-                (IN, &["liveliness_token"], vec![keys::ALL_ALIVE_DASHBOARDS.into()]),
+                (
+                    IN,
+                    &["liveliness_token"],
+                    vec![keys::ALL_ALIVE_DASHBOARDS.into()],
+                ),
                 (IN, &["declare_subscriber"], reads.clone()),
                 (OUT, &["put"], reads),
-                (IN, &["declare_liveliness_subscriber", "liveliness_query"], vec![keys::ALL_ALIVE.into()]),
+                (
+                    IN,
+                    &["declare_liveliness_subscriber", "liveliness_query"],
+                    vec![keys::ALL_ALIVE.into()],
+                ),
                 (OUT, &["liveliness_token"], vec![keys::ALL_ALIVE.into()]),
             ],
         );
@@ -289,7 +336,8 @@ impl Acl {
             return;
         }
         let subject = format!("{tag}:{}", names.join(","));
-        self.subjects.push(json!({"id": subject, "cert_common_names": names}));
+        self.subjects
+            .push(json!({"id": subject, "cert_common_names": names}));
         let mut rule_ids = Vec::new();
         for (i, (flows, messages, key_exprs)) in grants.iter().enumerate() {
             let id = format!("{subject}#{i}");
@@ -300,7 +348,8 @@ impl Acl {
         let id = format!("{subject}#subscribers");
         self.rules.push(json!({"id": id, "permission": "allow", "flows": OUT, "messages": ["declare_subscriber"], "key_exprs": [keys::ALL]}));
         rule_ids.push(id);
-        self.policies.push(json!({"rules": rule_ids, "subjects": [subject]}));
+        self.policies
+            .push(json!({"rules": rule_ids, "subjects": [subject]}));
     }
 
     fn member(&mut self, id: &str, tag: &str, grants: &[(Flow, &[&str], Vec<String>)]) {
@@ -309,7 +358,11 @@ impl Acl {
 
     fn uav(&mut self, id: &str, group: &str) {
         let intents: Vec<String> = keys::intent_subscriptions(id, group).to_vec();
-        let hears: Vec<String> = intents.iter().cloned().chain([keys::answers_of(id)]).collect();
+        let hears: Vec<String> = intents
+            .iter()
+            .cloned()
+            .chain([keys::answers_of(id)])
+            .collect();
         self.member(
             id,
             "uav",
@@ -321,8 +374,22 @@ impl Acl {
                 // A drone that joins late asks a dashboard for the intents standing on its keys.
                 (IN, &["query"], intents.clone()),
                 (OUT, &["reply"], intents),
-                (IN, &["declare_liveliness_subscriber", "liveliness_query"], vec![keys::ALL_ALIVE_WORKERS.into(), keys::ALL_ALIVE_DASHBOARDS.into()]),
-                (OUT, &["liveliness_token"], vec![keys::ALL_ALIVE_WORKERS.into(), keys::ALL_ALIVE_DASHBOARDS.into()]),
+                (
+                    IN,
+                    &["declare_liveliness_subscriber", "liveliness_query"],
+                    vec![
+                        keys::ALL_ALIVE_WORKERS.into(),
+                        keys::ALL_ALIVE_DASHBOARDS.into(),
+                    ],
+                ),
+                (
+                    OUT,
+                    &["liveliness_token"],
+                    vec![
+                        keys::ALL_ALIVE_WORKERS.into(),
+                        keys::ALL_ALIVE_DASHBOARDS.into(),
+                    ],
+                ),
             ],
         );
     }
@@ -334,7 +401,10 @@ mod tests {
 
     fn fleet() -> Fleet {
         Fleet {
-            uavs: vec![UavEntry { id: "uav-1".into(), group: "north".into() }],
+            uavs: vec![UavEntry {
+                id: "uav-1".into(),
+                group: "north".into(),
+            }],
             workers: vec!["worker-1".into()],
             dashboards: vec!["dashboard".into()],
             ..Fleet::default()
@@ -344,7 +414,8 @@ mod tests {
     #[test]
     fn the_rules_load_as_zenoh_access_control_and_default_to_deny() {
         let mut c = zenoh::Config::default();
-        c.insert_json5("access_control", &fleet().access_control().to_string()).unwrap();
+        c.insert_json5("access_control", &fleet().access_control().to_string())
+            .unwrap();
         let acl = fleet().access_control();
         assert_eq!(acl["default_permission"], "deny");
         assert_eq!(acl["subjects"].as_array().unwrap().len(), 3);

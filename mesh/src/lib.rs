@@ -48,16 +48,24 @@ fn zerr(e: impl std::fmt::Display) -> Error {
 
 /// The `router-config/` folder of this repository.
 pub fn router_config_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("router-config")
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("router-config")
 }
 
 /// Loads a zenoh JSON5 configuration file.
 pub fn load_config(path: &Path) -> Result<zenoh::Config, Error> {
-    zenoh::Config::from_file(path).map_err(|e| Error::Config { path: path.to_path_buf(), message: e.to_string() })
+    zenoh::Config::from_file(path).map_err(|e| Error::Config {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), Error> {
-    config.insert_json5(key, json5).map_err(|e| Error::Config { path: PathBuf::from("<built-in>"), message: format!("{key}: {e}") })
+    config.insert_json5(key, json5).map_err(|e| Error::Config {
+        path: PathBuf::from("<built-in>"),
+        message: format!("{key}: {e}"),
+    })
 }
 
 /// How a process's links are secured.
@@ -106,10 +114,18 @@ impl Transport {
     /// Applies this transport to `config`: checks every listen and connect endpoint's scheme
     /// and, for TLS, points Zenoh at the identity's files with mutual authentication.
     pub fn apply(&self, config: &mut zenoh::Config) -> Result<(), Error> {
-        let mode: String = config.get_json("mode").ok().and_then(|m| serde_json::from_str(&m).ok()).unwrap_or_else(|| "peer".into());
+        let mode: String = config
+            .get_json("mode")
+            .ok()
+            .and_then(|m| serde_json::from_str(&m).ok())
+            .unwrap_or_else(|| "peer".into());
         for key in ["listen/endpoints", "connect/endpoints"] {
-            let json = config.get_json(key).map_err(|e| Error::Config { path: PathBuf::from("<config>"), message: format!("{key}: {e}") })?;
-            let mut value: serde_json::Value = serde_json::from_str(&json).unwrap_or(serde_json::Value::Null);
+            let json = config.get_json(key).map_err(|e| Error::Config {
+                path: PathBuf::from("<config>"),
+                message: format!("{key}: {e}"),
+            })?;
+            let mut value: serde_json::Value =
+                serde_json::from_str(&json).unwrap_or(serde_json::Value::Null);
             // Zenoh's defaults differ by mode ({router: [...], peer: [...]}): only this mode's count.
             if value.is_object() {
                 value = value.get(&mode).cloned().unwrap_or(serde_json::Value::Null);
@@ -120,11 +136,25 @@ impl Transport {
         }
         match self {
             Transport::Tls(id) => {
-                let path = |p: &Path| serde_json::to_string(&p.display().to_string()).expect("strings serialize");
-                set(config, "transport/link/tls/root_ca_certificate", &path(&id.ca))?;
+                let path = |p: &Path| {
+                    serde_json::to_string(&p.display().to_string()).expect("strings serialize")
+                };
+                set(
+                    config,
+                    "transport/link/tls/root_ca_certificate",
+                    &path(&id.ca),
+                )?;
                 for side in ["listen", "connect"] {
-                    set(config, &format!("transport/link/tls/{side}_certificate"), &path(&id.cert))?;
-                    set(config, &format!("transport/link/tls/{side}_private_key"), &path(&id.key))?;
+                    set(
+                        config,
+                        &format!("transport/link/tls/{side}_certificate"),
+                        &path(&id.cert),
+                    )?;
+                    set(
+                        config,
+                        &format!("transport/link/tls/{side}_private_key"),
+                        &path(&id.key),
+                    )?;
                 }
                 set(config, "transport/link/tls/enable_mtls", "true")?;
                 set(config, "transport/link/tls/verify_name_on_connect", "true")?;
@@ -149,14 +179,26 @@ fn strings(v: &serde_json::Value) -> Vec<String> {
 
 /// The embedded router of one machine: listens on `endpoint` (e.g. `tls/127.0.0.1:7447`),
 /// no multicast or gossip scouting, and, under TLS, `fleet`'s access control.
-pub fn router_config(endpoint: &str, transport: &Transport, fleet: Option<&acl::Fleet>) -> Result<zenoh::Config, Error> {
+pub fn router_config(
+    endpoint: &str,
+    transport: &Transport,
+    fleet: Option<&acl::Fleet>,
+) -> Result<zenoh::Config, Error> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"router\"")?;
-    set(&mut c, "listen/endpoints", &serde_json::to_string(&[endpoint]).expect("strings serialize"))?;
+    set(
+        &mut c,
+        "listen/endpoints",
+        &serde_json::to_string(&[endpoint]).expect("strings serialize"),
+    )?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     set(&mut c, "scouting/gossip/enabled", "false")?;
     if let (Transport::Tls(_), Some(fleet)) = (transport, fleet) {
-        set(&mut c, "access_control", &fleet.access_control().to_string())?;
+        set(
+            &mut c,
+            "access_control",
+            &fleet.access_control().to_string(),
+        )?;
     }
     transport.apply(&mut c)?;
     Ok(c)
@@ -167,10 +209,18 @@ pub fn router_config(endpoint: &str, transport: &Transport, fleet: Option<&acl::
 pub fn client_config(endpoints: &[String], transport: &Transport) -> Result<zenoh::Config, Error> {
     let mut c = zenoh::Config::default();
     set(&mut c, "mode", "\"client\"")?;
-    set(&mut c, "connect/endpoints", &serde_json::to_string(endpoints).expect("strings serialize"))?;
+    set(
+        &mut c,
+        "connect/endpoints",
+        &serde_json::to_string(endpoints).expect("strings serialize"),
+    )?;
     set(&mut c, "connect/timeout_ms", "-1")?;
     set(&mut c, "connect/exit_on_failure", "false")?;
-    set(&mut c, "connect/retry", "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}")?;
+    set(
+        &mut c,
+        "connect/retry",
+        "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}",
+    )?;
     set(&mut c, "scouting/multicast/enabled", "false")?;
     transport.apply(&mut c)?;
     Ok(c)
@@ -189,7 +239,9 @@ pub struct Router {
 impl Router {
     /// Starts a router from `config` (which must say `mode: "router"`).
     pub fn start(config: zenoh::Config) -> Result<Self, Error> {
-        Ok(Self { session: open(config)? })
+        Ok(Self {
+            session: open(config)?,
+        })
     }
 
     /// The router's own session.
@@ -241,7 +293,13 @@ impl Stream {
 /// Puts `payload` on `key` with the quality of service of `stream`.
 pub fn put(session: &Session, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
     let (cc, prio, express) = stream.qos();
-    session.put(key, payload).congestion_control(cc).priority(prio).express(express).wait().map_err(zerr)
+    session
+        .put(key, payload)
+        .congestion_control(cc)
+        .priority(prio)
+        .express(express)
+        .wait()
+        .map_err(zerr)
 }
 
 /// Counts what a bounded [`Inbox`] had to drop.
@@ -264,7 +322,10 @@ pub struct Inbox<T> {
 
 impl<T> Clone for Inbox<T> {
     fn clone(&self) -> Self {
-        Self { tx: self.tx.clone(), dropped: self.dropped.clone() }
+        Self {
+            tx: self.tx.clone(),
+            dropped: self.dropped.clone(),
+        }
     }
 }
 
@@ -272,7 +333,13 @@ impl<T: Send + 'static> Inbox<T> {
     /// A queue of `capacity` messages and its receiving end.
     pub fn bounded(capacity: usize) -> (Self, Receiver<T>) {
         let (tx, rx) = std::sync::mpsc::sync_channel(capacity.max(1));
-        (Self { tx, dropped: Arc::new(DropCounter::default()) }, rx)
+        (
+            Self {
+                tx,
+                dropped: Arc::new(DropCounter::default()),
+            },
+            rx,
+        )
     }
 
     /// Hands `item` over without blocking; `false` if it was dropped (queue full or closed).
@@ -320,7 +387,10 @@ impl LogLimit {
 
     /// At most one line per `every`.
     pub fn every(every: std::time::Duration) -> Self {
-        Self { every, state: std::sync::Mutex::new((None, 0)) }
+        Self {
+            every,
+            state: std::sync::Mutex::new((None, 0)),
+        }
     }
 
     /// `Some(n)` when this event may be logged (`n` events were held back since the last
@@ -348,18 +418,34 @@ impl LogLimit {
 
 /// Milliseconds since the Unix epoch.
 pub fn now_ms() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as u64)
+        .unwrap_or(0)
 }
 
 /// A free TCP port on 127.0.0.1 (for tests and the demo's `--router auto`).
 pub fn free_loopback_port() -> std::io::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
 }
 
 /// [`put`] for async callers (the dashboard).
-pub async fn put_async(session: &Session, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
+pub async fn put_async(
+    session: &Session,
+    key: &str,
+    payload: Vec<u8>,
+    stream: Stream,
+) -> Result<(), Error> {
     let (cc, prio, express) = stream.qos();
-    session.put(key, payload).congestion_control(cc).priority(prio).express(express).await.map_err(zerr)
+    session
+        .put(key, payload)
+        .congestion_control(cc)
+        .priority(prio)
+        .express(express)
+        .await
+        .map_err(zerr)
 }
 
 #[cfg(test)]
@@ -372,9 +458,15 @@ mod tests {
         let limit = LogLimit::per_second();
         let t0 = Instant::now();
         assert_eq!(limit.admit_at(t0), Some(0));
-        let held = (1..1000).filter(|i| limit.admit_at(t0 + Duration::from_micros(*i)).is_some()).count();
+        let held = (1..1000)
+            .filter(|i| limit.admit_at(t0 + Duration::from_micros(*i)).is_some())
+            .count();
         assert_eq!(held, 0, "a burst inside the second logs nothing more");
-        assert_eq!(limit.admit_at(t0 + Duration::from_secs(1)), Some(999), "the next line says how many were held back");
+        assert_eq!(
+            limit.admit_at(t0 + Duration::from_secs(1)),
+            Some(999),
+            "the next line says how many were held back"
+        );
         assert_eq!(limit.admit_at(t0 + Duration::from_millis(1500)), None);
     }
 }

@@ -26,8 +26,15 @@ impl LocalPki {
             fleet.routers.push(RouterEntry::named(LOCAL_ROUTER));
         }
         fleet.check()?;
-        let dir = tempfile::Builder::new().prefix("avery-pki-").tempdir().map_err(|e| Error::Zenoh(format!("a temporary PKI folder: {e}")))?;
-        let requests: Vec<Request> = fleet.identities().into_iter().map(|(role, id)| Request::new(role, &id)).collect();
+        let dir = tempfile::Builder::new()
+            .prefix("avery-pki-")
+            .tempdir()
+            .map_err(|e| Error::Zenoh(format!("a temporary PKI folder: {e}")))?;
+        let requests: Vec<Request> = fleet
+            .identities()
+            .into_iter()
+            .map(|(role, id)| Request::new(role, &id))
+            .collect();
         let pki = Pki::init(dir.path(), &requests)?;
         Ok(Self { dir, pki, fleet })
     }
@@ -61,7 +68,11 @@ impl LocalPki {
 
     /// The fleet's first router, listening on `endpoint` with the fleet's access control.
     pub fn router_config(&self, endpoint: &str) -> Result<zenoh::Config, Error> {
-        crate::router_config(endpoint, &self.transport(&self.fleet.routers[0].id)?, Some(&self.fleet))
+        crate::router_config(
+            endpoint,
+            &self.transport(&self.fleet.routers[0].id)?,
+            Some(&self.fleet),
+        )
     }
 
     /// A client `id` of the router at `endpoint`.

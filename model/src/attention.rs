@@ -22,7 +22,12 @@ pub struct Attention {
 
 impl Attention {
     /// `embed_dim -> internal_dim` projections split over `num_heads`.
-    pub fn new(embed_dim: usize, internal_dim: usize, num_heads: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        embed_dim: usize,
+        internal_dim: usize,
+        num_heads: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         Ok(Self {
             q_proj: nn::linear(embed_dim, internal_dim, true, vb.pp("q_proj"))?,
             k_proj: nn::linear(embed_dim, internal_dim, true, vb.pp("k_proj"))?,
@@ -35,11 +40,19 @@ impl Attention {
 
     fn heads(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let (b, l, _) = xs.dims3()?;
-        xs.reshape((b, l, self.num_heads, self.internal_dim / self.num_heads))?.transpose(1, 2)?.contiguous()
+        xs.reshape((b, l, self.num_heads, self.internal_dim / self.num_heads))?
+            .transpose(1, 2)?
+            .contiguous()
     }
 
     /// `q: [B, Lq, D]`, `k, v: [B, Lk, D]`; `bias` is added to the `[B, heads, Lq, Lk]` scores.
-    pub fn forward(&self, q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    pub fn forward(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        bias: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let q = self.heads(&nn::apply_linear(&self.q_proj, q)?)?;
         let k = self.heads(&nn::apply_linear(&self.k_proj, k)?)?;
         let v = self.heads(&nn::apply_linear(&self.v_proj, v)?)?;
@@ -49,13 +62,21 @@ impl Attention {
     /// Projected keys and values of `xs: [B, L, D]`, split in heads (`[B, heads, L, D / heads]`
     /// each): computed once for a prefix that many query rows share.
     pub fn keys_values(&self, xs: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        Ok((self.heads(&nn::apply_linear(&self.k_proj, xs)?)?, self.heads(&nn::apply_linear(&self.v_proj, xs)?)?))
+        Ok((
+            self.heads(&nn::apply_linear(&self.k_proj, xs)?)?,
+            self.heads(&nn::apply_linear(&self.v_proj, xs)?)?,
+        ))
     }
 
     /// Self-attention of `xs: [B, L, D]` over itself and a prefix whose keys and values
     /// ([`Attention::keys_values`], one row per row of `xs`) come after its own; `bias` covers
     /// the `L + prefix` keys.
-    pub fn forward_with_prefix(&self, xs: &Tensor, prefix: (&Tensor, &Tensor), bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    pub fn forward_with_prefix(
+        &self,
+        xs: &Tensor,
+        prefix: (&Tensor, &Tensor),
+        bias: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let q = self.heads(&nn::apply_linear(&self.q_proj, xs)?)?;
         let (k, v) = self.keys_values(xs)?;
         let k = Tensor::cat(&[&k, prefix.0], 2)?;
@@ -64,14 +85,23 @@ impl Attention {
     }
 
     /// Attention over queries, keys and values already in heads; `[B, Lq, internal_dim]` projected out.
-    fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> candle_core::Result<Tensor> {
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        bias: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let (b, _, lq, _) = q.dims4()?;
         let scale = 1.0 / ((self.internal_dim / self.num_heads) as f64).sqrt();
         let mut scores = (q * scale)?.matmul(&k.t()?)?;
         if let Some(bias) = bias {
             scores = scores.broadcast_add(bias)?;
         }
-        let out = nn::softmax_last(&scores)?.matmul(v)?.transpose(1, 2)?.reshape((b, lq, self.internal_dim))?;
+        let out = nn::softmax_last(&scores)?
+            .matmul(v)?
+            .transpose(1, 2)?
+            .reshape((b, lq, self.internal_dim))?;
         nn::apply_linear(&self.out_proj, &out)
     }
 }
@@ -98,7 +128,14 @@ pub struct EncoderLayer {
 
 impl EncoderLayer {
     /// A layer of width `dim` with an MLP of width `hidden`.
-    pub fn new(dim: usize, num_heads: usize, hidden: usize, activation: Activation, eps: f64, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        dim: usize,
+        num_heads: usize,
+        hidden: usize,
+        activation: Activation,
+        eps: f64,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         Ok(Self {
             layer_norm1: LayerNorm::new(dim, eps, vb.pp("layer_norm1"))?,
             self_attn: Attention::new(dim, dim, num_heads, vb.pp("self_attn"))?,
@@ -121,14 +158,25 @@ impl EncoderLayer {
     /// row `i` of `xs: [B, L, D]` attends to itself and to prefix `prefix_of[i]` (`[B]` u32), whose
     /// keys and values are projected once per prefix, not once per row. `bias` masks the `L + P`
     /// keys of `xs`. Returns `(xs, prefixes)` after the layer.
-    pub fn forward_prefixed(&self, xs: &Tensor, bias: Option<&Tensor>, prefixes: &Tensor, prefix_of: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+    pub fn forward_prefixed(
+        &self,
+        xs: &Tensor,
+        bias: Option<&Tensor>,
+        prefixes: &Tensor,
+        prefix_of: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
         let hp = self.layer_norm1.forward(prefixes)?;
         let (k, v) = self.self_attn.keys_values(&hp)?;
-        let q = self.self_attn.heads(&nn::apply_linear(&self.self_attn.q_proj, &hp)?)?;
+        let q = self
+            .self_attn
+            .heads(&nn::apply_linear(&self.self_attn.q_proj, &hp)?)?;
         let prefixes = (prefixes + self.self_attn.attend(&q, &k, &v, None)?)?;
         let shared = (k.index_select(prefix_of, 0)?, v.index_select(prefix_of, 0)?);
         let h = self.layer_norm1.forward(xs)?;
-        let xs = (xs + self.self_attn.forward_with_prefix(&h, (&shared.0, &shared.1), bias)?)?;
+        let xs = (xs
+            + self
+                .self_attn
+                .forward_with_prefix(&h, (&shared.0, &shared.1), bias)?)?;
         Ok((self.feed_forward(&xs)?, self.feed_forward(&prefixes)?))
     }
 

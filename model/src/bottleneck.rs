@@ -43,12 +43,23 @@ impl Bottleneck {
 
     /// Like [`Self::new`], with a `kernel x kernel` first encoder convolution (odd), so each
     /// code can also summarise its neighbours.
-    pub fn with_encoder_kernel(ratio: f64, c: usize, kernel: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn with_encoder_kernel(
+        ratio: f64,
+        c: usize,
+        kernel: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if kernel.is_multiple_of(2) {
-            return Err(Error::Config(format!("bottleneck encoder kernel {kernel} is not odd")));
+            return Err(Error::Config(format!(
+                "bottleneck encoder kernel {kernel} is not odd"
+            )));
         }
         let k = kept_channels(ratio, c);
-        let same = |kernel| ConvGeometry { kernel, stride: 1, padding: kernel / 2 };
+        let same = |kernel| ConvGeometry {
+            kernel,
+            stride: 1,
+            padding: kernel / 2,
+        };
         let enc = vb.pp("encoder");
         let dec = vb.pp("decoder");
         Ok(Self {
@@ -111,19 +122,34 @@ impl Bottleneck {
     pub fn encode(&self, act: &Tensor) -> Result<Tensor> {
         let c = act.dim(3)?;
         if c != self.full_channels {
-            return Err(Error::BadShape { what: "bottleneck input", expected: format!("[B, H, W, {}]", self.full_channels), got: format!("{:?}", act.dims()) });
+            return Err(Error::BadShape {
+                what: "bottleneck input",
+                expected: format!("[B, H, W, {}]", self.full_channels),
+                got: format!("{:?}", act.dims()),
+            });
         }
         let xs = crate::nn::gelu(&self.enc1.forward_channels_last(act)?)?;
-        Ok(self.enc2.forward_channels_last(&xs)?.permute((0, 3, 1, 2))?)
+        Ok(self
+            .enc2
+            .forward_channels_last(&xs)?
+            .permute((0, 3, 1, 2))?)
     }
 
     /// Server side, after dequantization: `[B, c, H, W]` -> `[B, H, W, C]`.
     pub fn decode(&self, latent: &Tensor) -> Result<Tensor> {
         let c = latent.dim(1)?;
         if c != self.channels {
-            return Err(Error::BadShape { what: "bottleneck latent", expected: format!("[B, {}, H, W]", self.channels), got: format!("{:?}", latent.dims()) });
+            return Err(Error::BadShape {
+                what: "bottleneck latent",
+                expected: format!("[B, {}, H, W]", self.channels),
+                got: format!("{:?}", latent.dims()),
+            });
         }
-        let xs = crate::nn::gelu(&self.dec1.forward_channels_last(&latent.permute((0, 2, 3, 1))?)?)?;
+        let xs = crate::nn::gelu(
+            &self
+                .dec1
+                .forward_channels_last(&latent.permute((0, 2, 3, 1))?)?,
+        )?;
         Ok(self.dec2.forward_channels_last(&xs)?)
     }
 }
@@ -180,14 +206,22 @@ impl QuantizedLatent {
         let top = (levels - 1) as f32;
         let (b, c, h, w) = latent.dims4()?;
         if b != 1 {
-            return Err(Error::BadShape { what: "latent to quantize", expected: "[1, c, H, W]".into(), got: format!("{:?}", latent.dims()) });
+            return Err(Error::BadShape {
+                what: "latent to quantize",
+                expected: "[1, c, H, W]".into(),
+                got: format!("{:?}", latent.dims()),
+            });
         }
         let values: Vec<f32> = latent.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let plane = h * w;
         let ranges: Vec<(f32, f32)> = values
             .chunks_exact(plane)
             .map(|ch| {
-                let (lo, hi) = ch.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                let (lo, hi) = ch
+                    .iter()
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                        (lo.min(v), hi.max(v))
+                    });
                 (lo.min(0.0), hi.max(0.0)) // 0 is exactly representable
             })
             .collect();
@@ -204,9 +238,19 @@ impl QuantizedLatent {
             let zp = (-lo / scale).round().clamp(0.0, top);
             scales.push(scale);
             zero_points.push(zp as u8);
-            codes.extend(ch.iter().map(|&v| ((v / scale).round() + zp).clamp(0.0, top) as u8));
+            codes.extend(
+                ch.iter()
+                    .map(|&v| ((v / scale).round() + zp).clamp(0.0, top) as u8),
+            );
         }
-        Ok(Self { channels: c, height: h, width: w, scales, zero_points, codes })
+        Ok(Self {
+            channels: c,
+            height: h,
+            width: w,
+            scales,
+            zero_points,
+            codes,
+        })
     }
 
     /// The `[1, c, H, W]` f32 latent the codes stand for.
@@ -218,12 +262,19 @@ impl QuantizedLatent {
             let (s, z) = (self.scales[i], self.zero_points[i] as f32);
             values.extend(ch.iter().map(|&q| (q as f32 - z) * s));
         }
-        Ok(Tensor::from_vec(values, (1, self.channels, self.height, self.width), device)?)
+        Ok(Tensor::from_vec(
+            values,
+            (1, self.channels, self.height, self.width),
+            device,
+        )?)
     }
 
     fn check(&self) -> Result<()> {
         let n = self.channels * self.height * self.width;
-        if self.codes.len() != n || self.scales.len() != self.channels || self.zero_points.len() != self.channels {
+        if self.codes.len() != n
+            || self.scales.len() != self.channels
+            || self.zero_points.len() != self.channels
+        {
             return Err(Error::Payload(format!(
                 "{} codes, {} scales, {} zero points for shape {}x{}x{}",
                 self.codes.len(),
@@ -235,7 +286,9 @@ impl QuantizedLatent {
             )));
         }
         if let Some(s) = self.scales.iter().find(|s| !s.is_finite() || **s <= 0.0) {
-            return Err(Error::Payload(format!("scale {s} is not a positive finite number")));
+            return Err(Error::Payload(format!(
+                "scale {s} is not a positive finite number"
+            )));
         }
         Ok(())
     }
@@ -258,7 +311,11 @@ impl QuantizedLatent {
         }
         out.extend_from_slice(&self.zero_points);
         let plane = self.height * self.width;
-        out.extend((0..plane).flat_map(|p| (0..self.channels).map(move |c| c * plane + p)).map(|i| self.codes[i]));
+        out.extend(
+            (0..plane)
+                .flat_map(|p| (0..self.channels).map(move |c| c * plane + p))
+                .map(|i| self.codes[i]),
+        );
         out
     }
 
@@ -278,16 +335,37 @@ impl QuantizedLatent {
         }
         let need = HEADER_BYTES + PER_CHANNEL_BYTES * c + c * h * w;
         if bytes.len() != need {
-            return Err(bad(format!("{} bytes for shape {c}x{h}x{w}, expected {need}", bytes.len())));
+            return Err(bad(format!(
+                "{} bytes for shape {c}x{h}x{w}, expected {need}",
+                bytes.len()
+            )));
         }
         let mut at = HEADER_BYTES;
-        let scales = (0..c).map(|i| f32::from_le_bytes(bytes[at + 4 * i..at + 4 * i + 4].try_into().unwrap_or([0; 4]))).collect();
+        let scales = (0..c)
+            .map(|i| {
+                f32::from_le_bytes(
+                    bytes[at + 4 * i..at + 4 * i + 4]
+                        .try_into()
+                        .unwrap_or([0; 4]),
+                )
+            })
+            .collect();
         at += 4 * c;
         let zero_points = bytes[at..at + c].to_vec();
         at += c;
         let (plane, sent) = (h * w, &bytes[at..]);
-        let codes = (0..c).flat_map(|ch| (0..plane).map(move |p| p * c + ch)).map(|i| sent[i]).collect();
-        let q = Self { channels: c, height: h, width: w, scales, zero_points, codes };
+        let codes = (0..c)
+            .flat_map(|ch| (0..plane).map(move |p| p * c + ch))
+            .map(|i| sent[i])
+            .collect();
+        let q = Self {
+            channels: c,
+            height: h,
+            width: w,
+            scales,
+            zero_points,
+            codes,
+        };
         q.check()?;
         Ok(q)
     }
@@ -295,7 +373,9 @@ impl QuantizedLatent {
 
 fn check_levels(levels: u16) -> Result<()> {
     if !(2..=256).contains(&levels) {
-        return Err(Error::Config(format!("{levels} quantization levels: a one-byte code holds 2 to 256")));
+        return Err(Error::Config(format!(
+            "{levels} quantization levels: a one-byte code holds 2 to 256"
+        )));
     }
     Ok(())
 }
@@ -318,16 +398,32 @@ pub fn fake_quantize_with(latent: &Tensor, levels: u16, step: QuantStep) -> Resu
     let top = (levels - 1) as f64;
     let (b, c, _, _) = latent.dims4()?;
     let detached = latent.detach();
-    let lo = detached.flatten_from(2)?.min_keepdim(2)?.minimum(0.0)?.reshape((b, c, 1, 1))?;
-    let hi = detached.flatten_from(2)?.max_keepdim(2)?.maximum(0.0)?.reshape((b, c, 1, 1))?;
+    let lo = detached
+        .flatten_from(2)?
+        .min_keepdim(2)?
+        .minimum(0.0)?
+        .reshape((b, c, 1, 1))?;
+    let hi = detached
+        .flatten_from(2)?
+        .max_keepdim(2)?
+        .maximum(0.0)?
+        .reshape((b, c, 1, 1))?;
     let span = (hi - &lo)?;
     let span = match step {
         QuantStep::PerChannel => span,
         QuantStep::Shared => span.max_keepdim(1)?,
     };
     let scale = (span / top)?.maximum(1e-8)?;
-    let zp = lo.neg().and_then(|l| l.broadcast_div(&scale))?.round()?.clamp(0.0, top)?;
-    let q = detached.broadcast_div(&scale)?.round()?.broadcast_add(&zp)?.clamp(0.0, top)?;
+    let zp = lo
+        .neg()
+        .and_then(|l| l.broadcast_div(&scale))?
+        .round()?
+        .clamp(0.0, top)?;
+    let q = detached
+        .broadcast_div(&scale)?
+        .round()?
+        .broadcast_add(&zp)?
+        .clamp(0.0, top)?;
     let deq = q.broadcast_sub(&zp)?.broadcast_mul(&scale)?;
     Ok((latent + (deq - &detached)?)?)
 }

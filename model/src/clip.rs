@@ -41,21 +41,55 @@ struct OwnClip {
 impl OwnClip {
     fn new(cfg: &ContextEncoderConfig, vb: VarBuilder) -> Result<Self> {
         if cfg.stem_patch() == 0 {
-            return Err(Error::Config(format!("context patch_size {} cannot be halved by {} stem convolutions", cfg.patch_size, cfg.stem_channels.len())));
+            return Err(Error::Config(format!(
+                "context patch_size {} cannot be halved by {} stem convolutions",
+                cfg.patch_size,
+                cfg.stem_channels.len()
+            )));
         }
         let emb = vb.pp("embeddings");
-        let halving = ConvGeometry { kernel: 3, stride: 2, padding: 1 };
+        let halving = ConvGeometry {
+            kernel: 3,
+            stride: 2,
+            padding: 1,
+        };
         let mut stem = Vec::with_capacity(cfg.stem_channels.len());
         let mut channels = 3;
         for (i, &out) in cfg.stem_channels.iter().enumerate() {
-            stem.push(Conv2d::new(channels, out, halving, true, emb.pp("stem").pp(i))?);
+            stem.push(Conv2d::new(
+                channels,
+                out,
+                halving,
+                true,
+                emb.pp("stem").pp(i),
+            )?);
             channels = out;
         }
-        let patch_embedding = nn::PatchEmbed::new(channels, cfg.embed_dim, cfg.stem_patch(), false, emb.pp("patch_embedding"))?;
-        let class_embedding = emb.get_with_hints(cfg.embed_dim, "class_embedding", nn::EMBED_INIT)?;
-        let position_embedding = emb.pp("position_embedding").get_with_hints((cfg.num_tokens(), cfg.embed_dim), "weight", nn::EMBED_INIT)?;
+        let patch_embedding = nn::PatchEmbed::new(
+            channels,
+            cfg.embed_dim,
+            cfg.stem_patch(),
+            false,
+            emb.pp("patch_embedding"),
+        )?;
+        let class_embedding =
+            emb.get_with_hints(cfg.embed_dim, "class_embedding", nn::EMBED_INIT)?;
+        let position_embedding = emb.pp("position_embedding").get_with_hints(
+            (cfg.num_tokens(), cfg.embed_dim),
+            "weight",
+            nn::EMBED_INIT,
+        )?;
         let layers = (0..cfg.num_layers)
-            .map(|i| EncoderLayer::new(cfg.embed_dim, cfg.num_heads, cfg.intermediate_size, Activation::QuickGelu, 1e-5, vb.pp("encoder").pp("layers").pp(i)))
+            .map(|i| {
+                EncoderLayer::new(
+                    cfg.embed_dim,
+                    cfg.num_heads,
+                    cfg.intermediate_size,
+                    Activation::QuickGelu,
+                    1e-5,
+                    vb.pp("encoder").pp("layers").pp(i),
+                )
+            })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             stem,
@@ -76,10 +110,19 @@ impl OwnClip {
         for conv in &self.stem {
             xs = nn::gelu(&conv.forward_channels_last(&xs)?)?;
         }
-        let patches = self.patch_embedding.forward(&xs.permute((0, 3, 1, 2))?)?.flatten(1, 2)?;
+        let patches = self
+            .patch_embedding
+            .forward(&xs.permute((0, 3, 1, 2))?)?
+            .flatten(1, 2)?;
         let d = patches.dim(2)?;
-        let cls = self.class_embedding.reshape((1, 1, d))?.broadcast_as((b, 1, d))?;
-        let xs = nn::add_rows(&Tensor::cat(&[&cls, &patches], 1)?, &self.position_embedding)?;
+        let cls = self
+            .class_embedding
+            .reshape((1, 1, d))?
+            .broadcast_as((b, 1, d))?;
+        let xs = nn::add_rows(
+            &Tensor::cat(&[&cls, &patches], 1)?,
+            &self.position_embedding,
+        )?;
         let mut xs = self.pre_layrnorm.forward(&xs)?;
         for layer in &self.layers {
             xs = layer.forward(&xs, None)?;
@@ -105,7 +148,11 @@ pub struct ContextEncoder {
 
 impl ContextEncoder {
     /// Builds the encoder; `vb` is the checkpoint root (it holds `vision_model.*` and `visual_projection`).
-    pub fn new(cfg: &ContextEncoderConfig, backend: ContextBackend, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &ContextEncoderConfig,
+        backend: ContextBackend,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let vision = vb.pp("vision_model");
         let backend = match backend {
             ContextBackend::Own => Backend::Own(OwnClip::new(cfg, vision)?),
@@ -127,8 +174,17 @@ impl ContextEncoder {
                 Backend::CandleTransformers(ClipVisionTransformer::new(vision, &c)?)
             }
         };
-        let visual_projection = nn::linear(cfg.embed_dim, cfg.projection_dim, false, vb.pp("visual_projection"))?;
-        Ok(Self { cfg: cfg.clone(), backend, visual_projection })
+        let visual_projection = nn::linear(
+            cfg.embed_dim,
+            cfg.projection_dim,
+            false,
+            vb.pp("visual_projection"),
+        )?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            backend,
+            visual_projection,
+        })
     }
 
     /// The configuration this encoder was built with.
@@ -141,14 +197,24 @@ impl ContextEncoder {
         let s = self.cfg.image_size;
         match pixels.dims() {
             [_, 3, h, w] if *h == s && *w == s => {}
-            d => return Err(Error::BadShape { what: "context encoder input", expected: format!("[B, 3, {s}, {s}]"), got: format!("{d:?}") }),
+            d => {
+                return Err(Error::BadShape {
+                    what: "context encoder input",
+                    expected: format!("[B, 3, {s}, {s}]"),
+                    got: format!("{d:?}"),
+                })
+            }
         }
         let (pooled, tokens) = match &self.backend {
             Backend::Own(m) => m.forward(pixels)?,
             Backend::CandleTransformers(m) => {
                 let mut states = m.output_hidden_states(pixels)?;
-                let pooled = states.pop().ok_or_else(|| Error::Config("CLIP returned no states".into()))?;
-                let tokens = states.pop().ok_or_else(|| Error::Config("CLIP returned no states".into()))?;
+                let pooled = states
+                    .pop()
+                    .ok_or_else(|| Error::Config("CLIP returned no states".into()))?;
+                let tokens = states
+                    .pop()
+                    .ok_or_else(|| Error::Config("CLIP returned no states".into()))?;
                 (pooled, tokens)
             }
         };

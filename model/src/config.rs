@@ -313,10 +313,19 @@ fn one() -> usize {
 
 /// The paper's three tiers: r = 0.25, 0.10, 0.05.
 pub fn paper_tiers() -> Vec<TierConfig> {
-    [("high_accuracy", 0.25), ("balanced", 0.10), ("high_throughput", 0.05)]
-        .into_iter()
-        .map(|(name, ratio)| TierConfig { name: name.to_string(), ratio, levels: 256, step: QuantStep::PerChannel })
-        .collect()
+    [
+        ("high_accuracy", 0.25),
+        ("balanced", 0.10),
+        ("high_throughput", 0.05),
+    ]
+    .into_iter()
+    .map(|(name, ratio)| TierConfig {
+        name: name.to_string(),
+        ratio,
+        levels: 256,
+        step: QuantStep::PerChannel,
+    })
+    .collect()
 }
 
 impl ModelConfig {
@@ -327,8 +336,19 @@ impl ModelConfig {
             image: ImageEncoderConfig::avery_tiny(),
             context: ContextEncoderConfig::avery_tiny(),
             context_backend: ContextBackend::Own,
-            text: TextConfig { max_len: 32, dim: 64, num_layers: 2, num_heads: 4, oov_buckets: 64 },
-            reasoner: ReasonerConfig { dim: 96, num_layers: 3, num_heads: 4, vision_prefix: true },
+            text: TextConfig {
+                max_len: 32,
+                dim: 64,
+                num_layers: 2,
+                num_heads: 4,
+                oov_buckets: 64,
+            },
+            reasoner: ReasonerConfig {
+                dim: 96,
+                num_layers: 3,
+                num_heads: 4,
+                vision_prefix: true,
+            },
             decoder: MaskDecoderConfig {
                 depth: 2,
                 num_heads: 4,
@@ -345,7 +365,15 @@ impl ModelConfig {
             // More channels at fewer levels, each tier at the fewest levels within about a point
             // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee"),
             // one step for all of a frame's channels ("One step for every channel").
-            tiers: paper_tiers().into_iter().zip([24, 24, 64]).map(|(t, levels)| TierConfig { levels, step: QuantStep::Shared, ..t }).collect(),
+            tiers: paper_tiers()
+                .into_iter()
+                .zip([24, 24, 64])
+                .map(|(t, levels)| TierConfig {
+                    levels,
+                    step: QuantStep::Shared,
+                    ..t
+                })
+                .collect(),
             tier_tail_blocks: 1,
             bottleneck_encoder_kernel: 1,
         }
@@ -367,8 +395,19 @@ impl ModelConfig {
             image,
             context: ContextEncoderConfig::clip_vit_l14(),
             context_backend: ContextBackend::CandleTransformers,
-            text: TextConfig { max_len: 64, dim: 256, num_layers: 2, num_heads: 8, oov_buckets: 256 },
-            reasoner: ReasonerConfig { dim: 256, num_layers: 4, num_heads: 8, vision_prefix: true },
+            text: TextConfig {
+                max_len: 64,
+                dim: 256,
+                num_layers: 2,
+                num_heads: 8,
+                oov_buckets: 256,
+            },
+            reasoner: ReasonerConfig {
+                dim: 256,
+                num_layers: 4,
+                num_heads: 8,
+                vision_prefix: true,
+            },
             decoder: MaskDecoderConfig {
                 depth: 2,
                 num_heads: 8,
@@ -401,39 +440,64 @@ impl ModelConfig {
         let err = |m: String| Err(crate::Error::Config(m));
         let im = &self.image;
         if im.patch_size == 0 || im.window_size == 0 || !im.img_size.is_multiple_of(im.patch_size) {
-            return err(format!("img_size {} must be a multiple of a non-zero patch_size {} (window_size {} > 0)", im.img_size, im.patch_size, im.window_size));
+            return err(format!(
+                "img_size {} must be a multiple of a non-zero patch_size {} (window_size {} > 0)",
+                im.img_size, im.patch_size, im.window_size
+            ));
         }
         if !im.embed_dim.is_multiple_of(im.num_heads) {
-            return err(format!("embed_dim {} not divisible by {} heads", im.embed_dim, im.num_heads));
+            return err(format!(
+                "embed_dim {} not divisible by {} heads",
+                im.embed_dim, im.num_heads
+            ));
         }
         if im.global_attn_indexes.iter().any(|&i| i >= im.depth) {
-            return err(format!("global_attn_indexes {:?} beyond depth {}", im.global_attn_indexes, im.depth));
+            return err(format!(
+                "global_attn_indexes {:?} beyond depth {}",
+                im.global_attn_indexes, im.depth
+            ));
         }
         if self.split_block > im.depth {
-            return err(format!("split_block {} > depth {}", self.split_block, im.depth));
+            return err(format!(
+                "split_block {} > depth {}",
+                self.split_block, im.depth
+            ));
         }
         let cx = &self.context;
-        if !cx.image_size.is_multiple_of(cx.patch_size) || !cx.embed_dim.is_multiple_of(cx.num_heads) {
+        if !cx.image_size.is_multiple_of(cx.patch_size)
+            || !cx.embed_dim.is_multiple_of(cx.num_heads)
+        {
             return err("context encoder sizes are inconsistent".into());
         }
         if cx.stem_patch() == 0 {
             return err(format!("context patch_size {} is not a multiple of 2^{} (one halving per stem convolution)", cx.patch_size, cx.stem_channels.len()));
         }
-        if !self.reasoner.dim.is_multiple_of(self.reasoner.num_heads) || !self.text.dim.is_multiple_of(self.text.num_heads) {
+        if !self.reasoner.dim.is_multiple_of(self.reasoner.num_heads)
+            || !self.text.dim.is_multiple_of(self.text.num_heads)
+        {
             return err("reasoner/text width not divisible by heads".into());
         }
         if !im.out_chans.is_multiple_of(self.decoder.num_heads) || !im.out_chans.is_multiple_of(8) {
             return err("decoder width must divide by heads and by 8".into());
         }
         if self.decoder.refine_kernel.is_multiple_of(2) && self.decoder.refine_kernel != 0 {
-            return err(format!("decoder refine_kernel {} is not odd", self.decoder.refine_kernel));
+            return err(format!(
+                "decoder refine_kernel {} is not odd",
+                self.decoder.refine_kernel
+            ));
         }
         if self.bottleneck_encoder_kernel.is_multiple_of(2) {
-            return err(format!("bottleneck_encoder_kernel {} is not odd", self.bottleneck_encoder_kernel));
+            return err(format!(
+                "bottleneck_encoder_kernel {} is not odd",
+                self.bottleneck_encoder_kernel
+            ));
         }
         for t in &self.tiers {
             if !(t.ratio > 0.0 && t.ratio <= 1.0) {
-                return err(format!("tier {} has ratio {} outside (0, 1]", t.name, t.ratio));
+                return err(format!(
+                    "tier {} has ratio {} outside (0, 1]",
+                    t.name, t.ratio
+                ));
             }
         }
         Ok(())

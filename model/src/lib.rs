@@ -24,11 +24,13 @@ mod text;
 pub mod weights;
 
 pub use bottleneck::{
-    bottleneck_prefix, fake_quantize, fake_quantize_levels, fake_quantize_with, kept_channels, Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES,
+    bottleneck_prefix, fake_quantize, fake_quantize_levels, fake_quantize_with, kept_channels,
+    Bottleneck, QuantizedLatent, HEADER_BYTES, PER_CHANNEL_BYTES,
 };
 pub use clip::{ContextEncoder, ContextFeatures};
 pub use config::{
-    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig, ModelConfig, QuantStep, ReasonerConfig, TextConfig, TierConfig,
+    paper_tiers, ContextBackend, ContextEncoderConfig, ImageEncoderConfig, MaskDecoderConfig,
+    ModelConfig, QuantStep, ReasonerConfig, TextConfig, TierConfig,
 };
 pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::{refine_masks, refine_masks_by_convolution, MaskDecoder, PixelUpscale};
@@ -36,11 +38,16 @@ pub use error::{Error, Result};
 pub use model::{describe_mask, summary_count_prompts, AveryModel, MaskPrediction, TextAnswer};
 pub use nn::{add_rows, gelu, gelu_recomputing, layer_norm, resize_bilinear};
 pub use preprocess::{clip_pixels, sam_pixels};
-pub use reasoner::{decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner, ReasonerOutput};
+pub use reasoner::{
+    decode_answer, decode_answers, head_log_softmax, AnswerLayout, AnswerRanges, Decoded, Reasoner,
+    ReasonerOutput,
+};
 pub use sam::{tier_block_name, ImageEncoder, TierTail};
 pub use text::{TextEncoder, TokenBatch, Tokenizer};
 
 /// Where the shipped weights of a configuration live (`model/weights/<name>.safetensors`).
 pub fn default_weights_path(config_name: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights").join(format!("{config_name}.safetensors"))
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("weights")
+        .join(format!("{config_name}.safetensors"))
 }

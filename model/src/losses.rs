@@ -16,13 +16,20 @@ pub fn bce_with_logits(logits: &Tensor, targets: &Tensor) -> candle_core::Result
 
 /// LISA's mask loss for `[B, H, W]` logits and 0/1 targets; `valid` is 1 where the pixel is
 /// scored (0 on ignore pixels). Returns `(bce, dice)`, each averaged over the batch.
-pub fn mask_losses(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+pub fn mask_losses(
+    logits: &Tensor,
+    targets: &Tensor,
+    valid: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor)> {
     let b = logits.dim(0)?;
     let logits = logits.flatten_from(1)?;
     let targets = targets.flatten_from(1)?;
     let valid = valid.flatten_from(1)?;
     let n_valid = (valid.sum(D::Minus1)? + 1e-8)?;
-    let bce = (bce_with_logits(&logits, &targets)? * &valid)?.sum(D::Minus1)?.div(&n_valid)?.mean_all()?;
+    let bce = (bce_with_logits(&logits, &targets)? * &valid)?
+        .sum(D::Minus1)?
+        .div(&n_valid)?
+        .mean_all()?;
     // LISA's dice: scale 1000, eps 1e-6.
     let probs = (candle_nn::ops::sigmoid(&logits)? * &valid)?;
     let t = (&targets * &valid)?;
@@ -53,7 +60,12 @@ pub enum MaskLossKernel {
 
 impl MaskLossKernel {
     /// `(bce, dice)` as [`mask_losses`].
-    pub fn losses(self, logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+    pub fn losses(
+        self,
+        logits: &Tensor,
+        targets: &Tensor,
+        valid: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
         match self {
             Self::Composed => mask_losses(logits, targets, valid),
             Self::Fused => mask_losses_fused(logits, targets, valid),
@@ -61,7 +73,12 @@ impl MaskLossKernel {
     }
 
     /// `2.0 * BCE + 0.5 * Dice`, LISA's weights.
-    pub fn loss(self, logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn loss(
+        self,
+        logits: &Tensor,
+        targets: &Tensor,
+        valid: &Tensor,
+    ) -> candle_core::Result<Tensor> {
         let (bce, dice) = self.losses(logits, targets, valid)?;
         (bce * 2.0)? + (dice * 0.5)?
     }
@@ -69,15 +86,25 @@ impl MaskLossKernel {
 
 /// [`mask_losses`] from per-row sums made in one pass ([`MaskRowSums`]), so the per-pixel work
 /// is one op forward and one backward; the rest is arithmetic on `[B]` vectors.
-pub fn mask_losses_fused(logits: &Tensor, targets: &Tensor, valid: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-    if !crate::nn::fused_ok(logits) || !crate::nn::fused_ok(targets) || !crate::nn::fused_ok(valid) {
+pub fn mask_losses_fused(
+    logits: &Tensor,
+    targets: &Tensor,
+    valid: &Tensor,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    if !crate::nn::fused_ok(logits) || !crate::nn::fused_ok(targets) || !crate::nn::fused_ok(valid)
+    {
         return mask_losses(logits, targets, valid);
     }
     let b = logits.dim(0)?;
     let flat = |t: &Tensor| t.flatten_from(1).and_then(|t| t.contiguous());
     let (x, t, v) = (flat(logits)?, flat(targets)?, flat(valid)?);
     if t.dims() != x.dims() || v.dims() != x.dims() {
-        candle_core::bail!("mask loss: logits {:?}, targets {:?}, valid {:?}", logits.dims(), targets.dims(), valid.dims());
+        candle_core::bail!(
+            "mask loss: logits {:?}, targets {:?}, valid {:?}",
+            logits.dims(),
+            targets.dims(),
+            valid.dims()
+        );
     }
     let sums = x.apply_op3(&t, &v, MaskRowSums)?; // [B, 5]
     let col = |i: usize| sums.narrow(1, i, 1).and_then(|c| c.squeeze(1));
@@ -131,17 +158,31 @@ impl candle_core::CustomOp3 for MaskRowSums {
         s3: &candle_core::CpuStorage,
         l3: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let (x, t, v) = (crate::nn::contiguous_f32(s1, l1)?, crate::nn::contiguous_f32(s2, l2)?, crate::nn::contiguous_f32(s3, l3)?);
+        let (x, t, v) = (
+            crate::nn::contiguous_f32(s1, l1)?,
+            crate::nn::contiguous_f32(s2, l2)?,
+            crate::nn::contiguous_f32(s3, l3)?,
+        );
         let (rows, cols) = l1.shape().dims2()?;
         if t.len() != x.len() || v.len() != x.len() || rows * cols != x.len() {
-            candle_core::bail!("mask row sums: {:?}, {:?}, {:?}", l1.dims(), l2.dims(), l3.dims());
+            candle_core::bail!(
+                "mask row sums: {:?}, {:?}, {:?}",
+                l1.dims(),
+                l2.dims(),
+                l3.dims()
+            );
         }
         let mut out = Vec::with_capacity(rows * 5);
         for r in 0..rows {
             let span = r * cols..(r + 1) * cols;
             let mut acc = [0f64; 5];
             let e = exp_neg_abs(&x[span.clone()]);
-            for (((&x, &t), &v), &e) in x[span.clone()].iter().zip(&t[span.clone()]).zip(&v[span]).zip(&e) {
+            for (((&x, &t), &v), &e) in x[span.clone()]
+                .iter()
+                .zip(&t[span.clone()])
+                .zip(&v[span])
+                .zip(&e)
+            {
                 let (bce, p) = (bce_given(x, t, e), sigmoid_given(x, e));
                 acc[0] += (v * bce) as f64;
                 acc[1] += (v * p * t) as f64;
@@ -151,24 +192,47 @@ impl candle_core::CustomOp3 for MaskRowSums {
             }
             out.extend(acc.iter().map(|&a| a as f32));
         }
-        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from((rows, 5))))
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from((rows, 5)),
+        ))
     }
 
-    fn bwd(&self, x: &Tensor, t: &Tensor, v: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        t: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         // d/dx: g0 v (σ - t) + (g1 t + g2) v σ (1 - σ); the last two sums do not depend on x.
         let g = grad.contiguous()?.to_vec2::<f32>()?;
-        let (xs, ts, vs) = (x.flatten_all()?.to_vec1::<f32>()?, t.flatten_all()?.to_vec1::<f32>()?, v.flatten_all()?.to_vec1::<f32>()?);
+        let (xs, ts, vs) = (
+            x.flatten_all()?.to_vec1::<f32>()?,
+            t.flatten_all()?.to_vec1::<f32>()?,
+            v.flatten_all()?.to_vec1::<f32>()?,
+        );
         let cols = x.dim(1)?;
         let mut dx = Vec::with_capacity(xs.len());
         for (r, g) in g.iter().enumerate() {
             let span = r * cols..(r + 1) * cols;
             let e = exp_neg_abs(&xs[span.clone()]);
-            for (((&x, &t), &v), &e) in xs[span.clone()].iter().zip(&ts[span.clone()]).zip(&vs[span]).zip(&e) {
+            for (((&x, &t), &v), &e) in xs[span.clone()]
+                .iter()
+                .zip(&ts[span.clone()])
+                .zip(&vs[span])
+                .zip(&e)
+            {
                 let p = sigmoid_given(x, e);
                 dx.push(v * (g[0] * (p - t) + (g[1] * t + g[2]) * p * (1.0 - p)));
             }
         }
-        Ok((Some(Tensor::from_vec(dx, x.shape(), x.device())?), None, None))
+        Ok((
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?),
+            None,
+            None,
+        ))
     }
 }
 
@@ -191,13 +255,21 @@ pub struct AnswerTargets {
 
 fn nll(log_probs: &Tensor, target: &Tensor) -> candle_core::Result<Tensor> {
     // Per-row negative log-likelihood of `target` (u32 `[B]`).
-    log_probs.contiguous()?.gather(&target.contiguous()?.unsqueeze(1)?, 1)?.squeeze(1)?.neg()
+    log_probs
+        .contiguous()?
+        .gather(&target.contiguous()?.unsqueeze(1)?, 1)?
+        .squeeze(1)?
+        .neg()
 }
 
 /// Cross-entropy over every categorical head plus BCE over the bit heads. The intent head and
 /// the subject/colour/region parse heads are trained on every prompt; the question kind and the
 /// value heads only on Context questions (`has_answer`).
-pub fn answer_loss(layout: &AnswerLayout, logits: &Tensor, t: &AnswerTargets) -> candle_core::Result<Tensor> {
+pub fn answer_loss(
+    layout: &AnswerLayout,
+    logits: &Tensor,
+    t: &AnswerTargets,
+) -> candle_core::Result<Tensor> {
     let r = layout.ranges();
     let ls = |range: (usize, usize)| crate::reasoner::head_log_softmax(logits, range);
     let mut total = nll(&ls(r.intent)?, &t.intent)?.mean_all()?;
@@ -206,7 +278,8 @@ pub fn answer_loss(layout: &AnswerLayout, logits: &Tensor, t: &AnswerTargets) ->
     }
     let mask = &t.has_answer;
     let denom = (mask.sum_all()? + 1e-8)?;
-    let mut value = (nll(&ls(r.kind)?, &t.parse.narrow(1, 0, 1)?.squeeze(1)?)? + nll(&ls(r.count)?, &t.count)?)?;
+    let mut value = (nll(&ls(r.kind)?, &t.parse.narrow(1, 0, 1)?.squeeze(1)?)?
+        + nll(&ls(r.count)?, &t.count)?)?;
     let per = layout.count;
     for i in 0..t.summary.dim(1)? {
         let range = (r.summary.0 + i * per, per);
@@ -235,23 +308,54 @@ mod tests {
         let huge = Tensor::from_vec(vec![300f32, -300.0, 90.0, -90.0], (1, 1, 4), &dev).unwrap();
         logits = logits.slice_assign(&[0..1, 0..1, 0..4], &huge).unwrap();
         let x = Var::from_tensor(&logits).unwrap();
-        let targets = Tensor::rand(0f32, 1.0, (b, h, w), &dev).unwrap().ge(0.7).unwrap().to_dtype(DType::F32).unwrap();
-        let valid = Tensor::rand(0f32, 1.0, (b, h, w), &dev).unwrap().ge(0.2).unwrap().to_dtype(DType::F32).unwrap();
+        let targets = Tensor::rand(0f32, 1.0, (b, h, w), &dev)
+            .unwrap()
+            .ge(0.7)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        let valid = Tensor::rand(0f32, 1.0, (b, h, w), &dev)
+            .unwrap()
+            .ge(0.2)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
         let x_view = x.as_tensor().transpose(1, 2).unwrap();
         assert!(!x_view.is_contiguous());
         let mut results = vec![];
         for kernel in [MaskLossKernel::Composed, MaskLossKernel::Fused] {
             let (bce, dice) = kernel.losses(&x_view, &targets, &valid).unwrap();
             let loss = kernel.loss(&x_view, &targets, &valid).unwrap();
-            let grad = loss.backward().unwrap().get(x.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            results.push((bce.to_scalar::<f32>().unwrap(), dice.to_scalar::<f32>().unwrap(), grad));
+            let grad = loss
+                .backward()
+                .unwrap()
+                .get(x.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            results.push((
+                bce.to_scalar::<f32>().unwrap(),
+                dice.to_scalar::<f32>().unwrap(),
+                grad,
+            ));
         }
         let ((bce_c, dice_c, grad_c), (bce_f, dice_f, grad_f)) = (&results[0], &results[1]);
-        assert!(bce_c.is_finite() && (bce_c - bce_f).abs() < 1e-4 * bce_c.abs().max(1.0), "bce {bce_c} against {bce_f}");
-        assert!((dice_c - dice_f).abs() < 1e-5, "dice {dice_c} against {dice_f}");
+        assert!(
+            bce_c.is_finite() && (bce_c - bce_f).abs() < 1e-4 * bce_c.abs().max(1.0),
+            "bce {bce_c} against {bce_f}"
+        );
+        assert!(
+            (dice_c - dice_f).abs() < 1e-5,
+            "dice {dice_c} against {dice_f}"
+        );
         let scale = grad_c.iter().fold(0f32, |m, g| m.max(g.abs()));
         for (i, (c, f)) in grad_c.iter().zip(grad_f).enumerate() {
-            assert!((c - f).abs() <= 1e-4 * scale, "gradient {i}: {c} against {f}");
+            assert!(
+                (c - f).abs() <= 1e-4 * scale,
+                "gradient {i}: {c} against {f}"
+            );
         }
     }
 
@@ -259,11 +363,22 @@ mod tests {
     #[test]
     fn the_fused_mask_loss_takes_other_dtypes_through_the_composed_ops() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (2, 8), &dev).unwrap().to_dtype(DType::F64).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (2, 8), &dev)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap();
         let t = x.ge(0.0).unwrap().to_dtype(DType::F64).unwrap();
         let v = t.ones_like().unwrap();
-        let fused = MaskLossKernel::Fused.loss(&x, &t, &v).unwrap().to_scalar::<f64>().unwrap();
-        let composed = MaskLossKernel::Composed.loss(&x, &t, &v).unwrap().to_scalar::<f64>().unwrap();
+        let fused = MaskLossKernel::Fused
+            .loss(&x, &t, &v)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        let composed = MaskLossKernel::Composed
+            .loss(&x, &t, &v)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
         assert_eq!(fused, composed);
     }
 }

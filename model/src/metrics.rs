@@ -30,10 +30,18 @@ pub struct Overlap {
 
 impl Overlap {
     /// Counts over 0/1 masks (any non-zero is foreground); `ignore` pixels are skipped.
-    pub fn of(prediction: &[u8], target: &[u8], ignore: Option<&[u8]>) -> Result<Self, SizeMismatch> {
+    pub fn of(
+        prediction: &[u8],
+        target: &[u8],
+        ignore: Option<&[u8]>,
+    ) -> Result<Self, SizeMismatch> {
         let n = prediction.len();
         if target.len() != n || ignore.is_some_and(|i| i.len() != n) {
-            return Err(SizeMismatch { prediction: n, target: target.len(), ignore: ignore.map_or(n, <[u8]>::len) });
+            return Err(SizeMismatch {
+                prediction: n,
+                target: target.len(),
+                ignore: ignore.map_or(n, <[u8]>::len),
+            });
         }
         let (mut intersection, mut union) = (0u64, 0u64);
         for i in 0..n {
@@ -44,7 +52,10 @@ impl Overlap {
             intersection += (p && t) as u64;
             union += (p || t) as u64;
         }
-        Ok(Self { intersection, union })
+        Ok(Self {
+            intersection,
+            union,
+        })
     }
 
     /// LISA's per-sample IoU.
@@ -74,7 +85,12 @@ impl SegmentationMeter {
     }
 
     /// Scores one sample and returns its IoU.
-    pub fn push(&mut self, prediction: &[u8], target: &[u8], ignore: Option<&[u8]>) -> Result<f64, SizeMismatch> {
+    pub fn push(
+        &mut self,
+        prediction: &[u8],
+        target: &[u8],
+        ignore: Option<&[u8]>,
+    ) -> Result<f64, SizeMismatch> {
         let o = Overlap::of(prediction, target, ignore)?;
         Ok(self.push_overlap(o))
     }
@@ -129,7 +145,11 @@ impl AnswerMeter {
     }
 
     /// Scores one answer against the truth; returns whether it was right.
-    pub fn push(&mut self, predicted: &flood_synth::ContextAnswer, truth: &flood_synth::ContextAnswer) -> bool {
+    pub fn push(
+        &mut self,
+        predicted: &flood_synth::ContextAnswer,
+        truth: &flood_synth::ContextAnswer,
+    ) -> bool {
         let ok = truth.key_matches(predicted);
         self.correct += ok as u64;
         self.total += 1;
@@ -181,14 +201,26 @@ mod tests {
     #[test]
     fn false_positive_on_empty_target_scores_zero() {
         let o = Overlap::of(&[1, 0], &[0, 0], None).unwrap();
-        assert_eq!(o, Overlap { intersection: 0, union: 1 });
+        assert_eq!(
+            o,
+            Overlap {
+                intersection: 0,
+                union: 1
+            }
+        );
         assert!(close(o.iou(), 0.0));
     }
 
     #[test]
     fn ignored_pixels_count_for_nothing() {
         let a = Overlap::of(&[1, 1, 1], &[1, 0, 0], Some(&[0, 1, 1])).unwrap();
-        assert_eq!(a, Overlap { intersection: 1, union: 1 });
+        assert_eq!(
+            a,
+            Overlap {
+                intersection: 1,
+                union: 1
+            }
+        );
     }
 
     #[test]

@@ -21,8 +21,13 @@ use flood_synth::{Quadrant, QuestionKind, SUMMARY_SUBJECTS};
 /// The count questions a sector summary is answered by, one per [`SUMMARY_SUBJECTS`] in order,
 /// about `region` (the whole view for `None`).
 pub fn summary_count_prompts(region: Option<Quadrant>) -> Vec<String> {
-    let place = region.map(|q| format!(" in the {} quadrant", q.name())).unwrap_or_default();
-    SUMMARY_SUBJECTS.iter().map(|s| format!("how many {} are there{place}?", s.phrase(true, None))).collect()
+    let place = region
+        .map(|q| format!(" in the {} quadrant", q.name()))
+        .unwrap_or_default();
+    SUMMARY_SUBJECTS
+        .iter()
+        .map(|s| format!("how many {} are there{place}?", s.phrase(true, None)))
+        .collect()
 }
 
 /// A predicted mask at the input resolution.
@@ -81,25 +86,56 @@ impl AveryModel {
         config.validate()?;
         let device = vb.device().clone();
         let image_encoder = ImageEncoder::new(&config.image, vb.pp("image_encoder"))?;
-        let context_encoder = ContextEncoder::new(&config.context, config.context_backend, vb.clone())?;
+        let context_encoder =
+            ContextEncoder::new(&config.context, config.context_backend, vb.clone())?;
         let tokenizer = Tokenizer::new(&config.text);
         let text_encoder = TextEncoder::new(&config.text, tokenizer.vocab_size(), vb.pp("text"))?;
         let dim = config.image.out_chans;
-        let reasoner = Reasoner::new(&config.reasoner, config.text.dim, config.context.embed_dim, config.context.projection_dim, dim, vb.pp("reasoner"))?;
+        let reasoner = Reasoner::new(
+            &config.reasoner,
+            config.text.dim,
+            config.context.embed_dim,
+            config.context.projection_dim,
+            dim,
+            vb.pp("reasoner"),
+        )?;
         let decoder = MaskDecoder::new(&config.decoder, dim, vb.clone())?;
         let tiers = config
             .tiers
             .iter()
             .map(|t| {
                 let vb = vb.pp(bottleneck_prefix(config.split_block, t.ratio));
-                let bottleneck = Bottleneck::with_encoder_kernel(t.ratio, config.image.embed_dim, config.bottleneck_encoder_kernel, vb.clone())?
-                    .with_levels(t.levels)?
-                    .with_step(t.step);
-                let tail = image_encoder.tier_tail(config.split_block, config.tier_tail_blocks, vb.pp("decoder"))?;
-                Ok(Tier { config: t.clone(), bottleneck, tail })
+                let bottleneck = Bottleneck::with_encoder_kernel(
+                    t.ratio,
+                    config.image.embed_dim,
+                    config.bottleneck_encoder_kernel,
+                    vb.clone(),
+                )?
+                .with_levels(t.levels)?
+                .with_step(t.step);
+                let tail = image_encoder.tier_tail(
+                    config.split_block,
+                    config.tier_tail_blocks,
+                    vb.pp("decoder"),
+                )?;
+                Ok(Tier {
+                    config: t.clone(),
+                    bottleneck,
+                    tail,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Self { config: config.clone(), device, image_encoder, context_encoder, tokenizer, text_encoder, reasoner, decoder, tiers })
+        Ok(Self {
+            config: config.clone(),
+            device,
+            image_encoder,
+            context_encoder,
+            tokenizer,
+            text_encoder,
+            reasoner,
+            decoder,
+            tiers,
+        })
     }
 
     /// Loads a model from safetensors files (several files are merged, e.g. official SAM + CLIP
@@ -112,13 +148,20 @@ impl AveryModel {
 
     /// Loads what the files have (e.g. official SAM and CLIP checkpoints) and fills the parts
     /// they lack with seeded random values, returning the filled names so callers can say so.
-    pub fn load_partial(config: &ModelConfig, paths: &[PathBuf], device: &Device, seed: u64) -> Result<(Self, Vec<String>)> {
+    pub fn load_partial(
+        config: &ModelConfig,
+        paths: &[PathBuf],
+        device: &Device,
+        seed: u64,
+    ) -> Result<(Self, Vec<String>)> {
         let tensors = weights::read_checkpoints(paths, device)?;
         weights::build_with_fallback(tensors, seed, device, |vb| Self::new(config, vb))
     }
 
     /// Every tensor name and shape the configuration needs.
-    pub fn manifest(config: &ModelConfig) -> Result<std::collections::BTreeMap<String, Vec<usize>>> {
+    pub fn manifest(
+        config: &ModelConfig,
+    ) -> Result<std::collections::BTreeMap<String, Vec<usize>>> {
         weights::manifest(|vb| Self::new(config, vb))
     }
 
@@ -158,26 +201,38 @@ impl AveryModel {
     }
 
     fn tier(&self, tier: &str) -> Result<&Tier> {
-        self.tiers.iter().find(|t| t.config.name == tier).ok_or_else(|| {
-            let known: Vec<&str> = self.tiers.iter().map(|t| t.config.name.as_str()).collect();
-            Error::UnknownTier(tier.to_string(), known.join(", "))
-        })
+        self.tiers
+            .iter()
+            .find(|t| t.config.name == tier)
+            .ok_or_else(|| {
+                let known: Vec<&str> = self.tiers.iter().map(|t| t.config.name.as_str()).collect();
+                Error::UnknownTier(tier.to_string(), known.join(", "))
+            })
     }
 
     /// Server side of a tier after its bottleneck decoder: the tier's own first tail block, the
     /// shared blocks after it and the neck. `restored: [B, H, W, C]` to the image embedding.
     pub fn tier_tail(&self, restored: &Tensor, tier: &str) -> Result<Tensor> {
-        self.image_encoder.tail_through(&self.tier(tier)?.tail, restored, self.config.split_block)
+        self.image_encoder
+            .tail_through(&self.tier(tier)?.tail, restored, self.config.split_block)
     }
 
     /// Insight encoder input for a frame.
     pub fn insight_pixels(&self, frame: &RgbImage) -> Result<Tensor> {
-        Ok(preprocess::sam_pixels(frame, self.config.image.img_size, &self.device)?)
+        Ok(preprocess::sam_pixels(
+            frame,
+            self.config.image.img_size,
+            &self.device,
+        )?)
     }
 
     /// Context encoder input for a frame (its low-resolution view).
     pub fn context_pixels(&self, frame: &RgbImage) -> Result<Tensor> {
-        Ok(preprocess::clip_pixels(frame, self.config.context.image_size, &self.device)?)
+        Ok(preprocess::clip_pixels(
+            frame,
+            self.config.context.image_size,
+            &self.device,
+        )?)
     }
 
     // ---- drone side ----
@@ -190,7 +245,9 @@ impl AveryModel {
     /// Insight stream, drone side: head to `split_block`, the tier's bottleneck encoder, one-byte codes at the tier's levels.
     pub fn insight_head(&self, frame: &RgbImage, tier: &str) -> Result<QuantizedLatent> {
         let bottleneck = self.bottleneck(tier)?;
-        let act = self.image_encoder.head(&self.insight_pixels(frame)?, self.config.split_block)?;
+        let act = self
+            .image_encoder
+            .head(&self.insight_pixels(frame)?, self.config.split_block)?;
         bottleneck.quantize(&bottleneck.encode(&act)?)
     }
 
@@ -216,22 +273,41 @@ impl AveryModel {
     pub fn reason(&self, prompts: &[&str], context: &ContextFeatures) -> Result<ReasonerOutput> {
         let batch = self.tokenizer.batch(prompts, &self.device)?;
         let text = self.text_encoder.forward(&batch)?;
-        Ok(self.reasoner.forward(&text, &batch.mask, &context.tokens, &context.pooled)?)
+        Ok(self
+            .reasoner
+            .forward(&text, &batch.mask, &context.tokens, &context.pooled)?)
     }
 
     /// [`AveryModel::reason`] for prompts about fewer frames: `context` holds each frame once and
     /// prompt `i` is about frame `frame_of[i]` (`[B]` u32). A frame's vision states are computed
     /// once for all of its prompts when the reasoner has `vision_prefix`.
-    pub fn reason_grouped(&self, prompts: &[&str], context: &ContextFeatures, frame_of: &Tensor) -> Result<ReasonerOutput> {
+    pub fn reason_grouped(
+        &self,
+        prompts: &[&str],
+        context: &ContextFeatures,
+        frame_of: &Tensor,
+    ) -> Result<ReasonerOutput> {
         let batch = self.tokenizer.batch(prompts, &self.device)?;
         let text = self.text_encoder.forward(&batch)?;
-        Ok(self.reasoner.forward_grouped(&text, &batch.mask, &context.tokens, &context.pooled, frame_of)?)
+        Ok(self.reasoner.forward_grouped(
+            &text,
+            &batch.mask,
+            &context.tokens,
+            &context.pooled,
+            frame_of,
+        )?)
     }
 
     /// A Context-level answer: the sentence rendered from the heads' predictions.
     pub fn answer(&self, prompt: &str, context: &ContextFeatures) -> Result<TextAnswer> {
-        let decoded = self.context_answers(&[prompt], context)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
-        Ok(TextAnswer { text: decoded.answer.render(), decoded })
+        let decoded = self
+            .context_answers(&[prompt], context)?
+            .pop()
+            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        Ok(TextAnswer {
+            text: decoded.answer.render(),
+            decoded,
+        })
     }
 
     /// The decoded answers to `prompts`, row `i` about `context` row `i`, as a worker gives them.
@@ -239,20 +315,38 @@ impl AveryModel {
     /// sector ([`summary_count_prompts`]): one subject at a time the counting readout is right
     /// more often than the summary head's four joint counts (`train/EXPERIMENTS.md`, "Summaries
     /// as four counts"). The summary head still parses the question (kind and sector).
-    pub fn context_answers(&self, prompts: &[&str], context: &ContextFeatures) -> Result<Vec<Decoded>> {
+    pub fn context_answers(
+        &self,
+        prompts: &[&str],
+        context: &ContextFeatures,
+    ) -> Result<Vec<Decoded>> {
         let out = self.reason(prompts, context)?;
         let mut decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?;
-        let summaries: Vec<usize> = (0..decoded.len()).filter(|&i| decoded[i].answer.kind == QuestionKind::Summary).collect();
+        let summaries: Vec<usize> = (0..decoded.len())
+            .filter(|&i| decoded[i].answer.kind == QuestionKind::Summary)
+            .collect();
         if summaries.is_empty() {
             return Ok(decoded);
         }
         let per = SUMMARY_SUBJECTS.len();
-        let count_prompts: Vec<String> = summaries.iter().flat_map(|&i| summary_count_prompts(decoded[i].answer.query.region)).collect();
-        let rows: Vec<u32> = summaries.iter().flat_map(|&i| std::iter::repeat_n(i as u32, per)).collect();
+        let count_prompts: Vec<String> = summaries
+            .iter()
+            .flat_map(|&i| summary_count_prompts(decoded[i].answer.query.region))
+            .collect();
+        let rows: Vec<u32> = summaries
+            .iter()
+            .flat_map(|&i| std::iter::repeat_n(i as u32, per))
+            .collect();
         let rows = Tensor::new(rows.as_slice(), &self.device)?;
-        let counted = ContextFeatures { pooled: context.pooled.index_select(&rows, 0)?, tokens: context.tokens.index_select(&rows, 0)? };
+        let counted = ContextFeatures {
+            pooled: context.pooled.index_select(&rows, 0)?,
+            tokens: context.tokens.index_select(&rows, 0)?,
+        };
         let refs: Vec<&str> = count_prompts.iter().map(String::as_str).collect();
-        let counts = decode_answers(&self.reasoner.layout(), &self.reason(&refs, &counted)?.answer_logits)?;
+        let counts = decode_answers(
+            &self.reasoner.layout(),
+            &self.reason(&refs, &counted)?.answer_logits,
+        )?;
         for (&i, counts) in summaries.iter().zip(counts.chunks(per)) {
             for (slot, c) in decoded[i].answer.summary.iter_mut().zip(counts) {
                 *slot = c.answer.count;
@@ -278,25 +372,65 @@ impl AveryModel {
         frame_of: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
         let s = self.config.image.img_size;
-        Ok(self.decoder.forward_grouped(image_embedding, frame_features, seg_embedding, frame_of, s, s)?)
+        Ok(self.decoder.forward_grouped(
+            image_embedding,
+            frame_features,
+            seg_embedding,
+            frame_of,
+            s,
+            s,
+        )?)
     }
 
     /// Mask logits `[B, S, S]` (S = input side) from image embeddings and `<SEG>` embeddings.
-    pub fn mask_logits(&self, image_embedding: &Tensor, seg_embedding: &Tensor) -> Result<(Tensor, Tensor)> {
+    pub fn mask_logits(
+        &self,
+        image_embedding: &Tensor,
+        seg_embedding: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
         let s = self.config.image.img_size;
         Ok(self.decoder.forward(image_embedding, seg_embedding, s, s)?)
     }
 
     /// An Insight-level answer: the mask for `prompt` over an image embedding, and the text reply.
-    pub fn segment(&self, prompt: &str, context: &ContextFeatures, image_embedding: &Tensor) -> Result<(MaskPrediction, TextAnswer)> {
+    pub fn segment(
+        &self,
+        prompt: &str,
+        context: &ContextFeatures,
+        image_embedding: &Tensor,
+    ) -> Result<(MaskPrediction, TextAnswer)> {
         let out = self.reason(&[prompt], context)?;
-        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?.pop().ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
+            .pop()
+            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
         let (logits, iou) = self.mask_logits(image_embedding, &out.seg_embedding)?;
         let s = self.config.image.img_size;
-        let mask = logits.i(0)?.gt(0.0)?.to_dtype(DType::U8)?.flatten_all()?.to_vec1::<u8>()?;
+        let mask = logits
+            .i(0)?
+            .gt(0.0)?
+            .to_dtype(DType::U8)?
+            .flatten_all()?
+            .to_vec1::<u8>()?;
         let predicted_iou = iou.i(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        let text = describe_mask(&decoded.answer.query.subject.phrase(true, decoded.answer.query.roof_colour), &mask, s, s);
-        Ok((MaskPrediction { width: s, height: s, mask, predicted_iou }, TextAnswer { text, decoded }))
+        let text = describe_mask(
+            &decoded
+                .answer
+                .query
+                .subject
+                .phrase(true, decoded.answer.query.roof_colour),
+            &mask,
+            s,
+            s,
+        );
+        Ok((
+            MaskPrediction {
+                width: s,
+                height: s,
+                mask,
+                predicted_iou,
+            },
+            TextAnswer { text, decoded },
+        ))
     }
 }
 
@@ -308,7 +442,8 @@ pub fn describe_mask(phrase: &str, mask: &[u8], width: usize, height: usize) -> 
     if regions == 0 {
         return format!("Found no {phrase}.");
     }
-    let share = 100.0 * mask.iter().filter(|&&m| m != 0).count() as f64 / (width * height).max(1) as f64;
+    let share =
+        100.0 * mask.iter().filter(|&&m| m != 0).count() as f64 / (width * height).max(1) as f64;
     let plural = if regions == 1 { "" } else { "s" };
     format!("Highlighted: {phrase} ({regions} region{plural}, {share:.1}% of the frame).")
 }
@@ -327,7 +462,16 @@ fn count_regions(mask: &[u8], width: usize, height: usize) -> usize {
         stack.push(start);
         while let Some(i) = stack.pop() {
             let (x, y) = ((i % width) as isize, (i / width) as isize);
-            for (dx, dy) in [(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)] {
+            for (dx, dy) in [
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
                 let (nx, ny) = (x + dx, y + dy);
                 if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
                     continue;
@@ -349,15 +493,24 @@ mod describe_tests {
 
     #[test]
     fn an_empty_mask_says_nothing_was_found_and_others_count_regions() {
-        assert_eq!(describe_mask("people on the red roof", &[0; 16], 4, 4), "Found no people on the red roof.");
+        assert_eq!(
+            describe_mask("people on the red roof", &[0; 16], 4, 4),
+            "Found no people on the red roof."
+        );
         #[rustfmt::skip]
         let two = [1, 1, 0, 0,
                    1, 0, 0, 1,
                    0, 0, 0, 1,
                    0, 0, 0, 1];
-        assert_eq!(describe_mask("boats", &two, 4, 4), "Highlighted: boats (2 regions, 37.5% of the frame).");
+        assert_eq!(
+            describe_mask("boats", &two, 4, 4),
+            "Highlighted: boats (2 regions, 37.5% of the frame)."
+        );
         // Diagonal neighbours are one region.
         let diagonal = [1, 0, 0, 1];
-        assert_eq!(describe_mask("a car", &diagonal, 2, 2), "Highlighted: a car (1 region, 50.0% of the frame).");
+        assert_eq!(
+            describe_mask("a car", &diagonal, 2, 2),
+            "Highlighted: a car (1 region, 50.0% of the frame)."
+        );
     }
 }

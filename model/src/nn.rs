@@ -31,16 +31,37 @@ impl Module for LayerNorm {
         if !fused_ok(xs) || !fused_ok(&self.weight) {
             return layer_norm_composed(xs, &self.weight, &self.bias, self.eps);
         }
-        xs.contiguous()?.apply_op3(&self.weight.contiguous()?, &self.bias.contiguous()?, FusedLayerNorm { eps: self.eps as f32 })
+        xs.contiguous()?.apply_op3(
+            &self.weight.contiguous()?,
+            &self.bias.contiguous()?,
+            FusedLayerNorm {
+                eps: self.eps as f32,
+            },
+        )
     }
 }
 
 /// Layer norm over the last dimension with the fused op (f32) and its backward.
-pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> candle_core::Result<Tensor> {
-    LayerNorm { weight: weight.clone(), bias: bias.clone(), eps }.forward(xs)
+pub fn layer_norm(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> candle_core::Result<Tensor> {
+    LayerNorm {
+        weight: weight.clone(),
+        bias: bias.clone(),
+        eps,
+    }
+    .forward(xs)
 }
 
-fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> candle_core::Result<Tensor> {
+fn layer_norm_composed(
+    xs: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f64,
+) -> candle_core::Result<Tensor> {
     let mean = xs.mean_keepdim(D::Minus1)?;
     let centred = xs.broadcast_sub(&mean)?;
     let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -53,8 +74,13 @@ pub(crate) fn fused_ok(t: &Tensor) -> bool {
     t.dtype() == DType::F32 && t.device().is_cpu()
 }
 
-pub(crate) fn contiguous_f32<'a>(storage: &'a candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<&'a [f32]> {
-    let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op input must be contiguous".into()))?;
+pub(crate) fn contiguous_f32<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+) -> candle_core::Result<&'a [f32]> {
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("fused op input must be contiguous".into()))?;
     Ok(&storage.as_slice::<f32>()?[start..end])
 }
 
@@ -88,7 +114,11 @@ impl candle_core::CustomOp3 for FusedLayerNorm {
         s3: &candle_core::CpuStorage,
         l3: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let (x, w, b) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let (x, w, b) = (
+            contiguous_f32(s1, l1)?,
+            contiguous_f32(s2, l2)?,
+            contiguous_f32(s3, l3)?,
+        );
         let dim = w.len();
         if dim == 0 || x.len() % dim != 0 || b.len() != dim || l1.dims().last() != Some(&dim) {
             candle_core::bail!("layer norm: input {:?} against weight {dim}", l1.dims());
@@ -103,9 +133,20 @@ impl candle_core::CustomOp3 for FusedLayerNorm {
         Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dim = w.elem_count();
-        let packed = x.contiguous()?.apply_op3_no_bwd(&w.contiguous()?, &grad.contiguous()?, &LayerNormGrad { eps: self.eps })?;
+        let packed = x.contiguous()?.apply_op3_no_bwd(
+            &w.contiguous()?,
+            &grad.contiguous()?,
+            &LayerNormGrad { eps: self.eps },
+        )?;
         let n = x.elem_count();
         let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
         let dw = packed.narrow(0, n, dim)?.reshape(w.shape())?;
@@ -133,10 +174,18 @@ impl candle_core::CustomOp3 for LayerNormGrad {
         s3: &candle_core::CpuStorage,
         l3: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        let (x, w, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?, contiguous_f32(s3, l3)?);
+        let (x, w, g) = (
+            contiguous_f32(s1, l1)?,
+            contiguous_f32(s2, l2)?,
+            contiguous_f32(s3, l3)?,
+        );
         let dim = w.len();
         if dim == 0 || x.len() % dim != 0 || g.len() != x.len() {
-            candle_core::bail!("layer norm grad: input {:?}, grad {:?}, weight {dim}", l1.dims(), l3.dims());
+            candle_core::bail!(
+                "layer norm grad: input {:?}, grad {:?}, weight {dim}",
+                l1.dims(),
+                l3.dims()
+            );
         }
         let n = x.len();
         let mut out = vec![0f32; n + 2 * dim];
@@ -144,7 +193,11 @@ impl candle_core::CustomOp3 for LayerNormGrad {
         let (dw, db) = rest.split_at_mut(dim);
         let mut xhat = vec![0f32; dim];
         let mut gw = vec![0f32; dim];
-        for ((row, grow), dxrow) in x.chunks_exact(dim).zip(g.chunks_exact(dim)).zip(dx.chunks_exact_mut(dim)) {
+        for ((row, grow), dxrow) in x
+            .chunks_exact(dim)
+            .zip(g.chunks_exact(dim))
+            .zip(dx.chunks_exact_mut(dim))
+        {
             let (mean, inv) = row_stats(row, self.eps);
             let (mut mean_gw, mut mean_gwx) = (0f32, 0f32);
             for i in 0..dim {
@@ -161,7 +214,10 @@ impl candle_core::CustomOp3 for LayerNormGrad {
                 dxrow[i] = inv * (gw[i] - mean_gw - xhat[i] * mean_gwx);
             }
         }
-        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from(n + 2 * dim)))
+        Ok((
+            candle_core::CpuStorage::F32(out),
+            candle_core::Shape::from(n + 2 * dim),
+        ))
     }
 }
 
@@ -202,11 +258,19 @@ impl candle_core::CustomOp2 for AddRows {
         Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(&self, xs: &Tensor, row: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        xs: &Tensor,
+        row: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
         let k = row.elem_count();
         let m = xs.elem_count() / k;
         let ones = Tensor::ones((1, m), DType::F32, grad.device())?;
-        let drow = ones.matmul(&grad.contiguous()?.reshape((m, k))?)?.reshape(row.shape())?;
+        let drow = ones
+            .matmul(&grad.contiguous()?.reshape((m, k))?)?
+            .reshape(row.shape())?;
         Ok((Some(grad.clone()), Some(drow)))
     }
 }
@@ -231,7 +295,12 @@ impl LayerNorm2d {
 impl LayerNorm2d {
     /// The same normalisation on a `[B, H, W, C]` tensor: the fused row-wise norm, no transposes.
     pub fn forward_channels_last(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        LayerNorm { weight: self.weight.clone(), bias: self.bias.clone(), eps: self.eps }.forward(xs)
+        LayerNorm {
+            weight: self.weight.clone(),
+            bias: self.bias.clone(),
+            eps: self.eps,
+        }
+        .forward(xs)
     }
 }
 
@@ -239,7 +308,11 @@ impl Module for LayerNorm2d {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         // Channels last, then the fused row-wise norm.
         let last = xs.permute((0, 2, 3, 1))?;
-        let ln = LayerNorm { weight: self.weight.clone(), bias: self.bias.clone(), eps: self.eps };
+        let ln = LayerNorm {
+            weight: self.weight.clone(),
+            bias: self.bias.clone(),
+            eps: self.eps,
+        };
         ln.forward(&last)?.permute((0, 3, 1, 2))?.contiguous()
     }
 }
@@ -262,9 +335,15 @@ impl candle_core::CustomOp1 for SoftmaxLast {
         "avery-softmax-last"
     }
 
-    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let src = storage.as_slice::<f32>()?;
-        let (start, end) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("softmax input must be contiguous".into()))?;
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("softmax input must be contiguous".into()))?;
         let src = &src[start..end];
         let dim = *layout.dims().last().unwrap_or(&1);
         // In passes (each row's shift by its max, every exponential at once, then each row's sum
@@ -286,7 +365,12 @@ impl candle_core::CustomOp1 for SoftmaxLast {
         Ok((candle_core::CpuStorage::F32(dst), layout.shape().clone()))
     }
 
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> candle_core::Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        _arg: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
         let dot = (grad_res * res)?.sum_keepdim(D::Minus1)?;
         Ok(Some((res * grad_res.broadcast_sub(&dot)?)?))
     }
@@ -302,7 +386,11 @@ pub fn gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
     if !fused_ok(xs) {
         return xs.gelu_erf();
     }
-    let kept = if xs.track_op() { Some(std::sync::Arc::new(std::sync::OnceLock::new())) } else { None };
+    let kept = if xs.track_op() {
+        Some(std::sync::Arc::new(std::sync::OnceLock::new()))
+    } else {
+        None
+    };
     xs.contiguous()?.apply_op1(Gelu { kept })
 }
 
@@ -326,7 +414,13 @@ fn erf(x: f32) -> f32 {
 }
 
 const ERF_P: f32 = 0.327_591_1;
-const ERF_A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_7, -1.453_152_1, 1.061_405_4];
+const ERF_A: [f32; 5] = [
+    0.254_829_6,
+    -0.284_496_74,
+    1.421_413_7,
+    -1.453_152_1,
+    1.061_405_4,
+];
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
 /// libm's `exp` of every element, in place, eight lanes at a time where the lanes give libm's
@@ -348,7 +442,8 @@ fn erf_over_sqrt2(x: &[f32]) -> Vec<f32> {
         .zip(&exponential)
         .map(|(&v, &e)| {
             let t = 1.0 / (1.0 + ERF_P * z(v));
-            let poly = t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
+            let poly =
+                t * (ERF_A[0] + t * (ERF_A[1] + t * (ERF_A[2] + t * (ERF_A[3] + t * ERF_A[4]))));
             (1.0 - poly * e).copysign(v * std::f32::consts::FRAC_1_SQRT_2)
         })
         .collect()
@@ -367,10 +462,18 @@ impl candle_core::CustomOp1 for Gelu {
         "avery-gelu"
     }
 
-    fn cpu_fwd(&self, storage: &candle_core::CpuStorage, layout: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = contiguous_f32(storage, layout)?;
         let e = erf_over_sqrt2(x);
-        let out = x.iter().zip(&e).map(|(&v, &e)| 0.5 * v * (1.0 + e)).collect();
+        let out = x
+            .iter()
+            .zip(&e)
+            .map(|(&v, &e)| 0.5 * v * (1.0 + e))
+            .collect();
         if let Some(kept) = &self.kept {
             // A second forward of the same op (never made by `gelu`) would find it set: its
             // input, and so its erf, is the same.
@@ -379,9 +482,19 @@ impl candle_core::CustomOp1 for Gelu {
         Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
-        let op = GeluGrad { erf: self.kept.clone() };
-        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(&grad.contiguous()?, &op)?))
+    fn bwd(
+        &self,
+        arg: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Option<Tensor>> {
+        let op = GeluGrad {
+            erf: self.kept.clone(),
+        };
+        Ok(Some(
+            arg.contiguous()?
+                .apply_op2_no_bwd(&grad.contiguous()?, &op)?,
+        ))
     }
 }
 
@@ -432,7 +545,12 @@ pub fn quick_gelu(xs: &Tensor) -> candle_core::Result<Tensor> {
 }
 
 /// A linear layer with weight `[out, in]` and optional bias, initialised like PyTorch's.
-pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<candle_nn::Linear> {
+pub fn linear(
+    in_dim: usize,
+    out_dim: usize,
+    bias: bool,
+    vb: VarBuilder,
+) -> candle_core::Result<candle_nn::Linear> {
     if bias {
         candle_nn::linear(in_dim, out_dim, vb)
     } else {
@@ -466,7 +584,10 @@ pub struct MlpBlock {
 impl MlpBlock {
     /// `dim -> hidden -> dim`.
     pub fn new(dim: usize, hidden: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        Ok(Self { lin1: linear(dim, hidden, true, vb.pp("lin1"))?, lin2: linear(hidden, dim, true, vb.pp("lin2"))? })
+        Ok(Self {
+            lin1: linear(dim, hidden, true, vb.pp("lin1"))?,
+            lin2: linear(hidden, dim, true, vb.pp("lin2"))?,
+        })
     }
 }
 
@@ -486,14 +607,24 @@ pub struct Mlp {
 
 impl Mlp {
     /// `input -> hidden x (num_layers - 1) -> output`.
-    pub fn new(input: usize, hidden: usize, output: usize, num_layers: usize, sigmoid_output: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        input: usize,
+        hidden: usize,
+        output: usize,
+        num_layers: usize,
+        sigmoid_output: bool,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let mut layers = Vec::with_capacity(num_layers);
         for i in 0..num_layers {
             let inp = if i == 0 { input } else { hidden };
             let out = if i + 1 == num_layers { output } else { hidden };
             layers.push(linear(inp, out, true, vb.pp("layers").pp(i))?);
         }
-        Ok(Self { layers, sigmoid_output })
+        Ok(Self {
+            layers,
+            sigmoid_output,
+        })
     }
 }
 
@@ -515,7 +646,11 @@ impl Module for Mlp {
 }
 
 /// Matrix `[out, in]` of 1-D linear interpolation weights (PyTorch `align_corners=False`).
-pub fn interpolation_matrix(input: usize, output: usize, device: &Device) -> candle_core::Result<Tensor> {
+pub fn interpolation_matrix(
+    input: usize,
+    output: usize,
+    device: &Device,
+) -> candle_core::Result<Tensor> {
     let mut m = vec![0f32; output * input];
     let scale = input as f32 / output as f32;
     for o in 0..output {
@@ -547,7 +682,10 @@ pub fn resize_bilinear(xs: &Tensor, out_h: usize, out_w: usize) -> candle_core::
 }
 
 /// A `Randn` initialiser with the standard deviation ViTs use for embeddings.
-pub const EMBED_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
+pub const EMBED_INIT: Init = Init::Randn {
+    mean: 0.0,
+    stdev: 0.02,
+};
 
 /// Additive attention bias (`0` keep, large negative drop) from a `[B, L]` 0/1 key mask.
 pub fn key_padding_bias(mask: &Tensor) -> candle_core::Result<Tensor> {
@@ -568,12 +706,40 @@ pub struct PatchEmbed {
 
 impl PatchEmbed {
     /// `in_ch -> out_ch` over `patch x patch` patches; `bias` as in the checkpoint.
-    pub fn new(in_ch: usize, out_ch: usize, patch: usize, bias: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        in_ch: usize,
+        out_ch: usize,
+        patch: usize,
+        bias: bool,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let fan_in = (in_ch * patch * patch) as f64;
         let bound = 1.0 / fan_in.sqrt();
-        let weight = vb.get_with_hints((out_ch, in_ch, patch, patch), "weight", Init::Uniform { lo: -bound, up: bound })?;
-        let bias = if bias { Some(vb.get_with_hints(out_ch, "bias", Init::Uniform { lo: -bound, up: bound })?) } else { None };
-        Ok(Self { weight, bias, patch })
+        let weight = vb.get_with_hints(
+            (out_ch, in_ch, patch, patch),
+            "weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        let bias = if bias {
+            Some(vb.get_with_hints(
+                out_ch,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            patch,
+        })
     }
 
     /// `[B, C_in, H, W]` -> `[B, H/p, W/p, C_out]` (channels last).
@@ -582,7 +748,11 @@ impl PatchEmbed {
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
         let out = self.weight.dim(0)?;
-        let patches = xs.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b * gh * gw, c * p * p))?;
+        let patches = xs
+            .reshape((b, c, gh, p, gw, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b * gh * gw, c * p * p))?;
         let w = self.weight.reshape((out, c * p * p))?;
         let mut y = patches.matmul(&w.t()?)?;
         if let Some(bias) = &self.bias {
@@ -597,7 +767,16 @@ mod tests {
     use super::*;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
     }
 
     #[test]
@@ -609,8 +788,18 @@ mod tests {
         let reference = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
         assert!(max_diff(&ours, &reference) < 1e-6);
         let g1 = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (reference * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
+        let g2 = (reference * &w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(
+            max_diff(
+                g1.get(x.as_tensor()).unwrap(),
+                g2.get(x.as_tensor()).unwrap()
+            ) < 1e-5
+        );
     }
 
     #[test]
@@ -620,12 +809,27 @@ mod tests {
         let w = candle_core::Var::randn(1f32, 0.5f32, 7, &dev).unwrap();
         let b = candle_core::Var::randn(0f32, 0.5f32, 7, &dev).unwrap();
         let probe = Tensor::randn(0f32, 1f32, (3, 4, 7), &dev).unwrap();
-        let ln = LayerNorm { weight: w.as_tensor().clone(), bias: b.as_tensor().clone(), eps: 1e-5 };
+        let ln = LayerNorm {
+            weight: w.as_tensor().clone(),
+            bias: b.as_tensor().clone(),
+            eps: 1e-5,
+        };
         let ours = ln.forward(x.as_tensor()).unwrap();
-        let reference = layer_norm_composed(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        let reference =
+            layer_norm_composed(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
         assert!(max_diff(&ours, &reference) < 1e-5);
-        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g1 = (ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g2 = (reference * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         for v in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
             assert!(max_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-4);
         }
@@ -641,8 +845,18 @@ mod tests {
             let ours = add_rows(x.as_tensor(), r.as_tensor()).unwrap();
             let reference = x.as_tensor().broadcast_add(r.as_tensor()).unwrap();
             assert!(max_diff(&ours, &reference) < 1e-6);
-            let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-            let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+            let g1 = (ours * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (reference * &probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             for v in [x.as_tensor(), r.as_tensor()] {
                 assert!(max_diff(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-5);
             }
@@ -660,9 +874,24 @@ mod tests {
         let ours = gelu(x.as_tensor()).unwrap();
         let reference = x.as_tensor().gelu_erf().unwrap();
         assert!(max_diff(&ours, &reference) < 1e-5);
-        let g1 = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g2 = (reference * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        assert!(max_diff(g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap()) < 1e-5);
+        let g1 = (ours * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let g2 = (reference * &probe)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(
+            max_diff(
+                g1.get(x.as_tensor()).unwrap(),
+                g2.get(x.as_tensor()).unwrap()
+            ) < 1e-5
+        );
     }
 
     /// The GELU and its gradient one element at a time, as the op computed them before it ran in
@@ -680,21 +909,47 @@ mod tests {
     #[test]
     fn gelu_in_passes_is_the_one_element_arithmetic_bit_for_bit() {
         let dev = Device::Cpu;
-        let mut values: Vec<f32> = Tensor::randn(0f32, 3f32, 997, &dev).unwrap().to_vec1().unwrap();
-        values.extend([0.0, -0.0, 1e-30, -1e-30, 5.0, -5.0, 12.0, -12.0, 40.0, -40.0]);
+        let mut values: Vec<f32> = Tensor::randn(0f32, 3f32, 997, &dev)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        values.extend([
+            0.0, -0.0, 1e-30, -1e-30, 5.0, -5.0, 12.0, -12.0, 40.0, -40.0,
+        ]);
         let n = values.len();
-        let grads: Vec<f32> = Tensor::randn(0f32, 1f32, n, &dev).unwrap().to_vec1().unwrap();
+        let grads: Vec<f32> = Tensor::randn(0f32, 1f32, n, &dev)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let x = candle_core::Var::from_vec(values.clone(), n, &dev).unwrap();
         for kept in [true, false] {
-            let y = if kept { gelu(x.as_tensor()) } else { gelu_recomputing(x.as_tensor()) }.unwrap();
+            let y = if kept {
+                gelu(x.as_tensor())
+            } else {
+                gelu_recomputing(x.as_tensor())
+            }
+            .unwrap();
             let got: Vec<f32> = y.to_vec1().unwrap();
             for (i, (&v, &y)) in values.iter().zip(&got).enumerate() {
                 assert_eq!(y.to_bits(), gelu_reference(v).to_bits(), "gelu({v}) at {i}");
             }
             let probe = Tensor::from_vec(grads.clone(), n, &dev).unwrap();
-            let dx: Vec<f32> = (y * probe).unwrap().sum_all().unwrap().backward().unwrap().get(x.as_tensor()).unwrap().to_vec1().unwrap();
+            let dx: Vec<f32> = (y * probe)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+                .get(x.as_tensor())
+                .unwrap()
+                .to_vec1()
+                .unwrap();
             for (i, ((&v, &g), &d)) in values.iter().zip(&grads).zip(&dx).enumerate() {
-                assert_eq!(d.to_bits(), gelu_grad_reference(v, g).to_bits(), "gelu'({v}) x {g} at {i}, erf kept: {kept}");
+                assert_eq!(
+                    d.to_bits(),
+                    gelu_grad_reference(v, g).to_bits(),
+                    "gelu'({v}) x {g} at {i}, erf kept: {kept}"
+                );
             }
         }
     }
@@ -704,19 +959,41 @@ mod tests {
         let dev = Device::Cpu;
         let x = candle_core::Var::randn(0f32, 3f32, (6, 70), &dev).unwrap();
         let probe = Tensor::randn(0f32, 1f32, (6, 70), &dev).unwrap();
-        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-        let (kept, recomputed) = (gelu(x.as_tensor()).unwrap(), gelu_recomputing(x.as_tensor()).unwrap());
+        let bits = |t: &Tensor| {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
+        let (kept, recomputed) = (
+            gelu(x.as_tensor()).unwrap(),
+            gelu_recomputing(x.as_tensor()).unwrap(),
+        );
         assert_eq!(bits(&kept), bits(&recomputed));
         // Through a transposed view, and twice over the same graph (the kept erf is read, not taken).
-        let loss = |y: &Tensor| (y.t().unwrap() * probe.t().unwrap()).unwrap().sum_all().unwrap();
+        let loss = |y: &Tensor| {
+            (y.t().unwrap() * probe.t().unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
         let (lk, lr) = (loss(&kept), loss(&recomputed));
         for _ in 0..2 {
             let (gk, gr) = (lk.backward().unwrap(), lr.backward().unwrap());
-            assert_eq!(bits(gk.get(x.as_tensor()).unwrap()), bits(gr.get(x.as_tensor()).unwrap()));
+            assert_eq!(
+                bits(gk.get(x.as_tensor()).unwrap()),
+                bits(gr.get(x.as_tensor()).unwrap())
+            );
         }
         // Without gradients the erf is not kept; the value is the same.
         let plain = Tensor::randn(0f32, 3f32, (3, 9), &dev).unwrap();
-        assert_eq!(bits(&gelu(&plain).unwrap()), bits(&gelu_recomputing(&plain).unwrap()));
+        assert_eq!(
+            bits(&gelu(&plain).unwrap()),
+            bits(&gelu_recomputing(&plain).unwrap())
+        );
     }
 
     #[test]
@@ -725,7 +1002,14 @@ mod tests {
         let vb = VarBuilder::from_varmap(&candle_nn::VarMap::new(), DType::F32, &dev);
         let pe = PatchEmbed::new(3, 6, 4, true, vb.pp("p")).unwrap();
         let x = Tensor::randn(0f32, 1f32, (2, 3, 8, 12), &dev).unwrap();
-        let conv = candle_nn::Conv2d::new(pe.weight.clone(), pe.bias.clone(), candle_nn::Conv2dConfig { stride: 4, ..Default::default() });
+        let conv = candle_nn::Conv2d::new(
+            pe.weight.clone(),
+            pe.bias.clone(),
+            candle_nn::Conv2dConfig {
+                stride: 4,
+                ..Default::default()
+            },
+        );
         let want = conv.forward(&x).unwrap().permute((0, 2, 3, 1)).unwrap();
         assert!(max_diff(&pe.forward(&x).unwrap(), &want) < 1e-5);
     }
@@ -738,7 +1022,18 @@ mod tests {
         assert_eq!(r.dims(), &[1, 2, 8, 6]);
         assert!(max_diff(&r, &Tensor::ones((1, 2, 8, 6), DType::F32, &dev).unwrap()) < 1e-6);
         // 2 -> 4 with align_corners=False: [a, b] -> [a, 0.75a + 0.25b, 0.25a + 0.75b, b].
-        let m = interpolation_matrix(2, 4, &dev).unwrap().to_vec2::<f32>().unwrap();
-        assert_eq!(m, vec![vec![1.0, 0.0], vec![0.75, 0.25], vec![0.25, 0.75], vec![0.0, 1.0]]);
+        let m = interpolation_matrix(2, 4, &dev)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        assert_eq!(
+            m,
+            vec![
+                vec![1.0, 0.0],
+                vec![0.75, 0.25],
+                vec![0.25, 0.75],
+                vec![0.0, 1.0]
+            ]
+        );
     }
 }

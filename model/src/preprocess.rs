@@ -10,7 +10,14 @@ const SAM_STD: [f32; 3] = [58.395, 57.12, 57.375];
 const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 const CLIP_STD: [f32; 3] = [0.268_629_5, 0.261_302_6, 0.275_777_1];
 
-fn to_tensor(img: &RgbImage, size: usize, mean: [f32; 3], std: [f32; 3], scale: f32, device: &Device) -> candle_core::Result<Tensor> {
+fn to_tensor(
+    img: &RgbImage,
+    size: usize,
+    mean: [f32; 3],
+    std: [f32; 3],
+    scale: f32,
+    device: &Device,
+) -> candle_core::Result<Tensor> {
     let resized;
     let img = if img.width() as usize == size && img.height() as usize == size {
         img

@@ -4,7 +4,9 @@
 
 use candle_core::{IndexOp, Module, Tensor, D};
 use candle_nn::VarBuilder;
-use flood_synth::{ContextAnswer, Quadrant, Query, QuestionKind, RoofColour, SubjectKind, MAX_COUNT};
+use flood_synth::{
+    ContextAnswer, Quadrant, Query, QuestionKind, RoofColour, SubjectKind, MAX_COUNT,
+};
 
 use crate::attention::{Activation, EncoderLayer};
 use crate::config::ReasonerConfig;
@@ -51,7 +53,15 @@ impl AnswerLayout {
 
     /// Total logits.
     pub const fn total(&self) -> usize {
-        self.intent + self.kind + self.subject + self.colour + self.region + self.count + self.quadrants + self.roof_colours + self.summary
+        self.intent
+            + self.kind
+            + self.subject
+            + self.colour
+            + self.region
+            + self.count
+            + self.quadrants
+            + self.roof_colours
+            + self.summary
     }
 
     /// `(offset, width)` of every head, in order.
@@ -140,14 +150,21 @@ impl Counter {
         let (b, p, _) = patches.dims3()?;
         let (h, dh) = (COUNT_HEADS, COUNT_HEAD_DIM);
         let q = nn::apply_linear(&self.query, question)?.reshape((b, h, 1, dh))?;
-        let k = nn::apply_linear(&self.key, patches)?.reshape((b, p, h, dh))?.transpose(1, 2)?.contiguous()?;
+        let k = nn::apply_linear(&self.key, patches)?
+            .reshape((b, p, h, dh))?
+            .transpose(1, 2)?
+            .contiguous()?;
         // Offset so that at initialisation few cells count (sums start near zero, not at P/2).
         let scores = ((q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())? - 4.0)?;
         let relevance = candle_nn::ops::sigmoid(&scores)?.reshape((b * h, p))?;
         let total = relevance.sum_keepdim(1)?;
         let quadrants = relevance.matmul(&quadrant_matrix(p, question.device())?)?;
-        let features = (Tensor::cat(&[&total, &quadrants], 1)?.reshape((b, COUNT_FEATURES))? * 0.25)?;
-        nn::apply_linear(&self.fc2, &nn::gelu(&nn::apply_linear(&self.fc1, &features)?)?)
+        let features =
+            (Tensor::cat(&[&total, &quadrants], 1)?.reshape((b, COUNT_FEATURES))? * 0.25)?;
+        nn::apply_linear(
+            &self.fc2,
+            &nn::gelu(&nn::apply_linear(&self.fc1, &features)?)?,
+        )
     }
 }
 
@@ -185,11 +202,27 @@ pub struct Reasoner {
 impl Reasoner {
     /// Builds the reasoner between a text encoder of width `text_dim`, CLIP tokens of width
     /// `vision_dim`, a pooled CLIP embedding of width `pooled_dim` and a mask decoder of width `decoder_dim`.
-    pub fn new(cfg: &ReasonerConfig, text_dim: usize, vision_dim: usize, pooled_dim: usize, decoder_dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(
+        cfg: &ReasonerConfig,
+        text_dim: usize,
+        vision_dim: usize,
+        pooled_dim: usize,
+        decoder_dim: usize,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
         let d = cfg.dim;
         let layout = AnswerLayout::new();
         let layers = (0..cfg.num_layers)
-            .map(|i| EncoderLayer::new(d, cfg.num_heads, d * 4, Activation::Gelu, 1e-5, vb.pp("layers").pp(i)))
+            .map(|i| {
+                EncoderLayer::new(
+                    d,
+                    cfg.num_heads,
+                    d * 4,
+                    Activation::Gelu,
+                    1e-5,
+                    vb.pp("layers").pp(i),
+                )
+            })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             queries: vb.get_with_hints((2, d), "queries", nn::EMBED_INIT)?,
@@ -216,7 +249,13 @@ impl Reasoner {
 
     /// `text: [B, L, text_dim]` with `text_mask: [B, L]`, CLIP tokens `vision: [B, N, vision_dim]`
     /// and the pooled CLIP embedding `pooled: [B, pooled_dim]` (one more token).
-    pub fn forward(&self, text: &Tensor, text_mask: &Tensor, vision: &Tensor, pooled: &Tensor) -> candle_core::Result<ReasonerOutput> {
+    pub fn forward(
+        &self,
+        text: &Tensor,
+        text_mask: &Tensor,
+        vision: &Tensor,
+        pooled: &Tensor,
+    ) -> candle_core::Result<ReasonerOutput> {
         let rows = Tensor::arange(0u32, text.dim(0)? as u32, text.device())?;
         self.forward_grouped(text, text_mask, vision, pooled, &rows)
     }
@@ -234,25 +273,55 @@ impl Reasoner {
         frame_of: &Tensor,
     ) -> candle_core::Result<ReasonerOutput> {
         let (b, _, _) = text.dims3()?;
-        let (vision, pooled) =
-            if self.vision_prefix { (vision.clone(), pooled.clone()) } else { (vision.index_select(frame_of, 0)?, pooled.index_select(frame_of, 0)?) };
+        let (vision, pooled) = if self.vision_prefix {
+            (vision.clone(), pooled.clone())
+        } else {
+            (
+                vision.index_select(frame_of, 0)?,
+                pooled.index_select(frame_of, 0)?,
+            )
+        };
         let (_, n, _) = vision.dims3()?;
         let d = self.queries.dim(1)?;
-        let typed = |xs: Tensor, t: usize| nn::add_rows(&xs, &self.type_embedding.i(t)?.reshape((1, 1, d))?);
-        let queries = typed(self.queries.unsqueeze(0)?.broadcast_as((b, 2, d))?.contiguous()?, 0)?;
+        let typed = |xs: Tensor, t: usize| {
+            nn::add_rows(&xs, &self.type_embedding.i(t)?.reshape((1, 1, d))?)
+        };
+        let queries = typed(
+            self.queries
+                .unsqueeze(0)?
+                .broadcast_as((b, 2, d))?
+                .contiguous()?,
+            0,
+        )?;
         let text = typed(nn::apply_linear(&self.text_proj, text)?, 1)?;
         let vision = nn::gelu(&nn::apply_linear(&self.mm_proj1, &vision)?)?;
         let vision = typed(nn::apply_linear(&self.mm_proj2, &vision)?, 2)?;
-        let global = typed(nn::apply_linear(&self.pooled_proj, &pooled)?.unsqueeze(1)?, 3)?;
+        let global = typed(
+            nn::apply_linear(&self.pooled_proj, &pooled)?.unsqueeze(1)?,
+            3,
+        )?;
         let ones = |len: usize| Tensor::ones((b, len), candle_core::DType::F32, text_mask.device());
-        let mask = Tensor::cat(&[&ones(2)?, &text_mask.to_dtype(candle_core::DType::F32)?, &ones(n + 1)?], 1)?;
+        let mask = Tensor::cat(
+            &[
+                &ones(2)?,
+                &text_mask.to_dtype(candle_core::DType::F32)?,
+                &ones(n + 1)?,
+            ],
+            1,
+        )?;
         let bias = nn::key_padding_bias(&mask)?;
         let (prompt, frame) = if self.vision_prefix {
-            let (mut prompt, mut frame) = (Tensor::cat(&[&queries, &text], 1)?, Tensor::cat(&[&global, &vision], 1)?);
+            let (mut prompt, mut frame) = (
+                Tensor::cat(&[&queries, &text], 1)?,
+                Tensor::cat(&[&global, &vision], 1)?,
+            );
             for layer in &self.layers {
                 (prompt, frame) = layer.forward_prefixed(&prompt, Some(&bias), &frame, frame_of)?;
             }
-            (self.norm.forward(&prompt)?, self.norm.forward(&frame)?.index_select(frame_of, 0)?)
+            (
+                self.norm.forward(&prompt)?,
+                self.norm.forward(&frame)?.index_select(frame_of, 0)?,
+            )
         } else {
             let mut xs = Tensor::cat(&[&queries, &text, &global, &vision], 1)?;
             for layer in &self.layers {
@@ -266,9 +335,16 @@ impl Reasoner {
         let seg = prompt.i((.., 1, ..))?;
         // The image's patch tokens are the last n - 1 (after the global and class tokens).
         let patches = frame.narrow(1, 2, n - 1)?;
-        let answer_logits = (nn::apply_linear(&self.answer_head, &ans)? + self.counter.forward(&ans, &patches)?)?;
-        let seg_embedding = nn::apply_linear(&self.seg_fc2, &nn::apply_linear(&self.seg_fc1, &seg)?.relu()?)?;
-        Ok(ReasonerOutput { answer_logits, seg_embedding })
+        let answer_logits =
+            (nn::apply_linear(&self.answer_head, &ans)? + self.counter.forward(&ans, &patches)?)?;
+        let seg_embedding = nn::apply_linear(
+            &self.seg_fc2,
+            &nn::apply_linear(&self.seg_fc1, &seg)?.relu()?,
+        )?;
+        Ok(ReasonerOutput {
+            answer_logits,
+            seg_embedding,
+        })
     }
 }
 
@@ -284,7 +360,16 @@ pub struct Decoded {
 }
 
 fn argmax(xs: &[f32]) -> usize {
-    xs.iter().enumerate().fold((0, f32::NEG_INFINITY), |best, (i, &v)| if v > best.1 { (i, v) } else { best }).0
+    xs.iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |best, (i, &v)| {
+            if v > best.1 {
+                (i, v)
+            } else {
+                best
+            }
+        })
+        .0
 }
 
 fn sigmoid(x: f32) -> f32 {
@@ -294,7 +379,11 @@ fn sigmoid(x: f32) -> f32 {
 /// Turns one row of answer logits into a structured answer (no annotation involved).
 pub fn decode_answer(layout: &AnswerLayout, logits: &[f32]) -> crate::Result<Decoded> {
     if logits.len() != layout.total() {
-        return Err(crate::Error::BadShape { what: "answer logits", expected: layout.total().to_string(), got: logits.len().to_string() });
+        return Err(crate::Error::BadShape {
+            what: "answer logits",
+            expected: layout.total().to_string(),
+            got: logits.len().to_string(),
+        });
     }
     let r = layout.ranges();
     let head = |(o, w): (usize, usize)| &logits[o..o + w];
@@ -325,15 +414,27 @@ pub fn decode_answer(layout: &AnswerLayout, logits: &[f32]) -> crate::Result<Dec
         kind,
         query: Query {
             subject,
-            roof_colour: if colour == 0 { None } else { RoofColour::from_index(colour - 1) },
-            region: if region == 0 { None } else { Quadrant::from_index(region - 1) },
+            roof_colour: if colour == 0 {
+                None
+            } else {
+                RoofColour::from_index(colour - 1)
+            },
+            region: if region == 0 {
+                None
+            } else {
+                Quadrant::from_index(region - 1)
+            },
         },
         count: argmax(head(r.count)) as u8,
         quadrants,
         roof_colours,
         summary,
     };
-    Ok(Decoded { wants_mask: insight_probability > 0.5, insight_probability, answer })
+    Ok(Decoded {
+        wants_mask: insight_probability > 0.5,
+        insight_probability,
+        answer,
+    })
 }
 
 /// Row-wise [`decode_answer`] over a `[B, total]` logit tensor.
@@ -343,6 +444,9 @@ pub fn decode_answers(layout: &AnswerLayout, logits: &Tensor) -> crate::Result<V
 }
 
 /// Log-softmax over the last axis of one head (training helper).
-pub fn head_log_softmax(logits: &Tensor, (offset, width): (usize, usize)) -> candle_core::Result<Tensor> {
+pub fn head_log_softmax(
+    logits: &Tensor,
+    (offset, width): (usize, usize),
+) -> candle_core::Result<Tensor> {
     candle_nn::ops::log_softmax(&logits.narrow(D::Minus1, offset, width)?, D::Minus1)
 }

@@ -23,7 +23,13 @@ struct Attention {
 }
 
 impl Attention {
-    fn new(dim: usize, num_heads: usize, use_rel_pos: bool, input_size: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(
+        dim: usize,
+        num_heads: usize,
+        use_rel_pos: bool,
+        input_size: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let head_dim = dim / num_heads;
         let rel_pos = if use_rel_pos {
             let init = candle_nn::Init::Const(0.0);
@@ -45,12 +51,10 @@ impl Attention {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let (b, h, w, c) = xs.dims4()?;
         let hd = c / self.num_heads;
-        let qkv = nn::apply_linear(&self.qkv, &xs.reshape((b, h * w, c))?)?.reshape((b, h * w, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?.reshape((
-            3,
-            b * self.num_heads,
-            h * w,
-            hd,
-        ))?;
+        let qkv = nn::apply_linear(&self.qkv, &xs.reshape((b, h * w, c))?)?
+            .reshape((b, h * w, 3, self.num_heads, hd))?
+            .permute((2, 0, 3, 1, 4))?
+            .reshape((3, b * self.num_heads, h * w, hd))?;
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
@@ -59,7 +63,11 @@ impl Attention {
             attn = add_decomposed_rel_pos(&attn, &q, rel_h, rel_w, (h, w))?;
         }
         let attn = nn::softmax_last(&attn)?;
-        let out = attn.matmul(&v)?.reshape((b, self.num_heads, h, w, hd))?.permute((0, 2, 3, 1, 4))?.reshape((b, h * w, c))?;
+        let out = attn
+            .matmul(&v)?
+            .reshape((b, self.num_heads, h, w, hd))?
+            .permute((0, 2, 3, 1, 4))?
+            .reshape((b, h * w, c))?;
         nn::apply_linear(&self.proj, &out)?.reshape((b, h, w, c))
     }
 }
@@ -70,7 +78,8 @@ fn get_rel_pos(q_size: usize, k_size: usize, rel_pos: &Tensor) -> candle_core::R
     let max_rel_dist = 2 * q_size.max(k_size) - 1;
     let len = rel_pos.dim(0)?;
     let resized = if len != max_rel_dist {
-        let m = nn::interpolation_matrix(len, max_rel_dist, rel_pos.device())?.to_dtype(rel_pos.dtype())?;
+        let m = nn::interpolation_matrix(len, max_rel_dist, rel_pos.device())?
+            .to_dtype(rel_pos.dtype())?;
         m.matmul(rel_pos)?
     } else {
         rel_pos.clone()
@@ -88,7 +97,13 @@ fn get_rel_pos(q_size: usize, k_size: usize, rel_pos: &Tensor) -> candle_core::R
     resized.index_select(&idx, 0)?.reshape((q_size, k_size, ()))
 }
 
-fn add_decomposed_rel_pos(attn: &Tensor, q: &Tensor, rel_pos_h: &Tensor, rel_pos_w: &Tensor, (h, w): (usize, usize)) -> candle_core::Result<Tensor> {
+fn add_decomposed_rel_pos(
+    attn: &Tensor,
+    q: &Tensor,
+    rel_pos_h: &Tensor,
+    rel_pos_w: &Tensor,
+    (h, w): (usize, usize),
+) -> candle_core::Result<Tensor> {
     let r_h = get_rel_pos(h, h, rel_pos_h)?; // [h, k_h, c]
     let r_w = get_rel_pos(w, w, rel_pos_w)?; // [w, k_w, c]
     let (b, _, dim) = q.dims3()?;
@@ -114,12 +129,17 @@ fn add_decomposed_rel_pos(attn: &Tensor, q: &Tensor, rel_pos_h: &Tensor, rel_pos
     // attn[b, q, (kh, kw)] += rel_h[b, q, kh] + rel_w[b, q, kw], written as matmuls with 0/1
     // expansion matrices: exact, and its backward is a matmul rather than a broadcast reduction.
     let (eh, ew) = expansion_matrices(h, w, q.device())?;
-    let bias = (rel_h.reshape((b, h * w, h))?.broadcast_matmul(&eh)? + rel_w.reshape((b, h * w, w))?.broadcast_matmul(&ew)?)?;
+    let bias = (rel_h.reshape((b, h * w, h))?.broadcast_matmul(&eh)?
+        + rel_w.reshape((b, h * w, w))?.broadcast_matmul(&ew)?)?;
     attn + bias
 }
 
 /// `E_h [h, h*w]` with `E_h[i, i*w + j] = 1` and `E_w [w, h*w]` with `E_w[j, i*w + j] = 1`.
-fn expansion_matrices(h: usize, w: usize, device: &candle_core::Device) -> candle_core::Result<(Tensor, Tensor)> {
+fn expansion_matrices(
+    h: usize,
+    w: usize,
+    device: &candle_core::Device,
+) -> candle_core::Result<(Tensor, Tensor)> {
     let mut eh = vec![0f32; h * h * w];
     let mut ew = vec![0f32; w * h * w];
     for i in 0..h {
@@ -128,7 +148,10 @@ fn expansion_matrices(h: usize, w: usize, device: &candle_core::Device) -> candl
             ew[j * h * w + i * w + j] = 1.0;
         }
     }
-    Ok((Tensor::from_vec(eh, (h, h * w), device)?, Tensor::from_vec(ew, (w, h * w), device)?))
+    Ok((
+        Tensor::from_vec(eh, (h, h * w), device)?,
+        Tensor::from_vec(ew, (w, h * w), device)?,
+    ))
 }
 
 #[derive(Debug, Clone)]
@@ -142,11 +165,25 @@ struct Block {
 
 impl Block {
     fn new(cfg: &ImageEncoderConfig, index: usize, vb: VarBuilder) -> Result<Self> {
-        let window_size = if cfg.global_attn_indexes.contains(&index) { 0 } else { cfg.window_size };
-        let attn_size = if window_size == 0 { cfg.grid() } else { window_size };
+        let window_size = if cfg.global_attn_indexes.contains(&index) {
+            0
+        } else {
+            cfg.window_size
+        };
+        let attn_size = if window_size == 0 {
+            cfg.grid()
+        } else {
+            window_size
+        };
         Ok(Self {
             norm1: LayerNorm::new(cfg.embed_dim, 1e-6, vb.pp("norm1"))?,
-            attn: Attention::new(cfg.embed_dim, cfg.num_heads, cfg.use_rel_pos, attn_size, vb.pp("attn"))?,
+            attn: Attention::new(
+                cfg.embed_dim,
+                cfg.num_heads,
+                cfg.use_rel_pos,
+                attn_size,
+                vb.pp("attn"),
+            )?,
             norm2: LayerNorm::new(cfg.embed_dim, 1e-6, vb.pp("norm2"))?,
             mlp: MlpBlock::new(cfg.embed_dim, cfg.embed_dim * cfg.mlp_ratio, vb.pp("mlp"))?,
             window_size,
@@ -181,14 +218,27 @@ fn window_partition(xs: &Tensor, ws: usize) -> candle_core::Result<(Tensor, (usi
         xs = xs.pad_with_zeros(2, 0, pad_w)?;
     }
     let (hp, wp) = (h + pad_h, w + pad_w);
-    let windows = xs.reshape((b, hp / ws, ws, wp / ws, ws, c))?.transpose(2, 3)?.contiguous()?.reshape((b * (hp / ws) * (wp / ws), ws, ws, c))?;
+    let windows = xs
+        .reshape((b, hp / ws, ws, wp / ws, ws, c))?
+        .transpose(2, 3)?
+        .contiguous()?
+        .reshape((b * (hp / ws) * (wp / ws), ws, ws, c))?;
     Ok((windows, (hp, wp)))
 }
 
-fn window_unpartition(windows: &Tensor, ws: usize, (hp, wp): (usize, usize), (h, w): (usize, usize)) -> candle_core::Result<Tensor> {
+fn window_unpartition(
+    windows: &Tensor,
+    ws: usize,
+    (hp, wp): (usize, usize),
+    (h, w): (usize, usize),
+) -> candle_core::Result<Tensor> {
     let c = windows.dim(3)?;
     let b = windows.dim(0)? / ((hp / ws) * (wp / ws));
-    let mut xs = windows.reshape((b, hp / ws, wp / ws, ws, ws, c))?.transpose(2, 3)?.contiguous()?.reshape((b, hp, wp, c))?;
+    let mut xs = windows
+        .reshape((b, hp / ws, wp / ws, ws, ws, c))?
+        .transpose(2, 3)?
+        .contiguous()?
+        .reshape((b, hp, wp, c))?;
     if hp > h {
         xs = xs.narrow(1, 0, h)?;
     }
@@ -242,13 +292,29 @@ pub struct ImageEncoder {
 impl ImageEncoder {
     /// Builds the encoder from `vb` (official SAM names relative to it).
     pub fn new(cfg: &ImageEncoderConfig, vb: VarBuilder) -> Result<Self> {
-        let patch_embed = nn::PatchEmbed::new(3, cfg.embed_dim, cfg.patch_size, true, vb.pp("patch_embed").pp("proj"))?;
+        let patch_embed = nn::PatchEmbed::new(
+            3,
+            cfg.embed_dim,
+            cfg.patch_size,
+            true,
+            vb.pp("patch_embed").pp("proj"),
+        )?;
         let g = cfg.grid();
         let pos_embed = vb.get_with_hints((1, g, g, cfg.embed_dim), "pos_embed", nn::EMBED_INIT)?;
-        let blocks = (0..cfg.depth).map(|i| Block::new(cfg, i, vb.pp("blocks").pp(i))).collect::<Result<Vec<_>>>()?;
+        let blocks = (0..cfg.depth)
+            .map(|i| Block::new(cfg, i, vb.pp("blocks").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
         let neck = vb.pp("neck");
-        let pointwise = ConvGeometry { kernel: 1, stride: 1, padding: 0 };
-        let same3x3 = ConvGeometry { kernel: 3, stride: 1, padding: 1 };
+        let pointwise = ConvGeometry {
+            kernel: 1,
+            stride: 1,
+            padding: 0,
+        };
+        let same3x3 = ConvGeometry {
+            kernel: 3,
+            stride: 1,
+            padding: 1,
+        };
         Ok(Self {
             cfg: cfg.clone(),
             patch_embed,
@@ -275,7 +341,11 @@ impl ImageEncoder {
         let s = self.cfg.img_size;
         match pixels.dims() {
             [_, 3, h, w] if *h == s && *w == s => Ok(()),
-            d => Err(Error::BadShape { what: "encoder input", expected: format!("[B, 3, {s}, {s}]"), got: format!("{d:?}") }),
+            d => Err(Error::BadShape {
+                what: "encoder input",
+                expected: format!("[B, 3, {s}, {s}]"),
+                got: format!("{d:?}"),
+            }),
         }
     }
 
@@ -283,13 +353,20 @@ impl ImageEncoder {
         let (h, w, c) = self.activation_shape();
         match act.dims() {
             [_, ah, aw, ac] if (*ah, *aw, *ac) == (h, w, c) => Ok(()),
-            d => Err(Error::BadShape { what: "split activation", expected: format!("[B, {h}, {w}, {c}]"), got: format!("{d:?}") }),
+            d => Err(Error::BadShape {
+                what: "split activation",
+                expected: format!("[B, {h}, {w}, {c}]"),
+                got: format!("{d:?}"),
+            }),
         }
     }
 
     fn check_k(&self, k: usize) -> Result<()> {
         if k > self.cfg.depth {
-            return Err(Error::SplitOutOfRange { k, depth: self.cfg.depth });
+            return Err(Error::SplitOutOfRange {
+                k,
+                depth: self.cfg.depth,
+            });
         }
         Ok(())
     }
@@ -299,8 +376,12 @@ impl ImageEncoder {
     }
 
     fn neck(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        let xs = self.neck_ln1.forward_channels_last(&self.neck_conv1.forward_channels_last(xs)?)?;
-        let xs = self.neck_ln2.forward_channels_last(&self.neck_conv2.forward_channels_last(&xs)?)?;
+        let xs = self
+            .neck_ln1
+            .forward_channels_last(&self.neck_conv1.forward_channels_last(xs)?)?;
+        let xs = self
+            .neck_ln2
+            .forward_channels_last(&self.neck_conv2.forward_channels_last(&xs)?)?;
         xs.permute((0, 3, 1, 2))?.contiguous()
     }
 
@@ -343,7 +424,9 @@ impl ImageEncoder {
     pub fn tier_tail(&self, k: usize, n: usize, vb: VarBuilder) -> Result<TierTail> {
         self.check_k(k)?;
         let n = n.min(self.cfg.depth - k);
-        let blocks = (0..n).map(|j| Block::new(&self.cfg, k + j, vb.pp(tier_block_name(j)))).collect::<Result<Vec<_>>>()?;
+        let blocks = (0..n)
+            .map(|j| Block::new(&self.cfg, k + j, vb.pp(tier_block_name(j))))
+            .collect::<Result<Vec<_>>>()?;
         Ok(TierTail(blocks))
     }
 
@@ -352,7 +435,11 @@ impl ImageEncoder {
         self.check_activation(act)?;
         self.check_k(k)?;
         let mut xs = act.clone();
-        for block in own.0.iter().chain(&self.blocks[(k + own.len()).min(self.cfg.depth)..]) {
+        for block in own
+            .0
+            .iter()
+            .chain(&self.blocks[(k + own.len()).min(self.cfg.depth)..])
+        {
             xs = block.forward(&xs)?;
         }
         Ok(self.neck(&xs)?)

@@ -45,7 +45,11 @@ impl Tokenizer {
             .enumerate()
             .map(|(i, w)| (w.to_string(), FIRST_WORD + i as u32))
             .collect();
-        Self { words, oov_buckets: cfg.oov_buckets as u32, max_len: cfg.max_len }
+        Self {
+            words,
+            oov_buckets: cfg.oov_buckets as u32,
+            max_len: cfg.max_len,
+        }
     }
 
     /// Rows of the embedding table: specials, words, buckets.
@@ -60,7 +64,10 @@ impl Tokenizer {
 
     /// Lowercase words of a prompt: runs of letters and digits.
     pub fn words(prompt: &str) -> impl Iterator<Item = String> + '_ {
-        prompt.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(|w| w.to_lowercase())
+        prompt
+            .split(|c: char| !c.is_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .map(|w| w.to_lowercase())
     }
 
     /// Ids of one prompt, `BOS` first, cut to `max_len`.
@@ -69,12 +76,17 @@ impl Tokenizer {
         let mut ids = vec![BOS];
         for w in Self::words(prompt) {
             if ids.len() == self.max_len {
-                tracing::warn!(max_len = self.max_len, "prompt cut to the text encoder's length");
+                tracing::warn!(
+                    max_len = self.max_len,
+                    "prompt cut to the text encoder's length"
+                );
                 break;
             }
             let id = match self.words.get(&w) {
                 Some(&id) => id,
-                None => first_bucket + (fnv1a(w.as_bytes()) % self.oov_buckets.max(1) as u64) as u32,
+                None => {
+                    first_bucket + (fnv1a(w.as_bytes()) % self.oov_buckets.max(1) as u64) as u32
+                }
             };
             ids.push(id);
         }
@@ -94,13 +106,18 @@ impl Tokenizer {
             }
         }
         let b = encoded.len();
-        Ok(TokenBatch { ids: Tensor::from_vec(ids, (b, len), device)?, mask: Tensor::from_vec(mask, (b, len), device)? })
+        Ok(TokenBatch {
+            ids: Tensor::from_vec(ids, (b, len), device)?,
+            mask: Tensor::from_vec(mask, (b, len), device)?,
+        })
     }
 }
 
 /// 64-bit FNV-1a: a fixed hash, so bucket ids never change between builds.
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x100000001b3))
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
 }
 
 /// Transformer over prompt tokens.
@@ -115,10 +132,27 @@ pub struct TextEncoder {
 impl TextEncoder {
     /// Builds the encoder for a vocabulary of `vocab_size` rows.
     pub fn new(cfg: &TextConfig, vocab_size: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        let table = vb.pp("token_embedding").get_with_hints((vocab_size, cfg.dim), "weight", nn::EMBED_INIT)?;
-        let position_embedding = vb.pp("position_embedding").get_with_hints((cfg.max_len, cfg.dim), "weight", nn::EMBED_INIT)?;
+        let table = vb.pp("token_embedding").get_with_hints(
+            (vocab_size, cfg.dim),
+            "weight",
+            nn::EMBED_INIT,
+        )?;
+        let position_embedding = vb.pp("position_embedding").get_with_hints(
+            (cfg.max_len, cfg.dim),
+            "weight",
+            nn::EMBED_INIT,
+        )?;
         let layers = (0..cfg.num_layers)
-            .map(|i| EncoderLayer::new(cfg.dim, cfg.num_heads, cfg.dim * 4, Activation::Gelu, 1e-5, vb.pp("encoder").pp("layers").pp(i)))
+            .map(|i| {
+                EncoderLayer::new(
+                    cfg.dim,
+                    cfg.num_heads,
+                    cfg.dim * 4,
+                    Activation::Gelu,
+                    1e-5,
+                    vb.pp("encoder").pp("layers").pp(i),
+                )
+            })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             token_embedding: candle_nn::Embedding::new(table, cfg.dim),

@@ -16,7 +16,9 @@ use rand_chacha::ChaCha8Rng;
 use crate::{Error, Result};
 
 fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x100000001b3))
+    bytes.iter().fold(0xcbf29ce484222325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
 }
 
 fn normal(rng: &mut ChaCha8Rng) -> f64 {
@@ -31,12 +33,22 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 pub fn seeded_values(init: Init, shape: &Shape, seed: u64, name: &str) -> Vec<f32> {
     let n = shape.elem_count();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ fnv1a(name.as_bytes()));
-    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| (0..n).map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32).collect();
+    let uniform = |rng: &mut ChaCha8Rng, lo: f64, up: f64| {
+        (0..n)
+            .map(|_| (lo + (up - lo) * rng.random::<f64>()) as f32)
+            .collect()
+    };
     match init {
         Init::Const(v) => vec![v as f32; n],
         Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
-        Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * normal(&mut rng)) as f32).collect(),
-        Init::Kaiming { dist, fan, non_linearity } => {
+        Init::Randn { mean, stdev } => (0..n)
+            .map(|_| (mean + stdev * normal(&mut rng)) as f32)
+            .collect(),
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
             let fan = match fan {
                 FanInOut::FanIn | FanInOut::FanOut => fan.for_shape(shape).max(1),
             };
@@ -46,7 +58,9 @@ pub fn seeded_values(init: Init, shape: &Shape, seed: u64, name: &str) -> Vec<f3
                     let bound = 3f64.sqrt() * std;
                     uniform(&mut rng, -bound, bound)
                 }
-                NormalOrUniform::Normal => (0..n).map(|_| (std * normal(&mut rng)) as f32).collect(),
+                NormalOrUniform::Normal => {
+                    (0..n).map(|_| (std * normal(&mut rng)) as f32).collect()
+                }
             }
         }
     }
@@ -62,7 +76,10 @@ pub struct SeededVarMap {
 impl SeededVarMap {
     /// An empty map.
     pub fn new(seed: u64) -> Self {
-        Self { seed, map: VarMap::new() }
+        Self {
+            seed,
+            map: VarMap::new(),
+        }
     }
 
     /// The underlying map (for optimisers and saving).
@@ -79,8 +96,15 @@ impl SeededVarMap {
     /// this (or loaded weights): results computed from `Var`s keep the whole graph alive, which
     /// at SAM scale is gigabytes per forward pass.
     pub fn frozen(&self, device: &Device) -> Result<VarBuilder<'static>> {
-        let data = self.map.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
-        let tensors = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+        let data = self
+            .map
+            .data()
+            .lock()
+            .map_err(|_| Error::Config("var map lock poisoned".into()))?;
+        let tensors = data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
         Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
     }
 
@@ -89,28 +113,64 @@ impl SeededVarMap {
     /// pass computes a gradient for every variable in the graph, so a training phase that
     /// freezes most of the model builds it over this and skips the frozen weights' gradients
     /// (the values, and so the loss and the trainable gradients, are the same).
-    pub fn partly_frozen(&self, device: &Device, trainable: impl Fn(&str) -> bool) -> Result<VarBuilder<'static>> {
-        let data = self.map.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
-        let tensors = data.iter().map(|(k, v)| (k.clone(), if trainable(k) { v.as_tensor().clone() } else { v.as_tensor().detach() })).collect();
+    pub fn partly_frozen(
+        &self,
+        device: &Device,
+        trainable: impl Fn(&str) -> bool,
+    ) -> Result<VarBuilder<'static>> {
+        let data = self
+            .map
+            .data()
+            .lock()
+            .map_err(|_| Error::Config("var map lock poisoned".into()))?;
+        let tensors = data
+            .iter()
+            .map(|(k, v)| {
+                (
+                    k.clone(),
+                    if trainable(k) {
+                        v.as_tensor().clone()
+                    } else {
+                        v.as_tensor().detach()
+                    },
+                )
+            })
+            .collect();
         Ok(VarBuilder::from_tensors(tensors, DType::F32, device))
     }
 }
 
 /// Builds `T` with seeded random weights that do not track gradients (benchmarks, plumbing
 /// checks): once to create the variables, once over their frozen copies.
-pub fn seeded_inference<T>(seed: u64, device: &Device, build: impl Fn(VarBuilder<'static>) -> Result<T>) -> Result<T> {
+pub fn seeded_inference<T>(
+    seed: u64,
+    device: &Device,
+    build: impl Fn(VarBuilder<'static>) -> Result<T>,
+) -> Result<T> {
     let vars = SeededVarMap::new(seed);
     build(vars.builder(device))?;
     build(vars.frozen(device)?)
 }
 
 impl SimpleBackend for SeededVarMap {
-    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let data = self.map.data();
-        let mut data = data.lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+        let mut data = data
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
         if let Some(v) = data.get(name) {
             if v.shape() != &s {
-                candle_core::bail!("variable {name} exists with shape {:?}, asked for {s:?}", v.shape());
+                candle_core::bail!(
+                    "variable {name} exists with shape {:?}, asked for {s:?}",
+                    v.shape()
+                );
             }
             return Ok(v.as_tensor().clone());
         }
@@ -121,13 +181,30 @@ impl SimpleBackend for SeededVarMap {
         Ok(t)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
-        let data = self.map.data().lock().map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
-        data.get(name).map(|v| v.as_tensor().clone()).ok_or_else(|| candle_core::Error::CannotFindTensor { path: name.to_string() })
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        let data = self
+            .map
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+        data.get(name)
+            .map(|v| v.as_tensor().clone())
+            .ok_or_else(|| candle_core::Error::CannotFindTensor {
+                path: name.to_string(),
+            })
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.map.data().lock().map(|d| d.contains_key(name)).unwrap_or(false)
+        self.map
+            .data()
+            .lock()
+            .map(|d| d.contains_key(name))
+            .unwrap_or(false)
     }
 }
 
@@ -139,14 +216,28 @@ struct Recorder {
 }
 
 impl SimpleBackend for Recorder {
-    fn get(&self, s: Shape, name: &str, _h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         if let Ok(mut seen) = self.seen.lock() {
             seen.insert(name.to_string(), s.dims().to_vec());
         }
         Tensor::zeros((), dtype, dev)?.broadcast_as(s)
     }
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
-        Err(candle_core::Error::CannotFindTensor { path: name.to_string() })
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
+        Err(candle_core::Error::CannotFindTensor {
+            path: name.to_string(),
+        })
     }
     fn contains_tensor(&self, _name: &str) -> bool {
         // Say "present" so candle-transformers' CLIP reads `class_embedding` instead of inventing one.
@@ -155,11 +246,16 @@ impl SimpleBackend for Recorder {
 }
 
 /// Every `(name, shape)` that `build` asks its `VarBuilder` for.
-pub fn manifest<T>(build: impl FnOnce(VarBuilder<'static>) -> Result<T>) -> Result<BTreeMap<String, Vec<usize>>> {
+pub fn manifest<T>(
+    build: impl FnOnce(VarBuilder<'static>) -> Result<T>,
+) -> Result<BTreeMap<String, Vec<usize>>> {
     let recorder = Recorder::default();
     let vb = VarBuilder::from_backend(Box::new(recorder.clone()), DType::F32, Device::Cpu);
     build(vb)?;
-    let seen = recorder.seen.lock().map_err(|_| Error::Config("manifest lock poisoned".into()))?;
+    let seen = recorder
+        .seen
+        .lock()
+        .map_err(|_| Error::Config("manifest lock poisoned".into()))?;
     Ok(seen.clone())
 }
 
@@ -168,12 +264,17 @@ pub fn read_checkpoints(paths: &[PathBuf], device: &Device) -> Result<HashMap<St
     let mut all = HashMap::new();
     for path in paths {
         let tensors = candle_core::safetensors::load(path, device).map_err(|e| match e {
-            candle_core::Error::Io(source) => Error::Io { path: path.clone(), source },
+            candle_core::Error::Io(source) => Error::Io {
+                path: path.clone(),
+                source,
+            },
             other => Error::Config(format!("{}: {other}", path.display())),
         })?;
         for (name, t) in tensors {
             if all.insert(name.clone(), t).is_some() {
-                return Err(Error::Config(format!("tensor {name} appears in more than one checkpoint")));
+                return Err(Error::Config(format!(
+                    "tensor {name} appears in more than one checkpoint"
+                )));
             }
         }
     }
@@ -182,12 +283,17 @@ pub fn read_checkpoints(paths: &[PathBuf], device: &Device) -> Result<HashMap<St
 
 /// Checks that `tensors` has every name of `expected` with the right shape; reports all
 /// problems at once. Extra tensors (e.g. CLIP's text tower) are fine.
-pub fn check_against(expected: &BTreeMap<String, Vec<usize>>, tensors: &HashMap<String, Tensor>) -> Result<()> {
+pub fn check_against(
+    expected: &BTreeMap<String, Vec<usize>>,
+    tensors: &HashMap<String, Tensor>,
+) -> Result<()> {
     let mut problems = Vec::new();
     for (name, shape) in expected {
         match tensors.get(name) {
             None => problems.push(format!("missing {name} {shape:?}")),
-            Some(t) if t.dims() != shape.as_slice() => problems.push(format!("{name}: shape {:?}, expected {shape:?}", t.dims())),
+            Some(t) if t.dims() != shape.as_slice() => {
+                problems.push(format!("{name}: shape {:?}, expected {shape:?}", t.dims()))
+            }
             Some(_) => {}
         }
     }
@@ -196,7 +302,10 @@ pub fn check_against(expected: &BTreeMap<String, Vec<usize>>, tensors: &HashMap<
     }
     let n = problems.len();
     problems.truncate(12);
-    Err(Error::Config(format!("checkpoint does not match the configuration ({n} problems): {}", problems.join("; "))))
+    Err(Error::Config(format!(
+        "checkpoint does not match the configuration ({n} problems): {}",
+        problems.join("; ")
+    )))
 }
 
 /// Loaded tensors first; anything missing gets seeded random values (plain tensors) and its
@@ -210,10 +319,20 @@ struct Fallback {
 }
 
 impl SimpleBackend for Fallback {
-    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         if let Some(t) = self.tensors.get(name) {
             if t.shape() != &s {
-                candle_core::bail!("{name}: shape {:?} in the checkpoint, expected {s:?}", t.dims());
+                candle_core::bail!(
+                    "{name}: shape {:?} in the checkpoint, expected {s:?}",
+                    t.dims()
+                );
             }
             return t.to_dtype(dtype)?.to_device(dev);
         }
@@ -223,7 +342,13 @@ impl SimpleBackend for Fallback {
         Tensor::from_vec(seeded_values(h, &s, self.seed, name), s, dev)?.to_dtype(dtype)
     }
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.tensors.get(name).ok_or_else(|| candle_core::Error::CannotFindTensor { path: name.to_string() })?.to_dtype(dtype)?.to_device(dev)
+        self.tensors
+            .get(name)
+            .ok_or_else(|| candle_core::Error::CannotFindTensor {
+                path: name.to_string(),
+            })?
+            .to_dtype(dtype)?
+            .to_device(dev)
     }
     fn contains_tensor(&self, name: &str) -> bool {
         self.tensors.contains_key(name)
@@ -238,10 +363,18 @@ pub fn build_with_fallback<T>(
     device: &Device,
     build: impl FnOnce(VarBuilder<'static>) -> Result<T>,
 ) -> Result<(T, Vec<String>)> {
-    let backend = Fallback { tensors: Arc::new(tensors), seed, missing: Arc::default() };
+    let backend = Fallback {
+        tensors: Arc::new(tensors),
+        seed,
+        missing: Arc::default(),
+    };
     let vb = VarBuilder::from_backend(Box::new(backend.clone()), DType::F32, device.clone());
     let built = build(vb)?;
-    let mut missing = backend.missing.lock().map_err(|_| Error::Config("lock poisoned".into()))?.clone();
+    let mut missing = backend
+        .missing
+        .lock()
+        .map_err(|_| Error::Config("lock poisoned".into()))?
+        .clone();
     missing.sort();
     Ok((built, missing))
 }
@@ -257,32 +390,55 @@ pub fn save(vars: &VarMap, path: &Path, dtype: DType) -> Result<()> {
 }
 
 /// Like [`save`], but only the variables whose name passes `keep` (training-only heads stay out).
-pub fn save_where(vars: &VarMap, path: &Path, dtype: DType, keep: impl Fn(&str) -> bool) -> Result<()> {
-    let data = vars.data().lock().map_err(|_| Error::Config("var map lock poisoned".into()))?;
+pub fn save_where(
+    vars: &VarMap,
+    path: &Path,
+    dtype: DType,
+    keep: impl Fn(&str) -> bool,
+) -> Result<()> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| Error::Config("var map lock poisoned".into()))?;
     let mut tensors = HashMap::with_capacity(data.len());
     for (name, var) in data.iter().filter(|(name, _)| keep(name)) {
         tensors.insert(name.clone(), var.as_tensor().to_dtype(dtype)?);
     }
     candle_core::safetensors::save(&tensors, path).map_err(|e| match e {
-        candle_core::Error::Io(source) => Error::Io { path: path.to_path_buf(), source },
+        candle_core::Error::Io(source) => Error::Io {
+            path: path.to_path_buf(),
+            source,
+        },
         other => Error::Candle(other),
     })
 }
 
 /// Writes a checkpoint with exactly the names and shapes of `expected` and seeded random values
 /// (normal, std 0.02; norm gains around 1): what tests and benchmarks use in place of official weights.
-pub fn write_random_checkpoint(expected: &BTreeMap<String, Vec<usize>>, path: &Path, seed: u64, dtype: DType) -> Result<()> {
+pub fn write_random_checkpoint(
+    expected: &BTreeMap<String, Vec<usize>>,
+    path: &Path,
+    seed: u64,
+    dtype: DType,
+) -> Result<()> {
     let mut tensors = HashMap::with_capacity(expected.len());
     for (name, shape) in expected {
         let s = Shape::from(shape.clone());
         // Norm gains near 1 keep activations at a realistic scale through deep stacks.
-        let is_norm_gain = name.ends_with(".weight") && (name.contains("norm") || name.contains("neck.1") || name.contains("neck.3"));
+        let is_norm_gain = name.ends_with(".weight")
+            && (name.contains("norm") || name.contains("neck.1") || name.contains("neck.3"));
         let mean = if is_norm_gain { 1.0 } else { 0.0 };
         let values = seeded_values(Init::Randn { mean, stdev: 0.02 }, &s, seed, name);
-        tensors.insert(name.clone(), Tensor::from_vec(values, s, &Device::Cpu)?.to_dtype(dtype)?);
+        tensors.insert(
+            name.clone(),
+            Tensor::from_vec(values, s, &Device::Cpu)?.to_dtype(dtype)?,
+        );
     }
     candle_core::safetensors::save(&tensors, path).map_err(|e| match e {
-        candle_core::Error::Io(source) => Error::Io { path: path.to_path_buf(), source },
+        candle_core::Error::Io(source) => Error::Io {
+            path: path.to_path_buf(),
+            source,
+        },
         other => Error::Candle(other),
     })
 }

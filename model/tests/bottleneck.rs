@@ -20,7 +20,11 @@ fn round_trip_shapes_and_payload_bytes_for_any_ratio() {
         assert_eq!(latent.dims(), &[1, kept, h, w]);
         let q = QuantizedLatent::quantize(&latent).unwrap();
         let bytes = q.to_bytes();
-        assert_eq!(bytes.len(), kept * h * w + HEADER_BYTES + PER_CHANNEL_BYTES * kept, "ratio {ratio}");
+        assert_eq!(
+            bytes.len(),
+            kept * h * w + HEADER_BYTES + PER_CHANNEL_BYTES * kept,
+            "ratio {ratio}"
+        );
         assert_eq!(bytes.len(), q.wire_len());
         let back = QuantizedLatent::from_bytes(&bytes).unwrap();
         assert_eq!(back, q);
@@ -50,15 +54,29 @@ fn quantization_error_is_bounded_by_the_step() {
         let step = q.scales[i / plane];
         let err = (a - b).abs();
         // Rounding costs at most half a step; the clamp at the top code at most one step.
-        assert!(err <= step * 1.0001, "element {i}: error {err} > step {step}");
+        assert!(
+            err <= step * 1.0001,
+            "element {i}: error {err} > step {step}"
+        );
         sum += (err / step) as f64;
     }
     let mean_in_steps = sum / orig.len() as f64;
-    assert!(mean_in_steps < 0.3, "mean error {mean_in_steps} steps: rounding should average ~0.25");
+    assert!(
+        mean_in_steps < 0.3,
+        "mean error {mean_in_steps} steps: rounding should average ~0.25"
+    );
     // Zero is exact.
     let zeros = Tensor::zeros((1, 2, 3, 3), candle_core::DType::F32, &dev).unwrap();
     let qz = QuantizedLatent::quantize(&zeros).unwrap();
-    assert!(qz.dequantize(&dev).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|v| *v == 0.0));
+    assert!(qz
+        .dequantize(&dev)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .all(|v| *v == 0.0));
 }
 
 #[test]
@@ -66,7 +84,13 @@ fn constant_channels_round_trip() {
     let dev = Device::Cpu;
     let t = (Tensor::ones((1, 3, 4, 4), candle_core::DType::F32, &dev).unwrap() * -2.5).unwrap();
     let q = QuantizedLatent::quantize(&t).unwrap();
-    let back: Vec<f32> = q.dequantize(&dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let back: Vec<f32> = q
+        .dequantize(&dev)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     for v in back {
         assert!((v + 2.5).abs() <= q.scales[0] * 0.5001);
     }
@@ -102,11 +126,25 @@ fn malformed_payloads_are_rejected_without_panicking() {
 fn fake_quantize_matches_the_real_round_trip() {
     let dev = Device::Cpu;
     let t = Tensor::randn(0f32, 2f32, (1, 3, 4, 5), &dev).unwrap();
-    let fake: Vec<f32> = avery_model::fake_quantize(&t).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let fake: Vec<f32> = avery_model::fake_quantize(&t)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     let q = QuantizedLatent::quantize(&t).unwrap();
-    let real: Vec<f32> = q.dequantize(&dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let real: Vec<f32> = q
+        .dequantize(&dev)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     for (i, (a, b)) in fake.iter().zip(&real).enumerate() {
-        assert!((a - b).abs() <= q.scales[i / 20] * 1.0001 + 1e-6, "element {i}: {a} vs {b}");
+        assert!(
+            (a - b).abs() <= q.scales[i / 20] * 1.0001 + 1e-6,
+            "element {i}: {a} vs {b}"
+        );
     }
 }
 
@@ -122,21 +160,57 @@ fn a_shared_step_spends_few_codes_on_narrow_channels() {
     let narrow = Tensor::randn(0f32, 0.4f32, (1, 1, h, w), &dev).unwrap();
     let t = Tensor::cat(&[&wide, &narrow], 1).unwrap();
     let per_channel = QuantizedLatent::quantize_with(&t, levels, QuantStep::PerChannel).unwrap();
-    assert_eq!(per_channel, QuantizedLatent::quantize_levels(&t, levels).unwrap());
+    assert_eq!(
+        per_channel,
+        QuantizedLatent::quantize_levels(&t, levels).unwrap()
+    );
     let q = QuantizedLatent::quantize_with(&t, levels, QuantStep::Shared).unwrap();
     assert_eq!(q.scales[0], q.scales[1]);
     assert_eq!(q.scales[0], per_channel.scales[0]);
     let plane = h * w;
-    let distinct = |ch: usize| q.codes[ch * plane..(ch + 1) * plane].iter().collect::<std::collections::BTreeSet<_>>().len();
-    let (lo, hi) = (q.codes[..plane].iter().min().unwrap(), q.codes[..plane].iter().max().unwrap());
-    assert_eq!((*lo, *hi), (0, (levels - 1) as u8), "the widest channel spans every code");
-    assert!(distinct(1) <= levels as usize / 4, "a narrow channel uses few codes: {}", distinct(1));
+    let distinct = |ch: usize| {
+        q.codes[ch * plane..(ch + 1) * plane]
+            .iter()
+            .collect::<std::collections::BTreeSet<_>>()
+            .len()
+    };
+    let (lo, hi) = (
+        q.codes[..plane].iter().min().unwrap(),
+        q.codes[..plane].iter().max().unwrap(),
+    );
+    assert_eq!(
+        (*lo, *hi),
+        (0, (levels - 1) as u8),
+        "the widest channel spans every code"
+    );
+    assert!(
+        distinct(1) <= levels as usize / 4,
+        "a narrow channel uses few codes: {}",
+        distinct(1)
+    );
     let values: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-    let real: Vec<f32> = q.dequantize(&dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    let fake: Vec<f32> = fake_quantize_with(&t, levels, QuantStep::Shared).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let real: Vec<f32> = q
+        .dequantize(&dev)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let fake: Vec<f32> = fake_quantize_with(&t, levels, QuantStep::Shared)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
     for (i, ((v, r), f)) in values.iter().zip(&real).zip(&fake).enumerate() {
-        assert!((v - r).abs() <= q.scales[0] * 0.5001 + 1e-6, "element {i}: {v} decoded as {r}");
-        assert!((r - f).abs() <= 1e-4 * q.scales[0], "element {i}: drone {r}, training {f}");
+        assert!(
+            (v - r).abs() <= q.scales[0] * 0.5001 + 1e-6,
+            "element {i}: {v} decoded as {r}"
+        );
+        assert!(
+            (r - f).abs() <= 1e-4 * q.scales[0],
+            "element {i}: drone {r}, training {f}"
+        );
     }
     let back = QuantizedLatent::from_bytes(&q.to_bytes()).unwrap();
     assert_eq!(back, q, "the wire layout carries a shared step unchanged");
@@ -155,7 +229,9 @@ fn codes_travel_position_major_and_the_channel_major_layout_is_refused() {
         scales: vec![1.0; c],
         zero_points: vec![0; c],
         // Channel-major: channel k's four codes are 10k, 10k + 1, 10k + 2, 10k + 3.
-        codes: (0..c).flat_map(|k| (0..h * w).map(move |p| (10 * k + p) as u8)).collect(),
+        codes: (0..c)
+            .flat_map(|k| (0..h * w).map(move |p| (10 * k + p) as u8))
+            .collect(),
     };
     let bytes = q.to_bytes();
     assert_eq!(&bytes[..2], b"QP");

@@ -6,7 +6,16 @@ use avery_model::{AveryModel, ContextFeatures, ModelConfig};
 use candle_core::{Device, Tensor};
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap()
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
 }
 
 fn frames(model: &AveryModel, n: usize, dev: &Device) -> ContextFeatures {
@@ -15,7 +24,12 @@ fn frames(model: &AveryModel, n: usize, dev: &Device) -> ContextFeatures {
     model.context_encoder().forward(&pixels).unwrap()
 }
 
-const PROMPTS: [&str; 4] = ["how many people are on the roofs?", "highlight the boats", "are there vehicles in the north-west?", "give me a summary"];
+const PROMPTS: [&str; 4] = [
+    "how many people are on the roofs?",
+    "highlight the boats",
+    "are there vehicles in the north-west?",
+    "give me a summary",
+];
 
 /// Prompts 0 and 2 are about frame 1, prompts 1 and 3 about frame 0.
 fn grouped_equals_one_prompt_at_a_time(vision_prefix: bool) {
@@ -28,11 +42,20 @@ fn grouped_equals_one_prompt_at_a_time(vision_prefix: bool) {
     let grouped = model.reason_grouped(&PROMPTS, &ctx, &frame_of).unwrap();
     for (i, prompt) in PROMPTS.iter().enumerate() {
         let f = [1usize, 0, 1, 0][i];
-        let one = ContextFeatures { pooled: ctx.pooled.narrow(0, f, 1).unwrap(), tokens: ctx.tokens.narrow(0, f, 1).unwrap() };
+        let one = ContextFeatures {
+            pooled: ctx.pooled.narrow(0, f, 1).unwrap(),
+            tokens: ctx.tokens.narrow(0, f, 1).unwrap(),
+        };
         let alone = model.reason(&[prompt], &one).unwrap();
         let row = |t: &Tensor| t.narrow(0, i, 1).unwrap();
-        assert!(max_diff(&row(&grouped.answer_logits), &alone.answer_logits) < 1e-4, "{prompt}: answers differ (prefix {vision_prefix})");
-        assert!(max_diff(&row(&grouped.seg_embedding), &alone.seg_embedding) < 1e-4, "{prompt}: <SEG> differs (prefix {vision_prefix})");
+        assert!(
+            max_diff(&row(&grouped.answer_logits), &alone.answer_logits) < 1e-4,
+            "{prompt}: answers differ (prefix {vision_prefix})"
+        );
+        assert!(
+            max_diff(&row(&grouped.seg_embedding), &alone.seg_embedding) < 1e-4,
+            "{prompt}: <SEG> differs (prefix {vision_prefix})"
+        );
     }
 }
 
@@ -57,8 +80,20 @@ fn prompts_that_share_a_frame_keep_their_own_answers() {
         let model = AveryModel::new(&cfg, SeededVarMap::new(6).builder(&dev)).unwrap();
         let ctx = frames(&model, 1, &dev);
         let frame_of = Tensor::new(&[0u32, 0], &dev).unwrap();
-        let out = model.reason_grouped(&["how many boats are there?", "how many people are there?"], &ctx, &frame_of).unwrap();
-        let (a, b) = (out.answer_logits.narrow(0, 0, 1).unwrap(), out.answer_logits.narrow(0, 1, 1).unwrap());
-        assert!(max_diff(&a, &b) > 1e-4, "prefix {vision_prefix}: the prompt is ignored");
+        let out = model
+            .reason_grouped(
+                &["how many boats are there?", "how many people are there?"],
+                &ctx,
+                &frame_of,
+            )
+            .unwrap();
+        let (a, b) = (
+            out.answer_logits.narrow(0, 0, 1).unwrap(),
+            out.answer_logits.narrow(0, 1, 1).unwrap(),
+        );
+        assert!(
+            max_diff(&a, &b) > 1e-4,
+            "prefix {vision_prefix}: the prompt is ignored"
+        );
     }
 }

@@ -5,8 +5,14 @@ use avery_model::{ModelConfig, Tokenizer};
 #[test]
 fn every_generator_word_has_its_own_id() {
     let tok = Tokenizer::new(&ModelConfig::avery_tiny().text);
-    let missing: Vec<String> = flood_synth::vocabulary().into_iter().filter(|w| !tok.knows(w)).collect();
-    assert!(missing.is_empty(), "add these to model/assets/vocab.txt (append only): {missing:?}");
+    let missing: Vec<String> = flood_synth::vocabulary()
+        .into_iter()
+        .filter(|w| !tok.knows(w))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "add these to model/assets/vocab.txt (append only): {missing:?}"
+    );
 }
 
 #[test]
@@ -30,9 +36,14 @@ fn long_prompts_are_cut_and_empty_prompts_are_just_bos() {
     let long = "people ".repeat(100);
     assert_eq!(tok.encode(&long).len(), cfg.max_len);
     assert_eq!(tok.encode("  ?! "), vec![1]);
-    let batch = tok.batch(&["how many boats", "where"], &candle_core::Device::Cpu).unwrap();
+    let batch = tok
+        .batch(&["how many boats", "where"], &candle_core::Device::Cpu)
+        .unwrap();
     assert_eq!(batch.ids.dims(), &[2, 4]);
-    assert_eq!(batch.mask.to_vec2::<f32>().unwrap(), vec![vec![1., 1., 1., 1.], vec![1., 1., 0., 0.]]);
+    assert_eq!(
+        batch.mask.to_vec2::<f32>().unwrap(),
+        vec![vec![1., 1., 1., 1.], vec![1., 1., 0., 0.]]
+    );
 }
 
 #[test]
@@ -46,6 +57,9 @@ fn the_count_prompts_of_a_summary_use_only_known_words() {
             let unknown: Vec<String> = Tokenizer::words(p).filter(|w| !tok.knows(w)).collect();
             assert!(unknown.is_empty(), "{p:?} has unknown words {unknown:?}");
         }
-        assert_eq!(region.is_some(), prompts.iter().all(|p| p.contains(" quadrant")));
+        assert_eq!(
+            region.is_some(),
+            prompts.iter().all(|p| p.contains(" quadrant"))
+        );
     }
 }

@@ -28,21 +28,41 @@ pub fn features_to_wire(f: &ContextFeatures) -> Result<avery_protocol::ContextFe
     let pooled = f.pooled.squeeze(0)?;
     let tokens = f.tokens.squeeze(0)?;
     Ok(avery_protocol::ContextFeatures {
-        pooled: Q8Rows::encode(pooled.dims(), &pooled.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)?,
-        tokens: Q8Rows::encode(tokens.dims(), &tokens.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?)?,
+        pooled: Q8Rows::encode(
+            pooled.dims(),
+            &pooled.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?,
+        )?,
+        tokens: Q8Rows::encode(
+            tokens.dims(),
+            &tokens
+                .to_dtype(candle_core::DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?,
+        )?,
     })
 }
 
 /// Wire features back to a batch of one, checked against the model's shapes.
-pub fn features_from_wire(model: &AveryModel, f: &avery_protocol::ContextFeatures, device: &Device) -> Result<ContextFeatures, Error> {
+pub fn features_from_wire(
+    model: &AveryModel,
+    f: &avery_protocol::ContextFeatures,
+    device: &Device,
+) -> Result<ContextFeatures, Error> {
     let cfg = &model.config().context;
     let want_pooled = [cfg.projection_dim as u32];
     let want_tokens = [cfg.num_tokens() as u32, cfg.embed_dim as u32];
     if f.pooled.shape != want_pooled || f.tokens.shape != want_tokens {
-        return Err(Error::Mismatch(format!("context features {:?}/{:?}, model expects {want_pooled:?}/{want_tokens:?}", f.pooled.shape, f.tokens.shape)));
+        return Err(Error::Mismatch(format!(
+            "context features {:?}/{:?}, model expects {want_pooled:?}/{want_tokens:?}",
+            f.pooled.shape, f.tokens.shape
+        )));
     }
     let pooled = Tensor::from_vec(f.pooled.decode()?, (1, cfg.projection_dim), device)?;
-    let tokens = Tensor::from_vec(f.tokens.decode()?, (1, cfg.num_tokens(), cfg.embed_dim), device)?;
+    let tokens = Tensor::from_vec(
+        f.tokens.decode()?,
+        (1, cfg.num_tokens(), cfg.embed_dim),
+        device,
+    )?;
     Ok(ContextFeatures { pooled, tokens })
 }
 
@@ -112,12 +132,18 @@ pub fn context_packet(
 pub fn latent_from_packet(model: &AveryModel, p: &InsightPacket) -> Result<QuantizedLatent, Error> {
     let bottleneck = model.bottleneck(&p.tier)?;
     if p.split_block as usize != model.config().split_block {
-        return Err(Error::Mismatch(format!("split at block {}, model splits at {}", p.split_block, model.config().split_block)));
+        return Err(Error::Mismatch(format!(
+            "split at block {}, model splits at {}",
+            p.split_block,
+            model.config().split_block
+        )));
     }
     let (g, _, _) = model.image_encoder().activation_shape();
     // A header claiming more than the tier's latent is refused before it is decoded.
     let c = bottleneck.channels();
-    let latent = QuantizedLatent::from_bytes(&p.latent_bytes_within(avery_model::HEADER_BYTES + avery_model::PER_CHANNEL_BYTES * c + c * g * g)?)?;
+    let latent = QuantizedLatent::from_bytes(&p.latent_bytes_within(
+        avery_model::HEADER_BYTES + avery_model::PER_CHANNEL_BYTES * c + c * g * g,
+    )?)?;
     if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
         return Err(Error::Mismatch(format!(
             "latent {}x{}x{} for tier {}, expected {}x{g}x{g}",

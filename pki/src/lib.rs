@@ -11,7 +11,10 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use rcgen::{BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose, SanType};
+use rcgen::{
+    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa,
+    Issuer, KeyPair, KeyUsagePurpose, SanType,
+};
 
 /// Why a PKI operation failed.
 #[derive(Debug, thiserror::Error)]
@@ -97,13 +100,20 @@ impl fmt::Display for Role {
 impl FromStr for Role {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self, Error> {
-        Role::ALL.into_iter().find(|r| r.as_str() == s).ok_or_else(|| Error::BadRole(s.chars().take(40).collect()))
+        Role::ALL
+            .into_iter()
+            .find(|r| r.as_str() == s)
+            .ok_or_else(|| Error::BadRole(s.chars().take(40).collect()))
     }
 }
 
 /// Checks an id: 1-64 of `[A-Za-z0-9_-]` (one key chunk, one common name, one file name).
 pub fn check_id(id: &str) -> Result<(), Error> {
-    let ok = !id.is_empty() && id.len() <= 64 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
     if ok {
         Ok(())
     } else {
@@ -138,8 +148,16 @@ pub struct Request {
 impl Request {
     /// An identity with no extra names (a router gets `localhost` and `127.0.0.1`).
     pub fn new(role: Role, id: &str) -> Self {
-        let sans = if role == Role::Router { vec!["localhost".into(), "127.0.0.1".into()] } else { Vec::new() };
-        Self { id: id.to_string(), role, sans }
+        let sans = if role == Role::Router {
+            vec!["localhost".into(), "127.0.0.1".into()]
+        } else {
+            Vec::new()
+        };
+        Self {
+            id: id.to_string(),
+            role,
+            sans,
+        }
     }
 }
 
@@ -155,8 +173,13 @@ const LEAF_DAYS: i64 = 825;
 impl Pki {
     /// Creates the folder's CA (refusing a folder that has one) and issues `identities`.
     pub fn init(dir: &Path, identities: &[Request]) -> Result<Self, Error> {
-        std::fs::create_dir_all(dir).map_err(|source| Error::Io { path: dir.to_path_buf(), source })?;
-        let pki = Self { dir: dir.to_path_buf() };
+        std::fs::create_dir_all(dir).map_err(|source| Error::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+        let pki = Self {
+            dir: dir.to_path_buf(),
+        };
         if pki.ca_pem().exists() || pki.ca_key().exists() {
             return Err(Error::CaExists(dir.to_path_buf()));
         }
@@ -167,7 +190,11 @@ impl Pki {
         dn.push(DnType::OrganizationName, "AVERY mesh");
         params.distinguished_name = dn;
         params.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
-        params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
+        params.key_usages = vec![
+            KeyUsagePurpose::KeyCertSign,
+            KeyUsagePurpose::CrlSign,
+            KeyUsagePurpose::DigitalSignature,
+        ];
         validity(&mut params, CA_DAYS);
         let cert = params.self_signed(&key)?;
         write_secret(&pki.ca_key(), key.serialize_pem().as_bytes())?;
@@ -180,7 +207,9 @@ impl Pki {
 
     /// An existing folder (it must hold `ca.pem`).
     pub fn open(dir: &Path) -> Result<Self, Error> {
-        let pki = Self { dir: dir.to_path_buf() };
+        let pki = Self {
+            dir: dir.to_path_buf(),
+        };
         if !pki.ca_pem().exists() {
             return Err(Error::NoCa(dir.to_path_buf()));
         }
@@ -210,10 +239,23 @@ impl Pki {
                 return Err(Error::Exists(p.clone()));
             }
         }
-        let ca_key_pem = read(&self.ca_key()).map_err(|e| if self.ca_key().exists() { e } else { Error::NoCa(self.dir.clone()) })?;
-        let ca_key = KeyPair::from_pem(&ca_key_pem).map_err(|e| Error::BadCertificate { path: self.ca_key(), message: e.to_string() })?;
+        let ca_key_pem = read(&self.ca_key()).map_err(|e| {
+            if self.ca_key().exists() {
+                e
+            } else {
+                Error::NoCa(self.dir.clone())
+            }
+        })?;
+        let ca_key = KeyPair::from_pem(&ca_key_pem).map_err(|e| Error::BadCertificate {
+            path: self.ca_key(),
+            message: e.to_string(),
+        })?;
         let ca_pem = read(&self.ca_pem())?;
-        let issuer = Issuer::from_ca_cert_pem(&ca_pem, ca_key).map_err(|e| Error::BadCertificate { path: self.ca_pem(), message: e.to_string() })?;
+        let issuer =
+            Issuer::from_ca_cert_pem(&ca_pem, ca_key).map_err(|e| Error::BadCertificate {
+                path: self.ca_pem(),
+                message: e.to_string(),
+            })?;
 
         let key = KeyPair::generate()?;
         let mut params = CertificateParams::default();
@@ -222,12 +264,19 @@ impl Pki {
         dn.push(DnType::OrganizationalUnitName, request.role.as_str());
         dn.push(DnType::OrganizationName, "AVERY mesh");
         params.distinguished_name = dn;
-        params.subject_alt_names = request.sans.iter().map(|s| san(s)).collect::<Result<_, _>>()?;
+        params.subject_alt_names = request
+            .sans
+            .iter()
+            .map(|s| san(s))
+            .collect::<Result<_, _>>()?;
         params.is_ca = IsCa::ExplicitNoCa;
         params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
         // Routers are servers to their clients and clients of their upstream router; the others
         // only ever connect, but one usage set keeps every identity valid for either side.
-        params.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
+        params.extended_key_usages = vec![
+            ExtendedKeyUsagePurpose::ServerAuth,
+            ExtendedKeyUsagePurpose::ClientAuth,
+        ];
         params.use_authority_key_identifier_extension = true;
         validity(&mut params, LEAF_DAYS);
         let cert = params.signed_by(&key, &issuer)?;
@@ -237,7 +286,12 @@ impl Pki {
     }
 
     fn files_unchecked(&self, id: &str) -> IdentityFiles {
-        IdentityFiles { id: id.to_string(), ca: self.ca_pem(), cert: self.dir.join(format!("{id}.pem")), key: self.dir.join(format!("{id}.key")) }
+        IdentityFiles {
+            id: id.to_string(),
+            ca: self.ca_pem(),
+            cert: self.dir.join(format!("{id}.pem")),
+            key: self.dir.join(format!("{id}.key")),
+        }
     }
 
     /// The files of `id`, which must exist.
@@ -245,7 +299,10 @@ impl Pki {
         check_id(id)?;
         let files = self.files_unchecked(id);
         if !files.cert.exists() || !files.key.exists() {
-            return Err(Error::NoIdentity { id: id.to_string(), dir: self.dir.clone() });
+            return Err(Error::NoIdentity {
+                id: id.to_string(),
+                dir: self.dir.clone(),
+            });
         }
         Ok(files)
     }
@@ -254,14 +311,28 @@ impl Pki {
     pub fn role_of(&self, id: &str) -> Result<Role, Error> {
         let files = self.identity(id)?;
         let pem = read(&files.cert)?;
-        let bad = |message: String| Error::BadCertificate { path: files.cert.clone(), message };
-        let (_, pem) = x509_parser::pem::parse_x509_pem(pem.as_bytes()).map_err(|e| bad(e.to_string()))?;
+        let bad = |message: String| Error::BadCertificate {
+            path: files.cert.clone(),
+            message,
+        };
+        let (_, pem) =
+            x509_parser::pem::parse_x509_pem(pem.as_bytes()).map_err(|e| bad(e.to_string()))?;
         let cert = pem.parse_x509().map_err(|e| bad(e.to_string()))?;
-        let cn = cert.subject().iter_common_name().next().and_then(|a| a.as_str().ok()).ok_or_else(|| bad("no common name".into()))?;
+        let cn = cert
+            .subject()
+            .iter_common_name()
+            .next()
+            .and_then(|a| a.as_str().ok())
+            .ok_or_else(|| bad("no common name".into()))?;
         if cn != id {
             return Err(bad(format!("its common name is {cn:?}, not {id:?}")));
         }
-        let ou = cert.subject().iter_organizational_unit().next().and_then(|a| a.as_str().ok()).ok_or_else(|| bad("no role (organizational unit)".into()))?;
+        let ou = cert
+            .subject()
+            .iter_organizational_unit()
+            .next()
+            .and_then(|a| a.as_str().ok())
+            .ok_or_else(|| bad("no role (organizational unit)".into()))?;
         ou.parse()
     }
 }
@@ -281,15 +352,26 @@ fn san(s: &str) -> Result<SanType, Error> {
 }
 
 fn read(path: &Path) -> Result<String, Error> {
-    std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })
+    std::fs::read_to_string(path).map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 fn write_with_mode(path: &Path, bytes: &[u8], mode: u32) -> Result<(), Error> {
     use std::os::unix::fs::OpenOptionsExt;
-    let io = |source| Error::Io { path: path.to_path_buf(), source };
+    let io = |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let tmp = path.with_extension("partial");
     let _ = std::fs::remove_file(&tmp);
-    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(mode).open(&tmp).map_err(io)?;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(mode)
+        .open(&tmp)
+        .map_err(io)?;
     f.write_all(bytes).map_err(io)?;
     f.sync_all().map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
@@ -311,13 +393,29 @@ mod tests {
     #[test]
     fn init_issues_identities_with_their_roles_and_private_keys() {
         let dir = tempfile::tempdir().unwrap();
-        let pki = Pki::init(dir.path(), &[Request::new(Role::Uav, "uav-1"), Request::new(Role::Router, "cloud")]).unwrap();
+        let pki = Pki::init(
+            dir.path(),
+            &[
+                Request::new(Role::Uav, "uav-1"),
+                Request::new(Role::Router, "cloud"),
+            ],
+        )
+        .unwrap();
         assert_eq!(pki.role_of("uav-1").unwrap(), Role::Uav);
         assert_eq!(pki.role_of("cloud").unwrap(), Role::Router);
         let w = pki.issue(&Request::new(Role::Worker, "worker-1")).unwrap();
         assert_eq!(pki.role_of("worker-1").unwrap(), Role::Worker);
-        for key in [w.key, dir.path().join("ca.key"), dir.path().join("uav-1.key")] {
-            assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600, "{}", key.display());
+        for key in [
+            w.key,
+            dir.path().join("ca.key"),
+            dir.path().join("uav-1.key"),
+        ] {
+            assert_eq!(
+                std::fs::metadata(&key).unwrap().permissions().mode() & 0o777,
+                0o600,
+                "{}",
+                key.display()
+            );
         }
     }
 
@@ -326,12 +424,24 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let pki = Pki::init(dir.path(), &[Request::new(Role::Uav, "uav-1")]).unwrap();
         let before = std::fs::read(dir.path().join("ca.pem")).unwrap();
-        assert!(matches!(Pki::init(dir.path(), &[]), Err(Error::CaExists(_))));
+        assert!(matches!(
+            Pki::init(dir.path(), &[]),
+            Err(Error::CaExists(_))
+        ));
         assert_eq!(std::fs::read(dir.path().join("ca.pem")).unwrap(), before);
-        assert!(matches!(pki.issue(&Request::new(Role::Worker, "uav-1")), Err(Error::Exists(_))));
-        assert!(matches!(pki.issue(&Request::new(Role::Worker, "a/b")), Err(Error::BadId(_))));
+        assert!(matches!(
+            pki.issue(&Request::new(Role::Worker, "uav-1")),
+            Err(Error::Exists(_))
+        ));
+        assert!(matches!(
+            pki.issue(&Request::new(Role::Worker, "a/b")),
+            Err(Error::BadId(_))
+        ));
         assert!(matches!("pilot".parse::<Role>(), Err(Error::BadRole(_))));
-        assert!(matches!(pki.identity("uav-9"), Err(Error::NoIdentity { .. })));
+        assert!(matches!(
+            pki.identity("uav-9"),
+            Err(Error::NoIdentity { .. })
+        ));
         let empty = tempfile::tempdir().unwrap();
         assert!(matches!(Pki::open(empty.path()), Err(Error::NoCa(_))));
     }

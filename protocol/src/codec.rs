@@ -2,7 +2,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::messages::{Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry, WorkerStatus};
+use crate::messages::{
+    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry,
+    WorkerStatus,
+};
 use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it (4: the Insight latent range-coded
@@ -37,9 +40,16 @@ struct Envelope<M> {
 
 /// Encodes a message in the current envelope.
 pub fn encode(message: &Message) -> Result<Vec<u8>, Error> {
-    let bytes = postcard::to_stdvec(&Envelope { version: VERSION, message }).map_err(|e| Error::Encode(e.to_string()))?;
+    let bytes = postcard::to_stdvec(&Envelope {
+        version: VERSION,
+        message,
+    })
+    .map_err(|e| Error::Encode(e.to_string()))?;
     if bytes.len() > crate::MAX_MESSAGE_BYTES {
-        return Err(Error::TooLarge { what: "message", limit: crate::MAX_MESSAGE_BYTES });
+        return Err(Error::TooLarge {
+            what: "message",
+            limit: crate::MAX_MESSAGE_BYTES,
+        });
     }
     Ok(bytes)
 }
@@ -47,34 +57,50 @@ pub fn encode(message: &Message) -> Result<Vec<u8>, Error> {
 /// Decodes and validates a message: size cap first, then version, then layout, then content.
 pub fn decode(bytes: &[u8]) -> Result<Message, Error> {
     if bytes.len() > crate::MAX_MESSAGE_BYTES {
-        return Err(Error::TooLarge { what: "message", limit: crate::MAX_MESSAGE_BYTES });
+        return Err(Error::TooLarge {
+            what: "message",
+            limit: crate::MAX_MESSAGE_BYTES,
+        });
     }
-    let (version, _) = postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
+    let (version, _) =
+        postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
     if version != VERSION {
-        return Err(Error::Version { got: version, expected: VERSION });
+        return Err(Error::Version {
+            got: version,
+            expected: VERSION,
+        });
     }
-    let envelope: Envelope<Message> = postcard::from_bytes(bytes).map_err(|e| Error::Decode(e.to_string()))?;
+    let envelope: Envelope<Message> =
+        postcard::from_bytes(bytes).map_err(|e| Error::Decode(e.to_string()))?;
     validate(&envelope.message)?;
     Ok(envelope.message)
 }
 
 /// Decompresses a zstd frame that must hold exactly `expected` bytes (never more is allocated).
 pub fn decompress_exact(frame: &[u8], expected: usize) -> Result<Vec<u8>, Error> {
-    let out = zstd::bulk::decompress(frame, expected).map_err(|e| Error::Compression(e.to_string()))?;
+    let out =
+        zstd::bulk::decompress(frame, expected).map_err(|e| Error::Compression(e.to_string()))?;
     if out.len() != expected {
-        return Err(Error::Shape(format!("{} bytes after decompression, expected {expected}", out.len())));
+        return Err(Error::Shape(format!(
+            "{} bytes after decompression, expected {expected}",
+            out.len()
+        )));
     }
     Ok(out)
 }
 
 /// Decompresses a zstd frame of at most `limit` bytes.
 pub fn decompress_bounded(frame: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
-    zstd::bulk::decompress(frame, limit).map_err(|e| Error::Compression(format!("{e} (limit {limit} bytes)")))
+    zstd::bulk::decompress(frame, limit)
+        .map_err(|e| Error::Compression(format!("{e} (limit {limit} bytes)")))
 }
 
 fn check_features(f: &ContextFeatures) -> Result<(), Error> {
     if f.pooled.shape.len() != 1 || f.tokens.shape.len() != 2 {
-        return Err(Error::Shape(format!("context features: pooled {:?}, tokens {:?}", f.pooled.shape, f.tokens.shape)));
+        return Err(Error::Shape(format!(
+            "context features: pooled {:?}, tokens {:?}",
+            f.pooled.shape, f.tokens.shape
+        )));
     }
     f.pooled.check()?;
     f.tokens.check()?;
@@ -83,14 +109,20 @@ fn check_features(f: &ContextFeatures) -> Result<(), Error> {
 
 fn check_preview(p: &Option<Vec<u8>>) -> Result<(), Error> {
     match p {
-        Some(p) if p.len() > crate::MAX_PREVIEW_BYTES => Err(Error::TooLarge { what: "preview", limit: crate::MAX_PREVIEW_BYTES }),
+        Some(p) if p.len() > crate::MAX_PREVIEW_BYTES => Err(Error::TooLarge {
+            what: "preview",
+            limit: crate::MAX_PREVIEW_BYTES,
+        }),
         _ => Ok(()),
     }
 }
 
 fn check_text(what: &'static str, s: &str) -> Result<(), Error> {
     if s.len() > crate::MAX_TEXT_BYTES {
-        return Err(Error::TooLarge { what, limit: crate::MAX_TEXT_BYTES });
+        return Err(Error::TooLarge {
+            what,
+            limit: crate::MAX_TEXT_BYTES,
+        });
     }
     Ok(())
 }
@@ -106,16 +138,23 @@ fn validate(m: &Message) -> Result<(), Error> {
                 return Err(Error::Content("empty prompt".into()));
             }
             if !(i.min_rate_pps.is_finite() && i.min_rate_pps >= 0.0) {
-                return Err(Error::Content(format!("min_rate_pps {} must be a finite number >= 0", i.min_rate_pps)));
+                return Err(Error::Content(format!(
+                    "min_rate_pps {} must be a finite number >= 0",
+                    i.min_rate_pps
+                )));
             }
             if let Some(q) = i.min_fidelity {
                 if !(0.0..=1.0).contains(&q) {
-                    return Err(Error::Content(format!("min_fidelity {q} must be in [0, 1]")));
+                    return Err(Error::Content(format!(
+                        "min_fidelity {q} must be in [0, 1]"
+                    )));
                 }
             }
             if let Some(d) = i.duration_s {
                 if !(d.is_finite() && d > 0.0) {
-                    return Err(Error::Content(format!("duration_s {d} must be a finite number > 0")));
+                    return Err(Error::Content(format!(
+                        "duration_s {d} must be a finite number > 0"
+                    )));
                 }
             }
         }

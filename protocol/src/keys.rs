@@ -28,11 +28,18 @@ pub const ROOT: &str = "avery/v1";
 /// Checks a drone, group, worker or intent id: 1–64 of `[A-Za-z0-9_-]`, so it is one key
 /// chunk with no wildcard or separator in it.
 pub fn check_id(what: &'static str, id: &str) -> Result<(), Error> {
-    let ok = !id.is_empty() && id.len() <= 64 && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
+    let ok = !id.is_empty()
+        && id.len() <= 64
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_');
     if ok {
         Ok(())
     } else {
-        Err(Error::BadId { what, id: id.chars().take(80).collect() })
+        Err(Error::BadId {
+            what,
+            id: id.chars().take(80).collect(),
+        })
     }
 }
 
@@ -53,7 +60,10 @@ pub fn insight_work(uav: &str, worker: &str) -> String {
 
 /// What a worker subscribes to: every drone's packets addressed to it.
 pub fn work_for(worker: &str) -> [String; 2] {
-    [format!("{ROOT}/uav/*/context/{worker}"), format!("{ROOT}/uav/*/insight/{worker}")]
+    [
+        format!("{ROOT}/uav/*/context/{worker}"),
+        format!("{ROOT}/uav/*/insight/{worker}"),
+    ]
 }
 
 /// `avery/v1/worker/{worker}/status`.
@@ -202,7 +212,11 @@ impl std::fmt::Display for Target {
 
 /// The intent keys a drone subscribes to.
 pub fn intent_subscriptions(uav: &str, group: &str) -> [String; 3] {
-    [INTENT_FLEET.to_string(), intent_group(group), intent_uav(uav)]
+    [
+        INTENT_FLEET.to_string(),
+        intent_group(group),
+        intent_uav(uav),
+    ]
 }
 
 /// Everything a drone publishes: `avery/v1/uav/{uav}/**`.

@@ -60,7 +60,10 @@ fn shape(c: usize, h: usize, w: usize, limit: usize) -> Result<(), Error> {
         return Err(Error::Shape(format!("latent of shape {c}x{h}x{w}")));
     }
     if 8 + 5 * c + c * h * w > limit {
-        return Err(Error::TooLarge { what: "latent", limit });
+        return Err(Error::TooLarge {
+            what: "latent",
+            limit,
+        });
     }
     Ok(())
 }
@@ -69,7 +72,10 @@ fn shape(c: usize, h: usize, w: usize, limit: usize) -> Result<(), Error> {
 pub(crate) fn encode(raw: &[u8]) -> Result<Vec<u8>, Error> {
     let bad = |m: String| Error::Shape(format!("raw latent: {m}"));
     if raw.len() > crate::MAX_LATENT_BYTES {
-        return Err(Error::TooLarge { what: "latent", limit: crate::MAX_LATENT_BYTES });
+        return Err(Error::TooLarge {
+            what: "latent",
+            limit: crate::MAX_LATENT_BYTES,
+        });
     }
     if raw.len() < 8 || raw[..2] != RAW_MAGIC {
         return Err(bad("missing QP header".into()));
@@ -80,14 +86,29 @@ pub(crate) fn encode(raw: &[u8]) -> Result<Vec<u8>, Error> {
         channels: c,
         height: h,
         width: w,
-        scales: raw.get(8..8 + 4 * c).unwrap_or_default().chunks_exact(4).map(|s| [s[0], s[1], s[2], s[3]]).collect(),
+        scales: raw
+            .get(8..8 + 4 * c)
+            .unwrap_or_default()
+            .chunks_exact(4)
+            .map(|s| [s[0], s[1], s[2], s[3]])
+            .collect(),
         zero_points: raw.get(8 + 4 * c..8 + 5 * c).unwrap_or_default().to_vec(),
     };
     if raw.len() != header.raw_len() {
-        return Err(bad(format!("{} bytes for shape {c}x{h}x{w}, expected {}", raw.len(), header.raw_len())));
+        return Err(bad(format!(
+            "{} bytes for shape {c}x{h}x{w}, expected {}",
+            raw.len(),
+            header.raw_len()
+        )));
     }
     let codes = &raw[8 + 5 * c..];
-    let alphabet = codes.iter().chain(&header.zero_points).map(|&v| v as usize).max().unwrap_or(0) + 1;
+    let alphabet = codes
+        .iter()
+        .chain(&header.zero_points)
+        .map(|&v| v as usize)
+        .max()
+        .unwrap_or(0)
+        + 1;
     let shared = header.scales.windows(2).all(|p| p[0] == p[1]);
 
     let mut out = Vec::with_capacity(16 + 5 * c + codes.len() / 2);
@@ -97,7 +118,11 @@ pub(crate) fn encode(raw: &[u8]) -> Result<Vec<u8>, Error> {
     }
     out.push(shared as u8);
     out.extend_from_slice(&crc32fast::hash(raw).to_le_bytes());
-    for s in if shared { &header.scales[..1] } else { &header.scales[..] } {
+    for s in if shared {
+        &header.scales[..1]
+    } else {
+        &header.scales[..]
+    } {
         out.extend_from_slice(s);
     }
     out.extend_from_slice(&header.zero_points);
@@ -109,12 +134,16 @@ pub(crate) fn encode(raw: &[u8]) -> Result<Vec<u8>, Error> {
         let at = |i: usize| codes[i * c + ch] as i32;
         for_each_prediction(h, w, zp, at, |p, bucket, predicted| -> Result<(), Error> {
             let symbol = (at(p) - predicted).rem_euclid(alphabet as i32) as usize;
-            coder.encode_symbol(symbol, &models.0[bucket]).map_err(|e| Error::Compression(e.to_string()))?;
+            coder
+                .encode_symbol(symbol, &models.0[bucket])
+                .map_err(|e| Error::Compression(e.to_string()))?;
             models.0[bucket].learn(symbol);
             Ok(())
         })?;
     }
-    let words = coder.into_compressed().map_err(|e| Error::Compression(format!("{e:?}")))?;
+    let words = coder
+        .into_compressed()
+        .map_err(|e| Error::Compression(format!("{e:?}")))?;
     out.extend(words.iter().flat_map(|w| w.to_le_bytes()));
     Ok(out)
 }
@@ -125,7 +154,12 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
     if coded.len() < 15 || coded[..2] != CODED_MAGIC {
         return Err(bad("missing QR header".into()));
     }
-    let (c, h, w, alphabet) = (u16_at(coded, 2), u16_at(coded, 4), u16_at(coded, 6), u16_at(coded, 8));
+    let (c, h, w, alphabet) = (
+        u16_at(coded, 2),
+        u16_at(coded, 4),
+        u16_at(coded, 6),
+        u16_at(coded, 8),
+    );
     shape(c, h, w, limit)?;
     if !(1..=256).contains(&alphabet) {
         return Err(bad(format!("alphabet of {alphabet} codes (1 to 256)")));
@@ -139,14 +173,22 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
     let scale_count = if shared { 1 } else { c };
     let body = 15 + 4 * scale_count + c;
     if coded.len() < body || !(coded.len() - body).is_multiple_of(4) {
-        return Err(bad(format!("{} bytes after a {c}-channel header", coded.len())));
+        return Err(bad(format!(
+            "{} bytes after a {c}-channel header",
+            coded.len()
+        )));
     }
     let scales: Vec<&[u8]> = coded[15..15 + 4 * scale_count].chunks_exact(4).collect();
     let zero_points = &coded[15 + 4 * scale_count..body];
     if let Some(z) = zero_points.iter().find(|&&z| z as usize >= alphabet) {
-        return Err(bad(format!("zero point {z} outside an alphabet of {alphabet}")));
+        return Err(bad(format!(
+            "zero point {z} outside an alphabet of {alphabet}"
+        )));
     }
-    let words: Vec<u32> = coded[body..].chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let words: Vec<u32> = coded[body..]
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
 
     let mut raw = Vec::with_capacity(8 + 5 * c + c * h * w);
     raw.extend_from_slice(&RAW_MAGIC);
@@ -160,14 +202,26 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
     let start = raw.len();
     raw.resize(start + c * h * w, 0);
 
-    let mut coder = DefaultRangeDecoder::from_compressed(words).map_err(|e| bad(format!("{e:?}")))?;
+    let mut coder =
+        DefaultRangeDecoder::from_compressed(words).map_err(|e| bad(format!("{e:?}")))?;
     let mut models = Models::new(alphabet);
     for (ch, &zp) in zero_points.iter().enumerate() {
-        decode_channel(h, w, zp as i32, &mut raw[start..], c, ch, alphabet, |bucket| {
-            let symbol = coder.decode_symbol(&models.0[bucket]).map_err(|e| bad(format!("{e:?}")))?;
-            models.0[bucket].learn(symbol);
-            Ok(symbol)
-        })?;
+        decode_channel(
+            h,
+            w,
+            zp as i32,
+            &mut raw[start..],
+            c,
+            ch,
+            alphabet,
+            |bucket| {
+                let symbol = coder
+                    .decode_symbol(&models.0[bucket])
+                    .map_err(|e| bad(format!("{e:?}")))?;
+                models.0[bucket].learn(symbol);
+                Ok(symbol)
+            },
+        )?;
     }
     if !coder.maybe_exhausted() {
         return Err(bad("bytes left over after every code".into()));
@@ -179,7 +233,13 @@ pub(crate) fn decode(coded: &[u8], limit: usize) -> Result<Vec<u8>, Error> {
 }
 
 /// Calls `code(p, bucket, predicted)` for each position `p` of one channel in raster order.
-fn for_each_prediction<E>(h: usize, w: usize, zp: i32, at: impl Fn(usize) -> i32, mut code: impl FnMut(usize, usize, i32) -> Result<(), E>) -> Result<(), E> {
+fn for_each_prediction<E>(
+    h: usize,
+    w: usize,
+    zp: i32,
+    at: impl Fn(usize) -> i32,
+    mut code: impl FnMut(usize, usize, i32) -> Result<(), E>,
+) -> Result<(), E> {
     for y in 0..h {
         for x in 0..w {
             let near = |dy: usize, dx: isize| -> i32 {
@@ -220,7 +280,12 @@ fn decode_channel(
                     codes[((y - dy) * w + nx as usize) * c + ch] as i32
                 }
             };
-            let (bucket, predicted) = predict(near(codes, 0, -1), near(codes, 1, 0), near(codes, 1, -1), near(codes, 1, 1));
+            let (bucket, predicted) = predict(
+                near(codes, 0, -1),
+                near(codes, 1, 0),
+                near(codes, 1, -1),
+                near(codes, 1, 1),
+            );
             let residual = decode(bucket)? as i32;
             codes[(y * w + x) * c + ch] = (predicted + residual).rem_euclid(alphabet as i32) as u8;
         }
@@ -307,7 +372,10 @@ impl EntropyModel<PRECISION> for Adaptive {
 }
 
 impl EncoderModel<PRECISION> for Adaptive {
-    fn left_cumulative_and_probability(&self, symbol: impl Borrow<usize>) -> Option<(u32, NonZeroU32)> {
+    fn left_cumulative_and_probability(
+        &self,
+        symbol: impl Borrow<usize>,
+    ) -> Option<(u32, NonZeroU32)> {
         let s = *symbol.borrow();
         if s >= self.counts.len() {
             return None;

@@ -10,9 +10,14 @@ mod latent;
 mod messages;
 mod tensor;
 
-pub use codec::{answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION};
+pub use codec::{
+    answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION,
+};
 pub use keys::Target;
-pub use messages::{Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level, Telemetry, WorkerStatus};
+pub use messages::{
+    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level,
+    Telemetry, WorkerStatus,
+};
 pub use tensor::{F16Tensor, MaskRle, Q8Rows};
 
 /// Largest encoded message accepted (a ViT-H High Accuracy latent is ~2.7 MB).

@@ -13,7 +13,10 @@ fn elements(shape: &[u32]) -> Result<usize, Error> {
         n = n
             .checked_mul(d as usize)
             .filter(|&n| n <= crate::MAX_TENSOR_ELEMENTS)
-            .ok_or(Error::TooLarge { what: "tensor", limit: crate::MAX_TENSOR_ELEMENTS })?;
+            .ok_or(Error::TooLarge {
+                what: "tensor",
+                limit: crate::MAX_TENSOR_ELEMENTS,
+            })?;
     }
     Ok(n)
 }
@@ -32,14 +35,20 @@ impl F16Tensor {
     pub fn encode(shape: &[usize], values: &[f32]) -> Result<Self, Error> {
         let n: usize = shape.iter().product();
         if n != values.len() {
-            return Err(Error::Shape(format!("{} values for shape {shape:?}", values.len())));
+            return Err(Error::Shape(format!(
+                "{} values for shape {shape:?}",
+                values.len()
+            )));
         }
         let mut raw = Vec::with_capacity(2 * n);
         for v in values {
             raw.extend_from_slice(&half::f16::from_f32(*v).to_le_bytes());
         }
         let zstd = zstd::bulk::compress(&raw, 3).map_err(|e| Error::Compression(e.to_string()))?;
-        Ok(Self { shape: shape.iter().map(|&d| d as u32).collect(), zstd })
+        Ok(Self {
+            shape: shape.iter().map(|&d| d as u32).collect(),
+            zstd,
+        })
     }
 
     /// Elements the shape implies, or an error if it overflows the cap.
@@ -56,7 +65,10 @@ impl F16Tensor {
     pub fn decode(&self) -> Result<Vec<f32>, Error> {
         let n = self.len()?;
         let raw = crate::codec::decompress_exact(&self.zstd, 2 * n)?;
-        Ok(raw.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect())
+        Ok(raw
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect())
     }
 }
 
@@ -79,9 +91,14 @@ impl Q8Rows {
     /// Encodes `values` of `shape` (lengths must agree; no NaN or infinity).
     pub fn encode(shape: &[usize], values: &[f32]) -> Result<Self, Error> {
         let n: usize = shape.iter().product();
-        let cols = *shape.last().ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))?;
+        let cols = *shape
+            .last()
+            .ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))?;
         if n != values.len() {
-            return Err(Error::Shape(format!("{} values for shape {shape:?}", values.len())));
+            return Err(Error::Shape(format!(
+                "{} values for shape {shape:?}",
+                values.len()
+            )));
         }
         if let Some(v) = values.iter().find(|v| !v.is_finite()) {
             return Err(Error::Content(format!("feature value {v} is not finite")));
@@ -89,15 +106,31 @@ impl Q8Rows {
         let (mut offsets, mut steps, mut codes) = (Vec::new(), Vec::new(), Vec::with_capacity(n));
         if cols > 0 {
             for row in values.chunks_exact(cols) {
-                let (lo, hi) = row.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+                let (lo, hi) = row
+                    .iter()
+                    .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                        (lo.min(v), hi.max(v))
+                    });
                 let step = (hi - lo) / 255.0;
                 offsets.push(lo);
                 steps.push(step);
-                codes.extend(row.iter().map(|&v| if step > 0.0 { ((v - lo) / step).round().clamp(0.0, 255.0) as u8 } else { 0 }));
+                codes.extend(row.iter().map(|&v| {
+                    if step > 0.0 {
+                        ((v - lo) / step).round().clamp(0.0, 255.0) as u8
+                    } else {
+                        0
+                    }
+                }));
             }
         }
-        let codes_zstd = zstd::bulk::compress(&codes, 3).map_err(|e| Error::Compression(e.to_string()))?;
-        Ok(Self { shape: shape.iter().map(|&d| d as u32).collect(), offsets, steps, codes_zstd })
+        let codes_zstd =
+            zstd::bulk::compress(&codes, 3).map_err(|e| Error::Compression(e.to_string()))?;
+        Ok(Self {
+            shape: shape.iter().map(|&d| d as u32).collect(),
+            offsets,
+            steps,
+            codes_zstd,
+        })
     }
 
     /// Elements the shape implies, or an error if it overflows the cap.
@@ -113,7 +146,11 @@ impl Q8Rows {
     /// Rows the shape implies.
     fn rows(&self) -> Result<usize, Error> {
         let n = self.len()?;
-        let cols = *self.shape.last().ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))? as usize;
+        let cols = *self
+            .shape
+            .last()
+            .ok_or_else(|| Error::Shape("a tensor needs at least one dimension".into()))?
+            as usize;
         Ok(n.checked_div(cols).unwrap_or(0))
     }
 
@@ -121,17 +158,35 @@ impl Q8Rows {
     pub fn check(&self) -> Result<(), Error> {
         let rows = self.rows()?;
         if self.offsets.len() != rows || self.steps.len() != rows {
-            return Err(Error::Shape(format!("{} offsets and {} steps for {rows} rows", self.offsets.len(), self.steps.len())));
+            return Err(Error::Shape(format!(
+                "{} offsets and {} steps for {rows} rows",
+                self.offsets.len(),
+                self.steps.len()
+            )));
         }
-        if let Some(v) = self.offsets.iter().chain(&self.steps).find(|v| !v.is_finite()) {
-            return Err(Error::Content(format!("quantization parameter {v} is not finite")));
+        if let Some(v) = self
+            .offsets
+            .iter()
+            .chain(&self.steps)
+            .find(|v| !v.is_finite())
+        {
+            return Err(Error::Content(format!(
+                "quantization parameter {v} is not finite"
+            )));
         }
         if let Some(s) = self.steps.iter().find(|s| **s < 0.0) {
             return Err(Error::Content(format!("negative quantization step {s}")));
         }
         // Finite parameters can still overflow at the top code: refuse a row that would.
-        if let Some((o, s)) = self.offsets.iter().zip(&self.steps).find(|(o, s)| !(**o + 255.0 * **s).is_finite()) {
-            return Err(Error::Content(format!("quantization offset {o} and step {s} overflow at code 255")));
+        if let Some((o, s)) = self
+            .offsets
+            .iter()
+            .zip(&self.steps)
+            .find(|(o, s)| !(**o + 255.0 * **s).is_finite())
+        {
+            return Err(Error::Content(format!(
+                "quantization offset {o} and step {s} overflow at code 255"
+            )));
         }
         Ok(())
     }
@@ -168,7 +223,10 @@ impl MaskRle {
     /// Encodes a row-major mask (non-zero is foreground).
     pub fn encode(width: u32, height: u32, mask: &[u8]) -> Result<Self, Error> {
         if mask.len() != width as usize * height as usize {
-            return Err(Error::Shape(format!("{} pixels for a {width}x{height} mask", mask.len())));
+            return Err(Error::Shape(format!(
+                "{} pixels for a {width}x{height} mask",
+                mask.len()
+            )));
         }
         let mut runs = Vec::new();
         let mut current = false;
@@ -182,18 +240,27 @@ impl MaskRle {
             run += 1;
         }
         runs.push(run);
-        Ok(Self { width, height, runs })
+        Ok(Self {
+            width,
+            height,
+            runs,
+        })
     }
 
     /// Decodes, checking that the runs cover the mask exactly.
     pub fn decode(&self) -> Result<Vec<u8>, Error> {
         let n = self.width as usize * self.height as usize;
         if n > crate::MAX_TENSOR_ELEMENTS {
-            return Err(Error::TooLarge { what: "mask", limit: crate::MAX_TENSOR_ELEMENTS });
+            return Err(Error::TooLarge {
+                what: "mask",
+                limit: crate::MAX_TENSOR_ELEMENTS,
+            });
         }
         let total: u64 = self.runs.iter().map(|&r| r as u64).sum();
         if total != n as u64 {
-            return Err(Error::Shape(format!("mask runs cover {total} pixels, expected {n}")));
+            return Err(Error::Shape(format!(
+                "mask runs cover {total} pixels, expected {n}"
+            )));
         }
         let mut out = Vec::with_capacity(n);
         for (i, &r) in self.runs.iter().enumerate() {

@@ -4,7 +4,10 @@ use avery_protocol::*;
 
 fn features() -> ContextFeatures {
     let tokens: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
-    ContextFeatures { pooled: Q8Rows::encode(&[64], &tokens[..64]).unwrap(), tokens: Q8Rows::encode(&[65, 64], &tokens).unwrap() }
+    ContextFeatures {
+        pooled: Q8Rows::encode(&[64], &tokens[..64]).unwrap(),
+        tokens: Q8Rows::encode(&[65, 64], &tokens).unwrap(),
+    }
 }
 
 fn intent() -> Intent {
@@ -24,7 +27,14 @@ fn intent() -> Intent {
 
 /// A latent in the model's raw `QP` layout (`avery_model::QuantizedLatent::to_bytes`): `code(p, ch)`
 /// at position `p`, channel `ch`.
-fn raw_latent(c: usize, h: usize, w: usize, scales: &[f32], zero_points: &[u8], code: impl Fn(usize, usize) -> u8) -> Vec<u8> {
+fn raw_latent(
+    c: usize,
+    h: usize,
+    w: usize,
+    scales: &[f32],
+    zero_points: &[u8],
+    code: impl Fn(usize, usize) -> u8,
+) -> Vec<u8> {
     let mut raw = b"QP".to_vec();
     for d in [c, h, w] {
         raw.extend_from_slice(&(d as u16).to_le_bytes());
@@ -33,7 +43,11 @@ fn raw_latent(c: usize, h: usize, w: usize, scales: &[f32], zero_points: &[u8], 
         raw.extend_from_slice(&scales[ch % scales.len()].to_le_bytes());
     }
     raw.extend_from_slice(zero_points);
-    raw.extend((0..h * w).flat_map(|p| (0..c).map(move |ch| (p, ch))).map(|(p, ch)| code(p, ch)));
+    raw.extend(
+        (0..h * w)
+            .flat_map(|p| (0..c).map(move |ch| (p, ch)))
+            .map(|(p, ch)| code(p, ch)),
+    );
     raw
 }
 
@@ -95,7 +109,10 @@ fn every_message_round_trips() {
             frame_id: 7,
             worker: "w-1".into(),
             tier: Some("balanced".into()),
-            body: AnswerBody::Mask { text: "Highlighted: people.".into(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
+            body: AnswerBody::Mask {
+                text: "Highlighted: people.".into(),
+                mask: MaskRle::encode(128, 128, &mask).unwrap(),
+            },
             captured_at_ms: 2,
             answered_at_ms: 9,
             server_ms: 12.0,
@@ -122,7 +139,13 @@ fn every_message_round_trips() {
             refused: 3,
             busy_replies: 1,
         }),
-        Message::Busy(Busy { uav: "uav-1".into(), packet_id: 7, worker: "w-1".into(), queue_depth: 32, at_ms: 5 }),
+        Message::Busy(Busy {
+            uav: "uav-1".into(),
+            packet_id: 7,
+            worker: "w-1".into(),
+            queue_depth: 32,
+            at_ms: 5,
+        }),
         Message::WorkerStatus(WorkerStatus {
             worker: "w-1".into(),
             at_ms: 4,
@@ -147,7 +170,10 @@ fn every_message_round_trips() {
             frame_id: 0,
             worker: "w".into(),
             tier: None,
-            body: AnswerBody::Mask { text: String::new(), mask: MaskRle::encode(128, 128, &mask).unwrap() },
+            body: AnswerBody::Mask {
+                text: String::new(),
+                mask: MaskRle::encode(128, 128, &mask).unwrap(),
+            },
             captured_at_ms: 0,
             answered_at_ms: 0,
             server_ms: 0.0,
@@ -169,16 +195,29 @@ fn features_and_latents_survive() {
     assert_eq!(back.len(), 65 * 64);
     let values: Vec<f32> = (0..65 * 64).map(|i| (i as f32 * 0.01).sin()).collect();
     for (row, (got, want)) in back.chunks(64).zip(values.chunks(64)).enumerate() {
-        let (lo, hi) = want.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = want
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         let half_step = (hi - lo) / 510.0;
         for (g, w) in got.iter().zip(want) {
-            assert!((g - w).abs() <= half_step * 1.001 + 1e-7, "row {row}: {g} for {w}, half a step is {half_step}");
+            assert!(
+                (g - w).abs() <= half_step * 1.001 + 1e-7,
+                "row {row}: {g} for {w}, half a step is {half_step}"
+            );
         }
-        assert!(got.contains(&lo) && got.iter().any(|g| (g - hi).abs() <= 1e-6), "row {row} keeps its extremes");
+        assert!(
+            got.contains(&lo) && got.iter().any(|g| (g - hi).abs() <= 1e-6),
+            "row {row} keeps its extremes"
+        );
     }
     // One byte per value: well under the two of f16.
     let f16 = F16Tensor::encode(&[65, 64], &values).unwrap();
-    assert!(f.tokens.codes_zstd.len() + 8 * 65 < f16.zstd.len(), "{} + header against {}", f.tokens.codes_zstd.len(), f16.zstd.len());
+    assert!(
+        f.tokens.codes_zstd.len() + 8 * 65 < f16.zstd.len(),
+        "{} + header against {}",
+        f.tokens.codes_zstd.len(),
+        f16.zstd.len()
+    );
     let constant = Q8Rows::encode(&[2, 3], &[1.5; 6]).unwrap();
     assert_eq!(constant.decode().unwrap(), vec![1.5; 6]);
     let p = insight();
@@ -199,32 +238,57 @@ fn the_latent_coder_gives_back_every_byte() {
     let mut cases = vec![
         tiny_latent(),
         raw_latent(24, 16, 16, &[0.25], &[0; 24], |_, _| 0),
-        raw_latent(3, 1, 1, &[1.0, 2.0, 3.0], &[0, 1, 255], |_, ch| [7, 0, 255][ch]),
+        raw_latent(3, 1, 1, &[1.0, 2.0, 3.0], &[0, 1, 255], |_, ch| {
+            [7, 0, 255][ch]
+        }),
         raw_latent(1, 5, 9, &[0.5], &[2], |p, _| (p % 3) as u8),
-        raw_latent(5, 16, 16, &[0.1, 0.2], &[31, 30, 29, 28, 27], |p, ch| (31 + (p / 16 + p % 16) % 7 - ch) as u8),
+        raw_latent(5, 16, 16, &[0.1, 0.2], &[31, 30, 29, 28, 27], |p, ch| {
+            (31 + (p / 16 + p % 16) % 7 - ch) as u8
+        }),
     ];
     for _ in 0..40 {
-        let (c, h, w) = (1 + next() as usize % 12, 1 + next() as usize % 20, 1 + next() as usize % 20);
+        let (c, h, w) = (
+            1 + next() as usize % 12,
+            1 + next() as usize % 20,
+            1 + next() as usize % 20,
+        );
         let levels = 2 + next() as usize % 255;
         let zero_points: Vec<u8> = (0..c).map(|_| (next() as usize % levels) as u8).collect();
-        let noise: Vec<u8> = (0..c * h * w).map(|_| (next() as usize % levels) as u8).collect();
-        cases.push(raw_latent(c, h, w, &[0.3, 0.7], &zero_points, |p, ch| noise[p * c + ch]));
+        let noise: Vec<u8> = (0..c * h * w)
+            .map(|_| (next() as usize % levels) as u8)
+            .collect();
+        cases.push(raw_latent(c, h, w, &[0.3, 0.7], &zero_points, |p, ch| {
+            noise[p * c + ch]
+        }));
     }
     for raw in &cases {
         let coded = InsightPacket::compress_latent(raw).unwrap();
-        let p = InsightPacket { latent_coded: coded, ..insight() };
+        let p = InsightPacket {
+            latent_coded: coded,
+            ..insight()
+        };
         assert_eq!(&p.latent_bytes().unwrap(), raw);
     }
     // A smooth latent takes a fraction of its raw bytes; noise over 256 codes about all of them.
     let smooth = InsightPacket::compress_latent(&cases[0]).unwrap().len();
-    assert!(smooth * 4 < cases[0].len(), "{smooth} B of {}", cases[0].len());
+    assert!(
+        smooth * 4 < cases[0].len(),
+        "{smooth} B of {}",
+        cases[0].len()
+    );
 }
 
 #[test]
 fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
     let raw = tiny_latent();
     let coded = InsightPacket::compress_latent(&raw).unwrap();
-    let latent = |bytes: Vec<u8>| InsightPacket { latent_coded: bytes, ..insight() }.latent_bytes();
+    let latent = |bytes: Vec<u8>| {
+        InsightPacket {
+            latent_coded: bytes,
+            ..insight()
+        }
+        .latent_bytes()
+    };
     for n in 0..coded.len() {
         assert!(latent(coded[..n].to_vec()).is_err(), "prefix {n} decoded");
     }
@@ -237,11 +301,18 @@ fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
             flipped[i] ^= bit;
             match latent(flipped) {
                 Err(_) => refused += 1,
-                Ok(back) => assert_eq!(back, raw, "byte {i} flipped by {bit:#x} decoded to another latent"),
+                Ok(back) => assert_eq!(
+                    back, raw,
+                    "byte {i} flipped by {bit:#x} decoded to another latent"
+                ),
             }
         }
     }
-    assert!(refused >= 2 * (coded.len() - 4), "{refused} of {} flips refused", 2 * coded.len());
+    assert!(
+        refused >= 2 * (coded.len() - 4),
+        "{refused} of {} flips refused",
+        2 * coded.len()
+    );
     for tail in [&[0u8; 4][..], &[0xab; 4], &[1, 2, 3], &[0xff; 64]] {
         let mut longer = coded.clone();
         longer.extend_from_slice(tail);
@@ -250,7 +321,10 @@ fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
         }
     }
     // Only the raw layout is coded: version 3's zstd frames and channel-major bytes are not it.
-    assert!(matches!(InsightPacket::compress_latent(&zstd::bulk::compress(&raw, 3).unwrap()), Err(Error::Shape(_))));
+    assert!(matches!(
+        InsightPacket::compress_latent(&zstd::bulk::compress(&raw, 3).unwrap()),
+        Err(Error::Shape(_))
+    ));
     let mut channel_major = raw.clone();
     channel_major[..2].copy_from_slice(b"Q8");
     assert!(InsightPacket::compress_latent(&channel_major).is_err());
@@ -261,8 +335,13 @@ fn a_damaged_latent_is_an_error_never_a_wrong_latent() {
     huge[2..8].copy_from_slice(&[0xff; 6]);
     assert!(matches!(latent(huge), Err(Error::TooLarge { .. })));
     // And one that claims more than the reader's own bound (a worker's tier size).
-    let p = InsightPacket { latent_coded: coded.clone(), ..insight() };
-    assert!(matches!(p.latent_bytes_within(raw.len() - 1), Err(Error::TooLarge { limit, .. }) if limit == raw.len() - 1));
+    let p = InsightPacket {
+        latent_coded: coded.clone(),
+        ..insight()
+    };
+    assert!(
+        matches!(p.latent_bytes_within(raw.len() - 1), Err(Error::TooLarge { limit, .. }) if limit == raw.len() - 1)
+    );
     assert_eq!(p.latent_bytes_within(raw.len()).unwrap(), raw);
 }
 
@@ -292,9 +371,14 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
     for old in [1u8, 2, 3, 4, 5] {
         let mut earlier = good.clone();
         earlier[0] = old;
-        assert!(matches!(decode(&earlier), Err(Error::Version { got, expected: 6 }) if got == old as u16));
+        assert!(
+            matches!(decode(&earlier), Err(Error::Version { got, expected: 6 }) if got == old as u16)
+        );
     }
-    assert!(matches!(decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]), Err(Error::TooLarge { .. })));
+    assert!(matches!(
+        decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]),
+        Err(Error::TooLarge { .. })
+    ));
 }
 
 #[test]
@@ -302,77 +386,208 @@ fn a_zstd_bomb_is_refused_without_allocating_it() {
     let huge = vec![0u8; 64 << 20]; // compresses to a few KB
     let frame = zstd::bulk::compress(&huge, 19).unwrap();
     assert!(frame.len() < 1 << 20);
-    let p = InsightPacket { latent_coded: frame.clone(), ..insight() };
+    let p = InsightPacket {
+        latent_coded: frame.clone(),
+        ..insight()
+    };
     let bytes = encode(&Message::Insight(p)).unwrap();
-    let Message::Insight(p) = decode(&bytes).unwrap() else { panic!() };
+    let Message::Insight(p) = decode(&bytes).unwrap() else {
+        panic!()
+    };
     assert!(matches!(p.latent_bytes(), Err(Error::Compression(_))));
-    let t = F16Tensor { shape: vec![65, 64], zstd: frame.clone() };
+    let t = F16Tensor {
+        shape: vec![65, 64],
+        zstd: frame.clone(),
+    };
     assert!(t.decode().is_err());
-    let t = F16Tensor { shape: vec![u32::MAX, u32::MAX], zstd: vec![] };
+    let t = F16Tensor {
+        shape: vec![u32::MAX, u32::MAX],
+        zstd: vec![],
+    };
     assert!(matches!(t.decode(), Err(Error::TooLarge { .. })));
-    let q = Q8Rows { shape: vec![65, 64], offsets: vec![0.0; 65], steps: vec![1.0; 65], codes_zstd: frame };
+    let q = Q8Rows {
+        shape: vec![65, 64],
+        offsets: vec![0.0; 65],
+        steps: vec![1.0; 65],
+        codes_zstd: frame,
+    };
     assert!(q.decode().is_err());
-    let q = Q8Rows { shape: vec![u32::MAX, u32::MAX], offsets: vec![], steps: vec![], codes_zstd: vec![] };
+    let q = Q8Rows {
+        shape: vec![u32::MAX, u32::MAX],
+        offsets: vec![],
+        steps: vec![],
+        codes_zstd: vec![],
+    };
     assert!(matches!(q.decode(), Err(Error::TooLarge { .. })));
 }
 
 #[test]
 fn bad_content_is_refused() {
-    let bad_id = Intent { id: "a/b".into(), ..intent() };
-    assert!(matches!(decode(&encode(&Message::Intent(bad_id)).unwrap()), Err(Error::BadId { .. })));
-    let wildcard = Intent { target: Target::Uav("*".into()), ..intent() };
+    let bad_id = Intent {
+        id: "a/b".into(),
+        ..intent()
+    };
+    assert!(matches!(
+        decode(&encode(&Message::Intent(bad_id)).unwrap()),
+        Err(Error::BadId { .. })
+    ));
+    let wildcard = Intent {
+        target: Target::Uav("*".into()),
+        ..intent()
+    };
     assert!(decode(&encode(&Message::Intent(wildcard)).unwrap()).is_err());
-    let empty = Intent { prompt: "  ".into(), ..intent() };
-    assert!(matches!(decode(&encode(&Message::Intent(empty)).unwrap()), Err(Error::Content(_))));
-    let nan = Intent { min_rate_pps: f32::NAN, ..intent() };
-    let nobody = Intent { operator: String::new(), ..intent() };
-    assert!(matches!(decode(&encode(&Message::Intent(nobody)).unwrap()), Err(Error::BadId { .. })), "an intent names its operator");
+    let empty = Intent {
+        prompt: "  ".into(),
+        ..intent()
+    };
+    assert!(matches!(
+        decode(&encode(&Message::Intent(empty)).unwrap()),
+        Err(Error::Content(_))
+    ));
+    let nan = Intent {
+        min_rate_pps: f32::NAN,
+        ..intent()
+    };
+    let nobody = Intent {
+        operator: String::new(),
+        ..intent()
+    };
+    assert!(
+        matches!(
+            decode(&encode(&Message::Intent(nobody)).unwrap()),
+            Err(Error::BadId { .. })
+        ),
+        "an intent names its operator"
+    );
     assert!(decode(&encode(&Message::Intent(nan)).unwrap()).is_err());
-    let big_preview = InsightPacket { preview_jpeg: Some(vec![0; MAX_PREVIEW_BYTES + 1]), ..insight() };
-    assert!(matches!(decode(&encode(&Message::Insight(big_preview)).unwrap()), Err(Error::TooLarge { what: "preview", .. })));
-    let bad_shape = InsightPacket { features: ContextFeatures { pooled: Q8Rows::encode(&[2, 2], &[0.0; 4]).unwrap(), ..features() }, ..insight() };
-    assert!(matches!(decode(&encode(&Message::Insight(bad_shape)).unwrap()), Err(Error::Shape(_))));
+    let big_preview = InsightPacket {
+        preview_jpeg: Some(vec![0; MAX_PREVIEW_BYTES + 1]),
+        ..insight()
+    };
+    assert!(matches!(
+        decode(&encode(&Message::Insight(big_preview)).unwrap()),
+        Err(Error::TooLarge {
+            what: "preview",
+            ..
+        })
+    ));
+    let bad_shape = InsightPacket {
+        features: ContextFeatures {
+            pooled: Q8Rows::encode(&[2, 2], &[0.0; 4]).unwrap(),
+            ..features()
+        },
+        ..insight()
+    };
+    assert!(matches!(
+        decode(&encode(&Message::Insight(bad_shape)).unwrap()),
+        Err(Error::Shape(_))
+    ));
     let mut short = features();
     short.tokens.steps.pop();
-    let bad_rows = InsightPacket { features: short, ..insight() };
-    assert!(matches!(decode(&encode(&Message::Insight(bad_rows)).unwrap()), Err(Error::Shape(_))));
+    let bad_rows = InsightPacket {
+        features: short,
+        ..insight()
+    };
+    assert!(matches!(
+        decode(&encode(&Message::Insight(bad_rows)).unwrap()),
+        Err(Error::Shape(_))
+    ));
     let mut nan = features();
     nan.tokens.offsets[3] = f32::NAN;
-    assert!(matches!(decode(&encode(&Message::Insight(InsightPacket { features: nan, ..insight() })).unwrap()), Err(Error::Content(_))));
+    assert!(matches!(
+        decode(
+            &encode(&Message::Insight(InsightPacket {
+                features: nan,
+                ..insight()
+            }))
+            .unwrap()
+        ),
+        Err(Error::Content(_))
+    ));
     let mut negative = features();
     negative.pooled.steps[0] = -1.0;
-    assert!(matches!(decode(&encode(&Message::Context(ContextPacket { features: negative, ..context() })).unwrap()), Err(Error::Content(_))));
+    assert!(matches!(
+        decode(
+            &encode(&Message::Context(ContextPacket {
+                features: negative,
+                ..context()
+            }))
+            .unwrap()
+        ),
+        Err(Error::Content(_))
+    ));
     // Finite parameters whose top code overflows (the fuzz run found these).
     let mut overflow = features();
     overflow.pooled.offsets[0] = f32::MAX;
     overflow.pooled.steps[0] = f32::MAX / 100.0;
-    assert!(matches!(decode(&encode(&Message::Context(ContextPacket { features: overflow, ..context() })).unwrap()), Err(Error::Content(_))));
+    assert!(matches!(
+        decode(
+            &encode(&Message::Context(ContextPacket {
+                features: overflow,
+                ..context()
+            }))
+            .unwrap()
+        ),
+        Err(Error::Content(_))
+    ));
     assert!(Q8Rows::encode(&[3], &[1.0, 2.0]).is_err());
     assert!(Q8Rows::encode(&[2], &[1.0, f32::INFINITY]).is_err());
-    let runs = MaskRle { width: 4, height: 4, runs: vec![3, 3] };
+    let runs = MaskRle {
+        width: 4,
+        height: 4,
+        runs: vec![3, 3],
+    };
     assert!(runs.decode().is_err());
     assert!(F16Tensor::encode(&[3], &[1.0, 2.0]).is_err());
 }
 
 #[test]
 fn targets_and_keys() {
-    assert_eq!(Target::parse("fleet").unwrap().key(), "avery/v1/intent/fleet");
-    assert_eq!(Target::parse("group:north").unwrap().key(), "avery/v1/intent/group/north");
-    assert_eq!(Target::parse("uav:uav-3").unwrap().key(), "avery/v1/intent/uav/uav-3");
+    assert_eq!(
+        Target::parse("fleet").unwrap().key(),
+        "avery/v1/intent/fleet"
+    );
+    assert_eq!(
+        Target::parse("group:north").unwrap().key(),
+        "avery/v1/intent/group/north"
+    );
+    assert_eq!(
+        Target::parse("uav:uav-3").unwrap().key(),
+        "avery/v1/intent/uav/uav-3"
+    );
     for bad in ["", "fleet:x", "uav:", "group:a/b", "drone:1", "uav:**"] {
         assert!(Target::parse(bad).is_err(), "{bad:?}");
     }
-    assert_eq!(Target::parse("group:north").unwrap().to_string(), "group:north");
+    assert_eq!(
+        Target::parse("group:north").unwrap().to_string(),
+        "group:north"
+    );
     assert_eq!(
         keys::intent_subscriptions("uav-1", "north"),
-        ["avery/v1/intent/fleet".to_string(), "avery/v1/intent/group/north".into(), "avery/v1/intent/uav/uav-1".into()]
+        [
+            "avery/v1/intent/fleet".to_string(),
+            "avery/v1/intent/group/north".into(),
+            "avery/v1/intent/uav/uav-1".into()
+        ]
     );
-    assert_eq!(keys::id_after("avery/v1/alive/worker/w-2", "avery/v1/alive/worker").as_deref(), Some("w-2"));
-    assert_eq!(keys::id_after("avery/v1/uav/u-1/insight", "avery/v1/uav").as_deref(), Some("u-1"));
+    assert_eq!(
+        keys::id_after("avery/v1/alive/worker/w-2", "avery/v1/alive/worker").as_deref(),
+        Some("w-2")
+    );
+    assert_eq!(
+        keys::id_after("avery/v1/uav/u-1/insight", "avery/v1/uav").as_deref(),
+        Some("u-1")
+    );
     assert_eq!(keys::id_after("elsewhere/x", "avery/v1/uav"), None);
     // An answer's key names its author last; nothing else is an answer key.
-    assert_eq!(keys::answer("uav-1", "i-1", "w-2"), "avery/v1/answer/uav-1/i-1/w-2");
-    assert_eq!(keys::answer_worker(&keys::answer("uav-1", "i-1", "w-2")).as_deref(), Some("w-2"));
+    assert_eq!(
+        keys::answer("uav-1", "i-1", "w-2"),
+        "avery/v1/answer/uav-1/i-1/w-2"
+    );
+    assert_eq!(
+        keys::answer_worker(&keys::answer("uav-1", "i-1", "w-2")).as_deref(),
+        Some("w-2")
+    );
     assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1"), None);
     assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1/w-2/x"), None);
     assert_eq!(keys::answer_worker("avery/v1/answer/uav-1/i-1/*"), None);

@@ -18,7 +18,9 @@ use std::time::{Duration, Instant};
 use avery_mesh::zenoh::{Session, Wait};
 use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
-use avery_protocol::{keys, Answer, AnswerBody, Busy, ContextPacket, InsightPacket, MaskRle, Message, WorkerStatus};
+use avery_protocol::{
+    keys, Answer, AnswerBody, Busy, ContextPacket, InsightPacket, MaskRle, Message, WorkerStatus,
+};
 
 /// Why a worker could not start.
 #[derive(Debug, thiserror::Error)]
@@ -76,7 +78,10 @@ impl WorkerConfig {
     /// Defaults for worker `id`.
     pub fn new(id: &str) -> Self {
         // Drones keep a few packets in flight per worker; a longer line only adds latency.
-        Self { id: id.to_string(), queue: 32 }
+        Self {
+            id: id.to_string(),
+            queue: 32,
+        }
     }
 }
 
@@ -120,16 +125,26 @@ struct Received {
 }
 
 /// Starts worker `id` with its own session from `zenoh_config`, with the default settings.
-pub fn spawn(id: &str, zenoh_config: avery_mesh::zenoh::Config, model: Arc<AveryModel>) -> Result<WorkerHandle, Error> {
+pub fn spawn(
+    id: &str,
+    zenoh_config: avery_mesh::zenoh::Config,
+    model: Arc<AveryModel>,
+) -> Result<WorkerHandle, Error> {
     spawn_with(WorkerConfig::new(id), zenoh_config, model)
 }
 
 /// Starts a worker with `config`.
-pub fn spawn_with(config: WorkerConfig, zenoh_config: avery_mesh::zenoh::Config, model: Arc<AveryModel>) -> Result<WorkerHandle, Error> {
+pub fn spawn_with(
+    config: WorkerConfig,
+    zenoh_config: avery_mesh::zenoh::Config,
+    model: Arc<AveryModel>,
+) -> Result<WorkerHandle, Error> {
     let id = config.id.as_str();
     keys::check_id("worker", id).map_err(|e| Error::Config(e.to_string()))?;
     if config.queue == 0 {
-        return Err(Error::Config("the queue must hold at least one packet".into()));
+        return Err(Error::Config(
+            "the queue must hold at least one packet".into(),
+        ));
     }
     let session = avery_mesh::open(zenoh_config)?;
     let stats = Arc::new(WorkerStats::default());
@@ -138,7 +153,13 @@ pub fn spawn_with(config: WorkerConfig, zenoh_config: avery_mesh::zenoh::Config,
     let mut subscribers = Vec::new();
     let logs = Arc::new(Logs::default());
     for key in keys::work_for(id) {
-        let (inbox, stats, logs, session, me) = (inbox.clone(), stats.clone(), logs.clone(), session.clone(), id.to_string());
+        let (inbox, stats, logs, session, me) = (
+            inbox.clone(),
+            stats.clone(),
+            logs.clone(),
+            session.clone(),
+            id.to_string(),
+        );
         let sub = session
             .clone()
             .declare_subscriber(key)
@@ -172,9 +193,14 @@ pub fn spawn_with(config: WorkerConfig, zenoh_config: avery_mesh::zenoh::Config,
         subscribers.push(sub);
     }
     // The token goes last: a drone that sees it can already reach the subscriptions above.
-    let token = session.liveliness().declare_token(keys::alive_worker(id)).wait().map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+    let token = session
+        .liveliness()
+        .declare_token(keys::alive_worker(id))
+        .wait()
+        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
     let thread = {
-        let (session, stop, stats, id) = (session.clone(), stop.clone(), stats.clone(), id.to_string());
+        let (session, stop, stats, id) =
+            (session.clone(), stop.clone(), stats.clone(), id.to_string());
         std::thread::Builder::new()
             .name(format!("worker-{id}"))
             .spawn(move || {
@@ -184,7 +210,13 @@ pub fn spawn_with(config: WorkerConfig, zenoh_config: avery_mesh::zenoh::Config,
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
     tracing::info!(worker = %id, queue = config.queue, "worker up");
-    Ok(WorkerHandle { id: id.to_string(), stop, thread: Some(thread), stats, session })
+    Ok(WorkerHandle {
+        id: id.to_string(),
+        stop,
+        thread: Some(thread),
+        stats,
+        session,
+    })
 }
 
 /// One log line a second per kind of trouble, with a count of the rest.
@@ -197,7 +229,11 @@ struct Logs {
 
 impl Default for Logs {
     fn default() -> Self {
-        Self { refused: LogLimit::per_second(), busy: LogLimit::per_second(), expired: LogLimit::per_second() }
+        Self {
+            refused: LogLimit::per_second(),
+            busy: LogLimit::per_second(),
+            expired: LogLimit::per_second(),
+        }
     }
 }
 
@@ -225,7 +261,15 @@ fn deadline_of(m: &Message) -> Option<u64> {
     }
 }
 
-fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received>, stats: &WorkerStats, logs: &Logs, stop: &AtomicBool) {
+fn serve(
+    session: &Session,
+    id: &str,
+    model: &AveryModel,
+    rx: &Receiver<Received>,
+    stats: &WorkerStats,
+    logs: &Logs,
+    stop: &AtomicBool,
+) {
     let mut next_status = Instant::now();
     let mut busy = Duration::ZERO;
     let mut window_start = Instant::now();
@@ -253,7 +297,8 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
                 expired: stats.expired.load(Ordering::Relaxed),
             };
             if let Ok(bytes) = avery_protocol::encode(&Message::WorkerStatus(status)) {
-                let _ = avery_mesh::put(session, &keys::worker_status(id), bytes, Stream::Telemetry);
+                let _ =
+                    avery_mesh::put(session, &keys::worker_status(id), bytes, Stream::Telemetry);
             }
             next_status = Instant::now() + Duration::from_secs(1);
             window_start = Instant::now();
@@ -274,7 +319,9 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
         }
         let started = Instant::now();
         match answer_message(model, id, &received.key, received.message) {
-            Ok(_) if deadline.is_some_and(|d| avery_mesh::now_ms() > d) => expired(&received.key, "finished after"),
+            Ok(_) if deadline.is_some_and(|d| avery_mesh::now_ms() > d) => {
+                expired(&received.key, "finished after")
+            }
             Ok(answer) => {
                 let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
                 match avery_protocol::encode(&Message::Answer(answer)) {
@@ -282,7 +329,9 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
                         Ok(()) => {
                             stats.processed.fetch_add(1, Ordering::Relaxed);
                         }
-                        Err(e) => tracing::error!(worker = %id, "publishing the answer on {key}: {e}"),
+                        Err(e) => {
+                            tracing::error!(worker = %id, "publishing the answer on {key}: {e}")
+                        }
                     },
                     Err(e) => tracing::error!(worker = %id, "encoding the answer: {e}"),
                 }
@@ -304,7 +353,13 @@ fn serve(session: &Session, id: &str, model: &AveryModel, rx: &Receiver<Received
 pub fn answer_id(uav: &str, intent: &str, packet_id: u64) -> String {
     // FNV-1a: stable across builds and platforms.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in uav.bytes().chain([0]).chain(intent.bytes()).chain([0]).chain(packet_id.to_le_bytes()) {
+    for b in uav
+        .bytes()
+        .chain([0])
+        .chain(intent.bytes())
+        .chain([0])
+        .chain(packet_id.to_le_bytes())
+    {
         h ^= b as u64;
         h = h.wrapping_mul(0x0100_0000_01b3);
     }
@@ -312,27 +367,64 @@ pub fn answer_id(uav: &str, intent: &str, packet_id: u64) -> String {
 }
 
 /// Finishes the model on one received packet: the answer to publish, or why not.
-pub fn answer(model: &AveryModel, worker: &str, key: &str, bytes: &[u8]) -> Result<Answer, PacketError> {
+pub fn answer(
+    model: &AveryModel,
+    worker: &str,
+    key: &str,
+    bytes: &[u8],
+) -> Result<Answer, PacketError> {
     answer_message(model, worker, key, avery_protocol::decode(bytes)?)
 }
 
 /// [`answer`] on a decoded message.
-pub fn answer_message(model: &AveryModel, worker: &str, key: &str, message: Message) -> Result<Answer, PacketError> {
+pub fn answer_message(
+    model: &AveryModel,
+    worker: &str,
+    key: &str,
+    message: Message,
+) -> Result<Answer, PacketError> {
     let started = Instant::now();
     let key_uav = keys::id_after(key, &format!("{}/uav", keys::ROOT));
     let (uav, intent_id, frame_id, packet_id, tier, captured_at_ms, body, preview) = match message {
         Message::Context(p) => {
             check_sender(&key_uav, &p.uav)?;
             let body = context_answer(model, &p)?;
-            let intent = p.intent_id.clone().ok_or_else(|| PacketError::Unexpected("a Context packet with no question was addressed to a worker".into()))?;
-            (p.uav, intent, p.frame_id, p.packet_id, None, p.captured_at_ms, body, p.preview_jpeg)
+            let intent = p.intent_id.clone().ok_or_else(|| {
+                PacketError::Unexpected(
+                    "a Context packet with no question was addressed to a worker".into(),
+                )
+            })?;
+            (
+                p.uav,
+                intent,
+                p.frame_id,
+                p.packet_id,
+                None,
+                p.captured_at_ms,
+                body,
+                p.preview_jpeg,
+            )
         }
         Message::Insight(p) => {
             check_sender(&key_uav, &p.uav)?;
             let body = insight_answer(model, &p)?;
-            (p.uav, p.intent_id, p.frame_id, p.packet_id, Some(p.tier), p.captured_at_ms, body, p.preview_jpeg)
+            (
+                p.uav,
+                p.intent_id,
+                p.frame_id,
+                p.packet_id,
+                Some(p.tier),
+                p.captured_at_ms,
+                body,
+                p.preview_jpeg,
+            )
         }
-        other => return Err(PacketError::Unexpected(format!("a {} message on a work key", message_kind(&other)))),
+        other => {
+            return Err(PacketError::Unexpected(format!(
+                "a {} message on a work key",
+                message_kind(&other)
+            )))
+        }
     };
     Ok(Answer {
         id: answer_id(&uav, &intent_id, packet_id),
@@ -353,7 +445,9 @@ pub fn answer_message(model: &AveryModel, worker: &str, key: &str, message: Mess
 fn check_sender(key_uav: &Option<String>, packet_uav: &str) -> Result<(), PacketError> {
     match key_uav {
         Some(k) if k == packet_uav => Ok(()),
-        _ => Err(PacketError::Unexpected(format!("packet from {packet_uav:?} on a key of {key_uav:?}"))),
+        _ => Err(PacketError::Unexpected(format!(
+            "packet from {packet_uav:?} on a key of {key_uav:?}"
+        ))),
     }
 }
 
@@ -370,13 +464,19 @@ fn message_kind(m: &Message) -> &'static str {
 }
 
 fn context_answer(model: &AveryModel, p: &ContextPacket) -> Result<AnswerBody, PacketError> {
-    let prompt = p.prompt.as_deref().ok_or_else(|| PacketError::Unexpected("a Context packet with no question".into()))?;
+    let prompt = p
+        .prompt
+        .as_deref()
+        .ok_or_else(|| PacketError::Unexpected("a Context packet with no question".into()))?;
     let features = avery_packets::features_from_wire(model, &p.features, model.device())?;
     Ok(AnswerBody::Text(model.answer(prompt, &features)?.text))
 }
 
 /// The server half of the split on one Insight packet: the mask and the model's reply.
-pub fn insight_mask(model: &AveryModel, p: &InsightPacket) -> Result<(avery_model::MaskPrediction, String), PacketError> {
+pub fn insight_mask(
+    model: &AveryModel,
+    p: &InsightPacket,
+) -> Result<(avery_model::MaskPrediction, String), PacketError> {
     let latent = avery_packets::latent_from_packet(model, p)?;
     let features = avery_packets::features_from_wire(model, &p.features, model.device())?;
     let embedding = model.insight_tail(&latent, &p.tier)?;

@@ -89,11 +89,26 @@ const BIG_VARINTS: [&[u8]; 7] = [
     &[0xff, 0xff, 0xff, 0xff, 0x0f],
     &[0x80, 0x80, 0x80, 0x80, 0x10],
     &[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x01],
-    &[0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x7f],
+    &[
+        0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0x7f,
+    ],
 ];
 
 /// Little-endian u16/u32 values a header field is set to.
-const BOUNDARY_WORDS: [u32; 12] = [0, 1, 2, 15, 16, 17, 255, 256, 257, 0x7fff, 0xffff, 0xffff_ffff];
+const BOUNDARY_WORDS: [u32; 12] = [
+    0,
+    1,
+    2,
+    15,
+    16,
+    17,
+    255,
+    256,
+    257,
+    0x7fff,
+    0xffff,
+    0xffff_ffff,
+];
 
 /// Mutates `input` one to eight times (geometric). Positions fall in `region..` nine times in
 /// ten (so inputs keep their valid header fields and get deep); `others` are splice partners.
@@ -123,7 +138,13 @@ fn position(rng: &mut Rng, len: usize, region: usize) -> usize {
     }
 }
 
-fn mutate_once(rng: &mut Rng, out: &mut Vec<u8>, others: &[Vec<u8>], region: usize, keep_length: bool) {
+fn mutate_once(
+    rng: &mut Rng,
+    out: &mut Vec<u8>,
+    others: &[Vec<u8>],
+    region: usize,
+    keep_length: bool,
+) {
     let len = out.len();
     if len == 0 {
         if !keep_length {
@@ -133,7 +154,11 @@ fn mutate_once(rng: &mut Rng, out: &mut Vec<u8>, others: &[Vec<u8>], region: usi
         return;
     }
     let at = position(rng, len, region);
-    let op = if keep_length { *rng.pick(&SAME_LENGTH) } else { rng.below(13) };
+    let op = if keep_length {
+        *rng.pick(&SAME_LENGTH)
+    } else {
+        rng.below(13)
+    };
     match op {
         // One bit.
         0 | 1 => out[at] ^= 1 << rng.below(8),
@@ -144,7 +169,11 @@ fn mutate_once(rng: &mut Rng, out: &mut Vec<u8>, others: &[Vec<u8>], region: usi
         // A small step up or down (enum tags, lengths, counts).
         4 => {
             let step = 1 + rng.below(16) as u8;
-            out[at] = if rng.one_in(2) { out[at].wrapping_add(step) } else { out[at].wrapping_sub(step) };
+            out[at] = if rng.one_in(2) {
+                out[at].wrapping_add(step)
+            } else {
+                out[at].wrapping_sub(step)
+            };
         }
         // Truncation.
         5 => out.truncate(at),
@@ -249,8 +278,20 @@ impl Tally {
             self.rss_kib.0 / 1024,
             self.rss_kib.1 / 1024
         );
-        let labels = |m: &BTreeMap<&str, u64>| m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ");
-        let _ = write!(s, "\n{:<36}ok: {}\n{:<36}err: {}", "", labels(&self.ok), "", labels(&self.err));
+        let labels = |m: &BTreeMap<&str, u64>| {
+            m.iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let _ = write!(
+            s,
+            "\n{:<36}ok: {}\n{:<36}err: {}",
+            "",
+            labels(&self.ok),
+            "",
+            labels(&self.err)
+        );
         s
     }
 }
@@ -288,7 +329,11 @@ pub fn peak_rss_kib() -> u64 {
 
 fn status_kib(field: &str) -> u64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status.lines().find_map(|l| l.strip_prefix(field)).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()).unwrap_or(0)
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix(field))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
 }
 
 /// Hex of `bytes`; past 2 KiB the whole input goes to a file in the temp dir and the line says
@@ -298,13 +343,24 @@ pub fn hex(bytes: &[u8]) -> String {
     if bytes.len() <= 2048 {
         return full;
     }
-    let path = std::env::temp_dir().join(format!("avery-fuzz-{}-{:016x}.hex", std::process::id(), crc(bytes)));
+    let path = std::env::temp_dir().join(format!(
+        "avery-fuzz-{}-{:016x}.hex",
+        std::process::id(),
+        crc(bytes)
+    ));
     let _ = std::fs::write(&path, &full);
-    format!("{}... ({} bytes; all of it in {})", &full[..512], bytes.len(), path.display())
+    format!(
+        "{}... ({} bytes; all of it in {})",
+        &full[..512],
+        bytes.len(),
+        path.display()
+    )
 }
 
 fn crc(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 /// Runs `target` on `n` inputs from `generate`, each under `catch_unwind`. `target` says
@@ -346,7 +402,10 @@ pub fn run<I>(
                 tally.panics += 1;
                 if tally.first_panics.len() < 5 {
                     let message = LAST_PANIC.with(|l| std::mem::take(&mut *l.borrow_mut()));
-                    tally.first_panics.push(format!("{name} input #{index}: {message}\n    input: {}", show(&input)));
+                    tally.first_panics.push(format!(
+                        "{name} input #{index}: {message}\n    input: {}",
+                        show(&input)
+                    ));
                 }
             }
         }
@@ -358,10 +417,16 @@ pub fn run<I>(
 
 /// How many inputs the run tries in all: `AVERY_FUZZ_INPUTS`, or `default`.
 pub fn total_inputs(default: u64) -> u64 {
-    std::env::var("AVERY_FUZZ_INPUTS").ok().and_then(|v| v.replace('_', "").parse().ok()).unwrap_or(default)
+    std::env::var("AVERY_FUZZ_INPUTS")
+        .ok()
+        .and_then(|v| v.replace('_', "").parse().ok())
+        .unwrap_or(default)
 }
 
 /// The run's seed: `AVERY_FUZZ_SEED`, or a fixed one (so CI runs the same inputs each time).
 pub fn seed() -> u64 {
-    std::env::var("AVERY_FUZZ_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0xa7e2_f022)
+    std::env::var("AVERY_FUZZ_SEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0xa7e2_f022)
 }

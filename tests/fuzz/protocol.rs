@@ -5,8 +5,9 @@
 //! must satisfy (a re-encoding decodes to itself, a size is what the header said).
 
 use avery_protocol::{
-    decode, decompress_bounded, decompress_exact, encode, keys, Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, Error, F16Tensor, Goal,
-    InsightPacket, Intent, Level, MaskRle, Message, Q8Rows, Target, Telemetry, WorkerStatus, MAX_LATENT_BYTES, MAX_TENSOR_ELEMENTS,
+    decode, decompress_bounded, decompress_exact, encode, keys, Answer, AnswerBody, Busy,
+    ContextFeatures, ContextPacket, Error, F16Tensor, Goal, InsightPacket, Intent, Level, MaskRle,
+    Message, Q8Rows, Target, Telemetry, WorkerStatus, MAX_LATENT_BYTES, MAX_TENSOR_ELEMENTS,
 };
 
 use crate::engine::{hex, mutate, run, Rng, Tally};
@@ -46,7 +47,11 @@ pub fn decode_checked(bytes: &[u8]) -> Result<&'static str, &'static str> {
         Ok(m) => {
             let again = encode(&m).expect("an accepted message encodes again");
             let m2 = decode(&again).expect("the re-encoding of an accepted message decodes");
-            assert_eq!(encode(&m2).expect("encodes"), again, "decode(encode(m)) is m");
+            assert_eq!(
+                encode(&m2).expect("encodes"),
+                again,
+                "decode(encode(m)) is m"
+            );
             Ok(kind(&m))
         }
         Err(e) => Err(error_kind(&e)),
@@ -65,13 +70,27 @@ pub fn q8(rng: &mut Rng, shape: &[usize]) -> Q8Rows {
 
 /// Context features: avery-tiny's shapes (64 pooled, 65 x 64 tokens), or small random ones.
 pub fn features(rng: &mut Rng, tiny: bool) -> ContextFeatures {
-    let (p, t, w) = if tiny { (64, 65, 64) } else { (1 + rng.below(16), 1 + rng.below(8), 1 + rng.below(16)) };
-    ContextFeatures { pooled: q8(rng, &[p]), tokens: q8(rng, &[t, w]) }
+    let (p, t, w) = if tiny {
+        (64, 65, 64)
+    } else {
+        (1 + rng.below(16), 1 + rng.below(8), 1 + rng.below(16))
+    };
+    ContextFeatures {
+        pooled: q8(rng, &[p]),
+        tokens: q8(rng, &[t, w]),
+    }
 }
 
 /// A latent in the model's raw `QP` layout: `c x h x w` codes below `levels`, each channel a
 /// smooth field, noise or a constant, with one scale shared or one per channel.
-pub fn raw_latent(rng: &mut Rng, c: usize, h: usize, w: usize, levels: usize, shared: bool) -> Vec<u8> {
+pub fn raw_latent(
+    rng: &mut Rng,
+    c: usize,
+    h: usize,
+    w: usize,
+    levels: usize,
+    shared: bool,
+) -> Vec<u8> {
     let mut raw = b"QP".to_vec();
     for d in [c, h, w] {
         raw.extend_from_slice(&(d as u16).to_le_bytes());
@@ -84,7 +103,11 @@ pub fn raw_latent(rng: &mut Rng, c: usize, h: usize, w: usize, levels: usize, sh
     let zero_points: Vec<u8> = (0..c).map(|_| rng.below(levels) as u8).collect();
     raw.extend_from_slice(&zero_points);
     let style = rng.below(3);
-    let (fx, fy, amp) = (rng.f32_in(0.1, 1.5), rng.f32_in(0.1, 1.5), rng.f32_in(0.0, levels as f32 / 2.0));
+    let (fx, fy, amp) = (
+        rng.f32_in(0.1, 1.5),
+        rng.f32_in(0.1, 1.5),
+        rng.f32_in(0.0, levels as f32 / 2.0),
+    );
     for p in 0..h * w {
         let (y, x) = ((p / w) as f32, (p % w) as f32);
         for (ch, &zp) in zero_points.iter().enumerate() {
@@ -102,22 +125,45 @@ pub fn raw_latent(rng: &mut Rng, c: usize, h: usize, w: usize, levels: usize, sh
 /// Coded latents (`InsightPacket::latent_coded`) with their raw length: avery-tiny's three tiers
 /// and per-channel and small shapes, alphabets from 1 to 256.
 pub fn latent_seeds(rng: &mut Rng) -> Vec<(Vec<u8>, usize)> {
-    let mut shapes = vec![(24, 16, 16, 24, true), (10, 16, 16, 24, true), (5, 16, 16, 64, true), (24, 16, 16, 256, false), (5, 16, 16, 1, true)];
+    let mut shapes = vec![
+        (24, 16, 16, 24, true),
+        (10, 16, 16, 24, true),
+        (5, 16, 16, 64, true),
+        (24, 16, 16, 256, false),
+        (5, 16, 16, 1, true),
+    ];
     for _ in 0..27 {
-        shapes.push((1 + rng.below(8), 1 + rng.below(9), 1 + rng.below(9), 1 + rng.below(256), rng.one_in(2)));
+        shapes.push((
+            1 + rng.below(8),
+            1 + rng.below(9),
+            1 + rng.below(9),
+            1 + rng.below(256),
+            rng.one_in(2),
+        ));
     }
     shapes
         .into_iter()
         .map(|(c, h, w, levels, shared)| {
             let raw = raw_latent(rng, c, h, w, levels, shared);
-            (InsightPacket::compress_latent(&raw).expect("a valid latent codes"), raw.len())
+            (
+                InsightPacket::compress_latent(&raw).expect("a valid latent codes"),
+                raw.len(),
+            )
         })
         .collect()
 }
 
 fn blob_mask(rng: &mut Rng, width: u32, height: u32) -> MaskRle {
-    let (cx, cy, r) = (rng.below(width as usize + 1) as i64, rng.below(height as usize + 1) as i64, rng.below(width.max(height) as usize / 2 + 1) as i64);
-    let pixels: Vec<u8> = (0..height as i64).flat_map(|y| (0..width as i64).map(move |x| u8::from((x - cx).pow(2) + (y - cy).pow(2) <= r * r))).collect();
+    let (cx, cy, r) = (
+        rng.below(width as usize + 1) as i64,
+        rng.below(height as usize + 1) as i64,
+        rng.below(width.max(height) as usize / 2 + 1) as i64,
+    );
+    let pixels: Vec<u8> = (0..height as i64)
+        .flat_map(|y| {
+            (0..width as i64).map(move |x| u8::from((x - cx).pow(2) + (y - cy).pow(2) <= r * r))
+        })
+        .collect();
     MaskRle::encode(width, height, &pixels).expect("a valid mask encodes")
 }
 
@@ -131,7 +177,11 @@ fn preview(rng: &mut Rng) -> Option<Vec<u8>> {
 /// Valid messages of every kind, every variant and every optional field both ways.
 pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
     let mut out = Vec::new();
-    let targets = [Target::Fleet, Target::Group("north".into()), Target::Uav("uav-1".into())];
+    let targets = [
+        Target::Fleet,
+        Target::Group("north".into()),
+        Target::Uav("uav-1".into()),
+    ];
     for (i, target) in targets.iter().enumerate() {
         for level in [Level::Context, Level::Insight] {
             out.push(Message::Intent(Intent {
@@ -139,7 +189,11 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
                 target: target.clone(),
                 prompt: "how many people are on the red roofs?".into(),
                 level,
-                goal: if rng.one_in(2) { Goal::PrioritizeAccuracy } else { Goal::PrioritizeThroughput },
+                goal: if rng.one_in(2) {
+                    Goal::PrioritizeAccuracy
+                } else {
+                    Goal::PrioritizeThroughput
+                },
                 min_rate_pps: 0.5,
                 min_fidelity: (level == Level::Insight).then_some(0.6),
                 issued_at_ms: 1_700_000_000_000,
@@ -186,8 +240,14 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
     }
     for (w, h) in [(128, 128), (16, 9), (1, 1), (0, 0)] {
         for mask in [false, true] {
-            let body =
-                if mask { AnswerBody::Mask { text: "Found 2 people.".into(), mask: blob_mask(rng, w, h) } } else { AnswerBody::Text("3 people.".into()) };
+            let body = if mask {
+                AnswerBody::Mask {
+                    text: "Found 2 people.".into(),
+                    mask: blob_mask(rng, w, h),
+                }
+            } else {
+                AnswerBody::Text("3 people.".into())
+            };
             out.push(Message::Answer(Answer {
                 id: format!("a{:016x}", rng.next_u64()),
                 uav: "uav-3".into(),
@@ -237,7 +297,13 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
         busy_refusals: 1,
         expired: 0,
     }));
-    out.push(Message::Busy(Busy { uav: "uav-1".into(), packet_id: 77, worker: "w-1".into(), queue_depth: 8, at_ms: 7 }));
+    out.push(Message::Busy(Busy {
+        uav: "uav-1".into(),
+        packet_id: 77,
+        worker: "w-1".into(),
+        queue_depth: 8,
+        at_ms: 7,
+    }));
     out
 }
 
@@ -246,23 +312,47 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
 
 fn wild_string(rng: &mut Rng) -> String {
     match rng.below(12) {
-        0..=3 => format!("{}-{}", rng.pick(&["uav", "w", "i", "north", "a"]), rng.below(100)),
+        0..=3 => format!(
+            "{}-{}",
+            rng.pick(&["uav", "w", "i", "north", "a"]),
+            rng.below(100)
+        ),
         4 => String::new(),
         5 => "x".repeat(64 + rng.below(2)),
-        6 => rng.pick(&["uav/1", "*", "$*", "**", "uav 1", "ü", "a:b", "..", "\0", "\u{202e}"]).to_string(),
+        6 => rng
+            .pick(&[
+                "uav/1", "*", "$*", "**", "uav 1", "ü", "a:b", "..", "\0", "\u{202e}",
+            ])
+            .to_string(),
         7 => " \t\n ".into(),
         8 => "y".repeat(4096 + rng.below(3) - 1),
-        9 => rng.pick(&["how many people?", "highlight the boats", "summarise the north-west sector"]).to_string(),
+        9 => rng
+            .pick(&[
+                "how many people?",
+                "highlight the boats",
+                "summarise the north-west sector",
+            ])
+            .to_string(),
         _ => {
             let n = rng.size(300);
-            (0..n).map(|_| char::from(rng.range(0x20, 0x7f) as u8)).collect()
+            (0..n)
+                .map(|_| char::from(rng.range(0x20, 0x7f) as u8))
+                .collect()
         }
     }
 }
 
 fn wild_u64(rng: &mut Rng) -> u64 {
     let random = rng.next_u64();
-    *rng.pick(&[0, 1, u32::MAX as u64, u64::MAX, u64::MAX - 1, 1 << 53, random])
+    *rng.pick(&[
+        0,
+        1,
+        u32::MAX as u64,
+        u64::MAX,
+        u64::MAX - 1,
+        1 << 53,
+        random,
+    ])
 }
 
 fn wild_u32(rng: &mut Rng) -> u32 {
@@ -272,7 +362,21 @@ fn wild_u32(rng: &mut Rng) -> u32 {
 
 fn wild_f32(rng: &mut Rng) -> f32 {
     let random = rng.f32_in(-10.0, 10.0);
-    *rng.pick(&[0.0, -0.0, 1.0, -1.0, 0.5, f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, f32::MIN, f32::MIN_POSITIVE, 1e-45, random])
+    *rng.pick(&[
+        0.0,
+        -0.0,
+        1.0,
+        -1.0,
+        0.5,
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::MAX,
+        f32::MIN,
+        f32::MIN_POSITIVE,
+        1e-45,
+        random,
+    ])
 }
 
 fn wild_option<T>(rng: &mut Rng, f: impl FnOnce(&mut Rng) -> T) -> Option<T> {
@@ -292,8 +396,17 @@ pub fn wild_q8(rng: &mut Rng) -> Q8Rows {
         let offsets = (0..rows).map(|_| wild_f32(rng)).collect();
         let steps = (0..rows).map(|_| wild_f32(rng)).collect();
         let frame_len = rng.size(4096);
-        let codes_zstd = if rng.one_in(2) { zstd::bulk::compress(&rng.bytes(frame_len), 1).unwrap() } else { rng.bytes(frame_len.min(64)) };
-        Q8Rows { shape, offsets, steps, codes_zstd }
+        let codes_zstd = if rng.one_in(2) {
+            zstd::bulk::compress(&rng.bytes(frame_len), 1).unwrap()
+        } else {
+            rng.bytes(frame_len.min(64))
+        };
+        Q8Rows {
+            shape,
+            offsets,
+            steps,
+            codes_zstd,
+        }
     };
     match rng.below(8) {
         0 => {
@@ -329,7 +442,10 @@ fn wild_features(rng: &mut Rng) -> ContextFeatures {
         let tiny = rng.one_in(4);
         features(rng, tiny)
     } else {
-        ContextFeatures { pooled: wild_q8(rng), tokens: wild_q8(rng) }
+        ContextFeatures {
+            pooled: wild_q8(rng),
+            tokens: wild_q8(rng),
+        }
     }
 }
 
@@ -346,7 +462,11 @@ pub fn wild_mask(rng: &mut Rng) -> MaskRle {
             2 => (0..rng.size(64)).map(|_| wild_u32(rng)).collect(),
             _ => vec![],
         };
-        MaskRle { width: w, height: h, runs }
+        MaskRle {
+            width: w,
+            height: h,
+            runs,
+        }
     };
     match rng.below(8) {
         0 => {
@@ -392,9 +512,25 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
     // How often an id or a prompt is wild: always, or one field in a few (so the other checks
     // are reached too).
     let p = *rng.pick(&[1, 4, 16]);
-    let id = |rng: &mut Rng| if rng.one_in(p) { wild_string(rng) } else { format!("{}-{}", rng.pick(&["uav", "w", "i", "north"]), rng.below(1000)) };
-    let text =
-        |rng: &mut Rng| if rng.one_in(p) { wild_string(rng) } else { rng.pick(&["how many people?", "highlight the boats", "Found 2 people."]).to_string() };
+    let id = |rng: &mut Rng| {
+        if rng.one_in(p) {
+            wild_string(rng)
+        } else {
+            format!(
+                "{}-{}",
+                rng.pick(&["uav", "w", "i", "north"]),
+                rng.below(1000)
+            )
+        }
+    };
+    let text = |rng: &mut Rng| {
+        if rng.one_in(p) {
+            wild_string(rng)
+        } else {
+            rng.pick(&["how many people?", "highlight the boats", "Found 2 people."])
+                .to_string()
+        }
+    };
     match rng.below(7) {
         0 => Message::Intent(Intent {
             id: id(rng),
@@ -404,8 +540,16 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
                 _ => Target::Uav(id(rng)),
             },
             prompt: text(rng),
-            level: if rng.one_in(2) { Level::Context } else { Level::Insight },
-            goal: if rng.one_in(2) { Goal::PrioritizeAccuracy } else { Goal::PrioritizeThroughput },
+            level: if rng.one_in(2) {
+                Level::Context
+            } else {
+                Level::Insight
+            },
+            goal: if rng.one_in(2) {
+                Goal::PrioritizeAccuracy
+            } else {
+                Goal::PrioritizeThroughput
+            },
             min_rate_pps: wild_f32(rng),
             min_fidelity: wild_option(rng, wild_f32),
             issued_at_ms: wild_u64(rng),
@@ -452,7 +596,14 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             frame_id: wild_u64(rng),
             worker: id(rng),
             tier: wild_option(rng, id),
-            body: if rng.one_in(3) { AnswerBody::Text(text(rng)) } else { AnswerBody::Mask { text: text(rng), mask: wild_mask(rng) } },
+            body: if rng.one_in(3) {
+                AnswerBody::Text(text(rng))
+            } else {
+                AnswerBody::Mask {
+                    text: text(rng),
+                    mask: wild_mask(rng),
+                }
+            },
             captured_at_ms: wild_u64(rng),
             answered_at_ms: wild_u64(rng),
             server_ms: wild_f32(rng),
@@ -467,7 +618,11 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             group: id(rng),
             at_ms: wild_u64(rng),
             bandwidth_mbps: wild_f32(rng),
-            stream: if rng.one_in(2) { Level::Context } else { Level::Insight },
+            stream: if rng.one_in(2) {
+                Level::Context
+            } else {
+                Level::Insight
+            },
             tier: wild_option(rng, id),
             no_feasible_tier: rng.one_in(2),
             pps: wild_f32(rng),
@@ -493,7 +648,13 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             busy_refusals: wild_u64(rng),
             expired: wild_u64(rng),
         }),
-        _ => Message::Busy(Busy { uav: id(rng), packet_id: wild_u64(rng), worker: id(rng), queue_depth: wild_u32(rng), at_ms: wild_u64(rng) }),
+        _ => Message::Busy(Busy {
+            uav: id(rng),
+            packet_id: wild_u64(rng),
+            worker: id(rng),
+            queue_depth: wild_u32(rng),
+            at_ms: wild_u64(rng),
+        }),
     }
 }
 
@@ -517,7 +678,14 @@ pub fn envelope_input(rng: &mut Rng, seeds: &[Vec<u8>]) -> Vec<u8> {
         }
         _ => {
             let mut b = rng.pick(seeds).clone();
-            let versions: [&[u8]; 6] = [&[0x00], &[0x05], &[0x07], &[0x86, 0x00], &[0xff, 0xff, 0x03], &[0xff, 0xff, 0xff]];
+            let versions: [&[u8]; 6] = [
+                &[0x00],
+                &[0x05],
+                &[0x07],
+                &[0x86, 0x00],
+                &[0xff, 0xff, 0x03],
+                &[0xff, 0xff, 0xff],
+            ];
             let version = *rng.pick(&versions);
             b.splice(0..1, version.iter().copied());
             b
@@ -530,8 +698,18 @@ pub fn envelope_input(rng: &mut Rng, seeds: &[Vec<u8>]) -> Vec<u8> {
 
 /// `decode` on inputs built from the encodings of `seeds`.
 pub fn envelope(n: u64, rng: &mut Rng, seeds: &[Message]) -> Tally {
-    let seeds: Vec<Vec<u8>> = seeds.iter().map(|m| encode(m).expect("seeds encode")).collect();
-    run("envelope: decode(mutated seeds)", n, rng, |r| envelope_input(r, &seeds), |b| decode_checked(b), |b| hex(b))
+    let seeds: Vec<Vec<u8>> = seeds
+        .iter()
+        .map(|m| encode(m).expect("seeds encode"))
+        .collect();
+    run(
+        "envelope: decode(mutated seeds)",
+        n,
+        rng,
+        |r| envelope_input(r, &seeds),
+        |b| decode_checked(b),
+        |b| hex(b),
+    )
 }
 
 /// `decode` on the encodings of structure-generated messages (every variant's validation).
@@ -543,7 +721,16 @@ pub fn messages(n: u64, rng: &mut Rng) -> Tally {
         rng,
         |r| {
             let m = wild_message(r, &latents);
-            encode(&m).unwrap_or_else(|_| encode(&Message::Busy(Busy { uav: "u".into(), packet_id: 0, worker: "w".into(), queue_depth: 0, at_ms: 0 })).unwrap())
+            encode(&m).unwrap_or_else(|_| {
+                encode(&Message::Busy(Busy {
+                    uav: "u".into(),
+                    packet_id: 0,
+                    worker: "w".into(),
+                    queue_depth: 0,
+                    at_ms: 0,
+                }))
+                .unwrap()
+            })
         },
         |b| decode_checked(b),
         |b| hex(b),
@@ -562,7 +749,10 @@ pub struct LatentInput {
 pub fn latent(n: u64, rng: &mut Rng) -> Tally {
     let seeds = latent_seeds(rng);
     let coded: Vec<Vec<u8>> = seeds.iter().map(|(c, _)| c.clone()).collect();
-    let template = match seed_messages(rng).into_iter().find(|m| matches!(m, Message::Insight(_))) {
+    let template = match seed_messages(rng)
+        .into_iter()
+        .find(|m| matches!(m, Message::Insight(_)))
+    {
         Some(Message::Insight(p)) => p,
         _ => unreachable!("the seeds hold an Insight packet"),
     };
@@ -600,22 +790,47 @@ pub fn latent(n: u64, rng: &mut Rng) -> Tally {
                 41..=55 => 1 << 16,
                 _ => 1 << 20,
             };
-            LatentInput { coded: coded_input, limit }
+            LatentInput {
+                coded: coded_input,
+                limit,
+            }
         },
         |input| {
-            let packet = InsightPacket { latent_coded: input.coded.clone(), ..template.clone() };
-            let decoded = if input.limit == MAX_LATENT_BYTES { packet.latent_bytes() } else { packet.latent_bytes_within(input.limit) };
+            let packet = InsightPacket {
+                latent_coded: input.coded.clone(),
+                ..template.clone()
+            };
+            let decoded = if input.limit == MAX_LATENT_BYTES {
+                packet.latent_bytes()
+            } else {
+                packet.latent_bytes_within(input.limit)
+            };
             match decoded {
                 Ok(raw) => {
-                    assert!(raw.len() <= input.limit, "{} raw bytes under a limit of {}", raw.len(), input.limit);
+                    assert!(
+                        raw.len() <= input.limit,
+                        "{} raw bytes under a limit of {}",
+                        raw.len(),
+                        input.limit
+                    );
                     assert_eq!(&raw[..2], b"QP");
-                    let again = InsightPacket::compress_latent(&raw).expect("an accepted latent codes again");
-                    let back = InsightPacket { latent_coded: again, ..template.clone() }.latent_bytes().expect("and decodes");
+                    let again = InsightPacket::compress_latent(&raw)
+                        .expect("an accepted latent codes again");
+                    let back = InsightPacket {
+                        latent_coded: again,
+                        ..template.clone()
+                    }
+                    .latent_bytes()
+                    .expect("and decodes");
                     assert!(back == raw, "a decoded latent codes back to itself");
                     Ok("latent")
                 }
-                Err(Error::Compression(m)) if m.contains("checksum") => Err("Compression: checksum"),
-                Err(Error::Compression(m)) if m.contains("left over") => Err("Compression: bytes left over"),
+                Err(Error::Compression(m)) if m.contains("checksum") => {
+                    Err("Compression: checksum")
+                }
+                Err(Error::Compression(m)) if m.contains("left over") => {
+                    Err("Compression: bytes left over")
+                }
                 Err(Error::Compression(m)) if m.contains("header") => Err("Compression: header"),
                 Err(e) => Err(error_kind(&e)),
             }
@@ -646,7 +861,10 @@ pub fn zstd(n: u64, rng: &mut Rng) -> Tally {
         let level = *rng.pick(&[1, 3, 9, 19]);
         seeds.push((zstd::bulk::compress(&data, level).unwrap(), len));
     }
-    seeds.push((zstd::bulk::compress(&vec![0u8; 40 << 20], 3).unwrap(), 40 << 20));
+    seeds.push((
+        zstd::bulk::compress(&vec![0u8; 40 << 20], 3).unwrap(),
+        40 << 20,
+    ));
     let frames: Vec<Vec<u8>> = seeds.iter().map(|(f, _)| f.clone()).collect();
     run(
         "zstd: decompress_exact/_bounded",
@@ -670,7 +888,11 @@ pub fn zstd(n: u64, rng: &mut Rng) -> Tally {
                 21..=22 => 0,
                 _ => r.size(1 << 20),
             };
-            ZstdInput { frame, size, exact: r.one_in(2) }
+            ZstdInput {
+                frame,
+                size,
+                exact: r.one_in(2),
+            }
         },
         |i| {
             if i.exact {
@@ -684,14 +906,26 @@ pub fn zstd(n: u64, rng: &mut Rng) -> Tally {
             } else {
                 match decompress_bounded(&i.frame, i.size) {
                     Ok(v) => {
-                        assert!(v.len() <= i.size, "{} bytes over a bound of {}", v.len(), i.size);
+                        assert!(
+                            v.len() <= i.size,
+                            "{} bytes over a bound of {}",
+                            v.len(),
+                            i.size
+                        );
                         Ok("bounded")
                     }
                     Err(e) => Err(error_kind(&e)),
                 }
             }
         },
-        |i| format!("{} {} frame {}", if i.exact { "exact" } else { "bounded" }, i.size, hex(&i.frame)),
+        |i| {
+            format!(
+                "{} {} frame {}",
+                if i.exact { "exact" } else { "bounded" },
+                i.size,
+                hex(&i.frame)
+            )
+        },
     )
 }
 
@@ -733,9 +967,16 @@ pub fn q8rows(n: u64, rng: &mut Rng) -> Tally {
         |q| match q.decode() {
             Ok(v) => {
                 assert!(q.check().is_ok());
-                assert_eq!(v.len() as u64, q.shape.iter().map(|&d| d as u64).product::<u64>());
+                assert_eq!(
+                    v.len() as u64,
+                    q.shape.iter().map(|&d| d as u64).product::<u64>()
+                );
                 assert!(v.len() <= MAX_TENSOR_ELEMENTS);
-                Ok(if v.iter().all(|x| x.is_finite()) { "finite" } else { "not finite" })
+                Ok(if v.iter().all(|x| x.is_finite()) {
+                    "finite"
+                } else {
+                    "not finite"
+                })
             }
             Err(e) => Err(error_kind(&e)),
         },
@@ -752,11 +993,16 @@ pub fn f16(n: u64, rng: &mut Rng) -> Tally {
         |r| {
             let mut t = if r.one_in(2) {
                 let shape: Vec<usize> = (0..1 + r.below(3)).map(|_| r.size(40)).collect();
-                let values: Vec<f32> = (0..shape.iter().product()).map(|_| r.f32_in(-100.0, 100.0)).collect();
+                let values: Vec<f32> = (0..shape.iter().product())
+                    .map(|_| r.f32_in(-100.0, 100.0))
+                    .collect();
                 F16Tensor::encode(&shape, &values).unwrap()
             } else {
                 let n = r.size(4096);
-                F16Tensor { shape: (0..r.below(4)).map(|_| wild_u32(r)).collect(), zstd: zstd::bulk::compress(&r.bytes(n), 1).unwrap() }
+                F16Tensor {
+                    shape: (0..r.below(4)).map(|_| wild_u32(r)).collect(),
+                    zstd: zstd::bulk::compress(&r.bytes(n), 1).unwrap(),
+                }
             };
             match r.below(4) {
                 0 => t.zstd = mutate(r, &t.zstd, &[], 0),
@@ -816,17 +1062,33 @@ pub fn keys_and_targets(n: u64, rng: &mut Rng) -> Tally {
         |k| {
             let mut accepted = None;
             if let Some(w) = keys::answer_worker(k) {
-                assert!(keys::check_id("worker", &w).is_ok() && k.ends_with(&format!("/{w}")), "answer_worker({k:?}) = {w:?}");
+                assert!(
+                    keys::check_id("worker", &w).is_ok() && k.ends_with(&format!("/{w}")),
+                    "answer_worker({k:?}) = {w:?}"
+                );
                 accepted = Some("answer key");
             }
-            for prefix in ["avery/v1/alive/worker", "avery/v1/alive/uav", "avery/v1/alive/dashboard", "avery/v1/uav"] {
+            for prefix in [
+                "avery/v1/alive/worker",
+                "avery/v1/alive/uav",
+                "avery/v1/alive/dashboard",
+                "avery/v1/uav",
+            ] {
                 if let Some(id) = keys::id_after(k, prefix) {
-                    assert!(keys::check_id("id", &id).is_ok() && k.starts_with(&format!("{prefix}/{id}")), "id_after({k:?}, {prefix:?}) = {id:?}");
+                    assert!(
+                        keys::check_id("id", &id).is_ok()
+                            && k.starts_with(&format!("{prefix}/{id}")),
+                        "id_after({k:?}, {prefix:?}) = {id:?}"
+                    );
                     accepted = accepted.or(Some("id"));
                 }
             }
             if let Ok(t) = Target::parse(k) {
-                assert_eq!(Target::parse(&t.to_string()).as_ref(), Ok(&t), "a target prints back to itself");
+                assert_eq!(
+                    Target::parse(&t.to_string()).as_ref(),
+                    Ok(&t),
+                    "a target prints back to itself"
+                );
                 accepted = accepted.or(Some("target"));
             }
             accepted.ok_or("refused")

@@ -23,7 +23,10 @@ pub fn serial() -> MutexGuard<'static, ()> {
 /// Logs to the test output (`RUST_LOG=info cargo test` to see them).
 pub fn init_logs() {
     let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn,zenoh=error".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "warn,zenoh=error".into()),
+        )
         .with_test_writer()
         .try_init();
 }
@@ -34,7 +37,14 @@ pub fn model() -> Arc<AveryModel> {
     MODEL
         .get_or_init(|| {
             let cfg = ModelConfig::avery_tiny();
-            Arc::new(AveryModel::load(&cfg, &[avery_model::default_weights_path(&cfg.name)], &candle_core::Device::Cpu).expect("shipped weights load"))
+            Arc::new(
+                AveryModel::load(
+                    &cfg,
+                    &[avery_model::default_weights_path(&cfg.name)],
+                    &candle_core::Device::Cpu,
+                )
+                .expect("shipped weights load"),
+            )
         })
         .clone()
 }
@@ -46,7 +56,10 @@ pub fn lut() -> Lut {
 
 /// The fleet every end-to-end test's router admits: each id a test gives a drone or a worker.
 pub fn test_fleet() -> Fleet {
-    let uav = |id: &str, group: &str| UavEntry { id: id.into(), group: group.into() };
+    let uav = |id: &str, group: &str| UavEntry {
+        id: id.into(),
+        group: group.into(),
+    };
     Fleet {
         uavs: vec![
             uav("uav-a", "north"),
@@ -66,7 +79,9 @@ pub fn test_fleet() -> Fleet {
         dashboards: vec!["dashboard".into(), OBSERVER.into()],
         // The observer's wiretap on the Insight packets holds a router's identity: routers relay
         // everything, and no member's role may read other members' work.
-        routers: [avery_mesh::local::LOCAL_ROUTER, TAP].map(RouterEntry::named).to_vec(),
+        routers: [avery_mesh::local::LOCAL_ROUTER, TAP]
+            .map(RouterEntry::named)
+            .to_vec(),
         ..Fleet::default()
     }
 }
@@ -96,14 +111,25 @@ impl Mesh {
     /// A mesh whose router is not started yet.
     pub fn unstarted() -> Self {
         let pki = LocalPki::new(test_fleet()).expect("a throwaway PKI");
-        Self { endpoint: format!("tls/127.0.0.1:{}", avery_mesh::free_loopback_port().expect("a free port")), router: None, pki }
+        Self {
+            endpoint: format!(
+                "tls/127.0.0.1:{}",
+                avery_mesh::free_loopback_port().expect("a free port")
+            ),
+            router: None,
+            pki,
+        }
     }
 
     /// (Re)starts the router on the same endpoint.
     pub fn restart(&mut self) {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
-            match avery_mesh::Router::start(self.pki.router_config(&self.endpoint).expect("router config")) {
+            match avery_mesh::Router::start(
+                self.pki
+                    .router_config(&self.endpoint)
+                    .expect("router config"),
+            ) {
                 Ok(r) => {
                     self.router = Some(r);
                     return;
@@ -126,7 +152,9 @@ impl Mesh {
 
     /// A client configuration for this router, as the identity `id` of [`test_fleet`].
     pub fn client_as(&self, id: &str) -> avery_mesh::zenoh::Config {
-        self.pki.client_config(id, &self.endpoint).expect("client config")
+        self.pki
+            .client_config(id, &self.endpoint)
+            .expect("client config")
     }
 
     /// The throwaway PKI (to issue an identity the fleet does not name).
@@ -169,7 +197,8 @@ impl Observer {
             session
                 .declare_subscriber(keys::ALL_ANSWERS)
                 .callback(move |s| {
-                    if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
+                    if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes())
+                    {
                         a.lock().unwrap().push(x);
                     }
                 })
@@ -181,7 +210,9 @@ impl Observer {
             session
                 .declare_subscriber(keys::ALL_TELEMETRY)
                 .callback(move |s| {
-                    if let Ok(Message::Telemetry(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
+                    if let Ok(Message::Telemetry(x)) =
+                        avery_protocol::decode(&s.payload().to_bytes())
+                    {
                         t.lock().unwrap().push(x);
                     }
                 })
@@ -193,11 +224,23 @@ impl Observer {
         let i = insight.clone();
         subs.push(Box::new(
             tap.declare_subscriber(keys::ALL_INSIGHT_ANY)
-                .callback(move |s| i.lock().unwrap().push((s.key_expr().to_string(), s.payload().to_bytes().into_owned())))
+                .callback(move |s| {
+                    i.lock().unwrap().push((
+                        s.key_expr().to_string(),
+                        s.payload().to_bytes().into_owned(),
+                    ))
+                })
                 .wait()
                 .unwrap(),
         ));
-        Self { session, answers, telemetry, insight, _tap: tap, _subs: subs }
+        Self {
+            session,
+            answers,
+            telemetry,
+            insight,
+            _tap: tap,
+            _subs: subs,
+        }
     }
 
     /// The observer's session (to publish from a test).
@@ -214,8 +257,21 @@ impl Observer {
 /// A drone on a constant link of `mbps` (in the paper's units, scaled to this model), with no previews.
 pub fn drone(id: &str, group: &str, mbps: f64) -> AgentConfig {
     let lut = lut();
-    let link = LinkConfig { trace: Trace::constant(mbps, 3600.0), time_scale: 1.0, bandwidth_scale: lut.paper_bandwidth_scale() };
-    let mut cfg = AgentConfig::new(id, group, FrameSource::Synthetic { split: flood_synth::Split::Val, seed: 0, first: 0 }, link);
+    let link = LinkConfig {
+        trace: Trace::constant(mbps, 3600.0),
+        time_scale: 1.0,
+        bandwidth_scale: lut.paper_bandwidth_scale(),
+    };
+    let mut cfg = AgentConfig::new(
+        id,
+        group,
+        FrameSource::Synthetic {
+            split: flood_synth::Split::Val,
+            seed: 0,
+            first: 0,
+        },
+        link,
+    );
     cfg.preview_px = 0;
     cfg
 }
@@ -239,7 +295,13 @@ pub fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
 /// Puts `intent` on its target's key through `session`.
 pub fn put_intent(session: &Session, intent: &Intent) {
     let bytes = avery_protocol::encode(&Message::Intent(intent.clone())).expect("intents encode");
-    avery_mesh::put(session, &intent.target.key(), bytes, avery_mesh::Stream::Intent).expect("put");
+    avery_mesh::put(
+        session,
+        &intent.target.key(),
+        bytes,
+        avery_mesh::Stream::Intent,
+    )
+    .expect("put");
 }
 
 /// Polls `f` every 50 ms until it holds or `timeout` passes.
@@ -271,5 +333,6 @@ pub fn iou(a: &[u8], b: &[u8]) -> f64 {
 
 /// A dashboard store in memory (nothing outlives the test).
 pub fn memory_store() -> avery_dashboard::Store {
-    avery_dashboard::Store::in_memory(avery_dashboard::Retention::new(30, 100_000)).expect("an in-memory store")
+    avery_dashboard::Store::in_memory(avery_dashboard::Retention::new(30, 100_000))
+        .expect("an in-memory store")
 }

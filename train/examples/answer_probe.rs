@@ -29,12 +29,18 @@ struct Tally {
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let split = if args.get(1).map(String::as_str) == Some("train") { Split::Train } else { Split::Val };
+    let split = if args.get(1).map(String::as_str) == Some("train") {
+        Split::Train
+    } else {
+        Split::Val
+    };
     let scenes: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(200);
     let dev = Device::Cpu;
     let mut cfg = ModelConfig::avery_tiny();
     let path = std::path::PathBuf::from("model/weights/avery-tiny.safetensors");
-    if !candle_core::safetensors::load(&path, &dev)?.contains_key("vision_model.embeddings.stem.0.weight") {
+    if !candle_core::safetensors::load(&path, &dev)?
+        .contains_key("vision_model.embeddings.stem.0.weight")
+    {
         cfg.context.stem_channels.clear(); // weights from before the Context stem
     }
     // Partial: answers do not depend on any tier, so weights from before a tier change still do.
@@ -42,17 +48,29 @@ fn main() -> anyhow::Result<()> {
     let s = cfg.image.img_size as u32;
     let mut tallies: Vec<Tally> = QuestionKind::ALL.iter().map(|_| Tally::default()).collect();
     for index in 0..scenes {
-        let scene = Scene::generate(scene_seed(split, 0, index), &SceneConfig { width: s, height: s });
+        let scene = Scene::generate(
+            scene_seed(split, 0, index),
+            &SceneConfig {
+                width: s,
+                height: s,
+            },
+        );
         let questions = scene.context_questions();
         if questions.is_empty() {
             continue;
         }
         let ctx = model.context_features(&scene.image)?;
         let n = questions.len();
-        let ctx = ContextFeatures { pooled: repeat(&ctx.pooled, n)?, tokens: repeat(&ctx.tokens, n)? };
+        let ctx = ContextFeatures {
+            pooled: repeat(&ctx.pooled, n)?,
+            tokens: repeat(&ctx.tokens, n)?,
+        };
         let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
         let out = model.reason(&prompts, &ctx)?;
-        for (q, d) in questions.iter().zip(decode_answers(&model.reasoner().layout(), &out.answer_logits)?) {
+        for (q, d) in questions.iter().zip(decode_answers(
+            &model.reasoner().layout(),
+            &out.answer_logits,
+        )?) {
             let (t, p) = (&q.answer, &d.answer);
             let tally = &mut tallies[t.kind.index()];
             tally.n += 1;
@@ -61,18 +79,42 @@ fn main() -> anyhow::Result<()> {
             tally.subject_ok += (t.query.subject == p.query.subject) as u64;
             let (bits_ok, bits, near, key) = match t.kind {
                 QuestionKind::Presence => (0, 0, 0, format!("{}", t.count > 0)),
-                QuestionKind::Count => (0, 0, ((t.count as i32 - p.count as i32).abs() <= 1) as u64, t.count.to_string()),
+                QuestionKind::Count => (
+                    0,
+                    0,
+                    ((t.count as i32 - p.count as i32).abs() <= 1) as u64,
+                    t.count.to_string(),
+                ),
                 QuestionKind::Where => {
-                    let ok = t.quadrants.iter().zip(&p.quadrants).filter(|(a, b)| a == b).count();
+                    let ok = t
+                        .quadrants
+                        .iter()
+                        .zip(&p.quadrants)
+                        .filter(|(a, b)| a == b)
+                        .count();
                     (ok as u64, 4, 0, format!("{:?}", t.quadrants))
                 }
                 QuestionKind::WhichRoof => {
-                    let ok = t.roof_colours.iter().zip(&p.roof_colours).filter(|(a, b)| a == b).count();
+                    let ok = t
+                        .roof_colours
+                        .iter()
+                        .zip(&p.roof_colours)
+                        .filter(|(a, b)| a == b)
+                        .count();
                     (ok as u64, 5, 0, format!("{:?}", t.roof_colours))
                 }
                 QuestionKind::Summary => {
-                    let ok = t.summary.iter().zip(&p.summary).filter(|(a, b)| a == b).count();
-                    let near = t.summary.iter().zip(&p.summary).all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1);
+                    let ok = t
+                        .summary
+                        .iter()
+                        .zip(&p.summary)
+                        .filter(|(a, b)| a == b)
+                        .count();
+                    let near = t
+                        .summary
+                        .iter()
+                        .zip(&p.summary)
+                        .all(|(a, b)| (*a as i32 - *b as i32).abs() <= 1);
                     (ok as u64, 4, near as u64, format!("{:?}", t.summary))
                 }
             };
@@ -83,11 +125,18 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!("{scenes} {split:?} scenes");
-    println!("{:<11} {:>5} {:>6} {:>6} {:>6} {:>7} {:>7} {:>9}", "kind", "n", "exact", "kind", "subj", "near", "bits", "majority");
+    println!(
+        "{:<11} {:>5} {:>6} {:>6} {:>6} {:>7} {:>7} {:>9}",
+        "kind", "n", "exact", "kind", "subj", "near", "bits", "majority"
+    );
     for (k, t) in QuestionKind::ALL.iter().zip(&tallies) {
         let n = t.n.max(1) as f64;
         let majority = t.truths.values().max().copied().unwrap_or(0) as f64 / n;
-        let bits = if t.bits == 0 { f64::NAN } else { t.bits_ok as f64 / t.bits as f64 };
+        let bits = if t.bits == 0 {
+            f64::NAN
+        } else {
+            t.bits_ok as f64 / t.bits as f64
+        };
         println!(
             "{:<11} {:>5} {:>6.3} {:>6.3} {:>6.3} {:>7.3} {:>7.3} {:>9.3}",
             k.name(),

@@ -15,8 +15,17 @@ use avery_train::{evaluate, learning_rate, train_batch, AdamW, AuxHeads, EvalRep
 use candle_core::{DType, Device, Var};
 
 fn summary(label: &str, r: &EvalReport) {
-    let kinds: Vec<String> = r.answers_by_kind.iter().map(|k| format!("{} {:.3}", k.kind, k.accuracy)).collect();
-    println!("{label}: answers {:.4} ({}), uncompressed Average IoU {:.4}", r.answer_accuracy, kinds.join(", "), r.uncompressed.avg_iou);
+    let kinds: Vec<String> = r
+        .answers_by_kind
+        .iter()
+        .map(|k| format!("{} {:.3}", k.kind, k.accuracy))
+        .collect();
+    println!(
+        "{label}: answers {:.4} ({}), uncompressed Average IoU {:.4}",
+        r.answer_accuracy,
+        kinds.join(", "),
+        r.uncompressed.avg_iou
+    );
 }
 
 fn main() -> anyhow::Result<()> {
@@ -41,16 +50,34 @@ fn main() -> anyhow::Result<()> {
                 var.set(&t.to_dtype(DType::F32)?)?;
             }
         }
-        let keep = |k: &str| ["vision_model.", "visual_projection.", "text.", "reasoner.", "aux.context."].iter().any(|p| k.starts_with(p));
-        let mut v: Vec<_> = data.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let keep = |k: &str| {
+            [
+                "vision_model.",
+                "visual_projection.",
+                "text.",
+                "reasoner.",
+                "aux.context.",
+            ]
+            .iter()
+            .any(|p| k.starts_with(p))
+        };
+        let mut v: Vec<_> = data
+            .iter()
+            .filter(|(k, _)| keep(k))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     };
     let before = evaluate(&teacher, flood_synth::Split::Val, 0, scenes, false)?;
     summary("shipped", &before);
-    let names: std::collections::HashSet<String> = trainable.iter().map(|(k, _)| k.clone()).collect();
+    let names: std::collections::HashSet<String> =
+        trainable.iter().map(|(k, _)| k.clone()).collect();
     let view = vars.partly_frozen(&dev, |k| names.contains(k))?;
-    let (model, aux) = (AveryModel::new(&cfg, view.clone())?, AuxHeads::new(&cfg, view)?);
+    let (model, aux) = (
+        AveryModel::new(&cfg, view.clone())?,
+        AuxHeads::new(&cfg, view)?,
+    );
     let mut opt = AdamW::new(trainable, 0.01)?;
     let started = Instant::now();
     let mut recent: Vec<[f32; 3]> = vec![];
@@ -59,15 +86,31 @@ fn main() -> anyhow::Result<()> {
         let batch = train_batch(&cfg, 0, 50_000, 30_000 + step, 8, 6, &dev)?;
         let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
         let r = batch.requests;
-        let target = teacher.reason_grouped(&prompts[..r], &teacher.context_encoder().forward(&batch.context_pixels)?, &batch.request_scene)?.seg_embedding;
+        let target = teacher
+            .reason_grouped(
+                &prompts[..r],
+                &teacher.context_encoder().forward(&batch.context_pixels)?,
+                &batch.request_scene,
+            )?
+            .seg_embedding;
         let ctx = model.context_encoder().forward(&batch.context_pixels)?;
         let reasoned = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
-        let answers = answer_loss(&model.reasoner().layout(), &reasoned.answer_logits, &batch.answers)?;
+        let answers = answer_loss(
+            &model.reasoner().layout(),
+            &reasoned.answer_logits,
+            &batch.answers,
+        )?;
         let cells = aux.context_loss(&ctx.tokens, &batch.cells, MaskLossKernel::Fused)?;
-        let seg = (reasoned.seg_embedding.narrow(0, 0, r)? - target.detach())?.sqr()?.mean_all()?;
+        let seg = (reasoned.seg_embedding.narrow(0, 0, r)? - target.detach())?
+            .sqr()?
+            .mean_all()?;
         let loss = ((&answers + &cells)? + (&seg * seg_weight)?)?;
         recent.push([answers.to_scalar()?, cells.to_scalar()?, seg.to_scalar()?]);
-        opt.step(&loss.backward()?, learning_rate(step, steps, steps / 10, lr), 1.0)?;
+        opt.step(
+            &loss.backward()?,
+            learning_rate(step, steps, steps / 10, lr),
+            1.0,
+        )?;
         if (step + 1) % 100 == 0 {
             let tail = &recent[recent.len().saturating_sub(100)..];
             let mean = |i: usize| tail.iter().map(|t| t[i]).sum::<f32>() / tail.len() as f32;
@@ -83,9 +126,14 @@ fn main() -> anyhow::Result<()> {
     }
     let tuned = AveryModel::new(&cfg, vars.frozen(&dev)?)?;
     let after = evaluate(&tuned, flood_synth::Split::Val, 0, scenes, false)?;
-    summary(&format!("after {steps} Context-path steps at lr {lr}, seg weight {seg_weight}"), &after);
+    summary(
+        &format!("after {steps} Context-path steps at lr {lr}, seg weight {seg_weight}"),
+        &after,
+    );
     if let Some(out) = out {
-        avery_model::weights::save_where(vars.varmap(), &out, DType::F32, |k| !k.starts_with("aux."))?;
+        avery_model::weights::save_where(vars.varmap(), &out, DType::F32, |k| {
+            !k.starts_with("aux.")
+        })?;
         println!("weights: {}", out.display());
     }
     Ok(())

@@ -11,11 +11,19 @@ use avery_model::losses::bce_with_logits;
 use avery_model::{AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Optimizer, ParamsAdamW};
-use flood_synth::{dense_queries, scene_seed, Quadrant, Query, QuestionKind, Scene, SceneConfig, Split, DENSE_CHANNELS, MAX_COUNT, SUMMARY_SUBJECTS};
+use flood_synth::{
+    dense_queries, scene_seed, Quadrant, Query, QuestionKind, Scene, SceneConfig, Split,
+    DENSE_CHANNELS, MAX_COUNT, SUMMARY_SUBJECTS,
+};
 
 fn tokens(model: &AveryModel, scene: &Scene, cells: usize) -> anyhow::Result<Vec<f32>> {
     let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?)?;
-    Ok(ctx.tokens.narrow(1, 1, cells)?.contiguous()?.flatten_all()?.to_vec1()?)
+    Ok(ctx
+        .tokens
+        .narrow(1, 1, cells)?
+        .contiguous()?
+        .flatten_all()?
+        .to_vec1()?)
 }
 
 fn main() -> anyhow::Result<()> {
@@ -24,11 +32,23 @@ fn main() -> anyhow::Result<()> {
     let (train, val, steps) = (arg(1, 2000), arg(2, 300) as u64, arg(3, 400));
     let dev = Device::Cpu;
     let cfg = ModelConfig::avery_tiny();
-    let model = AveryModel::load(&cfg, &[avery_model::default_weights_path("avery-tiny")], &dev)?;
+    let model = AveryModel::load(
+        &cfg,
+        &[avery_model::default_weights_path("avery-tiny")],
+        &dev,
+    )?;
     let grid = cfg.context.image_size / cfg.context.patch_size;
     let (cells, d) = (grid * grid, cfg.context.embed_dim);
     let s = cfg.image.img_size as u32;
-    let scene = |split: Split, i: u64| Scene::generate(scene_seed(split, 0, i), &SceneConfig { width: s, height: s });
+    let scene = |split: Split, i: u64| {
+        Scene::generate(
+            scene_seed(split, 0, i),
+            &SceneConfig {
+                width: s,
+                height: s,
+            },
+        )
+    };
 
     let t0 = std::time::Instant::now();
     let rows = (0..train)
@@ -49,11 +69,21 @@ fn main() -> anyhow::Result<()> {
     let n = train * cells;
     let x = Tensor::from_vec(x.concat(), (n, d), &dev)?;
     let y = Tensor::from_vec(y.concat(), (n, DENSE_CHANNELS), &dev)?;
-    println!("features of {train} train scenes in {:.1} s", t0.elapsed().as_secs_f64());
+    println!(
+        "features of {train} train scenes in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
 
     let w = Var::from_tensor(&Tensor::zeros((d, DENSE_CHANNELS), DType::F32, &dev)?)?;
     let b = Var::from_tensor(&Tensor::zeros(DENSE_CHANNELS, DType::F32, &dev)?)?;
-    let mut opt = candle_nn::AdamW::new(vec![w.clone(), b.clone()], ParamsAdamW { lr: 0.02, weight_decay: 0.0, ..Default::default() })?;
+    let mut opt = candle_nn::AdamW::new(
+        vec![w.clone(), b.clone()],
+        ParamsAdamW {
+            lr: 0.02,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
     let logits_of = |x: &Tensor| x.matmul(w.as_tensor())?.broadcast_add(b.as_tensor());
     for step in 0..steps {
         let loss = bce_with_logits(&logits_of(&x)?, &y)?.mean_all()?;
@@ -64,21 +94,33 @@ fn main() -> anyhow::Result<()> {
     }
 
     let channels = dense_queries();
-    let channel_of = |q: &Query| channels.iter().position(|c| c.subject == q.subject && c.roof_colour == q.effective_colour());
+    let channel_of = |q: &Query| {
+        channels
+            .iter()
+            .position(|c| c.subject == q.subject && c.roof_colour == q.effective_colour())
+    };
     // Per kind: (questions, right by cells, right by the model).
     let mut tally = [[0usize; 3]; QuestionKind::COUNT];
     let mut by_truth = vec![[0usize; 3]; MAX_COUNT + 1];
     for index in 0..val {
         let sc = scene(Split::Val, index);
         let ctx = avery_packets::features_as_sent(&model, &model.context_features(&sc.image)?)?;
-        let patch = ctx.tokens.narrow(1, 1, cells)?.contiguous()?.reshape((cells, d))?;
+        let patch = ctx
+            .tokens
+            .narrow(1, 1, cells)?
+            .contiguous()?
+            .reshape((cells, d))?;
         let logits: Vec<Vec<f32>> = logits_of(&patch)?.to_vec2()?;
         let in_region = |cell: usize, r: Option<Quadrant>| {
             let (cx, cy) = ((cell % grid) as f32 + 0.5, (cell / grid) as f32 + 0.5);
             r.is_none_or(|r| Quadrant::of_point(cx / grid as f32, cy / grid as f32) == r)
         };
         let hits = |q: &Query, r: Option<Quadrant>| -> Vec<usize> {
-            channel_of(q).map_or(vec![], |c| (0..cells).filter(|&cell| logits[cell][c] > 0.0 && in_region(cell, r)).collect())
+            channel_of(q).map_or(vec![], |c| {
+                (0..cells)
+                    .filter(|&cell| logits[cell][c] > 0.0 && in_region(cell, r))
+                    .collect()
+            })
         };
         let count = |q: &Query| hits(q, q.region).len().min(MAX_COUNT) as u8;
         for q in sc.context_questions() {
@@ -87,15 +129,24 @@ fn main() -> anyhow::Result<()> {
             let by_cells = match truth.kind {
                 QuestionKind::Presence => (count(&truth.query) > 0) == (truth.count > 0),
                 QuestionKind::Count => count(&truth.query) == truth.count,
-                QuestionKind::Summary => SUMMARY_SUBJECTS
-                    .iter()
-                    .zip(truth.summary)
-                    .all(|(&subject, n)| count(&Query { subject, roof_colour: None, region: truth.query.region }) == n),
+                QuestionKind::Summary => {
+                    SUMMARY_SUBJECTS
+                        .iter()
+                        .zip(truth.summary)
+                        .all(|(&subject, n)| {
+                            count(&Query {
+                                subject,
+                                roof_colour: None,
+                                region: truth.query.region,
+                            }) == n
+                        })
+                }
                 QuestionKind::Where => {
                     let mut quads = [false; 4];
                     for cell in hits(&truth.query, None) {
                         let (cx, cy) = ((cell % grid) as f32 + 0.5, (cell / grid) as f32 + 0.5);
-                        quads[Quadrant::of_point(cx / grid as f32, cy / grid as f32).index()] = true;
+                        quads[Quadrant::of_point(cx / grid as f32, cy / grid as f32).index()] =
+                            true;
                     }
                     quads == truth.quadrants
                 }
@@ -115,7 +166,13 @@ fn main() -> anyhow::Result<()> {
     }
     let (mut all, mut cells_right, mut model_right) = (0, 0, 0);
     for (kind, t) in QuestionKind::ALL.iter().zip(&tally) {
-        println!("{}: {} questions, by cells {:.3}, the model {:.3}", kind.name(), t[0], t[1] as f64 / t[0].max(1) as f64, t[2] as f64 / t[0].max(1) as f64);
+        println!(
+            "{}: {} questions, by cells {:.3}, the model {:.3}",
+            kind.name(),
+            t[0],
+            t[1] as f64 / t[0].max(1) as f64,
+            t[2] as f64 / t[0].max(1) as f64
+        );
         all += t[0];
         cells_right += t[1];
         model_right += t[2];
@@ -126,7 +183,12 @@ fn main() -> anyhow::Result<()> {
         model_right as f64 / all as f64
     );
     for (n, t) in by_truth.iter().enumerate().filter(|(_, t)| t[0] > 0) {
-        println!("  true count {n}: {} questions, by cells {:.3}, the model {:.3}", t[0], t[1] as f64 / t[0] as f64, t[2] as f64 / t[0] as f64);
+        println!(
+            "  true count {n}: {} questions, by cells {:.3}, the model {:.3}",
+            t[0],
+            t[1] as f64 / t[0] as f64,
+            t[2] as f64 / t[0] as f64
+        );
     }
     Ok(())
 }

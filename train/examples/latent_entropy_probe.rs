@@ -17,7 +17,12 @@ use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
 use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
-static ALPHA: std::sync::LazyLock<f64> = std::sync::LazyLock::new(|| std::env::var("ALPHA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5));
+static ALPHA: std::sync::LazyLock<f64> = std::sync::LazyLock::new(|| {
+    std::env::var("ALPHA")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.5)
+});
 const SCHEMES: [&str; 11] = [
     "code/ch",
     "left/ch",
@@ -33,15 +38,37 @@ const SCHEMES: [&str; 11] = [
 ];
 
 fn main() -> anyhow::Result<()> {
-    let scenes: u64 = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(100);
+    let scenes: u64 = std::env::args()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(100);
     let cfg = ModelConfig::avery_tiny();
-    let model = AveryModel::load(&cfg, &["model/weights/avery-tiny.safetensors".into()], &Device::Cpu)?;
+    let model = AveryModel::load(
+        &cfg,
+        &["model/weights/avery-tiny.safetensors".into()],
+        &Device::Cpu,
+    )?;
     let s = cfg.image.img_size as u32;
-    println!("tier levels zstd12 protocol codes_only_zstd12 header {}", SCHEMES.map(|n| format!("{n} {n}+prior")).join(" "));
+    println!(
+        "tier levels zstd12 protocol codes_only_zstd12 header {}",
+        SCHEMES.map(|n| format!("{n} {n}+prior")).join(" ")
+    );
     for t in &cfg.tiers {
         let latents = |split: Split, base: u64| -> anyhow::Result<Vec<QuantizedLatent>> {
             (0..scenes)
-                .map(|i| Ok(model.insight_head(&Scene::generate(scene_seed(split, base, i), &SceneConfig { width: s, height: s }).image, &t.name)?))
+                .map(|i| {
+                    Ok(model.insight_head(
+                        &Scene::generate(
+                            scene_seed(split, base, i),
+                            &SceneConfig {
+                                width: s,
+                                height: s,
+                            },
+                        )
+                        .image,
+                        &t.name,
+                    )?)
+                })
                 .collect()
         };
         let (train, val) = (latents(Split::Train, 1)?, latents(Split::Val, 0)?);
@@ -49,7 +76,9 @@ fn main() -> anyhow::Result<()> {
         let (mut zstd_total, mut coded_total, mut codes_zstd) = (0usize, 0usize, 0usize);
         // Microseconds to code and to decode one frame: zstd at 12, then the protocol's coder.
         let mut times: [Vec<f64>; 4] = Default::default();
-        let time = |f: &mut dyn FnMut() -> anyhow::Result<usize>, into: &mut Vec<f64>| -> anyhow::Result<usize> {
+        let time = |f: &mut dyn FnMut() -> anyhow::Result<usize>,
+                    into: &mut Vec<f64>|
+         -> anyhow::Result<usize> {
             let started = std::time::Instant::now();
             let n = f()?;
             into.push(started.elapsed().as_secs_f64() * 1e6);
@@ -58,11 +87,23 @@ fn main() -> anyhow::Result<()> {
         for q in &val {
             let raw = q.to_bytes();
             let z = zstd::bulk::compress(&raw, 12)?;
-            time(&mut || Ok(zstd::bulk::compress(&raw, 12)?.len()), &mut times[0])?;
-            time(&mut || Ok(zstd::bulk::decompress(&z, raw.len())?.len()), &mut times[1])?;
+            time(
+                &mut || Ok(zstd::bulk::compress(&raw, 12)?.len()),
+                &mut times[0],
+            )?;
+            time(
+                &mut || Ok(zstd::bulk::decompress(&z, raw.len())?.len()),
+                &mut times[1],
+            )?;
             let coded = avery_protocol::InsightPacket::compress_latent(&raw)?;
-            time(&mut || Ok(avery_protocol::InsightPacket::compress_latent(&raw)?.len()), &mut times[2])?;
-            let packet = avery_protocol::InsightPacket { latent_coded: coded.clone(), ..insight_stub() };
+            time(
+                &mut || Ok(avery_protocol::InsightPacket::compress_latent(&raw)?.len()),
+                &mut times[2],
+            )?;
+            let packet = avery_protocol::InsightPacket {
+                latent_coded: coded.clone(),
+                ..insight_stub()
+            };
             time(&mut || Ok(packet.latent_bytes()?.len()), &mut times[3])?;
             zstd_total += z.len();
             coded_total += coded.len();
@@ -73,7 +114,14 @@ fn main() -> anyhow::Result<()> {
             v[v.len() / 2]
         };
         let [a, b, c, d] = &mut times;
-        eprintln!("{}: median us to code / decode a frame: zstd-12 {:.0} / {:.0}, protocol {:.0} / {:.0}", t.name, median(a), median(b), median(c), median(d));
+        eprintln!(
+            "{}: median us to code / decode a frame: zstd-12 {:.0} / {:.0}, protocol {:.0} / {:.0}",
+            t.name,
+            median(a),
+            median(b),
+            median(c),
+            median(d)
+        );
         let header = 8 + 5 * val[0].channels;
         let mut row = vec![];
         for scheme in 0..SCHEMES.len() {
@@ -86,10 +134,21 @@ fn main() -> anyhow::Result<()> {
                 plain += code_length(q, levels, scheme, &mut Model::new(levels), true);
                 with_prior += code_length(q, levels, scheme, &mut prior.scaled(64.0), true);
             }
-            row.push(format!("{:.0} {:.0}", plain / 8.0 / val.len() as f64, with_prior / 8.0 / val.len() as f64));
+            row.push(format!(
+                "{:.0} {:.0}",
+                plain / 8.0 / val.len() as f64,
+                with_prior / 8.0 / val.len() as f64
+            ));
         }
         let n = val.len() as f64;
-        println!("{} {levels} {:.0} {:.0} {:.0} {header} {}", t.name, zstd_total as f64 / n, coded_total as f64 / n, codes_zstd as f64 / n, row.join(" "));
+        println!(
+            "{} {levels} {:.0} {:.0} {:.0} {header} {}",
+            t.name,
+            zstd_total as f64 / n,
+            coded_total as f64 / n,
+            codes_zstd as f64 / n,
+            row.join(" ")
+        );
     }
     Ok(())
 }
@@ -118,7 +177,9 @@ fn insight_stub() -> avery_protocol::InsightPacket {
 
 fn position_major(q: &QuantizedLatent) -> Vec<u8> {
     let plane = q.height * q.width;
-    (0..plane).flat_map(|p| (0..q.channels).map(move |ch| q.codes[ch * plane + p])).collect()
+    (0..plane)
+        .flat_map(|p| (0..q.channels).map(move |ch| q.codes[ch * plane + p]))
+        .collect()
 }
 
 /// Adaptive counts per context.
@@ -130,13 +191,19 @@ struct Model {
 
 impl Model {
     fn new(levels: usize) -> Self {
-        Self { levels, counts: Default::default() }
+        Self {
+            levels,
+            counts: Default::default(),
+        }
     }
 
     /// Bits to code `sym` in `ctx`, then learn it.
     fn code(&mut self, ctx: (usize, usize), sym: usize) -> f64 {
         let levels = self.levels;
-        let c = self.counts.entry(ctx).or_insert_with(|| laplace_start(levels, ctx.1));
+        let c = self
+            .counts
+            .entry(ctx)
+            .or_insert_with(|| laplace_start(levels, ctx.1));
         let total: f64 = c.iter().sum();
         let bits = -(c[sym] / total).log2();
         c[sym] += 1.0;
@@ -150,15 +217,29 @@ impl Model {
             .iter()
             .map(|(k, v)| {
                 let total: f64 = v.iter().sum();
-                (*k, v.iter().map(|x| (x / total * weight).max(*ALPHA / 4.0)).collect())
+                (
+                    *k,
+                    v.iter()
+                        .map(|x| (x / total * weight).max(*ALPHA / 4.0))
+                        .collect(),
+                )
             })
             .collect();
-        Self { levels: self.levels, counts }
+        Self {
+            levels: self.levels,
+            counts,
+        }
     }
 }
 
 /// Bits to code every code of `q` (channel-major raster order per channel) under `scheme`.
-fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Model, _learn: bool) -> f64 {
+fn code_length(
+    q: &QuantizedLatent,
+    levels: usize,
+    scheme: usize,
+    model: &mut Model,
+    _learn: bool,
+) -> f64 {
     let (h, w) = (q.height, q.width);
     let plane = h * w;
     let mut bits = 0.0;
@@ -186,7 +267,8 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
                 } else {
                     a + b - c
                 };
-                let activity = ((a - c).abs() + (b - c).abs() + (b - at(y - 1, x + 1)).abs()) as usize;
+                let activity =
+                    ((a - c).abs() + (b - c).abs() + (b - at(y - 1, x + 1)).abs()) as usize;
                 let act = match activity {
                     0 => 0,
                     1..=2 => 1,
@@ -214,7 +296,10 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
                 let p = y as usize * w + x as usize;
                 current[p] = r.min(levels - r);
                 let prev = previous[p].min(3);
-                let prev2 = match previous[p] + if x > 0 { previous[p - 1] } else { 0 } + if y > 0 { previous[p - w] } else { 0 } {
+                let prev2 = match previous[p]
+                    + if x > 0 { previous[p - 1] } else { 0 }
+                    + if y > 0 { previous[p - w] } else { 0 }
+                {
                     0 => 0,
                     1..=2 => 1,
                     3..=5 => 2,
@@ -244,11 +329,22 @@ fn code_length(q: &QuantizedLatent, levels: usize, scheme: usize, model: &mut Mo
 /// Starting counts: `ALPHA` each, plus `WEIGHT` pseudo-counts shaped as a two-sided geometric
 /// around residual 0 whose spread grows with the activity bucket.
 fn laplace_start(levels: usize, act: usize) -> Vec<f64> {
-    let weight: f64 = std::env::var("WEIGHT").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
-    let spread = [0.5, 0.9, 1.5, 2.5, 4.5, 6.0, 8.0][act.min(6)] * std::env::var("SPREAD").ok().and_then(|v| v.parse::<f64>().ok()).unwrap_or(1.0);
+    let weight: f64 = std::env::var("WEIGHT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    let spread = [0.5, 0.9, 1.5, 2.5, 4.5, 6.0, 8.0][act.min(6)]
+        * std::env::var("SPREAD")
+            .ok()
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(1.0);
     let shape: Vec<f64> = (0..levels)
         .map(|k| {
-            let r = if k < levels.div_ceil(2) { k as f64 } else { k as f64 - levels as f64 };
+            let r = if k < levels.div_ceil(2) {
+                k as f64
+            } else {
+                k as f64 - levels as f64
+            };
             (-r.abs() / spread).exp()
         })
         .collect();

@@ -6,30 +6,59 @@
 //! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...]`
 use avery_model::metrics::SegmentationMeter;
 use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
-use avery_train::{frame_masks as masks, jpeg_within, repeat_features as repeat, JpegCount, SegScores};
+use avery_train::{
+    frame_masks as masks, jpeg_within, repeat_features as repeat, JpegCount, SegScores,
+};
 use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let scenes: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(100);
-    let levels: Vec<u16> = args.get(2).map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect()).unwrap_or_else(|| vec![256, 64, 32, 16]);
+    let levels: Vec<u16> = args
+        .get(2)
+        .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
+        .unwrap_or_else(|| vec![256, 64, 32, 16]);
     let dev = Device::Cpu;
     let cfg = ModelConfig::avery_tiny();
     let model = AveryModel::load(&cfg, &["model/weights/avery-tiny.safetensors".into()], &dev)?;
     let k = cfg.split_block;
     let s = cfg.image.img_size as u32;
     // (tier, levels) -> (meter, bytes, n); and the JPEG at the same bytes.
-    type Row = (String, u16, SegmentationMeter, SegmentationMeter, f64, f64, f64, usize);
+    type Row = (
+        String,
+        u16,
+        SegmentationMeter,
+        SegmentationMeter,
+        f64,
+        f64,
+        f64,
+        usize,
+    );
     let mut rows: Vec<Row> = vec![];
     for t in &cfg.tiers {
         for &l in &levels {
-            rows.push((t.name.clone(), l, SegmentationMeter::new(), SegmentationMeter::new(), 0.0, 0.0, 0.0, 0));
+            rows.push((
+                t.name.clone(),
+                l,
+                SegmentationMeter::new(),
+                SegmentationMeter::new(),
+                0.0,
+                0.0,
+                0.0,
+                0,
+            ));
         }
     }
     let mut unsplit = SegmentationMeter::new();
     for index in 0..scenes as u64 {
-        let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
+        let scene = Scene::generate(
+            scene_seed(Split::Val, 0, index),
+            &SceneConfig {
+                width: s,
+                height: s,
+            },
+        );
         let requests = scene.insight_requests();
         if requests.is_empty() {
             continue;
@@ -37,9 +66,14 @@ fn main() -> anyhow::Result<()> {
         let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
         let ctx = avery_packets::features_as_sent(&model, &model.context_features(&scene.image)?)?;
         let out = model.reason(&prompts, &repeat(&ctx, prompts.len())?)?;
-        let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+        let act = model
+            .image_encoder()
+            .head(&model.insight_pixels(&scene.image)?, k)?;
         let emb = model.image_encoder().tail(&act, k)?;
-        for (r, m) in requests.iter().zip(masks(&model, &emb, &out.seg_embedding)?) {
+        for (r, m) in requests
+            .iter()
+            .zip(masks(&model, &emb, &out.seg_embedding)?)
+        {
             unsplit.push(&m, &r.target, Some(&r.ignore))?;
         }
         let mut jpeg_cache: std::collections::HashMap<usize, Vec<Vec<u8>>> = Default::default();
@@ -48,13 +82,17 @@ fn main() -> anyhow::Result<()> {
             let q = QuantizedLatent::quantize_levels(&latent, row.1)?;
             let bytes = avery_protocol::InsightPacket::compress_latent(&q.to_bytes())?.len();
             let embedding = model.insight_tail(&q, &row.0)?;
-            for (r, m) in requests.iter().zip(masks(&model, &embedding, &out.seg_embedding)?) {
+            for (r, m) in requests
+                .iter()
+                .zip(masks(&model, &embedding, &out.seg_embedding)?)
+            {
                 row.2.push(&m, &r.target, Some(&r.ignore))?;
             }
             let Some((frame, jb, _, _)) = jpeg_within(&scene.image, bytes, JpegCount::File) else {
                 // Nothing fits: the raw baseline sends no frame at all.
                 for r in &requests {
-                    row.3.push(&vec![0u8; r.target.len()], &r.target, Some(&r.ignore))?;
+                    row.3
+                        .push(&vec![0u8; r.target.len()], &r.target, Some(&r.ignore))?;
                 }
                 row.4 += bytes as f64;
                 row.6 += 1.0;
@@ -65,7 +103,9 @@ fn main() -> anyhow::Result<()> {
             if let std::collections::hash_map::Entry::Vacant(e) = jpeg_cache.entry(key) {
                 let jctx = model.context_features(&frame)?;
                 let jout = model.reason(&prompts, &repeat(&jctx, prompts.len())?)?;
-                let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
+                let jact = model
+                    .image_encoder()
+                    .head(&model.insight_pixels(&frame)?, k)?;
                 let jemb = model.image_encoder().tail(&jact, k)?;
                 e.insert(masks(&model, &jemb, &jout.seg_embedding)?);
             }

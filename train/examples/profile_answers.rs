@@ -20,10 +20,21 @@ fn main() -> anyhow::Result<()> {
     AveryModel::new(&cfg, vars.builder(&dev))?;
     let aux = AuxHeads::new(&cfg, vars.builder(&dev))?;
     // As `avery train` builds the phase: the Context path variables, every other weight detached.
-    let model = AveryModel::new(&cfg, vars.partly_frozen(&dev, |k| ANSWER_PATH.iter().any(|p| k.starts_with(p)))?)?;
+    let model = AveryModel::new(
+        &cfg,
+        vars.partly_frozen(&dev, |k| ANSWER_PATH.iter().any(|p| k.starts_with(p)))?,
+    )?;
     let teacher = AveryModel::new(&cfg, vars.frozen(&dev)?)?;
     let kernel = MaskLossKernel::Fused;
-    let names = ["batch", "teacher context", "teacher reasoner", "context", "reasoner", "losses", "backward"];
+    let names = [
+        "batch",
+        "teacher context",
+        "teacher reasoner",
+        "context",
+        "reasoner",
+        "losses",
+        "backward",
+    ];
     let mut times: Vec<Vec<Duration>> = vec![vec![]; names.len()];
     for step in 0..12u64 {
         let mut lap = Instant::now();
@@ -39,15 +50,23 @@ fn main() -> anyhow::Result<()> {
         mark(0, &mut times);
         let held_ctx = teacher.context_encoder().forward(&batch.context_pixels)?;
         mark(1, &mut times);
-        let held = teacher.reason_grouped(&prompts[..r], &held_ctx, &batch.request_scene)?.seg_embedding;
+        let held = teacher
+            .reason_grouped(&prompts[..r], &held_ctx, &batch.request_scene)?
+            .seg_embedding;
         mark(2, &mut times);
         let ctx = model.context_encoder().forward(&batch.context_pixels)?;
         mark(3, &mut times);
         let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
         mark(4, &mut times);
-        let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
+        let answers = answer_loss(
+            &model.reasoner().layout(),
+            &out.answer_logits,
+            &batch.answers,
+        )?;
         let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
-        let seg = (out.seg_embedding.narrow(0, 0, r)? - held.detach())?.sqr()?.mean_all()?;
+        let seg = (out.seg_embedding.narrow(0, 0, r)? - held.detach())?
+            .sqr()?
+            .mean_all()?;
         let loss = ((answers + cells)? + (seg * 10.0)?)?;
         loss.to_scalar::<f32>()?;
         mark(5, &mut times);
@@ -59,6 +78,9 @@ fn main() -> anyhow::Result<()> {
         let ms = median(t.clone());
         println!("{name:>17}: {ms:7.2} ms ({:4.1}%)", 100.0 * ms / total);
     }
-    println!("{:>17}: {total:7.2} ms (one shard, one thread; medians of 10)", "sum");
+    println!(
+        "{:>17}: {total:7.2} ms (one shard, one thread; medians of 10)",
+        "sum"
+    );
     Ok(())
 }

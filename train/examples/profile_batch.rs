@@ -14,6 +14,10 @@ fn main() -> anyhow::Result<()> {
         times.push(t.elapsed().as_secs_f64());
     }
     times.sort_by(f64::total_cmp);
-    println!("train_batch(4 scenes, 6 per scene): median {:.4}s, min {:.4}s", times[times.len() / 2], times[0]);
+    println!(
+        "train_batch(4 scenes, 6 per scene): median {:.4}s, min {:.4}s",
+        times[times.len() / 2],
+        times[0]
+    );
     Ok(())
 }

@@ -16,19 +16,37 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let repeats = 101;
     let shipped = ContextEncoderConfig::avery_tiny();
-    let plain = ContextEncoderConfig { stem_channels: vec![], ..shipped.clone() };
+    let plain = ContextEncoderConfig {
+        stem_channels: vec![],
+        ..shipped.clone()
+    };
     let vars = SeededVarMap::new(0);
     let with_stem = ContextEncoder::new(&shipped, ContextBackend::Own, vars.builder(&dev).pp("a"))?;
     let without = ContextEncoder::new(&plain, ContextBackend::Own, vars.builder(&dev).pp("b"))?;
-    let halving = ConvGeometry { kernel: 3, stride: 2, padding: 1 };
+    let halving = ConvGeometry {
+        kernel: 3,
+        stride: 2,
+        padding: 1,
+    };
     let mut stem = vec![];
     let mut channels = 3;
     for (i, &out) in shipped.stem_channels.iter().enumerate() {
-        stem.push(Conv2d::new(channels, out, halving, true, vars.builder(&dev).pp("stem").pp(i))?);
+        stem.push(Conv2d::new(
+            channels,
+            out,
+            halving,
+            true,
+            vars.builder(&dev).pp("stem").pp(i),
+        )?);
         channels = out;
     }
     let candle_stem: Vec<_> = stem.iter().map(Conv2d::to_candle).collect();
-    let x = Tensor::randn(0f32, 1f32, (1, 3, shipped.image_size, shipped.image_size), &dev)?;
+    let x = Tensor::randn(
+        0f32,
+        1f32,
+        (1, 3, shipped.image_size, shipped.image_size),
+        &dev,
+    )?;
 
     let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<f64> {
         let t = Instant::now();

@@ -9,10 +9,36 @@ fn main() -> anyhow::Result<()> {
     let base = ImageEncoderConfig::avery_tiny();
     let variants = [
         ("base", base.clone()),
-        ("no_rel_pos", ImageEncoderConfig { use_rel_pos: false, ..base.clone() }),
-        ("all_global", ImageEncoderConfig { global_attn_indexes: vec![0, 1, 2, 3], ..base.clone() }),
-        ("depth1", ImageEncoderConfig { depth: 1, global_attn_indexes: vec![], ..base.clone() }),
-        ("depth0", ImageEncoderConfig { depth: 0, global_attn_indexes: vec![], ..base.clone() }),
+        (
+            "no_rel_pos",
+            ImageEncoderConfig {
+                use_rel_pos: false,
+                ..base.clone()
+            },
+        ),
+        (
+            "all_global",
+            ImageEncoderConfig {
+                global_attn_indexes: vec![0, 1, 2, 3],
+                ..base.clone()
+            },
+        ),
+        (
+            "depth1",
+            ImageEncoderConfig {
+                depth: 1,
+                global_attn_indexes: vec![],
+                ..base.clone()
+            },
+        ),
+        (
+            "depth0",
+            ImageEncoderConfig {
+                depth: 0,
+                global_attn_indexes: vec![],
+                ..base.clone()
+            },
+        ),
     ];
     let x = Tensor::randn(0f32, 1f32, (8, 3, 128, 128), &dev)?;
     for (name, cfg) in variants {

@@ -22,8 +22,20 @@ fn main() -> anyhow::Result<()> {
     let k = cfg.split_block;
     let enc = model.image_encoder();
     let kernel = MaskLossKernel::Fused;
-    let names =
-        ["data", "ctx fwd", "ctx bwd", "reason fwd", "reason bwd", "head fwd", "tail fwd", "tail bwd", "tier fwd", "tier bwd", "decoder fwd", "decoder bwd"];
+    let names = [
+        "data",
+        "ctx fwd",
+        "ctx bwd",
+        "reason fwd",
+        "reason bwd",
+        "head fwd",
+        "tail fwd",
+        "tail bwd",
+        "tier fwd",
+        "tier bwd",
+        "decoder fwd",
+        "decoder bwd",
+    ];
     let mut t: Vec<Vec<Duration>> = vec![vec![]; names.len()];
     for rep in 0..=repeats as u64 {
         let clock = Instant::now();
@@ -70,7 +82,8 @@ fn main() -> anyhow::Result<()> {
         let seg: Tensor = out.seg_embedding.narrow(0, 0, r)?.detach();
         let clock = Instant::now();
         let frame = model.frame_features(&emb)?;
-        let (logits, _) = model.mask_logits_grouped(&emb, frame.as_ref(), &seg, &batch.request_scene)?;
+        let (logits, _) =
+            model.mask_logits_grouped(&emb, frame.as_ref(), &seg, &batch.request_scene)?;
         let loss = kernel.loss(&logits, &batch.targets, &batch.valid)?;
         let dec_fwd = clock.elapsed();
         let clock = Instant::now();
@@ -80,8 +93,12 @@ fn main() -> anyhow::Result<()> {
             println!("requests {r}, prompts {}", prompts.len());
             continue;
         }
-        for (i, d) in
-            [data, ctx_fwd, ctx_bwd, reason_fwd, reason_bwd, head_fwd, tail_fwd, tail_bwd, tier_fwd, tier_bwd, dec_fwd, dec_bwd].into_iter().enumerate()
+        for (i, d) in [
+            data, ctx_fwd, ctx_bwd, reason_fwd, reason_bwd, head_fwd, tail_fwd, tail_bwd, tier_fwd,
+            tier_bwd, dec_fwd, dec_bwd,
+        ]
+        .into_iter()
+        .enumerate()
         {
             t[i].push(d);
         }

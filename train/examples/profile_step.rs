@@ -33,7 +33,12 @@ fn main() -> anyhow::Result<()> {
         let t_bwd_reason = t2.elapsed();
         let emb = emb.detach().index_select(&batch.request_scene, 0)?;
         let t = Instant::now();
-        let (logits, _) = model.mask_logits(&emb, &out.seg_embedding.narrow(0, 0, batch.targets.dim(0)?)?.detach())?;
+        let (logits, _) = model.mask_logits(
+            &emb,
+            &out.seg_embedding
+                .narrow(0, 0, batch.targets.dim(0)?)?
+                .detach(),
+        )?;
         let lm = mask_loss(&logits, &batch.targets, &batch.valid)?;
         let t_fwd_dec = t.elapsed();
         let t2 = Instant::now();

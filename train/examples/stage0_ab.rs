@@ -11,9 +11,14 @@ use avery_train::{NoProgress, TrainConfig};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let dir = std::path::PathBuf::from(args.get(1).ok_or_else(|| anyhow::anyhow!("usage: DIR STEPS [nostem] [noprefix] [frame=N] [per_scene=N] [shards=N]"))?);
+    let dir = std::path::PathBuf::from(args.get(1).ok_or_else(|| {
+        anyhow::anyhow!("usage: DIR STEPS [nostem] [noprefix] [frame=N] [per_scene=N] [shards=N]")
+    })?);
     let steps: u64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(400);
-    let option = |key: &str| args.iter().find_map(|a| a.strip_prefix(key).and_then(|v| v.parse::<usize>().ok()));
+    let option = |key: &str| {
+        args.iter()
+            .find_map(|a| a.strip_prefix(key).and_then(|v| v.parse::<usize>().ok()))
+    };
     let mut model = ModelConfig::avery_tiny();
     if args.iter().any(|a| a == "nostem") {
         model.context.stem_channels.clear();
@@ -26,11 +31,24 @@ fn main() -> anyhow::Result<()> {
     }
     let per_scene = option("per_scene=").unwrap_or(3);
     let shards = option("shards=").unwrap_or(TrainConfig::default().shards);
-    let cfg =
-        TrainConfig { stage0_steps: steps, distill_steps: 1, finetune_steps: 1, lr: 0.0015, per_scene, shards, eval_scenes: 100, ..TrainConfig::default() };
+    let cfg = TrainConfig {
+        stage0_steps: steps,
+        distill_steps: 1,
+        finetune_steps: 1,
+        lr: 0.0015,
+        per_scene,
+        shards,
+        eval_scenes: 100,
+        ..TrainConfig::default()
+    };
     let started = std::time::Instant::now();
     let report = avery_train::train(&model, &cfg, &dir, &NoProgress)?;
-    let by_kind: Vec<String> = report.eval.answers_by_kind.iter().map(|k| format!("{} {:.3}", k.kind, k.accuracy)).collect();
+    let by_kind: Vec<String> = report
+        .eval
+        .answers_by_kind
+        .iter()
+        .map(|k| format!("{} {:.3}", k.kind, k.accuracy))
+        .collect();
     println!(
         "stem {:?}, prefix {}, frame channels {}, per scene {per_scene}: {steps} steps in {:.0} s; stage-0 loss (last 50) {:.4}; answers {:.4} ({}); uncompressed Average IoU {:.4}",
         model.context.stem_channels,

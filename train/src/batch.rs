@@ -76,17 +76,34 @@ struct Rows {
 
 impl Rows {
     fn new() -> Self {
-        Self { intent: vec![], parse: vec![], count: vec![], bits: vec![], summary: vec![], has_answer: vec![] }
+        Self {
+            intent: vec![],
+            parse: vec![],
+            count: vec![],
+            bits: vec![],
+            summary: vec![],
+            has_answer: vec![],
+        }
     }
 
     fn push(&mut self, insight: bool, query: &Query, answer: Option<&ContextAnswer>) {
         self.intent.push(insight as u32);
         let kind = answer.map_or(0, |a| a.kind.index() as u32);
-        self.parse.extend([kind, query.subject.index() as u32, colour_class(query), region_class(query)]);
+        self.parse.extend([
+            kind,
+            query.subject.index() as u32,
+            colour_class(query),
+            region_class(query),
+        ]);
         match answer {
             Some(a) => {
                 self.count.push(a.count as u32);
-                self.bits.extend(a.quadrants.iter().chain(&a.roof_colours).map(|&b| b as u8 as f32));
+                self.bits.extend(
+                    a.quadrants
+                        .iter()
+                        .chain(&a.roof_colours)
+                        .map(|&b| b as u8 as f32),
+                );
                 self.summary.extend(a.summary.iter().map(|&c| c as u32));
                 self.has_answer.push(1.0);
             }
@@ -123,7 +140,16 @@ pub fn train_batch(
     per_scene: usize,
     device: &Device,
 ) -> candle_core::Result<Batch> {
-    train_batch_drawing(model, base_seed, train_scenes, step, batch, per_scene, per_scene, device)
+    train_batch_drawing(
+        model,
+        base_seed,
+        train_scenes,
+        step,
+        batch,
+        per_scene,
+        per_scene,
+        device,
+    )
 }
 
 /// [`train_batch`] with up to `requests` Insight requests and `questions` Context questions of
@@ -142,7 +168,10 @@ pub fn train_batch_drawing(
     device: &Device,
 ) -> candle_core::Result<Batch> {
     let s = model.image.img_size;
-    let scene_cfg = SceneConfig { width: s as u32, height: s as u32 };
+    let scene_cfg = SceneConfig {
+        width: s as u32,
+        height: s as u32,
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(base_seed ^ step.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     let (mut pixels, mut context_pixels, mut targets, mut valid) = (vec![], vec![], vec![], vec![]);
     let (mut insight_prompts, mut context_prompts) = (vec![], vec![]);
@@ -154,10 +183,21 @@ pub fn train_batch_drawing(
     let (requests, questions) = (requests.max(1), questions.max(1));
     let mut index = step.wrapping_mul(batch as u64);
     while pixels.len() < batch {
-        let scene = Scene::generate(scene_seed(Split::Train, base_seed, index % train_scenes.max(1)), &scene_cfg);
+        let scene = Scene::generate(
+            scene_seed(Split::Train, base_seed, index % train_scenes.max(1)),
+            &scene_cfg,
+        );
         index += 1;
-        let scene_requests = if requests > SCENE_PROMPTS { scene.insight_requests_at_least(requests) } else { scene.insight_requests() };
-        let scene_questions = if questions > SCENE_PROMPTS { scene.context_questions_at_least(questions) } else { scene.context_questions() };
+        let scene_requests = if requests > SCENE_PROMPTS {
+            scene.insight_requests_at_least(requests)
+        } else {
+            scene.insight_requests()
+        };
+        let scene_questions = if questions > SCENE_PROMPTS {
+            scene.context_questions_at_least(questions)
+        } else {
+            scene.context_questions()
+        };
         if scene_requests.is_empty() || scene_questions.is_empty() {
             continue;
         }
@@ -168,8 +208,16 @@ pub fn train_batch_drawing(
         cells.extend(scene.cell_labels(grid));
         for i in pick(&mut rng, scene_requests.len(), requests) {
             let r = &scene_requests[i];
-            targets.push(Tensor::from_vec(r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
-            valid.push(Tensor::from_vec(r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(), (1, s, s), device)?);
+            targets.push(Tensor::from_vec(
+                r.target.iter().map(|&v| v as f32).collect::<Vec<_>>(),
+                (1, s, s),
+                device,
+            )?);
+            valid.push(Tensor::from_vec(
+                r.ignore.iter().map(|&v| 1.0 - v as f32).collect::<Vec<_>>(),
+                (1, s, s),
+                device,
+            )?);
             insight_prompts.push(r.prompt.clone());
             insight_rows.push(true, &r.query, None);
             request_scene.push(scene_row);
@@ -202,7 +250,11 @@ pub fn train_batch_drawing(
         targets: Tensor::cat(&targets, 0)?.to_dtype(DType::F32)?,
         valid: Tensor::cat(&valid, 0)?,
         answers: rows.tensors(device)?,
-        dense: Tensor::from_vec(dense, (batch, DENSE_CHANNELS, dense_side, dense_side), device)?,
+        dense: Tensor::from_vec(
+            dense,
+            (batch, DENSE_CHANNELS, dense_side, dense_side),
+            device,
+        )?,
         cells: Tensor::from_vec(cells, (batch, DENSE_CHANNELS, grid * grid), device)?,
     })
 }

@@ -4,7 +4,9 @@
 use avery_model::metrics::{AnswerMeter, Overlap, SegmentationMeter};
 use avery_model::{decode_answers, AveryModel, ContextFeatures, QuantStep};
 use candle_core::{DType, IndexOp, Tensor};
-use flood_synth::{scene_seed, ContextAnswer, QuestionKind, Scene, SceneConfig, Split, SubjectKind};
+use flood_synth::{
+    scene_seed, ContextAnswer, QuestionKind, Scene, SceneConfig, Split, SubjectKind,
+};
 use serde::{Deserialize, Serialize};
 
 /// gIoU, cIoU and their mean over a set of Insight requests.
@@ -22,7 +24,12 @@ pub struct SegScores {
 
 impl From<&SegmentationMeter> for SegScores {
     fn from(m: &SegmentationMeter) -> Self {
-        Self { giou: m.giou(), ciou: m.ciou(), avg_iou: m.average_iou(), samples: m.samples() }
+        Self {
+            giou: m.giou(),
+            ciou: m.ciou(),
+            avg_iou: m.average_iou(),
+            samples: m.samples(),
+        }
     }
 }
 
@@ -100,11 +107,17 @@ fn repeat_rows(t: &Tensor, n: usize) -> candle_core::Result<Tensor> {
     t.broadcast_as(dims)?.contiguous()
 }
 
-fn masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
+fn masks(
+    model: &AveryModel,
+    embedding: &Tensor,
+    seg: &Tensor,
+) -> avery_model::Result<Vec<Vec<u8>>> {
     let n = seg.dim(0)?;
     let (logits, _) = model.mask_logits(&repeat_rows(embedding, n)?, seg)?;
     let bin = logits.gt(0.0)?.to_dtype(DType::U8)?;
-    (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
+    (0..n)
+        .map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?))
+        .collect()
 }
 
 /// What one scene contributes to an [`EvalReport`], kept per sample so that scenes can be
@@ -122,25 +135,44 @@ struct SceneScores {
 }
 
 fn overlap(m: &[u8], r: &flood_synth::InsightRequest) -> avery_model::Result<Overlap> {
-    Overlap::of(m, &r.target, Some(&r.ignore)).map_err(|e| avery_model::Error::Config(e.to_string()))
+    Overlap::of(m, &r.target, Some(&r.ignore))
+        .map_err(|e| avery_model::Error::Config(e.to_string()))
 }
 
-fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConfig]) -> avery_model::Result<SceneScores> {
+fn score_scene(
+    model: &AveryModel,
+    scene: &Scene,
+    tiers: &[avery_model::TierConfig],
+) -> avery_model::Result<SceneScores> {
     let k = model.config().split_block;
     // Scored as a worker gets them: through the wire's 8-bit feature codes.
-    let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+    let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?)
+        .map_err(|e| avery_model::Error::Config(e.to_string()))?;
     let requests = scene.insight_requests();
     let questions = scene.context_questions();
     let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
-        Ok(ContextFeatures { pooled: repeat_rows(&ctx.pooled, n)?, tokens: repeat_rows(&ctx.tokens, n)? })
+        Ok(ContextFeatures {
+            pooled: repeat_rows(&ctx.pooled, n)?,
+            tokens: repeat_rows(&ctx.tokens, n)?,
+        })
     };
-    let mut out = SceneScores { answers: vec![], intent_ok: 0, intent_total: 0, full: vec![], tiers: vec![] };
+    let mut out = SceneScores {
+        answers: vec![],
+        intent_ok: 0,
+        intent_total: 0,
+        full: vec![],
+        tiers: vec![],
+    };
     if !questions.is_empty() {
         let prompts: Vec<&str> = questions.iter().map(|q| q.prompt.as_str()).collect();
-        for (q, d) in questions.iter().zip(model.context_answers(&prompts, &repeat(prompts.len())?)?) {
+        for (q, d) in questions
+            .iter()
+            .zip(model.context_answers(&prompts, &repeat(prompts.len())?)?)
+        {
             out.intent_ok += (!d.wants_mask) as u64;
             out.intent_total += 1;
-            out.answers.push((q.answer.kind.index(), d.answer, q.answer.clone()));
+            out.answers
+                .push((q.answer.kind.index(), d.answer, q.answer.clone()));
         }
     }
     if requests.is_empty() {
@@ -152,18 +184,28 @@ fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConf
         out.intent_ok += d.wants_mask as u64;
         out.intent_total += 1;
     }
-    let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+    let act = model
+        .image_encoder()
+        .head(&model.insight_pixels(&scene.image)?, k)?;
     let embedding = model.image_encoder().tail(&act, k)?;
-    for (r, m) in requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?) {
+    for (r, m) in requests
+        .iter()
+        .zip(masks(model, &embedding, &reasoned.seg_embedding)?)
+    {
         out.full.push((r.query.subject.index(), overlap(&m, r)?));
     }
     for t in tiers {
         let bottleneck = model.bottleneck(&t.name)?;
         let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
-        let sent = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| avery_model::Error::Config(e.to_string()))?.len();
+        let sent = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())
+            .map_err(|e| avery_model::Error::Config(e.to_string()))?
+            .len();
         let embedding = model.insight_tail(&latent, &t.name)?;
-        let overlaps =
-            requests.iter().zip(masks(model, &embedding, &reasoned.seg_embedding)?).map(|(r, m)| overlap(&m, r)).collect::<avery_model::Result<_>>()?;
+        let overlaps = requests
+            .iter()
+            .zip(masks(model, &embedding, &reasoned.seg_embedding)?)
+            .map(|(r, m)| overlap(&m, r))
+            .collect::<avery_model::Result<_>>()?;
         out.tiers.push((overlaps, sent));
     }
     Ok(out)
@@ -171,18 +213,47 @@ fn score_scene(model: &AveryModel, scene: &Scene, tiers: &[avery_model::TierConf
 
 /// Scores `model` on scenes `0..scenes` of `split` (all their requests and questions), scenes in
 /// parallel.
-pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize, with_tiers: bool) -> avery_model::Result<EvalReport> {
+pub fn evaluate(
+    model: &AveryModel,
+    split: Split,
+    base_seed: u64,
+    scenes: usize,
+    with_tiers: bool,
+) -> avery_model::Result<EvalReport> {
     let cfg = model.config();
     let s = cfg.image.img_size as u32;
-    let tiers: Vec<_> = if with_tiers { cfg.tiers.clone() } else { vec![] };
+    let tiers: Vec<_> = if with_tiers {
+        cfg.tiers.clone()
+    } else {
+        vec![]
+    };
     let scored = crate::parallel::map(scenes, crate::parallel::cores(), |index| {
-        score_scene(model, &Scene::generate(scene_seed(split, base_seed, index as u64), &SceneConfig { width: s, height: s }), &tiers)
+        score_scene(
+            model,
+            &Scene::generate(
+                scene_seed(split, base_seed, index as u64),
+                &SceneConfig {
+                    width: s,
+                    height: s,
+                },
+            ),
+            &tiers,
+        )
     })?;
     let mut full = SegmentationMeter::new();
-    let mut per_tier: Vec<(SegmentationMeter, u64, usize, u64)> = tiers.iter().map(|_| (SegmentationMeter::new(), 0, 0, 0)).collect();
+    let mut per_tier: Vec<(SegmentationMeter, u64, usize, u64)> = tiers
+        .iter()
+        .map(|_| (SegmentationMeter::new(), 0, 0, 0))
+        .collect();
     let mut answers = AnswerMeter::new();
-    let mut by_kind: Vec<AnswerMeter> = QuestionKind::ALL.iter().map(|_| AnswerMeter::new()).collect();
-    let mut by_subject: Vec<SegmentationMeter> = SubjectKind::ALL.iter().map(|_| SegmentationMeter::new()).collect();
+    let mut by_kind: Vec<AnswerMeter> = QuestionKind::ALL
+        .iter()
+        .map(|_| AnswerMeter::new())
+        .collect();
+    let mut by_subject: Vec<SegmentationMeter> = SubjectKind::ALL
+        .iter()
+        .map(|_| SegmentationMeter::new())
+        .collect();
     let (mut intent_ok, mut intent_total) = (0u64, 0u64);
     for scene in scored {
         for (kind, predicted, truth) in &scene.answers {
@@ -195,7 +266,9 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
             full.push_overlap(o);
             by_subject[subject].push_overlap(o);
         }
-        for ((overlaps, wire), (meter, bytes, max, latents)) in scene.tiers.into_iter().zip(per_tier.iter_mut()) {
+        for ((overlaps, wire), (meter, bytes, max, latents)) in
+            scene.tiers.into_iter().zip(per_tier.iter_mut())
+        {
             *bytes += wire as u64;
             *latents += 1;
             *max = (*max).max(wire);
@@ -224,18 +297,29 @@ pub fn evaluate(model: &AveryModel, split: Split, base_seed: u64, scenes: usize,
             .collect(),
         answer_accuracy: answers.accuracy(),
         answer_questions: answers.total(),
-        intent_accuracy: if intent_total == 0 { 0.0 } else { intent_ok as f64 / intent_total as f64 },
+        intent_accuracy: if intent_total == 0 {
+            0.0
+        } else {
+            intent_ok as f64 / intent_total as f64
+        },
         by_subject: SubjectKind::ALL
             .iter()
             .zip(&by_subject)
             .filter(|(_, m)| m.samples() > 0)
-            .map(|(s, m)| SubjectScores { subject: s.name().to_string(), scores: m.into() })
+            .map(|(s, m)| SubjectScores {
+                subject: s.name().to_string(),
+                scores: m.into(),
+            })
             .collect(),
         answers_by_kind: QuestionKind::ALL
             .iter()
             .zip(&by_kind)
             .filter(|(_, m)| m.total() > 0)
-            .map(|(k, m)| KindAccuracy { kind: k.name().to_string(), accuracy: m.accuracy(), questions: m.total() })
+            .map(|(k, m)| KindAccuracy {
+                kind: k.name().to_string(),
+                accuracy: m.accuracy(),
+                questions: m.total(),
+            })
             .collect(),
     })
 }

@@ -33,8 +33,8 @@ pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
 pub use profile::profile_lut;
 pub use report::{
-    edge_cost, equal_bytes_baseline, frame_masks, jpeg_counted_bytes, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow,
-    JpegCount, SplitRow,
+    edge_cost, equal_bytes_baseline, frame_masks, jpeg_counted_bytes, jpeg_smallest, jpeg_within,
+    psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, JpegCount, SplitRow,
 };
 
 /// Errors of training.
@@ -264,12 +264,18 @@ impl TrainConfig {
 
     /// Distillation steps of the named tier.
     pub fn distill_steps_of(&self, tier: &str) -> u64 {
-        self.tier_distill_steps.iter().find(|(n, _)| n == tier).map_or(self.distill_steps, |(_, s)| *s)
+        self.tier_distill_steps
+            .iter()
+            .find(|(n, _)| n == tier)
+            .map_or(self.distill_steps, |(_, s)| *s)
     }
 
     /// Fine-tuning steps of the named tier.
     pub fn finetune_steps_of(&self, tier: &str) -> u64 {
-        self.tier_finetune_steps.iter().find(|(n, _)| n == tier).map_or(self.finetune_steps, |(_, s)| *s)
+        self.tier_finetune_steps
+            .iter()
+            .find(|(n, _)| n == tier)
+            .map_or(self.finetune_steps, |(_, s)| *s)
     }
 
     /// Whether this recipe is `saved`'s with only phases appended after its last: then every
@@ -292,14 +298,21 @@ impl TrainConfig {
     /// have, a turn of the every-path mask phase with no batch in it, a run from a base model
     /// with nothing to train.
     pub fn check(&self, model: &ModelConfig) -> Result<()> {
-        let known: Vec<&str> = std::iter::once(UNCOMPRESSED_PATH).chain(model.tiers.iter().map(|t| t.name.as_str())).collect();
+        let known: Vec<&str> = std::iter::once(UNCOMPRESSED_PATH)
+            .chain(model.tiers.iter().map(|t| t.name.as_str()))
+            .collect();
         for (name, _) in &self.mask_paths_weights {
             if !known.contains(&name.as_str()) {
-                return Err(Error::Recipe(format!("the every-path mask phase has no path {name:?} (paths: {})", known.join(", "))));
+                return Err(Error::Recipe(format!(
+                    "the every-path mask phase has no path {name:?} (paths: {})",
+                    known.join(", ")
+                )));
             }
         }
         if self.mask_paths_steps > 0 && path_schedule(model, self).is_empty() {
-            return Err(Error::Recipe("the every-path mask phase's weights give every path 0 batches".into()));
+            return Err(Error::Recipe(
+                "the every-path mask phase's weights give every path 0 batches".into(),
+            ));
         }
         if self.from.is_some() && self.mask_paths_steps == 0 && self.answer_steps == 0 {
             return Err(Error::Recipe(
@@ -432,7 +445,8 @@ pub const MASK_PATH: [&str; 2] = ["mask_decoder.", "prompt_encoder."];
 pub fn mask_phase_trains(model: &ModelConfig, name: &str) -> bool {
     MASK_PATH.iter().any(|p| name.starts_with(p))
         || name.starts_with("image_encoder.neck.")
-        || (model.split_block + 1..model.image.depth).any(|b| name.starts_with(&format!("image_encoder.blocks.{b}.")))
+        || (model.split_block + 1..model.image.depth)
+            .any(|b| name.starts_with(&format!("image_encoder.blocks.{b}.")))
 }
 
 /// The decoder's refining convolution, which joins the model in the mask phase.
@@ -451,7 +465,13 @@ fn phase_config(model: &ModelConfig, phase: &Phase) -> ModelConfig {
 
 /// What the answers phase trains: every weight a Context answer depends on (the Context
 /// encoder, the text encoder, the reasoner) and the auxiliary per-cell head on the Context tokens.
-pub const ANSWER_PATH: [&str; 5] = ["vision_model.", "visual_projection.", "text.", "reasoner.", "aux.context."];
+pub const ANSWER_PATH: [&str; 5] = [
+    "vision_model.",
+    "visual_projection.",
+    "text.",
+    "reasoner.",
+    "aux.context.",
+];
 
 /// The models one training step runs: the phase's view, its auxiliary heads and, in the answers
 /// phase, the frozen copy of the weights it started from whose `<SEG>` embeddings it holds.
@@ -496,35 +516,65 @@ pub struct TrainReport {
 /// then follows another trajectory, so a run's report says where it ran.
 pub fn cpu_description() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |name: &str| info.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_once(':')).map(|(_, v)| v.trim().to_string());
+    let field = |name: &str| {
+        info.lines()
+            .find(|l| l.starts_with(name))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
     let model = field("model name").unwrap_or_else(|| std::env::consts::ARCH.to_string());
     let flags = field("flags").unwrap_or_default();
-    let simd: Vec<&str> = flags.split_whitespace().filter(|f| ["avx2", "fma", "avx512f"].contains(f)).collect();
+    let simd: Vec<&str> = flags
+        .split_whitespace()
+        .filter(|f| ["avx2", "fma", "avx512f"].contains(f))
+        .collect();
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    format!("{model} ({cores} cores; {})", if simd.is_empty() { "no avx2, fma or avx512f".to_string() } else { simd.join(" ") })
+    format!(
+        "{model} ({cores} cores; {})",
+        if simd.is_empty() {
+            "no avx2, fma or avx512f".to_string()
+        } else {
+            simd.join(" ")
+        }
+    )
 }
 
 fn io<T>(path: &Path, r: std::io::Result<T>) -> Result<T> {
-    r.map_err(|source| Error::Io { path: path.to_path_buf(), source })
+    r.map_err(|source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 fn vars_where(vars: &SeededVarMap, keep: impl Fn(&str) -> bool) -> Vec<(String, Var)> {
     let data = vars.varmap().data().lock().expect("var map lock");
-    let mut v: Vec<(String, Var)> = data.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let mut v: Vec<(String, Var)> = data
+        .iter()
+        .filter(|(k, _)| keep(k))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     v.sort_by(|a, b| a.0.cmp(&b.0));
     v
 }
 
 fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(String, Var)> {
     match phase {
-        Phase::Stage0 => vars_where(vars, |k| !k.starts_with("bottleneck.") && !k.starts_with(REFINE_PREFIX)),
+        Phase::Stage0 => vars_where(vars, |k| {
+            !k.starts_with("bottleneck.") && !k.starts_with(REFINE_PREFIX)
+        }),
         Phase::Mask | Phase::MaskPaths => vars_where(vars, |k| mask_phase_trains(model, k)),
         Phase::Distill(t) => {
-            let p = format!("{}.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
+            let p = format!(
+                "{}.",
+                bottleneck_prefix(model.split_block, model.tiers[*t].ratio)
+            );
             vars_where(vars, |k| k.starts_with(&p))
         }
         Phase::Finetune(t) => {
-            let p = format!("{}.decoder.", bottleneck_prefix(model.split_block, model.tiers[*t].ratio));
+            let p = format!(
+                "{}.decoder.",
+                bottleneck_prefix(model.split_block, model.tiers[*t].ratio)
+            );
             vars_where(vars, |k| k.starts_with(&p))
         }
         Phase::Answers => vars_where(vars, |k| ANSWER_PATH.iter().any(|p| k.starts_with(p))),
@@ -534,11 +584,21 @@ fn phase_vars(vars: &SeededVarMap, model: &ModelConfig, phase: &Phase) -> Vec<(S
 /// The model and auxiliary heads of one phase: its trainable weights are the run's variables and
 /// every other weight a detached view of them, so the backward pass skips the frozen weights'
 /// gradients (most of stage 1's backward work otherwise). Built after the phase's initialisation.
-fn phase_view(vars: &SeededVarMap, model_cfg: &ModelConfig, phase: &Phase, trainable: &[(String, Var)], device: &Device) -> Result<(AveryModel, AuxHeads)> {
-    let names: std::collections::HashSet<&str> = trainable.iter().map(|(k, _)| k.as_str()).collect();
+fn phase_view(
+    vars: &SeededVarMap,
+    model_cfg: &ModelConfig,
+    phase: &Phase,
+    trainable: &[(String, Var)],
+    device: &Device,
+) -> Result<(AveryModel, AuxHeads)> {
+    let names: std::collections::HashSet<&str> =
+        trainable.iter().map(|(k, _)| k.as_str()).collect();
     let view = vars.partly_frozen(device, |k| names.contains(k))?;
     let cfg = phase_config(model_cfg, phase);
-    Ok((AveryModel::new(&cfg, view.clone())?, AuxHeads::new(&cfg, view)?))
+    Ok((
+        AveryModel::new(&cfg, view.clone())?,
+        AuxHeads::new(&cfg, view)?,
+    ))
 }
 
 /// Starts a tier's own tail blocks (`<prefix>decoder.block.*`, `.block1.*`, ...) as copies of
@@ -570,8 +630,18 @@ fn mse(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
 
 /// The loss of one batch in one phase; `global` is the batch's number ([`sharded_step`]), by
 /// which the every-path mask phase takes its paths in turn.
-fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, global: u64) -> Result<Tensor> {
-    let Nets { model, aux, teacher } = nets;
+fn phase_loss(
+    nets: Nets,
+    phase: &Phase,
+    batch: &Batch,
+    train: &TrainConfig,
+    global: u64,
+) -> Result<Tensor> {
+    let Nets {
+        model,
+        aux,
+        teacher,
+    } = nets;
     let kernel = train.mask_loss;
     let cfg = model.config();
     let k = cfg.split_block;
@@ -589,20 +659,29 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
             let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense, kernel)?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
             let seg = out.seg_embedding.narrow(0, 0, r)?;
-            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
+            let (logits, iou_pred) =
+                model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
             let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             let iou_loss = mse(&iou_pred, &iou)?;
-            let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
+            let answers = answer_loss(
+                &model.reasoner().layout(),
+                &out.answer_logits,
+                &batch.answers,
+            )?;
             Ok(((((mask + answers)? + iou_loss)? + dense)? + cells)?)
         }
         Phase::Mask => {
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
-            let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
+            let seg = model
+                .reason_grouped(&prompts, &ctx, &batch.request_scene)?
+                .seg_embedding
+                .detach();
             let full = enc.tail(&act()?.detach(), k)?;
             let frame = model.frame_features(&full)?;
-            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
+            let (logits, iou_pred) =
+                model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
             let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             Ok((mask + mse(&iou_pred, &iou)?)?)
@@ -610,7 +689,10 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
         Phase::MaskPaths => {
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let prompts: Vec<&str> = batch.prompts[..r].iter().map(String::as_str).collect();
-            let seg = model.reason_grouped(&prompts, &ctx, &batch.request_scene)?.seg_embedding.detach();
+            let seg = model
+                .reason_grouped(&prompts, &ctx, &batch.request_scene)?
+                .seg_embedding
+                .detach();
             let act = act()?.detach();
             // Path 0 is the uncompressed split, path t + 1 tier t's latent as the server restores it.
             let full = match mask_path(&path_schedule(cfg, train), global) {
@@ -618,11 +700,15 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
                 Some(t) => {
                     let name = &cfg.tiers[t].name;
                     let bn = model.bottleneck(name)?;
-                    model.tier_tail(&bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?.detach(), name)?
+                    model.tier_tail(
+                        &bn.decode(&bn.fake_quantize(&bn.encode(&act)?)?)?.detach(),
+                        name,
+                    )?
                 }
             };
             let frame = model.frame_features(&full)?;
-            let (logits, iou_pred) = model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
+            let (logits, iou_pred) =
+                model.mask_logits_grouped(&full, frame.as_ref(), &seg, &batch.request_scene)?;
             let mask = kernel.loss(&logits, &batch.targets, &batch.valid)?;
             let iou = soft_iou(&logits, &batch.targets, &batch.valid)?.detach();
             Ok((mask + mse(&iou_pred, &iou)?)?)
@@ -644,20 +730,41 @@ fn phase_loss(nets: Nets, phase: &Phase, batch: &Batch, train: &TrainConfig, glo
             let full = model.tier_tail(&bn.decode(&latent)?, &cfg.tiers[*t].name)?;
             let frame = model.frame_features(&full)?;
             let dense = aux.insight_loss(&full, frame.as_ref(), &batch.dense, kernel)?;
-            let (logits, _) = model.mask_logits_grouped(&full, frame.as_ref(), &out.seg_embedding.detach(), &batch.request_scene)?;
+            let (logits, _) = model.mask_logits_grouped(
+                &full,
+                frame.as_ref(),
+                &out.seg_embedding.detach(),
+                &batch.request_scene,
+            )?;
             Ok((kernel.loss(&logits, &batch.targets, &batch.valid)? + dense)?)
         }
         Phase::Answers => {
-            let teacher = teacher.ok_or_else(|| candle_core::Error::Msg("the answers phase needs its starting weights".into()))?;
+            let teacher = teacher.ok_or_else(|| {
+                candle_core::Error::Msg("the answers phase needs its starting weights".into())
+            })?;
             let prompts: Vec<&str> = batch.prompts.iter().map(String::as_str).collect();
-            let held = teacher.reason_grouped(&prompts[..r], &teacher.context_encoder().forward(&batch.context_pixels)?, &batch.request_scene)?.seg_embedding;
+            let held = teacher
+                .reason_grouped(
+                    &prompts[..r],
+                    &teacher.context_encoder().forward(&batch.context_pixels)?,
+                    &batch.request_scene,
+                )?
+                .seg_embedding;
             let ctx = model.context_encoder().forward(&batch.context_pixels)?;
             let out = model.reason_grouped(&prompts, &ctx, &batch.prompt_scene)?;
-            let answers = answer_loss(&model.reasoner().layout(), &out.answer_logits, &batch.answers)?;
+            let answers = answer_loss(
+                &model.reasoner().layout(),
+                &out.answer_logits,
+                &batch.answers,
+            )?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
             let seg = mse(&out.seg_embedding.narrow(0, 0, r)?, &held.detach())?;
             // At weight 1 the graph is the one runs before the field had, bit for bit.
-            let cells = if train.answer_cell_weight == 1.0 { cells } else { (cells * train.answer_cell_weight)? };
+            let cells = if train.answer_cell_weight == 1.0 {
+                cells
+            } else {
+                (cells * train.answer_cell_weight)?
+            };
             Ok(((answers + cells)? + (seg * train.answer_seg_weight)?)?)
         }
     }
@@ -673,10 +780,15 @@ pub const UNCOMPRESSED_PATH: &str = "uncompressed";
 /// path never waits a whole turn. At equal weights a turn is the uncompressed split, then each
 /// tier in order.
 pub fn path_schedule(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Option<usize>> {
-    let paths: Vec<Option<usize>> = std::iter::once(None).chain((0..model.tiers.len()).map(Some)).collect();
+    let paths: Vec<Option<usize>> = std::iter::once(None)
+        .chain((0..model.tiers.len()).map(Some))
+        .collect();
     let weight = |p: &Option<usize>| {
         let name = p.map_or(UNCOMPRESSED_PATH, |t| model.tiers[t].name.as_str());
-        cfg.mask_paths_weights.iter().find(|(n, _)| n == name).map_or(1, |(_, w)| *w) as i64
+        cfg.mask_paths_weights
+            .iter()
+            .find(|(n, _)| n == name)
+            .map_or(1, |(_, w)| *w) as i64
     };
     let weights: Vec<i64> = paths.iter().map(weight).collect();
     let total: i64 = weights.iter().sum();
@@ -684,7 +796,16 @@ pub fn path_schedule(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Option<usize
     (0..total)
         .map(|_| {
             credit.iter_mut().zip(&weights).for_each(|(c, w)| *c += w);
-            let (best, _) = credit.iter().enumerate().fold((0, i64::MIN), |(b, bc), (i, &c)| if c > bc && weights[i] > 0 { (i, c) } else { (b, bc) });
+            let (best, _) = credit
+                .iter()
+                .enumerate()
+                .fold((0, i64::MIN), |(b, bc), (i, &c)| {
+                    if c > bc && weights[i] > 0 {
+                        (i, c)
+                    } else {
+                        (b, bc)
+                    }
+                });
             credit[best] -= total;
             paths[best]
         })
@@ -713,8 +834,21 @@ fn shard_pass(
 ) -> Result<(f32, candle_core::backprop::GradStore)> {
     let shards = shard_count(cfg, phase);
     let size = (cfg.batch_of(phase) / shards).max(1);
-    let step = if shards == 1 { global } else { global * shards as u64 + i as u64 };
-    let batch = train_batch_drawing(model_cfg, cfg.seed, cfg.train_scenes, step, size, cfg.requests_of(phase), cfg.questions_of(phase), device)?;
+    let step = if shards == 1 {
+        global
+    } else {
+        global * shards as u64 + i as u64
+    };
+    let batch = train_batch_drawing(
+        model_cfg,
+        cfg.seed,
+        cfg.train_scenes,
+        step,
+        size,
+        cfg.requests_of(phase),
+        cfg.questions_of(phase),
+        device,
+    )?;
     let loss = phase_loss(nets, phase, &batch, cfg, global)?;
     Ok((loss.to_scalar::<f32>()?, loss.backward()?))
 }
@@ -777,14 +911,22 @@ fn sharded_step(
 /// Seconds of one stage-0 forward + backward pass (no optimiser step) for each configuration in
 /// `cfgs`, `repeats` times, interleaved so that a noisy machine slows every configuration alike.
 /// One seeded model is shared by all; batch `r` of repeat `r` is the same for every configuration.
-pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats: usize) -> Result<Vec<Vec<f64>>> {
+pub fn time_stage0_steps(
+    model_cfg: &ModelConfig,
+    cfgs: &[TrainConfig],
+    repeats: usize,
+) -> Result<Vec<Vec<f64>>> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
     let model_cfg = &phase_config(model_cfg, &Phase::Stage0);
     let model = AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
-    let nets = Nets { model: &model, aux: &aux, teacher: None };
+    let nets = Nets {
+        model: &model,
+        aux: &aux,
+        teacher: None,
+    };
     let mut seconds = vec![Vec::with_capacity(repeats); cfgs.len()];
     // One untimed pass each: first-touch allocations and thread start-up.
     for cfg in cfgs {
@@ -793,7 +935,15 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
     for r in 0..repeats as u64 {
         for (cfg, out) in cfgs.iter().zip(seconds.iter_mut()) {
             let t = Instant::now();
-            sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+            sharded_step(
+                nets,
+                &Phase::Stage0,
+                &trainable,
+                model_cfg,
+                cfg,
+                r + 1,
+                &device,
+            )?;
             out.push(t.elapsed().as_secs_f64());
         }
     }
@@ -804,7 +954,11 @@ pub fn time_stage0_steps(model_cfg: &ModelConfig, cfgs: &[TrainConfig], repeats:
 /// passes run alone on this thread, interleaved repeat by repeat so that the machine's drift
 /// cancels in their ratio. The ratio says how much of the sharded step is its slowest shard's own
 /// work and how much the shards lose to each other (shared caches and memory) and to averaging.
-pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: usize) -> Result<ShardTimes> {
+pub fn time_stage0_shards(
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    repeats: usize,
+) -> Result<ShardTimes> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
     let model_cfg = &phase_config(model_cfg, &Phase::Stage0);
@@ -812,12 +966,27 @@ pub fn time_stage0_shards(model_cfg: &ModelConfig, cfg: &TrainConfig, repeats: u
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let trainable = phase_vars(&vars, model_cfg, &Phase::Stage0);
     let shards = shard_count(cfg, &Phase::Stage0);
-    let nets = Nets { model: &model, aux: &aux, teacher: None };
-    let mut times = ShardTimes { sharded: Vec::with_capacity(repeats), alone: vec![Vec::with_capacity(repeats); shards] };
+    let nets = Nets {
+        model: &model,
+        aux: &aux,
+        teacher: None,
+    };
+    let mut times = ShardTimes {
+        sharded: Vec::with_capacity(repeats),
+        alone: vec![Vec::with_capacity(repeats); shards],
+    };
     sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, 0, &device)?;
     for r in 0..repeats as u64 {
         let t = Instant::now();
-        sharded_step(nets, &Phase::Stage0, &trainable, model_cfg, cfg, r + 1, &device)?;
+        sharded_step(
+            nets,
+            &Phase::Stage0,
+            &trainable,
+            model_cfg,
+            cfg,
+            r + 1,
+            &device,
+        )?;
         times.sharded.push(t.elapsed().as_secs_f64());
         for (i, out) in times.alone.iter_mut().enumerate() {
             let t = Instant::now();
@@ -840,7 +1009,9 @@ pub struct ShardTimes {
 impl ShardTimes {
     /// Per repeat, the slowest shard alone over the sharded step.
     pub fn slowest_shares(&self) -> Vec<f64> {
-        (0..self.sharded.len()).map(|r| self.alone.iter().map(|a| a[r]).fold(0.0, f64::max) / self.sharded[r]).collect()
+        (0..self.sharded.len())
+            .map(|r| self.alone.iter().map(|a| a[r]).fold(0.0, f64::max) / self.sharded[r])
+            .collect()
     }
 }
 
@@ -848,20 +1019,42 @@ impl ShardTimes {
 /// run's phases: 0 stage 0, then distillation and fine-tuning of each tier), built over the
 /// run's variables (`[0]`) and over the phase's view with its frozen weights detached (`[1]`),
 /// `repeats` times, interleaved. Also checks that both give the same loss and gradients.
-pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize) -> Result<[Vec<f64>; 2]> {
+pub fn time_phase_views(
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    phase: usize,
+    repeats: usize,
+) -> Result<[Vec<f64>; 2]> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
     AveryModel::new(model_cfg, vars.builder(&device))?;
     let aux = AuxHeads::new(model_cfg, vars.builder(&device))?;
     let all = phases(model_cfg, cfg);
-    let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
+    let which = all.get(phase).ok_or(Error::NoPhase {
+        phase,
+        phases: all.len(),
+    })?;
     let trainable = phase_vars(&vars, model_cfg, which);
     let model = AveryModel::new(&phase_config(model_cfg, which), vars.builder(&device))?;
     let (view, view_aux) = phase_view(&vars, model_cfg, which, &trainable, &device)?;
     // No step is taken, so a view of the same weights can stand in for the answers phase's copy.
-    let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
-    let (full_nets, view_nets) =
-        (Nets { model: &model, aux: &aux, teacher: teacher.as_ref() }, Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() });
+    let teacher = if *which == Phase::Answers {
+        Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?)
+    } else {
+        None
+    };
+    let (full_nets, view_nets) = (
+        Nets {
+            model: &model,
+            aux: &aux,
+            teacher: teacher.as_ref(),
+        },
+        Nets {
+            model: &view,
+            aux: &view_aux,
+            teacher: teacher.as_ref(),
+        },
+    );
     let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
     for r in 0..=repeats as u64 {
         let t = Instant::now();
@@ -871,7 +1064,10 @@ pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize
         let (b, gb) = sharded_step(view_nets, which, &trainable, model_cfg, cfg, r, &device)?;
         let tb = t.elapsed().as_secs_f64();
         if a != b {
-            return Err(Error::ViewMismatch { phase, what: format!("loss {b} against {a}") });
+            return Err(Error::ViewMismatch {
+                phase,
+                what: format!("loss {b} against {a}"),
+            });
         }
         for (name, var) in &trainable {
             let (x, y) = (ga.get(var.as_tensor()), gb.get(var.as_tensor()));
@@ -881,7 +1077,10 @@ pub fn time_phase_views(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize
                 _ => false,
             };
             if !same {
-                return Err(Error::ViewMismatch { phase, what: format!("the gradient of {name}") });
+                return Err(Error::ViewMismatch {
+                    phase,
+                    what: format!("the gradient of {name}"),
+                });
             }
         }
         // The first pass of each is untimed: first-touch allocations and thread start-up.
@@ -908,7 +1107,11 @@ pub enum CandlePatch {
 
 impl CandlePatch {
     /// Every patch.
-    pub const ALL: [CandlePatch; 3] = [CandlePatch::GradientSeeding, CandlePatch::ReduceSum, CandlePatch::ExpLanes];
+    pub const ALL: [CandlePatch; 3] = [
+        CandlePatch::GradientSeeding,
+        CandlePatch::ReduceSum,
+        CandlePatch::ExpLanes,
+    ];
 
     /// Switches upstream's behaviour on (`true`) or the patch's (`false`).
     fn set_upstream(self, on: bool) {
@@ -947,18 +1150,35 @@ const WARMUP_STEPS: u64 = 3;
 /// repeat by repeat, the side that runs first alternating. Every repeat also checks that both give the same loss and, bit for bit, the
 /// same gradient for every trained variable (a zero's sign aside), so the patches can only change
 /// the time.
-pub fn time_candle_patches(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: usize, repeats: usize, patches: &[CandlePatch]) -> Result<[Vec<f64>; 2]> {
+pub fn time_candle_patches(
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    phase: usize,
+    repeats: usize,
+    patches: &[CandlePatch],
+) -> Result<[Vec<f64>; 2]> {
     let device = Device::Cpu;
     let vars = SeededVarMap::new(0);
     // Building the model creates its seeded variables, which the phase's view then reads.
     AveryModel::new(model_cfg, vars.builder(&device))?;
     AuxHeads::new(model_cfg, vars.builder(&device))?;
     let all = phases(model_cfg, cfg);
-    let which = all.get(phase).ok_or(Error::NoPhase { phase, phases: all.len() })?;
+    let which = all.get(phase).ok_or(Error::NoPhase {
+        phase,
+        phases: all.len(),
+    })?;
     let trainable = phase_vars(&vars, model_cfg, which);
     let (view, view_aux) = phase_view(&vars, model_cfg, which, &trainable, &device)?;
-    let teacher = if *which == Phase::Answers { Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?) } else { None };
-    let nets = Nets { model: &view, aux: &view_aux, teacher: teacher.as_ref() };
+    let teacher = if *which == Phase::Answers {
+        Some(AveryModel::new(model_cfg, vars.frozen(&device)?)?)
+    } else {
+        None
+    };
+    let nets = Nets {
+        model: &view,
+        aux: &view_aux,
+        teacher: teacher.as_ref(),
+    };
     let _restore = PatchGuard(patches.iter().map(|&p| (p, p.upstream())).collect());
     let mut seconds = [Vec::with_capacity(repeats), Vec::with_capacity(repeats)];
     // Untimed passes first: first-touch allocations, thread start-up and the allocator's
@@ -981,21 +1201,36 @@ pub fn time_candle_patches(model_cfg: &ModelConfig, cfg: &TrainConfig, phase: us
             runs[side] = Some(out);
         }
         let [Some((a, ga)), Some((b, gb))] = &runs else {
-            return Err(Error::PatchMismatch { phase, what: "a side did not run".into() });
+            return Err(Error::PatchMismatch {
+                phase,
+                what: "a side did not run".into(),
+            });
         };
         if a != b {
-            return Err(Error::PatchMismatch { phase, what: format!("loss {b} against {a}") });
+            return Err(Error::PatchMismatch {
+                phase,
+                what: format!("loss {b} against {a}"),
+            });
         }
         for (name, var) in &trainable {
             let bits = |g: Option<&Tensor>| -> Result<Option<Vec<u32>>> {
                 // -0.0 and 0.0 compare equal: `0 + g` and `g` may differ only there.
                 Ok(match g {
-                    Some(g) => Some(g.flatten_all()?.to_vec1::<f32>()?.iter().map(|x| if *x == 0.0 { 0 } else { x.to_bits() }).collect()),
+                    Some(g) => Some(
+                        g.flatten_all()?
+                            .to_vec1::<f32>()?
+                            .iter()
+                            .map(|x| if *x == 0.0 { 0 } else { x.to_bits() })
+                            .collect(),
+                    ),
                     None => None,
                 })
             };
             if bits(ga.get(var.as_tensor()))? != bits(gb.get(var.as_tensor()))? {
-                return Err(Error::PatchMismatch { phase, what: format!("the gradient of {name}") });
+                return Err(Error::PatchMismatch {
+                    phase,
+                    what: format!("the gradient of {name}"),
+                });
             }
         }
     }
@@ -1032,14 +1267,28 @@ impl Progress for NoProgress {
 
 /// Runs (or resumes) training in `dir`; writes `checkpoint.safetensors`, `optimizer.safetensors`,
 /// `state.json` while it runs and `<model>.safetensors` (f16) plus `train-report.json` at the end.
-pub fn train(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress) -> Result<TrainReport> {
+pub fn train(
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    dir: &Path,
+    progress: &dyn Progress,
+) -> Result<TrainReport> {
     train_for(model_cfg, cfg, dir, progress, None)?.ok_or(Error::Stopped)
 }
 
 /// Like [`train`], but stops (checkpointed) after `max_steps` steps of this call; `None` when it
 /// stopped before the end. Rerunning resumes exactly where it stopped.
-pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progress: &dyn Progress, max_steps: Option<u64>) -> Result<Option<TrainReport>> {
-    if model_cfg.decoder.refine_kernel > 0 && cfg.from.is_none() && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0) {
+pub fn train_for(
+    model_cfg: &ModelConfig,
+    cfg: &TrainConfig,
+    dir: &Path,
+    progress: &dyn Progress,
+    max_steps: Option<u64>,
+) -> Result<Option<TrainReport>> {
+    if model_cfg.decoder.refine_kernel > 0
+        && cfg.from.is_none()
+        && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0)
+    {
         return Err(Error::NoMaskPhase(model_cfg.decoder.refine_kernel));
     }
     cfg.check(model_cfg)?;
@@ -1057,12 +1306,16 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
     let optim_path = dir.join("optimizer.safetensors");
     let mut state = if state_path.exists() {
         let text = io(&state_path, std::fs::read_to_string(&state_path))?;
-        let mut state: RunState = serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
+        let mut state: RunState =
+            serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
         if (&state.config != cfg && !cfg.extends(&state.config)) || &state.model != model_cfg {
             return Err(Error::Mismatch(state_path));
         }
         if &state.config != cfg {
-            tracing::info!(phase = state.phase, "the recipe appends phases to the saved run's: resuming it as this recipe's run");
+            tracing::info!(
+                phase = state.phase,
+                "the recipe appends phases to the saved run's: resuming it as this recipe's run"
+            );
             state.config = cfg.clone();
         }
         let mut varmap = vars.varmap().clone();
@@ -1074,7 +1327,14 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             let set = load_base(&vars, base, &device)?;
             tracing::info!(base = %base.display(), tensors = set, "starting from a finished model's weights");
         }
-        RunState { config: cfg.clone(), model: model_cfg.clone(), phase: 0, step: 0, optimizer_t: 0, losses: vec![] }
+        RunState {
+            config: cfg.clone(),
+            model: model_cfg.clone(),
+            phase: 0,
+            step: 0,
+            optimizer_t: 0,
+            losses: vec![],
+        }
     };
     let all = phases(model_cfg, cfg);
     while state.phase < all.len() {
@@ -1083,8 +1343,14 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         let (total, peak) = match phase {
             Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
             Phase::Mask => (cfg.mask_steps, cfg.mask_lr),
-            Phase::Distill(t) => (cfg.distill_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck),
-            Phase::Finetune(t) => (cfg.finetune_steps_of(&model_cfg.tiers[*t].name), cfg.lr_bottleneck * 0.3),
+            Phase::Distill(t) => (
+                cfg.distill_steps_of(&model_cfg.tiers[*t].name),
+                cfg.lr_bottleneck,
+            ),
+            Phase::Finetune(t) => (
+                cfg.finetune_steps_of(&model_cfg.tiers[*t].name),
+                cfg.lr_bottleneck * 0.3,
+            ),
             Phase::Answers => (cfg.answer_steps, cfg.answer_lr),
             Phase::MaskPaths => (cfg.mask_paths_steps, cfg.mask_paths_lr),
         };
@@ -1106,30 +1372,60 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             let tier = &model_cfg.tiers[*t];
             let prefix = format!("{}.", bottleneck_prefix(model_cfg.split_block, tier.ratio));
             let kept = avery_model::kept_channels(tier.ratio, model_cfg.image.embed_dim);
-            let variance = pca_init(&model, vars.varmap(), &prefix, model_cfg.split_block, kept, cfg.seed)?;
+            let variance = pca_init(
+                &model,
+                vars.varmap(),
+                &prefix,
+                model_cfg.split_block,
+                kept,
+                cfg.seed,
+            )?;
             let copied = copy_tail_block(vars.varmap(), &prefix, model_cfg.split_block)?;
             tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
         }
         let (phase_model, phase_aux) = phase_view(&vars, model_cfg, phase, &trainable, &device)?;
         let teacher = match phase {
-            Phase::Answers => Some(answers_start(&vars, model_cfg, dir, state.step == 0, &device)?),
+            Phase::Answers => Some(answers_start(
+                &vars,
+                model_cfg,
+                dir,
+                state.step == 0,
+                &device,
+            )?),
             _ => None,
         };
-        let nets = Nets { model: &phase_model, aux: &phase_aux, teacher: teacher.as_ref() };
+        let nets = Nets {
+            model: &phase_model,
+            aux: &phase_aux,
+            teacher: teacher.as_ref(),
+        };
         progress.phase(&name, state.step, total);
         let warmup = cfg.warmup.min(total / 10).max(1);
         while state.step < total {
             if budget == 0 {
                 state.optimizer_t = opt.t;
-                checkpoint(&vars, &opt, ema.as_ref(), &state, &ckpt_path, &optim_path, &state_path)?;
+                checkpoint(
+                    &vars,
+                    &opt,
+                    ema.as_ref(),
+                    &state,
+                    &ckpt_path,
+                    &optim_path,
+                    &state_path,
+                )?;
                 progress.finish_phase();
                 return Ok(None);
             }
             budget -= 1;
             let global = state.phase as u64 * 1_000_000 + state.step;
-            let (value, grads) = sharded_step(nets, phase, &trainable, model_cfg, cfg, global, &device)?;
+            let (value, grads) =
+                sharded_step(nets, phase, &trainable, model_cfg, cfg, global, &device)?;
             if !value.is_finite() {
-                return Err(Error::Diverged { phase: name, step: state.step, loss: value });
+                return Err(Error::Diverged {
+                    phase: name,
+                    step: state.step,
+                    loss: value,
+                });
             }
             opt.step(&grads, learning_rate(state.step, total, warmup, peak), 1.0)?;
             state.step += 1;
@@ -1140,7 +1436,15 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             progress.step(value);
             if state.step % cfg.checkpoint_every == 0 || state.step == total {
                 state.optimizer_t = opt.t;
-                checkpoint(&vars, &opt, ema.as_ref(), &state, &ckpt_path, &optim_path, &state_path)?;
+                checkpoint(
+                    &vars,
+                    &opt,
+                    ema.as_ref(),
+                    &state,
+                    &ckpt_path,
+                    &optim_path,
+                    &state_path,
+                )?;
             }
         }
         progress.finish_phase();
@@ -1151,15 +1455,28 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
             vars.varmap().save(last.with_extension("tmp"))?;
             io(&last, std::fs::rename(last.with_extension("tmp"), &last))?;
             ema.apply()?;
-            tracing::info!(decay = cfg.ema, "stage 0 ends on its weights' moving average");
+            tracing::info!(
+                decay = cfg.ema,
+                "stage 0 ends on its weights' moving average"
+            );
         }
         state.phase += 1;
         state.step = 0;
         state.optimizer_t = 0;
-        checkpoint(&vars, &opt, None, &state, &ckpt_path, &optim_path, &state_path)?;
+        checkpoint(
+            &vars,
+            &opt,
+            None,
+            &state,
+            &ckpt_path,
+            &optim_path,
+            &state_path,
+        )?;
     }
     let weights_path = dir.join(format!("{}.safetensors", model_cfg.name));
-    weights::save_where(vars.varmap(), &weights_path, DType::F16, |name| !name.starts_with(AUX_PREFIX))?;
+    weights::save_where(vars.varmap(), &weights_path, DType::F16, |name| {
+        !name.starts_with(AUX_PREFIX)
+    })?;
     // Score the weights exactly as shipped (f16), not the f32 training copy.
     let shipped = AveryModel::load(model_cfg, std::slice::from_ref(&weights_path), &device)?;
     let eval = evaluate(&shipped, flood_synth::Split::Val, 0, cfg.eval_scenes, true)?;
@@ -1167,14 +1484,33 @@ pub fn train_for(model_cfg: &ModelConfig, cfg: &TrainConfig, dir: &Path, progres
         .iter()
         .map(|p| {
             let n = p.name(model_cfg);
-            let tail: Vec<f32> = state.losses.iter().filter(|(k, _, _)| *k == n).rev().take(50).map(|l| l.2).collect();
+            let tail: Vec<f32> = state
+                .losses
+                .iter()
+                .filter(|(k, _, _)| *k == n)
+                .rev()
+                .take(50)
+                .map(|l| l.2)
+                .collect();
             (n, tail.iter().sum::<f32>() / tail.len().max(1) as f32)
         })
         .collect();
-    let report =
-        TrainReport { config: cfg.clone(), weights: weights_path, eval, seconds: started.elapsed().as_secs_f64(), final_losses, cpu: cpu_description() };
+    let report = TrainReport {
+        config: cfg.clone(),
+        weights: weights_path,
+        eval,
+        seconds: started.elapsed().as_secs_f64(),
+        final_losses,
+        cpu: cpu_description(),
+    };
     let report_path = dir.join("train-report.json");
-    io(&report_path, std::fs::write(&report_path, serde_json::to_string_pretty(&report).unwrap_or_default()))?;
+    io(
+        &report_path,
+        std::fs::write(
+            &report_path,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        ),
+    )?;
     Ok(Some(report))
 }
 
@@ -1193,14 +1529,25 @@ fn load_base(vars: &SeededVarMap, path: &Path, device: &Device) -> Result<usize>
                 var.set(&t.to_dtype(DType::F32)?)?;
                 set += 1;
             }
-            Some(t) => wrong.push(format!("{name} is {:?}, the model's {:?}", t.dims(), var.dims())),
+            Some(t) => wrong.push(format!(
+                "{name} is {:?}, the model's {:?}",
+                t.dims(),
+                var.dims()
+            )),
             None => wrong.push(format!("{name} is missing")),
         }
     }
     if !wrong.is_empty() {
         wrong.sort();
-        let more = if wrong.len() > 5 { format!(" (and {} more)", wrong.len() - 5) } else { String::new() };
-        return Err(Error::Base { path: path.to_path_buf(), what: format!("{}{more}", wrong[..wrong.len().min(5)].join("; ")) });
+        let more = if wrong.len() > 5 {
+            format!(" (and {} more)", wrong.len() - 5)
+        } else {
+            String::new()
+        };
+        return Err(Error::Base {
+            path: path.to_path_buf(),
+            what: format!("{}{more}", wrong[..wrong.len().min(5)].join("; ")),
+        });
     }
     Ok(set)
 }
@@ -1208,24 +1555,50 @@ fn load_base(vars: &SeededVarMap, path: &Path, device: &Device) -> Result<usize>
 /// The frozen weights the answers phase starts from (its `<SEG>` targets), kept in the run folder
 /// as `answers-start.safetensors` so a resumed phase holds the same ones: written when the phase
 /// starts, read when it resumes.
-fn answers_start(vars: &SeededVarMap, model_cfg: &ModelConfig, dir: &Path, starting: bool, device: &Device) -> Result<AveryModel> {
+fn answers_start(
+    vars: &SeededVarMap,
+    model_cfg: &ModelConfig,
+    dir: &Path,
+    starting: bool,
+    device: &Device,
+) -> Result<AveryModel> {
     let path = dir.join("answers-start.safetensors");
     if starting {
         let tmp = path.with_extension("tmp");
-        weights::save_where(vars.varmap(), &tmp, DType::F32, |name| !name.starts_with(AUX_PREFIX))?;
+        weights::save_where(vars.varmap(), &tmp, DType::F32, |name| {
+            !name.starts_with(AUX_PREFIX)
+        })?;
         io(&path, std::fs::rename(&tmp, &path))?;
     }
-    Ok(AveryModel::load(model_cfg, std::slice::from_ref(&path), device)?)
+    Ok(AveryModel::load(
+        model_cfg,
+        std::slice::from_ref(&path),
+        device,
+    )?)
 }
 
-fn checkpoint(vars: &SeededVarMap, opt: &AdamW, ema: Option<&Ema>, state: &RunState, ckpt: &Path, optim: &Path, state_path: &Path) -> Result<()> {
+fn checkpoint(
+    vars: &SeededVarMap,
+    opt: &AdamW,
+    ema: Option<&Ema>,
+    state: &RunState,
+    ckpt: &Path,
+    optim: &Path,
+    state_path: &Path,
+) -> Result<()> {
     // Write to temporary names and rename, so an interrupted write never corrupts a checkpoint.
     let tmp = |p: &Path| p.with_extension("tmp");
     vars.varmap().save(tmp(ckpt))?;
     let mut optim_state = opt.state();
     optim_state.extend(ema.map(Ema::state).unwrap_or_default());
     candle_core::safetensors::save(&optim_state, tmp(optim))?;
-    io(state_path, std::fs::write(tmp(state_path), serde_json::to_string(state).unwrap_or_default()))?;
+    io(
+        state_path,
+        std::fs::write(
+            tmp(state_path),
+            serde_json::to_string(state).unwrap_or_default(),
+        ),
+    )?;
     for p in [ckpt, optim, state_path] {
         io(p, std::fs::rename(tmp(p), p))?;
     }
@@ -1238,7 +1611,8 @@ mod tests {
 
     /// avery-tiny on seed 0's weights, with its auxiliary heads, over the variables.
     fn seeded() -> (ModelConfig, Device, SeededVarMap, AveryModel, AuxHeads) {
-        let (model_cfg, device, vars) = (ModelConfig::avery_tiny(), Device::Cpu, SeededVarMap::new(0));
+        let (model_cfg, device, vars) =
+            (ModelConfig::avery_tiny(), Device::Cpu, SeededVarMap::new(0));
         let model = AveryModel::new(&model_cfg, vars.builder(&device)).unwrap();
         let aux = AuxHeads::new(&model_cfg, vars.builder(&device)).unwrap();
         (model_cfg, device, vars, model, aux)
@@ -1247,7 +1621,10 @@ mod tests {
     #[test]
     fn copied_tail_blocks_compute_the_shared_tail() {
         for owned in [1, 3] {
-            let cfg = ModelConfig { tier_tail_blocks: owned, ..ModelConfig::avery_tiny() };
+            let cfg = ModelConfig {
+                tier_tail_blocks: owned,
+                ..ModelConfig::avery_tiny()
+            };
             let device = Device::Cpu;
             let vars = SeededVarMap::new(0);
             let model = AveryModel::new(&cfg, vars.builder(&device)).unwrap();
@@ -1255,15 +1632,36 @@ mod tests {
             let act = Tensor::randn(0f32, 1.0, (1, g, g, c), &device).unwrap();
             let tier = &cfg.tiers[2];
             let shared = model.image_encoder().tail(&act, cfg.split_block).unwrap();
-            let gap = |t: &Tensor| (t - &shared).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let gap = |t: &Tensor| {
+                (t - &shared)
+                    .unwrap()
+                    .abs()
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .max(0)
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            };
             // Seeded on their own, the tier's blocks differ from the shared ones...
             assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) > 1e-3);
             let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
             let copied = copy_tail_block(vars.varmap(), &prefix, cfg.split_block).unwrap();
-            let per_block = vars.varmap().data().lock().unwrap().keys().filter(|n| n.starts_with("image_encoder.blocks.1.")).count();
+            let per_block = vars
+                .varmap()
+                .data()
+                .lock()
+                .unwrap()
+                .keys()
+                .filter(|n| n.starts_with("image_encoder.blocks.1."))
+                .count();
             assert_eq!(copied, owned * per_block, "{owned} owned blocks");
             // ...and once copied they compute exactly the shared tail.
-            assert!(gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6, "{owned} owned blocks");
+            assert!(
+                gap(&model.tier_tail(&act, &tier.name).unwrap()) < 1e-6,
+                "{owned} owned blocks"
+            );
         }
     }
 
@@ -1277,9 +1675,15 @@ mod tests {
         assert_eq!(schedule, [None, Some(0), Some(1), Some(2)]);
         let paths = cfg.tiers.len() as u64 + 1;
         for start in [0, 9_000_000, 7] {
-            let mut seen: Vec<Option<usize>> = (start..start + paths).map(|g| mask_path(&schedule, g)).collect();
+            let mut seen: Vec<Option<usize>> = (start..start + paths)
+                .map(|g| mask_path(&schedule, g))
+                .collect();
             seen.sort();
-            assert_eq!(seen, [None, Some(0), Some(1), Some(2)], "from batch {start}");
+            assert_eq!(
+                seen,
+                [None, Some(0), Some(1), Some(2)],
+                "from batch {start}"
+            );
         }
     }
 
@@ -1297,23 +1701,54 @@ mod tests {
         let turn = path_schedule(&model, &cfg);
         assert_eq!(turn.len(), 6);
         let count = |p: Option<usize>| turn.iter().filter(|&&q| q == p).count();
-        assert_eq!([count(None), count(Some(0)), count(Some(1)), count(Some(2))], [1, 1, 1, 3]);
+        assert_eq!(
+            [count(None), count(Some(0)), count(Some(1)), count(Some(2))],
+            [1, 1, 1, 3]
+        );
         for (g, pair) in turn.windows(2).enumerate() {
-            assert!(!(pair[0] == Some(2) && pair[1] == Some(2)), "high_throughput twice in a row at batch {g}: {turn:?}");
+            assert!(
+                !(pair[0] == Some(2) && pair[1] == Some(2)),
+                "high_throughput twice in a row at batch {g}: {turn:?}"
+            );
         }
         let skipped = path_schedule(&model, &weigh(&[("uncompressed", 0), ("balanced", 2)]));
         assert_eq!(skipped.len(), 4);
-        assert!(!skipped.contains(&None) && skipped.iter().filter(|&&p| p == Some(1)).count() == 2, "{skipped:?}");
+        assert!(
+            !skipped.contains(&None) && skipped.iter().filter(|&&p| p == Some(1)).count() == 2,
+            "{skipped:?}"
+        );
         // What cannot run is refused before any step.
-        assert!(matches!(weigh(&[("uncompressed", 0), ("high_accuracy", 0), ("balanced", 0), ("high_throughput", 0)]).check(&model), Err(Error::Recipe(_))));
-        assert!(matches!(weigh(&[("hight_throughput", 2)]).check(&model), Err(Error::Recipe(_))));
-        assert!(matches!(TrainConfig { from: Some("base.safetensors".into()), ..TrainConfig::default() }.check(&model), Err(Error::Recipe(_))));
+        assert!(matches!(
+            weigh(&[
+                ("uncompressed", 0),
+                ("high_accuracy", 0),
+                ("balanced", 0),
+                ("high_throughput", 0)
+            ])
+            .check(&model),
+            Err(Error::Recipe(_))
+        ));
+        assert!(matches!(
+            weigh(&[("hight_throughput", 2)]).check(&model),
+            Err(Error::Recipe(_))
+        ));
+        assert!(matches!(
+            TrainConfig {
+                from: Some("base.safetensors".into()),
+                ..TrainConfig::default()
+            }
+            .check(&model),
+            Err(Error::Recipe(_))
+        ));
         assert!(cfg.check(&model).is_ok());
     }
 
     #[test]
     fn the_slowest_shard_is_paired_with_its_own_repeat() {
-        let times = ShardTimes { sharded: vec![1.0, 2.0], alone: vec![vec![0.5, 0.4], vec![0.8, 1.0]] };
+        let times = ShardTimes {
+            sharded: vec![1.0, 2.0],
+            alone: vec![vec![0.5, 0.4], vec![0.8, 1.0]],
+        };
         assert_eq!(times.slowest_shares(), vec![0.8, 0.5]);
     }
 
@@ -1322,13 +1757,24 @@ mod tests {
     #[test]
     fn a_phase_view_computes_no_gradient_for_frozen_weights() {
         let model_cfg = ModelConfig::avery_tiny();
-        let cfg = TrainConfig { batch: 1, shards: 1, per_scene: 1, train_scenes: 16, ..TrainConfig::default() };
+        let cfg = TrainConfig {
+            batch: 1,
+            shards: 1,
+            per_scene: 1,
+            train_scenes: 16,
+            ..TrainConfig::default()
+        };
         for phase in [1, 2] {
             let [full, view] = time_phase_views(&model_cfg, &cfg, phase, 1).unwrap();
             assert_eq!((full.len(), view.len()), (1, 1));
         }
         // The answers phase, last of the run's eight.
-        let answers = TrainConfig { answer_steps: 1, answer_lr: 1e-3, answer_seg_weight: 10.0, ..cfg.clone() };
+        let answers = TrainConfig {
+            answer_steps: 1,
+            answer_lr: 1e-3,
+            answer_seg_weight: 10.0,
+            ..cfg.clone()
+        };
         assert_eq!(phases(&model_cfg, &answers).last(), Some(&Phase::Answers));
         time_phase_views(&model_cfg, &answers, 7, 1).unwrap();
         let device = Device::Cpu;
@@ -1338,36 +1784,112 @@ mod tests {
         let phase = Phase::Distill(0);
         let trainable = phase_vars(&vars, &model_cfg, &phase);
         let (view, aux) = phase_view(&vars, &model_cfg, &phase, &trainable, &device).unwrap();
-        let (_, grads) = sharded_step(Nets { model: &view, aux: &aux, teacher: None }, &phase, &trainable, &model_cfg, &cfg, 0, &device).unwrap();
+        let (_, grads) = sharded_step(
+            Nets {
+                model: &view,
+                aux: &aux,
+                teacher: None,
+            },
+            &phase,
+            &trainable,
+            &model_cfg,
+            &cfg,
+            0,
+            &device,
+        )
+        .unwrap();
         let frozen = vars_where(&vars, |k| k.starts_with("image_encoder.blocks.2."));
         assert!(!frozen.is_empty());
         for (name, var) in &frozen {
-            assert!(grads.get(var.as_tensor()).is_none(), "{name} got a gradient");
+            assert!(
+                grads.get(var.as_tensor()).is_none(),
+                "{name} got a gradient"
+            );
         }
-        assert!(trainable.iter().any(|(_, v)| grads.get(v.as_tensor()).is_some()));
+        assert!(trainable
+            .iter()
+            .any(|(_, v)| grads.get(v.as_tensor()).is_some()));
     }
 
     #[test]
     fn sharded_gradients_are_the_mean_of_the_shards() {
         let (model_cfg, device, vars, model, aux) = seeded();
         let trainable = phase_vars(&vars, &model_cfg, &Phase::Stage0);
-        let sharded = TrainConfig { batch: 2, shards: 2, train_scenes: 16, ..TrainConfig::default() };
-        let single = TrainConfig { batch: 1, shards: 1, ..sharded.clone() };
-        let nets = Nets { model: &model, aux: &aux, teacher: None };
-        let (loss, grads) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &sharded, 3, &device).unwrap();
-        let (l0, g0) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &single, 6, &device).unwrap();
-        let (l1, g1) = sharded_step(nets, &Phase::Stage0, &trainable, &model_cfg, &single, 7, &device).unwrap();
-        assert!((loss - (l0 + l1) / 2.0).abs() < 1e-5, "{loss} against {l0} and {l1}");
+        let sharded = TrainConfig {
+            batch: 2,
+            shards: 2,
+            train_scenes: 16,
+            ..TrainConfig::default()
+        };
+        let single = TrainConfig {
+            batch: 1,
+            shards: 1,
+            ..sharded.clone()
+        };
+        let nets = Nets {
+            model: &model,
+            aux: &aux,
+            teacher: None,
+        };
+        let (loss, grads) = sharded_step(
+            nets,
+            &Phase::Stage0,
+            &trainable,
+            &model_cfg,
+            &sharded,
+            3,
+            &device,
+        )
+        .unwrap();
+        let (l0, g0) = sharded_step(
+            nets,
+            &Phase::Stage0,
+            &trainable,
+            &model_cfg,
+            &single,
+            6,
+            &device,
+        )
+        .unwrap();
+        let (l1, g1) = sharded_step(
+            nets,
+            &Phase::Stage0,
+            &trainable,
+            &model_cfg,
+            &single,
+            7,
+            &device,
+        )
+        .unwrap();
+        assert!(
+            (loss - (l0 + l1) / 2.0).abs() < 1e-5,
+            "{loss} against {l0} and {l1}"
+        );
         assert_ne!(l0, l1, "the two shards must be different batches");
         let mut compared = 0;
         for (name, var) in &trainable {
-            let (Some(g), Some(a), Some(b)) = (grads.get(var), g0.get(var), g1.get(var)) else { continue };
+            let (Some(g), Some(a), Some(b)) = (grads.get(var), g0.get(var), g1.get(var)) else {
+                continue;
+            };
             let mean = ((a + b).unwrap() * 0.5).unwrap();
-            let d = (g - mean).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let d = (g - mean)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-5, "{name} differs by {d}");
             compared += 1;
         }
-        assert!(compared > trainable.len() / 2, "only {compared} of {} gradients compared", trainable.len());
+        assert!(
+            compared > trainable.len() / 2,
+            "only {compared} of {} gradients compared",
+            trainable.len()
+        );
     }
 
     /// The answers phase's per-cell term scales with its weight, and a configuration at the
@@ -1378,20 +1900,56 @@ mod tests {
         let batch = train_batch(&model_cfg, 0, 16, 0, 1, 3, &device).unwrap();
         let teacher = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
         let loss = |weight: f64| {
-            let cfg = TrainConfig { answer_cell_weight: weight, ..TrainConfig::default() };
-            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(&teacher) }, &Phase::Answers, &batch, &cfg, 0).unwrap().to_scalar::<f32>().unwrap()
+            let cfg = TrainConfig {
+                answer_cell_weight: weight,
+                ..TrainConfig::default()
+            };
+            phase_loss(
+                Nets {
+                    model: &model,
+                    aux: &aux,
+                    teacher: Some(&teacher),
+                },
+                &Phase::Answers,
+                &batch,
+                &cfg,
+                0,
+            )
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
         };
-        let cells = aux.context_loss(&model.context_encoder().forward(&batch.context_pixels).unwrap().tokens, &batch.cells, MaskLossKernel::Composed).unwrap();
+        let cells = aux
+            .context_loss(
+                &model
+                    .context_encoder()
+                    .forward(&batch.context_pixels)
+                    .unwrap()
+                    .tokens,
+                &batch.cells,
+                MaskLossKernel::Composed,
+            )
+            .unwrap();
         let cells = cells.to_scalar::<f32>().unwrap();
         assert!(cells > 1e-3);
         let (l0, l1, l3) = (loss(0.0), loss(1.0), loss(3.0));
-        assert!((l1 - l0 - cells).abs() < 1e-4 * l1.abs().max(1.0), "{l1} - {l0} against {cells}");
-        assert!((l3 - l0 - 3.0 * cells).abs() < 1e-4 * l3.abs().max(1.0), "{l3} - {l0} against 3 x {cells}");
+        assert!(
+            (l1 - l0 - cells).abs() < 1e-4 * l1.abs().max(1.0),
+            "{l1} - {l0} against {cells}"
+        );
+        assert!(
+            (l3 - l0 - 3.0 * cells).abs() < 1e-4 * l3.abs().max(1.0),
+            "{l3} - {l0} against 3 x {cells}"
+        );
         let saved = serde_json::to_value(TrainConfig::default()).unwrap();
         assert!(saved.get("answer_cell_weight").is_none());
         let old: TrainConfig = serde_json::from_value(saved).unwrap();
         assert_eq!(old.answer_cell_weight, 1.0);
-        let set = serde_json::to_value(TrainConfig { answer_cell_weight: 4.0, ..TrainConfig::default() }).unwrap();
+        let set = serde_json::to_value(TrainConfig {
+            answer_cell_weight: 4.0,
+            ..TrainConfig::default()
+        })
+        .unwrap();
         assert_eq!(set["answer_cell_weight"], 4.0);
     }
 
@@ -1403,8 +1961,24 @@ mod tests {
         let batch = train_batch(&model_cfg, 0, 16, 0, 1, 3, &device).unwrap();
         assert!(batch.requests > 0 && batch.prompts.len() > batch.requests);
         let loss = |weight: f64, teacher: &AveryModel| {
-            let cfg = TrainConfig { answer_seg_weight: weight, ..TrainConfig::default() };
-            phase_loss(Nets { model: &model, aux: &aux, teacher: Some(teacher) }, &Phase::Answers, &batch, &cfg, 0).unwrap().to_scalar::<f32>().unwrap()
+            let cfg = TrainConfig {
+                answer_seg_weight: weight,
+                ..TrainConfig::default()
+            };
+            phase_loss(
+                Nets {
+                    model: &model,
+                    aux: &aux,
+                    teacher: Some(teacher),
+                },
+                &Phase::Answers,
+                &batch,
+                &cfg,
+                0,
+            )
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
         };
         let same = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
         assert_eq!(loss(0.0, &same), loss(100.0, &same));
@@ -1412,10 +1986,24 @@ mod tests {
         let moved = AveryModel::new(&model_cfg, other.builder(&device)).unwrap();
         assert!(loss(100.0, &moved) > loss(0.0, &moved) + 1e-3);
         let trainable = phase_vars(&vars, &model_cfg, &Phase::Answers);
-        assert!(trainable.iter().any(|(k, _)| k.starts_with("vision_model.")) && trainable.iter().any(|(k, _)| k.starts_with("reasoner.")));
+        assert!(
+            trainable
+                .iter()
+                .any(|(k, _)| k.starts_with("vision_model."))
+                && trainable.iter().any(|(k, _)| k.starts_with("reasoner."))
+        );
         for (k, _) in &trainable {
             assert!(
-                !["image_encoder.", "mask_decoder.", "prompt_encoder.", "bottleneck.", "aux.insight", "aux.frame"].iter().any(|p| k.starts_with(p)),
+                ![
+                    "image_encoder.",
+                    "mask_decoder.",
+                    "prompt_encoder.",
+                    "bottleneck.",
+                    "aux.insight",
+                    "aux.frame"
+                ]
+                .iter()
+                .any(|p| k.starts_with(p)),
                 "{k} trains"
             );
         }

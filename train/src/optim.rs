@@ -21,10 +21,23 @@ pub struct AdamW {
 impl AdamW {
     /// Zero moments for `vars`.
     pub fn new(vars: Vec<(String, Var)>, weight_decay: f64) -> candle_core::Result<Self> {
-        let zeros = || vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<Vec<_>>>();
+        let zeros = || {
+            vars.iter()
+                .map(|(_, v)| v.as_tensor().zeros_like())
+                .collect::<candle_core::Result<Vec<_>>>()
+        };
         // Two allocations: the fused step reads both moments at once.
         let (m, v) = (zeros()?, zeros()?);
-        Ok(Self { vars, m, v, t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay })
+        Ok(Self {
+            vars,
+            m,
+            v,
+            t: 0,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+        })
     }
 
     /// One step at learning rate `lr`; returns the global gradient norm before clipping at `clip`.
@@ -32,20 +45,48 @@ impl AdamW {
     /// The variables are updated on every core, each in one pass ([`adamw_f32`]), with the same
     /// f32 roundings as [`Self::step_composed`]: a run gives the same weights to the last bit
     /// either way, so the speed-up is not a change of recipe.
-    pub fn step(&mut self, grads: &candle_core::backprop::GradStore, lr: f64, clip: f64) -> candle_core::Result<f64> {
-        let gs: Vec<Option<Tensor>> = self.vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect();
+    pub fn step(
+        &mut self,
+        grads: &candle_core::backprop::GradStore,
+        lr: f64,
+        clip: f64,
+    ) -> candle_core::Result<f64> {
+        let gs: Vec<Option<Tensor>> = self
+            .vars
+            .iter()
+            .map(|(_, v)| grads.get(v.as_tensor()).cloned())
+            .collect();
         let sizes: Vec<usize> = self.vars.iter().map(|(_, v)| v.elem_count()).collect();
         let ranges = crate::parallel::balanced_ranges(&sizes, crate::parallel::cores());
         // Each variable's squared norm as the composed step computes it, summed in the same order.
-        let sq: Vec<Vec<f32>> = crate::parallel::map(ranges.len(), ranges.len(), |c| gs[ranges[c].clone()].iter().flatten().map(squared_sum).collect())?;
-        let norm = sq.iter().flatten().fold(0f64, |acc, &x| acc + x as f64).sqrt();
+        let sq: Vec<Vec<f32>> = crate::parallel::map(ranges.len(), ranges.len(), |c| {
+            gs[ranges[c].clone()]
+                .iter()
+                .flatten()
+                .map(squared_sum)
+                .collect()
+        })?;
+        let norm = sq
+            .iter()
+            .flatten()
+            .fold(0f64, |acc, &x| acc + x as f64)
+            .sqrt();
         let scale = if norm > clip { clip / norm } else { 1.0 };
         self.t += 1;
         let k = Coefficients::new(self, lr, scale);
         let (vars, m, v) = (&self.vars, &self.m, &self.v);
-        let moments: Vec<Vec<Option<(Tensor, Tensor)>>> = crate::parallel::map(ranges.len(), ranges.len(), |c| {
-            ranges[c].clone().map(|i| gs[i].as_ref().map(|g| update_one(&vars[i].1, g, &m[i], &v[i], &k)).transpose()).collect()
-        })?;
+        let moments: Vec<Vec<Option<(Tensor, Tensor)>>> =
+            crate::parallel::map(ranges.len(), ranges.len(), |c| {
+                ranges[c]
+                    .clone()
+                    .map(|i| {
+                        gs[i]
+                            .as_ref()
+                            .map(|g| update_one(&vars[i].1, g, &m[i], &v[i], &k))
+                            .transpose()
+                    })
+                    .collect()
+            })?;
         for (i, mv) in moments.into_iter().flatten().enumerate() {
             if let Some((m, v)) = mv {
                 self.m[i] = m;
@@ -57,9 +98,18 @@ impl AdamW {
 
     /// [`Self::step`] as candle ops, one variable after another: the reference the fused step
     /// is tested against, and what it falls back to for dtypes other than f32.
-    pub fn step_composed(&mut self, grads: &candle_core::backprop::GradStore, lr: f64, clip: f64) -> candle_core::Result<f64> {
+    pub fn step_composed(
+        &mut self,
+        grads: &candle_core::backprop::GradStore,
+        lr: f64,
+        clip: f64,
+    ) -> candle_core::Result<f64> {
         let mut sq = 0f64;
-        let gs: Vec<Option<Tensor>> = self.vars.iter().map(|(_, v)| grads.get(v.as_tensor()).cloned()).collect();
+        let gs: Vec<Option<Tensor>> = self
+            .vars
+            .iter()
+            .map(|(_, v)| grads.get(v.as_tensor()).cloned())
+            .collect();
         for g in gs.iter().flatten() {
             sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
         }
@@ -89,7 +139,10 @@ impl AdamW {
     /// Restores moments saved by [`Self::state`]; missing entries stay zero.
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>, t: u64) {
         for (i, (name, _)) in self.vars.iter().enumerate() {
-            if let (Some(m), Some(v)) = (state.get(&format!("m.{name}")), state.get(&format!("v.{name}"))) {
+            if let (Some(m), Some(v)) = (
+                state.get(&format!("m.{name}")),
+                state.get(&format!("v.{name}")),
+            ) {
                 self.m[i] = m.clone();
                 self.v[i] = v.clone();
             }
@@ -115,12 +168,27 @@ impl Coefficients {
         let (b1, b2) = (opt.beta1, opt.beta2);
         let c1 = 1.0 - b1.powi(opt.t as i32);
         let c2 = 1.0 - b2.powi(opt.t as i32);
-        Self { scale, b1, b2, c1, c2, eps: opt.eps, lr, decay: 1.0 - lr * opt.weight_decay }
+        Self {
+            scale,
+            b1,
+            b2,
+            c1,
+            c2,
+            eps: opt.eps,
+            lr,
+            decay: 1.0 - lr * opt.weight_decay,
+        }
     }
 }
 
 /// One variable's update as candle ops; returns its new moments.
-fn composed_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -> candle_core::Result<(Tensor, Tensor)> {
+fn composed_one(
+    var: &Var,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    k: &Coefficients,
+) -> candle_core::Result<(Tensor, Tensor)> {
     // Detach: gradients carry the step's graph, and moments that kept it would chain
     // every step's graph together (unbounded memory).
     let g = (g.detach() * k.scale)?;
@@ -133,8 +201,16 @@ fn composed_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients)
 }
 
 /// One variable's update: f32 in one pass, or the composed ops for other dtypes.
-fn update_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -> candle_core::Result<(Tensor, Tensor)> {
-    let f32s = [var.as_tensor(), g, m, v].iter().all(|t| t.dtype() == DType::F32);
+fn update_one(
+    var: &Var,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    k: &Coefficients,
+) -> candle_core::Result<(Tensor, Tensor)> {
+    let f32s = [var.as_tensor(), g, m, v]
+        .iter()
+        .all(|t| t.dtype() == DType::F32);
     if !f32s {
         return composed_one(var, g, m, v, k);
     }
@@ -146,8 +222,17 @@ fn update_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -
         let (ms, ml) = m.storage_and_layout();
         let (vs, vl) = v.storage_and_layout();
         let (ws, wl) = var.as_tensor().storage_and_layout();
-        match (contiguous_f32(&ws, wl), contiguous_f32(&gs, gl), contiguous_f32(&ms, ml), contiguous_f32(&vs, vl)) {
-            (Some(w), Some(g), Some(m), Some(v)) if [w.len(), g.len(), m.len(), v.len()] == [n; 4] => Some(adamw_f32(w, g, m, v, k)),
+        match (
+            contiguous_f32(&ws, wl),
+            contiguous_f32(&gs, gl),
+            contiguous_f32(&ms, ml),
+            contiguous_f32(&vs, vl),
+        ) {
+            (Some(w), Some(g), Some(m), Some(v))
+                if [w.len(), g.len(), m.len(), v.len()] == [n; 4] =>
+            {
+                Some(adamw_f32(w, g, m, v, k))
+            }
             _ => None,
         }
     };
@@ -157,19 +242,29 @@ fn update_one(var: &Var, g: &Tensor, m: &Tensor, v: &Tensor, k: &Coefficients) -
             let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
             let (w, g, m, v) = (flat(var.as_tensor())?, flat(g)?, flat(m)?, flat(v)?);
             if [g.len(), m.len(), v.len()] != [w.len(); 3] {
-                return Err(candle_core::Error::Msg(format!("AdamW: a gradient or moment does not match its variable's {shape:?}")));
+                return Err(candle_core::Error::Msg(format!(
+                    "AdamW: a gradient or moment does not match its variable's {shape:?}"
+                )));
             }
             adamw_f32(&w, &g, &m, &v, k)
         }
     };
     let device = var.device();
     var.set(&Tensor::from_vec(w, &shape, device)?)?;
-    Ok((Tensor::from_vec(m1, &shape, device)?, Tensor::from_vec(v1, &shape, device)?))
+    Ok((
+        Tensor::from_vec(m1, &shape, device)?,
+        Tensor::from_vec(v1, &shape, device)?,
+    ))
 }
 
 /// The f32 elements of a contiguous CPU tensor, borrowed.
-fn contiguous_f32<'a>(storage: &'a candle_core::Storage, layout: &candle_core::Layout) -> Option<&'a [f32]> {
-    let candle_core::Storage::Cpu(cpu) = storage else { return None };
+fn contiguous_f32<'a>(
+    storage: &'a candle_core::Storage,
+    layout: &candle_core::Layout,
+) -> Option<&'a [f32]> {
+    let candle_core::Storage::Cpu(cpu) = storage else {
+        return None;
+    };
     let (start, end) = layout.contiguous_offsets()?;
     cpu.as_slice::<f32>().ok()?.get(start..end)
 }
@@ -183,14 +278,25 @@ fn squared_sum(g: &Tensor) -> candle_core::Result<f32> {
 /// `tensor / f64` and `tensor + f64` is candle's affine map `x * a + b` with `a` and `b`
 /// rounded to f32 (a division by `c` multiplies by `1 / c`), and Rust does not fuse a multiply
 /// and an add into one rounding.
-fn adamw_f32(w: &[f32], g: &[f32], m: &[f32], v: &[f32], k: &Coefficients) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+fn adamw_f32(
+    w: &[f32],
+    g: &[f32],
+    m: &[f32],
+    v: &[f32],
+    k: &Coefficients,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let affine = |x: f32, a: f64, b: f64| x * a as f32 + b as f32;
-    let (mut w1, mut m1, mut v1) = (Vec::with_capacity(w.len()), Vec::with_capacity(w.len()), Vec::with_capacity(w.len()));
+    let (mut w1, mut m1, mut v1) = (
+        Vec::with_capacity(w.len()),
+        Vec::with_capacity(w.len()),
+        Vec::with_capacity(w.len()),
+    );
     for i in 0..w.len() {
         let g = affine(g[i], k.scale, 0.0);
         let mi = affine(m[i], k.b1, 0.0) + affine(g, 1.0 - k.b1, 0.0);
         let vi = affine(v[i], k.b2, 0.0) + affine(g * g, 1.0 - k.b2, 0.0);
-        let update = affine(mi, 1.0 / k.c1, 0.0) / affine(affine(vi, 1.0 / k.c2, 0.0).sqrt(), 1.0, k.eps);
+        let update =
+            affine(mi, 1.0 / k.c1, 0.0) / affine(affine(vi, 1.0 / k.c2, 0.0).sqrt(), 1.0, k.eps);
         w1.push(affine(w[i], k.decay, 0.0) - affine(update, k.lr, 0.0));
         m1.push(mi);
         v1.push(vi);
@@ -220,7 +326,10 @@ pub struct Ema {
 impl Ema {
     /// Starts the average at the variables' current values.
     pub fn new(vars: Vec<(String, Var)>, decay: f64) -> candle_core::Result<Self> {
-        let avg = vars.iter().map(|(_, v)| v.as_tensor().detach().copy()).collect::<candle_core::Result<Vec<_>>>()?;
+        let avg = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().detach().copy())
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self { vars, avg, decay })
     }
 
@@ -236,7 +345,11 @@ impl Ema {
 
     /// The average as named tensors (`ema.<var>`), for checkpoints.
     pub fn state(&self) -> HashMap<String, Tensor> {
-        self.vars.iter().zip(&self.avg).map(|((name, _), avg)| (format!("ema.{name}"), avg.clone())).collect()
+        self.vars
+            .iter()
+            .zip(&self.avg)
+            .map(|((name, _), avg)| (format!("ema.{name}"), avg.clone()))
+            .collect()
     }
 
     /// Restores an average saved by [`Self::state`]; entries it lacks stay as they are.
@@ -268,7 +381,8 @@ mod tests {
         let mut ema = Ema::new(vec![("w".into(), var.clone())], 0.5).unwrap();
         let mut expected = [0f32, 2.0];
         for (t, value) in [(1u64, [4f32, 4.0]), (2, [8.0, 0.0]), (3, [0.0, 8.0])] {
-            var.set(&Tensor::new(&value, &Device::Cpu).unwrap()).unwrap();
+            var.set(&Tensor::new(&value, &Device::Cpu).unwrap())
+                .unwrap();
             ema.update(t).unwrap();
             // (1 + t) / (10 + t) stays below 0.5 until t = 8, so these steps use the ramp.
             let d = (1 + t) as f32 / (10 + t) as f32;
@@ -306,12 +420,23 @@ mod tests {
         };
         for (clip, decay) in [(1.0, 0.01), (1e6, 0.0), (0.05, 0.1)] {
             let vars = make(1);
-            let twins: Vec<(String, Var)> = vars.iter().map(|(n, v)| (n.clone(), Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap())).collect();
+            let twins: Vec<(String, Var)> = vars
+                .iter()
+                .map(|(n, v)| {
+                    (
+                        n.clone(),
+                        Var::from_tensor(&v.as_tensor().copy().unwrap()).unwrap(),
+                    )
+                })
+                .collect();
             let mut fused = AdamW::new(vars.clone(), decay).unwrap();
             let mut composed = AdamW::new(twins.clone(), decay).unwrap();
             for step in 0..4 {
                 // GradStore has no public constructor: d/dv sum(v * g) is exactly g.
-                let (mut la, mut lb) = (Tensor::zeros((), DType::F32, &dev).unwrap(), Tensor::zeros((), DType::F32, &dev).unwrap());
+                let (mut la, mut lb) = (
+                    Tensor::zeros((), DType::F32, &dev).unwrap(),
+                    Tensor::zeros((), DType::F32, &dev).unwrap(),
+                );
                 for (i, ((_, v), (_, w))) in vars.iter().zip(&twins).enumerate() {
                     if i == 1 && step % 2 == 0 {
                         continue; // no gradient this step
@@ -327,14 +452,33 @@ mod tests {
                 let nb = composed.step_composed(&b, lr, clip).unwrap();
                 assert_eq!(na.to_bits(), nb.to_bits(), "norm at step {step}");
                 for ((name, v), (_, w)) in vars.iter().zip(&twins) {
-                    let (x, y) =
-                        (v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), w.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap());
-                    assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{name} at step {step}, clip {clip}");
+                    let (x, y) = (
+                        v.as_tensor()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1::<f32>()
+                            .unwrap(),
+                        w.as_tensor()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1::<f32>()
+                            .unwrap(),
+                    );
+                    assert!(
+                        x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+                        "{name} at step {step}, clip {clip}"
+                    );
                 }
                 for (key, x) in fused.state() {
                     let y = &composed.state()[&key];
-                    let (x, y) = (x.flatten_all().unwrap().to_vec1::<f32>().unwrap(), y.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-                    assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{key} at step {step}");
+                    let (x, y) = (
+                        x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                        y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                    );
+                    assert!(
+                        x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()),
+                        "{key} at step {step}"
+                    );
                 }
             }
         }

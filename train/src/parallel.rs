@@ -9,7 +9,11 @@
 
 /// `f(i)` for `i` in `0..n`, in order, on up to `workers` threads (contiguous chunks of `i`). The
 /// results do not depend on `workers`; the first error, in index order, is returned.
-pub fn map<T: Send, E: Send>(n: usize, workers: usize, f: impl Fn(usize) -> Result<T, E> + Sync) -> Result<Vec<T>, E> {
+pub fn map<T: Send, E: Send>(
+    n: usize,
+    workers: usize,
+    f: impl Fn(usize) -> Result<T, E> + Sync,
+) -> Result<Vec<T>, E> {
     let workers = workers.clamp(1, n.max(1));
     if workers == 1 {
         return (0..n).map(&f).collect();
@@ -29,7 +33,13 @@ pub fn map<T: Send, E: Send>(n: usize, workers: usize, f: impl Fn(usize) -> Resu
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))).collect()
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            })
+            .collect()
     });
     let mut out = Vec::with_capacity(n);
     for c in chunks {
@@ -84,14 +94,31 @@ mod tests {
 
     #[test]
     fn balanced_ranges_cover_every_index_in_order() {
-        let cases: [(&[usize], usize); 6] = [(&[], 2), (&[5], 2), (&[1, 1, 1, 1], 2), (&[10, 1, 1, 1, 1, 1], 2), (&[0, 0, 3], 3), (&[4, 4, 4], 8)];
+        let cases: [(&[usize], usize); 6] = [
+            (&[], 2),
+            (&[5], 2),
+            (&[1, 1, 1, 1], 2),
+            (&[10, 1, 1, 1, 1, 1], 2),
+            (&[0, 0, 3], 3),
+            (&[4, 4, 4], 8),
+        ];
         for (weights, parts) in cases {
             let r = super::balanced_ranges(weights, parts);
             let flat: Vec<usize> = r.iter().cloned().flatten().collect();
-            assert_eq!(flat, (0..weights.len()).collect::<Vec<_>>(), "{weights:?} in {parts}");
-            assert!(r.len() <= parts.max(1) && r.iter().all(|r| !r.is_empty()), "{r:?}");
+            assert_eq!(
+                flat,
+                (0..weights.len()).collect::<Vec<_>>(),
+                "{weights:?} in {parts}"
+            );
+            assert!(
+                r.len() <= parts.max(1) && r.iter().all(|r| !r.is_empty()),
+                "{r:?}"
+            );
         }
         assert_eq!(super::balanced_ranges(&[1, 1, 1, 1], 2), vec![0..2, 2..4]);
-        assert_eq!(super::balanced_ranges(&[10, 1, 1, 1, 1, 1], 2), vec![0..1, 1..6]);
+        assert_eq!(
+            super::balanced_ranges(&[10, 1, 1, 1, 1, 1], 2),
+            vec![0..1, 1..6]
+        );
     }
 }

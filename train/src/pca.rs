@@ -20,7 +20,11 @@ pub fn eigen_symmetric(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
     }
     let scale: f64 = a.iter().map(|x| x * x).sum::<f64>().max(f64::MIN_POSITIVE);
     for _sweep in 0..50 {
-        let off: f64 = (0..n).flat_map(|i| (0..n).map(move |j| (i, j))).filter(|(i, j)| i != j).map(|(i, j)| a[i * n + j].powi(2)).sum();
+        let off: f64 = (0..n)
+            .flat_map(|i| (0..n).map(move |j| (i, j)))
+            .filter(|(i, j)| i != j)
+            .map(|(i, j)| a[i * n + j].powi(2))
+            .sum();
         if off <= 1e-24 * scale {
             break;
         }
@@ -31,7 +35,11 @@ pub fn eigen_symmetric(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
                     continue;
                 }
                 let theta = (a[q * n + q] - a[p * n + p]) / (2.0 * apq);
-                let t = if theta == 0.0 { 1.0 } else { theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt()) };
+                let t = if theta == 0.0 {
+                    1.0
+                } else {
+                    theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt())
+                };
                 let c = 1.0 / (t * t + 1.0).sqrt();
                 let s = t * c;
                 for k in 0..n {
@@ -66,7 +74,13 @@ pub fn eigen_symmetric(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
 
 /// `[out, in, kernel, kernel]` weights whose centre tap is the `[out, in]` row-major `matrix`
 /// and whose other taps are zero: the convolution starts as that per-position projection.
-fn centre_tap(matrix: &[f32], out: usize, inp: usize, kernel: usize, dev: &Device) -> candle_core::Result<Tensor> {
+fn centre_tap(
+    matrix: &[f32],
+    out: usize,
+    inp: usize,
+    kernel: usize,
+    dev: &Device,
+) -> candle_core::Result<Tensor> {
     let taps = kernel * kernel;
     let mut w = vec![0f32; out * inp * taps];
     for (i, &m) in matrix.iter().enumerate().take(out * inp) {
@@ -78,13 +92,17 @@ fn centre_tap(matrix: &[f32], out: usize, inp: usize, kernel: usize, dev: &Devic
 /// Kernel side of the convolution weight `name` (`[out, in, k, k]`).
 fn kernel_of(vars: &VarMap, name: &str) -> candle_core::Result<usize> {
     let data = vars.data().lock().expect("var map lock");
-    let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
+    let var = data
+        .get(name)
+        .ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
     var.as_tensor().dim(3)
 }
 
 fn set(vars: &VarMap, name: &str, t: Tensor) -> candle_core::Result<()> {
     let data = vars.data().lock().expect("var map lock");
-    let var = data.get(name).ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
+    let var = data
+        .get(name)
+        .ok_or_else(|| candle_core::Error::Msg(format!("no variable {name}")))?;
     var.set(&t.to_dtype(DType::F32)?.reshape(var.shape())?)
 }
 
@@ -93,7 +111,14 @@ fn set(vars: &VarMap, name: &str, t: Tensor) -> candle_core::Result<()> {
 /// and back. Its GELUs are made near-linear by shifting their inputs well above zero
 /// (`gelu(x + b) ~ x + b`), and the shifts cancel in the next layer. Returns the fraction of the
 /// activation's variance the kept components hold.
-pub fn pca_init(model: &AveryModel, vars: &VarMap, prefix: &str, k: usize, kept: usize, seed: u64) -> crate::Result<f64> {
+pub fn pca_init(
+    model: &AveryModel,
+    vars: &VarMap,
+    prefix: &str,
+    k: usize,
+    kept: usize,
+    seed: u64,
+) -> crate::Result<f64> {
     let cfg = model.config();
     let dev = model.device();
     let enc = model.image_encoder();
@@ -101,7 +126,12 @@ pub fn pca_init(model: &AveryModel, vars: &VarMap, prefix: &str, k: usize, kept:
     let mut rows: Vec<f32> = Vec::new();
     for i in 0..PCA_BATCHES {
         let batch = crate::train_batch(cfg, seed, 50_000, PCA_BATCH_BASE + i, 8, 1, dev)?;
-        rows.extend(enc.head(&batch.pixels, k)?.detach().flatten_all()?.to_vec1::<f32>()?);
+        rows.extend(
+            enc.head(&batch.pixels, k)?
+                .detach()
+                .flatten_all()?
+                .to_vec1::<f32>()?,
+        );
     }
     let n = (rows.len() / c).max(1);
     let mut mean = vec![0f64; c];
@@ -131,25 +161,66 @@ pub fn pca_init(model: &AveryModel, vars: &VarMap, prefix: &str, k: usize, kept:
     }
     let (values, vectors) = eigen_symmetric(cov, c);
     let total: f64 = values.iter().map(|v| v.max(0.0)).sum();
-    let kept_variance = if total > 0.0 { values[..kept].iter().map(|v| v.max(0.0)).sum::<f64>() / total } else { 0.0 };
+    let kept_variance = if total > 0.0 {
+        values[..kept].iter().map(|v| v.max(0.0)).sum::<f64>() / total
+    } else {
+        0.0
+    };
     let shift = (max_dev + 4.0) as f32;
-    let basis: Vec<f32> = (0..c).flat_map(|r| (0..kept).map(move |col| (r, col))).map(|(r, col)| vectors[r * c + col] as f32).collect();
+    let basis: Vec<f32> = (0..c)
+        .flat_map(|r| (0..kept).map(move |col| (r, col)))
+        .map(|(r, col)| vectors[r * c + col] as f32)
+        .collect();
     let v = Tensor::from_vec(basis.clone(), (c, kept), dev)?; // [C, k]
     let mu = Tensor::from_vec(mean.iter().map(|&m| m as f32).collect::<Vec<_>>(), c, dev)?;
     // Encoder: h = gelu(x + shift) ~ x + shift (the centre tap of a wider kernel);
     // z = V^T (h - shift - mu).
-    let identity: Vec<f32> = (0..c * c).map(|i| if i / c == i % c { 1.0 } else { 0.0 }).collect();
+    let identity: Vec<f32> = (0..c * c)
+        .map(|i| if i / c == i % c { 1.0 } else { 0.0 })
+        .collect();
     let first = format!("{prefix}encoder.0.weight");
-    set(vars, &first, centre_tap(&identity, c, c, kernel_of(vars, &first)?, dev)?)?;
-    set(vars, &format!("{prefix}encoder.0.bias"), Tensor::full(shift, c, dev)?)?;
-    set(vars, &format!("{prefix}encoder.2.weight"), v.t()?.contiguous()?)?;
+    set(
+        vars,
+        &first,
+        centre_tap(&identity, c, c, kernel_of(vars, &first)?, dev)?,
+    )?;
+    set(
+        vars,
+        &format!("{prefix}encoder.0.bias"),
+        Tensor::full(shift, c, dev)?,
+    )?;
+    set(
+        vars,
+        &format!("{prefix}encoder.2.weight"),
+        v.t()?.contiguous()?,
+    )?;
     let shifted_mean = (mu.clone() + shift as f64)?.unsqueeze(1)?;
-    set(vars, &format!("{prefix}encoder.2.bias"), v.t()?.matmul(&shifted_mean)?.squeeze(1)?.neg()?)?;
+    set(
+        vars,
+        &format!("{prefix}encoder.2.bias"),
+        v.t()?.matmul(&shifted_mean)?.squeeze(1)?.neg()?,
+    )?;
     // Decoder: the 3x3 convolution's centre tap is V, then gelu(V z + mu + shift) - shift.
-    set(vars, &format!("{prefix}decoder.0.weight"), centre_tap(&basis, c, kept, 3, dev)?)?;
-    set(vars, &format!("{prefix}decoder.0.bias"), (mu + shift as f64)?)?;
-    set(vars, &format!("{prefix}decoder.2.weight"), Tensor::eye(c, DType::F32, dev)?)?;
-    set(vars, &format!("{prefix}decoder.2.bias"), Tensor::full(-shift, c, dev)?)?;
+    set(
+        vars,
+        &format!("{prefix}decoder.0.weight"),
+        centre_tap(&basis, c, kept, 3, dev)?,
+    )?;
+    set(
+        vars,
+        &format!("{prefix}decoder.0.bias"),
+        (mu + shift as f64)?,
+    )?;
+    set(
+        vars,
+        &format!("{prefix}decoder.2.weight"),
+        Tensor::eye(c, DType::F32, dev)?,
+    )?;
+    set(
+        vars,
+        &format!("{prefix}decoder.2.bias"),
+        Tensor::full(-shift, c, dev)?,
+    )?;
     Ok(kept_variance)
 }
 
@@ -166,23 +237,50 @@ mod tests {
         let side = ModelConfig::avery_tiny().image.img_size;
         let pixels = Tensor::randn(0f32, 1.0, (1, 3, side, side), &dev).unwrap();
         let restored = |kernel: usize| {
-            let cfg = ModelConfig { bottleneck_encoder_kernel: kernel, ..ModelConfig::avery_tiny() };
+            let cfg = ModelConfig {
+                bottleneck_encoder_kernel: kernel,
+                ..ModelConfig::avery_tiny()
+            };
             let vars = SeededVarMap::new(3);
             let model = AveryModel::new(&cfg, vars.builder(&dev)).unwrap();
             let tier = &cfg.tiers[1];
             let prefix = format!("{}.", bottleneck_prefix(cfg.split_block, tier.ratio));
             let kept = avery_model::kept_channels(tier.ratio, cfg.image.embed_dim);
             pca_init(&model, vars.varmap(), &prefix, cfg.split_block, kept, 0).unwrap();
-            let act = model.image_encoder().head(&pixels, cfg.split_block).unwrap();
+            let act = model
+                .image_encoder()
+                .head(&pixels, cfg.split_block)
+                .unwrap();
             let bn = model.bottleneck(&tier.name).unwrap();
             (bn.decode(&bn.encode(&act).unwrap()).unwrap(), act)
         };
         let (one, act) = restored(1);
         let (three, _) = restored(3);
-        let gap = (&one - &three).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        assert!(gap < 1e-3, "3x3 and 1x1 encoders differ by {gap} after PCA init");
+        let gap = (&one - &three)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            gap < 1e-3,
+            "3x3 and 1x1 encoders differ by {gap} after PCA init"
+        );
         // ...and both are a real projection, not the identity.
-        let err = (&one - &act).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let err = (&one - &act)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(err > 1e-3, "a 10% bottleneck reconstructs exactly");
     }
 

@@ -23,7 +23,12 @@ fn packet_err(e: avery_packets::Error) -> avery_model::Error {
 }
 
 /// Profiles every tier of `model` on validation scenes `0..scenes` (base seed 0).
-pub fn profile_lut(model: &AveryModel, scenes: usize, command: Option<String>, commit: Option<String>) -> avery_model::Result<Lut> {
+pub fn profile_lut(
+    model: &AveryModel,
+    scenes: usize,
+    command: Option<String>,
+    commit: Option<String>,
+) -> avery_model::Result<Lut> {
     let report = evaluate(model, Split::Val, 0, scenes, true)?;
     let cfg = model.config();
     let s = cfg.image.img_size as u32;
@@ -32,7 +37,13 @@ pub fn profile_lut(model: &AveryModel, scenes: usize, command: Option<String>, c
     for (t, scores) in cfg.tiers.iter().zip(&report.tiers) {
         let (mut bytes, mut head_ms, mut tail_ms) = (Vec::new(), Vec::new(), Vec::new());
         for index in 0..scenes as u64 {
-            let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
+            let scene = Scene::generate(
+                scene_seed(Split::Val, 0, index),
+                &SceneConfig {
+                    width: s,
+                    height: s,
+                },
+            );
             let started = Instant::now();
             let features = model.context_features(&scene.image)?;
             let latent = model.insight_head(&scene.image, &t.name)?;
@@ -50,21 +61,40 @@ pub fn profile_lut(model: &AveryModel, scenes: usize, command: Option<String>, c
                 edge as f32,
             )
             .map_err(packet_err)?;
-            let wire = encode(&Message::Insight(packet.clone())).map_err(|e| avery_model::Error::Config(e.to_string()))?;
+            let wire = encode(&Message::Insight(packet.clone()))
+                .map_err(|e| avery_model::Error::Config(e.to_string()))?;
             bytes.push(wire.len() as f64);
             if tiers.is_empty() {
-                let c = avery_packets::context_packet("profile", index, 0, None, &features, 0.0).map_err(packet_err)?;
-                context_bytes.push(encode(&Message::Context(c)).map_err(|e| avery_model::Error::Config(e.to_string()))?.len() as f64);
+                let c = avery_packets::context_packet("profile", index, 0, None, &features, 0.0)
+                    .map_err(packet_err)?;
+                context_bytes.push(
+                    encode(&Message::Context(c))
+                        .map_err(|e| avery_model::Error::Config(e.to_string()))?
+                        .len() as f64,
+                );
             }
             // Server: decode the packet as a worker would, then finish the model for one prompt.
-            let prompt = scene.insight_requests().first().map(|r| r.prompt.clone()).unwrap_or_else(|| "highlight the people".into());
+            let prompt = scene
+                .insight_requests()
+                .first()
+                .map(|r| r.prompt.clone())
+                .unwrap_or_else(|| "highlight the people".into());
             let started = Instant::now();
-            let received = match avery_protocol::decode(&wire).map_err(|e| avery_model::Error::Config(e.to_string()))? {
+            let received = match avery_protocol::decode(&wire)
+                .map_err(|e| avery_model::Error::Config(e.to_string()))?
+            {
                 Message::Insight(p) => p,
-                _ => return Err(avery_model::Error::Config("profile packet decoded as another kind".into())),
+                _ => {
+                    return Err(avery_model::Error::Config(
+                        "profile packet decoded as another kind".into(),
+                    ))
+                }
             };
-            let latent: QuantizedLatent = avery_packets::latent_from_packet(model, &received).map_err(packet_err)?;
-            let feats = avery_packets::features_from_wire(model, &received.features, model.device()).map_err(packet_err)?;
+            let latent: QuantizedLatent =
+                avery_packets::latent_from_packet(model, &received).map_err(packet_err)?;
+            let feats =
+                avery_packets::features_from_wire(model, &received.features, model.device())
+                    .map_err(packet_err)?;
             let embedding = model.insight_tail(&latent, &t.name)?;
             model.segment(&prompt, &feats, &embedding)?;
             tail_ms.push(started.elapsed().as_secs_f64() * 1e3);

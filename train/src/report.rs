@@ -65,7 +65,12 @@ const JPEG_SIDES: [u32; 10] = [128, 112, 96, 80, 64, 56, 48, 32, 24, 16];
 /// Peak signal-to-noise ratio of `b` against `a` (same size), in dB.
 pub fn psnr(a: &RgbImage, b: &RgbImage) -> f64 {
     let n = a.as_raw().len().max(1) as f64;
-    let se: f64 = a.as_raw().iter().zip(b.as_raw()).map(|(&x, &y)| (x as f64 - y as f64).powi(2)).sum();
+    let se: f64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+        .sum();
     if se == 0.0 {
         return f64::INFINITY;
     }
@@ -110,7 +115,11 @@ pub fn jpeg_counted_bytes(jpeg: &[u8], count: JpegCount) -> Option<usize> {
 /// those the one whose decoded frame, scaled back to full size, has the highest PSNR (a
 /// rate-distortion choice that never looks at the model). Returns the decoded frame at full size,
 /// its counted bytes, quality and side; `None` when nothing fits.
-pub fn jpeg_within(frame: &RgbImage, budget: usize, count: JpegCount) -> Option<(RgbImage, usize, u8, u32)> {
+pub fn jpeg_within(
+    frame: &RgbImage,
+    budget: usize,
+    count: JpegCount,
+) -> Option<(RgbImage, usize, u8, u32)> {
     let mut best: Option<(f64, (RgbImage, usize, u8, u32))> = None;
     for side in jpeg_sides(frame) {
         let small = downscaled(frame, side);
@@ -137,15 +146,26 @@ pub fn jpeg_smallest(frame: &RgbImage, count: JpegCount) -> Option<(RgbImage, us
     let side = *jpeg_sides(frame).last()?;
     let quality = *JPEG_QUALITIES.last()?;
     let out = encode_jpeg(&downscaled(frame, side), quality)?;
-    Some((decoded_at_full_size(&out, frame)?, jpeg_counted_bytes(&out, count)?, quality, side))
+    Some((
+        decoded_at_full_size(&out, frame)?,
+        jpeg_counted_bytes(&out, count)?,
+        quality,
+        side,
+    ))
 }
 
 /// Qualities the baseline tries, best first.
-const JPEG_QUALITIES: [u8; 19] = [95, 90, 85, 80, 75, 70, 65, 60, 55, 50, 45, 40, 35, 30, 25, 20, 15, 10, 5];
+const JPEG_QUALITIES: [u8; 19] = [
+    95, 90, 85, 80, 75, 70, 65, 60, 55, 50, 45, 40, 35, 30, 25, 20, 15, 10, 5,
+];
 
 fn jpeg_sides(frame: &RgbImage) -> Vec<u32> {
     let full = frame.width().max(frame.height());
-    let mut sides: Vec<u32> = JPEG_SIDES.iter().map(|&s| s.min(full)).filter(|&s| s >= 8).collect();
+    let mut sides: Vec<u32> = JPEG_SIDES
+        .iter()
+        .map(|&s| s.min(full))
+        .filter(|&s| s >= 8)
+        .collect();
     sides.dedup();
     sides
 }
@@ -156,20 +176,34 @@ fn downscaled(frame: &RgbImage, side: u32) -> RgbImage {
     if side == full {
         frame.clone()
     } else {
-        image::imageops::resize(frame, (side * w / full).max(1), (side * h / full).max(1), image::imageops::FilterType::Triangle)
+        image::imageops::resize(
+            frame,
+            (side * w / full).max(1),
+            (side * h / full).max(1),
+            image::imageops::FilterType::Triangle,
+        )
     }
 }
 
 fn encode_jpeg(small: &RgbImage, quality: u8) -> Option<Vec<u8>> {
     let mut out = Vec::new();
-    small.write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)).ok()?;
+    small
+        .write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(
+            &mut out, quality,
+        ))
+        .ok()?;
     Some(out)
 }
 
 /// What the server sees: the JPEG decoded and scaled back to the frame's size.
 fn decoded_at_full_size(jpeg: &[u8], frame: &RgbImage) -> Option<RgbImage> {
     let decoded = image::load_from_memory(jpeg).ok()?.to_rgb8();
-    Some(image::imageops::resize(&decoded, frame.width(), frame.height(), image::imageops::FilterType::Triangle))
+    Some(image::imageops::resize(
+        &decoded,
+        frame.width(),
+        frame.height(),
+        image::imageops::FilterType::Triangle,
+    ))
 }
 
 /// One frame's features repeated for `n` prompts (a batch of `n`).
@@ -179,17 +213,26 @@ pub fn repeat_features(ctx: &ContextFeatures, n: usize) -> candle_core::Result<C
         dims[0] = n;
         t.broadcast_as(dims)?.contiguous()
     };
-    Ok(ContextFeatures { pooled: rep(&ctx.pooled)?, tokens: rep(&ctx.tokens)? })
+    Ok(ContextFeatures {
+        pooled: rep(&ctx.pooled)?,
+        tokens: rep(&ctx.tokens)?,
+    })
 }
 
 /// Binary masks (`logits > 0`, flattened) of one frame's embedding for each `<SEG>` row.
-pub fn frame_masks(model: &AveryModel, embedding: &Tensor, seg: &Tensor) -> avery_model::Result<Vec<Vec<u8>>> {
+pub fn frame_masks(
+    model: &AveryModel,
+    embedding: &Tensor,
+    seg: &Tensor,
+) -> avery_model::Result<Vec<Vec<u8>>> {
     let n = seg.dim(0)?;
     let mut dims = embedding.dims().to_vec();
     dims[0] = n;
     let (logits, _) = model.mask_logits(&embedding.broadcast_as(dims)?.contiguous()?, seg)?;
     let bin = logits.gt(0.0)?.to_dtype(DType::U8)?;
-    (0..n).map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
+    (0..n)
+        .map(|i| Ok(bin.i(i)?.flatten_all()?.to_vec1::<u8>()?))
+        .collect()
 }
 
 fn err(e: impl std::fmt::Display) -> avery_model::Error {
@@ -198,7 +241,10 @@ fn err(e: impl std::fmt::Display) -> avery_model::Error {
 
 /// For every tier: its masks against the raw frame JPEG-compressed to the same bytes as its
 /// latent, on val scenes `0..scenes`. Both sides score the same requests with the same prompts.
-pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::Result<Vec<EqualBytesRow>> {
+pub fn equal_bytes_baseline(
+    model: &AveryModel,
+    scenes: usize,
+) -> avery_model::Result<Vec<EqualBytesRow>> {
     let cfg = model.config();
     let s = cfg.image.img_size as u32;
     let k = cfg.split_block;
@@ -237,7 +283,13 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         })
         .collect();
     for index in 0..scenes as u64 {
-        let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: s, height: s });
+        let scene = Scene::generate(
+            scene_seed(Split::Val, 0, index),
+            &SceneConfig {
+                width: s,
+                height: s,
+            },
+        );
         let requests = scene.insight_requests();
         if requests.is_empty() {
             continue;
@@ -245,18 +297,26 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
         // The tiers' features travel in the packet (8-bit codes); the JPEG's are computed on the
         // server from the decoded frame.
-        let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?).map_err(err)?;
+        let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?)
+            .map_err(err)?;
         let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
-        let act = model.image_encoder().head(&model.insight_pixels(&scene.image)?, k)?;
+        let act = model
+            .image_encoder()
+            .head(&model.insight_pixels(&scene.image)?, k)?;
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
             let bottleneck = model.bottleneck(&t.name)?;
             let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
             // The budget is what the protocol sends: the `QP` bytes range-coded (JPEG is
             // entropy-coded too).
-            let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes()).map_err(|e| err(e.to_string()))?.len();
+            let bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())
+                .map_err(|e| err(e.to_string()))?
+                .len();
             a.q8_bytes += latent.wire_len() as f64;
             let embedding = model.insight_tail(&latent, &t.name)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &embedding, &out.seg_embedding)?) {
+            for (r, m) in requests
+                .iter()
+                .zip(frame_masks(model, &embedding, &out.seg_embedding)?)
+            {
                 a.tier.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
             // The raw frame in the same bytes through the whole image encoder, with the packet's
@@ -265,24 +325,44 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 a.over_budget += 1;
                 jpeg_smallest(&scene.image, JpegCount::File)
             });
-            let (frame, jpeg_bytes, quality, side) = fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
-            let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
+            let (frame, jpeg_bytes, quality, side) =
+                fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
+            let jact = model
+                .image_encoder()
+                .head(&model.insight_pixels(&frame)?, k)?;
             let jemb = model.image_encoder().tail(&jact, k)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &out.seg_embedding)?) {
+            for (r, m) in requests
+                .iter()
+                .zip(frame_masks(model, &jemb, &out.seg_embedding)?)
+            {
                 a.jpeg.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
             let jctx = model.context_features(&frame)?;
             let jout = model.reason(&prompts, &repeat_features(&jctx, prompts.len())?)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &jout.seg_embedding)?) {
-                a.jpeg_own.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            for (r, m) in requests
+                .iter()
+                .zip(frame_masks(model, &jemb, &jout.seg_embedding)?)
+            {
+                a.jpeg_own
+                    .push(&m, &r.target, Some(&r.ignore))
+                    .map_err(err)?;
             }
             // The stronger baseline: only the JPEG's scan counts against the budget.
-            let fitted = jpeg_within(&scene.image, bytes, JpegCount::Scan).or_else(|| jpeg_smallest(&scene.image, JpegCount::Scan));
-            let (frame, scan_bytes, _, scan_side) = fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
-            let jact = model.image_encoder().head(&model.insight_pixels(&frame)?, k)?;
+            let fitted = jpeg_within(&scene.image, bytes, JpegCount::Scan)
+                .or_else(|| jpeg_smallest(&scene.image, JpegCount::Scan));
+            let (frame, scan_bytes, _, scan_side) =
+                fitted.ok_or_else(|| err("the JPEG encoder failed on the frame"))?;
+            let jact = model
+                .image_encoder()
+                .head(&model.insight_pixels(&frame)?, k)?;
             let jemb = model.image_encoder().tail(&jact, k)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &jemb, &out.seg_embedding)?) {
-                a.jpeg_scan.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
+            for (r, m) in requests
+                .iter()
+                .zip(frame_masks(model, &jemb, &out.seg_embedding)?)
+            {
+                a.jpeg_scan
+                    .push(&m, &r.target, Some(&r.ignore))
+                    .map_err(err)?;
             }
             a.scan_bytes += scan_bytes as f64;
             a.scan_side += scan_side as f64;
@@ -299,14 +379,19 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
         .zip(acc)
         .map(|(t, a)| {
             let n = a.n.max(1.0);
-            let (b, j, scan): (SegScores, SegScores, SegScores) = ((&a.tier).into(), (&a.jpeg).into(), (&a.jpeg_scan).into());
+            let (b, j, scan): (SegScores, SegScores, SegScores) =
+                ((&a.tier).into(), (&a.jpeg).into(), (&a.jpeg_scan).into());
             EqualBytesRow {
                 tier: t.name.clone(),
                 ratio: t.ratio,
                 budget_bytes: a.latent_bytes / n,
                 latent_q8_bytes: a.q8_bytes / n,
                 margin_points: (b.avg_iou - j.avg_iou) * 100.0,
-                margin_percent: if j.avg_iou > 0.0 { (b.avg_iou / j.avg_iou - 1.0) * 100.0 } else { f64::NAN },
+                margin_percent: if j.avg_iou > 0.0 {
+                    (b.avg_iou / j.avg_iou - 1.0) * 100.0
+                } else {
+                    f64::NAN
+                },
                 bottleneck: b,
                 raw_jpeg: j,
                 raw_jpeg_own_features: (&a.jpeg_own).into(),
@@ -315,7 +400,11 @@ pub fn equal_bytes_baseline(model: &AveryModel, scenes: usize) -> avery_model::R
                 jpeg_side_mean: a.side / n,
                 jpeg_over_budget_frames: a.over_budget,
                 margin_scan_only_points: (b.avg_iou - scan.avg_iou) * 100.0,
-                margin_scan_only_percent: if scan.avg_iou > 0.0 { (b.avg_iou / scan.avg_iou - 1.0) * 100.0 } else { f64::NAN },
+                margin_scan_only_percent: if scan.avg_iou > 0.0 {
+                    (b.avg_iou / scan.avg_iou - 1.0) * 100.0
+                } else {
+                    f64::NAN
+                },
                 raw_jpeg_scan_only: scan,
                 jpeg_scan_bytes_mean: a.scan_bytes / n,
                 jpeg_scan_side_mean: a.scan_side / n,
@@ -341,9 +430,24 @@ pub struct EdgeCost {
 /// Times the drone's work for a Context packet and for an Insight packet of each tier.
 pub fn edge_cost(model: &AveryModel, repeats: usize) -> avery_model::Result<EdgeCost> {
     let s = model.config().image.img_size as u32;
-    let frames: Vec<RgbImage> =
-        (0..repeats.max(1) as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
-    let tiers: Vec<String> = model.config().tiers.iter().map(|t| t.name.clone()).collect();
+    let frames: Vec<RgbImage> = (0..repeats.max(1) as u64)
+        .map(|i| {
+            Scene::generate(
+                scene_seed(Split::Val, 0, i),
+                &SceneConfig {
+                    width: s,
+                    height: s,
+                },
+            )
+            .image
+        })
+        .collect();
+    let tiers: Vec<String> = model
+        .config()
+        .tiers
+        .iter()
+        .map(|t| t.name.clone())
+        .collect();
     let (mut ctx, mut ins): (Vec<f64>, Vec<Vec<f64>>) = (Vec::new(), vec![Vec::new(); tiers.len()]);
     // One warm-up, then interleave so machine noise hits every side alike.
     model.context_features(&frames[0])?;
@@ -364,8 +468,14 @@ pub fn edge_cost(model: &AveryModel, repeats: usize) -> avery_model::Result<Edge
         v[v.len() / 2]
     };
     let context_ms = median(&mut ctx);
-    let insight_ms: Vec<(String, f64)> = tiers.into_iter().zip(ins.iter_mut().map(median)).collect();
-    Ok(EdgeCost { context_ms, insight_over_context: insight_ms[0].1 / context_ms.max(1e-9), insight_ms, repeats: frames.len() })
+    let insight_ms: Vec<(String, f64)> =
+        tiers.into_iter().zip(ins.iter_mut().map(median)).collect();
+    Ok(EdgeCost {
+        context_ms,
+        insight_over_context: insight_ms[0].1 / context_ms.max(1e-9),
+        insight_ms,
+        repeats: frames.len(),
+    })
 }
 
 /// One split point of the sweep.
@@ -403,14 +513,45 @@ pub fn split_sweep(
     let dev = model.device().clone();
     let enc = model.image_encoder();
     let s = cfg.image.img_size as u32;
-    let frames: Vec<RgbImage> = (0..scenes as u64).map(|i| Scene::generate(scene_seed(Split::Val, 0, i), &SceneConfig { width: s, height: s }).image).collect();
+    let frames: Vec<RgbImage> = (0..scenes as u64)
+        .map(|i| {
+            Scene::generate(
+                scene_seed(Split::Val, 0, i),
+                &SceneConfig {
+                    width: s,
+                    height: s,
+                },
+            )
+            .image
+        })
+        .collect();
     let mut trained = Vec::new();
     for k in 1..=cfg.image.depth {
-        let vars = avery_model::weights::SeededVarMap::new(seed ^ (k as u64).wrapping_mul(0x9e37_79b9));
-        let bn = Bottleneck::new(ratio, cfg.image.embed_dim, vars.builder(&dev).pp(format!("sweep{k}")))?;
+        let vars =
+            avery_model::weights::SeededVarMap::new(seed ^ (k as u64).wrapping_mul(0x9e37_79b9));
+        let bn = Bottleneck::new(
+            ratio,
+            cfg.image.embed_dim,
+            vars.builder(&dev).pp(format!("sweep{k}")),
+        )?;
         // The training recipe: start from the PCA projection of this split's activation.
-        crate::pca_init(model, vars.varmap(), &format!("sweep{k}."), k, bn.channels(), seed).map_err(|e| avery_model::Error::Config(e.to_string()))?;
-        let all: Vec<(String, candle_core::Var)> = vars.varmap().data().lock().expect("var map").iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+        crate::pca_init(
+            model,
+            vars.varmap(),
+            &format!("sweep{k}."),
+            k,
+            bn.channels(),
+            seed,
+        )
+        .map_err(|e| avery_model::Error::Config(e.to_string()))?;
+        let all: Vec<(String, candle_core::Var)> = vars
+            .varmap()
+            .data()
+            .lock()
+            .expect("var map")
+            .iter()
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
         let mut opt = crate::AdamW::new(all, 0.0)?;
         let mut losses = Vec::new();
         for step in 0..steps {
@@ -419,17 +560,25 @@ pub fn split_sweep(
             let teacher = enc.tail(&act, k)?.detach();
             let restored = bn.decode(&fake_quantize(&bn.encode(&act)?)?)?;
             let student = enc.tail(&restored, k)?;
-            let loss = ((&restored - &act)?.sqr()?.mean_all()? + (&student - &teacher)?.sqr()?.mean_all()?)?;
+            let loss = ((&restored - &act)?.sqr()?.mean_all()?
+                + (&student - &teacher)?.sqr()?.mean_all()?)?;
             losses.push(loss.to_scalar::<f32>()? as f64);
             let grads = loss.backward()?;
-            opt.step(&grads, crate::learning_rate(step, steps, (steps / 10).max(1), 1e-3), 1.0)?;
+            opt.step(
+                &grads,
+                crate::learning_rate(step, steps, (steps / 10).max(1), 1e-3),
+                1.0,
+            )?;
             progress(k, step + 1);
         }
         trained.push((k, bn, losses, vars));
     }
     // Drone time: every split and the whole encoder timed interleaved on the same frames, so
     // machine noise hits them alike; medians.
-    let pixels: Vec<Tensor> = frames.iter().map(|f| model.insight_pixels(f)).collect::<avery_model::Result<_>>()?;
+    let pixels: Vec<Tensor> = frames
+        .iter()
+        .map(|f| model.insight_pixels(f))
+        .collect::<avery_model::Result<_>>()?;
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); trained.len() + 1];
     enc.head(&pixels[0], cfg.image.depth)?;
     for px in &pixels {
@@ -455,7 +604,13 @@ pub fn split_sweep(
         let mut meter = SegmentationMeter::new();
         let mut bytes = 0f64;
         for (index, frame) in frames.iter().enumerate() {
-            let scene = Scene::generate(scene_seed(Split::Val, 0, index as u64), &SceneConfig { width: s, height: s });
+            let scene = Scene::generate(
+                scene_seed(Split::Val, 0, index as u64),
+                &SceneConfig {
+                    width: s,
+                    height: s,
+                },
+            );
             let latent = QuantizedLatent::quantize(&bn.encode(&enc.head(&pixels[index], k)?)?)?;
             bytes += latent.wire_len() as f64;
             let requests = scene.insight_requests();
@@ -466,7 +621,10 @@ pub fn split_sweep(
             let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
             let ctx = model.context_features(frame)?;
             let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
-            for (r, m) in requests.iter().zip(frame_masks(model, &embedding, &out.seg_embedding)?) {
+            for (r, m) in requests
+                .iter()
+                .zip(frame_masks(model, &embedding, &out.seg_embedding)?)
+            {
                 meter.push(&m, &r.target, Some(&r.ignore)).map_err(err)?;
             }
         }
@@ -490,32 +648,57 @@ mod tests {
 
     #[test]
     fn jpeg_within_respects_the_budget_and_keeps_the_size() {
-        let frame = Scene::generate(scene_seed(Split::Val, 0, 0), &SceneConfig { width: 128, height: 128 }).image;
+        let frame = Scene::generate(
+            scene_seed(Split::Val, 0, 0),
+            &SceneConfig {
+                width: 128,
+                height: 128,
+            },
+        )
+        .image;
         let mut last = f64::INFINITY;
         let mut sides = vec![];
         for budget in [20_000, 6000, 2500, 1200, 900] {
-            let (img, bytes, quality, side) = jpeg_within(&frame, budget, JpegCount::File).expect("some JPEG fits");
+            let (img, bytes, quality, side) =
+                jpeg_within(&frame, budget, JpegCount::File).expect("some JPEG fits");
             assert!(bytes <= budget, "{bytes} > {budget}");
             assert_eq!(img.dimensions(), (128, 128));
             let quality_db = psnr(&frame, &img);
-            assert!(quality_db <= last + 1e-9, "a smaller budget gave a better frame: {quality_db} dB after {last} dB");
+            assert!(
+                quality_db <= last + 1e-9,
+                "a smaller budget gave a better frame: {quality_db} dB after {last} dB"
+            );
             assert!((5..=95).contains(&quality) && side <= 128);
             last = quality_db;
             sides.push(side);
         }
         assert_eq!(sides[0], 128, "a generous budget keeps the full frame");
-        assert!(sides.last() < Some(&128), "a tight budget downscales: {sides:?}");
-        assert!(jpeg_within(&frame, 10, JpegCount::File).is_none(), "nothing fits in 10 bytes");
-        let (img, bytes, quality, side) = jpeg_smallest(&frame, JpegCount::File).expect("the smallest JPEG");
+        assert!(
+            sides.last() < Some(&128),
+            "a tight budget downscales: {sides:?}"
+        );
+        assert!(
+            jpeg_within(&frame, 10, JpegCount::File).is_none(),
+            "nothing fits in 10 bytes"
+        );
+        let (img, bytes, quality, side) =
+            jpeg_smallest(&frame, JpegCount::File).expect("the smallest JPEG");
         assert_eq!((img.dimensions(), quality, side), ((128, 128), 5, 16));
         let fits = |budget, count| jpeg_within(&frame, budget, count).is_some();
-        assert!(!fits(bytes - 1, JpegCount::File) && fits(bytes, JpegCount::File), "{bytes} B is the fewest any JPEG takes");
+        assert!(
+            !fits(bytes - 1, JpegCount::File) && fits(bytes, JpegCount::File),
+            "{bytes} B is the fewest any JPEG takes"
+        );
         // Counting the scan alone: the same JPEG is far fewer bytes, and the search finds a larger
         // or better one in the same budget.
         let (_, scan, _, _) = jpeg_smallest(&frame, JpegCount::Scan).expect("the smallest JPEG");
-        assert!(scan + 300 < bytes, "its scan, {scan} B, is not most of its {bytes} B");
+        assert!(
+            scan + 300 < bytes,
+            "its scan, {scan} B, is not most of its {bytes} B"
+        );
         let (file_img, ..) = jpeg_within(&frame, 1200, JpegCount::File).expect("fits");
-        let (scan_img, scan_bytes, _, _) = jpeg_within(&frame, 1200, JpegCount::Scan).expect("fits");
+        let (scan_img, scan_bytes, _, _) =
+            jpeg_within(&frame, 1200, JpegCount::Scan).expect("fits");
         assert!(scan_bytes <= 1200 && psnr(&frame, &scan_img) > psnr(&frame, &file_img));
         assert_eq!(jpeg_counted_bytes(b"not a jpeg", JpegCount::Scan), None);
     }

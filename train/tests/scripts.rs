@@ -6,15 +6,25 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scripts")
+        .join(name)
 }
 
 fn python(name: &str, args: &[&Path]) -> Output {
-    Command::new("python3").arg(script(name)).args(args).output().expect("python3 runs")
+    Command::new("python3")
+        .arg(script(name))
+        .args(args)
+        .output()
+        .expect("python3 runs")
 }
 
 fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    )
 }
 
 /// Two invocations as `scripts/retrain.sh` logs them: cargo's `Running` line, then tracing's.
@@ -42,17 +52,42 @@ fn phase_times_splits_a_log_by_invocation_and_phase() {
     let out = python("phase-times.py", &[&log]);
     let printed = text(&out);
     assert!(out.status.success(), "{printed}");
-    let line = |name: &str| printed.lines().find(|l| l.trim_start().starts_with(name)).unwrap_or_else(|| panic!("no {name} line in\n{printed}")).to_string();
+    let line = |name: &str| {
+        printed
+            .lines()
+            .find(|l| l.trim_start().starts_with(name))
+            .unwrap_or_else(|| panic!("no {name} line in\n{printed}"))
+            .to_string()
+    };
     // 3.5 min to the next phase's line; 60 s between its step lines.
     let stage0 = line("stage0");
-    assert!(stage0.contains("300 steps") && stage0.contains("3.5 min") && stage0.contains("60.0 s per 100 steps"), "{stage0}");
+    assert!(
+        stage0.contains("300 steps")
+            && stage0.contains("3.5 min")
+            && stage0.contains("60.0 s per 100 steps"),
+        "{stage0}"
+    );
     // Its last phase ends at the invocation's last line (the evaluation): 2.5 min; 40 s a step line.
     let distill = line("distill-high_accuracy");
-    assert!(distill.contains("200 steps") && distill.contains("2.5 min") && distill.contains("40.0 s per 100 steps"), "{distill}");
+    assert!(
+        distill.contains("200 steps")
+            && distill.contains("2.5 min")
+            && distill.contains("40.0 s per 100 steps"),
+        "{distill}"
+    );
     // A resumed phase counts only the steps it ran.
     let answers = line("answers");
-    assert!(answers.contains("2000 steps") && answers.contains("10.5 min") && answers.contains("30.0 s per 100 steps"), "{answers}");
-    assert!(printed.contains("invocation --out /runs/first") && printed.contains("invocation --out /runs/second"), "{printed}");
+    assert!(
+        answers.contains("2000 steps")
+            && answers.contains("10.5 min")
+            && answers.contains("30.0 s per 100 steps"),
+        "{answers}"
+    );
+    assert!(
+        printed.contains("invocation --out /runs/first")
+            && printed.contains("invocation --out /runs/second"),
+        "{printed}"
+    );
     assert!(printed.contains("all invocations: 16.5 min"), "{printed}");
 }
 
@@ -62,18 +97,29 @@ fn phase_times_refuses_what_is_not_a_training_log() {
     let missing = dir.path().join("none.log");
     let out = python("phase-times.py", &[&missing]);
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
-    assert!(text(&out).contains("error:") && !text(&out).contains("Traceback"), "{}", text(&out));
+    assert!(
+        text(&out).contains("error:") && !text(&out).contains("Traceback"),
+        "{}",
+        text(&out)
+    );
     let other = dir.path().join("other.log");
     std::fs::write(&other, "2026-12-22T00:00:00.000000Z  INFO something else\n").unwrap();
     let out = python("phase-times.py", &[&other]);
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
-    assert!(text(&out).contains("not a log of `avery train`"), "{}", text(&out));
+    assert!(
+        text(&out).contains("not a log of `avery train`"),
+        "{}",
+        text(&out)
+    );
 }
 
 fn state(dir: &Path, name: &str, losses: &[(&str, u64, f32)], lr: f64) -> PathBuf {
     let run = dir.join(name);
     std::fs::create_dir_all(&run).unwrap();
-    let losses: Vec<serde_json::Value> = losses.iter().map(|(p, s, l)| serde_json::json!([p, s, l])).collect();
+    let losses: Vec<serde_json::Value> = losses
+        .iter()
+        .map(|(p, s, l)| serde_json::json!([p, s, l]))
+        .collect();
     let state = serde_json::json!({ "config": { "lr": lr, "seed": 1, "eval_scenes": 100 }, "losses": losses });
     std::fs::write(run.join("state.json"), state.to_string()).unwrap();
     run
@@ -88,21 +134,44 @@ fn compare_trajectory_tells_equal_losses_from_the_first_difference() {
     let b = state(dir.path(), "b", &steps[..2], 0.0015);
     let out = python("compare-trajectory.py", &[&a, &b]);
     assert!(out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("equal losses at all 2 steps in common"), "{}", text(&out));
+    assert!(
+        text(&out).contains("equal losses at all 2 steps in common"),
+        "{}",
+        text(&out)
+    );
     // One loss one bit off, under another learning rate: status 1, the step named.
     let off = f32::from_bits(7.25f32.to_bits() + 1);
-    let c = state(dir.path(), "c", &[("stage0", 1, 9.5), ("stage0", 2, off)], 0.003);
+    let c = state(
+        dir.path(),
+        "c",
+        &[("stage0", 1, 9.5), ("stage0", 2, off)],
+        0.003,
+    );
     let out = python("compare-trajectory.py", &[&a, &c]);
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
-    assert!(text(&out).contains("first differ at stage0 step 2") && text(&out).contains("differ in: lr"), "{}", text(&out));
+    assert!(
+        text(&out).contains("first differ at stage0 step 2")
+            && text(&out).contains("differ in: lr"),
+        "{}",
+        text(&out)
+    );
     // The first difference in training order, not by phase name: the mask phase runs before the
     // answers phase, though "answers" sorts first.
     let later = [("stage0", 1, 9.5f32), ("mask", 1, 0.5), ("answers", 1, 4.0)];
     let d = state(dir.path(), "d", &later, 0.0015);
-    let e = state(dir.path(), "e", &[("stage0", 1, 9.5), ("mask", 1, 0.25), ("answers", 1, 3.0)], 0.0015);
+    let e = state(
+        dir.path(),
+        "e",
+        &[("stage0", 1, 9.5), ("mask", 1, 0.25), ("answers", 1, 3.0)],
+        0.0015,
+    );
     let out = python("compare-trajectory.py", &[&d, &e]);
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
-    assert!(text(&out).contains("first differ at mask step 1"), "{}", text(&out));
+    assert!(
+        text(&out).contains("first differ at mask step 1"),
+        "{}",
+        text(&out)
+    );
 }
 
 #[test]
@@ -117,13 +186,21 @@ fn compare_trajectory_refuses_bad_input() {
     std::fs::write(&junk, "not json").unwrap();
     let out = python("compare-trajectory.py", &[&a, &junk]);
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
-    assert!(text(&out).contains("not a run's state.json") && !text(&out).contains("Traceback"), "{}", text(&out));
+    assert!(
+        text(&out).contains("not a run's state.json") && !text(&out).contains("Traceback"),
+        "{}",
+        text(&out)
+    );
 }
 
 /// An evaluation as `avery eval --json` writes it: uncompressed and three tiers, answers.
 fn evaluation(scenes: u64, uncompressed: f64, tiers: [f64; 3], answers: f64) -> serde_json::Value {
     let scores = |iou: f64| serde_json::json!({ "giou": iou - 0.05, "ciou": iou + 0.05, "avg_iou": iou, "samples": 4 * scenes });
-    let names = [("high_accuracy", 0.25, 1500.0), ("balanced", 0.1, 900.0), ("high_throughput", 0.05, 700.0)];
+    let names = [
+        ("high_accuracy", 0.25, 1500.0),
+        ("balanced", 0.1, 900.0),
+        ("high_throughput", 0.05, 700.0),
+    ];
     let tiers: Vec<_> = names
         .iter()
         .zip(tiers)
@@ -138,7 +215,13 @@ fn evaluation(scenes: u64, uncompressed: f64, tiers: [f64; 3], answers: f64) -> 
 }
 
 /// A finished run folder: `train-report.json` and the `state.json` the card reads its decoder from.
-fn finished_run(dir: &Path, name: &str, config: serde_json::Value, eval: serde_json::Value, seconds: f64) -> PathBuf {
+fn finished_run(
+    dir: &Path,
+    name: &str,
+    config: serde_json::Value,
+    eval: serde_json::Value,
+    seconds: f64,
+) -> PathBuf {
     let run = dir.join(name);
     std::fs::create_dir_all(&run).unwrap();
     let report = serde_json::json!({
@@ -152,7 +235,12 @@ fn finished_run(dir: &Path, name: &str, config: serde_json::Value, eval: serde_j
 }
 
 fn update_card(cwd: &Path, args: &[&str]) -> Output {
-    Command::new("python3").arg(script("update-card.py")).args(args).current_dir(cwd).output().expect("python3 runs")
+    Command::new("python3")
+        .arg(script("update-card.py"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("python3 runs")
 }
 
 /// `update-card.py` writes the card from a run's report, with nothing typed in: a from-scratch run
@@ -174,22 +262,61 @@ fn update_card_writes_the_card_from_the_runs_reports() {
         "lr": 0.0015, "lr_bottleneck": 0.002, "weight_decay": 0.01, "warmup": 100, "train_scenes": 50000,
         "checkpoint_every": 250, "eval_scenes": 20, "per_scene": 6, "shards": 2, "mask_steps": 800, "mask_lr": 0.0005,
     });
-    let a = finished_run(dir.path(), "a", base, evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78), 1800.0);
+    let a = finished_run(
+        dir.path(),
+        "a",
+        base,
+        evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78),
+        1800.0,
+    );
     let slice = dir.path().join("slice.json");
-    std::fs::write(&slice, evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78).to_string()).unwrap();
-    let (cmd_a, cmd_b) = ("avery train --out /runs/a --later-batch 4", "avery train --out /runs/b --from /runs/a/avery-tiny.safetensors");
-    let out = update_card(dir.path(), &[a.to_str().unwrap(), slice.to_str().unwrap(), cmd_a, "v2"]);
+    std::fs::write(
+        &slice,
+        evaluation(20, 0.74, [0.73, 0.72, 0.70], 0.78).to_string(),
+    )
+    .unwrap();
+    let (cmd_a, cmd_b) = (
+        "avery train --out /runs/a --later-batch 4",
+        "avery train --out /runs/b --from /runs/a/avery-tiny.safetensors",
+    );
+    let out = update_card(
+        dir.path(),
+        &[a.to_str().unwrap(), slice.to_str().unwrap(), cmd_a, "v2"],
+    );
     assert!(out.status.success(), "{}", text(&out));
-    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
     assert_eq!(card["version"], "v2");
     assert_eq!(card["history"][0]["version"], "v1");
-    assert!(card["status"].as_str().unwrap().starts_with("below"), "{}", card["status"]);
-    assert!(card["data"].as_str().unwrap().contains("each step 8 scenes (stage 0; 4 in every later phase)"), "{}", card["data"]);
-    assert_eq!(card["stage0_trace"], serde_json::json!([["stage0", 1, 9.5], ["stage0", 2, 7.25]]));
+    assert!(
+        card["status"].as_str().unwrap().starts_with("below"),
+        "{}",
+        card["status"]
+    );
+    assert!(
+        card["data"]
+            .as_str()
+            .unwrap()
+            .contains("each step 8 scenes (stage 0; 4 in every later phase)"),
+        "{}",
+        card["data"]
+    );
+    assert_eq!(
+        card["stage0_trace"],
+        serde_json::json!([["stage0", 1, 9.5], ["stage0", 2, 7.25]])
+    );
     assert_eq!(card["tier_loss_points"]["high_throughput"], 4.0);
     let readme = std::fs::read_to_string(weights.join("README.md")).unwrap();
-    assert!(readme.contains("Every phase after stage 0 trains on batches of 4 scenes"), "{readme}");
-    assert!(readme.contains("| high_throughput | 0.05 | 24 (shared step) | 0.6500 | 0.7500 | 0.7000 | 700 |"), "{readme}");
+    assert!(
+        readme.contains("Every phase after stage 0 trains on batches of 4 scenes"),
+        "{readme}"
+    );
+    assert!(
+        readme.contains(
+            "| high_throughput | 0.05 | 24 (shared step) | 0.6500 | 0.7500 | 0.7000 | 700 |"
+        ),
+        "{readme}"
+    );
 
     // The `--from` run joins the chain; the card's evaluation is the larger one given.
     let tuned = serde_json::json!({
@@ -198,21 +325,50 @@ fn update_card_writes_the_card_from_the_runs_reports() {
         "eval_scenes": 20, "per_scene": 6, "shards": 2, "answer_steps": 3000, "answer_lr": 0.0015, "answer_seg_weight": 10.0,
         "answer_cell_weight": 20.0, "answer_requests": 1, "answer_questions": 12, "from": "/runs/a/avery-tiny.safetensors",
     });
-    let b = finished_run(dir.path(), "b", tuned.clone(), evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87), 600.0);
+    let b = finished_run(
+        dir.path(),
+        "b",
+        tuned.clone(),
+        evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87),
+        600.0,
+    );
     let full = dir.path().join("full.json");
-    std::fs::write(&full, evaluation(300, 0.755, [0.745, 0.735, 0.715], 0.86).to_string()).unwrap();
-    let args = [b.to_str().unwrap(), slice.to_str().unwrap(), cmd_b, "v2", full.to_str().unwrap(), "1800", "command 1"];
+    std::fs::write(
+        &full,
+        evaluation(300, 0.755, [0.745, 0.735, 0.715], 0.86).to_string(),
+    )
+    .unwrap();
+    let args = [
+        b.to_str().unwrap(),
+        slice.to_str().unwrap(),
+        cmd_b,
+        "v2",
+        full.to_str().unwrap(),
+        "1800",
+        "command 1",
+    ];
     let out = update_card(dir.path(), &args);
     assert!(out.status.success(), "{}", text(&out));
-    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
     assert_eq!(card["command"], format!("{cmd_a} && {cmd_b}"));
     assert_eq!(card["from_runs"][0]["command"], cmd_b);
     assert_eq!(card["train_seconds"], 2400.0);
     assert_eq!(card["eval"]["scenes"], 300);
-    assert!(card["status"].as_str().unwrap().starts_with("meets"), "{}", card["status"]);
+    assert!(
+        card["status"].as_str().unwrap().starts_with("meets"),
+        "{}",
+        card["status"]
+    );
     let from_run = card["recipe"]["from_runs"][0].as_str().unwrap();
-    assert!(from_run.ends_with("up to 12 Context questions, at batch 4"), "{from_run}");
-    assert!(from_run.contains("each scene giving it 1 Insight request (for the `<SEG>` MSE)"), "{from_run}");
+    assert!(
+        from_run.ends_with("up to 12 Context questions, at batch 4"),
+        "{from_run}"
+    );
+    assert!(
+        from_run.contains("each scene giving it 1 Insight request (for the `<SEG>` MSE)"),
+        "{from_run}"
+    );
     let readme = std::fs::read_to_string(weights.join("README.md")).unwrap();
     assert!(readme.contains("The run took 40.0 min here, within the issue's 60 and no tier loses over 5 points (1.00 / 2.00 / 4.00)."), "{readme}");
 
@@ -220,9 +376,27 @@ fn update_card_writes_the_card_from_the_runs_reports() {
     let before = std::fs::read_to_string(&card_path).unwrap();
     let mut stray = tuned;
     stray["from"] = "/runs/elsewhere/avery-tiny.safetensors".into();
-    let c = finished_run(dir.path(), "c", stray, evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87), 600.0);
-    let out = update_card(dir.path(), &[c.to_str().unwrap(), slice.to_str().unwrap(), "avery train --out /runs/c", "v3"]);
+    let c = finished_run(
+        dir.path(),
+        "c",
+        stray,
+        evaluation(20, 0.76, [0.75, 0.74, 0.72], 0.87),
+        600.0,
+    );
+    let out = update_card(
+        dir.path(),
+        &[
+            c.to_str().unwrap(),
+            slice.to_str().unwrap(),
+            "avery train --out /runs/c",
+            "v3",
+        ],
+    );
     assert!(!out.status.success(), "{}", text(&out));
-    assert!(text(&out).contains("is none of the chain's weights"), "{}", text(&out));
+    assert!(
+        text(&out).contains("is none of the chain's weights"),
+        "{}",
+        text(&out)
+    );
     assert_eq!(std::fs::read_to_string(&card_path).unwrap(), before);
 }

@@ -9,14 +9,28 @@ use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split};
 
 #[test]
 fn shipped_weights_match_their_card_and_the_lut() {
-    let card: serde_json::Value = serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
+    let card: serde_json::Value =
+        serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
     let slice: EvalReport = serde_json::from_value(card["verify_slice"].clone()).unwrap();
     let cfg = ModelConfig::avery_tiny();
     let model = AveryModel::load(&cfg, &[default_weights_path(&cfg.name)], &Device::Cpu).unwrap();
     let now = evaluate(&model, Split::Val, slice.base_seed, slice.scenes, true).unwrap();
-    let close = |a: f64, b: f64, what: &str| assert!((a - b).abs() <= 0.01, "{what}: card {a:.4}, recomputed {b:.4}");
-    close(slice.uncompressed.avg_iou, now.uncompressed.avg_iou, "uncompressed Average IoU");
-    close(slice.answer_accuracy, now.answer_accuracy, "answer accuracy");
+    let close = |a: f64, b: f64, what: &str| {
+        assert!(
+            (a - b).abs() <= 0.01,
+            "{what}: card {a:.4}, recomputed {b:.4}"
+        )
+    };
+    close(
+        slice.uncompressed.avg_iou,
+        now.uncompressed.avg_iou,
+        "uncompressed Average IoU",
+    );
+    close(
+        slice.answer_accuracy,
+        now.answer_accuracy,
+        "answer accuracy",
+    );
     for (c, n) in slice.tiers.iter().zip(&now.tiers) {
         assert_eq!(c.name, n.name);
         close(c.scores.avg_iou, n.scores.avg_iou, &c.name);
@@ -41,12 +55,26 @@ fn a_summary_is_the_four_counts_of_its_sector() {
     let side = cfg.image.img_size as u32;
     let (mut summaries, mut nonzero) = (0, 0);
     for index in 0..12 {
-        let scene = Scene::generate(scene_seed(Split::Val, 0, index), &SceneConfig { width: side, height: side });
+        let scene = Scene::generate(
+            scene_seed(Split::Val, 0, index),
+            &SceneConfig {
+                width: side,
+                height: side,
+            },
+        );
         let ctx = model.context_features(&scene.image).unwrap();
-        for q in scene.context_questions().iter().filter(|q| q.answer.kind == QuestionKind::Summary) {
+        for q in scene
+            .context_questions()
+            .iter()
+            .filter(|q| q.answer.kind == QuestionKind::Summary)
+        {
             let decoded = model.answer(&q.prompt, &ctx).unwrap().decoded.answer;
             assert_eq!(decoded.kind, QuestionKind::Summary, "{:?}", q.prompt);
-            assert_eq!(decoded.query.region, q.answer.query.region, "{:?}", q.prompt);
+            assert_eq!(
+                decoded.query.region, q.answer.query.region,
+                "{:?}",
+                q.prompt
+            );
             let prompts = avery_model::summary_count_prompts(decoded.query.region);
             for (slot, p) in decoded.summary.iter().zip(&prompts) {
                 let count = model.answer(p, &ctx).unwrap().decoded.answer;
@@ -57,7 +85,10 @@ fn a_summary_is_the_four_counts_of_its_sector() {
             nonzero += decoded.summary.iter().any(|&c| c > 0) as u32;
         }
     }
-    assert!(summaries >= 5 && nonzero >= 2, "too few summaries to check: {summaries} ({nonzero} not all zero)");
+    assert!(
+        summaries >= 5 && nonzero >= 2,
+        "too few summaries to check: {summaries} ({nonzero} not all zero)"
+    );
 }
 
 /// The card's recipe is a chain of `avery train` commands: a run from scratch, then runs each
@@ -65,30 +96,58 @@ fn a_summary_is_the_four_counts_of_its_sector() {
 /// command a newcomer runs, runs exactly those, with every folder moved together.
 #[test]
 fn the_cards_recipe_is_a_chain_the_retrain_script_runs() {
-    let card: serde_json::Value = serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
+    let card: serde_json::Value =
+        serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
     let chain: Vec<&str> = card["command"].as_str().unwrap().split(" && ").collect();
     let flag = |command: &str, name: &str| {
         let words: Vec<&str> = command.split_whitespace().collect();
-        words.iter().position(|w| *w == name).map(|i| words[i + 1].to_string())
+        words
+            .iter()
+            .position(|w| *w == name)
+            .map(|i| words[i + 1].to_string())
     };
     for (i, command) in chain.iter().enumerate() {
-        assert!(command.starts_with("cargo run --release --bin avery -- train "), "{command}");
+        assert!(
+            command.starts_with("cargo run --release --bin avery -- train "),
+            "{command}"
+        );
         let from = flag(command, "--from");
         if i == 0 {
             assert_eq!(from, None, "the first command starts from scratch");
         } else {
             let before = flag(chain[i - 1], "--out").unwrap();
-            assert_eq!(from, Some(format!("{before}/avery-tiny.safetensors")), "command {} starts from another run's weights", i + 1);
+            assert_eq!(
+                from,
+                Some(format!("{before}/avery-tiny.safetensors")),
+                "command {} starts from another run's weights",
+                i + 1
+            );
         }
     }
-    assert_eq!(card["train_config"]["from"].as_str().map(String::from), flag(chain.last().unwrap(), "--from"));
+    assert_eq!(
+        card["train_config"]["from"].as_str().map(String::from),
+        flag(chain.last().unwrap(), "--from")
+    );
     if chain.len() > 1 {
-        assert_eq!(card["from_runs"].as_array().map(Vec::len), Some(chain.len() - 1), "one `from_runs` entry per `--from` command");
+        assert_eq!(
+            card["from_runs"].as_array().map(Vec::len),
+            Some(chain.len() - 1),
+            "one `from_runs` entry per `--from` command"
+        );
     }
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let moved = tempfile::tempdir().unwrap();
-    let out = std::process::Command::new("bash").arg(root.join("scripts/retrain.sh")).arg("--print").arg(moved.path()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = std::process::Command::new("bash")
+        .arg(root.join("scripts/retrain.sh"))
+        .arg("--print")
+        .arg(moved.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let printed = String::from_utf8(out.stdout).unwrap();
     let lines: Vec<&str> = printed.lines().collect();
     assert_eq!(lines.len(), chain.len());

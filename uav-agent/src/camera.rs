@@ -38,7 +38,12 @@ impl Camera {
             FrameSource::Folder(dir) => list_images(dir)?,
             FrameSource::Synthetic { .. } => Vec::new(),
         };
-        Ok(Self { source, files, size, next: 0 })
+        Ok(Self {
+            source,
+            files,
+            size,
+            next: 0,
+        })
     }
 
     /// The next frame and its number (from 0).
@@ -47,12 +52,29 @@ impl Camera {
         self.next += 1;
         let frame = match &self.source {
             FrameSource::Synthetic { split, seed, first } => {
-                Scene::generate(scene_seed(*split, *seed, first + id), &SceneConfig { width: self.size, height: self.size }).image
+                Scene::generate(
+                    scene_seed(*split, *seed, first + id),
+                    &SceneConfig {
+                        width: self.size,
+                        height: self.size,
+                    },
+                )
+                .image
             }
             FrameSource::Folder(_) => {
                 let path = &self.files[(id % self.files.len() as u64) as usize];
-                let img = image::open(path).map_err(|e| Error::Frame { path: path.clone(), message: e.to_string() })?.to_rgb8();
-                image::imageops::resize(&img, self.size, self.size, image::imageops::FilterType::Triangle)
+                let img = image::open(path)
+                    .map_err(|e| Error::Frame {
+                        path: path.clone(),
+                        message: e.to_string(),
+                    })?
+                    .to_rgb8();
+                image::imageops::resize(
+                    &img,
+                    self.size,
+                    self.size,
+                    image::imageops::FilterType::Triangle,
+                )
             }
         };
         Ok((id, frame))
@@ -60,17 +82,26 @@ impl Camera {
 }
 
 fn list_images(dir: &Path) -> Result<Vec<PathBuf>, Error> {
-    let read = std::fs::read_dir(dir).map_err(|e| Error::Frame { path: dir.to_path_buf(), message: e.to_string() })?;
+    let read = std::fs::read_dir(dir).map_err(|e| Error::Frame {
+        path: dir.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let mut files: Vec<PathBuf> = read
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            let ext = p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+            let ext = p
+                .extension()
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase);
             matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg"))
         })
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::Frame { path: dir.to_path_buf(), message: "no .png, .jpg or .jpeg files in this folder".into() });
+        return Err(Error::Frame {
+            path: dir.to_path_buf(),
+            message: "no .png, .jpg or .jpeg files in this folder".into(),
+        });
     }
     Ok(files)
 }
@@ -96,27 +127,50 @@ mod tests {
     fn a_folder_is_read_in_name_order_looped_and_resized() {
         let dir = tempfile::tempdir().unwrap();
         for (name, shade) in [("b.png", 200u8), ("a.jpg", 10)] {
-            image::RgbImage::from_pixel(40, 30, image::Rgb([shade; 3])).save(dir.path().join(name)).unwrap();
+            image::RgbImage::from_pixel(40, 30, image::Rgb([shade; 3]))
+                .save(dir.path().join(name))
+                .unwrap();
         }
         std::fs::write(dir.path().join("notes.txt"), "not a frame").unwrap();
         let mut cam = Camera::new(FrameSource::Folder(dir.path().to_path_buf()), 16).unwrap();
-        let shades: Vec<(u64, u8)> = (0..3).map(|_| cam.capture().map(|(i, f)| (i, f.get_pixel(8, 8).0[0])).unwrap()).collect();
-        assert_eq!(shades.iter().map(|s| s.0).collect::<Vec<_>>(), vec![0, 1, 2]);
-        assert!(shades[0].1 < 50 && shades[1].1 > 150 && shades[2].1 < 50, "{shades:?}");
+        let shades: Vec<(u64, u8)> = (0..3)
+            .map(|_| {
+                cam.capture()
+                    .map(|(i, f)| (i, f.get_pixel(8, 8).0[0]))
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(
+            shades.iter().map(|s| s.0).collect::<Vec<_>>(),
+            vec![0, 1, 2]
+        );
+        assert!(
+            shades[0].1 < 50 && shades[1].1 > 150 && shades[2].1 < 50,
+            "{shades:?}"
+        );
         assert_eq!(cam.capture().unwrap().1.dimensions(), (16, 16));
     }
 
     #[test]
     fn an_empty_or_missing_folder_is_a_clear_error() {
         let dir = tempfile::tempdir().unwrap();
-        let e = Camera::new(FrameSource::Folder(dir.path().to_path_buf()), 16).err().unwrap();
+        let e = Camera::new(FrameSource::Folder(dir.path().to_path_buf()), 16)
+            .err()
+            .unwrap();
         assert!(e.to_string().contains("no .png"), "{e}");
         assert!(Camera::new(FrameSource::Folder(dir.path().join("nope")), 16).is_err());
     }
 
     #[test]
     fn previews_fit_the_limit() {
-        let frame = Scene::generate(1, &SceneConfig { width: 128, height: 128 }).image;
+        let frame = Scene::generate(
+            1,
+            &SceneConfig {
+                width: 128,
+                height: 128,
+            },
+        )
+        .image;
         let p = preview_jpeg(&frame, 64, 8 << 10).unwrap();
         assert!(p.len() <= 8 << 10 && image::load_from_memory(&p).unwrap().width() == 64);
         assert!(preview_jpeg(&frame, 64, 10).is_none());

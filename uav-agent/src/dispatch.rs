@@ -95,7 +95,10 @@ pub struct Dispatcher {
 impl Dispatcher {
     /// Holds at most `max_waiting` jobs while no worker is up.
     pub fn new(max_waiting: usize) -> Self {
-        Self { max_waiting: max_waiting.max(1), ..Self::default() }
+        Self {
+            max_waiting: max_waiting.max(1),
+            ..Self::default()
+        }
     }
 
     /// Live workers.
@@ -127,13 +130,28 @@ impl Dispatcher {
     /// is), never `except`, round robin among ties.
     fn choose(&mut self, now: f64, except: Option<&str>) -> Option<String> {
         let eligible = |w: &str| except != Some(w);
-        let good: Vec<&String> = self.workers.iter().filter(|(w, s)| eligible(w) && s.suspect_until_s <= now).map(|(w, _)| w).collect();
-        let pool: Vec<&String> = if good.is_empty() { self.workers.keys().filter(|w| eligible(w)).collect() } else { good };
+        let good: Vec<&String> = self
+            .workers
+            .iter()
+            .filter(|(w, s)| eligible(w) && s.suspect_until_s <= now)
+            .map(|(w, _)| w)
+            .collect();
+        let pool: Vec<&String> = if good.is_empty() {
+            self.workers.keys().filter(|w| eligible(w)).collect()
+        } else {
+            good
+        };
         let least = pool.iter().map(|w| self.workers[*w].outstanding).min()?;
-        let tied: Vec<&String> = pool.into_iter().filter(|w| self.workers[*w].outstanding == least).collect();
+        let tied: Vec<&String> = pool
+            .into_iter()
+            .filter(|w| self.workers[*w].outstanding == least)
+            .collect();
         let w = tied[self.turn % tied.len()].clone();
         self.turn = self.turn.wrapping_add(1);
-        self.workers.get_mut(&w).expect("chosen from the map").outstanding += 1;
+        self.workers
+            .get_mut(&w)
+            .expect("chosen from the map")
+            .outstanding += 1;
         Some(w)
     }
 
@@ -158,7 +176,14 @@ impl Dispatcher {
     /// A new job: where to send it, or `None` if it waits for a worker.
     pub fn submit(&mut self, job: Job, now: f64) -> Option<Assignment> {
         let packet_id = job.packet_id;
-        self.pending.insert(packet_id, Pending { job, worker: None, deadline_s: None });
+        self.pending.insert(
+            packet_id,
+            Pending {
+                job,
+                worker: None,
+                deadline_s: None,
+            },
+        );
         match self.choose(now, None) {
             Some(w) => Some(self.assign(packet_id, w)),
             None => {
@@ -189,10 +214,21 @@ impl Dispatcher {
         let Some(p) = self.pending.get(&packet_id) else {
             // Answered already: a duplicate if this worker had it, else refused (so is an
             // answer to a packet never sent, or one too old to remember).
-            let had_it = self.recent.iter().any(|(f, ws)| *f == packet_id && ws.iter().any(|w| w == worker));
-            return if had_it { Answered::Duplicate } else { Answered::NotAddressed };
+            let had_it = self
+                .recent
+                .iter()
+                .any(|(f, ws)| *f == packet_id && ws.iter().any(|w| w == worker));
+            return if had_it {
+                Answered::Duplicate
+            } else {
+                Answered::NotAddressed
+            };
         };
-        let addressed = p.worker.as_deref() == Some(worker) || self.addressed.get(&packet_id).is_some_and(|ws| ws.iter().any(|w| w == worker));
+        let addressed = p.worker.as_deref() == Some(worker)
+            || self
+                .addressed
+                .get(&packet_id)
+                .is_some_and(|ws| ws.iter().any(|w| w == worker));
         if !addressed {
             return Answered::NotAddressed;
         }
@@ -200,7 +236,10 @@ impl Dispatcher {
         if self.recent.len() >= RECENT {
             self.recent.pop_front();
         }
-        self.recent.push_back((packet_id, self.addressed.remove(&packet_id).unwrap_or_default()));
+        self.recent.push_back((
+            packet_id,
+            self.addressed.remove(&packet_id).unwrap_or_default(),
+        ));
         match p.worker {
             Some(w) => self.release(&w),
             None => self.waiting.retain(|&f| f != packet_id),
@@ -215,7 +254,10 @@ impl Dispatcher {
     /// `worker` has no room for `packet_id`: another worker gets it now, or, when every worker
     /// is busy, the packet is offered again shortly.
     pub fn busy(&mut self, packet_id: u64, worker: &str, now: f64) -> Option<Assignment> {
-        let holds = self.pending.get(&packet_id).is_some_and(|p| p.worker.as_deref() == Some(worker));
+        let holds = self
+            .pending
+            .get(&packet_id)
+            .is_some_and(|p| p.worker.as_deref() == Some(worker));
         if !holds {
             return None;
         }
@@ -229,8 +271,12 @@ impl Dispatcher {
     /// Packets whose deadline has passed at `now`: each goes to another worker (or, with no
     /// other, to the same one again with a fresh deadline, since it drops the late copy).
     pub fn expire(&mut self, now: f64) -> Vec<Assignment> {
-        let late: Vec<(u64, String)> =
-            self.pending.iter().filter(|(_, p)| p.deadline_s.is_some_and(|d| d <= now)).filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w))).collect();
+        let late: Vec<(u64, String)> = self
+            .pending
+            .iter()
+            .filter(|(_, p)| p.deadline_s.is_some_and(|d| d <= now))
+            .filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w)))
+            .collect();
         let mut out = Vec::new();
         for (packet_id, worker) in late {
             self.deadlines_missed += 1;
@@ -244,7 +290,13 @@ impl Dispatcher {
 
     /// Takes `packet_id` from `from` and gives it to another worker; with no other worker, to
     /// `from` again, but not before `retry_at`.
-    fn move_job(&mut self, packet_id: u64, from: &str, now: f64, retry_at: f64) -> Option<Assignment> {
+    fn move_job(
+        &mut self,
+        packet_id: u64,
+        from: &str,
+        now: f64,
+        retry_at: f64,
+    ) -> Option<Assignment> {
         self.release(from);
         if let Some(w) = self.choose(now, Some(from)) {
             self.redispatched += 1;
@@ -275,7 +327,12 @@ impl Dispatcher {
         if self.workers.remove(worker).is_none() {
             return Vec::new();
         }
-        let orphans: Vec<u64> = self.pending.iter().filter(|(_, p)| p.worker.as_deref() == Some(worker)).map(|(&f, _)| f).collect();
+        let orphans: Vec<u64> = self
+            .pending
+            .iter()
+            .filter(|(_, p)| p.worker.as_deref() == Some(worker))
+            .map(|(&f, _)| f)
+            .collect();
         // Oldest first, ahead of anything that was already waiting.
         for &f in orphans.iter().rev() {
             if let Some(p) = self.pending.get_mut(&f) {
@@ -291,11 +348,15 @@ impl Dispatcher {
     fn assign_waiting(&mut self, now: f64) -> Vec<Assignment> {
         let mut out = Vec::new();
         while !self.workers.is_empty() {
-            let Some(packet_id) = self.waiting.pop_front() else { break };
+            let Some(packet_id) = self.waiting.pop_front() else {
+                break;
+            };
             if !self.pending.contains_key(&packet_id) {
                 continue;
             }
-            let Some(worker) = self.choose(now, None) else { break };
+            let Some(worker) = self.choose(now, None) else {
+                break;
+            };
             out.push(self.assign(packet_id, worker));
         }
         out
@@ -308,8 +369,18 @@ mod tests {
     use avery_protocol::{Busy, Message};
 
     fn job(f: u64) -> Job {
-        let stub = Busy { uav: "u".into(), packet_id: f, worker: "w".into(), queue_depth: 0, at_ms: 0 };
-        Job { packet_id: f, insight: true, message: Arc::new(Message::Busy(stub)) }
+        let stub = Busy {
+            uav: "u".into(),
+            packet_id: f,
+            worker: "w".into(),
+            queue_depth: 0,
+            at_ms: 0,
+        };
+        Job {
+            packet_id: f,
+            insight: true,
+            message: Arc::new(Message::Busy(stub)),
+        }
     }
 
     #[test]
@@ -321,7 +392,11 @@ mod tests {
         let a2 = d.submit(job(2), 0.0).unwrap();
         assert_ne!(a1.worker, a2.worker, "least outstanding first");
         assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
-        assert_eq!(d.answered(1, &a1.worker), Answered::Duplicate, "a second answer is a duplicate");
+        assert_eq!(
+            d.answered(1, &a1.worker),
+            Answered::Duplicate,
+            "a second answer is a duplicate"
+        );
         let a3 = d.submit(job(3), 0.0).unwrap();
         assert_eq!(a3.worker, a1.worker, "the idle worker takes the next job");
         assert_eq!(d.unanswered(), 2);
@@ -333,7 +408,11 @@ mod tests {
         d.worker_joined("a", 0.0);
         d.worker_joined("b", 0.0);
         let jobs: Vec<Assignment> = (0..4).map(|f| d.submit(job(f), 0.0).unwrap()).collect();
-        let of_a: Vec<u64> = jobs.iter().filter(|a| a.worker == "a").map(|a| a.packet_id).collect();
+        let of_a: Vec<u64> = jobs
+            .iter()
+            .filter(|a| a.worker == "a")
+            .map(|a| a.packet_id)
+            .collect();
         let moved = d.worker_left("a", 0.0);
         assert_eq!(moved.iter().map(|a| a.packet_id).collect::<Vec<_>>(), of_a);
         assert!(moved.iter().all(|a| a.worker == "b"));
@@ -347,9 +426,15 @@ mod tests {
         assert!(d.submit(job(1), 0.0).is_none());
         assert!(d.submit(job(2), 0.0).is_none());
         assert!(d.submit(job(3), 0.0).is_none());
-        assert_eq!(d.dropped, 1, "the oldest waiting job is dropped and counted");
+        assert_eq!(
+            d.dropped, 1,
+            "the oldest waiting job is dropped and counted"
+        );
         let got = d.worker_joined("w", 0.0);
-        assert_eq!(got.iter().map(|a| a.packet_id).collect::<Vec<_>>(), vec![2, 3]);
+        assert_eq!(
+            got.iter().map(|a| a.packet_id).collect::<Vec<_>>(),
+            vec![2, 3]
+        );
         assert!(d.job(1).is_none());
     }
 
@@ -360,17 +445,41 @@ mod tests {
         d.worker_joined("b", 0.0);
         let a1 = d.submit(job(1), 0.0).unwrap();
         let other = if a1.worker == "a" { "b" } else { "a" };
-        assert_eq!(d.answered(1, other), Answered::NotAddressed, "a worker that never got the packet");
-        assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "a worker nobody knows");
-        assert_eq!(d.answered(99, &a1.worker), Answered::NotAddressed, "a packet never sent");
-        assert_eq!(d.unanswered(), 1, "a refused answer leaves the packet pending");
+        assert_eq!(
+            d.answered(1, other),
+            Answered::NotAddressed,
+            "a worker that never got the packet"
+        );
+        assert_eq!(
+            d.answered(1, "evil"),
+            Answered::NotAddressed,
+            "a worker nobody knows"
+        );
+        assert_eq!(
+            d.answered(99, &a1.worker),
+            Answered::NotAddressed,
+            "a packet never sent"
+        );
+        assert_eq!(
+            d.unanswered(),
+            1,
+            "a refused answer leaves the packet pending"
+        );
         // Handed over when its worker leaves: the new worker may answer, and so may the first
         // (it got the packet too, and may only have been partitioned).
         let moved = d.worker_left(&a1.worker, 0.0);
         assert_eq!(moved[0].worker, other);
         assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
-        assert_eq!(d.answered(1, other), Answered::Duplicate, "the second worker's answer, once answered");
-        assert_eq!(d.answered(1, "evil"), Answered::NotAddressed, "still refused once answered");
+        assert_eq!(
+            d.answered(1, other),
+            Answered::Duplicate,
+            "the second worker's answer, once answered"
+        );
+        assert_eq!(
+            d.answered(1, "evil"),
+            Answered::NotAddressed,
+            "still refused once answered"
+        );
     }
 
     #[test]
@@ -383,9 +492,18 @@ mod tests {
         d.sent(1, &first.worker, 1.0);
         assert!(d.expire(0.9).is_empty(), "not before its deadline");
         let moved = d.expire(1.0);
-        assert_eq!(moved, vec![Assignment { packet_id: 1, worker: other.to_string() }]);
+        assert_eq!(
+            moved,
+            vec![Assignment {
+                packet_id: 1,
+                worker: other.to_string()
+            }]
+        );
         assert_eq!((d.deadlines_missed, d.redispatched), (1, 1));
-        assert!(d.expire(5.0).is_empty(), "no deadline until the new copy is sent");
+        assert!(
+            d.expire(5.0).is_empty(),
+            "no deadline until the new copy is sent"
+        );
         // New work avoids the worker that hung, while the other is in good standing.
         for f in 2..6 {
             assert_eq!(d.submit(job(f), 1.5).unwrap().worker, other);
@@ -395,7 +513,10 @@ mod tests {
         assert_eq!(d.answered(1, &first.worker), Answered::Duplicate);
         // Its standing comes back with time.
         let later = d.submit(job(9), 10.0).unwrap();
-        assert_eq!(later.worker, first.worker, "least outstanding again once the suspicion lapsed");
+        assert_eq!(
+            later.worker, first.worker,
+            "least outstanding again once the suspicion lapsed"
+        );
     }
 
     #[test]
@@ -404,7 +525,14 @@ mod tests {
         d.worker_joined("a", 0.0);
         d.submit(job(1), 0.0).unwrap();
         d.sent(1, "a", 1.0);
-        assert_eq!(d.expire(1.0), vec![Assignment { packet_id: 1, worker: "a".into() }], "it dropped the late copy, so it gets a fresh one");
+        assert_eq!(
+            d.expire(1.0),
+            vec![Assignment {
+                packet_id: 1,
+                worker: "a".into()
+            }],
+            "it dropped the late copy, so it gets a fresh one"
+        );
         assert_eq!(d.redispatched, 0);
         assert_eq!(d.in_flight(), 1);
     }
@@ -416,21 +544,47 @@ mod tests {
         d.worker_joined("b", 0.0);
         let first = d.submit(job(1), 0.0).unwrap();
         let other = if first.worker == "a" { "b" } else { "a" };
-        assert_eq!(d.busy(1, other, 0.0), None, "a busy reply from a worker that does not hold the packet is ignored");
-        assert_eq!(d.busy(1, &first.worker, 0.0), Some(Assignment { packet_id: 1, worker: other.to_string() }));
+        assert_eq!(
+            d.busy(1, other, 0.0),
+            None,
+            "a busy reply from a worker that does not hold the packet is ignored"
+        );
+        assert_eq!(
+            d.busy(1, &first.worker, 0.0),
+            Some(Assignment {
+                packet_id: 1,
+                worker: other.to_string()
+            })
+        );
         // Now both say busy: it stays put and is offered again after a short wait.
         assert_eq!(
             d.busy(1, other, 0.1),
-            Some(Assignment { packet_id: 1, worker: first.worker.clone() }),
+            Some(Assignment {
+                packet_id: 1,
+                worker: first.worker.clone()
+            }),
             "the first one's short suspicion is not over, but it is the only other"
         );
-        assert_eq!(d.busy(1, &first.worker, 0.2), Some(Assignment { packet_id: 1, worker: other.to_string() }));
+        assert_eq!(
+            d.busy(1, &first.worker, 0.2),
+            Some(Assignment {
+                packet_id: 1,
+                worker: other.to_string()
+            })
+        );
         let mut d = Dispatcher::new(4);
         d.worker_joined("a", 0.0);
         d.submit(job(1), 0.0).unwrap();
         assert_eq!(d.busy(1, "a", 0.0), None, "the only worker is busy: wait");
         assert!(d.expire(0.1).is_empty());
-        assert_eq!(d.expire(0.3), vec![Assignment { packet_id: 1, worker: "a".into() }], "offered again");
+        assert_eq!(
+            d.expire(0.3),
+            vec![Assignment {
+                packet_id: 1,
+                worker: "a".into()
+            }],
+            "offered again"
+        );
         assert_eq!(d.busy_replies, 1);
         assert_eq!(d.unanswered(), 1, "nothing is dropped");
     }

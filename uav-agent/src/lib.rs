@@ -247,7 +247,12 @@ enum Payload {
     /// Ready to send.
     Encoded(Vec<u8>),
     /// An addressed packet: the uplink stamps its deadline, `budget_s` after it leaves the link.
-    Work { message: Arc<Message>, packet_id: u64, worker: String, budget_s: f64 },
+    Work {
+        message: Arc<Message>,
+        packet_id: u64,
+        worker: String,
+        budget_s: f64,
+    },
 }
 
 struct Outgoing {
@@ -263,17 +268,37 @@ const DEADLINE_GUARD_S: f64 = 0.25;
 
 /// Starts a drone: opens its own Zenoh session with `zenoh_config` (a client of the routers),
 /// announces it, and runs until [`AgentHandle::stop`].
-pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model: Arc<AveryModel>, lut: Lut) -> Result<AgentHandle, Error> {
+pub fn spawn(
+    config: AgentConfig,
+    zenoh_config: avery_mesh::zenoh::Config,
+    model: Arc<AveryModel>,
+    lut: Lut,
+) -> Result<AgentHandle, Error> {
     keys::check_id("uav", &config.id).map_err(|e| Error::Config(e.to_string()))?;
     keys::check_id("group", &config.group).map_err(|e| Error::Config(e.to_string()))?;
-    lut.check_model(&model.config().name).map_err(|e| Error::Config(e.to_string()))?;
+    lut.check_model(&model.config().name)
+        .map_err(|e| Error::Config(e.to_string()))?;
     for t in &lut.tiers {
-        model.bottleneck(&t.name).map_err(|e| Error::Config(format!("LUT tier {}: {e}", t.name)))?;
+        model
+            .bottleneck(&t.name)
+            .map_err(|e| Error::Config(format!("LUT tier {}: {e}", t.name)))?;
     }
-    if !(config.context_pps.is_finite() && config.context_pps > 0.0 && config.max_insight_pps.is_finite() && config.max_insight_pps > 0.0) {
-        return Err(Error::Config("context and Insight rates must be positive".into()));
+    if !(config.context_pps.is_finite()
+        && config.context_pps > 0.0
+        && config.max_insight_pps.is_finite()
+        && config.max_insight_pps > 0.0)
+    {
+        return Err(Error::Config(
+            "context and Insight rates must be positive".into(),
+        ));
     }
-    let link = Link::new(config.link.trace.clone(), config.link.time_scale, config.link.bandwidth_scale).map_err(|e| Error::Config(e.to_string()))?.repeating();
+    let link = Link::new(
+        config.link.trace.clone(),
+        config.link.time_scale,
+        config.link.bandwidth_scale,
+    )
+    .map_err(|e| Error::Config(e.to_string()))?
+    .repeating();
     let camera = Camera::new(config.source.clone(), model.config().image.img_size as u32)?;
 
     let session = avery_mesh::open(zenoh_config)?;
@@ -285,7 +310,13 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
     let mut subscribers = Vec::new();
     let refused_log = Arc::new(LogLimit::per_second());
     for key in keys::intent_subscriptions(&config.id, &config.group) {
-        let (ev, st, me, group, log) = (events.clone(), stats.clone(), config.id.clone(), config.group.clone(), refused_log.clone());
+        let (ev, st, me, group, log) = (
+            events.clone(),
+            stats.clone(),
+            config.id.clone(),
+            config.group.clone(),
+            refused_log.clone(),
+        );
         let sub = session
             .declare_subscriber(key)
             .callback(move |sample| match accept_intent(&sample.payload().to_bytes(), &me, &group) {
@@ -311,8 +342,18 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
             // who answered; the dispatcher then accepts it only from a worker it addressed.
             let worker = keys::answer_worker(sample.key_expr().as_str());
             match (avery_protocol::decode(&sample.payload().to_bytes()), worker) {
-                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => ev.offer(Event::Answered { packet_id: a.packet_id, worker: w }),
-                (Ok(Message::Busy(b)), Some(w)) if b.uav == me && b.worker == w => ev.offer(Event::Busy { packet_id: b.packet_id, worker: w }),
+                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => {
+                    ev.offer(Event::Answered {
+                        packet_id: a.packet_id,
+                        worker: w,
+                    })
+                }
+                (Ok(Message::Busy(b)), Some(w)) if b.uav == me && b.worker == w => {
+                    ev.offer(Event::Busy {
+                        packet_id: b.packet_id,
+                        worker: w,
+                    })
+                }
                 _ => ev.offer(Event::BadAnswer(sample.key_expr().to_string())),
             };
         })
@@ -324,7 +365,12 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
         .declare_subscriber(keys::ALL_ALIVE_WORKERS)
         .history(true)
         .callback(move |sample| {
-            let Some(w) = keys::id_after(sample.key_expr().as_str(), &format!("{}/alive/worker", keys::ROOT)) else { return };
+            let Some(w) = keys::id_after(
+                sample.key_expr().as_str(),
+                &format!("{}/alive/worker", keys::ROOT),
+            ) else {
+                return;
+            };
             ev.offer(match sample.kind() {
                 SampleKind::Put => Event::WorkerUp(w),
                 SampleKind::Delete => Event::WorkerDown(w),
@@ -339,21 +385,35 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
         .history(true)
         .callback(move |sample| {
             if sample.kind() == SampleKind::Put {
-                if let Some(d) = keys::id_after(sample.key_expr().as_str(), &format!("{}/alive/dashboard", keys::ROOT)) {
+                if let Some(d) = keys::id_after(
+                    sample.key_expr().as_str(),
+                    &format!("{}/alive/dashboard", keys::ROOT),
+                ) {
                     ev.offer(Event::DashboardUp(d));
                 }
             }
         })
         .wait()
         .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
-    let token = session.liveliness().declare_token(keys::alive_uav(&config.id)).wait().map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+    let token = session
+        .liveliness()
+        .declare_token(keys::alive_uav(&config.id))
+        .wait()
+        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
 
     let id = config.id.clone();
     let (out_tx, out_rx) = std::sync::mpsc::sync_channel::<Outgoing>(8);
     let queued = Arc::new(AtomicUsize::new(0));
     let clock = Instant::now();
     let uplink = {
-        let (session, stop, queued, events, link, id) = (session.clone(), stop.clone(), queued.clone(), events.clone(), link.clone(), config.id.clone());
+        let (session, stop, queued, events, link, id) = (
+            session.clone(),
+            stop.clone(),
+            queued.clone(),
+            events.clone(),
+            link.clone(),
+            config.id.clone(),
+        );
         std::thread::Builder::new()
             .name(format!("uplink-{id}"))
             .spawn(move || uplink_loop(&session, link, clock, out_rx, &events, &queued, &stop, &id))
@@ -372,7 +432,13 @@ pub fn spawn(config: AgentConfig, zenoh_config: avery_mesh::zenoh::Config, model
             })
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
-    Ok(AgentHandle { id, stop, threads: vec![control, uplink], stats, session })
+    Ok(AgentHandle {
+        id,
+        stop,
+        threads: vec![control, uplink],
+        stats,
+        session,
+    })
 }
 
 fn addressed_to(target: &Target, me: &str, group: &str) -> bool {
@@ -415,7 +481,12 @@ fn uplink_loop(
         let now = clock.elapsed().as_secs_f64();
         let (mut bytes, work) = match out.payload {
             Payload::Encoded(b) => (b, None),
-            Payload::Work { message, packet_id, worker, budget_s } => {
+            Payload::Work {
+                message,
+                packet_id,
+                worker,
+                budget_s,
+            } => {
                 let mut m = (*message).clone();
                 // A provisional deadline for the size (a timestamp's varint is 6 bytes until 2109).
                 set_deadline(&mut m, avery_mesh::now_ms());
@@ -433,7 +504,11 @@ fn uplink_loop(
         // The deadline counts from when the packet leaves the link (the link model knows when).
         let work = work.map(|(mut m, packet_id, worker, budget_s)| {
             let deadline_s = done + budget_s;
-            set_deadline(&mut m, avery_mesh::now_ms() + ((deadline_s - now - DEADLINE_GUARD_S).max(0.0) * 1e3) as u64);
+            set_deadline(
+                &mut m,
+                avery_mesh::now_ms()
+                    + ((deadline_s - now - DEADLINE_GUARD_S).max(0.0) * 1e3) as u64,
+            );
             if let Ok(b) = avery_protocol::encode(&m) {
                 bytes = b;
             }
@@ -452,7 +527,13 @@ fn uplink_loop(
             tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
         }
         queued.fetch_sub(1, Ordering::SeqCst);
-        events.offer(Event::Sent(Sent { kind: out.kind, bytes: len, seconds: done - start, done_s: done, work }));
+        events.offer(Event::Sent(Sent {
+            kind: out.kind,
+            bytes: len,
+            seconds: done - start,
+            done_s: done,
+            work,
+        }));
     }
 }
 
@@ -520,7 +601,15 @@ struct Control {
 const SEEN_INTENTS: usize = 256;
 
 impl Control {
-    fn new(cfg: AgentConfig, model: Arc<AveryModel>, lut: Lut, oracle: Link, camera: Camera, clock: Instant, events: Inbox<Event>) -> Self {
+    fn new(
+        cfg: AgentConfig,
+        model: Arc<AveryModel>,
+        lut: Lut,
+        oracle: Link,
+        camera: Camera,
+        clock: Instant,
+        events: Inbox<Event>,
+    ) -> Self {
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
         Self {
             cfg,
@@ -556,7 +645,15 @@ impl Control {
         self.clock.elapsed().as_secs_f64()
     }
 
-    fn run(&mut self, session: &Session, events: &Receiver<Event>, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats, stop: &AtomicBool) {
+    fn run(
+        &mut self,
+        session: &Session,
+        events: &Receiver<Event>,
+        out: &SyncSender<Outgoing>,
+        queued: &AtomicUsize,
+        stats: &AgentStats,
+        stop: &AtomicBool,
+    ) {
         tracing::info!(uav = %self.cfg.id, group = %self.cfg.group, "agent up");
         while !stop.load(Ordering::Relaxed) {
             match events.recv_timeout(Duration::from_millis(10)) {
@@ -577,28 +674,38 @@ impl Control {
         tracing::info!(uav = %self.cfg.id, "agent stopped");
     }
 
-    fn handle(&mut self, ev: Event, session: &Session, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats) {
+    fn handle(
+        &mut self,
+        ev: Event,
+        session: &Session,
+        out: &SyncSender<Outgoing>,
+        queued: &AtomicUsize,
+        stats: &AgentStats,
+    ) {
         match ev {
             Event::Intent(i, replayed) => self.intent(*i, replayed, stats),
             Event::DashboardUp(dashboard) => self.ask_for_standing_intents(session, &dashboard),
-            Event::Answered { packet_id, worker } => match self.dispatcher.answered(packet_id, &worker) {
-                Answered::Accepted => {
-                    stats.answers.fetch_add(1, Ordering::Relaxed);
-                    if let Some(sent) = self.sent_at.remove(&packet_id) {
-                        let took = (self.now() - sent).max(0.0);
-                        self.latency_s = Some(self.latency_s.map_or(took, |l| 0.8 * l + 0.2 * took));
+            Event::Answered { packet_id, worker } => {
+                match self.dispatcher.answered(packet_id, &worker) {
+                    Answered::Accepted => {
+                        stats.answers.fetch_add(1, Ordering::Relaxed);
+                        if let Some(sent) = self.sent_at.remove(&packet_id) {
+                            let took = (self.now() - sent).max(0.0);
+                            self.latency_s =
+                                Some(self.latency_s.map_or(took, |l| 0.8 * l + 0.2 * took));
+                        }
+                    }
+                    Answered::Duplicate => {
+                        stats.duplicate_answers.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Answered::NotAddressed => {
+                        stats.refused_answers.fetch_add(1, Ordering::Relaxed);
+                        if let Some(held) = self.refusals.admit() {
+                            tracing::warn!(uav = %self.cfg.id, "refused an answer to packet {packet_id} from {worker}, which was never sent it ({held} more refused since the last line)");
+                        }
                     }
                 }
-                Answered::Duplicate => {
-                    stats.duplicate_answers.fetch_add(1, Ordering::Relaxed);
-                }
-                Answered::NotAddressed => {
-                    stats.refused_answers.fetch_add(1, Ordering::Relaxed);
-                    if let Some(held) = self.refusals.admit() {
-                        tracing::warn!(uav = %self.cfg.id, "refused an answer to packet {packet_id} from {worker}, which was never sent it ({held} more refused since the last line)");
-                    }
-                }
-            },
+            }
             Event::Busy { packet_id, worker } => {
                 let moved = self.dispatcher.busy(packet_id, &worker, self.now());
                 tracing::debug!(uav = %self.cfg.id, %worker, packet_id, to = ?moved.as_ref().map(|a| &a.worker), "worker busy");
@@ -677,7 +784,11 @@ impl Control {
                     tracing::info!(uav = %self.cfg.id, replaced = %old.intent.id, by = %i.id, operator = %i.operator, "standing Insight intent replaced");
                 }
                 // A replayed intent has run for a while already: only what is left of it.
-                let age_s = if replayed { avery_mesh::now_ms().saturating_sub(i.issued_at_ms) as f64 / 1e3 } else { 0.0 };
+                let age_s = if replayed {
+                    avery_mesh::now_ms().saturating_sub(i.issued_at_ms) as f64 / 1e3
+                } else {
+                    0.0
+                };
                 let left_s = i.duration_s.map(|d| d as f64 - age_s);
                 if left_s.is_some_and(|l| l <= 0.0) {
                     tracing::info!(uav = %self.cfg.id, intent = %i.id, "a replayed intent that has ended: ignored");
@@ -695,7 +806,11 @@ impl Control {
     fn ask_for_standing_intents(&self, session: &Session, dashboard: &str) {
         tracing::debug!(uav = %self.cfg.id, %dashboard, "asking for the standing intents");
         for key in keys::intent_subscriptions(&self.cfg.id, &self.cfg.group) {
-            let (ev, me, group) = (self.events.clone(), self.cfg.id.clone(), self.cfg.group.clone());
+            let (ev, me, group) = (
+                self.events.clone(),
+                self.cfg.id.clone(),
+                self.cfg.group.clone(),
+            );
             let asked = session
                 .get(&key)
                 .timeout(Duration::from_secs(5))
@@ -718,7 +833,16 @@ impl Control {
     /// answers took, or (before any) the tier's profiled tail time for each packet ahead of it
     /// at that worker, plus the network's share; never less than half a second.
     fn budget_s(&self, job: &Job, worker: &str) -> f64 {
-        let tail_s = if job.insight { self.lut.tiers.iter().filter_map(|t| t.tail_ms).fold(0.0, f64::max) / 1e3 } else { 0.05 };
+        let tail_s = if job.insight {
+            self.lut
+                .tiers
+                .iter()
+                .filter_map(|t| t.tail_ms)
+                .fold(0.0, f64::max)
+                / 1e3
+        } else {
+            0.05
+        };
         let ahead = self.dispatcher.outstanding(worker).max(1) as f64;
         let expected = self.latency_s.unwrap_or(0.0).max(tail_s * ahead);
         (0.25 + 2.0 * expected).clamp(0.5, 10.0)
@@ -726,16 +850,39 @@ impl Control {
 
     fn resend(&mut self, moves: Vec<Assignment>, out: &SyncSender<Outgoing>, queued: &AtomicUsize) {
         for a in moves {
-            let Some(job) = self.dispatcher.job(a.packet_id) else { continue };
+            let Some(job) = self.dispatcher.job(a.packet_id) else {
+                continue;
+            };
             let (key, stream, kind) = if job.insight {
-                (keys::insight_work(&self.cfg.id, &a.worker), Stream::Insight, Kind::Insight)
+                (
+                    keys::insight_work(&self.cfg.id, &a.worker),
+                    Stream::Insight,
+                    Kind::Insight,
+                )
             } else {
-                (keys::context_work(&self.cfg.id, &a.worker), Stream::Question, Kind::Context)
+                (
+                    keys::context_work(&self.cfg.id, &a.worker),
+                    Stream::Question,
+                    Kind::Context,
+                )
             };
             let budget_s = self.budget_s(job, &a.worker);
-            let payload = Payload::Work { message: job.message.clone(), packet_id: a.packet_id, worker: a.worker, budget_s };
+            let payload = Payload::Work {
+                message: job.message.clone(),
+                packet_id: a.packet_id,
+                worker: a.worker,
+                budget_s,
+            };
             queued.fetch_add(1, Ordering::SeqCst);
-            if out.send(Outgoing { key, payload, stream, kind }).is_err() {
+            if out
+                .send(Outgoing {
+                    key,
+                    payload,
+                    stream,
+                    kind,
+                })
+                .is_err()
+            {
                 queued.fetch_sub(1, Ordering::SeqCst);
             }
         }
@@ -753,8 +900,15 @@ impl Control {
     fn decide(&self, intent: &Intent, now: f64) -> Decision {
         let Some(b) = self.sensed_mbps(now) else {
             // No sample yet: probe with the smallest tier.
-            let smallest = self.lut.tiers.iter().min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean));
-            return Decision::Insight { tier: smallest.map(|t| t.name.clone()).unwrap_or_default(), pps: 0.0 };
+            let smallest = self
+                .lut
+                .tiers
+                .iter()
+                .min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean));
+            return Decision::Insight {
+                tier: smallest.map(|t| t.name.clone()).unwrap_or_default(),
+                pps: 0.0,
+            };
         };
         let mut lut = self.lut.clone();
         for t in &mut lut.tiers {
@@ -774,9 +928,19 @@ impl Control {
         decide(&lut, &inputs)
     }
 
-    fn step(&mut self, session: &Session, out: &SyncSender<Outgoing>, queued: &AtomicUsize, stats: &AgentStats) -> Result<(), Error> {
+    fn step(
+        &mut self,
+        session: &Session,
+        out: &SyncSender<Outgoing>,
+        queued: &AtomicUsize,
+        stats: &AgentStats,
+    ) -> Result<(), Error> {
         let now = self.now();
-        while self.delivered.front().is_some_and(|&(t, _)| t < now - PPS_WINDOW_S) {
+        while self
+            .delivered
+            .front()
+            .is_some_and(|&(t, _)| t < now - PPS_WINDOW_S)
+        {
             self.delivered.pop_front();
         }
         let late = self.dispatcher.expire(now);
@@ -784,15 +948,25 @@ impl Control {
             tracing::debug!(uav = %self.cfg.id, packets = late.len(), "deadline missed: handed over");
             self.resend(late, out, queued);
         }
-        stats.redispatched.store(self.dispatcher.redispatched, Ordering::Relaxed);
-        stats.deadlines_missed.store(self.dispatcher.deadlines_missed, Ordering::Relaxed);
-        stats.busy_replies.store(self.dispatcher.busy_replies, Ordering::Relaxed);
+        stats
+            .redispatched
+            .store(self.dispatcher.redispatched, Ordering::Relaxed);
+        stats
+            .deadlines_missed
+            .store(self.dispatcher.deadlines_missed, Ordering::Relaxed);
+        stats
+            .busy_replies
+            .store(self.dispatcher.busy_replies, Ordering::Relaxed);
         // Forget send times of packets long gone (answered by nobody, dropped while waiting).
         if self.sent_at.len() > 4 * SEEN_INTENTS {
             let dispatcher = &self.dispatcher;
             self.sent_at.retain(|f, _| dispatcher.job(*f).is_some());
         }
-        if self.insight.as_ref().is_some_and(|a| a.until_s.is_some_and(|u| now >= u)) {
+        if self
+            .insight
+            .as_ref()
+            .is_some_and(|a| a.until_s.is_some_and(|u| now >= u))
+        {
             let done = self.insight.take().expect("checked");
             tracing::info!(uav = %self.cfg.id, intent = %done.intent.id, "Insight intent ended");
         }
@@ -806,10 +980,18 @@ impl Control {
                 stats.tier_switches.fetch_add(1, Ordering::Relaxed);
             }
             match (&decision, &tier) {
-                (Some(Decision::NoFeasibleTier { best_pps, needed_mbps }), _) => {
+                (
+                    Some(Decision::NoFeasibleTier {
+                        best_pps,
+                        needed_mbps,
+                    }),
+                    _,
+                ) => {
                     tracing::warn!(uav = %self.cfg.id, best_pps, needed_mbps, "no feasible Insight tier; serving Context")
                 }
-                (_, Some(t)) => tracing::info!(uav = %self.cfg.id, from = ?self.tier, to = %t, "Insight tier"),
+                (_, Some(t)) => {
+                    tracing::info!(uav = %self.cfg.id, from = ?self.tier, to = %t, "Insight tier")
+                }
                 _ => {}
             }
             self.tier = tier.clone();
@@ -817,19 +999,37 @@ impl Control {
         self.decision = decision;
 
         // A question rides on the next Context frame, addressed to a worker.
-        if !self.questions.is_empty() && queued.load(Ordering::SeqCst) < 2 && self.dispatcher.unanswered() < QUESTIONS_IN_FLIGHT {
+        if !self.questions.is_empty()
+            && queued.load(Ordering::SeqCst) < 2
+            && self.dispatcher.unanswered() < QUESTIONS_IN_FLIGHT
+        {
             let q = self.questions.pop_front().expect("checked");
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
             let features = self.model.context_features(&frame).map_err(model_err)?;
-            let mut packet =
-                avery_packets::context_packet(&self.cfg.id, frame_id, avery_mesh::now_ms(), Some((&q.id, &q.prompt)), &features, 0.0).map_err(model_err)?;
+            let mut packet = avery_packets::context_packet(
+                &self.cfg.id,
+                frame_id,
+                avery_mesh::now_ms(),
+                Some((&q.id, &q.prompt)),
+                &features,
+                0.0,
+            )
+            .map_err(model_err)?;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             self.note_edge(packet.edge_ms);
             packet.packet_id = self.packet_id();
-            self.submit(Job { packet_id: packet.packet_id, insight: false, message: Arc::new(Message::Context(packet)) }, out, queued);
+            self.submit(
+                Job {
+                    packet_id: packet.packet_id,
+                    insight: false,
+                    message: Arc::new(Message::Context(packet)),
+                },
+                out,
+                queued,
+            );
         }
 
         // The standing Context stream, thinned to a tenth of the bandwidth while Insight runs.
@@ -838,31 +1038,50 @@ impl Control {
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
             let features = self.model.context_features(&frame).map_err(model_err)?;
-            let mut packet = avery_packets::context_packet(&self.cfg.id, frame_id, avery_mesh::now_ms(), None, &features, 0.0).map_err(model_err)?;
+            let mut packet = avery_packets::context_packet(
+                &self.cfg.id,
+                frame_id,
+                avery_mesh::now_ms(),
+                None,
+                &features,
+                0.0,
+            )
+            .map_err(model_err)?;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             packet.packet_id = self.packet_id();
             let payload = avery_protocol::encode(&Message::Context(packet)).map_err(model_err)?;
             self.last_context_bytes = payload.len();
             let mut interval = 1.0 / self.cfg.context_pps;
-            if let (Some(Decision::Insight { .. }), Some(b)) = (&self.decision, self.sensed_mbps(now)) {
+            if let (Some(Decision::Insight { .. }), Some(b)) =
+                (&self.decision, self.sensed_mbps(now))
+            {
                 if b > 0.0 {
                     interval = interval.max(self.last_context_bytes as f64 * 8.0 / (0.1 * b * 1e6));
                 }
             }
             self.next_context_s = now + interval;
             queued.fetch_add(1, Ordering::SeqCst);
-            let o = Outgoing { key: keys::context(&self.cfg.id), payload: Payload::Encoded(payload), stream: Stream::Context, kind: Kind::Context };
+            let o = Outgoing {
+                key: keys::context(&self.cfg.id),
+                payload: Payload::Encoded(payload),
+                stream: Stream::Context,
+                kind: Kind::Context,
+            };
             if out.send(o).is_err() {
                 queued.fetch_sub(1, Ordering::SeqCst);
             }
         }
 
         // The Insight stream: one frame at a time on the link, so what is sent is fresh.
-        if let (Some(Decision::Insight { tier, .. }), Some(active)) = (&self.decision, &self.insight) {
+        if let (Some(Decision::Insight { tier, .. }), Some(active)) =
+            (&self.decision, &self.insight)
+        {
             // Unanswered, not just in flight: while no worker is reachable (a router restart)
             // the camera waits rather than line up packets the dispatcher would have to drop.
-            let ready = now >= self.next_insight_s && queued.load(Ordering::SeqCst) == 0 && self.dispatcher.unanswered() < self.cfg.max_in_flight;
+            let ready = now >= self.next_insight_s
+                && queued.load(Ordering::SeqCst) == 0
+                && self.dispatcher.unanswered() < self.cfg.max_in_flight;
             if ready {
                 let (tier, intent) = (tier.clone(), active.intent.clone());
                 let (frame_id, frame) = self.camera.capture()?;
@@ -893,14 +1112,26 @@ impl Control {
                 let payload = avery_protocol::encode(&message).map_err(model_err)?;
                 if let Some(row) = self.lut.tier(&tier) {
                     let extra = payload.len() as f64 - row.payload_bytes_mean;
-                    self.overhead_bytes = if self.overhead_bytes == 0.0 { extra.max(0.0) } else { 0.8 * self.overhead_bytes + 0.2 * extra.max(0.0) };
+                    self.overhead_bytes = if self.overhead_bytes == 0.0 {
+                        extra.max(0.0)
+                    } else {
+                        0.8 * self.overhead_bytes + 0.2 * extra.max(0.0)
+                    };
                 }
                 self.next_insight_s = now + 1.0 / self.cfg.max_insight_pps;
                 let packet_id = match &message {
                     Message::Insight(p) => p.packet_id,
                     _ => unreachable!("built above"),
                 };
-                self.submit(Job { packet_id, insight: true, message: Arc::new(message) }, out, queued);
+                self.submit(
+                    Job {
+                        packet_id,
+                        insight: true,
+                        message: Arc::new(message),
+                    },
+                    out,
+                    queued,
+                );
             }
         }
 
@@ -909,7 +1140,12 @@ impl Control {
             let t = self.telemetry(now, queued, stats);
             match avery_protocol::encode(&Message::Telemetry(t)) {
                 Ok(bytes) => {
-                    if let Err(e) = avery_mesh::put(session, &keys::telemetry(&self.cfg.id), bytes, Stream::Telemetry) {
+                    if let Err(e) = avery_mesh::put(
+                        session,
+                        &keys::telemetry(&self.cfg.id),
+                        bytes,
+                        Stream::Telemetry,
+                    ) {
                         tracing::debug!(uav = %self.cfg.id, "telemetry: {e}");
                     }
                 }
@@ -930,11 +1166,21 @@ impl Control {
 
     fn packet_id(&mut self) -> u64 {
         self.next_packet += 1;
-        self.boot_ms.saturating_mul(1_000_000).saturating_add(self.next_packet)
+        self.boot_ms
+            .saturating_mul(1_000_000)
+            .saturating_add(self.next_packet)
     }
 
     fn preview(&self, frame: &image::RgbImage) -> Option<Vec<u8>> {
-        (self.cfg.preview_px > 0).then(|| preview_jpeg(frame, self.cfg.preview_px, avery_protocol::MAX_PREVIEW_BYTES)).flatten()
+        (self.cfg.preview_px > 0)
+            .then(|| {
+                preview_jpeg(
+                    frame,
+                    self.cfg.preview_px,
+                    avery_protocol::MAX_PREVIEW_BYTES,
+                )
+            })
+            .flatten()
     }
 
     fn note_edge(&mut self, ms: f32) {
@@ -946,10 +1192,15 @@ impl Control {
 
     fn telemetry(&self, now: f64, queued: &AtomicUsize, stats: &AgentStats) -> Telemetry {
         let insight = matches!(self.decision, Some(Decision::Insight { .. }));
-        let kind = if insight { Kind::Insight } else { Kind::Context };
+        let kind = if insight {
+            Kind::Insight
+        } else {
+            Kind::Context
+        };
         // Over a few seconds: at ~0.5 packets/s a one-second count would read 0, 1, 0, 1.
         let window = PPS_WINDOW_S.min(now).max(1.0);
-        let pps = (self.delivered.iter().filter(|(_, k)| *k == kind).count() as f64 / window) as f32;
+        let pps =
+            (self.delivered.iter().filter(|(_, k)| *k == kind).count() as f64 / window) as f32;
         let mut edge: Vec<f32> = self.edge_ms.iter().copied().collect();
         edge.sort_by(f32::total_cmp);
         let needed = match &self.decision {
@@ -961,7 +1212,11 @@ impl Control {
             group: self.cfg.group.clone(),
             at_ms: avery_mesh::now_ms(),
             bandwidth_mbps: self.sensed_mbps(now).unwrap_or(0.0) as f32,
-            stream: if insight { Level::Insight } else { Level::Context },
+            stream: if insight {
+                Level::Insight
+            } else {
+                Level::Context
+            },
             tier: self.tier.clone(),
             no_feasible_tier: matches!(self.decision, Some(Decision::NoFeasibleTier { .. })),
             pps,
@@ -973,7 +1228,8 @@ impl Control {
             workers: self.dispatcher.workers() as u32,
             unanswered: self.dispatcher.unanswered() as u32,
             redispatched: self.dispatcher.redispatched,
-            refused: stats.intents_refused.load(Ordering::Relaxed) + stats.refused_answers.load(Ordering::Relaxed),
+            refused: stats.intents_refused.load(Ordering::Relaxed)
+                + stats.refused_answers.load(Ordering::Relaxed),
             busy_replies: self.dispatcher.busy_replies,
         }
     }

@@ -34,9 +34,16 @@ impl SimFleet {
 
 /// Starts `n` drones `{prefix}-{i}` in groups `sim-{i % 5}`, each publishing telemetry `hz`
 /// times a second through one session.
-pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::zenoh::Config) -> Result<SimFleet, Error> {
+pub fn spawn_fleet(
+    n: usize,
+    prefix: &str,
+    hz: f64,
+    zenoh_config: avery_mesh::zenoh::Config,
+) -> Result<SimFleet, Error> {
     if !(hz.is_finite() && hz > 0.0 && hz <= 100.0) {
-        return Err(Error::Config(format!("telemetry rate {hz} Hz must be in (0, 100]")));
+        return Err(Error::Config(format!(
+            "telemetry rate {hz} Hz must be in (0, 100]"
+        )));
     }
     let ids: Vec<String> = (0..n).map(|i| format!("{prefix}-{i:03}")).collect();
     for id in &ids {
@@ -45,7 +52,13 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
     let session = avery_mesh::open(zenoh_config)?;
     let mut tokens = Vec::new();
     for id in &ids {
-        tokens.push(session.liveliness().declare_token(keys::alive_uav(id)).wait().map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?);
+        tokens.push(
+            session
+                .liveliness()
+                .declare_token(keys::alive_uav(id))
+                .wait()
+                .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?,
+        );
     }
     let stop = Arc::new(AtomicBool::new(false));
     let thread = {
@@ -55,7 +68,9 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
             .spawn(move || {
                 let _keep = tokens;
                 let lut = Lut::paper_lisa7b();
-                let traces: Vec<Trace> = (0..ids.len()).map(|i| Trace::envelope(1000 + i as u64, 1200)).collect();
+                let traces: Vec<Trace> = (0..ids.len())
+                    .map(|i| Trace::envelope(1000 + i as u64, 1200))
+                    .collect();
                 let started = Instant::now();
                 let period = Duration::from_secs_f64(1.0 / hz);
                 let mut next = Instant::now();
@@ -67,10 +82,18 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
                         let insight = i % 2 == 0;
                         let d = decide(
                             &lut,
-                            &Inputs { bandwidth_mbps: b, level: avery_lut::Level::Insight, goal: MissionGoal::Accuracy, min_rate_pps: 0.5, min_fidelity: None },
+                            &Inputs {
+                                bandwidth_mbps: b,
+                                level: avery_lut::Level::Insight,
+                                goal: MissionGoal::Accuracy,
+                                min_rate_pps: 0.5,
+                                min_fidelity: None,
+                            },
                         );
                         let (tier, pps, none) = match (&d, insight) {
-                            (Decision::Insight { tier, pps }, true) => (Some(tier.clone()), *pps as f32, false),
+                            (Decision::Insight { tier, pps }, true) => {
+                                (Some(tier.clone()), *pps as f32, false)
+                            }
                             (Decision::NoFeasibleTier { .. }, true) => (None, 1.0, true),
                             _ => (None, 1.0, false),
                         };
@@ -79,7 +102,11 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
                             group: format!("sim-{}", i % 5),
                             at_ms: avery_mesh::now_ms(),
                             bandwidth_mbps: b as f32,
-                            stream: if tier.is_some() { Level::Insight } else { Level::Context },
+                            stream: if tier.is_some() {
+                                Level::Insight
+                            } else {
+                                Level::Context
+                            },
                             tier,
                             no_feasible_tier: none,
                             pps,
@@ -95,7 +122,14 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
                             busy_replies: 0,
                         };
                         if let Ok(bytes) = avery_protocol::encode(&Message::Telemetry(tele)) {
-                            if avery_mesh::put(&session, &keys::telemetry(id), bytes, Stream::Telemetry).is_ok() {
+                            if avery_mesh::put(
+                                &session,
+                                &keys::telemetry(id),
+                                bytes,
+                                Stream::Telemetry,
+                            )
+                            .is_ok()
+                            {
                                 sent += 1;
                             }
                         }
@@ -112,5 +146,9 @@ pub fn spawn_fleet(n: usize, prefix: &str, hz: f64, zenoh_config: avery_mesh::ze
             })
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
-    Ok(SimFleet { stop, thread: Some(thread), session })
+    Ok(SimFleet {
+        stop,
+        thread: Some(thread),
+        session,
+    })
 }

@@ -15,7 +15,11 @@ pub struct Estimator {
 impl Estimator {
     /// Keeps the last `window` samples (at least one).
     pub fn new(window: usize) -> Self {
-        Self { window: window.max(1), max_age_s: f64::INFINITY, samples: VecDeque::new() }
+        Self {
+            window: window.max(1),
+            max_age_s: f64::INFINITY,
+            samples: VecDeque::new(),
+        }
     }
 
     /// Also forgets samples older than `seconds` (the newest one is always kept), so a drone
@@ -35,7 +39,12 @@ impl Estimator {
             self.samples.pop_front();
         }
         self.samples.push_back((at, mbps));
-        while self.samples.len() > 1 && self.samples.front().is_some_and(|&(t, _)| t < at - self.max_age_s) {
+        while self.samples.len() > 1
+            && self
+                .samples
+                .front()
+                .is_some_and(|&(t, _)| t < at - self.max_age_s)
+        {
             self.samples.pop_front();
         }
     }
@@ -84,6 +93,9 @@ mod tests {
         e.record_at(1_000_000, 1.0, 5.0); // 8 Mbps; the two 16s are older than 3 s
         assert!((e.estimate_mbps().unwrap() - 8.0).abs() < 1e-9);
         e.record_at(1_000_000, 1.0, 100.0);
-        assert!((e.estimate_mbps().unwrap() - 8.0).abs() < 1e-9, "the newest sample is always kept");
+        assert!(
+            (e.estimate_mbps().unwrap() - 8.0).abs() < 1e-9,
+            "the newest sample is always kept"
+        );
     }
 }

@@ -18,10 +18,22 @@ impl Link {
     /// `time_scale` > 1 plays the trace faster (20 minutes in one with 20); `bandwidth_scale`
     /// multiplies every rate (to drive a model whose packets are smaller than the paper's).
     pub fn new(trace: Trace, time_scale: f64, bandwidth_scale: f64) -> Result<Self, crate::Error> {
-        if !(time_scale.is_finite() && time_scale > 0.0 && bandwidth_scale.is_finite() && bandwidth_scale > 0.0) {
-            return Err(crate::Error::Config(format!("time scale {time_scale} and bandwidth scale {bandwidth_scale} must be positive")));
+        if !(time_scale.is_finite()
+            && time_scale > 0.0
+            && bandwidth_scale.is_finite()
+            && bandwidth_scale > 0.0)
+        {
+            return Err(crate::Error::Config(format!(
+                "time scale {time_scale} and bandwidth scale {bandwidth_scale} must be positive"
+            )));
         }
-        Ok(Self { trace, time_scale, bandwidth_scale, busy_until: 0.0, repeat: false })
+        Ok(Self {
+            trace,
+            time_scale,
+            bandwidth_scale,
+            busy_until: 0.0,
+            repeat: false,
+        })
     }
 
     /// Plays the trace again from the start when it ends (a drone flies longer than its trace).
@@ -45,7 +57,11 @@ impl Link {
     fn segment(&self, t: f64) -> (f64, f64) {
         let (local, offset) = self.fold(t);
         let (mbps, end) = self.trace.segment(local);
-        let end = if self.repeat { end.min(self.trace.duration_s()) } else { end };
+        let end = if self.repeat {
+            end.min(self.trace.duration_s())
+        } else {
+            end
+        };
         (mbps, end + offset)
     }
 
@@ -133,7 +149,9 @@ mod tests {
 
     #[test]
     fn a_repeating_link_plays_the_trace_again() {
-        let mut l = Link::new(Trace::from_per_second(&[8.0, 16.0]), 1.0, 1.0).unwrap().repeating();
+        let mut l = Link::new(Trace::from_per_second(&[8.0, 16.0]), 1.0, 1.0)
+            .unwrap()
+            .repeating();
         assert_eq!(l.rate_mbps(2.5), 8.0);
         assert_eq!(l.rate_mbps(3.5), 16.0);
         // 1 MB from t = 1.5: 0.5 s at 16 Mbps (1 MB) ends at 2.0 exactly.

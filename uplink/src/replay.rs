@@ -99,13 +99,26 @@ fn tier_of(d: &Decision) -> Option<String> {
 /// Replays `trace` (all of it) for an Insight intent.
 pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayReport, crate::Error> {
     if !(cfg.min_rate_pps.is_finite() && cfg.min_rate_pps >= 0.0) {
-        return Err(crate::Error::Config(format!("--min-rate {} must be >= 0", cfg.min_rate_pps)));
+        return Err(crate::Error::Config(format!(
+            "--min-rate {} must be >= 0",
+            cfg.min_rate_pps
+        )));
     }
     // Simulate in trace seconds; the time scale only changes wall-clock duration.
     let mut link = Link::new(trace.clone(), 1.0, cfg.bandwidth_scale)?;
     let mut estimator = Estimator::new(cfg.estimator_window);
-    let smallest = lut.tiers.iter().min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean)).map(|t| t.name.clone());
-    let context_bytes = lut.context_payload_bytes.unwrap_or_else(|| lut.tiers.iter().map(|t| t.payload_bytes_mean).fold(f64::INFINITY, f64::min) / 8.0);
+    let smallest = lut
+        .tiers
+        .iter()
+        .min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean))
+        .map(|t| t.name.clone());
+    let context_bytes = lut.context_payload_bytes.unwrap_or_else(|| {
+        lut.tiers
+            .iter()
+            .map(|t| t.payload_bytes_mean)
+            .fold(f64::INFINITY, f64::min)
+            / 8.0
+    });
     let total = trace.duration_s().floor() as u64;
     let mut delivered = vec![0u64; total as usize + 1];
     let mut seconds = Vec::with_capacity(total as usize);
@@ -123,10 +136,19 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         let decision = match sensed {
             Some(b) => decide(
                 lut,
-                &Inputs { bandwidth_mbps: b, level: Level::Insight, goal: cfg.goal, min_rate_pps: cfg.min_rate_pps, min_fidelity: cfg.min_fidelity },
+                &Inputs {
+                    bandwidth_mbps: b,
+                    level: Level::Insight,
+                    goal: cfg.goal,
+                    min_rate_pps: cfg.min_rate_pps,
+                    min_fidelity: cfg.min_fidelity,
+                },
             ),
             // No sample yet: probe with the smallest tier.
-            None => Decision::Insight { tier: smallest.clone().unwrap_or_default(), pps: 0.0 },
+            None => Decision::Insight {
+                tier: smallest.clone().unwrap_or_default(),
+                pps: 0.0,
+            },
         };
         let tier = tier_of(&decision);
         if last_tier.as_ref().is_some_and(|l| *l != tier) {
@@ -137,7 +159,9 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         // the Context stream.
         let row = tier.as_ref().and_then(|n| lut.tier(n));
         let context_interval = match (row, sensed) {
-            (Some(_), Some(b)) if b > 0.0 => (1.0 / cfg.context_pps).max(context_bytes * 8.0 / (0.1 * b * 1e6)),
+            (Some(_), Some(b)) if b > 0.0 => {
+                (1.0 / cfg.context_pps).max(context_bytes * 8.0 / (0.1 * b * 1e6))
+            }
             _ => 1.0 / cfg.context_pps,
         };
         let mut now = t0.max(link.busy_until());
@@ -162,7 +186,13 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
                     }
                     now = done;
                 }
-                None => now = if cfg.context_pps > 0.0 { next_context.max(now) } else { t0 + 1.0 },
+                None => {
+                    now = if cfg.context_pps > 0.0 {
+                        next_context.max(now)
+                    } else {
+                        t0 + 1.0
+                    }
+                }
             }
         }
         plan.push((s, bandwidth, sensed, tier));
@@ -175,7 +205,13 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             None => no_feasible += 1,
         }
         below += (pps < cfg.min_rate_pps) as u64;
-        seconds.push(ReplaySecond { t_s: s, bandwidth_mbps: bandwidth, estimate_mbps: sensed, tier, pps });
+        seconds.push(ReplaySecond {
+            t_s: s,
+            bandwidth_mbps: bandwidth,
+            estimate_mbps: sensed,
+            tier,
+            pps,
+        });
     }
     let totals = ReplayTotals {
         seconds: total,
@@ -184,7 +220,11 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         tier_seconds,
         no_feasible_seconds: no_feasible,
         switches,
-        mean_avg_iou: if packets == 0 { 0.0 } else { iou_sum / packets as f64 },
+        mean_avg_iou: if packets == 0 {
+            0.0
+        } else {
+            iou_sum / packets as f64
+        },
         seconds_below_min_rate: below,
         config: cfg.clone(),
         model: lut.model.clone(),
@@ -236,10 +276,19 @@ mod tests {
         let mut b = vec![12.0; 20];
         b.extend(vec![2.0; 20]);
         b.extend(vec![12.0; 20]);
-        let r = replay(&Trace::from_per_second(&b), &Lut::paper_lisa7b(), &cfg(BandwidthMode::Estimated)).unwrap();
+        let r = replay(
+            &Trace::from_per_second(&b),
+            &Lut::paper_lisa7b(),
+            &cfg(BandwidthMode::Estimated),
+        )
+        .unwrap();
         assert!(r.seconds[30].tier.is_none(), "{:?}", r.seconds[30]);
         // The estimate lags the drop by the time one large packet takes at the new rate.
         assert!(r.totals.no_feasible_seconds >= 10, "{:?}", r.totals);
-        assert!(r.seconds[55].tier.is_some(), "context probes keep the estimate fresh: {:?}", r.seconds[55]);
+        assert!(
+            r.seconds[55].tier.is_some(),
+            "context probes keep the estimate fresh: {:?}",
+            r.seconds[55]
+        );
     }
 }

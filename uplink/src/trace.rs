@@ -17,7 +17,12 @@ impl Trace {
         let mut lines = text.lines().enumerate();
         match lines.next() {
             Some((_, h)) if h.trim().replace(' ', "") == "t_s,bandwidth_mbps" => {}
-            _ => return Err(Error::Trace { line: 1, message: "header must be `t_s,bandwidth_mbps`".into() }),
+            _ => {
+                return Err(Error::Trace {
+                    line: 1,
+                    message: "header must be `t_s,bandwidth_mbps`".into(),
+                })
+            }
         }
         let mut samples: Vec<(f64, f64)> = Vec::new();
         for (i, line) in lines {
@@ -25,12 +30,25 @@ impl Trace {
             if line.is_empty() {
                 continue;
             }
-            let bad = |m: String| Error::Trace { line: i + 1, message: m };
-            let (t, b) = line.split_once(',').ok_or_else(|| bad(format!("expected two columns, got {line:?}")))?;
-            let t: f64 = t.trim().parse().map_err(|_| bad(format!("t_s {t:?} is not a number")))?;
-            let b: f64 = b.trim().parse().map_err(|_| bad(format!("bandwidth_mbps {b:?} is not a number")))?;
+            let bad = |m: String| Error::Trace {
+                line: i + 1,
+                message: m,
+            };
+            let (t, b) = line
+                .split_once(',')
+                .ok_or_else(|| bad(format!("expected two columns, got {line:?}")))?;
+            let t: f64 = t
+                .trim()
+                .parse()
+                .map_err(|_| bad(format!("t_s {t:?} is not a number")))?;
+            let b: f64 = b
+                .trim()
+                .parse()
+                .map_err(|_| bad(format!("bandwidth_mbps {b:?} is not a number")))?;
             if !t.is_finite() || !b.is_finite() || b < 0.0 {
-                return Err(bad(format!("t_s {t} / bandwidth {b} must be finite and bandwidth >= 0")));
+                return Err(bad(format!(
+                    "t_s {t} / bandwidth {b} must be finite and bandwidth >= 0"
+                )));
             }
             if samples.last().is_some_and(|&(pt, _)| t <= pt) {
                 return Err(bad(format!("t_s {t} does not increase")));
@@ -41,30 +59,54 @@ impl Trace {
             samples.push((t, b));
         }
         if samples.is_empty() {
-            return Err(Error::Trace { line: 2, message: "no samples".into() });
+            return Err(Error::Trace {
+                line: 2,
+                message: "no samples".into(),
+            });
         }
         let n = samples.len();
-        let step = if n > 1 { samples[n - 1].0 - samples[n - 2].0 } else { 1.0 };
+        let step = if n > 1 {
+            samples[n - 1].0 - samples[n - 2].0
+        } else {
+            1.0
+        };
         let end = samples[n - 1].0 + step;
         Ok(Self { samples, end })
     }
 
     /// Reads a CSV file.
     pub fn load(path: &std::path::Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Self::parse(&text)
     }
 
     /// A constant trace (tests, fixed links).
     pub fn constant(mbps: f64, duration_s: f64) -> Self {
-        Self { samples: vec![(0.0, mbps.max(0.0))], end: duration_s.max(1e-9) }
+        Self {
+            samples: vec![(0.0, mbps.max(0.0))],
+            end: duration_s.max(1e-9),
+        }
     }
 
     /// From samples at 1 s spacing.
     pub fn from_per_second(mbps: &[f64]) -> Self {
-        let samples: Vec<(f64, f64)> = mbps.iter().enumerate().map(|(i, &b)| (i as f64, b.max(0.0))).collect();
-        let samples = if samples.is_empty() { vec![(0.0, 0.0)] } else { samples };
-        Self { end: samples.len() as f64, samples }
+        let samples: Vec<(f64, f64)> = mbps
+            .iter()
+            .enumerate()
+            .map(|(i, &b)| (i as f64, b.max(0.0)))
+            .collect();
+        let samples = if samples.is_empty() {
+            vec![(0.0, 0.0)]
+        } else {
+            samples
+        };
+        Self {
+            end: samples.len() as f64,
+            samples,
+        }
     }
 
     /// A built-in trace in the paper's 8–20 Mbps envelope: a seeded, smooth random walk at
@@ -106,7 +148,10 @@ impl Trace {
 
     /// Index of the segment holding `t` and where that segment ends.
     pub(crate) fn segment(&self, t: f64) -> (f64, f64) {
-        let i = self.samples.partition_point(|&(st, _)| st <= t).saturating_sub(1);
+        let i = self
+            .samples
+            .partition_point(|&(st, _)| st <= t)
+            .saturating_sub(1);
         let end = self.samples.get(i + 1).map_or(f64::INFINITY, |s| s.0);
         (self.samples[i].1, end)
     }
