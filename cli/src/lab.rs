@@ -445,8 +445,8 @@ impl Lab {
         let session = avery_mesh::open(config)?;
         let mut subs: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
         for key in [
-            "avery/v1/uav/*/insight/*",
-            "avery/v1/uav/*/context/*",
+            keys::ALL_INSIGHT_ANY,
+            keys::ALL_CONTEXT_WORK,
             keys::ALL_ANSWERS,
         ] {
             let (log, clock) = (self.log.clone(), self.clock);

@@ -131,21 +131,19 @@ impl Dashboard {
                 .map_err(z)?;
             declared.subscribers.push(sub);
         }
-        for (key, uav) in [
-            (keys::ALL_ALIVE_UAVS, true),
-            (keys::ALL_ALIVE_WORKERS, false),
-        ] {
+        let watched: [(&str, bool, fn(&str) -> Option<String>); 2] = [
+            (keys::ALL_ALIVE_UAVS, true, keys::alive_uav_id),
+            (keys::ALL_ALIVE_WORKERS, false, keys::alive_worker_id),
+        ];
+        for (key, uav, id_of) in watched {
             let d = Arc::downgrade(&dash);
-            let prefix = key.trim_end_matches("/*").to_string();
             let sub = session
                 .liveliness()
                 .declare_subscriber(key)
                 .history(true)
                 .callback(move |sample| {
-                    let (Some(d), Some(id)) = (
-                        d.upgrade(),
-                        keys::id_after(sample.key_expr().as_str(), &prefix),
-                    ) else {
+                    let (Some(d), Some(id)) = (d.upgrade(), id_of(sample.key_expr().as_str()))
+                    else {
                         return;
                     };
                     d.alive(&id, uav, sample.kind() == SampleKind::Put);
@@ -273,16 +271,10 @@ impl Dashboard {
         // a body that names someone else is refused, so no one can add drones or workers to
         // the view (and the store) by the thousand.
         let owner = match &message {
-            Message::Telemetry(t) => Some((
-                "telemetry",
-                t.uav.as_str(),
-                keys::id_after(key, &format!("{}/uav", keys::ROOT)),
-            )),
-            Message::WorkerStatus(w) => Some((
-                "a worker status",
-                w.worker.as_str(),
-                keys::id_after(key, &format!("{}/worker", keys::ROOT)),
-            )),
+            Message::Telemetry(t) => Some(("telemetry", t.uav.as_str(), keys::uav_of(key))),
+            Message::WorkerStatus(w) => {
+                Some(("a worker status", w.worker.as_str(), keys::worker_of(key)))
+            }
             _ => None,
         };
         if let Some((what, named, by_key)) = owner {

@@ -56,7 +56,10 @@ fn labelled_disaster_prompts() {
 /// - `blind5`: 195 of 200 (97.5%) with the cue rules alone;
 /// - `blind6` and `blind7` (issue 41, flood, fire and earthquake voices, written before the
 ///   learned model existed and sealed until it was committed): 200 and 199 of 200 (100% and
-///   99.5%) with it at first pass; the cue rules alone score 186 and 184 (93.0%, 92.0%) on them.
+///   99.5%) with it at first pass; the cue rules alone score 186 and 184 (93.0%, 92.0%) on them;
+/// - `blind8`, a hard one (two thirds traps: mask words as nouns, split requests, shorthand,
+///   refusals, counts with "precise"), written and sealed the same way, scored once after the
+///   model was committed: 195 of 200 (97.5%); the cue rules alone 153 (76.5%).
 ///
 /// Tuning on one would make it seen: write a new blind set first.
 #[test]
@@ -65,6 +68,7 @@ fn never_tuned_prompts() {
         ("blind5", include_str!("data/blind5.tsv")),
         ("blind6", include_str!("data/blind6.tsv")),
         ("blind7", include_str!("data/blind7.tsv")),
+        ("blind8", include_str!("data/blind8.tsv")),
     ] {
         let set = labelled(text);
         assert_eq!(set.len(), 200, "{name}");
@@ -136,6 +140,7 @@ const ALL_TEST_SETS: &[&str] = &[
     include_str!("data/blind5.tsv"),
     include_str!("data/blind6.tsv"),
     include_str!("data/blind7.tsv"),
+    include_str!("data/blind8.tsv"),
 ];
 
 fn normalised(p: &str) -> String {

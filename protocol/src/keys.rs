@@ -77,6 +77,8 @@ pub const ALL_WORKER_STATUS: &str = "avery/v1/worker/*/status";
 pub const ALL_CONTEXT_ANY: &str = "avery/v1/uav/*/context/**";
 /// Every Insight packet, for observers.
 pub const ALL_INSIGHT_ANY: &str = "avery/v1/uav/*/insight/*";
+/// Every Context packet addressed to a worker (those with a question).
+pub const ALL_CONTEXT_WORK: &str = "avery/v1/uav/*/context/*";
 
 /// `avery/v1/answer/{uav}/*/*`: the answers to one drone's packets, from any worker.
 pub fn answers_of(uav: &str) -> String {
@@ -155,6 +157,31 @@ pub fn id_after(key: &str, prefix: &str) -> Option<String> {
     let id = rest.split('/').next()?;
     check_id("id", id).ok()?;
     Some(id.to_string())
+}
+
+/// The drone a drone's key names (`avery/v1/uav/{uav}/...`).
+pub fn uav_of(key: &str) -> Option<String> {
+    id_after(key, &format!("{ROOT}/uav"))
+}
+
+/// The worker a status key names (`avery/v1/worker/{worker}/status`).
+pub fn worker_of(key: &str) -> Option<String> {
+    id_after(key, &format!("{ROOT}/worker"))
+}
+
+/// The drone a drone's liveliness token names (`avery/v1/alive/uav/{uav}`).
+pub fn alive_uav_id(key: &str) -> Option<String> {
+    id_after(key, &format!("{ROOT}/alive/uav"))
+}
+
+/// The worker a worker's liveliness token names (`avery/v1/alive/worker/{worker}`).
+pub fn alive_worker_id(key: &str) -> Option<String> {
+    id_after(key, &format!("{ROOT}/alive/worker"))
+}
+
+/// The dashboard a dashboard's liveliness token names (`avery/v1/alive/dashboard/{id}`).
+pub fn alive_dashboard_id(key: &str) -> Option<String> {
+    id_after(key, &format!("{ROOT}/alive/dashboard"))
 }
 
 /// Who an intent is for.

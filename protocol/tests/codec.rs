@@ -579,6 +579,34 @@ fn targets_and_keys() {
         Some("u-1")
     );
     assert_eq!(keys::id_after("elsewhere/x", "avery/v1/uav"), None);
+    // Each parser reads back what its builder spells, and nothing else.
+    assert_eq!(
+        keys::uav_of(&keys::telemetry("u-1")).as_deref(),
+        Some("u-1")
+    );
+    assert_eq!(
+        keys::uav_of(&keys::insight_work("u-1", "w-1")).as_deref(),
+        Some("u-1")
+    );
+    assert_eq!(
+        keys::worker_of(&keys::worker_status("w-2")).as_deref(),
+        Some("w-2")
+    );
+    assert_eq!(
+        keys::alive_uav_id(&keys::alive_uav("u-3")).as_deref(),
+        Some("u-3")
+    );
+    assert_eq!(
+        keys::alive_worker_id(&keys::alive_worker("w-3")).as_deref(),
+        Some("w-3")
+    );
+    assert_eq!(
+        keys::alive_dashboard_id(&keys::alive_dashboard("d-1")).as_deref(),
+        Some("d-1")
+    );
+    assert_eq!(keys::alive_worker_id(&keys::alive_uav("u-3")), None);
+    assert_eq!(keys::uav_of(&keys::worker_status("w-2")), None);
+    assert_eq!(keys::uav_of("avery/v1/uav/*/telemetry"), None);
     // An answer's key names its author last; nothing else is an answer key.
     assert_eq!(
         keys::answer("uav-1", "i-1", "w-2"),

@@ -384,7 +384,7 @@ pub fn answer_message(
     message: Message,
 ) -> Result<Answer, PacketError> {
     let started = Instant::now();
-    let key_uav = keys::id_after(key, &format!("{}/uav", keys::ROOT));
+    let key_uav = keys::uav_of(key);
     let (uav, intent_id, frame_id, packet_id, tier, captured_at_ms, body, preview) = match message {
         Message::Context(p) => {
             check_sender(&key_uav, &p.uav)?;

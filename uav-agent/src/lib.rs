@@ -365,10 +365,7 @@ pub fn spawn(
         .declare_subscriber(keys::ALL_ALIVE_WORKERS)
         .history(true)
         .callback(move |sample| {
-            let Some(w) = keys::id_after(
-                sample.key_expr().as_str(),
-                &format!("{}/alive/worker", keys::ROOT),
-            ) else {
+            let Some(w) = keys::alive_worker_id(sample.key_expr().as_str()) else {
                 return;
             };
             ev.offer(match sample.kind() {
@@ -385,10 +382,7 @@ pub fn spawn(
         .history(true)
         .callback(move |sample| {
             if sample.kind() == SampleKind::Put {
-                if let Some(d) = keys::id_after(
-                    sample.key_expr().as_str(),
-                    &format!("{}/alive/dashboard", keys::ROOT),
-                ) {
+                if let Some(d) = keys::alive_dashboard_id(sample.key_expr().as_str()) {
                     ev.offer(Event::DashboardUp(d));
                 }
             }
