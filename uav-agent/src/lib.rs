@@ -24,13 +24,13 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use avery_lut::{decide, Decision, Inputs, Lut, MissionGoal};
+use avery_lut::{Decision, Lut, MissionGoal};
 use avery_mesh::zenoh::sample::SampleKind;
 use avery_mesh::zenoh::{Session, Wait};
 use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
-use avery_uplink::{BandwidthMode, Estimator, Link, Trace};
+use avery_uplink::{BandwidthMode, Estimator, Link, Request, Schedule, Trace};
 
 pub use camera::{preview_jpeg, Camera, FrameSource};
 pub use dispatch::{Answered, Assignment, Dispatcher, Job};
@@ -572,7 +572,8 @@ struct Control {
     edge_ms: VecDeque<f32>,
     last_context_bytes: usize,
     overhead_bytes: f64,
-    next_context_s: f64,
+    /// The sending policy (tier, probing, the Context interval), shared with the replay.
+    schedule: Schedule,
     next_insight_s: f64,
     next_telemetry_s: f64,
     /// Refused answers log one line a second, with a count of the rest.
@@ -605,6 +606,7 @@ impl Control {
         events: Inbox<Event>,
     ) -> Self {
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
+        let schedule = Schedule::new(cfg.context_pps);
         Self {
             cfg,
             model,
@@ -622,7 +624,7 @@ impl Control {
             edge_ms: VecDeque::new(),
             last_context_bytes: 0,
             overhead_bytes: 0.0,
-            next_context_s: 0.0,
+            schedule,
             next_insight_s: 0.0,
             next_telemetry_s: 1.0,
             refusals: LogLimit::per_second(),
@@ -889,37 +891,22 @@ impl Control {
         }
     }
 
-    /// Algorithm 1 over the LUT, with each tier's size raised by what this drone adds to a
-    /// packet beyond the profiled payload (prompt, preview), as measured on its own packets.
-    fn decide(&self, intent: &Intent, now: f64) -> Decision {
-        let Some(b) = self.sensed_mbps(now) else {
-            // No sample yet: probe with the smallest tier.
-            let smallest = self
-                .lut
-                .tiers
-                .iter()
-                .min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean));
-            return Decision::Insight {
-                tier: smallest.map(|t| t.name.clone()).unwrap_or_default(),
-                pps: 0.0,
-            };
-        };
-        let mut lut = self.lut.clone();
-        for t in &mut lut.tiers {
-            t.payload_bytes_mean += self.overhead_bytes;
-        }
-        let goal = match intent.goal {
-            Goal::PrioritizeAccuracy => MissionGoal::Accuracy,
-            Goal::PrioritizeThroughput => MissionGoal::Throughput,
-        };
-        let inputs = Inputs {
-            bandwidth_mbps: b,
-            level: avery_lut::Level::Insight,
-            goal,
+    /// Algorithm 1 over the LUT (`avery_uplink::Schedule`), with each tier's size raised by what
+    /// this drone adds to a packet beyond the profiled payload (prompt, preview), as measured on
+    /// its own packets.
+    fn decide(&mut self, intent: &Intent, now: f64) -> Decision {
+        let request = Request {
+            goal: match intent.goal {
+                Goal::PrioritizeAccuracy => MissionGoal::Accuracy,
+                Goal::PrioritizeThroughput => MissionGoal::Throughput,
+            },
             min_rate_pps: intent.min_rate_pps as f64,
             min_fidelity: intent.min_fidelity.map(f64::from),
         };
-        decide(&lut, &inputs)
+        let sensed = self.sensed_mbps(now);
+        self.schedule
+            .decide(&self.lut, &request, sensed, self.overhead_bytes)
+            .decision
     }
 
     fn step(
@@ -964,7 +951,14 @@ impl Control {
             let done = self.insight.take().expect("checked");
             tracing::info!(uav = %self.cfg.id, intent = %done.intent.id, "Insight intent ended");
         }
-        let decision = self.insight.as_ref().map(|a| self.decide(&a.intent, now));
+        let intent = self.insight.as_ref().map(|a| a.intent.clone());
+        let decision = match intent {
+            Some(intent) => Some(self.decide(&intent, now)),
+            None => {
+                self.schedule.stop_insight();
+                None
+            }
+        };
         let tier = match &decision {
             Some(Decision::Insight { tier, .. }) => Some(tier.clone()),
             _ => None,
@@ -1027,7 +1021,7 @@ impl Control {
         }
 
         // The standing Context stream, thinned to a tenth of the bandwidth while Insight runs.
-        if now >= self.next_context_s && queued.load(Ordering::SeqCst) < 2 {
+        if self.schedule.context_due(now) && queued.load(Ordering::SeqCst) < 2 {
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
@@ -1046,15 +1040,14 @@ impl Control {
             packet.packet_id = self.packet_id();
             let payload = avery_protocol::encode(&Message::Context(packet)).map_err(model_err)?;
             self.last_context_bytes = payload.len();
-            let mut interval = 1.0 / self.cfg.context_pps;
-            if let (Some(Decision::Insight { .. }), Some(b)) =
-                (&self.decision, self.sensed_mbps(now))
-            {
-                if b > 0.0 {
-                    interval = interval.max(self.last_context_bytes as f64 * 8.0 / (0.1 * b * 1e6));
-                }
-            }
-            self.next_context_s = now + interval;
+            let insight_running = matches!(self.decision, Some(Decision::Insight { .. }));
+            let sensed = self.sensed_mbps(now);
+            self.schedule.context_sent(
+                now,
+                self.last_context_bytes as f64,
+                insight_running,
+                sensed,
+            );
             queued.fetch_add(1, Ordering::SeqCst);
             let o = Outgoing {
                 key: keys::context(&self.cfg.id),

@@ -2,16 +2,19 @@
 //! a [`Link`] whose rate follows it (a token bucket refilled at the trace's rate, time- and
 //! bandwidth-scaled), an [`Estimator`] that infers the bandwidth from the drone's own
 //! transmissions (harmonic mean of recent samples, as robust video-streaming controllers do),
-//! and [`replay`], which drives the controller through a trace in simulated time.
+//! [`Schedule`], the sending policy (tier choice, probing, the Context interval) that the agent
+//! runs live and [`replay`] drives through a trace in simulated time.
 
 mod estimator;
 mod link;
 mod replay;
+mod schedule;
 mod trace;
 
 pub use estimator::Estimator;
 pub use link::Link;
 pub use replay::{replay, BandwidthMode, ReplayConfig, ReplayReport, ReplaySecond, ReplayTotals};
+pub use schedule::{choose, Request, Schedule, Step, CONTEXT_SHARE_DURING_INSIGHT};
 pub use trace::Trace;
 
 /// Why a trace or replay could not be used.

@@ -3,10 +3,10 @@
 
 use std::collections::BTreeMap;
 
-use avery_lut::{decide, Decision, Inputs, Level, Lut, MissionGoal};
+use avery_lut::{Lut, MissionGoal};
 use serde::Serialize;
 
-use crate::{Estimator, Link, Trace};
+use crate::{Estimator, Link, Request, Schedule, Trace};
 
 /// Where the controller's bandwidth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -89,13 +89,6 @@ pub struct ReplayReport {
     pub totals: ReplayTotals,
 }
 
-fn tier_of(d: &Decision) -> Option<String> {
-    match d {
-        Decision::Insight { tier, .. } => Some(tier.clone()),
-        _ => None,
-    }
-}
-
 /// Replays `trace` (all of it) for an Insight intent.
 pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayReport, crate::Error> {
     if !(cfg.min_rate_pps.is_finite() && cfg.min_rate_pps >= 0.0) {
@@ -107,11 +100,12 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
     // Simulate in trace seconds; the time scale only changes wall-clock duration.
     let mut link = Link::new(trace.clone(), 1.0, cfg.bandwidth_scale)?;
     let mut estimator = Estimator::new(cfg.estimator_window);
-    let smallest = lut
-        .tiers
-        .iter()
-        .min_by(|a, b| a.payload_bytes_mean.total_cmp(&b.payload_bytes_mean))
-        .map(|t| t.name.clone());
+    let mut schedule = Schedule::new(cfg.context_pps);
+    let request = Request {
+        goal: cfg.goal,
+        min_rate_pps: cfg.min_rate_pps,
+        min_fidelity: cfg.min_fidelity,
+    };
     let context_bytes = lut.context_payload_bytes.unwrap_or_else(|| {
         lut.tiers
             .iter()
@@ -122,9 +116,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
     let total = trace.duration_s().floor() as u64;
     let mut delivered = vec![0u64; total as usize + 1];
     let mut seconds = Vec::with_capacity(total as usize);
-    let mut next_context = 0.0f64;
-    let (mut packets, mut iou_sum, mut switches) = (0u64, 0f64, 0u64);
-    let mut last_tier: Option<Option<String>> = None;
+    let (mut packets, mut iou_sum) = (0u64, 0f64);
     let mut plan = Vec::with_capacity(total as usize);
     for s in 0..total {
         let t0 = s as f64;
@@ -133,45 +125,18 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             BandwidthMode::Oracle => Some(bandwidth),
             BandwidthMode::Estimated => estimator.estimate_mbps(),
         };
-        let decision = match sensed {
-            Some(b) => decide(
-                lut,
-                &Inputs {
-                    bandwidth_mbps: b,
-                    level: Level::Insight,
-                    goal: cfg.goal,
-                    min_rate_pps: cfg.min_rate_pps,
-                    min_fidelity: cfg.min_fidelity,
-                },
-            ),
-            // No sample yet: probe with the smallest tier.
-            None => Decision::Insight {
-                tier: smallest.clone().unwrap_or_default(),
-                pps: 0.0,
-            },
-        };
-        let tier = tier_of(&decision);
-        if last_tier.as_ref().is_some_and(|l| *l != tier) {
-            switches += 1;
-        }
-        last_tier = Some(tier.clone());
+        let tier = schedule.decide(lut, &request, sensed, 0.0).tier;
         // Send back to back within this second: Insight packets of the tier, interleaved with
         // the Context stream.
         let row = tier.as_ref().and_then(|n| lut.tier(n));
-        let context_interval = match (row, sensed) {
-            (Some(_), Some(b)) if b > 0.0 => {
-                (1.0 / cfg.context_pps).max(context_bytes * 8.0 / (0.1 * b * 1e6))
-            }
-            _ => 1.0 / cfg.context_pps,
-        };
         let mut now = t0.max(link.busy_until());
         let mut guard = 0;
         while now < t0 + 1.0 && guard < 100_000 {
             guard += 1;
-            if next_context <= now && cfg.context_pps > 0.0 {
+            if schedule.context_due(now) {
                 let (st, done) = link.send(context_bytes as usize, now);
                 estimator.record(context_bytes as usize, done - st);
-                next_context = st + context_interval;
+                schedule.context_sent(st, context_bytes, row.is_some(), sensed);
                 now = done;
                 continue;
             }
@@ -187,11 +152,9 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
                     now = done;
                 }
                 None => {
-                    now = if cfg.context_pps > 0.0 {
-                        next_context.max(now)
-                    } else {
-                        t0 + 1.0
-                    }
+                    now = schedule
+                        .next_context_s()
+                        .map_or(t0 + 1.0, |next| next.max(now))
                 }
             }
         }
@@ -219,7 +182,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         mean_pps: packets as f64 / total.max(1) as f64,
         tier_seconds,
         no_feasible_seconds: no_feasible,
-        switches,
+        switches: schedule.switches(),
         mean_avg_iou: if packets == 0 {
             0.0
         } else {
