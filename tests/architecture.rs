@@ -256,6 +256,28 @@ fn every_crate_keeps_to_its_row_of_the_code_map() {
     );
 }
 
+/// Each workspace member and its folder.
+fn member_dirs(m: &Metadata) -> Vec<(String, PathBuf)> {
+    m.workspace
+        .iter()
+        .map(|member| {
+            let dir = root().join(match member.as_str() {
+                "avery" => "cli",
+                "avery-e2e" => "tests",
+                "avery-agent" => "uav-agent",
+                "avery-worker" => "tail-worker",
+                other => other.strip_prefix("avery-").unwrap_or(other),
+            });
+            assert!(
+                dir.join("Cargo.toml").exists(),
+                "where is {member}? (looked in {})",
+                dir.display()
+            );
+            (member.clone(), dir)
+        })
+        .collect()
+}
+
 fn rust_sources(dir: &Path, out: &mut Vec<PathBuf>) {
     for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let path = entry.path();
@@ -274,19 +296,7 @@ fn key_strings_are_spelled_only_in_keys_rs() {
     let m = metadata();
     let keys_rs = root().join("protocol/src/keys.rs");
     let mut spelled = Vec::new();
-    for member in &m.workspace {
-        let dir = root().join(match member.as_str() {
-            "avery" => "cli",
-            "avery-e2e" => "tests",
-            "avery-agent" => "uav-agent",
-            "avery-worker" => "tail-worker",
-            other => other.strip_prefix("avery-").unwrap_or(other),
-        });
-        assert!(
-            dir.join("Cargo.toml").exists(),
-            "where is {member}? (looked in {})",
-            dir.display()
-        );
+    for (_, dir) in member_dirs(&m) {
         let mut files = Vec::new();
         rust_sources(&dir.join("src"), &mut files);
         // A crate's unit tests in their own file (`tests.rs`, `store_tests.rs`) are tests too.
@@ -311,6 +321,47 @@ fn key_strings_are_spelled_only_in_keys_rs() {
         spelled.is_empty(),
         "key strings outside protocol/src/keys.rs:\n{}",
         spelled.join("\n")
+    );
+}
+
+/// `avery-mesh` owns the Zenoh session: no other crate depends on zenoh or names it in code
+/// (tests included: they go through the mesh's types too).
+#[test]
+fn only_the_mesh_names_zenoh() {
+    let m = metadata();
+    let mut named = Vec::new();
+    for member in m.workspace.iter().filter(|c| *c != "avery-mesh") {
+        if m.deps
+            .get(member)
+            .is_some_and(|d| d.iter().any(|d| d.starts_with("zenoh")))
+        {
+            named.push(format!("{member} depends on zenoh"));
+        }
+    }
+    for (_, dir) in member_dirs(&m)
+        .into_iter()
+        .filter(|(c, _)| c != "avery-mesh")
+    {
+        let mut files = Vec::new();
+        rust_sources(&dir, &mut files);
+        for file in files {
+            let text = std::fs::read_to_string(&file).unwrap();
+            for (n, line) in text.lines().enumerate() {
+                let code = line.trim_start();
+                if !code.starts_with("//")
+                    && (code.contains("zenoh::") || code.contains("use zenoh"))
+                {
+                    named.push(format!("{}:{}: {}", file.display(), n + 1, code));
+                }
+            }
+        }
+    }
+    // This file names it in strings only.
+    named.retain(|n| !n.contains("architecture.rs"));
+    assert!(
+        named.is_empty(),
+        "zenoh outside avery-mesh:\n{}",
+        named.join("\n")
     );
 }
 

@@ -24,14 +24,8 @@ fn publish(obs: &Observer, i: &Intent) {
 }
 
 fn alive(obs: &Observer, key: &str, n: usize) -> bool {
-    use avery_mesh::zenoh::Wait;
     wait_until(T, || {
-        obs.session()
-            .liveliness()
-            .get(key)
-            .wait()
-            .map(|r| std::iter::from_fn(|| r.recv().ok()).count() >= n)
-            .unwrap_or(false)
+        obs.session().alive_now(key).is_ok_and(|up| up.len() >= n)
     })
 }
 
@@ -546,17 +540,17 @@ fn malformed_packets_are_counted_and_the_worker_keeps_serving() {
     let uav_y = avery_mesh::open(mesh.client_as("uav-y")).unwrap();
     let key = keys::insight_work("uav-x", "w-1");
     for b in &bad {
-        avery_mesh::put(&uav_x, &key, b.clone(), Stream::Insight).unwrap();
+        uav_x.put(&key, b.clone(), Stream::Insight).unwrap();
     }
     // A packet whose key names another drone than the packet does.
-    avery_mesh::put(
-        &uav_y,
-        &keys::insight_work("uav-y", "w-1"),
-        good_bytes.clone(),
-        Stream::Insight,
-    )
-    .unwrap();
-    avery_mesh::put(&uav_x, &key, good_bytes, Stream::Insight).unwrap();
+    uav_y
+        .put(
+            &keys::insight_work("uav-y", "w-1"),
+            good_bytes.clone(),
+            Stream::Insight,
+        )
+        .unwrap();
+    uav_x.put(&key, good_bytes, Stream::Insight).unwrap();
     assert!(
         wait_until(T, || obs
             .answers()
@@ -648,7 +642,7 @@ fn dashboard(
     let (users, password) = Users::generated_operator("ops");
     let security = security(Security::new(users, http));
     let (dash, addr) = rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(config).await.unwrap();
+        let session = avery_mesh::Mesh::open(config).unwrap();
         let dash = avery_dashboard::Dashboard::start(session, "dashboard", memory_store())
             .await
             .unwrap();

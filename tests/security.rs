@@ -8,11 +8,12 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use avery_e2e::Session;
 use avery_e2e::{
     drone, init_logs, intent, lut, memory_store, model, put_intent, serial, wait_until,
 };
 use avery_mesh::acl::Fleet;
-use avery_mesh::zenoh::{Config, Session, Wait};
+use avery_mesh::Config;
 use avery_mesh::{Stream, Transport};
 use avery_pki::{Pki, Request, Role};
 use avery_protocol::{keys, Answer, AnswerBody, Intent, Level, Message, Target};
@@ -51,13 +52,13 @@ fn shipped_router(
 ) -> avery_mesh::Router {
     let mut config = avery_mesh::load_config(&avery_mesh::router_config_dir().join(file)).unwrap();
     config
-        .insert_json5(
+        .set(
             "listen/endpoints",
             &serde_json::to_string(&[endpoint]).unwrap(),
         )
         .unwrap();
     config
-        .insert_json5(
+        .set(
             "connect/endpoints",
             &serde_json::to_string(upstream).unwrap(),
         )
@@ -115,8 +116,8 @@ impl Drop for Shipped {
 
 /// A client that gives up after 3 s instead of retrying forever.
 fn one_try(mut c: Config) -> Config {
-    c.insert_json5("connect/timeout_ms", "3000").unwrap();
-    c.insert_json5("connect/exit_on_failure", "true").unwrap();
+    c.set("connect/timeout_ms", "3000").unwrap();
+    c.set("connect/exit_on_failure", "true").unwrap();
     c
 }
 
@@ -131,21 +132,21 @@ fn without_a_certificate_of_the_mesh_no_session_opens() {
 
     // TLS that trusts the CA but shows no certificate of its own.
     let mut anonymous = one_try(Config::default());
-    anonymous.insert_json5("mode", "\"client\"").unwrap();
+    anonymous.set("mode", "\"client\"").unwrap();
     anonymous
-        .insert_json5(
+        .set(
             "connect/endpoints",
             &serde_json::to_string(&[&mesh.endpoint]).unwrap(),
         )
         .unwrap();
     anonymous
-        .insert_json5(
+        .set(
             "transport/link/tls/root_ca_certificate",
             &serde_json::to_string(&mesh.dir().join("ca.pem")).unwrap(),
         )
         .unwrap();
     anonymous
-        .insert_json5("scouting/multicast/enabled", "false")
+        .set("scouting/multicast/enabled", "false")
         .unwrap();
     assert!(
         avery_mesh::open(anonymous).is_err(),
@@ -164,7 +165,7 @@ fn without_a_certificate_of_the_mesh_no_session_opens() {
     );
     // It trusts the real CA (so the failure is the router refusing it, not the other way round).
     impostor
-        .insert_json5(
+        .set(
             "transport/link/tls/root_ca_certificate",
             &serde_json::to_string(&mesh.dir().join("ca.pem")).unwrap(),
         )
@@ -195,25 +196,17 @@ fn forged_intent(id: &str, target: Target) -> Intent {
 }
 
 /// Counts what a session receives on `key` (nothing, when the router refuses it the subscription).
-fn count(session: &Session, key: &str) -> (Arc<AtomicU64>, Box<dyn std::any::Any>) {
+fn count(session: &Session, key: &str) -> (Arc<AtomicU64>, avery_mesh::Declared) {
     let n = Arc::new(AtomicU64::new(0));
     let c = n.clone();
-    let sub = session.declare_subscriber(key).callback(move |_| {
+    let sub = session.subscribe(key, move |_| {
         c.fetch_add(1, Ordering::Relaxed);
     });
-    (n, Box::new(sub.wait().unwrap()))
+    (n, sub.unwrap())
 }
 
 fn alive_workers(session: &Session) -> Vec<String> {
-    let replies = session
-        .liveliness()
-        .get(keys::ALL_ALIVE_WORKERS)
-        .timeout(Duration::from_secs(2))
-        .wait()
-        .unwrap();
-    let mut out: Vec<String> = std::iter::from_fn(|| replies.recv().ok())
-        .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
-        .collect();
+    let mut out = session.alive_now(keys::ALL_ALIVE_WORKERS).unwrap();
     out.sort();
     out
 }
@@ -259,13 +252,11 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     let answers = Arc::new(Mutex::new(Vec::<(String, Answer)>::new()));
     let a = answers.clone();
     let _answers = dashboard
-        .declare_subscriber(keys::ALL_ANSWERS)
-        .callback(move |s| {
-            if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes()) {
-                a.lock().unwrap().push((s.key_expr().to_string(), x));
+        .subscribe(keys::ALL_ANSWERS, move |s| {
+            if let Ok(Message::Answer(x)) = avery_protocol::decode(s.payload()) {
+                a.lock().unwrap().push((s.key().to_string(), x));
             }
         })
-        .wait()
         .unwrap();
     let worker = avery_worker::spawn("worker-1", mesh.client("worker-1"), model()).unwrap();
     let victim = avery_agent::spawn(
@@ -285,11 +276,7 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
     let (victims, _s2) = count(&spy, &keys::uav_all("uav-1"));
     let (answers_to_victim, _s3) = count(&spy, &keys::answers_of("uav-1"));
     // A worker token of its own, to draw the victim's packets.
-    let _evil = attacker
-        .liveliness()
-        .declare_token(keys::alive_worker("evil"))
-        .wait()
-        .unwrap();
+    let _evil = attacker.declare_alive(&keys::alive_worker("evil")).unwrap();
     // A forged intent to the fleet, and one to the victim.
     put_intent(&attacker, &forged_intent("forged-1", Target::Fleet));
     put_intent(
@@ -347,13 +334,13 @@ fn a_drones_certificate_cannot_command_the_fleet_impersonate_a_worker_or_eavesdr
 
     // A forged answer on the real worker's key: the router drops it.
     let before = victim.stats().refused_answers.load(Ordering::Relaxed);
-    avery_mesh::put(
-        &attacker,
-        &keys::answer("uav-1", "real-1", "worker-1"),
-        forged_answer("uav-1", "real-1", 1, "worker-1"),
-        Stream::Answer,
-    )
-    .unwrap();
+    attacker
+        .put(
+            &keys::answer("uav-1", "real-1", "worker-1"),
+            forged_answer("uav-1", "real-1", 1, "worker-1"),
+            Stream::Answer,
+        )
+        .unwrap();
     std::thread::sleep(Duration::from_secs(1));
     assert!(
         answers
@@ -449,28 +436,28 @@ fn a_workers_certificate_cannot_put_intents_nor_answer_for_another_worker() {
     let refused = victim.stats().refused_answers.load(Ordering::Relaxed);
     let sent = victim.stats().insight_sent.load(Ordering::Relaxed);
     for frame in 0..sent + 5 {
-        avery_mesh::put(
-            &rogue,
-            &keys::answer("uav-1", "real-1", "worker-1"),
-            forged_answer("uav-1", "real-1", frame, "worker-1"),
-            Stream::Answer,
-        )
-        .unwrap();
-        avery_mesh::put(
-            &rogue,
-            &keys::answer("uav-1", "real-1", "worker-2"),
-            forged_answer("uav-1", "real-1", frame, "worker-2"),
-            Stream::Answer,
-        )
-        .unwrap();
+        rogue
+            .put(
+                &keys::answer("uav-1", "real-1", "worker-1"),
+                forged_answer("uav-1", "real-1", frame, "worker-1"),
+                Stream::Answer,
+            )
+            .unwrap();
+        rogue
+            .put(
+                &keys::answer("uav-1", "real-1", "worker-2"),
+                forged_answer("uav-1", "real-1", frame, "worker-2"),
+                Stream::Answer,
+            )
+            .unwrap();
         // A body that names worker-1 on worker-2's key.
-        avery_mesh::put(
-            &rogue,
-            &keys::answer("uav-1", "real-1", "worker-2"),
-            forged_answer("uav-1", "real-1", frame, "worker-1"),
-            Stream::Answer,
-        )
-        .unwrap();
+        rogue
+            .put(
+                &keys::answer("uav-1", "real-1", "worker-2"),
+                forged_answer("uav-1", "real-1", frame, "worker-1"),
+                Stream::Answer,
+            )
+            .unwrap();
     }
     assert!(
         wait_until(Duration::from_secs(10), || victim
@@ -534,15 +521,7 @@ fn the_shipped_cloud_and_ground_station_routers_carry_intents_down_and_answers_u
         .load(Ordering::Relaxed)
         > 0
         && alive_workers(&dashboard).len() == 1));
-    let uavs = || {
-        let r = dashboard
-            .liveliness()
-            .get(keys::ALL_ALIVE_UAVS)
-            .timeout(Duration::from_secs(2))
-            .wait()
-            .unwrap();
-        std::iter::from_fn(|| r.recv().ok()).count()
-    };
+    let uavs = || dashboard.alive_now(keys::ALL_ALIVE_UAVS).unwrap().len();
     assert!(
         wait_until(T, || uavs() == 1),
         "the cloud's dashboard does not see the ground station's drone"
@@ -626,16 +605,10 @@ fn only_a_dashboard_can_replay_standing_intents_and_a_drone_gets_only_its_own() 
     let rogue = mesh.open("worker-1");
     let forged =
         avery_protocol::encode(&Message::Intent(forged_intent("forged-1", Target::Fleet))).unwrap();
-    let queryable = rogue
-        .declare_queryable(keys::ALL_INTENTS)
-        .callback(move |q| {
-            let _ = q.reply(keys::INTENT_FLEET, forged.clone()).wait();
-        })
-        .wait();
-    let token = rogue
-        .liveliness()
-        .declare_token(keys::alive_dashboard("evil"))
-        .wait();
+    let queryable = rogue.serve(keys::ALL_INTENTS, move |q| {
+        let _ = q.reply(keys::INTENT_FLEET, forged.clone());
+    });
+    let token = rogue.declare_alive(&keys::alive_dashboard("evil"));
 
     // A drone that starts now gets nothing forged, and uav-1 cannot read uav-3's standing intent.
     let late = avery_agent::spawn(
@@ -646,14 +619,9 @@ fn only_a_dashboard_can_replay_standing_intents_and_a_drone_gets_only_its_own() 
     )
     .unwrap();
     let uav1 = mesh.open("uav-1");
-    let replies = uav1
-        .get(keys::intent_uav("uav-3"))
-        .timeout(Duration::from_secs(2))
-        .wait()
+    let got = uav1
+        .ask_all(&keys::intent_uav("uav-3"), Duration::from_secs(2))
         .unwrap();
-    let got: Vec<_> = std::iter::from_fn(|| replies.recv().ok())
-        .filter(|r| r.result().is_ok())
-        .collect();
     assert!(
         got.is_empty(),
         "a drone read another drone's standing intent"

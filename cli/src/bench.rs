@@ -296,9 +296,7 @@ fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Re
     let (users, password) = avery_dashboard::auth::Users::generated_operator("bench");
     let security = avery_dashboard::auth::Security::new(users, http);
     let addr = rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(config)
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::Mesh::open(config)?;
         // A store on disk, as a deployment has: its writes are part of what is measured.
         let store =
             avery_dashboard::Store::temporary(avery_dashboard::store::Retention::new(30, 100_000))?;

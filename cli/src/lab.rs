@@ -11,7 +11,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use avery_mesh::zenoh::Wait;
 use avery_protocol::{keys, Message};
 
 /// The identity the wiretap uses: a router of the shipped fleet, which the access control lets
@@ -157,10 +156,7 @@ pub struct Lab {
     /// The router's endpoint, `tls/127.0.0.1:PORT`.
     pub endpoint: String,
     procs: BTreeMap<String, Proc>,
-    tap: Option<(
-        avery_mesh::zenoh::Session,
-        Vec<Box<dyn std::any::Any + Send>>,
-    )>,
+    tap: Option<(avery_mesh::Mesh, Vec<avery_mesh::Declared>)>,
     log: Arc<Mutex<TapLog>>,
 }
 
@@ -436,14 +432,12 @@ impl Lab {
             avery_mesh::client_config(std::slice::from_ref(&self.endpoint), &transport)?;
         // Back on a restarted router before the processes it watches (they back off to 2 s),
         // so it misses none of their traffic.
-        config
-            .insert_json5(
-                "connect/retry",
-                "{period_init_ms: 50, period_max_ms: 100, period_increase_factor: 1}",
-            )
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        config.set(
+            "connect/retry",
+            "{period_init_ms: 50, period_max_ms: 100, period_increase_factor: 1}",
+        )?;
         let session = avery_mesh::open(config)?;
-        let mut subs: Vec<Box<dyn std::any::Any + Send>> = Vec::new();
+        let mut subs = Vec::new();
         for key in [
             keys::ALL_INSIGHT_ANY,
             keys::ALL_CONTEXT_WORK,
@@ -451,11 +445,10 @@ impl Lab {
         ] {
             let (log, clock) = (self.log.clone(), self.clock);
             let sub = session
-                .declare_subscriber(key)
-                .callback(move |sample| {
+                .subscribe(key, move |sample| {
                     let at_s = clock.elapsed().as_secs_f64();
                     let mut log = log.lock().unwrap_or_else(|e| e.into_inner());
-                    match avery_protocol::decode(&sample.payload().to_bytes()) {
+                    match avery_protocol::decode(sample.payload()) {
                         Ok(Message::Insight(p)) => note_packet(&mut log, p.uav, p.packet_id, at_s),
                         Ok(Message::Context(p)) => note_packet(&mut log, p.uav, p.packet_id, at_s),
                         Ok(Message::Answer(a)) => log.answers.push(AnswerSeen {
@@ -469,9 +462,8 @@ impl Lab {
                         Err(_) => log.malformed += 1,
                     }
                 })
-                .wait()
                 .map_err(|e| anyhow::anyhow!("tap on {key}: {e}"))?;
-            subs.push(Box::new(sub));
+            subs.push(sub);
         }
         self.tap = Some((session, subs));
         Ok(())
@@ -511,7 +503,7 @@ impl Drop for Lab {
     fn drop(&mut self) {
         if let Some((session, subs)) = self.tap.take() {
             drop(subs);
-            let _ = session.close().wait();
+            let _ = session.close();
         }
         for (name, p) in &mut self.procs {
             if matches!(p.child.try_wait(), Ok(None)) {

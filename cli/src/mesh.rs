@@ -67,7 +67,7 @@ pub struct MeshArgs {
 }
 
 impl MeshArgs {
-    fn config(&self, id: &str) -> anyhow::Result<avery_mesh::zenoh::Config> {
+    fn config(&self, id: &str) -> anyhow::Result<avery_mesh::Config> {
         let transport = self.trust.transport(id)?;
         Ok(match &self.zenoh_config {
             Some(p) => {
@@ -431,7 +431,7 @@ pub fn router(args: RouterArgs) -> anyhow::Result<()> {
     let mut config = avery_mesh::load_config(&path)?;
     if let Some(l) = &args.listen {
         config
-            .insert_json5("listen/endpoints", &serde_json::to_string(&[l])?)
+            .set("listen/endpoints", &serde_json::to_string(&[l])?)
             .map_err(|e| anyhow::anyhow!("--listen {l}: {e}"))?;
     }
     args.trust
@@ -512,9 +512,7 @@ pub fn dashboard(args: DashboardArgs) -> anyhow::Result<()> {
     let store = avery_dashboard::Store::open(&data, args.retention.retention())?;
     println!("dashboard data: {}", data.display());
     rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(config)
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::Mesh::open(config)?;
         let dash = avery_dashboard::Dashboard::start(session.clone(), &args.id, store).await?;
         let (tx, rx) = tokio::sync::oneshot::channel();
         let duration = args.duration;
@@ -534,7 +532,7 @@ pub fn dashboard(args: DashboardArgs) -> anyhow::Result<()> {
         let served = server.await?;
         // Everything queued reaches the disk before the process ends.
         dash.close().await?;
-        let _ = session.close().await;
+        let _ = session.close();
         served?;
         anyhow::Ok(())
     })
@@ -692,9 +690,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         );
     }
     let (dash, server) = rt.block_on(async move {
-        let session = avery_mesh::zenoh::open(dash_config)
-            .await
-            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+        let session = avery_mesh::Mesh::open(dash_config)?;
         let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
         let server = tokio::spawn(avery_dashboard::serve(
             dash.clone(),

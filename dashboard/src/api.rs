@@ -383,7 +383,10 @@ async fn post_intent(
             .standing_insight
             .insert(key.clone(), intent.clone())
     });
-    if let Err(e) = avery_mesh::put_async(&d.session, &key, bytes, avery_mesh::Stream::Intent).await
+    if let Err(e) = d
+        .session
+        .put_async(&key, bytes, avery_mesh::Stream::Intent)
+        .await
     {
         if let Some(before) = before {
             let mut s = d.state.lock().expect("state lock");

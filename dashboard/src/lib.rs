@@ -22,12 +22,7 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use avery_mesh::zenoh::key_expr::KeyExpr;
-use avery_mesh::zenoh::liveliness::LivelinessToken;
-use avery_mesh::zenoh::pubsub::Subscriber;
-use avery_mesh::zenoh::query::Queryable;
-use avery_mesh::zenoh::sample::SampleKind;
-use avery_mesh::zenoh::{Session, Wait};
+use avery_mesh::{Declared, Mesh, Presence};
 use avery_protocol::{keys, Message};
 use tokio::sync::broadcast;
 
@@ -60,10 +55,10 @@ pub enum Error {
 
 /// What the dashboard declared on its session (undeclared by [`Dashboard::close`]).
 #[derive(Default)]
-struct Declared {
-    subscribers: Vec<Subscriber<()>>,
-    queryable: Option<Queryable<()>>,
-    token: Option<LivelinessToken>,
+struct Declarations {
+    subscribers: Vec<Declared>,
+    queryable: Option<Declared>,
+    token: Option<Declared>,
 }
 
 /// Fleet events kept in the store.
@@ -79,7 +74,7 @@ const STORED_EVENTS: &[&str] = &[
 /// The shared state behind every handler.
 pub struct Dashboard {
     id: String,
-    session: Session,
+    session: Mesh,
     state: Mutex<FleetState>,
     store: Store,
     events: broadcast::Sender<Event>,
@@ -87,14 +82,14 @@ pub struct Dashboard {
     forged: AtomicU64,
     warnings: avery_mesh::LogLimit,
     store_warnings: avery_mesh::LogLimit,
-    declared: Mutex<Declared>,
+    declared: Mutex<Declarations>,
 }
 
 impl Dashboard {
     /// Starts from what `store` kept, then, through `session` (a client of the routers),
     /// subscribes to the mesh, declares the queryable of the standing intents and, last, the
     /// liveliness token `avery/v1/alive/dashboard/{id}` that tells drones to ask it.
-    pub async fn start(session: Session, id: &str, store: Store) -> Result<Arc<Self>, Error> {
+    pub async fn start(session: Mesh, id: &str, store: Store) -> Result<Arc<Self>, Error> {
         keys::check_id("dashboard", id).map_err(|_| Error::Id(id.chars().take(80).collect()))?;
         let mut state = FleetState::default();
         let snapshot = store.snapshot()?;
@@ -110,73 +105,53 @@ impl Dashboard {
             forged: Default::default(),
             warnings: avery_mesh::LogLimit::per_second(),
             store_warnings: avery_mesh::LogLimit::per_second(),
-            declared: Mutex::new(Declared::default()),
+            declared: Mutex::new(Declarations::default()),
         });
-        let z = |e: avery_mesh::zenoh::Error| Error::Mesh(avery_mesh::Error::Zenoh(e.to_string()));
-        let mut declared = Declared::default();
+        // Zenoh's waits are safe on tokio's multi-threaded runtime (it moves them off the
+        // executor); the dashboard runs on no other.
+        let mut declared = Declarations::default();
         for key in [
             keys::ALL_TELEMETRY,
             keys::ALL_ANSWERS,
             keys::ALL_WORKER_STATUS,
         ] {
             let d = Arc::downgrade(&dash);
-            let sub = session
-                .declare_subscriber(key)
-                .callback(move |sample| {
+            declared
+                .subscribers
+                .push(session.subscribe(key, move |sample| {
                     if let Some(d) = d.upgrade() {
-                        d.ingest(sample.key_expr().as_str(), &sample.payload().to_bytes());
+                        d.ingest(sample.key(), sample.payload());
                     }
-                })
-                .await
-                .map_err(z)?;
-            declared.subscribers.push(sub);
+                })?);
         }
-        let watched: [(&str, bool, fn(&str) -> Option<String>); 2] = [
+        type IdOf = fn(&str) -> Option<String>;
+        let watched: [(&str, bool, IdOf); 2] = [
             (keys::ALL_ALIVE_UAVS, true, keys::alive_uav_id),
             (keys::ALL_ALIVE_WORKERS, false, keys::alive_worker_id),
         ];
         for (key, uav, id_of) in watched {
             let d = Arc::downgrade(&dash);
-            let sub = session
-                .liveliness()
-                .declare_subscriber(key)
-                .history(true)
-                .callback(move |sample| {
-                    let (Some(d), Some(id)) = (d.upgrade(), id_of(sample.key_expr().as_str()))
-                    else {
-                        return;
-                    };
-                    d.alive(&id, uav, sample.kind() == SampleKind::Put);
-                })
-                .await
-                .map_err(z)?;
-            declared.subscribers.push(sub);
+            declared
+                .subscribers
+                .push(session.watch_alive(key, move |key, presence| {
+                    if let (Some(d), Some(id)) = (d.upgrade(), id_of(key)) {
+                        d.alive(&id, uav, presence == Presence::Up);
+                    }
+                })?);
         }
         // The queryable first and the token last: a drone that sees the token can already ask.
         let d = Arc::downgrade(&dash);
-        declared.queryable = Some(
-            session
-                .declare_queryable(keys::ALL_INTENTS)
-                .callback(move |query| {
-                    let Some(d) = d.upgrade() else { return };
-                    for (key, bytes) in d.standing_replies(query.key_expr().as_str()) {
-                        if let Err(e) = query.reply(key.as_str(), bytes).wait() {
-                            d.warn(format_args!(
-                                "dashboard: could not reply with the intent standing on {key}: {e}"
-                            ));
-                        }
-                    }
-                })
-                .await
-                .map_err(z)?,
-        );
-        declared.token = Some(
-            session
-                .liveliness()
-                .declare_token(keys::alive_dashboard(id))
-                .await
-                .map_err(z)?,
-        );
+        declared.queryable = Some(session.serve(keys::ALL_INTENTS, move |query| {
+            let Some(d) = d.upgrade() else { return };
+            for (key, bytes) in d.standing_replies(query.key()) {
+                if let Err(e) = query.reply(&key, bytes) {
+                    d.warn(format_args!(
+                        "dashboard: could not reply with the intent standing on {key}: {e}"
+                    ));
+                }
+            }
+        })?);
+        declared.token = Some(session.declare_alive(&keys::alive_dashboard(id))?);
         *dash.declared.lock().expect("declarations lock") = declared;
         Ok(dash)
     }
@@ -195,15 +170,12 @@ impl Dashboard {
     /// expression): for each key, its last accepted Insight intent, while it has not expired.
     /// Context questions are one-shot and never replayed.
     pub fn standing_replies(&self, selector: &str) -> Vec<(String, Vec<u8>)> {
-        let Ok(asked) = KeyExpr::try_from(selector) else {
-            return Vec::new();
-        };
         let standing = self
             .state
             .lock()
             .expect("state lock")
             .standing_for(avery_mesh::now_ms(), |key| {
-                KeyExpr::try_from(key).is_ok_and(|k| asked.intersects(&k))
+                avery_mesh::intersects(selector, key)
             });
         standing
             .into_iter()
@@ -380,15 +352,10 @@ impl Dashboard {
     /// queued and closes the store. The state stays readable. Idempotent.
     pub async fn close(&self) -> Result<(), StoreError> {
         let declared = std::mem::take(&mut *self.declared.lock().expect("declarations lock"));
-        if let Some(t) = declared.token {
-            let _ = t.undeclare().await;
-        }
-        if let Some(q) = declared.queryable {
-            let _ = q.undeclare().await;
-        }
-        for s in declared.subscribers {
-            let _ = s.undeclare().await;
-        }
+        // Dropping undeclares: the token first, so no drone asks a queryable that is going.
+        drop(declared.token);
+        drop(declared.queryable);
+        drop(declared.subscribers);
         let flushed = self.store.committed().await;
         // Nothing is left queued: the writer stops at once.
         self.store.close();

@@ -43,6 +43,8 @@ mod tests {
         assert_eq!(paths, routes);
         let api =
             std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/src/api.rs")).unwrap();
+        // Without whitespace, so a route rustfmt splits over lines still counts.
+        let api: String = api.chars().filter(|c| !c.is_whitespace()).collect();
         let declared = api.matches(".route(\"/api/").count();
         assert_eq!(
             declared,

@@ -6,7 +6,6 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use avery_mesh::zenoh;
 use avery_protocol::{keys, Answer, AnswerBody, Busy, Level, MaskRle, Message, Telemetry};
 use axum::http::StatusCode;
 use axum::Router;
@@ -540,19 +539,14 @@ fn a_damaged_foreign_or_busy_file_is_a_clear_error_never_a_panic() {
 }
 
 /// The intents the queryable gives to a get on `selector`: (key, intent id).
-async fn standing(session: &zenoh::Session, selector: &str) -> Vec<(String, String)> {
-    let replies = session
-        .get(selector)
-        .timeout(Duration::from_secs(2))
-        .await
-        .unwrap();
+async fn standing(session: &avery_mesh::Mesh, selector: &str) -> Vec<(String, String)> {
+    let replies = session.ask_all(selector, Duration::from_secs(2)).unwrap();
     let mut out = Vec::new();
-    while let Ok(reply) = replies.recv_async().await {
-        let sample = reply.result().expect("a reply, not an error");
-        match avery_protocol::decode(&sample.payload().to_bytes()).unwrap() {
+    for (key, payload) in replies {
+        match avery_protocol::decode(&payload).unwrap() {
             Message::Intent(i) => {
-                assert_eq!(i.target.key(), sample.key_expr().as_str(), "on its own key");
-                out.push((sample.key_expr().to_string(), i.id));
+                assert_eq!(i.target.key(), key, "on its own key");
+                out.push((key, i.id));
             }
             m => panic!("not an intent: {m:?}"),
         }
@@ -562,22 +556,19 @@ async fn standing(session: &zenoh::Session, selector: &str) -> Vec<(String, Stri
 }
 
 /// A Zenoh peer that listens on `listen` or dials `connect` (loopback), and nothing else.
-async fn peer(listen: Option<u16>, connect: Option<u16>) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
+async fn peer(listen: Option<u16>, connect: Option<u16>) -> avery_mesh::Mesh {
+    let mut c = avery_mesh::Config::default();
+    c.set("scouting/multicast/enabled", "false").unwrap();
     let endpoints =
         |p: Option<u16>| p.map_or_else(|| "[]".to_string(), |p| format!("[\"tcp/127.0.0.1:{p}\"]"));
-    c.insert_json5("listen/endpoints", &endpoints(listen))
-        .unwrap();
-    c.insert_json5("connect/endpoints", &endpoints(connect))
-        .unwrap();
-    zenoh::open(c).await.unwrap()
+    c.set("listen/endpoints", &endpoints(listen)).unwrap();
+    c.set("connect/endpoints", &endpoints(connect)).unwrap();
+    avery_mesh::Mesh::open(c).unwrap()
 }
 
 /// A dashboard on a peer that listens on a free loopback port, and a drone's peer dialling it,
 /// once the drone sees the dashboard's token.
-async fn dashboard_and_drone(dir: &Path) -> (Arc<Dashboard>, Router, zenoh::Session) {
+async fn dashboard_and_drone(dir: &Path) -> (Arc<Dashboard>, Router, avery_mesh::Mesh) {
     let port = avery_mesh::free_loopback_port().unwrap();
     let dash = Dashboard::start(
         peer(Some(port), None).await,
@@ -589,15 +580,7 @@ async fn dashboard_and_drone(dir: &Path) -> (Arc<Dashboard>, Router, zenoh::Sess
     let drone = peer(None, Some(port)).await;
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        let tokens = drone
-            .liveliness()
-            .get(keys::ALL_ALIVE_DASHBOARDS)
-            .await
-            .unwrap();
-        let mut seen = Vec::new();
-        while let Ok(r) = tokens.recv_async().await {
-            seen.push(r.result().unwrap().key_expr().to_string());
-        }
+        let seen = drone.alive_now(keys::ALL_ALIVE_DASHBOARDS).unwrap();
         if !seen.is_empty() {
             assert_eq!(seen, [keys::alive_dashboard("dashboard")]);
             break;

@@ -5,7 +5,6 @@ use std::net::SocketAddr;
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-use avery_mesh::zenoh;
 use avery_protocol::{keys, Answer, AnswerBody, Message};
 use axum::body::Body;
 use axum::extract::ConnectInfo;
@@ -39,13 +38,12 @@ pub(crate) fn security() -> Security {
 }
 
 /// A Zenoh peer that knows nobody (no scouting, no endpoints).
-pub(crate) async fn lonely_session() -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", "[]").unwrap();
-    zenoh::open(c).await.unwrap()
+pub(crate) async fn lonely_session() -> avery_mesh::Mesh {
+    let mut c = avery_mesh::Config::default();
+    c.set("scouting/multicast/enabled", "false").unwrap();
+    c.set("listen/endpoints", "[]").unwrap();
+    c.set("connect/endpoints", "[]").unwrap();
+    avery_mesh::Mesh::open(c).unwrap()
 }
 
 /// A dashboard on a Zenoh peer that knows nobody, with a store in memory.
@@ -443,13 +441,11 @@ async fn an_operators_flood_is_429_past_the_burst_publishes_nothing_more_and_is_
     let p = published.clone();
     let _sub = dash
         .session
-        .declare_subscriber("avery/v1/intent/**")
-        .callback(move |s| {
-            if let Ok(Message::Intent(i)) = avery_protocol::decode(&s.payload().to_bytes()) {
+        .subscribe("avery/v1/intent/**", move |s| {
+            if let Ok(Message::Intent(i)) = avery_protocol::decode(s.payload()) {
                 p.lock().unwrap().push(i);
             }
         })
-        .await
         .unwrap();
     let mut events = dash.subscribe();
     let token = login(&app, ALICE).await;

@@ -7,15 +7,16 @@
 
 pub mod acl;
 pub mod local;
+mod session;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 
-pub use zenoh;
-use zenoh::qos::{CongestionControl, Priority};
-use zenoh::{Session, Wait};
+pub use session::{
+    intersects, Config, Declared, Mesh, Presence, Publisher, Publishers, Query, Sample,
+};
 
 /// Why the mesh could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -42,10 +43,6 @@ pub enum Error {
     Fleet(#[from] acl::FleetError),
 }
 
-fn zerr(e: impl std::fmt::Display) -> Error {
-    Error::Zenoh(e.to_string())
-}
-
 /// The `router-config/` folder of this repository.
 pub fn router_config_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -54,18 +51,12 @@ pub fn router_config_dir() -> PathBuf {
 }
 
 /// Loads a zenoh JSON5 configuration file.
-pub fn load_config(path: &Path) -> Result<zenoh::Config, Error> {
-    zenoh::Config::from_file(path).map_err(|e| Error::Config {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })
+pub fn load_config(path: &Path) -> Result<Config, Error> {
+    Config::from_file(path)
 }
 
-fn set(config: &mut zenoh::Config, key: &str, json5: &str) -> Result<(), Error> {
-    config.insert_json5(key, json5).map_err(|e| Error::Config {
-        path: PathBuf::from("<built-in>"),
-        message: format!("{key}: {e}"),
-    })
+fn set(config: &mut Config, key: &str, json5: &str) -> Result<(), Error> {
+    config.set(key, json5)
 }
 
 /// How a process's links are secured.
@@ -113,17 +104,14 @@ impl Transport {
 
     /// Applies this transport to `config`: checks every listen and connect endpoint's scheme
     /// and, for TLS, points Zenoh at the identity's files with mutual authentication.
-    pub fn apply(&self, config: &mut zenoh::Config) -> Result<(), Error> {
+    pub fn apply(&self, config: &mut Config) -> Result<(), Error> {
         let mode: String = config
             .get_json("mode")
             .ok()
             .and_then(|m| serde_json::from_str(&m).ok())
             .unwrap_or_else(|| "peer".into());
         for key in ["listen/endpoints", "connect/endpoints"] {
-            let json = config.get_json(key).map_err(|e| Error::Config {
-                path: PathBuf::from("<config>"),
-                message: format!("{key}: {e}"),
-            })?;
+            let json = config.get_json(key)?;
             let mut value: serde_json::Value =
                 serde_json::from_str(&json).unwrap_or(serde_json::Value::Null);
             // Zenoh's defaults differ by mode ({router: [...], peer: [...]}): only this mode's count.
@@ -183,8 +171,8 @@ pub fn router_config(
     endpoint: &str,
     transport: &Transport,
     fleet: Option<&acl::Fleet>,
-) -> Result<zenoh::Config, Error> {
-    let mut c = zenoh::Config::default();
+) -> Result<Config, Error> {
+    let mut c = Config::default();
     set(&mut c, "mode", "\"router\"")?;
     set(
         &mut c,
@@ -206,8 +194,8 @@ pub fn router_config(
 
 /// A client of the routers at `endpoints`. It waits for a router that is not up yet and
 /// reconnects after a router restart, so processes start in any order.
-pub fn client_config(endpoints: &[String], transport: &Transport) -> Result<zenoh::Config, Error> {
-    let mut c = zenoh::Config::default();
+pub fn client_config(endpoints: &[String], transport: &Transport) -> Result<Config, Error> {
+    let mut c = Config::default();
     set(&mut c, "mode", "\"client\"")?;
     set(
         &mut c,
@@ -227,38 +215,38 @@ pub fn client_config(endpoints: &[String], transport: &Transport) -> Result<zeno
 }
 
 /// Opens a session (blocking until a router answers, for clients).
-pub fn open(config: zenoh::Config) -> Result<Session, Error> {
-    zenoh::open(config).wait().map_err(zerr)
+pub fn open(config: Config) -> Result<Mesh, Error> {
+    Mesh::open(config)
 }
 
 /// The embedded router: a router-mode session held for as long as this value lives.
 pub struct Router {
-    session: Session,
+    session: Mesh,
 }
 
 impl Router {
     /// Starts a router from `config` (which must say `mode: "router"`).
-    pub fn start(config: zenoh::Config) -> Result<Self, Error> {
+    pub fn start(config: Config) -> Result<Self, Error> {
         Ok(Self {
             session: open(config)?,
         })
     }
 
     /// The router's own session.
-    pub fn session(&self) -> &Session {
+    pub fn session(&self) -> &Mesh {
         &self.session
     }
 
     /// Stops the router.
     pub fn close(self) -> Result<(), Error> {
-        self.session.close().wait().map_err(zerr)
+        self.session.close()
     }
 }
 
 /// How each kind of traffic travels (the Zenoh 1.10 facts in ARCHITECTURE.md): large Insight
 /// packets block rather than drop, on a priority of their own so they never stall the small,
 /// latency-sensitive Context packets, which may drop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Stream {
     /// Operator intents: small, must arrive.
     Intent,
@@ -274,32 +262,6 @@ pub enum Stream {
     Busy,
     /// Telemetry and worker status: the next one replaces a lost one.
     Telemetry,
-}
-
-impl Stream {
-    fn qos(self) -> (CongestionControl, Priority, bool) {
-        match self {
-            Stream::Intent => (CongestionControl::Block, Priority::InteractiveHigh, true),
-            Stream::Context => (CongestionControl::Drop, Priority::InteractiveLow, true),
-            Stream::Question => (CongestionControl::Block, Priority::InteractiveLow, true),
-            Stream::Insight => (CongestionControl::Block, Priority::DataHigh, false),
-            Stream::Answer => (CongestionControl::Block, Priority::Data, false),
-            Stream::Busy => (CongestionControl::Drop, Priority::InteractiveLow, true),
-            Stream::Telemetry => (CongestionControl::Drop, Priority::DataLow, false),
-        }
-    }
-}
-
-/// Puts `payload` on `key` with the quality of service of `stream`.
-pub fn put(session: &Session, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
-    let (cc, prio, express) = stream.qos();
-    session
-        .put(key, payload)
-        .congestion_control(cc)
-        .priority(prio)
-        .express(express)
-        .wait()
-        .map_err(zerr)
 }
 
 /// Counts what a bounded [`Inbox`] had to drop.
@@ -429,23 +391,6 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()?
         .port())
-}
-
-/// [`put`] for async callers (the dashboard).
-pub async fn put_async(
-    session: &Session,
-    key: &str,
-    payload: Vec<u8>,
-    stream: Stream,
-) -> Result<(), Error> {
-    let (cc, prio, express) = stream.qos();
-    session
-        .put(key, payload)
-        .congestion_control(cc)
-        .priority(prio)
-        .express(express)
-        .await
-        .map_err(zerr)
 }
 
 #[cfg(test)]

@@ -67,7 +67,7 @@ impl LocalPki {
     }
 
     /// The fleet's first router, listening on `endpoint` with the fleet's access control.
-    pub fn router_config(&self, endpoint: &str) -> Result<zenoh::Config, Error> {
+    pub fn router_config(&self, endpoint: &str) -> Result<crate::Config, Error> {
         crate::router_config(
             endpoint,
             &self.transport(&self.fleet.routers[0].id)?,
@@ -76,7 +76,7 @@ impl LocalPki {
     }
 
     /// A client `id` of the router at `endpoint`.
-    pub fn client_config(&self, id: &str, endpoint: &str) -> Result<zenoh::Config, Error> {
+    pub fn client_config(&self, id: &str, endpoint: &str) -> Result<crate::Config, Error> {
         crate::client_config(&[endpoint.to_string()], &self.transport(id)?)
     }
 }

@@ -94,7 +94,7 @@ fn plain_tcp_is_refused_under_tls_and_tls_under_insecure() {
             .unwrap();
     let mut plain = shipped.clone();
     plain
-        .insert_json5("connect/endpoints", r#"["tcp/127.0.0.1:7447"]"#)
+        .set("connect/endpoints", r#"["tcp/127.0.0.1:7447"]"#)
         .unwrap();
     assert!(
         tls.apply(&mut plain).is_err(),

@@ -15,7 +15,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use avery_mesh::zenoh::{Session, Wait};
+use avery_mesh::Mesh;
 use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_model::AveryModel;
 use avery_protocol::{
@@ -91,7 +91,7 @@ pub struct WorkerHandle {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     stats: Arc<WorkerStats>,
-    session: Session,
+    session: Mesh,
 }
 
 impl WorkerHandle {
@@ -111,7 +111,7 @@ impl WorkerHandle {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
-        if let Err(e) = self.session.close().wait() {
+        if let Err(e) = self.session.close() {
             tracing::warn!(worker = %self.id, "closing the session: {e}");
         }
     }
@@ -127,7 +127,7 @@ struct Received {
 /// Starts worker `id` with its own session from `zenoh_config`, with the default settings.
 pub fn spawn(
     id: &str,
-    zenoh_config: avery_mesh::zenoh::Config,
+    zenoh_config: avery_mesh::Config,
     model: Arc<AveryModel>,
 ) -> Result<WorkerHandle, Error> {
     spawn_with(WorkerConfig::new(id), zenoh_config, model)
@@ -136,7 +136,7 @@ pub fn spawn(
 /// Starts a worker with `config`.
 pub fn spawn_with(
     config: WorkerConfig,
-    zenoh_config: avery_mesh::zenoh::Config,
+    zenoh_config: avery_mesh::Config,
     model: Arc<AveryModel>,
 ) -> Result<WorkerHandle, Error> {
     let id = config.id.as_str();
@@ -162,11 +162,10 @@ pub fn spawn_with(
         );
         let sub = session
             .clone()
-            .declare_subscriber(key)
-            .callback(move |sample| {
-                let key = sample.key_expr().to_string();
-                let bytes = sample.payload().to_bytes();
-                let message = match avery_protocol::decode(&bytes) {
+            .subscribe(&key, move |sample| {
+                let key = sample.key().to_string();
+                let bytes = sample.payload();
+                let message = match avery_protocol::decode(bytes) {
                     Ok(m @ (Message::Context(_) | Message::Insight(_))) => m,
                     Ok(other) => return refuse(&stats, &logs, &key, bytes.len(), &format!("a {} message on a work key", message_kind(&other))),
                     Err(e) => return refuse(&stats, &logs, &key, bytes.len(), &e.to_string()),
@@ -181,23 +180,17 @@ pub fn spawn_with(
                     let busy = Busy { uav: uav.to_string(), packet_id, worker: me.clone(), queue_depth: depth, at_ms: avery_mesh::now_ms() };
                     if let Ok(bytes) = avery_protocol::encode(&Message::Busy(busy)) {
                         // Never block Zenoh's receive thread: a lost reply costs the drone its deadline, no more.
-                        let _ = avery_mesh::put(&session, &keys::answer(uav, intent, &me), bytes, Stream::Busy);
+                        let _ = session.put(&keys::answer(uav, intent, &me), bytes, Stream::Busy);
                     }
                 }
                 if let Some(held) = logs.busy.admit() {
                     tracing::warn!(worker = %me, busy_refusals = n, "queue full ({depth} waiting): refused a packet on {key} with a busy reply ({held} more since the last line)");
                 }
-            })
-            .wait()
-            .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+            })?;
         subscribers.push(sub);
     }
     // The token goes last: a drone that sees it can already reach the subscriptions above.
-    let token = session
-        .liveliness()
-        .declare_token(keys::alive_worker(id))
-        .wait()
-        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+    let token = session.declare_alive(&keys::alive_worker(id))?;
     let thread = {
         let (session, stop, stats, id) =
             (session.clone(), stop.clone(), stats.clone(), id.to_string());
@@ -262,7 +255,7 @@ fn deadline_of(m: &Message) -> Option<u64> {
 }
 
 fn serve(
-    session: &Session,
+    session: &Mesh,
     id: &str,
     model: &AveryModel,
     rx: &Receiver<Received>,
@@ -274,6 +267,11 @@ fn serve(
     let mut busy = Duration::ZERO;
     let mut window_start = Instant::now();
     let mut recent_ms: VecDeque<f32> = VecDeque::new();
+    // The status goes out once a second on one key: one publisher for all of them.
+    let status_publisher = session.publisher(&keys::worker_status(id), Stream::Telemetry);
+    if let Err(e) = &status_publisher {
+        tracing::warn!(worker = %id, "no status publisher, so no status: {e}");
+    }
     let expired = |key: &str, when: &str| {
         let n = stats.expired.fetch_add(1, Ordering::Relaxed) + 1;
         if let Some(held) = logs.expired.admit() {
@@ -296,9 +294,11 @@ fn serve(
                 busy_refusals: stats.busy_refusals.load(Ordering::Relaxed),
                 expired: stats.expired.load(Ordering::Relaxed),
             };
-            if let Ok(bytes) = avery_protocol::encode(&Message::WorkerStatus(status)) {
-                let _ =
-                    avery_mesh::put(session, &keys::worker_status(id), bytes, Stream::Telemetry);
+            if let (Ok(publisher), Ok(bytes)) = (
+                &status_publisher,
+                avery_protocol::encode(&Message::WorkerStatus(status)),
+            ) {
+                let _ = publisher.put(bytes);
             }
             next_status = Instant::now() + Duration::from_secs(1);
             window_start = Instant::now();
@@ -325,7 +325,7 @@ fn serve(
             Ok(answer) => {
                 let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
                 match avery_protocol::encode(&Message::Answer(answer)) {
-                    Ok(bytes) => match avery_mesh::put(session, &key, bytes, Stream::Answer) {
+                    Ok(bytes) => match session.put(&key, bytes, Stream::Answer) {
                         Ok(()) => {
                             stats.processed.fetch_add(1, Ordering::Relaxed);
                         }

@@ -9,7 +9,8 @@ use avery_agent::{AgentConfig, FrameSource, LinkConfig};
 use avery_lut::Lut;
 use avery_mesh::acl::{Fleet, RouterEntry, UavEntry};
 use avery_mesh::local::LocalPki;
-use avery_mesh::zenoh::{Session, Wait};
+/// A process's session on the mesh (the harness has its own `Mesh`, the router).
+pub use avery_mesh::Mesh as Session;
 use avery_model::{AveryModel, ModelConfig};
 use avery_protocol::{keys, Answer, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::Trace;
@@ -151,7 +152,7 @@ impl Mesh {
     }
 
     /// A client configuration for this router, as the identity `id` of [`test_fleet`].
-    pub fn client_as(&self, id: &str) -> avery_mesh::zenoh::Config {
+    pub fn client_as(&self, id: &str) -> avery_mesh::Config {
         self.pki
             .client_config(id, &self.endpoint)
             .expect("client config")
@@ -182,7 +183,7 @@ pub struct Observer {
     /// Every Insight work packet: (key, bytes), seen through a router's identity.
     pub insight: Seen<(String, Vec<u8>)>,
     _tap: Session,
-    _subs: Vec<Box<dyn std::any::Any>>,
+    _subs: Vec<avery_mesh::Declared>,
 }
 
 impl Observer {
@@ -191,48 +192,38 @@ impl Observer {
         let session = avery_mesh::open(mesh.client_as(OBSERVER)).expect("observer session");
         let answers = Arc::new(Mutex::new(Vec::new()));
         let telemetry = Arc::new(Mutex::new(Vec::new()));
-        let mut subs: Vec<Box<dyn std::any::Any>> = Vec::new();
+        let mut subs = Vec::new();
         let a = answers.clone();
-        subs.push(Box::new(
+        subs.push(
             session
-                .declare_subscriber(keys::ALL_ANSWERS)
-                .callback(move |s| {
-                    if let Ok(Message::Answer(x)) = avery_protocol::decode(&s.payload().to_bytes())
-                    {
+                .subscribe(keys::ALL_ANSWERS, move |s| {
+                    if let Ok(Message::Answer(x)) = avery_protocol::decode(s.payload()) {
                         a.lock().unwrap().push(x);
                     }
                 })
-                .wait()
                 .unwrap(),
-        ));
+        );
         let t = telemetry.clone();
-        subs.push(Box::new(
+        subs.push(
             session
-                .declare_subscriber(keys::ALL_TELEMETRY)
-                .callback(move |s| {
-                    if let Ok(Message::Telemetry(x)) =
-                        avery_protocol::decode(&s.payload().to_bytes())
-                    {
+                .subscribe(keys::ALL_TELEMETRY, move |s| {
+                    if let Ok(Message::Telemetry(x)) = avery_protocol::decode(s.payload()) {
                         t.lock().unwrap().push(x);
                     }
                 })
-                .wait()
                 .unwrap(),
-        ));
+        );
         let tap = avery_mesh::open(mesh.client_as(TAP)).expect("wiretap session");
         let insight = Arc::new(Mutex::new(Vec::new()));
         let i = insight.clone();
-        subs.push(Box::new(
-            tap.declare_subscriber(keys::ALL_INSIGHT_ANY)
-                .callback(move |s| {
-                    i.lock().unwrap().push((
-                        s.key_expr().to_string(),
-                        s.payload().to_bytes().into_owned(),
-                    ))
-                })
-                .wait()
-                .unwrap(),
-        ));
+        subs.push(
+            tap.subscribe(keys::ALL_INSIGHT_ANY, move |s| {
+                i.lock()
+                    .unwrap()
+                    .push((s.key().to_string(), s.payload().to_vec()))
+            })
+            .unwrap(),
+        );
         Self {
             session,
             answers,
@@ -295,13 +286,9 @@ pub fn intent(id: &str, target: Target, prompt: &str, level: Level) -> Intent {
 /// Puts `intent` on its target's key through `session`.
 pub fn put_intent(session: &Session, intent: &Intent) {
     let bytes = avery_protocol::encode(&Message::Intent(intent.clone())).expect("intents encode");
-    avery_mesh::put(
-        session,
-        &intent.target.key(),
-        bytes,
-        avery_mesh::Stream::Intent,
-    )
-    .expect("put");
+    session
+        .put(&intent.target.key(), bytes, avery_mesh::Stream::Intent)
+        .expect("put");
 }
 
 /// Polls `f` every 50 ms until it holds or `timeout` passes.

@@ -25,9 +25,8 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avery_lut::{Decision, Lut, MissionGoal};
-use avery_mesh::zenoh::sample::SampleKind;
-use avery_mesh::zenoh::{Session, Wait};
 use avery_mesh::{Inbox, LogLimit, Stream};
+use avery_mesh::{Mesh, Presence};
 use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::{BandwidthMode, Estimator, Link, Request, Schedule, Trace};
@@ -177,7 +176,7 @@ pub struct AgentHandle {
     stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
     stats: Arc<AgentStats>,
-    session: Session,
+    session: Mesh,
 }
 
 impl AgentHandle {
@@ -197,7 +196,7 @@ impl AgentHandle {
         for t in self.threads.drain(..) {
             let _ = t.join();
         }
-        if let Err(e) = self.session.close().wait() {
+        if let Err(e) = self.session.close() {
             tracing::warn!(uav = %self.id, "closing the session: {e}");
         }
     }
@@ -270,7 +269,7 @@ const DEADLINE_GUARD_S: f64 = 0.25;
 /// announces it, and runs until [`AgentHandle::stop`].
 pub fn spawn(
     config: AgentConfig,
-    zenoh_config: avery_mesh::zenoh::Config,
+    zenoh_config: avery_mesh::Config,
     model: Arc<AveryModel>,
     lut: Lut,
 ) -> Result<AgentHandle, Error> {
@@ -317,83 +316,59 @@ pub fn spawn(
             config.group.clone(),
             refused_log.clone(),
         );
-        let sub = session
-            .declare_subscriber(key)
-            .callback(move |sample| match accept_intent(&sample.payload().to_bytes(), &me, &group) {
+        let sub = session.subscribe(&key, move |sample| {
+            match accept_intent(sample.payload(), &me, &group) {
                 Ok(i) => {
                     ev.offer(Event::Intent(Box::new(i), false));
                 }
                 Err(e) => {
                     st.intents_refused.fetch_add(1, Ordering::Relaxed);
                     if let Some(held) = log.admit() {
-                        tracing::warn!(uav = %me, "refused {e} on {} ({held} more refused since the last line)", sample.key_expr());
+                        tracing::warn!(uav = %me, "refused {e} on {} ({held} more refused since the last line)", sample.key());
                     }
                 }
-            })
-            .wait()
-            .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+            }
+        })?;
         subscribers.push(sub);
     }
     let (ev, me) = (events.clone(), config.id.clone());
-    let answers = session
-        .declare_subscriber(keys::answers_of(&config.id))
-        .callback(move |sample| {
-            // The routers let worker `w` put only on answer keys ending in `w`, so the key says
-            // who answered; the dispatcher then accepts it only from a worker it addressed.
-            let worker = keys::answer_worker(sample.key_expr().as_str());
-            match (avery_protocol::decode(&sample.payload().to_bytes()), worker) {
-                (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => {
-                    ev.offer(Event::Answered {
-                        packet_id: a.packet_id,
-                        worker: w,
-                    })
-                }
-                (Ok(Message::Busy(b)), Some(w)) if b.uav == me && b.worker == w => {
-                    ev.offer(Event::Busy {
-                        packet_id: b.packet_id,
-                        worker: w,
-                    })
-                }
-                _ => ev.offer(Event::BadAnswer(sample.key_expr().to_string())),
-            };
-        })
-        .wait()
-        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
-    let ev = events.clone();
-    let workers = session
-        .liveliness()
-        .declare_subscriber(keys::ALL_ALIVE_WORKERS)
-        .history(true)
-        .callback(move |sample| {
-            let Some(w) = keys::alive_worker_id(sample.key_expr().as_str()) else {
-                return;
-            };
-            ev.offer(match sample.kind() {
-                SampleKind::Put => Event::WorkerUp(w),
-                SampleKind::Delete => Event::WorkerDown(w),
-            });
-        })
-        .wait()
-        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
-    let ev = events.clone();
-    let dashboards = session
-        .liveliness()
-        .declare_subscriber(keys::ALL_ALIVE_DASHBOARDS)
-        .history(true)
-        .callback(move |sample| {
-            if sample.kind() == SampleKind::Put {
-                if let Some(d) = keys::alive_dashboard_id(sample.key_expr().as_str()) {
-                    ev.offer(Event::DashboardUp(d));
-                }
+    let answers = session.subscribe(&keys::answers_of(&config.id), move |sample| {
+        // The routers let worker `w` put only on answer keys ending in `w`, so the key says
+        // who answered; the dispatcher then accepts it only from a worker it addressed.
+        let worker = keys::answer_worker(sample.key());
+        match (avery_protocol::decode(sample.payload()), worker) {
+            (Ok(Message::Answer(a)), Some(w)) if a.uav == me && a.worker == w => {
+                ev.offer(Event::Answered {
+                    packet_id: a.packet_id,
+                    worker: w,
+                })
             }
-        })
-        .wait()
-        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
-    let token = session
-        .liveliness()
-        .declare_token(keys::alive_uav(&config.id))
-        .wait()
-        .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?;
+            (Ok(Message::Busy(b)), Some(w)) if b.uav == me && b.worker == w => {
+                ev.offer(Event::Busy {
+                    packet_id: b.packet_id,
+                    worker: w,
+                })
+            }
+            _ => ev.offer(Event::BadAnswer(sample.key().to_string())),
+        };
+    })?;
+    let ev = events.clone();
+    let workers = session.watch_alive(keys::ALL_ALIVE_WORKERS, move |key, presence| {
+        let Some(w) = keys::alive_worker_id(key) else {
+            return;
+        };
+        ev.offer(match presence {
+            Presence::Up => Event::WorkerUp(w),
+            Presence::Down => Event::WorkerDown(w),
+        });
+    })?;
+    let ev = events.clone();
+    let dashboards = session.watch_alive(keys::ALL_ALIVE_DASHBOARDS, move |key, presence| {
+        if let (Presence::Up, Some(d)) = (presence, keys::alive_dashboard_id(key)) {
+            ev.offer(Event::DashboardUp(d));
+        }
+    })?;
+    let token = session.declare_alive(&keys::alive_uav(&config.id))?;
 
     let id = config.id.clone();
     let (out_tx, out_rx) = std::sync::mpsc::sync_channel::<Outgoing>(8);
@@ -457,7 +432,7 @@ fn kind_name(m: &Message) -> &'static str {
 
 #[allow(clippy::too_many_arguments)]
 fn uplink_loop(
-    session: &Session,
+    session: &Mesh,
     mut link: Link,
     clock: Instant,
     rx: Receiver<Outgoing>,
@@ -466,6 +441,8 @@ fn uplink_loop(
     stop: &AtomicBool,
     id: &str,
 ) {
+    // One publisher per key and stream, declared on first use.
+    let mut publishers = session.publishers();
     loop {
         let out = match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(o) => o,
@@ -517,7 +494,7 @@ fn uplink_loop(
             std::thread::sleep(Duration::from_secs_f64(left.clamp(0.0, 0.05)));
         }
         let len = bytes.len();
-        if let Err(e) = avery_mesh::put(session, &out.key, bytes, out.stream) {
+        if let Err(e) = publishers.put(&out.key, bytes, out.stream) {
             tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
         }
         queued.fetch_sub(1, Ordering::SeqCst);
@@ -643,7 +620,7 @@ impl Control {
 
     fn run(
         &mut self,
-        session: &Session,
+        session: &Mesh,
         events: &Receiver<Event>,
         out: &SyncSender<Outgoing>,
         queued: &AtomicUsize,
@@ -673,7 +650,7 @@ impl Control {
     fn handle(
         &mut self,
         ev: Event,
-        session: &Session,
+        session: &Mesh,
         out: &SyncSender<Outgoing>,
         queued: &AtomicUsize,
         stats: &AgentStats,
@@ -799,7 +776,7 @@ impl Control {
 
     /// Asks `dashboard` (whose token just appeared) for the intents standing on this drone's
     /// three intent keys; the replies arrive as events.
-    fn ask_for_standing_intents(&self, session: &Session, dashboard: &str) {
+    fn ask_for_standing_intents(&self, session: &Mesh, dashboard: &str) {
         tracing::debug!(uav = %self.cfg.id, %dashboard, "asking for the standing intents");
         for key in keys::intent_subscriptions(&self.cfg.id, &self.cfg.group) {
             let (ev, me, group) = (
@@ -807,18 +784,12 @@ impl Control {
                 self.cfg.id.clone(),
                 self.cfg.group.clone(),
             );
-            let asked = session
-                .get(&key)
-                .timeout(Duration::from_secs(5))
-                .callback(move |reply| {
-                    if let Ok(sample) = reply.result() {
-                        match accept_intent(&sample.payload().to_bytes(), &me, &group) {
-                            Ok(i) => ev.offer(Event::Intent(Box::new(i), true)),
-                            Err(e) => ev.offer(Event::BadIntent(e.to_string())),
-                        };
-                    }
-                })
-                .wait();
+            let asked = session.ask(&key, Duration::from_secs(5), move |sample| {
+                match accept_intent(sample.payload(), &me, &group) {
+                    Ok(i) => ev.offer(Event::Intent(Box::new(i), true)),
+                    Err(e) => ev.offer(Event::BadIntent(e.to_string())),
+                };
+            });
             if let Err(e) = asked {
                 tracing::warn!(uav = %self.cfg.id, "asking {dashboard} for the intents on {key}: {e}");
             }
@@ -911,7 +882,7 @@ impl Control {
 
     fn step(
         &mut self,
-        session: &Session,
+        session: &Mesh,
         out: &SyncSender<Outgoing>,
         queued: &AtomicUsize,
         stats: &AgentStats,
@@ -1127,12 +1098,9 @@ impl Control {
             let t = self.telemetry(now, queued, stats);
             match avery_protocol::encode(&Message::Telemetry(t)) {
                 Ok(bytes) => {
-                    if let Err(e) = avery_mesh::put(
-                        session,
-                        &keys::telemetry(&self.cfg.id),
-                        bytes,
-                        Stream::Telemetry,
-                    ) {
+                    if let Err(e) =
+                        session.put(&keys::telemetry(&self.cfg.id), bytes, Stream::Telemetry)
+                    {
                         tracing::debug!(uav = %self.cfg.id, "telemetry: {e}");
                     }
                 }

@@ -8,7 +8,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use avery_lut::{decide, Decision, Inputs, Lut, MissionGoal};
-use avery_mesh::zenoh::{Session, Wait};
+use avery_mesh::Mesh;
 use avery_mesh::Stream;
 use avery_protocol::{keys, Level, Message, Telemetry};
 use avery_uplink::Trace;
@@ -19,7 +19,7 @@ use crate::Error;
 pub struct SimFleet {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<u64>>,
-    session: Session,
+    session: Mesh,
 }
 
 impl SimFleet {
@@ -27,7 +27,7 @@ impl SimFleet {
     pub fn stop(mut self) -> u64 {
         self.stop.store(true, Ordering::SeqCst);
         let sent = self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0);
-        let _ = self.session.close().wait();
+        let _ = self.session.close();
         sent
     }
 }
@@ -38,7 +38,7 @@ pub fn spawn_fleet(
     n: usize,
     prefix: &str,
     hz: f64,
-    zenoh_config: avery_mesh::zenoh::Config,
+    zenoh_config: avery_mesh::Config,
 ) -> Result<SimFleet, Error> {
     if !(hz.is_finite() && hz > 0.0 && hz <= 100.0) {
         return Err(Error::Config(format!(
@@ -52,13 +52,7 @@ pub fn spawn_fleet(
     let session = avery_mesh::open(zenoh_config)?;
     let mut tokens = Vec::new();
     for id in &ids {
-        tokens.push(
-            session
-                .liveliness()
-                .declare_token(keys::alive_uav(id))
-                .wait()
-                .map_err(|e| avery_mesh::Error::Zenoh(e.to_string()))?,
-        );
+        tokens.push(session.declare_alive(&keys::alive_uav(id))?);
     }
     let stop = Arc::new(AtomicBool::new(false));
     let thread = {
@@ -122,13 +116,9 @@ pub fn spawn_fleet(
                             busy_replies: 0,
                         };
                         if let Ok(bytes) = avery_protocol::encode(&Message::Telemetry(tele)) {
-                            if avery_mesh::put(
-                                &session,
-                                &keys::telemetry(id),
-                                bytes,
-                                Stream::Telemetry,
-                            )
-                            .is_ok()
+                            if session
+                                .put(&keys::telemetry(id), bytes, Stream::Telemetry)
+                                .is_ok()
                             {
                                 sent += 1;
                             }
