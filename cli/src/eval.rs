@@ -2,8 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
-use avery_model::{AveryModel, ModelConfig};
+use avery_model::AveryModel;
 use candle_core::Device;
 use clap::Args;
 use flood_synth::Split;
@@ -36,18 +35,8 @@ pub struct EvalArgs {
 
 /// Runs `avery eval`.
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    let config = ModelConfig::by_name(&args.config)
-        .with_context(|| format!("unknown --config {:?}", args.config))?;
-    let path = args
-        .weights
-        .clone()
-        .unwrap_or_else(|| avery_model::default_weights_path(&config.name));
-    anyhow::ensure!(
-        path.exists(),
-        "no weights at {}: pass --weights FILE or train them with `avery train`",
-        path.display()
-    );
-    let model = AveryModel::load(&config, &[path], &Device::Cpu)?;
+    let weights: Vec<_> = args.weights.iter().cloned().collect();
+    let (model, _) = AveryModel::load_named(&args.config, &weights, false, &Device::Cpu)?;
     let report = avery_train::evaluate(&model, args.split, args.seed, args.scenes, !args.no_tiers)?;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

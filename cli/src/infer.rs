@@ -1,9 +1,12 @@
-//! `avery infer`: the whole split pipeline on one image, in one process.
+//! `avery infer`: the whole split pipeline on one image, in one process: the drone's packets,
+//! through the wire format, answered by the worker's code (`avery_worker`), so it answers as the
+//! mesh does.
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use avery_model::{AveryModel, ModelConfig};
+use avery_protocol::{keys, AnswerBody, Message};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 
@@ -52,39 +55,32 @@ enum Intent {
 }
 
 fn load_model(args: &InferArgs, device: &Device) -> anyhow::Result<AveryModel> {
-    let config = ModelConfig::by_name(&args.config).with_context(|| {
-        format!(
-            "unknown --config {:?} (known: avery-tiny, sam-vit-b, sam-vit-h)",
-            args.config
-        )
-    })?;
     if args.random_weights {
+        let config = ModelConfig::by_name(&args.config)
+            .ok_or_else(|| avery_model::Error::UnknownConfig(args.config.clone()))?;
         tracing::warn!("running with seeded random weights: answers and masks are meaningless");
         return Ok(avery_model::weights::seeded_inference(0, device, |vb| {
             AveryModel::new(&config, vb)
         })?);
     }
-    let paths = if args.weights.is_empty() {
-        vec![avery_model::default_weights_path(&config.name)]
-    } else {
-        args.weights.clone()
-    };
-    if let Some(p) = paths.iter().find(|p| !p.exists()) {
-        bail!("no weights at {}: pass --weights FILE, train them with `avery train`, or use --random-weights to check the pipeline", p.display());
+    let (model, filled) =
+        AveryModel::load_named(&args.config, &args.weights, args.allow_missing, device).map_err(
+            |e| match e {
+                avery_model::Error::NoWeights(_) => {
+                    anyhow::anyhow!("{e}, or use --random-weights to check the pipeline")
+                }
+                e => e.into(),
+            },
+        )?;
+    if !filled.is_empty() {
+        let mut parts: Vec<&str> = filled
+            .iter()
+            .map(|n| n.split('.').next().unwrap_or(n))
+            .collect();
+        parts.dedup();
+        tracing::warn!(tensors = filled.len(), parts = ?parts, "not in the weights: filled with seeded random values (untrained)");
     }
-    if args.allow_missing {
-        let (model, filled) = AveryModel::load_partial(&config, &paths, device, 0)?;
-        if !filled.is_empty() {
-            let mut parts: Vec<&str> = filled
-                .iter()
-                .map(|n| n.split('.').next().unwrap_or(n))
-                .collect();
-            parts.dedup();
-            tracing::warn!(tensors = filled.len(), parts = ?parts, "not in the weights: filled with seeded random values (untrained)");
-        }
-        return Ok(model);
-    }
-    Ok(AveryModel::load(&config, &paths, device)?)
+    Ok(model)
 }
 
 /// Runs `avery infer`.
@@ -99,20 +95,38 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let model = load_model(&args, &device)?;
     model.bottleneck(&args.tier)?;
 
-    let context = model.context_features(&frame)?;
-    let answer = model.answer(&args.prompt, &context)?;
+    // Exactly what the mesh does: the drone's packets, through the wire format, answered by
+    // the worker's own code on the features as they arrive.
+    let features = model.context_features(&frame)?;
+    let sent = avery_packets::features_as_sent(&model, &features)?;
+    let decoded = model.answer(&args.prompt, &sent)?.decoded;
     let insight = match args.intent {
         Some(i) => i == Intent::Insight,
-        None => answer.decoded.wants_mask,
+        None => decoded.wants_mask,
     };
+    const ME: &str = "infer";
     if !insight {
+        let packet = avery_packets::context_packet(
+            ME,
+            0,
+            avery_mesh::now_ms(),
+            Some((ME, &args.prompt)),
+            &features,
+            0.0,
+        )?;
+        let message = through_the_wire(Message::Context(packet))?;
+        let answer =
+            avery_worker::answer_message(&model, ME, &keys::context_work(ME, ME), message)?;
+        let AnswerBody::Text(text) = answer.body else {
+            bail!("the worker answered a Context question with a mask");
+        };
         if args.json {
             println!(
                 "{}",
-                serde_json::json!({"intent": "context", "text": answer.text, "insight_probability": answer.decoded.insight_probability})
+                serde_json::json!({"intent": "context", "text": text, "insight_probability": decoded.insight_probability})
             );
         } else {
-            println!("{}", answer.text);
+            println!("{text}");
         }
         return Ok(());
     }
@@ -121,10 +135,24 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         .as_ref()
         .context("this is an Insight request (a mask): pass --out FILE.png")?;
     let latent = model.insight_head(&frame, &args.tier)?;
-    // What the Insight packet carries: the `QP` layout, range-coded.
-    let wire_bytes = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())?.len();
-    let embedding = model.insight_tail(&latent, &args.tier)?;
-    let (mask, reply) = model.segment(&args.prompt, &context, &embedding)?;
+    let packet = avery_packets::insight_packet(
+        &model,
+        ME,
+        0,
+        avery_mesh::now_ms(),
+        ME,
+        &args.prompt,
+        &args.tier,
+        &latent,
+        &features,
+        0.0,
+    )?;
+    // What the Insight packet carries for the latent: the `QP` layout, range-coded.
+    let wire_bytes = packet.latent_coded.len();
+    let Message::Insight(packet) = through_the_wire(Message::Insight(packet))? else {
+        bail!("an Insight packet decoded as something else");
+    };
+    let (mask, text) = avery_worker::insight_mask(&model, &packet)?;
     let overlay = overlay(&frame, &mask);
     overlay
         .save(out)
@@ -134,7 +162,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "intent": "insight", "text": reply.text, "tier": args.tier, "payload_bytes": wire_bytes,
+                "intent": "insight", "text": text, "tier": args.tier, "payload_bytes": wire_bytes,
                 "mask_pixels": pixels, "mask_width": mask.width, "mask_height": mask.height,
                 "predicted_iou": mask.predicted_iou, "out": out,
             })
@@ -142,7 +170,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     } else {
         println!(
             "{} ({} mask pixels, tier {}, {} bytes on the link) -> {}",
-            reply.text,
+            text,
             pixels,
             args.tier,
             wire_bytes,
@@ -150,6 +178,11 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Encodes and decodes a message, as the link does.
+fn through_the_wire(message: Message) -> anyhow::Result<Message> {
+    Ok(avery_protocol::decode(&avery_protocol::encode(&message)?)?)
 }
 
 /// The frame at mask resolution with the mask tinted red.

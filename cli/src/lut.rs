@@ -2,9 +2,8 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use avery_lut::Lut;
-use avery_model::{AveryModel, ModelConfig};
+use avery_model::AveryModel;
 use candle_core::Device;
 use clap::Subcommand;
 
@@ -63,15 +62,8 @@ pub enum LutCommand {
 }
 
 fn load_model(config: &str, weights: Option<PathBuf>) -> anyhow::Result<AveryModel> {
-    let cfg =
-        ModelConfig::by_name(config).with_context(|| format!("unknown --config {config:?}"))?;
-    let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&cfg.name));
-    anyhow::ensure!(
-        path.exists(),
-        "no weights at {}: train them with `avery train` or pass --weights",
-        path.display()
-    );
-    Ok(AveryModel::load(&cfg, &[path], &Device::Cpu)?)
+    let weights: Vec<_> = weights.into_iter().collect();
+    Ok(AveryModel::load_named(config, &weights, false, &Device::Cpu)?.0)
 }
 
 fn commit() -> Option<String> {
@@ -130,32 +122,25 @@ pub fn run(command: LutCommand) -> anyhow::Result<()> {
             let model = load_model(&config, weights)?;
             let path = lut.unwrap_or_else(|| Lut::default_path(&model.config().name));
             let lut = Lut::load(&path)?;
-            lut.check_model(&model.config().name)?;
-            let n = scenes.or(lut.val_scenes.map(|n| n as usize)).context(
-                "the LUT does not say how many scenes it was measured on: pass --scenes",
-            )?;
-            let report = avery_train::evaluate(&model, flood_synth::Split::Val, 0, n, true)?;
-            let mut worst = 0f64;
-            for t in &lut.tiers {
-                let got = report
-                    .tiers
-                    .iter()
-                    .find(|r| r.name == t.name)
-                    .with_context(|| format!("model has no tier {}", t.name))?;
-                let d = (got.scores.avg_iou - t.avg_iou).abs();
-                worst = worst.max(d);
+            let check = avery_train::verify_lut(&model, &lut, scenes, tolerance)?;
+            for t in &check.tiers {
                 println!(
                     "{:<16} LUT {:.4}  recomputed {:.4}  |diff| {:.4}",
-                    t.name, t.avg_iou, got.scores.avg_iou, d
+                    t.name,
+                    t.lut,
+                    t.recomputed,
+                    t.diff()
                 );
             }
             anyhow::ensure!(
-                worst <= tolerance,
-                "LUT and weights disagree by {worst:.4} Average IoU (> {tolerance})"
+                check.agrees(),
+                "LUT and weights disagree by {:.4} Average IoU (> {tolerance})",
+                check.worst()
             );
             println!(
-                "ok: {} agrees with the weights within {tolerance} on {n} val scenes",
-                path.display()
+                "ok: {} agrees with the weights within {tolerance} on {} val scenes",
+                path.display(),
+                check.scenes
             );
         }
     }

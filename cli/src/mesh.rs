@@ -13,7 +13,7 @@ use avery_lut::Lut;
 use avery_mesh::acl::{Fleet, SimulatorEntry, UavEntry};
 use avery_mesh::local::LocalPki;
 use avery_mesh::Transport;
-use avery_model::{AveryModel, ModelConfig};
+use avery_model::AveryModel;
 use avery_uplink::{BandwidthMode, Trace};
 use clap::{Args, ValueEnum};
 
@@ -98,24 +98,10 @@ pub struct ModelArgs {
 
 impl ModelArgs {
     fn load(&self) -> anyhow::Result<Arc<AveryModel>> {
-        let config = ModelConfig::by_name(&self.config)
-            .with_context(|| format!("unknown --config {:?}", self.config))?;
-        let paths = if self.weights.is_empty() {
-            vec![avery_model::default_weights_path(&config.name)]
-        } else {
-            self.weights.clone()
-        };
-        if let Some(p) = paths.iter().find(|p| !p.exists()) {
-            bail!(
-                "no weights at {}: pass --weights FILE or train them with `avery train`",
-                p.display()
-            );
-        }
-        Ok(Arc::new(AveryModel::load(
-            &config,
-            &paths,
-            &candle_core::Device::Cpu,
-        )?))
+        let device = candle_core::Device::Cpu;
+        Ok(Arc::new(
+            AveryModel::load_named(&self.config, &self.weights, false, &device)?.0,
+        ))
     }
 }
 

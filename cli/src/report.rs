@@ -1,11 +1,10 @@
 //! `avery report static`: the paper's static characterization on our own model, as CSV, JSON
 //! and SVG plots.
 
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use avery_model::{AveryModel, ModelConfig};
+use avery_model::AveryModel;
 use candle_core::Device;
 use clap::Subcommand;
 use plotters::prelude::*;
@@ -54,10 +53,9 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
         scenes > 0 && repeats > 0,
         "--scenes and --repeats must be at least 1"
     );
-    let config = ModelConfig::avery_tiny();
-    let path = weights.unwrap_or_else(|| avery_model::default_weights_path(&config.name));
-    anyhow::ensure!(path.exists(), "no weights at {}", path.display());
-    let model = AveryModel::load(&config, &[path], &Device::Cpu)?;
+    let weights: Vec<_> = weights.into_iter().collect();
+    let (model, _) = AveryModel::load_named("avery-tiny", &weights, false, &Device::Cpu)?;
+    let config = model.config().clone();
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
 
     let bar = indicatif::ProgressBar::new_spinner()
@@ -91,64 +89,22 @@ pub fn run(command: ReportCommand) -> anyhow::Result<()> {
     } else {
         Vec::new()
     };
-    let mut scsv = String::from(
-        "k,edge_ms,edge_fraction,avg_iou,giou,ciou,latent_bytes_mean,final_distill_loss\n",
-    );
-    for r in &sweep {
-        writeln!(
-            scsv,
-            "{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.1},{:.5}",
-            r.k,
-            r.edge_ms,
-            r.edge_fraction,
-            r.scores.avg_iou,
-            r.scores.giou,
-            r.scores.ciou,
-            r.latent_bytes_mean,
-            r.final_loss
-        )?;
-    }
     if !sweep.is_empty() {
-        write(&out.join("split-sweep.csv"), &scsv)?;
+        write(
+            &out.join("split-sweep.csv"),
+            &avery_train::split_sweep_csv(&sweep)?,
+        )?;
         plot_sweep(&out.join("split-sweep.svg"), &sweep, ratio)?;
     }
 
-    let mut csv = String::from("tier,ratio,budget_bytes,bottleneck_avg_iou,bottleneck_giou,bottleneck_ciou,jpeg_avg_iou,jpeg_giou,jpeg_ciou,jpeg_bytes_mean,jpeg_quality_mean,jpeg_side_mean,margin_points,margin_percent,latent_q8_bytes,jpeg_own_features_avg_iou,jpeg_over_budget_frames,jpeg_scan_only_avg_iou,jpeg_scan_bytes_mean,jpeg_scan_side_mean,margin_scan_only_points,margin_scan_only_percent\n");
-    for r in &rows {
-        writeln!(
-            csv,
-            "{},{},{:.1},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.1},{:.1},{:.1},{:.2},{:.1},{:.1},{:.4},{},{:.4},{:.1},{:.1},{:.2},{:.1}",
-            r.tier,
-            r.ratio,
-            r.budget_bytes,
-            r.bottleneck.avg_iou,
-            r.bottleneck.giou,
-            r.bottleneck.ciou,
-            r.raw_jpeg.avg_iou,
-            r.raw_jpeg.giou,
-            r.raw_jpeg.ciou,
-            r.jpeg_bytes_mean,
-            r.jpeg_quality_mean,
-            r.jpeg_side_mean,
-            r.margin_points,
-            r.margin_percent,
-            r.latent_q8_bytes,
-            r.raw_jpeg_own_features.avg_iou,
-            r.jpeg_over_budget_frames,
-            r.raw_jpeg_scan_only.avg_iou,
-            r.jpeg_scan_bytes_mean,
-            r.jpeg_scan_side_mean,
-            r.margin_scan_only_points,
-            r.margin_scan_only_percent
-        )?;
-    }
-    write(&out.join("equal-bytes.csv"), &csv)?;
-    let mut ecsv = String::from("packet,edge_ms_median\ncontext,");
-    writeln!(ecsv, "{:.3}", edge.context_ms)?;
-    for (t, ms) in &edge.insight_ms {
-        writeln!(ecsv, "insight-{t},{ms:.3}")?;
-    }
-    write(&out.join("edge-cost.csv"), &ecsv)?;
+    write(
+        &out.join("equal-bytes.csv"),
+        &avery_train::equal_bytes_csv(&rows)?,
+    )?;
+    write(
+        &out.join("edge-cost.csv"),
+        &avery_train::edge_cost_csv(&edge)?,
+    )?;
     plot_equal_bytes(&out.join("equal-bytes.svg"), &rows)?;
     plot_edge(&out.join("edge-cost.svg"), &edge)?;
     let report = serde_json::json!({

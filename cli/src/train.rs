@@ -186,80 +186,10 @@ impl Progress for Bars {
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let model = ModelConfig::by_name(&args.config)
         .with_context(|| format!("unknown --config {:?}", args.config))?;
-    if args.batch == 0 || args.per_scene == 0 || args.shards == 0 {
-        anyhow::bail!("--batch, --per-scene and --shards must be at least 1");
-    }
-    if !(0.0..1.0).contains(&args.ema) {
-        anyhow::bail!("--ema must be in [0, 1), not {}", args.ema);
-    }
-    if args.answer_steps > 0
-        && !(args.answer_lr > 0.0
-            && args.answer_seg_weight >= 0.0
-            && args.answer_seg_weight.is_finite())
-    {
-        anyhow::bail!(
-            "--answer-lr must be above 0 and --answer-seg-weight at least 0 (got {} and {})",
-            args.answer_lr,
-            args.answer_seg_weight
-        );
-    }
-    if args.mask_steps > 0 && !(args.mask_lr > 0.0 && args.mask_lr.is_finite()) {
-        anyhow::bail!(
-            "--mask-lr must be a finite number above 0 (got {})",
-            args.mask_lr
-        );
-    }
-    if args.mask_paths_steps > 0 && !(args.mask_paths_lr > 0.0 && args.mask_paths_lr.is_finite()) {
-        anyhow::bail!(
-            "--mask-paths-lr must be a finite number above 0 (got {})",
-            args.mask_paths_lr
-        );
-    }
-    if args.from.is_some() && args.mask_paths_steps == 0 && args.answer_steps == 0 {
-        anyhow::bail!("--from trains the answers phase and the every-path mask phase only: give --answer-steps or --mask-paths-steps (e.g. 2000)");
-    }
-    if model.decoder.refine_kernel > 0 && args.mask_steps == 0 && args.from.is_none() {
-        anyhow::bail!("--config {}: its decoder's refining convolution trains in the mask phase, so give --mask-steps (e.g. 1000)", args.config);
-    }
-    if !(args.answer_cell_weight >= 0.0 && args.answer_cell_weight.is_finite()) {
-        anyhow::bail!(
-            "--answer-cell-weight must be a finite number at least 0 (got {})",
-            args.answer_cell_weight
-        );
-    }
-    if !args.batch.is_multiple_of(args.shards) {
-        anyhow::bail!(
-            "--batch ({}) must be a multiple of --shards ({})",
-            args.batch,
-            args.shards
-        );
-    }
-    if let Some(later) = args.later_batch {
-        if later == 0 || !later.is_multiple_of(args.shards) {
-            anyhow::bail!(
-                "--later-batch ({later}) must be at least 1 and a multiple of --shards ({})",
-                args.shards
-            );
-        }
-    }
-    if args.mask_paths_requests == Some(0) {
-        anyhow::bail!("--mask-paths-requests must be at least 1");
-    }
-    if args.answer_requests == Some(0) || args.answer_questions == Some(0) {
-        anyhow::bail!("--answer-requests and --answer-questions must be at least 1");
-    }
-    if (args.answer_requests.is_some() || args.answer_questions.is_some()) && args.answer_steps == 0
-    {
-        anyhow::bail!("--answer-requests and --answer-questions apply to the answers phase: give --answer-steps too");
-    }
-    if args.mask_paths_requests.is_some() && args.mask_paths_steps == 0 {
-        anyhow::bail!("--mask-paths-requests applies to the every-path mask phase: give --mask-paths-steps too");
-    }
-    let mut cfg = TrainConfig {
+    let cfg = avery_train::Recipe {
         seed: args.seed,
         batch: args.batch,
-        // Equal to the batch it is the one-batch recipe, saved as runs before the flag were.
-        later_batch: args.later_batch.filter(|&b| b != args.batch).unwrap_or(0),
+        later_batch: args.later_batch,
         stage0_steps: args.stage0_steps,
         distill_steps: args.distill_steps,
         finetune_steps: args.finetune_steps,
@@ -271,86 +201,22 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         tier_distill_steps: args.tier_distill_steps,
         tier_finetune_steps: args.tier_finetune_steps,
         ema: args.ema,
-        mask_loss: if args.fused_mask_loss {
-            avery_model::losses::MaskLossKernel::Fused
-        } else {
-            avery_model::losses::MaskLossKernel::Composed
-        },
-        // Without the phase its settings stay out of the run's state, as in runs saved before it.
+        fused_mask_loss: args.fused_mask_loss,
         answer_steps: args.answer_steps,
-        answer_lr: if args.answer_steps > 0 {
-            args.answer_lr
-        } else {
-            0.0
-        },
-        answer_seg_weight: if args.answer_steps > 0 {
-            args.answer_seg_weight
-        } else {
-            0.0
-        },
-        answer_cell_weight: if args.answer_steps > 0 {
-            args.answer_cell_weight
-        } else {
-            1.0
-        },
+        answer_lr: args.answer_lr,
+        answer_seg_weight: args.answer_seg_weight,
+        answer_cell_weight: args.answer_cell_weight,
         mask_steps: args.mask_steps,
-        mask_lr: if args.mask_steps > 0 {
-            args.mask_lr
-        } else {
-            0.0
-        },
+        mask_lr: args.mask_lr,
         mask_paths_steps: args.mask_paths_steps,
-        mask_paths_lr: if args.mask_paths_steps > 0 {
-            args.mask_paths_lr
-        } else {
-            0.0
-        },
+        mask_paths_lr: args.mask_paths_lr,
         mask_paths_weights: args.mask_paths_weights,
-        // Equal to --per-scene it is the recipe without the flag, saved as runs before it were.
-        mask_paths_requests: args
-            .mask_paths_requests
-            .filter(|&n| n != args.per_scene)
-            .unwrap_or(0),
-        answer_requests: args
-            .answer_requests
-            .filter(|&n| n != args.per_scene)
-            .unwrap_or(0),
-        answer_questions: args
-            .answer_questions
-            .filter(|&n| n != args.per_scene)
-            .unwrap_or(0),
-        ..TrainConfig::default()
-    };
-    if let Some(base) = args.from {
-        if !base.is_file() {
-            anyhow::bail!("--from {}: no such file", base.display());
-        }
-        // The earlier phases are the base model's: none of their settings is this run's.
-        cfg = TrainConfig {
-            stage0_steps: 0,
-            distill_steps: 0,
-            finetune_steps: 0,
-            lr: 0.0,
-            lr_bottleneck: 0.0,
-            from: Some(base),
-            ..cfg
-        };
+        mask_paths_requests: args.mask_paths_requests,
+        answer_requests: args.answer_requests,
+        answer_questions: args.answer_questions,
+        from: args.from,
     }
-    cfg.check(&model)?;
-    for (name, _) in cfg
-        .tier_distill_steps
-        .iter()
-        .chain(&cfg.tier_finetune_steps)
-    {
-        if !model.tiers.iter().any(|t| &t.name == name) {
-            let known: Vec<&str> = model.tiers.iter().map(|t| t.name.as_str()).collect();
-            anyhow::bail!(
-                "no tier {name:?} in {} (tiers: {})",
-                model.name,
-                known.join(", ")
-            );
-        }
-    }
+    .into_config(&model)?;
     let bars = Bars {
         bar: Default::default(),
         smoothed: std::cell::Cell::new(f32::NAN),

@@ -14,9 +14,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 
-pub use session::{
-    intersects, Config, Declared, Mesh, Presence, Publisher, Publishers, Query, Sample,
-};
+pub use session::{intersects, Config, Declared, Mesh, Presence, Publisher, Query, Sample};
 
 /// Why the mesh could not be used.
 #[derive(Debug, thiserror::Error)]

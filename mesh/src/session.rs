@@ -135,31 +135,6 @@ impl Publisher {
     }
 }
 
-/// Publishers declared on first use, one per key and stream, for a sender whose keys are known
-/// only as it goes (a drone's work keys, one per worker). Bounded: past `MAX_PUBLISHERS` it
-/// starts again, so keys that come and go cannot grow it.
-pub struct Publishers {
-    mesh: Mesh,
-    declared: std::collections::HashMap<(String, Stream), Publisher>,
-}
-
-const MAX_PUBLISHERS: usize = 256;
-
-impl Publishers {
-    /// Puts `payload` on `key` with `stream`'s quality of service, through its publisher.
-    pub fn put(&mut self, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
-        let id = (key.to_string(), stream);
-        if !self.declared.contains_key(&id) {
-            if self.declared.len() >= MAX_PUBLISHERS {
-                self.declared.clear();
-            }
-            let publisher = self.mesh.publisher(key, stream)?;
-            self.declared.insert(id.clone(), publisher);
-        }
-        self.declared[&id].put(payload)
-    }
-}
-
 /// This process's session on the mesh. Clones share it.
 #[derive(Clone)]
 pub struct Mesh {
@@ -224,14 +199,6 @@ impl Mesh {
             .express(express)
             .await
             .map_err(zerr)
-    }
-
-    /// An empty [`Publishers`] on this session.
-    pub fn publishers(&self) -> Publishers {
-        Publishers {
-            mesh: self.clone(),
-            declared: Default::default(),
-        }
     }
 
     /// A publisher for one key and stream, declared once and used for every put.

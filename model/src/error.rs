@@ -33,6 +33,12 @@ pub enum Error {
     /// A quantized payload cannot be decoded.
     #[error("malformed quantized payload: {0}")]
     Payload(String),
+    /// No configuration of that name.
+    #[error("unknown --config {0:?} (known: avery-tiny, sam-vit-b, sam-vit-h)")]
+    UnknownConfig(String),
+    /// A weights file that is not there.
+    #[error("no weights at {}: pass --weights FILE or train them with `avery train`", .0.display())]
+    NoWeights(std::path::PathBuf),
     /// Reading or writing a weights file failed.
     #[error("weights file {path}: {source}")]
     Io {

@@ -146,6 +146,32 @@ impl AveryModel {
         Self::new(config, weights::builder_from(tensors, device))
     }
 
+    /// The one loader of the binary's commands: configuration `name` (`avery-tiny`, `sam-vit-b`,
+    /// `sam-vit-h`) with `weights`, or the shipped file of that configuration when `weights` is
+    /// empty. With `fill_missing`, tensors the files lack are seeded random values, named in the
+    /// second half of the result.
+    pub fn load_named(
+        name: &str,
+        weights: &[PathBuf],
+        fill_missing: bool,
+        device: &Device,
+    ) -> Result<(Self, Vec<String>)> {
+        let config = ModelConfig::by_name(name).ok_or_else(|| Error::UnknownConfig(name.into()))?;
+        let paths = if weights.is_empty() {
+            vec![crate::default_weights_path(&config.name)]
+        } else {
+            weights.to_vec()
+        };
+        if let Some(p) = paths.iter().find(|p| !p.exists()) {
+            return Err(Error::NoWeights(p.clone()));
+        }
+        if fill_missing {
+            Self::load_partial(&config, &paths, device, 0)
+        } else {
+            Ok((Self::load(&config, &paths, device)?, Vec::new()))
+        }
+    }
+
     /// Loads what the files have (e.g. official SAM and CLIP checkpoints) and fills the parts
     /// they lack with seeded random values, returning the filled names so callers can say so.
     pub fn load_partial(

@@ -15,6 +15,7 @@ mod optim;
 mod parallel;
 mod pca;
 mod profile;
+mod recipe;
 mod report;
 
 use std::path::{Path, PathBuf};
@@ -31,10 +32,12 @@ pub use batch::{train_batch, train_batch_drawing, Batch, SCENE_PROMPTS};
 pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
 pub use optim::{learning_rate, AdamW, Ema};
 pub use pca::{eigen_symmetric, pca_init};
-pub use profile::profile_lut;
+pub use profile::{profile_lut, verify_lut, LutCheck, TierCheck};
+pub use recipe::Recipe;
 pub use report::{
-    edge_cost, equal_bytes_baseline, frame_masks, jpeg_counted_bytes, jpeg_smallest, jpeg_within,
-    psnr, repeat_features, split_sweep, EdgeCost, EqualBytesRow, JpegCount, SplitRow,
+    edge_cost, edge_cost_csv, equal_bytes_baseline, equal_bytes_csv, frame_masks,
+    jpeg_counted_bytes, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep,
+    split_sweep_csv, EdgeCost, EqualBytesRow, JpegCount, SplitRow,
 };
 
 /// Errors of training.
@@ -316,7 +319,7 @@ impl TrainConfig {
         }
         if self.from.is_some() && self.mask_paths_steps == 0 && self.answer_steps == 0 {
             return Err(Error::Recipe(
-                "a run from a finished model trains the answers phase and the every-path mask phase only: give either of them steps".into(),
+                "--from (a run from a finished model) trains the answers phase and the every-path mask phase only: give --answer-steps or --mask-paths-steps (e.g. 2000)".into(),
             ));
         }
         Ok(())

@@ -128,3 +128,113 @@ pub fn profile_lut(
         tiers,
     })
 }
+
+/// One tier of a LUT check: the Average IoU the LUT says and what the weights give now.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TierCheck {
+    /// The tier.
+    pub name: String,
+    /// The LUT's Average IoU.
+    pub lut: f64,
+    /// Recomputed on the same scenes.
+    pub recomputed: f64,
+}
+
+impl TierCheck {
+    /// How far apart they are.
+    pub fn diff(&self) -> f64 {
+        (self.recomputed - self.lut).abs()
+    }
+}
+
+/// A LUT checked against the weights it claims to describe.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LutCheck {
+    /// Validation scenes recomputed.
+    pub scenes: usize,
+    /// Per tier, in the LUT's order.
+    pub tiers: Vec<TierCheck>,
+    /// The largest |difference| allowed.
+    pub tolerance: f64,
+}
+
+impl LutCheck {
+    /// The largest |difference|.
+    pub fn worst(&self) -> f64 {
+        self.tiers.iter().map(TierCheck::diff).fold(0.0, f64::max)
+    }
+
+    /// Every tier within the tolerance.
+    pub fn agrees(&self) -> bool {
+        self.worst() <= self.tolerance
+    }
+}
+
+/// Recomputes each tier's Average IoU on the scenes the LUT was measured on (or `scenes`) and
+/// compares: the LUT must be the weights' own.
+pub fn verify_lut(
+    model: &AveryModel,
+    lut: &Lut,
+    scenes: Option<usize>,
+    tolerance: f64,
+) -> crate::Result<LutCheck> {
+    lut.check_model(&model.config().name)
+        .map_err(|e| crate::Error::Recipe(e.to_string()))?;
+    let n = scenes
+        .or(lut.val_scenes.map(|n| n as usize))
+        .ok_or_else(|| {
+            crate::Error::Recipe(
+                "the LUT does not say how many scenes it was measured on: pass --scenes".into(),
+            )
+        })?;
+    let report = evaluate(model, Split::Val, 0, n, true)?;
+    let tiers = lut
+        .tiers
+        .iter()
+        .map(|t| {
+            let got = report
+                .tiers
+                .iter()
+                .find(|r| r.name == t.name)
+                .ok_or_else(|| crate::Error::Recipe(format!("model has no tier {}", t.name)))?;
+            Ok(TierCheck {
+                name: t.name.clone(),
+                lut: t.avg_iou,
+                recomputed: got.scores.avg_iou,
+            })
+        })
+        .collect::<crate::Result<Vec<_>>>()?;
+    Ok(LutCheck {
+        scenes: n,
+        tiers,
+        tolerance,
+    })
+}
+
+#[cfg(test)]
+mod check_tests {
+    use super::*;
+
+    #[test]
+    fn a_check_agrees_only_within_its_tolerance() {
+        let tier = |d: f64| TierCheck {
+            name: "t".into(),
+            lut: 0.5,
+            recomputed: 0.5 + d,
+        };
+        let check = |tol| LutCheck {
+            scenes: 1,
+            tiers: vec![tier(0.004), tier(-0.009)],
+            tolerance: tol,
+        };
+        assert!((check(0.01).worst() - 0.009).abs() < 1e-12);
+        assert!(check(0.01).agrees());
+        assert!(!check(0.005).agrees());
+        assert!(LutCheck {
+            scenes: 1,
+            tiers: vec![],
+            tolerance: 0.0
+        }
+        .agrees());
+    }
+}

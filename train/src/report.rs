@@ -703,3 +703,154 @@ mod tests {
         assert_eq!(jpeg_counted_bytes(b"not a jpeg", JpegCount::Scan), None);
     }
 }
+
+/// Rounds to `places` decimals, for CSV cells (the JSON report keeps every digit).
+fn rounded(x: f64, places: i32) -> f64 {
+    let k = 10f64.powi(places);
+    (x * k).round() / k
+}
+
+/// One row of `equal-bytes.csv`: the columns are these fields, in this order.
+#[derive(Debug, Serialize)]
+struct EqualBytesCsv<'a> {
+    tier: &'a str,
+    ratio: f64,
+    budget_bytes: f64,
+    bottleneck_avg_iou: f64,
+    bottleneck_giou: f64,
+    bottleneck_ciou: f64,
+    jpeg_avg_iou: f64,
+    jpeg_giou: f64,
+    jpeg_ciou: f64,
+    jpeg_bytes_mean: f64,
+    jpeg_quality_mean: f64,
+    jpeg_side_mean: f64,
+    margin_points: f64,
+    margin_percent: f64,
+    latent_q8_bytes: f64,
+    jpeg_own_features_avg_iou: f64,
+    jpeg_over_budget_frames: usize,
+    jpeg_scan_only_avg_iou: f64,
+    jpeg_scan_bytes_mean: f64,
+    jpeg_scan_side_mean: f64,
+    margin_scan_only_points: f64,
+    margin_scan_only_percent: f64,
+}
+
+impl<'a> From<&'a EqualBytesRow> for EqualBytesCsv<'a> {
+    fn from(r: &'a EqualBytesRow) -> Self {
+        Self {
+            tier: &r.tier,
+            ratio: r.ratio,
+            budget_bytes: rounded(r.budget_bytes, 1),
+            bottleneck_avg_iou: rounded(r.bottleneck.avg_iou, 4),
+            bottleneck_giou: rounded(r.bottleneck.giou, 4),
+            bottleneck_ciou: rounded(r.bottleneck.ciou, 4),
+            jpeg_avg_iou: rounded(r.raw_jpeg.avg_iou, 4),
+            jpeg_giou: rounded(r.raw_jpeg.giou, 4),
+            jpeg_ciou: rounded(r.raw_jpeg.ciou, 4),
+            jpeg_bytes_mean: rounded(r.jpeg_bytes_mean, 1),
+            jpeg_quality_mean: rounded(r.jpeg_quality_mean, 1),
+            jpeg_side_mean: rounded(r.jpeg_side_mean, 1),
+            margin_points: rounded(r.margin_points, 2),
+            margin_percent: rounded(r.margin_percent, 1),
+            latent_q8_bytes: rounded(r.latent_q8_bytes, 1),
+            jpeg_own_features_avg_iou: rounded(r.raw_jpeg_own_features.avg_iou, 4),
+            jpeg_over_budget_frames: r.jpeg_over_budget_frames,
+            jpeg_scan_only_avg_iou: rounded(r.raw_jpeg_scan_only.avg_iou, 4),
+            jpeg_scan_bytes_mean: rounded(r.jpeg_scan_bytes_mean, 1),
+            jpeg_scan_side_mean: rounded(r.jpeg_scan_side_mean, 1),
+            margin_scan_only_points: rounded(r.margin_scan_only_points, 2),
+            margin_scan_only_percent: rounded(r.margin_scan_only_percent, 1),
+        }
+    }
+}
+
+/// One row of `split-sweep.csv`.
+#[derive(Debug, Serialize)]
+struct SplitCsv {
+    k: usize,
+    edge_ms: f64,
+    edge_fraction: f64,
+    avg_iou: f64,
+    giou: f64,
+    ciou: f64,
+    latent_bytes_mean: f64,
+    final_distill_loss: f64,
+}
+
+impl From<&SplitRow> for SplitCsv {
+    fn from(r: &SplitRow) -> Self {
+        Self {
+            k: r.k,
+            edge_ms: rounded(r.edge_ms, 3),
+            edge_fraction: rounded(r.edge_fraction, 4),
+            avg_iou: rounded(r.scores.avg_iou, 4),
+            giou: rounded(r.scores.giou, 4),
+            ciou: rounded(r.scores.ciou, 4),
+            latent_bytes_mean: rounded(r.latent_bytes_mean, 1),
+            final_distill_loss: rounded(r.final_loss, 5),
+        }
+    }
+}
+
+/// One row of `edge-cost.csv`.
+#[derive(Debug, Serialize)]
+struct EdgeCsv {
+    packet: String,
+    edge_ms_median: f64,
+}
+
+fn csv_of<T: Serialize>(
+    rows: impl IntoIterator<Item = T>,
+) -> std::result::Result<String, csv::Error> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for row in rows {
+        w.serialize(row)?;
+    }
+    let bytes = w.into_inner().map_err(|e| e.into_error())?;
+    Ok(String::from_utf8(bytes).expect("CSV of UTF-8 fields is UTF-8"))
+}
+
+/// `equal-bytes.csv`: a header from the row's fields, then one row per tier.
+pub fn equal_bytes_csv(rows: &[EqualBytesRow]) -> std::result::Result<String, csv::Error> {
+    csv_of(rows.iter().map(EqualBytesCsv::from))
+}
+
+/// `split-sweep.csv`: one row per split point.
+pub fn split_sweep_csv(rows: &[SplitRow]) -> std::result::Result<String, csv::Error> {
+    csv_of(rows.iter().map(SplitCsv::from))
+}
+
+/// `edge-cost.csv`: the Context packet, then each tier's Insight packet.
+pub fn edge_cost_csv(edge: &EdgeCost) -> std::result::Result<String, csv::Error> {
+    let context = EdgeCsv {
+        packet: "context".into(),
+        edge_ms_median: rounded(edge.context_ms, 3),
+    };
+    let insight = edge.insight_ms.iter().map(|(t, ms)| EdgeCsv {
+        packet: format!("insight-{t}"),
+        edge_ms_median: rounded(*ms, 3),
+    });
+    csv_of(std::iter::once(context).chain(insight))
+}
+
+#[cfg(test)]
+mod csv_tests {
+    use super::*;
+
+    #[test]
+    fn the_header_comes_from_the_fields_and_every_row_has_every_column() {
+        let edge = EdgeCost {
+            context_ms: 1.23456,
+            insight_ms: vec![("balanced".into(), 2.5)],
+            insight_over_context: 2.0,
+            repeats: 1,
+        };
+        let text = edge_cost_csv(&edge).unwrap();
+        assert_eq!(
+            text,
+            "packet,edge_ms_median\ncontext,1.235\ninsight-balanced,2.5\n"
+        );
+    }
+}

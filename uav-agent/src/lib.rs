@@ -441,8 +441,6 @@ fn uplink_loop(
     stop: &AtomicBool,
     id: &str,
 ) {
-    // One publisher per key and stream, declared on first use.
-    let mut publishers = session.publishers();
     loop {
         let out = match rx.recv_timeout(Duration::from_millis(50)) {
             Ok(o) => o,
@@ -494,7 +492,9 @@ fn uplink_loop(
             std::thread::sleep(Duration::from_secs_f64(left.clamp(0.0, 0.05)));
         }
         let len = bytes.len();
-        if let Err(e) = publishers.put(&out.key, bytes, out.stream) {
+        // A plain put, not a declared publisher per work key: with declared publishers a loaded
+        // machine answered packets twice (ARCHITECTURE.md, "The mesh wall").
+        if let Err(e) = session.put(&out.key, bytes, out.stream) {
             tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
         }
         queued.fetch_sub(1, Ordering::SeqCst);
