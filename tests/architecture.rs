@@ -108,6 +108,8 @@ struct Metadata {
     /// package → its normal (not dev, not build) dependencies, by package name.
     deps: BTreeMap<String, BTreeSet<String>>,
     id_to_name: BTreeMap<String, String>,
+    /// Workspace member → its folder.
+    dirs: BTreeMap<String, PathBuf>,
 }
 
 /// This machine's target triple, so `cargo metadata` resolves only what builds here (and needs
@@ -149,6 +151,18 @@ fn metadata() -> Metadata {
             )
         })
         .collect();
+    let dirs: BTreeMap<String, PathBuf> = v["packages"]
+        .as_array()
+        .expect("packages")
+        .iter()
+        .filter_map(|p| {
+            let manifest = Path::new(p["manifest_path"].as_str()?);
+            Some((
+                p["name"].as_str()?.to_string(),
+                manifest.parent()?.to_path_buf(),
+            ))
+        })
+        .collect();
     let workspace = v["workspace_members"]
         .as_array()
         .expect("workspace_members")
@@ -179,6 +193,7 @@ fn metadata() -> Metadata {
         workspace,
         deps,
         id_to_name,
+        dirs,
     }
 }
 
@@ -260,21 +275,7 @@ fn every_crate_keeps_to_its_row_of_the_code_map() {
 fn member_dirs(m: &Metadata) -> Vec<(String, PathBuf)> {
     m.workspace
         .iter()
-        .map(|member| {
-            let dir = root().join(match member.as_str() {
-                "avery" => "cli",
-                "avery-e2e" => "tests",
-                "avery-agent" => "uav-agent",
-                "avery-worker" => "tail-worker",
-                other => other.strip_prefix("avery-").unwrap_or(other),
-            });
-            assert!(
-                dir.join("Cargo.toml").exists(),
-                "where is {member}? (looked in {})",
-                dir.display()
-            );
-            (member.clone(), dir)
-        })
+        .map(|member| (member.clone(), m.dirs[member].clone()))
         .collect()
 }
 

@@ -13,7 +13,7 @@
 //! modulo `A` is coded under an adaptive count model chosen by the neighbourhood's activity
 //! (five buckets shared by every channel). Nothing is shipped with the model: both sides learn the
 //! counts as the frame goes. On avery-tiny's tiers this takes 15-20% fewer bytes than zstd at
-//! level 12 (`cargo run --release -p avery-train --example latent_entropy_probe`).
+//! level 12 (`cargo run --release -p avery-probes --bin latent_entropy_probe`).
 
 use std::borrow::Borrow;
 use std::num::NonZeroU32;

@@ -11,7 +11,7 @@
 //! (through its own first tail block, frozen), so the decoder and the shared tail learn for every
 //! path; the tiers are then scored too.
 //!
-//! `cargo run --release -p avery-train --example decoder_finetune -- [STEPS] [LR] [SCENES] [tail] [mixed] [refine=K] [weights=PATH] [OUT.safetensors]`
+//! `cargo run --release -p avery-probes --bin decoder_finetune -- [STEPS] [LR] [SCENES] [tail] [mixed] [refine=K] [weights=PATH] [OUT.safetensors]`
 use std::time::Instant;
 
 use avery_model::losses::MaskLossKernel;

@@ -1,6 +1,6 @@
 //! Times each part of one training shard (batch 4, 6 requests and questions per scene, one
 //! thread, the fused mask loss), forward and backward: where a step of
-//! each phase spends its time. `cargo run --release --example profile_parts [REPEATS]`.
+//! each phase spends its time. `cargo run --release -p avery-probes --bin profile_parts [REPEATS]`.
 use std::time::{Duration, Instant};
 
 use avery_model::losses::MaskLossKernel;

@@ -2,7 +2,7 @@
 //! checkpoint (it is never shipped) on val scenes: per subject channel, precision and recall of
 //! "a matching centroid in this cell" at logit > 0, against the share of positive cells.
 //!
-//! `cargo run --release -p avery-train --example cells_probe -- RUN_DIR [nostem] [SCENES]`
+//! `cargo run --release -p avery-probes --bin cells_probe -- RUN_DIR [nostem] [SCENES]`
 use avery_model::{AveryModel, ModelConfig};
 use avery_train::AuxHeads;
 use candle_core::{Device, Module};

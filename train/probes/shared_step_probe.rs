@@ -5,7 +5,7 @@
 //! mean step when quantized per channel, widest first.
 //! Inference only; `WEIGHTS` (default: the shipped ones) may be a training checkpoint.
 //!
-//! `cargo run --release -p avery-train --example shared_step_probe -- [SCENES] [L,L,...] [WEIGHTS]`
+//! `cargo run --release -p avery-probes --bin shared_step_probe -- [SCENES] [L,L,...] [WEIGHTS]`
 use avery_model::metrics::SegmentationMeter;
 use avery_model::{AveryModel, ModelConfig, QuantStep, QuantizedLatent};
 use avery_train::{frame_masks as masks, repeat_features as repeat, SegScores};

@@ -4,7 +4,7 @@
 //! prediction of an empty subject scores 1, as LISA's metric). Set against the card's per-subject
 //! table (the decoder, prompted), it separates what the embedding lacks from what the prompt path loses.
 //!
-//! `cargo run --release -p avery-train --example dense_probe -- RUN_DIR [SCENES] [noprefix]`
+//! `cargo run --release -p avery-probes --bin dense_probe -- RUN_DIR [SCENES] [noprefix]`
 use avery_model::metrics::SegmentationMeter;
 use avery_model::{AveryModel, ModelConfig};
 use avery_train::AuxHeads;

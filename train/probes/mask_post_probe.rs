@@ -5,7 +5,7 @@
 //! below M, or when the decoder's IoU estimate is below P; connected components under C pixels
 //! dropped. A rule is only worth adopting if it wins on a slice other than the card's (0..300).
 //!
-//! `cargo run --release -p avery-train --example mask_post_probe -- [START] [END] [WEIGHTS]`
+//! `cargo run --release -p avery-probes --bin mask_post_probe -- [START] [END] [WEIGHTS]`
 use avery_model::metrics::{Overlap, SegmentationMeter};
 use avery_model::{AveryModel, ContextFeatures, ModelConfig};
 use candle_core::{DType, Device, IndexOp, Tensor};

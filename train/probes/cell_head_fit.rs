@@ -6,7 +6,7 @@
 //! the ground truth (the reasoner parses every question right). Prints those answers' accuracy
 //! beside the model's own on the same questions.
 //!
-//! `cargo run --release -p avery-train --example cell_head_fit -- [TRAIN] [VAL] [STEPS]`
+//! `cargo run --release -p avery-probes --bin cell_head_fit -- [TRAIN] [VAL] [STEPS]`
 use avery_model::losses::bce_with_logits;
 use avery_model::{AveryModel, ModelConfig};
 use candle_core::{DType, Device, Tensor, Var};

@@ -4,7 +4,7 @@
 //! subject taken from the ground truth. Against the model's own counting answers on the same
 //! questions, this bounds what a counter that reads per-cell detections could reach.
 //!
-//! `cargo run --release -p avery-train --example cell_count_probe -- RUN_DIR [SCENES]`
+//! `cargo run --release -p avery-probes --bin cell_count_probe -- RUN_DIR [SCENES]`
 use avery_model::{AveryModel, ModelConfig};
 use avery_train::AuxHeads;
 use candle_core::{Device, Module};

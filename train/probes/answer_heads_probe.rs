@@ -4,7 +4,7 @@
 //! masks cannot change), and scores the answers on val scenes 0..SCENES before and after. The
 //! batches continue the train split past stage 0's.
 //!
-//! `cargo run --release -p avery-train --example answer_heads_probe -- RUN_DIR [STEPS] [LR] [SCENES]`
+//! `cargo run --release -p avery-probes --bin answer_heads_probe -- RUN_DIR [STEPS] [LR] [SCENES]`
 use std::time::Instant;
 
 use avery_model::losses::answer_loss;

@@ -2,7 +2,7 @@
 //! zstd size of each tier's codes as sent (channel-major), position-major, and with each code
 //! replaced by its difference from the left neighbour (mod 256), channel-major (no header).
 //!
-//! `cargo run --release -p avery-train --example latent_coding_probe -- [SCENES]`
+//! `cargo run --release -p avery-probes --bin latent_coding_probe -- [SCENES]`
 use avery_model::{AveryModel, ModelConfig};
 use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};

@@ -3,7 +3,7 @@
 //! log-probabilities over flood-synth's five count templates with the subject and region the
 //! model parsed (with and without the question itself), by true count; the model's by subject.
 //!
-//! `cargo run --release -p avery-train --example count_ensemble_probe -- [SCENES] [WEIGHTS]`
+//! `cargo run --release -p avery-probes --bin count_ensemble_probe -- [SCENES] [WEIGHTS]`
 use avery_model::{decode_answers, head_log_softmax, AveryModel, ContextFeatures, ModelConfig};
 use candle_core::{Device, Tensor, D};
 use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split};

@@ -5,7 +5,7 @@
 //! The image encoder, decoder and bottlenecks stay frozen, so a step costs a fraction of stage 0's.
 //! Scores answers and uncompressed masks on val scenes 0..SCENES before and after.
 //!
-//! `cargo run --release -p avery-train --example answers_finetune -- [STEPS] [LR] [SEG_WEIGHT] [SCENES] [OUT]`
+//! `cargo run --release -p avery-probes --bin answers_finetune -- [STEPS] [LR] [SEG_WEIGHT] [SCENES] [OUT]`
 use std::time::Instant;
 
 use avery_model::losses::{answer_loss, MaskLossKernel};

@@ -1,7 +1,7 @@
 //! Bytes and compression time of each tier's latent at several zstd levels, on the shipped
 //! weights (val scenes 0..N): what a level costs the drone against what it saves on the link.
 //!
-//! `cargo run --release -p avery-train --example latent_zstd_levels -- 50`
+//! `cargo run --release -p avery-probes --bin latent_zstd_levels -- 50`
 
 use std::time::Instant;
 

@@ -3,7 +3,7 @@
 //! would (the `QP` layout, coded by the protocol; zstd before version 4) and scores the masks; then the raw frame as a JPEG in the same bytes
 //! through the unsplit model. Inference only: whatever levels the bottlenecks were trained with.
 //!
-//! `cargo run --release -p avery-train --example levels_probe -- [SCENES] [L,L,...]`
+//! `cargo run --release -p avery-probes --bin levels_probe -- [SCENES] [L,L,...]`
 use avery_model::metrics::SegmentationMeter;
 use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
 use avery_train::{

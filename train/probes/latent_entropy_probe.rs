@@ -12,7 +12,7 @@
 //! size at the same position in the channel before, `prev2` that summed with its left and upper
 //! neighbours').
 //!
-//! `ALPHA=0.2 cargo run --release -p avery-train --example latent_entropy_probe -- [SCENES]`
+//! `ALPHA=0.2 cargo run --release -p avery-probes --bin latent_entropy_probe -- [SCENES]`
 use avery_model::{AveryModel, ModelConfig, QuantizedLatent};
 use candle_core::Device;
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};

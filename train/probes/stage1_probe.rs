@@ -6,7 +6,7 @@
 //! The fine-tune has no dense auxiliary loss (the shipped weights carry no auxiliary heads), so
 //! compare probes with probes, not with the card.
 //!
-//! `cargo run --release -p avery-train --example stage1_probe -- TIER STEPS LR [pca] [block]
+//! `cargo run --release -p avery-probes --bin stage1_probe -- TIER STEPS LR [pca] [block]
 //! [finetune=N] [embed=W] [tail=N] [kd=W] [kernel=K] [SCENES]` (`embed` weighs the distillation's image-embedding
 //! term; `tail` sets how many tail blocks the tier owns; `kd` adds the mask loss against the
 //! uncompressed model's mask probabilities to the distillation, with that weight; `kernel` widens

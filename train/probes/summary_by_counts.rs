@@ -4,7 +4,7 @@
 //! `AveryModel::context_answers` now does); each "where" question by the head, and by a presence
 //! or a count question per quadrant. Exact answers and per-slot accuracy, no annotation used.
 //!
-//! `cargo run --release -p avery-train --example summary_by_counts -- [SCENES] [WEIGHTS]`
+//! `cargo run --release -p avery-probes --bin summary_by_counts -- [SCENES] [WEIGHTS]`
 use avery_model::{decode_answers, AveryModel, ContextFeatures, ModelConfig};
 use candle_core::{Device, Tensor};
 use flood_synth::{scene_seed, QuestionKind, Scene, SceneConfig, Split};

@@ -4,7 +4,7 @@
 //! accuracy of always giving the most common answer. For choosing what to change in the
 //! Context path without a full retrain.
 //!
-//! `cargo run --release -p avery-train --example answer_probe -- [val|train] [SCENES]`
+//! `cargo run --release -p avery-probes --bin answer_probe -- [val|train] [SCENES]`
 use std::collections::HashMap;
 
 use avery_model::{decode_answers, AveryModel, ContextFeatures, ModelConfig};

@@ -5,7 +5,7 @@
 //! questions per scene, default 3), then prints the mean training loss of the last 50 steps and
 //! the scores on the first 100 val scenes.
 //!
-//! `RAYON_NUM_THREADS=1 cargo run --release -p avery-train --example stage0_ab -- DIR STEPS [nostem] [noprefix] [frame=N] [per_scene=N] [shards=N]`
+//! `RAYON_NUM_THREADS=1 cargo run --release -p avery-probes --bin stage0_ab -- DIR STEPS [nostem] [noprefix] [frame=N] [per_scene=N] [shards=N]`
 use avery_model::ModelConfig;
 use avery_train::{NoProgress, TrainConfig};
 
