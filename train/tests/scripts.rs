@@ -400,3 +400,108 @@ fn update_card_writes_the_card_from_the_runs_reports() {
     );
     assert_eq!(std::fs::read_to_string(&card_path).unwrap(), before);
 }
+
+fn add_reproduction(cwd: &Path, args: &[&str]) -> Output {
+    Command::new("python3")
+        .arg(script("add-reproduction.py"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .expect("python3 runs")
+}
+
+/// `add-reproduction.py` records a fresh run of the card's recipe next to the shipped numbers,
+/// from the run's own report and evaluation; the same run again replaces its entry, and an
+/// evaluation on another slice than the card's is refused and changes nothing.
+#[test]
+fn add_reproduction_records_a_run_of_the_cards_recipe_from_its_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("model/weights");
+    std::fs::create_dir_all(&weights).unwrap();
+    let recipe = serde_json::json!({ "seed": 1, "batch": 8, "stage0_steps": 4500, "lr": 0.0015 });
+    let card = serde_json::json!({
+        "version": "v9", "command": "avery train --out /root/avery-runs/v9 --seed 1", "train_config": recipe,
+        "train_seconds": 3570.0, "eval": evaluation(20, 0.75, [0.74, 0.73, 0.71], 0.85),
+    });
+    let card_path = weights.join("avery-tiny.card.json");
+    std::fs::write(&card_path, card.to_string()).unwrap();
+    std::fs::write(
+        weights.join("README.md"),
+        "# The card\n\nText.\n\n## Earlier runs\n\nOld.\n",
+    )
+    .unwrap();
+    std::fs::write(weights.join("avery-tiny.safetensors"), b"the shipped bytes").unwrap();
+    let eval = evaluation(20, 0.7512, [0.7401, 0.7302, 0.7103], 0.8421);
+    let run = finished_run(dir.path(), "again", recipe.clone(), eval.clone(), 1800.0);
+    std::fs::write(run.join("avery-tiny.safetensors"), b"the shipped bytes").unwrap();
+    let eval_path = dir.path().join("eval.json");
+    std::fs::write(&eval_path, eval.to_string()).unwrap();
+    let args = [
+        run.to_str().unwrap(),
+        eval_path.to_str().unwrap(),
+        "another machine",
+        "60",
+    ];
+    for _ in 0..2 {
+        let out = add_reproduction(dir.path(), &args);
+        assert!(out.status.success(), "{}", text(&out));
+    }
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&card_path).unwrap()).unwrap();
+    let entries = card["reproductions"].as_array().unwrap();
+    assert_eq!(
+        entries.len(),
+        1,
+        "the same run replaces its entry: {entries:?}"
+    );
+    let e = &entries[0];
+    assert_eq!(e["note"], "another machine");
+    assert_eq!(
+        e["train_seconds"], 1860.0,
+        "this invocation plus the prior one's seconds"
+    );
+    assert_eq!(
+        (
+            e["same_recipe_as_card"].as_bool(),
+            e["weights_identical"].as_bool()
+        ),
+        (Some(true), Some(true))
+    );
+    assert_eq!(e["avg_iou"], 0.7512);
+    assert_eq!(
+        e["tiers_avg_iou"],
+        serde_json::json!([0.7401, 0.7302, 0.7103])
+    );
+    assert_eq!(
+        card["train_seconds"], 3570.0,
+        "a single run never retimes the card"
+    );
+    let readme = std::fs::read_to_string(weights.join("README.md")).unwrap();
+    assert_eq!(readme.matches("## Reproductions (").count(), 1, "{readme}");
+    let (section, earlier) = (
+        readme.find("## Reproductions (").unwrap(),
+        readme.find("## Earlier runs").unwrap(),
+    );
+    assert!(section < earlier, "{readme}");
+    assert!(
+        readme.contains(
+            "| 1 | 31.0 min | 0.7512 | 0.7401 / 0.7302 / 0.7103 | 0.8421 | another machine |"
+        ),
+        "{readme}"
+    );
+
+    // Scored on another slice than the card's: refused, the card as it was.
+    let before = std::fs::read_to_string(&card_path).unwrap();
+    std::fs::write(
+        &eval_path,
+        evaluation(50, 0.75, [0.74, 0.73, 0.71], 0.85).to_string(),
+    )
+    .unwrap();
+    let out = add_reproduction(dir.path(), &args);
+    assert!(
+        !out.status.success() && text(&out).contains("the card's slice"),
+        "{}",
+        text(&out)
+    );
+    assert_eq!(std::fs::read_to_string(&card_path).unwrap(), before);
+}
