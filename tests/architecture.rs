@@ -279,6 +279,24 @@ fn member_dirs(m: &Metadata) -> Vec<(String, PathBuf)> {
         .collect()
 }
 
+/// `file:line: code` for each line of code (not a comment) in `file` that `hit` matches; with
+/// `skip_unit_tests`, up to its `#[cfg(test)]` only.
+fn code_lines(file: &Path, skip_unit_tests: bool, hit: impl Fn(&str) -> bool) -> Vec<String> {
+    let text = std::fs::read_to_string(file).unwrap();
+    let end = if skip_unit_tests {
+        text.find("#[cfg(test)]").unwrap_or(text.len())
+    } else {
+        text.len()
+    };
+    text[..end]
+        .lines()
+        .enumerate()
+        .map(|(n, line)| (n, line.trim_start()))
+        .filter(|(_, code)| !code.starts_with("//") && hit(code))
+        .map(|(n, code)| format!("{}:{}: {}", file.display(), n + 1, code))
+        .collect()
+}
+
 fn rust_sources(dir: &Path, out: &mut Vec<PathBuf>) {
     for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let path = entry.path();
@@ -306,16 +324,9 @@ fn key_strings_are_spelled_only_in_keys_rs() {
                 .is_some_and(|s| s == "tests" || s.to_string_lossy().ends_with("_tests"))
         };
         for file in files.into_iter().filter(|f| *f != keys_rs && !is_tests(f)) {
-            let text = std::fs::read_to_string(&file).unwrap();
-            let in_tests = text.find("#[cfg(test)]").unwrap_or(text.len());
-            for (n, line) in text[..in_tests].lines().enumerate() {
-                let code = line.trim_start();
-                if !code.starts_with("//")
-                    && (code.contains("avery/v1") || code.contains("keys::ROOT"))
-                {
-                    spelled.push(format!("{}:{}: {}", file.display(), n + 1, code));
-                }
-            }
+            spelled.extend(code_lines(&file, true, |code| {
+                code.contains("avery/v1") || code.contains("keys::ROOT")
+            }));
         }
     }
     assert!(
@@ -346,15 +357,9 @@ fn only_the_mesh_names_zenoh() {
         let mut files = Vec::new();
         rust_sources(&dir, &mut files);
         for file in files {
-            let text = std::fs::read_to_string(&file).unwrap();
-            for (n, line) in text.lines().enumerate() {
-                let code = line.trim_start();
-                if !code.starts_with("//")
-                    && (code.contains("zenoh::") || code.contains("use zenoh"))
-                {
-                    named.push(format!("{}:{}: {}", file.display(), n + 1, code));
-                }
-            }
+            named.extend(code_lines(&file, false, |code| {
+                code.contains("zenoh::") || code.contains("use zenoh")
+            }));
         }
     }
     // This file names it in strings only.

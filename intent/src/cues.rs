@@ -165,7 +165,7 @@ const POST_NEGATORS: &[&[&str]] = &[
 ];
 
 /// Words that negate a following Insight cue.
-const NEGATORS: &[&str] = &[
+pub(crate) const NEGATORS: &[&str] = &[
     "no", "not", "without", "never", "skip", "nor", "neither", "forget",
 ];
 
@@ -244,7 +244,7 @@ fn negated(tokens: &[String], clauses: &[usize], at: usize) -> bool {
 }
 
 /// Contractions that negate ("don't" is read as "dont").
-const NT_WORDS: &[&str] = &[
+pub(crate) const NT_WORDS: &[&str] = &[
     "dont", "doesnt", "didnt", "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt", "neednt",
 ];
 

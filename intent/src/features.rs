@@ -11,14 +11,17 @@
 
 use rust_stemmers::{Algorithm, Stemmer};
 
-use crate::cues::Evidence;
+use crate::cues::{self, Evidence};
 
-/// Words that put the next few words of their clause under a negation.
-const NEGATORS: &[&str] = &[
-    "no", "not", "without", "never", "skip", "nor", "neither", "forget", "dont", "doesnt", "didnt",
-    "isnt", "arent", "wont", "cant", "shouldnt", "wouldnt", "neednt", "instead", "rather",
-    "nothing",
-];
+/// Besides the cue rules' negators and "-n't" words, these put what follows under a negation
+/// ("instead of marking them", "rather than a mask", "nothing drawn").
+const MORE_NEGATORS: &[&str] = &["instead", "rather", "nothing"];
+
+fn negates(word: &str) -> bool {
+    cues::NEGATORS.contains(&word)
+        || cues::NT_WORDS.contains(&word)
+        || MORE_NEGATORS.contains(&word)
+}
 
 /// Words too common to mean anything on their own: no `w:` feature, though they still open
 /// clauses and pair with their neighbours. Without this, a long preamble outweighs its request.
@@ -119,7 +122,7 @@ pub(crate) fn extract(prompt: &str, rules: &Evidence) -> Vec<(String, f32)> {
                 1.0,
             ));
         }
-        if NEGATORS.contains(&word.as_str()) {
+        if negates(word) {
             negated_until = Some((*clause, i + NEGATION_REACH));
         }
         let opens = i == 0 || text.words[i - 1].1 != *clause;

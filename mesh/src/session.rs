@@ -128,11 +128,6 @@ impl Publisher {
     pub fn put(&self, payload: Vec<u8>) -> Result<(), Error> {
         self.publisher.put(payload).wait().map_err(zerr)
     }
-
-    /// The key it publishes on.
-    pub fn key(&self) -> &str {
-        self.publisher.key_expr().as_str()
-    }
 }
 
 /// This process's session on the mesh. Clones share it.
@@ -172,16 +167,24 @@ impl Mesh {
         self.session.close().wait().map_err(zerr)
     }
 
-    /// Puts `payload` on `key` with the quality of service of `stream`.
-    pub fn put(&self, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
+    /// A put of `payload` on `key` with the quality of service of `stream`, to wait or await.
+    fn put_builder<'a>(
+        &'a self,
+        key: &'a str,
+        payload: Vec<u8>,
+        stream: Stream,
+    ) -> zenoh::session::SessionPutBuilder<'a, 'a> {
         let (cc, prio, express) = qos(stream);
         self.session
             .put(key, payload)
             .congestion_control(cc)
             .priority(prio)
             .express(express)
-            .wait()
-            .map_err(zerr)
+    }
+
+    /// Puts `payload` on `key` with the quality of service of `stream`.
+    pub fn put(&self, key: &str, payload: Vec<u8>, stream: Stream) -> Result<(), Error> {
+        self.put_builder(key, payload, stream).wait().map_err(zerr)
     }
 
     /// [`Mesh::put`] for async code (the dashboard's request handlers).
@@ -191,14 +194,7 @@ impl Mesh {
         payload: Vec<u8>,
         stream: Stream,
     ) -> Result<(), Error> {
-        let (cc, prio, express) = qos(stream);
-        self.session
-            .put(key, payload)
-            .congestion_control(cc)
-            .priority(prio)
-            .express(express)
-            .await
-            .map_err(zerr)
+        self.put_builder(key, payload, stream).await.map_err(zerr)
     }
 
     /// A publisher for one key and stream, declared once and used for every put.
