@@ -26,7 +26,16 @@ pub enum IntentCommand {
         /// The sets.
         #[arg(required = true)]
         files: Vec<PathBuf>,
+        /// Score the cue rules alone (the classifier before the learned model), for comparison.
+        #[arg(long)]
+        rules: bool,
         /// Print `{"sets":[{"file","prompts","correct","accuracy","unsure","wrong":[...]}]}`.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Each author's set of the training corpus, scored by a model trained on the others.
+    Crossval {
+        /// Print `{"authors":[{"set","accuracy"}],"mean"}`.
         #[arg(long)]
         json: bool,
     },
@@ -62,7 +71,23 @@ pub fn run(command: IntentCommand) -> anyhow::Result<()> {
                 }
             }
         }
-        IntentCommand::Score { files, json } => {
+        IntentCommand::Crossval { json } => {
+            let scores = avery_intent::leave_one_author_out();
+            let mean = scores.iter().map(|s| s.1).sum::<f64>() / scores.len().max(1) as f64;
+            if json {
+                let authors: Vec<_> = scores
+                    .iter()
+                    .map(|(n, a)| json!({"set": n, "accuracy": a}))
+                    .collect();
+                writeln!(out, "{}", json!({"authors": authors, "mean": mean}))?;
+            } else {
+                for (name, accuracy) in &scores {
+                    writeln!(out, "{name}: {:.1}%", 100.0 * accuracy)?;
+                }
+                writeln!(out, "mean: {:.1}%", 100.0 * mean)?;
+            }
+        }
+        IntentCommand::Score { files, rules, json } => {
             let mut sets = Vec::new();
             for file in &files {
                 let text = std::fs::read_to_string(file)
@@ -75,7 +100,14 @@ pub fn run(command: IntentCommand) -> anyhow::Result<()> {
                 );
                 let verdicts: Vec<_> = set
                     .iter()
-                    .map(|(want, prompt)| (*want, prompt, avery_intent::classify(prompt)))
+                    .map(|(want, prompt)| {
+                        let mut c = avery_intent::classify(prompt);
+                        if rules {
+                            // The rules have a verdict and no confidence.
+                            (c.level, c.confidence, c.unsure) = (c.rules_level, 1.0, false);
+                        }
+                        (*want, prompt, c)
+                    })
                     .collect();
                 let wrong: Vec<_> = verdicts
                     .iter()

@@ -40,6 +40,8 @@ pub struct Classification {
     pub context_score: f32,
     /// The rules' cues that fired, in order of appearance (`!` marks a negated one).
     pub cues: Vec<String>,
+    /// The cue rules' own verdict (the classifier before the learned model), for comparison.
+    pub rules_level: Level,
 }
 
 /// The shipped model, trained on the shipped corpus at first use.
@@ -75,6 +77,7 @@ pub fn classify_with(model: &Model, prompt: &str) -> Classification {
             insight_score: 0.0,
             context_score: 0.0,
             cues: vec![],
+            rules_level: Level::Context,
         };
     }
     let (p, mut reasons) = model.score(&features::extract(prompt, &rules));
@@ -84,6 +87,11 @@ pub fn classify_with(model: &Model, prompt: &str) -> Classification {
     } else {
         (Level::Context, 1.0 - p)
     };
+    let rules_level = if rules.says_insight() {
+        Level::Insight
+    } else {
+        Level::Context
+    };
     Classification {
         level,
         confidence,
@@ -92,7 +100,30 @@ pub fn classify_with(model: &Model, prompt: &str) -> Classification {
         insight_score: rules.insight,
         context_score: rules.context,
         cues: rules.cues,
+        rules_level,
     }
+}
+
+/// Each author's set of the corpus scored by a model trained on the others (the generator's
+/// prompts and the hand-written hard cases always train): how a new operator's words should fare.
+pub fn leave_one_author_out() -> Vec<(&'static str, f64)> {
+    let sets = corpus();
+    sets.iter()
+        .filter(|(n, _)| !matches!(*n, "generated" | "hard"))
+        .map(|(name, held)| {
+            let train: Vec<_> = sets
+                .iter()
+                .filter(|(n, _)| n != name)
+                .flat_map(|(_, s)| s.clone())
+                .collect();
+            let model = Model::train(&train, TrainOptions::default());
+            let correct = held
+                .iter()
+                .filter(|(l, p)| classify_with(&model, p).level == *l)
+                .count();
+            (*name, correct as f64 / held.len() as f64)
+        })
+        .collect()
 }
 
 /// `"context"` or `"insight"`.

@@ -186,24 +186,7 @@ fn the_corpus_is_labelled_and_balanced() {
 /// get. The shipped model is trained on all of them.
 #[test]
 fn an_unseen_authors_prompts() {
-    let sets = corpus();
-    let mut scores = vec![];
-    for (name, held) in sets
-        .iter()
-        .filter(|(n, _)| !matches!(*n, "generated" | "hard"))
-    {
-        let train: Vec<_> = sets
-            .iter()
-            .filter(|(n, _)| n != name)
-            .flat_map(|(_, s)| s.clone())
-            .collect();
-        let model = Model::train(&train, TrainOptions::default());
-        let correct = held
-            .iter()
-            .filter(|(l, p)| classify_with(&model, p).level == *l)
-            .count();
-        scores.push((*name, correct as f64 / held.len() as f64));
-    }
+    let scores = avery_intent::leave_one_author_out();
     let mean = scores.iter().map(|s| s.1).sum::<f64>() / scores.len() as f64;
     assert!(
         scores.iter().all(|s| s.1 >= 0.88) && mean >= 0.95,
