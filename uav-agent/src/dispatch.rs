@@ -1,8 +1,8 @@
 //! Which worker gets each packet. Zenoh has no consumer groups, so the drone addresses one live
 //! worker per packet (least outstanding among the workers in good standing, then round robin),
 //! remembers the packet until its answer comes back, and hands it to another worker when the
-//! first one leaves (its liveliness token goes), says it is busy, or misses the packet's
-//! deadline: a worker that hangs costs a deadline (about a second), not a Zenoh lease (about
+//! first one leaves (its liveliness token goes and stays gone for [`LEFT_GRACE_S`]), says it is
+//! busy, or misses the packet's deadline: a worker that hangs costs a deadline (about a second), not a Zenoh lease (about
 //! ten). The worker drops a packet whose deadline has passed, so the one that hung and resumes
 //! adds no duplicate answer; one that slipped through anyway is counted as a duplicate, never
 //! accepted twice. Exactly one answer is accepted per packet, and none is lost while some
@@ -34,6 +34,12 @@ const SUSPECT_S: f64 = 2.0;
 
 /// A packet refused as busy by every worker is offered again after this long.
 const BUSY_RETRY_S: f64 = 0.25;
+
+/// A worker whose token goes keeps its packets this long. While the clients reconnect after a
+/// router restart a token can go and come back within milliseconds with its worker still
+/// holding its packets: handing them over at once made two workers answer one packet. A worker
+/// that really went is found by this or by its packets' deadlines, whichever comes first.
+pub const LEFT_GRACE_S: f64 = 1.0;
 
 /// What an answer did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -68,6 +74,9 @@ struct WorkerState {
     outstanding: usize,
     /// Passed over until then (agent seconds).
     suspect_until_s: f64,
+    /// Its token went then (agent seconds): it gets no new work, and keeps what it holds until
+    /// [`LEFT_GRACE_S`] later unless its token comes back.
+    left_at_s: Option<f64>,
 }
 
 /// Live workers and the jobs each holds.
@@ -101,9 +110,12 @@ impl Dispatcher {
         }
     }
 
-    /// Live workers.
+    /// Live workers (not those whose token went).
     pub fn workers(&self) -> usize {
-        self.workers.len()
+        self.workers
+            .values()
+            .filter(|s| s.left_at_s.is_none())
+            .count()
     }
 
     /// Jobs sent and not answered, plus those waiting for a worker.
@@ -129,15 +141,19 @@ impl Dispatcher {
     /// Least outstanding among the workers in good standing at `now` (all of them if none
     /// is), never `except`, round robin among ties.
     fn choose(&mut self, now: f64, except: Option<&str>) -> Option<String> {
-        let eligible = |w: &str| except != Some(w);
+        let eligible = |w: &str, s: &WorkerState| except != Some(w) && s.left_at_s.is_none();
         let good: Vec<&String> = self
             .workers
             .iter()
-            .filter(|(w, s)| eligible(w) && s.suspect_until_s <= now)
+            .filter(|(w, s)| eligible(w, s) && s.suspect_until_s <= now)
             .map(|(w, _)| w)
             .collect();
         let pool: Vec<&String> = if good.is_empty() {
-            self.workers.keys().filter(|w| eligible(w)).collect()
+            self.workers
+                .iter()
+                .filter(|(w, s)| eligible(w, s))
+                .map(|(w, _)| w)
+                .collect()
         } else {
             good
         };
@@ -268,16 +284,26 @@ impl Dispatcher {
         self.move_job(packet_id, worker, now, now + BUSY_RETRY_S)
     }
 
-    /// Packets whose deadline has passed at `now`: each goes to another worker (or, with no
-    /// other, to the same one again with a fresh deadline, since it drops the late copy).
+    /// Packets whose deadline has passed at `now`, and those of workers gone for
+    /// [`LEFT_GRACE_S`]: each goes to another worker (or, with no other, to the same one again
+    /// with a fresh deadline, since it drops the late copy; or waits, if that one is gone).
     pub fn expire(&mut self, now: f64) -> Vec<Assignment> {
+        let gone: Vec<String> = self
+            .workers
+            .iter()
+            .filter(|(_, s)| s.left_at_s.is_some_and(|t| t + LEFT_GRACE_S <= now))
+            .map(|(w, _)| w.clone())
+            .collect();
+        let mut out = Vec::new();
+        for w in gone {
+            out.extend(self.hand_over(&w, now));
+        }
         let late: Vec<(u64, String)> = self
             .pending
             .iter()
             .filter(|(_, p)| p.deadline_s.is_some_and(|d| d <= now))
             .filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w)))
             .collect();
-        let mut out = Vec::new();
         for (packet_id, worker) in late {
             self.deadlines_missed += 1;
             if let Some(s) = self.workers.get_mut(&worker) {
@@ -302,6 +328,19 @@ impl Dispatcher {
             self.redispatched += 1;
             return Some(self.assign(packet_id, w));
         }
+        if self
+            .workers
+            .get(from)
+            .is_some_and(|s| s.left_at_s.is_some())
+        {
+            // Its worker's token went and nobody else is up: it waits for a worker.
+            if let Some(p) = self.pending.get_mut(&packet_id) {
+                p.worker = None;
+                p.deadline_s = None;
+            }
+            self.waiting.push_front(packet_id);
+            return None;
+        }
         if retry_at <= now {
             let w = self.choose(now, None)?;
             return Some(self.assign(packet_id, w));
@@ -316,14 +355,27 @@ impl Dispatcher {
         None
     }
 
-    /// A worker's token appeared: it takes load at once, starting with the waiting jobs.
+    /// A worker's token appeared: it takes load at once, starting with the waiting jobs. One
+    /// whose token went less than [`LEFT_GRACE_S`] ago is back with the packets it held.
     pub fn worker_joined(&mut self, worker: &str, now: f64) -> Vec<Assignment> {
-        self.workers.entry(worker.to_string()).or_default();
+        self.workers
+            .entry(worker.to_string())
+            .or_default()
+            .left_at_s = None;
         self.assign_waiting(now)
     }
 
-    /// A worker's token disappeared: its jobs go to the others (or wait).
-    pub fn worker_left(&mut self, worker: &str, now: f64) -> Vec<Assignment> {
+    /// A worker's token disappeared: it gets no new work, and its jobs go to the others (or
+    /// wait) unless its token is back within [`LEFT_GRACE_S`] ([`Dispatcher::expire`] moves
+    /// them).
+    pub fn worker_left(&mut self, worker: &str, now: f64) {
+        if let Some(s) = self.workers.get_mut(worker) {
+            s.left_at_s.get_or_insert(now);
+        }
+    }
+
+    /// Gone for good: `worker`'s jobs go to the others (or wait).
+    fn hand_over(&mut self, worker: &str, now: f64) -> Vec<Assignment> {
         if self.workers.remove(worker).is_none() {
             return Vec::new();
         }
@@ -347,7 +399,7 @@ impl Dispatcher {
 
     fn assign_waiting(&mut self, now: f64) -> Vec<Assignment> {
         let mut out = Vec::new();
-        while !self.workers.is_empty() {
+        while self.workers() > 0 {
             let Some(packet_id) = self.waiting.pop_front() else {
                 break;
             };
@@ -355,6 +407,7 @@ impl Dispatcher {
                 continue;
             }
             let Some(worker) = self.choose(now, None) else {
+                self.waiting.push_front(packet_id);
                 break;
             };
             out.push(self.assign(packet_id, worker));
@@ -413,11 +466,72 @@ mod tests {
             .filter(|a| a.worker == "a")
             .map(|a| a.packet_id)
             .collect();
-        let moved = d.worker_left("a", 0.0);
+        d.worker_left("a", 0.0);
+        assert_eq!(d.workers(), 1, "it gets no new work at once");
+        assert_eq!(d.submit(job(9), 0.1).unwrap().worker, "b");
+        assert!(
+            d.expire(LEFT_GRACE_S - 0.01).is_empty(),
+            "it may yet come back"
+        );
+        let moved = d.expire(LEFT_GRACE_S);
         assert_eq!(moved.iter().map(|a| a.packet_id).collect::<Vec<_>>(), of_a);
         assert!(moved.iter().all(|a| a.worker == "b"));
         assert_eq!(d.redispatched, of_a.len() as u64);
-        assert_eq!(d.unanswered(), 4);
+        assert_eq!(d.unanswered(), 5);
+    }
+
+    #[test]
+    fn a_token_that_blinks_keeps_its_jobs() {
+        // Seen on router restarts: a worker's token goes and comes back within milliseconds
+        // while the worker still holds its packets. Handing them over made duplicate answers.
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let first = d.submit(job(1), 0.0).unwrap();
+        d.sent(1, &first.worker, 5.0);
+        d.worker_left(&first.worker, 0.10);
+        d.worker_joined(&first.worker, 0.12);
+        d.worker_left(&first.worker, 0.13);
+        d.worker_joined(&first.worker, 0.60);
+        assert!(d.expire(3.0).is_empty(), "nothing moves: it is back");
+        assert_eq!(d.redispatched, 0);
+        assert_eq!(d.outstanding(&first.worker), 1, "it still holds the packet");
+        assert_eq!(d.answered(1, &first.worker), Answered::Accepted);
+    }
+
+    #[test]
+    fn a_gone_workers_jobs_move_at_their_deadline_or_wait_for_a_worker() {
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.worker_joined("b", 0.0);
+        let first = d.submit(job(1), 0.0).unwrap();
+        let other = if first.worker == "a" { "b" } else { "a" };
+        d.sent(1, &first.worker, 0.5);
+        d.worker_left(&first.worker, 0.2);
+        assert_eq!(
+            d.expire(0.5),
+            vec![Assignment {
+                packet_id: 1,
+                worker: other.to_string()
+            }],
+            "the deadline comes before the grace"
+        );
+        // Every token gone (a router restart): the packet waits, and is sent once one is back.
+        let mut d = Dispatcher::new(4);
+        d.worker_joined("a", 0.0);
+        d.submit(job(1), 0.0).unwrap();
+        d.sent(1, "a", 0.5);
+        d.worker_left("a", 0.2);
+        assert!(d.expire(0.5).is_empty());
+        assert!(d.expire(LEFT_GRACE_S + 1.0).is_empty());
+        assert_eq!(d.workers(), 0);
+        assert_eq!(d.unanswered(), 1, "nothing is dropped");
+        assert!(d.submit(job(2), 2.0).is_none(), "no worker: it waits");
+        let got = d.worker_joined("b", 3.0);
+        assert_eq!(
+            got.iter().map(|a| a.packet_id).collect::<Vec<_>>(),
+            vec![1, 2]
+        );
     }
 
     #[test]
@@ -467,7 +581,8 @@ mod tests {
         );
         // Handed over when its worker leaves: the new worker may answer, and so may the first
         // (it got the packet too, and may only have been partitioned).
-        let moved = d.worker_left(&a1.worker, 0.0);
+        d.worker_left(&a1.worker, 0.0);
+        let moved = d.expire(LEFT_GRACE_S);
         assert_eq!(moved[0].worker, other);
         assert_eq!(d.answered(1, &a1.worker), Answered::Accepted);
         assert_eq!(

@@ -702,9 +702,8 @@ impl Control {
                 self.resend(moves, out, queued);
             }
             Event::WorkerDown(w) => {
-                tracing::warn!(uav = %self.cfg.id, worker = %w, "worker left; handing its packets to the others");
-                let moves = self.dispatcher.worker_left(&w, self.now());
-                self.resend(moves, out, queued);
+                tracing::warn!(uav = %self.cfg.id, worker = %w, "worker left; its packets go to the others unless it is back within {} s", dispatch::LEFT_GRACE_S);
+                self.dispatcher.worker_left(&w, self.now());
             }
             Event::Sent(s) => {
                 self.estimator.record_at(s.bytes, s.seconds, s.done_s);
