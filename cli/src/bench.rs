@@ -461,9 +461,7 @@ fn phase_bench_config() -> avery_train::TrainConfig {
         per_scene: 6,
         shards: 2,
         // So that the run has its last phase, the answers phase, to time.
-        answer_steps: 1,
-        answer_lr: 5e-4,
-        answer_seg_weight: 10.0,
+        answers: Some(avery_train::AnswersPhase::new(1, 5e-4, 10.0)),
         ..avery_train::TrainConfig::default()
     }
 }

@@ -61,7 +61,7 @@ pub struct TrainArgs {
     tier_finetune_steps: Vec<(String, u64)>,
     /// Decay of a moving average of stage 0's weights that replaces them when stage 0 ends, e.g.
     /// 0.998 (about the last 500 steps); 0 keeps the last step's weights.
-    #[arg(long, default_value_t = TrainConfig::default().ema)]
+    #[arg(long, default_value_t = 0.0)]
     ema: f64,
     /// Compute the per-pixel mask losses in one fused pass each way (CPU f32), about a quarter
     /// of a stage-0 step faster. The same loss, rounded differently: a run follows another

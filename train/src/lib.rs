@@ -20,6 +20,7 @@ mod phases;
 mod profile;
 mod recipe;
 mod report;
+mod run;
 mod shards;
 mod timing;
 
@@ -34,7 +35,7 @@ use serde::{Deserialize, Serialize};
 
 pub use aux::{AuxHeads, AUX_PREFIX};
 pub use batch::{train_batch, train_batch_drawing, Batch, SCENE_PROMPTS};
-pub use config::TrainConfig;
+pub use config::{AnswersPhase, MaskPathsPhase, MaskPhase, TrainConfig};
 pub use eval::{evaluate, EvalReport, KindAccuracy, SegScores, SubjectScores, TierScores};
 use loss::*;
 pub use optim::{learning_rate, AdamW, Ema};
@@ -50,6 +51,7 @@ pub use report::{
     jpeg_counted_bytes, jpeg_smallest, jpeg_within, psnr, repeat_features, split_sweep,
     split_sweep_csv, EdgeCost, EqualBytesRow, JpegCount, SplitRow,
 };
+pub use run::{train, train_for};
 use shards::*;
 pub use timing::{
     time_candle_patches, time_phase_views, time_stage0_shards, time_stage0_steps, CandlePatch,
@@ -224,346 +226,6 @@ impl Progress for NoProgress {
     fn finish_phase(&self) {}
 }
 
-/// Runs (or resumes) training in `dir`; writes `checkpoint.safetensors`, `optimizer.safetensors`,
-/// `state.json` while it runs and `<model>.safetensors` (f16) plus `train-report.json` at the end.
-pub fn train(
-    model_cfg: &ModelConfig,
-    cfg: &TrainConfig,
-    dir: &Path,
-    progress: &dyn Progress,
-) -> Result<TrainReport> {
-    train_for(model_cfg, cfg, dir, progress, None)?.ok_or(Error::Stopped)
-}
-
-/// Like [`train`], but stops (checkpointed) after `max_steps` steps of this call; `None` when it
-/// stopped before the end. Rerunning resumes exactly where it stopped.
-pub fn train_for(
-    model_cfg: &ModelConfig,
-    cfg: &TrainConfig,
-    dir: &Path,
-    progress: &dyn Progress,
-    max_steps: Option<u64>,
-) -> Result<Option<TrainReport>> {
-    if model_cfg.decoder.refine_kernel > 0
-        && cfg.from.is_none()
-        && (cfg.mask_steps == 0 || cfg.mask_lr <= 0.0)
-    {
-        return Err(Error::NoMaskPhase(model_cfg.decoder.refine_kernel));
-    }
-    cfg.check(model_cfg)?;
-    let mut budget = max_steps.unwrap_or(u64::MAX);
-    let started = Instant::now();
-    io(dir, std::fs::create_dir_all(dir))?;
-    let device = Device::Cpu;
-    let vars = SeededVarMap::new(cfg.seed);
-    let model = AveryModel::new(model_cfg, vars.builder(&device))?;
-    // Creates the auxiliary heads' variables, which the checkpoint holds; each phase trains
-    // through its own view of them.
-    AuxHeads::new(model_cfg, vars.builder(&device))?;
-    let state_path = dir.join("state.json");
-    let ckpt_path = dir.join("checkpoint.safetensors");
-    let optim_path = dir.join("optimizer.safetensors");
-    let mut state = if state_path.exists() {
-        let text = io(&state_path, std::fs::read_to_string(&state_path))?;
-        let mut state: RunState =
-            serde_json::from_str(&text).map_err(|_| Error::Mismatch(state_path.clone()))?;
-        if (&state.config != cfg && !cfg.extends(&state.config)) || &state.model != model_cfg {
-            return Err(Error::Mismatch(state_path));
-        }
-        if &state.config != cfg {
-            tracing::info!(
-                phase = state.phase,
-                "the recipe appends phases to the saved run's: resuming it as this recipe's run"
-            );
-            state.config = cfg.clone();
-        }
-        let mut varmap = vars.varmap().clone();
-        varmap.load(&ckpt_path)?;
-        tracing::info!(phase = state.phase, step = state.step, "resuming");
-        state
-    } else {
-        if let Some(base) = &cfg.from {
-            let set = load_base(&vars, base, &device)?;
-            tracing::info!(base = %base.display(), tensors = set, "starting from a finished model's weights");
-        }
-        RunState {
-            config: cfg.clone(),
-            model: model_cfg.clone(),
-            phase: 0,
-            step: 0,
-            optimizer_t: 0,
-            losses: vec![],
-        }
-    };
-    let all = phases(model_cfg, cfg);
-    while state.phase < all.len() {
-        let phase = &all[state.phase];
-        let name = phase.name(model_cfg);
-        let (total, peak) = match phase {
-            Phase::Stage0 => (cfg.stage0_steps, cfg.lr),
-            Phase::Mask => (cfg.mask_steps, cfg.mask_lr),
-            Phase::Distill(t) => (
-                cfg.distill_steps_of(&model_cfg.tiers[*t].name),
-                cfg.lr_bottleneck,
-            ),
-            Phase::Finetune(t) => (
-                cfg.finetune_steps_of(&model_cfg.tiers[*t].name),
-                cfg.lr_bottleneck * 0.3,
-            ),
-            Phase::Answers => (cfg.answer_steps, cfg.answer_lr),
-            Phase::MaskPaths => (cfg.mask_paths_steps, cfg.mask_paths_lr),
-        };
-        let trainable = phase_vars(&vars, model_cfg, phase);
-        let mut opt = AdamW::new(trainable.clone(), cfg.weight_decay)?;
-        let mut ema = match phase {
-            Phase::Stage0 if cfg.ema > 0.0 => Some(Ema::new(trainable.clone(), cfg.ema)?),
-            _ => None,
-        };
-        if state.step > 0 && optim_path.exists() {
-            let saved = candle_core::safetensors::load(&optim_path, &device)?;
-            opt.load_state(&saved, state.optimizer_t);
-            if let Some(ema) = ema.as_mut() {
-                ema.load_state(&saved);
-            }
-        }
-        if let (Phase::Distill(t), 0) = (phase, state.step) {
-            // A fresh bottleneck starts as the PCA projection (not on resume: the checkpoint has it).
-            let tier = &model_cfg.tiers[*t];
-            let prefix = format!("{}.", bottleneck_prefix(model_cfg.split_block, tier.ratio));
-            let kept = avery_model::kept_channels(tier.ratio, model_cfg.image.embed_dim);
-            let variance = pca_init(
-                &model,
-                vars.varmap(),
-                &prefix,
-                model_cfg.split_block,
-                kept,
-                cfg.seed,
-            )?;
-            let copied = copy_tail_block(vars.varmap(), &prefix, model_cfg.split_block)?;
-            tracing::info!(tier = %tier.name, kept, variance, copied, "bottleneck initialised from PCA, its tail block from the shared one");
-        }
-        let (phase_model, phase_aux) = phase_view(&vars, model_cfg, phase, &trainable, &device)?;
-        let teacher = match phase {
-            Phase::Answers => Some(answers_start(
-                &vars,
-                model_cfg,
-                dir,
-                state.step == 0,
-                &device,
-            )?),
-            _ => None,
-        };
-        let nets = Nets {
-            model: &phase_model,
-            aux: &phase_aux,
-            teacher: teacher.as_ref(),
-        };
-        progress.phase(&name, state.step, total);
-        let warmup = cfg.warmup.min(total / 10).max(1);
-        while state.step < total {
-            if budget == 0 {
-                state.optimizer_t = opt.t;
-                checkpoint(
-                    &vars,
-                    &opt,
-                    ema.as_ref(),
-                    &state,
-                    &ckpt_path,
-                    &optim_path,
-                    &state_path,
-                )?;
-                progress.finish_phase();
-                return Ok(None);
-            }
-            budget -= 1;
-            let global = state.phase as u64 * 1_000_000 + state.step;
-            let (value, grads) =
-                sharded_step(nets, phase, &trainable, model_cfg, cfg, global, &device)?;
-            if !value.is_finite() {
-                return Err(Error::Diverged {
-                    phase: name,
-                    step: state.step,
-                    loss: value,
-                });
-            }
-            opt.step(&grads, learning_rate(state.step, total, warmup, peak), 1.0)?;
-            state.step += 1;
-            if let Some(ema) = ema.as_mut() {
-                ema.update(state.step)?;
-            }
-            state.losses.push((name.clone(), state.step, value));
-            progress.step(value);
-            if state.step % cfg.checkpoint_every == 0 || state.step == total {
-                state.optimizer_t = opt.t;
-                checkpoint(
-                    &vars,
-                    &opt,
-                    ema.as_ref(),
-                    &state,
-                    &ckpt_path,
-                    &optim_path,
-                    &state_path,
-                )?;
-            }
-        }
-        progress.finish_phase();
-        if let Some(ema) = &ema {
-            // Keep the last step's weights beside the average that replaces them, so the two
-            // can be compared on the same run (the average is what later phases build on).
-            let last = dir.join("stage0-last.safetensors");
-            vars.varmap().save(last.with_extension("tmp"))?;
-            io(&last, std::fs::rename(last.with_extension("tmp"), &last))?;
-            ema.apply()?;
-            tracing::info!(
-                decay = cfg.ema,
-                "stage 0 ends on its weights' moving average"
-            );
-        }
-        state.phase += 1;
-        state.step = 0;
-        state.optimizer_t = 0;
-        checkpoint(
-            &vars,
-            &opt,
-            None,
-            &state,
-            &ckpt_path,
-            &optim_path,
-            &state_path,
-        )?;
-    }
-    let weights_path = dir.join(format!("{}.safetensors", model_cfg.name));
-    weights::save_where(vars.varmap(), &weights_path, DType::F16, |name| {
-        !name.starts_with(AUX_PREFIX)
-    })?;
-    // Score the weights exactly as shipped (f16), not the f32 training copy.
-    let shipped = AveryModel::load(model_cfg, std::slice::from_ref(&weights_path), &device)?;
-    let eval = evaluate(&shipped, flood_synth::Split::Val, 0, cfg.eval_scenes, true)?;
-    let final_losses = all
-        .iter()
-        .map(|p| {
-            let n = p.name(model_cfg);
-            let tail: Vec<f32> = state
-                .losses
-                .iter()
-                .filter(|(k, _, _)| *k == n)
-                .rev()
-                .take(50)
-                .map(|l| l.2)
-                .collect();
-            (n, tail.iter().sum::<f32>() / tail.len().max(1) as f32)
-        })
-        .collect();
-    let report = TrainReport {
-        config: cfg.clone(),
-        weights: weights_path,
-        eval,
-        seconds: started.elapsed().as_secs_f64(),
-        final_losses,
-        cpu: cpu_description(),
-    };
-    let report_path = dir.join("train-report.json");
-    io(
-        &report_path,
-        std::fs::write(
-            &report_path,
-            serde_json::to_string_pretty(&report).unwrap_or_default(),
-        ),
-    )?;
-    Ok(Some(report))
-}
-
-/// Sets every model variable from `path`, a finished model's weights (the auxiliary heads keep
-/// their seeded values: a shipped model has none; the every-path mask phase reads none, and the
-/// answers phase trains the Context one it reads from its seeded start).
-/// Each must be there with its shape; returns how many were set.
-fn load_base(vars: &SeededVarMap, path: &Path, device: &Device) -> Result<usize> {
-    let tensors = weights::read_checkpoints(&[path.to_path_buf()], device)?;
-    let data = vars.varmap().data().lock().expect("var map lock");
-    let mut wrong = vec![];
-    let mut set = 0;
-    for (name, var) in data.iter().filter(|(n, _)| !n.starts_with(AUX_PREFIX)) {
-        match tensors.get(name) {
-            Some(t) if t.dims() == var.dims() => {
-                var.set(&t.to_dtype(DType::F32)?)?;
-                set += 1;
-            }
-            Some(t) => wrong.push(format!(
-                "{name} is {:?}, the model's {:?}",
-                t.dims(),
-                var.dims()
-            )),
-            None => wrong.push(format!("{name} is missing")),
-        }
-    }
-    if !wrong.is_empty() {
-        wrong.sort();
-        let more = if wrong.len() > 5 {
-            format!(" (and {} more)", wrong.len() - 5)
-        } else {
-            String::new()
-        };
-        return Err(Error::Base {
-            path: path.to_path_buf(),
-            what: format!("{}{more}", wrong[..wrong.len().min(5)].join("; ")),
-        });
-    }
-    Ok(set)
-}
-
-/// The frozen weights the answers phase starts from (its `<SEG>` targets), kept in the run folder
-/// as `answers-start.safetensors` so a resumed phase holds the same ones: written when the phase
-/// starts, read when it resumes.
-fn answers_start(
-    vars: &SeededVarMap,
-    model_cfg: &ModelConfig,
-    dir: &Path,
-    starting: bool,
-    device: &Device,
-) -> Result<AveryModel> {
-    let path = dir.join("answers-start.safetensors");
-    if starting {
-        let tmp = path.with_extension("tmp");
-        weights::save_where(vars.varmap(), &tmp, DType::F32, |name| {
-            !name.starts_with(AUX_PREFIX)
-        })?;
-        io(&path, std::fs::rename(&tmp, &path))?;
-    }
-    Ok(AveryModel::load(
-        model_cfg,
-        std::slice::from_ref(&path),
-        device,
-    )?)
-}
-
-fn checkpoint(
-    vars: &SeededVarMap,
-    opt: &AdamW,
-    ema: Option<&Ema>,
-    state: &RunState,
-    ckpt: &Path,
-    optim: &Path,
-    state_path: &Path,
-) -> Result<()> {
-    // Write to temporary names and rename, so an interrupted write never corrupts a checkpoint.
-    let tmp = |p: &Path| p.with_extension("tmp");
-    vars.varmap().save(tmp(ckpt))?;
-    let mut optim_state = opt.state();
-    optim_state.extend(ema.map(Ema::state).unwrap_or_default());
-    candle_core::safetensors::save(&optim_state, tmp(optim))?;
-    io(
-        state_path,
-        std::fs::write(
-            tmp(state_path),
-            serde_json::to_string(state).unwrap_or_default(),
-        ),
-    )?;
-    for p in [ckpt, optim, state_path] {
-        io(p, std::fs::rename(tmp(p), p))?;
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -629,7 +291,7 @@ mod tests {
     #[test]
     fn the_every_path_mask_phase_takes_every_path_in_turn() {
         let cfg = ModelConfig::avery_tiny();
-        let schedule = path_schedule(&cfg, &TrainConfig::default());
+        let schedule = path_schedule(&cfg, &[]);
         // The turn runs before the weights had: batch g took path g mod 4.
         assert_eq!(schedule, [None, Some(0), Some(1), Some(2)]);
         let paths = cfg.tiers.len() as u64 + 1;
@@ -652,12 +314,15 @@ mod tests {
     fn weighted_paths_take_their_share_of_each_turn_interleaved() {
         let model = ModelConfig::avery_tiny();
         let weigh = |w: &[(&str, u64)]| TrainConfig {
-            mask_paths_weights: w.iter().map(|(n, k)| (n.to_string(), *k)).collect(),
-            mask_paths_steps: 10,
+            mask_paths: Some(MaskPathsPhase {
+                weights: w.iter().map(|(n, k)| (n.to_string(), *k)).collect(),
+                ..MaskPathsPhase::new(10, 0.0)
+            }),
             ..TrainConfig::default()
         };
+        let weights = |cfg: &TrainConfig| cfg.mask_paths.clone().unwrap().weights;
         let cfg = weigh(&[("high_throughput", 3)]);
-        let turn = path_schedule(&model, &cfg);
+        let turn = path_schedule(&model, &weights(&cfg));
         assert_eq!(turn.len(), 6);
         let count = |p: Option<usize>| turn.iter().filter(|&&q| q == p).count();
         assert_eq!(
@@ -670,7 +335,10 @@ mod tests {
                 "high_throughput twice in a row at batch {g}: {turn:?}"
             );
         }
-        let skipped = path_schedule(&model, &weigh(&[("uncompressed", 0), ("balanced", 2)]));
+        let skipped = path_schedule(
+            &model,
+            &weights(&weigh(&[("uncompressed", 0), ("balanced", 2)])),
+        );
         assert_eq!(skipped.len(), 4);
         assert!(
             !skipped.contains(&None) && skipped.iter().filter(|&&p| p == Some(1)).count() == 2,
@@ -729,9 +397,7 @@ mod tests {
         }
         // The answers phase, last of the run's eight.
         let answers = TrainConfig {
-            answer_steps: 1,
-            answer_lr: 1e-3,
-            answer_seg_weight: 10.0,
+            answers: Some(AnswersPhase::new(1, 1e-3, 10.0)),
             ..cfg.clone()
         };
         assert_eq!(phases(&model_cfg, &answers).last(), Some(&Phase::Answers));
@@ -860,7 +526,10 @@ mod tests {
         let teacher = AveryModel::new(&model_cfg, vars.frozen(&device).unwrap()).unwrap();
         let loss = |weight: f64| {
             let cfg = TrainConfig {
-                answer_cell_weight: weight,
+                answers: Some(AnswersPhase {
+                    cell_weight: weight,
+                    ..AnswersPhase::new(1, 1e-3, 0.0)
+                }),
                 ..TrainConfig::default()
             };
             phase_loss(
@@ -900,16 +569,20 @@ mod tests {
             (l3 - l0 - 3.0 * cells).abs() < 1e-4 * l3.abs().max(1.0),
             "{l3} - {l0} against 3 x {cells}"
         );
-        let saved = serde_json::to_value(TrainConfig::default()).unwrap();
+        let with_answers = TrainConfig {
+            answers: Some(AnswersPhase::new(1, 1e-3, 10.0)),
+            ..TrainConfig::default()
+        };
+        let saved = serde_json::to_value(&with_answers).unwrap();
         assert!(saved.get("answer_cell_weight").is_none());
         let old: TrainConfig = serde_json::from_value(saved).unwrap();
-        assert_eq!(old.answer_cell_weight, 1.0);
-        let set = serde_json::to_value(TrainConfig {
-            answer_cell_weight: 4.0,
-            ..TrainConfig::default()
-        })
-        .unwrap();
-        assert_eq!(set["answer_cell_weight"], 4.0);
+        assert_eq!(old.answers.unwrap().cell_weight, 1.0);
+        let mut set = with_answers.clone();
+        set.answers.as_mut().unwrap().cell_weight = 4.0;
+        assert_eq!(
+            serde_json::to_value(set).unwrap()["answer_cell_weight"],
+            4.0
+        );
     }
 
     /// The answers phase trains the Context path only, and its `<SEG>` term is the distance to the
@@ -921,7 +594,7 @@ mod tests {
         assert!(batch.requests > 0 && batch.prompts.len() > batch.requests);
         let loss = |weight: f64, teacher: &AveryModel| {
             let cfg = TrainConfig {
-                answer_seg_weight: weight,
+                answers: Some(AnswersPhase::new(1, 1e-3, weight)),
                 ..TrainConfig::default()
             };
             phase_loss(

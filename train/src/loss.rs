@@ -73,7 +73,8 @@ pub(crate) fn phase_loss(
                 .detach();
             let act = act()?.detach();
             // Path 0 is the uncompressed split, path t + 1 tier t's latent as the server restores it.
-            let full = match mask_path(&path_schedule(cfg, train), global) {
+            let weights = train.mask_paths.as_ref().map_or(&[][..], |p| &p.weights);
+            let full = match mask_path(&path_schedule(cfg, weights), global) {
                 None => enc.tail(&act, k)?,
                 Some(t) => {
                     let name = &cfg.tiers[t].name;
@@ -137,13 +138,17 @@ pub(crate) fn phase_loss(
             )?;
             let cells = aux.context_loss(&ctx.tokens, &batch.cells, kernel)?;
             let seg = mse(&out.seg_embedding.narrow(0, 0, r)?, &held.detach())?;
+            let phase = train
+                .answers
+                .as_ref()
+                .expect("the answers phase runs only when configured");
             // At weight 1 the graph is the one runs before the field had, bit for bit.
-            let cells = if train.answer_cell_weight == 1.0 {
+            let cells = if phase.cell_weight == 1.0 {
                 cells
             } else {
-                (cells * train.answer_cell_weight)?
+                (cells * phase.cell_weight)?
             };
-            Ok(((answers + cells)? + (seg * train.answer_seg_weight)?)?)
+            Ok(((answers + cells)? + (seg * phase.seg_weight)?)?)
         }
     }
 }

@@ -324,6 +324,11 @@ pub struct Ema {
 }
 
 impl Ema {
+    /// The decay it averages with.
+    pub fn decay(&self) -> f64 {
+        self.decay
+    }
+
     /// Starts the average at the variables' current values.
     pub fn new(vars: Vec<(String, Var)>, decay: f64) -> candle_core::Result<Self> {
         let avg = vars

@@ -32,7 +32,7 @@ pub(crate) fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
     // From a finished model, every phase before the answers phase is the base model's.
     if cfg.from.is_none() {
         p.push(Phase::Stage0);
-        if cfg.mask_steps > 0 {
+        if cfg.mask.is_some() {
             p.push(Phase::Mask);
         }
         for t in 0..model.tiers.len() {
@@ -40,10 +40,10 @@ pub(crate) fn phases(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Phase> {
             p.push(Phase::Finetune(t));
         }
     }
-    if cfg.answer_steps > 0 {
+    if cfg.answers.is_some() {
         p.push(Phase::Answers);
     }
-    if cfg.mask_paths_steps > 0 {
+    if cfg.mask_paths.is_some() {
         p.push(Phase::MaskPaths);
     }
     p
@@ -169,22 +169,22 @@ pub fn copy_tail_block(vars: &candle_nn::VarMap, prefix: &str, k: usize) -> Resu
     Ok(copied)
 }
 
-/// The name by which [`TrainConfig::mask_paths_weights`] weighs the uncompressed split.
+/// The name by which [`MaskPathsPhase::weights`] weighs the uncompressed split.
 pub const UNCOMPRESSED_PATH: &str = "uncompressed";
 
 /// One turn of the every-path mask phase: the path of each of its batches, `None` for the
 /// uncompressed split, else a tier's index. Each path takes as many batches as its weight
-/// ([`TrainConfig::mask_paths_weights`]), interleaved by smooth weighted round robin (each
+/// (`weights`, as [`MaskPathsPhase::weights`]), interleaved by smooth weighted round robin (each
 /// batch goes to the path furthest behind its share; ties to the earlier path), so a heavier
 /// path never waits a whole turn. At equal weights a turn is the uncompressed split, then each
 /// tier in order.
-pub fn path_schedule(model: &ModelConfig, cfg: &TrainConfig) -> Vec<Option<usize>> {
+pub fn path_schedule(model: &ModelConfig, weights: &[(String, u64)]) -> Vec<Option<usize>> {
     let paths: Vec<Option<usize>> = std::iter::once(None)
         .chain((0..model.tiers.len()).map(Some))
         .collect();
     let weight = |p: &Option<usize>| {
         let name = p.map_or(UNCOMPRESSED_PATH, |t| model.tiers[t].name.as_str());
-        cfg.mask_paths_weights
+        weights
             .iter()
             .find(|(n, _)| n == name)
             .map_or(1, |(_, w)| *w) as i64

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use avery_model::ModelConfig;
 
-use crate::{Error, Result, TrainConfig};
+use crate::{AnswersPhase, Error, MaskPathsPhase, MaskPhase, Result, TrainConfig};
 
 /// The flags of `avery train` that shape a run (all but where it goes and how it reports).
 #[derive(Debug, Clone, PartialEq)]
@@ -142,11 +142,13 @@ impl Recipe {
         if r.mask_paths_requests.is_some() && r.mask_paths_steps == 0 {
             bail!("--mask-paths-requests applies to the every-path mask phase: give --mask-paths-steps too");
         }
+        // A count equal to --per-scene (or --batch) is the recipe without the flag, saved as
+        // runs before the flag were.
+        let own = |n: Option<usize>| n.filter(|&n| n != r.per_scene);
         let mut cfg = TrainConfig {
             seed: r.seed,
             batch: r.batch,
-            // Equal to the batch it is the one-batch recipe, saved as runs before the flag were.
-            later_batch: r.later_batch.filter(|&b| b != r.batch).unwrap_or(0),
+            later_batch: r.later_batch.filter(|&b| b != r.batch),
             stage0_steps: r.stage0_steps,
             distill_steps: r.distill_steps,
             finetune_steps: r.finetune_steps,
@@ -157,44 +159,30 @@ impl Recipe {
             shards: r.shards,
             tier_distill_steps: r.tier_distill_steps,
             tier_finetune_steps: r.tier_finetune_steps,
-            ema: r.ema,
+            ema: (r.ema > 0.0).then_some(r.ema),
             mask_loss: if r.fused_mask_loss {
                 avery_model::losses::MaskLossKernel::Fused
             } else {
                 avery_model::losses::MaskLossKernel::Composed
             },
-            // Without the phase its settings stay out of the run's state, as in runs saved before it.
-            answer_steps: r.answer_steps,
-            answer_lr: if r.answer_steps > 0 { r.answer_lr } else { 0.0 },
-            answer_seg_weight: if r.answer_steps > 0 {
-                r.answer_seg_weight
-            } else {
-                0.0
-            },
-            answer_cell_weight: if r.answer_steps > 0 {
-                r.answer_cell_weight
-            } else {
-                1.0
-            },
-            mask_steps: r.mask_steps,
-            mask_lr: if r.mask_steps > 0 { r.mask_lr } else { 0.0 },
-            mask_paths_steps: r.mask_paths_steps,
-            mask_paths_lr: if r.mask_paths_steps > 0 {
-                r.mask_paths_lr
-            } else {
-                0.0
-            },
-            mask_paths_weights: r.mask_paths_weights,
-            // Equal to --per-scene it is the recipe without the flag, saved as runs before it were.
-            mask_paths_requests: r
-                .mask_paths_requests
-                .filter(|&n| n != r.per_scene)
-                .unwrap_or(0),
-            answer_requests: r.answer_requests.filter(|&n| n != r.per_scene).unwrap_or(0),
-            answer_questions: r
-                .answer_questions
-                .filter(|&n| n != r.per_scene)
-                .unwrap_or(0),
+            mask: (r.mask_steps > 0).then_some(MaskPhase {
+                steps: r.mask_steps,
+                lr: r.mask_lr,
+            }),
+            answers: (r.answer_steps > 0).then_some(AnswersPhase {
+                steps: r.answer_steps,
+                lr: r.answer_lr,
+                seg_weight: r.answer_seg_weight,
+                cell_weight: r.answer_cell_weight,
+                requests: own(r.answer_requests),
+                questions: own(r.answer_questions),
+            }),
+            mask_paths: (r.mask_paths_steps > 0).then_some(MaskPathsPhase {
+                steps: r.mask_paths_steps,
+                lr: r.mask_paths_lr,
+                weights: r.mask_paths_weights,
+                requests: own(r.mask_paths_requests),
+            }),
             ..TrainConfig::default()
         };
         if let Some(base) = r.from {
@@ -251,7 +239,7 @@ mod tests {
             shards: d.shards,
             tier_distill_steps: vec![],
             tier_finetune_steps: vec![],
-            ema: d.ema,
+            ema: d.ema.unwrap_or(0.0),
             fused_mask_loss: false,
             answer_steps: 0,
             answer_lr: 5e-4,
@@ -279,17 +267,16 @@ mod tests {
     #[test]
     fn the_default_flags_give_the_default_run_and_a_phase_off_keeps_its_settings_out() {
         let cfg = flags().into_config(&ModelConfig::avery_tiny()).unwrap();
+        assert_eq!(cfg.answers, None, "no answers phase");
+        let saved = serde_json::to_value(&cfg).unwrap();
+        assert!(saved.get("answer_lr").is_none() && saved.get("answer_seg_weight").is_none());
         assert_eq!(
-            (cfg.answer_lr, cfg.answer_seg_weight),
-            (0.0, 0.0),
-            "no answers phase"
-        );
-        assert_eq!(
-            (cfg.later_batch, cfg.mask_paths_requests),
-            (0, 0),
+            (saved.get("later_batch"), saved.get("mask_paths_requests")),
+            (None, None),
             "as runs saved before the flags"
         );
-        assert_eq!(cfg.mask_lr, 5e-4);
+        assert_eq!(cfg.mask.unwrap().lr, 5e-4);
+        assert_eq!(saved["mask_lr"], 5e-4);
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use avery_model::losses::MaskLossKernel;
 use avery_model::ModelConfig;
-use avery_train::{time_candle_patches, CandlePatch, TrainConfig};
+use avery_train::{time_candle_patches, AnswersPhase, CandlePatch, TrainConfig};
 use candle_core::backprop::set_zero_seeded_gradients;
 use candle_core::cpu_backend::set_indexed_reduce_sum;
 use candle_core::{Device, Tensor, Var};
@@ -66,9 +66,7 @@ fn small_run() -> TrainConfig {
         batch: 2,
         shards: 2,
         per_scene: 2,
-        answer_steps: 1,
-        answer_lr: 5e-4,
-        answer_seg_weight: 10.0,
+        answers: Some(AnswersPhase::new(1, 5e-4, 10.0)),
         ..TrainConfig::default()
     }
 }

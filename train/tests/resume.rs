@@ -3,7 +3,9 @@
 
 use avery_model::losses::MaskLossKernel;
 use avery_model::ModelConfig;
-use avery_train::{train, train_for, NoProgress, TrainConfig};
+use avery_train::{
+    train, train_for, AnswersPhase, MaskPathsPhase, MaskPhase, NoProgress, TrainConfig,
+};
 use candle_core::Device;
 
 /// avery-tiny without its decoder's refining convolution, which trains in a mask phase these
@@ -42,7 +44,7 @@ fn stopped_and_resumed_equals_uninterrupted() {
 #[test]
 fn a_moving_average_resumes_with_the_run() {
     let cfg = TrainConfig {
-        ema: 0.5,
+        ema: Some(0.5),
         ..tiny_run()
     };
     stopped_and_resumed_equal_uninterrupted(cfg.clone());
@@ -133,11 +135,11 @@ fn a_later_batch_leaves_stage_0_alone_and_trains_the_later_phases_on_it() {
         serde_json::from_value::<TrainConfig>(old)
             .unwrap()
             .later_batch,
-        0
+        None
     );
     let one_batch = tiny_run();
     let later = TrainConfig {
-        later_batch: 1,
+        later_batch: Some(1),
         ..one_batch.clone()
     };
     stopped_and_resumed_equal_uninterrupted(later.clone());
@@ -172,17 +174,20 @@ fn the_later_phases_draw_their_own_prompts_and_leave_the_others_alone() {
         assert!(saved.get(field).is_none(), "{field}: {saved}");
     }
     let base = TrainConfig {
-        answer_steps: 2,
-        answer_lr: 1e-3,
-        answer_seg_weight: 10.0,
-        mask_paths_steps: 2,
-        mask_paths_lr: 1e-3,
+        answers: Some(AnswersPhase::new(2, 1e-3, 10.0)),
+        mask_paths: Some(MaskPathsPhase::new(2, 1e-3)),
         ..tiny_run()
     };
     let drawn = TrainConfig {
-        mask_paths_requests: 9,
-        answer_requests: 1,
-        answer_questions: 9,
+        answers: Some(AnswersPhase {
+            requests: Some(1),
+            questions: Some(9),
+            ..AnswersPhase::new(2, 1e-3, 10.0)
+        }),
+        mask_paths: Some(MaskPathsPhase {
+            requests: Some(9),
+            ..MaskPathsPhase::new(2, 1e-3)
+        }),
         ..base.clone()
     };
     // 3 stage-0 steps, 6 of stage 1, 2 answers steps: the stops fall in the answers and the every-path phase.
@@ -247,8 +252,7 @@ fn the_mask_phase_resumes_and_moves_only_the_decoder_and_the_shared_tail() {
     let cfg = TrainConfig {
         distill_steps: 0,
         finetune_steps: 0,
-        mask_steps: 2,
-        mask_lr: 1e-3,
+        mask: Some(MaskPhase { steps: 2, lr: 1e-3 }),
         ..tiny_run()
     };
     let plain = plain_tiny();
@@ -272,8 +276,7 @@ fn the_mask_phase_resumes_and_moves_only_the_decoder_and_the_shared_tail() {
         ["stage0", "mask"]
     );
     let without_phase = TrainConfig {
-        mask_steps: 0,
-        mask_lr: 0.0,
+        mask: None,
         ..cfg.clone()
     };
     assert!(matches!(
@@ -357,9 +360,7 @@ fn stopped_and_resumed_equal_uninterrupted(cfg: TrainConfig) {
 #[test]
 fn the_answers_phase_resumes_and_moves_only_the_context_path() {
     let cfg = TrainConfig {
-        answer_steps: 3,
-        answer_lr: 1e-3,
-        answer_seg_weight: 10.0,
+        answers: Some(AnswersPhase::new(3, 1e-3, 10.0)),
         ..tiny_run()
     };
     // 3 stage-0 steps and 6 of stage 1, so the second stop falls inside the answers phase.
@@ -370,9 +371,7 @@ fn the_answers_phase_resumes_and_moves_only_the_context_path() {
     let without = train(
         &model,
         &TrainConfig {
-            answer_steps: 0,
-            answer_lr: 0.0,
-            answer_seg_weight: 0.0,
+            answers: None,
             ..cfg
         },
         b.path(),
@@ -424,8 +423,7 @@ fn the_every_path_mask_phase_extends_a_run_and_moves_only_the_decoder_and_the_sh
     let model = plain_tiny();
     let base = tiny_run();
     let cfg = TrainConfig {
-        mask_paths_steps: 4,
-        mask_paths_lr: 1e-3,
+        mask_paths: Some(MaskPathsPhase::new(4, 1e-3)),
         ..base.clone()
     };
     // 3 stage-0 steps and 6 of stage 1, so the second stop falls inside the new phase.
@@ -573,9 +571,10 @@ fn a_run_from_a_finished_model_trains_only_the_every_path_mask_phase() {
         ("uncompressed".to_string(), 0),
     ];
     let cfg = TrainConfig {
-        mask_paths_steps: 5,
-        mask_paths_lr: 1e-3,
-        mask_paths_weights: weights,
+        mask_paths: Some(MaskPathsPhase {
+            weights,
+            ..MaskPathsPhase::new(5, 1e-3)
+        }),
         from: Some(base.weights.clone()),
         ..tiny_run()
     };
@@ -668,16 +667,15 @@ fn a_run_from_a_finished_model_trains_the_answers_phase_then_the_every_path_mask
     let based = tempfile::tempdir().unwrap();
     let base = train(&model, &tiny_run(), based.path(), &NoProgress).unwrap();
     let answers = TrainConfig {
-        answer_steps: 3,
-        answer_lr: 1e-3,
-        answer_seg_weight: 10.0,
-        answer_cell_weight: 20.0,
+        answers: Some(AnswersPhase {
+            cell_weight: 20.0,
+            ..AnswersPhase::new(3, 1e-3, 10.0)
+        }),
         from: Some(base.weights.clone()),
         ..tiny_run()
     };
     let both = TrainConfig {
-        mask_paths_steps: 2,
-        mask_paths_lr: 1e-3,
+        mask_paths: Some(MaskPathsPhase::new(2, 1e-3)),
         ..answers.clone()
     };
     // One stop inside the answers phase, one inside the mask phase.
@@ -752,10 +750,7 @@ fn a_run_from_a_finished_model_trains_the_answers_phase_then_the_every_path_mask
     }
     // A run from a finished model with neither phase has nothing to do.
     let idle = TrainConfig {
-        answer_steps: 0,
-        answer_lr: 0.0,
-        answer_seg_weight: 0.0,
-        answer_cell_weight: 1.0,
+        answers: None,
         ..answers
     };
     assert!(matches!(

@@ -156,3 +156,74 @@ fn the_cards_recipe_is_a_chain_the_retrain_script_runs() {
         assert_eq!(*line, command.replace("/root/avery-runs", &dir));
     }
 }
+
+/// Run folders, reports and the card keep the configuration flat, as runs always saved it: the
+/// card's (and every run it chains from) loads into the nested phases and saves back unchanged,
+/// and so does a configuration of the first runs' fields alone.
+#[test]
+fn every_saved_configuration_loads_and_saves_back_unchanged() {
+    use avery_train::TrainConfig;
+    let card: serde_json::Value =
+        serde_json::from_str(include_str!("../../model/weights/avery-tiny.card.json")).unwrap();
+    let mut saved = vec![card["train_config"].clone()];
+    saved.extend(card.get("base_train_config").cloned());
+    for run in card["from_runs"].as_array().into_iter().flatten() {
+        saved.extend(run.get("config").cloned());
+    }
+    let traces = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("traces");
+    for entry in std::fs::read_dir(traces).unwrap() {
+        let trace: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(entry.unwrap().path()).unwrap()).unwrap();
+        saved.extend(trace.get("config").cloned());
+    }
+    assert!(saved.len() >= 2, "the card's and a trace's");
+    for json in &saved {
+        let cfg: TrainConfig = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(&serde_json::to_value(&cfg).unwrap(), json);
+    }
+    let shipped: TrainConfig = serde_json::from_value(saved[0].clone()).unwrap();
+    let answers = shipped
+        .answers
+        .as_ref()
+        .expect("the card's run has an answers phase");
+    assert_eq!(
+        (
+            answers.steps,
+            answers.cell_weight,
+            answers.requests,
+            answers.questions
+        ),
+        (6500, 20.0, Some(1), Some(12))
+    );
+    assert_eq!(shipped.mask.as_ref().map(|m| m.steps), Some(800));
+    let paths = shipped
+        .mask_paths
+        .as_ref()
+        .expect("an every-path mask phase");
+    assert_eq!(
+        (paths.steps, paths.requests, paths.weights.len()),
+        (9500, None, 2)
+    );
+    assert_eq!((shipped.later_batch, shipped.ema), (Some(4), None));
+
+    let first = serde_json::json!({
+        "seed": 0, "batch": 8, "stage0_steps": 3000, "distill_steps": 300, "finetune_steps": 200,
+        "lr": 0.001, "lr_bottleneck": 0.001, "weight_decay": 0.01, "warmup": 100,
+        "train_scenes": 50000, "checkpoint_every": 250, "eval_scenes": 200
+    });
+    let old: TrainConfig = serde_json::from_value(first.clone()).unwrap();
+    assert_eq!(
+        (
+            old.mask.is_none(),
+            old.answers.is_none(),
+            old.mask_paths.is_none()
+        ),
+        (true, true, true)
+    );
+    assert_eq!((old.per_scene, old.shards, old.later_batch), (1, 1, None));
+    let mut resaved = serde_json::to_value(&old).unwrap();
+    let added = resaved.as_object_mut().unwrap();
+    assert_eq!(added.remove("per_scene"), Some(1.into()));
+    assert_eq!(added.remove("shards"), Some(1.into()));
+    assert_eq!(resaved, first, "nothing else is added");
+}
