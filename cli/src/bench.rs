@@ -14,6 +14,29 @@ use serde::Serialize;
 /// Subcommands of `avery bench`.
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// The robust controller against Algorithm 1 (`avery controller replay --controller`), with
+    /// estimated bandwidth, on the given traces and on seeded regime traces, for the paper's LUT
+    /// and the model's own: F_I window violations, held share, Average IoU, packets/s.
+    Controllers {
+        /// Traces to replay (CSV `t_s,bandwidth_mbps`).
+        #[arg(long)]
+        trace: Vec<std::path::PathBuf>,
+        /// Seeded 20-minute regime traces to add.
+        #[arg(long, default_value_t = 8)]
+        generated: u32,
+        /// Seed of the first regime trace (the next ones count up from it).
+        #[arg(long, default_value_t = 101)]
+        first_seed: u32,
+        /// F_I, packets per second.
+        #[arg(long, default_value_t = 0.5)]
+        min_rate: f64,
+        /// Prioritize throughput instead of accuracy.
+        #[arg(long)]
+        throughput: bool,
+        /// Print one JSON array (a table per LUT).
+        #[arg(long)]
+        json: bool,
+    },
     /// The mesh as separate processes for minutes (3 drones, 2 workers, the router and the
     /// dashboard), a worker killed and restarted every minute and the router restarted once:
     /// packets sent, answered once, duplicated, lost, the longest answer gap, and memory.
@@ -200,6 +223,16 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 /// Runs a bench subcommand.
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
+        BenchCommand::Controllers {
+            trace,
+            generated,
+            first_seed,
+            min_rate,
+            throughput,
+            json,
+        } => {
+            crate::bench_controllers::run(&trace, generated, first_seed, min_rate, throughput, json)
+        }
         BenchCommand::Dashboard {
             uavs,
             hz,

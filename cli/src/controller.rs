@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use avery_lut::{Lut, MissionGoal};
-use avery_uplink::{replay, BandwidthMode, ReplayConfig, Trace};
+use avery_uplink::{replay, BandwidthMode, Controller, ReplayConfig, Trace};
 use clap::{Subcommand, ValueEnum};
 
 /// Subcommands of `avery controller`.
@@ -40,10 +40,35 @@ pub enum ControllerCommand {
         /// Context packets per second sent alongside.
         #[arg(long, default_value_t = 2.0)]
         context_pps: f64,
+        /// Which controller picks the tier: the paper's Algorithm 1 exactly, or the robust one
+        /// (the estimate discounted by its recent over-estimates; steps up only with a margin).
+        #[arg(long, value_enum, default_value = "alg1")]
+        controller: ControllerFlag,
+        /// The trailing window F_I is judged over, seconds (`window_violations`).
+        #[arg(long, default_value_t = avery_uplink::rate::DEFAULT_WINDOW_S)]
+        fi_window: usize,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Controller flag.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ControllerFlag {
+    /// The paper's Algorithm 1, exactly.
+    Alg1,
+    /// Algorithm 1 on a discounted estimate, with a margin to step up.
+    Robust,
+}
+
+impl From<ControllerFlag> for Controller {
+    fn from(c: ControllerFlag) -> Self {
+        match c {
+            ControllerFlag::Alg1 => Controller::Alg1,
+            ControllerFlag::Robust => Controller::Robust,
+        }
+    }
 }
 
 /// Mission goal flag.
@@ -76,8 +101,11 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
         time_scale,
         bandwidth_scale,
         context_pps,
+        controller,
+        fi_window,
         json,
     } = command;
+    anyhow::ensure!(fi_window >= 1, "--fi-window must be at least 1 second");
     let trace = Trace::load(&trace)?;
     let lut = match lut {
         Some(p) => Lut::load(&p)?,
@@ -111,6 +139,8 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
         bandwidth_scale,
         estimator_window: 5,
         context_pps,
+        controller: controller.into(),
+        fi_window_s: fi_window,
     };
     let report = replay(&trace, &lut, &cfg)?;
     if json {
@@ -129,8 +159,8 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
         }
         let t = &report.totals;
         println!(
-            "{} s, {} packets, {:.3} pps mean, {} switches, {} s with no feasible tier, mean Average IoU {:.4}; time scale {}, bandwidth scale {}",
-            t.seconds, t.packets, t.mean_pps, t.switches, t.no_feasible_seconds, t.mean_avg_iou, time_scale, bandwidth_scale
+            "{} s, {} packets, {:.3} pps mean, {} switches, {} s with no feasible tier, mean Average IoU {:.4}; F_I over {} s windows: {} violations in {} feasible seconds; controller {}, time scale {}, bandwidth scale {}",
+            t.seconds, t.packets, t.mean_pps, t.switches, t.no_feasible_seconds, t.mean_avg_iou, fi_window, t.window_violations, t.feasible_seconds, cfg.controller.name(), time_scale, bandwidth_scale
         );
     }
     Ok(())

@@ -2,6 +2,7 @@
 //! done by the library crates.
 
 mod bench;
+mod bench_controllers;
 mod controller;
 mod data;
 mod eval;

@@ -138,6 +138,9 @@ pub struct UplinkArgs {
     /// Preview JPEG side in pixels (0: no previews).
     #[arg(long, default_value_t = 64)]
     preview_px: u32,
+    /// Which controller picks the Insight tier: the paper's Algorithm 1, or the robust one.
+    #[arg(long, value_enum, default_value = "alg1")]
+    controller: crate::controller::ControllerFlag,
 }
 
 impl UplinkArgs {
@@ -187,6 +190,7 @@ impl UplinkArgs {
         };
         cfg.context_pps = self.context_pps;
         cfg.preview_px = self.preview_px;
+        cfg.controller = self.controller.into();
     }
 }
 

@@ -29,7 +29,7 @@ use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_mesh::{Mesh, Presence};
 use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
-use avery_uplink::{BandwidthMode, Estimator, Link, Request, Schedule, Trace};
+use avery_uplink::{BandwidthMode, Controller, Estimator, Link, Request, Schedule, Trace};
 
 pub use camera::{preview_jpeg, Camera, FrameSource};
 pub use dispatch::{Answered, Assignment, Dispatcher, Job};
@@ -116,6 +116,8 @@ pub struct AgentConfig {
     pub estimator_max_age_s: f64,
     /// Insight packets sent and not yet answered before the camera waits.
     pub max_in_flight: usize,
+    /// Which controller picks the Insight tier (Algorithm 1 unless told).
+    pub controller: Controller,
 }
 
 impl AgentConfig {
@@ -133,6 +135,7 @@ impl AgentConfig {
             estimator_window: 5,
             estimator_max_age_s: 3.0,
             max_in_flight: 4,
+            controller: Controller::Alg1,
         }
     }
 }
@@ -583,7 +586,7 @@ impl Control {
         events: Inbox<Event>,
     ) -> Self {
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
-        let schedule = Schedule::new(cfg.context_pps);
+        let schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
         Self {
             cfg,
             model,
@@ -707,6 +710,10 @@ impl Control {
             }
             Event::Sent(s) => {
                 self.estimator.record_at(s.bytes, s.seconds, s.done_s);
+                if s.seconds > 0.0 {
+                    self.schedule
+                        .observe(s.bytes as f64 * 8.0 / s.seconds / 1e6);
+                }
                 self.delivered.push_back((s.done_s, s.kind));
                 if let Some((packet_id, worker, deadline_s)) = s.work {
                     self.dispatcher.sent(packet_id, &worker, deadline_s);

@@ -7,6 +7,7 @@
 
 mod estimator;
 mod link;
+pub mod rate;
 mod replay;
 mod schedule;
 mod trace;
@@ -14,7 +15,10 @@ mod trace;
 pub use estimator::Estimator;
 pub use link::Link;
 pub use replay::{replay, BandwidthMode, ReplayConfig, ReplayReport, ReplaySecond, ReplayTotals};
-pub use schedule::{choose, Request, Schedule, Step, CONTEXT_SHARE_DURING_INSIGHT};
+pub use schedule::{
+    choose, Controller, Request, Schedule, Step, CONTEXT_SHARE_DURING_INSIGHT, ROBUST_ERRORS,
+    UP_MARGIN,
+};
 pub use trace::Trace;
 
 /// Why a trace or replay could not be used.

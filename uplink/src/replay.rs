@@ -6,7 +6,8 @@ use std::collections::BTreeMap;
 use avery_lut::{Lut, MissionGoal};
 use serde::Serialize;
 
-use crate::{Estimator, Link, Request, Schedule, Trace};
+use crate::rate::{trailing_window, RateCheck};
+use crate::{Controller, Estimator, Link, Request, Schedule, Trace};
 
 /// Where the controller's bandwidth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -38,6 +39,10 @@ pub struct ReplayConfig {
     /// Context packets per second sent alongside (they keep the estimate fresh when no tier fits);
     /// while Insight runs they are thinned to at most a tenth of the sensed bandwidth.
     pub context_pps: f64,
+    /// Which controller picks the tier.
+    pub controller: Controller,
+    /// The trailing window `F_I` is judged over, seconds ([`crate::rate`]).
+    pub fi_window_s: usize,
 }
 
 /// One second of the replay.
@@ -72,8 +77,14 @@ pub struct ReplayTotals {
     pub switches: u64,
     /// Mean LUT Average IoU over delivered packets.
     pub mean_avg_iou: f64,
-    /// Seconds the delivered rate was below `F_I`.
+    /// Seconds whose own deliveries fell below `F_I` (a sparse stream's normal seconds count:
+    /// see `window_violations`).
     pub seconds_below_min_rate: u64,
+    /// Seconds whose trailing window (`fi_window_s`) delivered fewer than `F_I` times its
+    /// length, among the feasible seconds.
+    pub window_violations: u64,
+    /// Seconds whose whole trailing window had some tier feasible by the trace.
+    pub feasible_seconds: u64,
     /// The settings, echoed.
     pub config: ReplayConfig,
     /// The LUT's model.
@@ -100,7 +111,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
     // Simulate in trace seconds; the time scale only changes wall-clock duration.
     let mut link = Link::new(trace.clone(), 1.0, cfg.bandwidth_scale)?;
     let mut estimator = Estimator::new(cfg.estimator_window);
-    let mut schedule = Schedule::new(cfg.context_pps);
+    let mut schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
     let request = Request {
         goal: cfg.goal,
         min_rate_pps: cfg.min_rate_pps,
@@ -136,6 +147,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             if schedule.context_due(now) {
                 let (st, done) = link.send(context_bytes as usize, now);
                 estimator.record(context_bytes as usize, done - st);
+                schedule.observe(context_bytes * 8.0 / (done - st) / 1e6);
                 schedule.context_sent(st, context_bytes, row.is_some(), sensed);
                 now = done;
                 continue;
@@ -144,6 +156,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
                 Some(r) => {
                     let (st, done) = link.send(r.payload_bytes_mean as usize, now);
                     estimator.record(r.payload_bytes_mean as usize, done - st);
+                    schedule.observe(r.payload_bytes_mean * 8.0 / (done - st) / 1e6);
                     if done.is_finite() && (done as usize) < delivered.len() {
                         delivered[done as usize] += 1;
                         packets += 1;
@@ -160,6 +173,32 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
         }
         plan.push((s, bandwidth, sensed, tier));
     }
+    // Feasible by the trace: Algorithm 1 on the true rate finds a tier.
+    let feasible: Vec<bool> = plan
+        .iter()
+        .map(|(_, bandwidth, _, _)| {
+            let inputs = avery_lut::Inputs {
+                bandwidth_mbps: *bandwidth,
+                level: avery_lut::Level::Insight,
+                goal: cfg.goal,
+                min_rate_pps: cfg.min_rate_pps,
+                min_fidelity: cfg.min_fidelity,
+            };
+            matches!(
+                avery_lut::decide(lut, &inputs),
+                avery_lut::Decision::Insight { .. }
+            )
+        })
+        .collect();
+    let RateCheck {
+        feasible_seconds,
+        window_violations,
+    } = trailing_window(
+        &delivered[..plan.len()],
+        &feasible,
+        cfg.min_rate_pps,
+        cfg.fi_window_s,
+    );
     let (mut tier_seconds, mut no_feasible, mut below) = (BTreeMap::new(), 0u64, 0u64);
     for (s, bandwidth, sensed, tier) in plan {
         let pps = delivered[s as usize] as f64;
@@ -189,6 +228,8 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             iou_sum / packets as f64
         },
         seconds_below_min_rate: below,
+        window_violations,
+        feasible_seconds,
         config: cfg.clone(),
         model: lut.model.clone(),
     };
@@ -209,6 +250,8 @@ mod tests {
             bandwidth_scale: 1.0,
             estimator_window: 5,
             context_pps: 2.0,
+            controller: Controller::Alg1,
+            fi_window_s: 10,
         }
     }
 
@@ -253,5 +296,34 @@ mod tests {
             "context probes keep the estimate fresh: {:?}",
             r.seconds[55]
         );
+        // F_I is judged only on windows the trace allowed it through: 9..=19 and 49..=59.
+        assert_eq!(r.totals.feasible_seconds, 22, "{:?}", r.totals);
+        assert!(r.totals.window_violations <= r.totals.feasible_seconds);
+    }
+
+    #[test]
+    fn the_trailing_window_forgives_a_sparse_stream_the_per_second_count_does_not() {
+        // 16 Mbps for 2 minutes: High Accuracy at about 0.6 packets/s, so many seconds have none.
+        let r = replay(
+            &Trace::from_per_second(&[16.0; 120]),
+            &Lut::paper_lisa7b(),
+            &cfg(BandwidthMode::Oracle),
+        )
+        .unwrap();
+        let t = &r.totals;
+        assert!(t.seconds_below_min_rate >= 30, "{t:?}");
+        assert_eq!((t.feasible_seconds, t.window_violations), (111, 0), "{t:?}");
+        // Both controllers replay; the robust one on a steady link keeps the rate too.
+        let robust = replay(
+            &Trace::from_per_second(&[16.0; 120]),
+            &Lut::paper_lisa7b(),
+            &ReplayConfig {
+                controller: Controller::Robust,
+                ..cfg(BandwidthMode::Estimated)
+            },
+        )
+        .unwrap();
+        assert_eq!(robust.totals.window_violations, 0, "{:?}", robust.totals);
+        assert_eq!(robust.totals.config.controller, Controller::Robust);
     }
 }

@@ -4,7 +4,10 @@
 //! runs it on the wall clock and [`crate::replay`] on trace time; both pass the time in, so the
 //! policy never reads a clock and a test can drive it with any.
 
+use std::collections::VecDeque;
+
 use avery_lut::{decide, Decision, Inputs, Level, Lut, MissionGoal};
+use serde::Serialize;
 
 /// What an Insight intent asks of the controller.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -20,14 +23,53 @@ pub struct Request {
 /// Share of the sensed bandwidth the standing Context stream may use while Insight runs.
 pub const CONTEXT_SHARE_DURING_INSIGHT: f64 = 0.1;
 
+/// Which controller picks the Insight tier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Controller {
+    /// The paper's Algorithm 1 on the sensed bandwidth, exactly (the reference).
+    #[default]
+    Alg1,
+    /// Algorithm 1 on what the Insight stream really gets: the sensed bandwidth less the
+    /// standing Context stream's share, discounted by how far the estimate recently over-shot
+    /// what the link delivered (RobustMPC's `1 / (1 + max error)` over the last
+    /// [`ROBUST_ERRORS`] sends); and stepping up to a larger tier only with [`UP_MARGIN`] to
+    /// spare, so a drop costs one late packet instead of several and an estimate at a tier's
+    /// edge does not flap.
+    Robust,
+}
+
+impl Controller {
+    /// The name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Controller::Alg1 => "alg1",
+            Controller::Robust => "robust",
+        }
+    }
+}
+
+/// Sends whose estimate errors the robust controller remembers.
+pub const ROBUST_ERRORS: usize = 5;
+
+/// A larger tier than the current one must stay feasible on this much less bandwidth.
+pub const UP_MARGIN: f64 = 0.15;
+
 /// The policy's state: the tier it is in and when Context is due.
 #[derive(Debug, Clone)]
 pub struct Schedule {
     context_pps: f64,
+    controller: Controller,
     tier: Option<String>,
     decided: bool,
     switches: u64,
     next_context_s: f64,
+    /// The last sensed bandwidth a decision used (what the next send is judged against).
+    predicted_mbps: Option<f64>,
+    /// Recent over-estimates, `(predicted - delivered) / delivered`, at least 0.
+    errors: VecDeque<f64>,
+    /// Size of the last standing Context packet, bytes (its share of the link).
+    context_bytes: f64,
 }
 
 /// One decision: the controller's output and whether it changed the tier.
@@ -42,15 +84,66 @@ pub struct Step {
 }
 
 impl Schedule {
-    /// A schedule whose standing Context stream runs at `context_pps` (0: none).
+    /// A schedule whose standing Context stream runs at `context_pps` (0: none), choosing tiers
+    /// by Algorithm 1.
     pub fn new(context_pps: f64) -> Self {
         Self {
             context_pps,
+            controller: Controller::Alg1,
             tier: None,
             decided: false,
             switches: 0,
             next_context_s: 0.0,
+            predicted_mbps: None,
+            errors: VecDeque::new(),
+            context_bytes: 0.0,
         }
+    }
+
+    /// The same, choosing tiers with `controller`.
+    pub fn with_controller(mut self, controller: Controller) -> Self {
+        self.controller = controller;
+        self
+    }
+
+    /// The controller choosing tiers.
+    pub fn controller(&self) -> Controller {
+        self.controller
+    }
+
+    /// A send finished having delivered `mbps`: how far the estimate the last decision used
+    /// over-shot it (the robust controller's discount).
+    pub fn observe(&mut self, mbps: f64) {
+        let Some(predicted) = self.predicted_mbps else {
+            return;
+        };
+        if !(mbps.is_finite() && mbps > 0.0) {
+            return;
+        }
+        if self.errors.len() == ROBUST_ERRORS {
+            self.errors.pop_front();
+        }
+        self.errors.push_back(((predicted - mbps) / mbps).max(0.0));
+    }
+
+    /// The bandwidth the controller plans with: the sensed one, or for the robust controller
+    /// that less the standing Context stream's share while Insight runs, discounted by its
+    /// largest recent over-estimate.
+    pub fn planning_mbps(&self, sensed_mbps: Option<f64>) -> Option<f64> {
+        let b = sensed_mbps?;
+        Some(match self.controller {
+            Controller::Alg1 => b,
+            Controller::Robust => {
+                let interval = self.context_interval_s(self.context_bytes, true, Some(b));
+                let context_share = if self.context_pps > 0.0 && b > 0.0 {
+                    (self.context_bytes * 8.0 / interval / (b * 1e6)).min(1.0)
+                } else {
+                    0.0
+                };
+                let overshoot = self.errors.iter().copied().fold(0.0, f64::max);
+                b * (1.0 - context_share) / (1.0 + overshoot)
+            }
+        })
     }
 
     /// Chooses the tier for `request` at the sensed bandwidth. Each tier's size is raised by
@@ -62,7 +155,28 @@ impl Schedule {
         sensed_mbps: Option<f64>,
         overhead_bytes: f64,
     ) -> Step {
-        let decision = choose(lut, request, sensed_mbps, overhead_bytes);
+        self.predicted_mbps = sensed_mbps;
+        let mut decision = choose(
+            lut,
+            request,
+            self.planning_mbps(sensed_mbps),
+            overhead_bytes,
+        );
+        if self.controller == Controller::Robust {
+            decision = self.hold_back(decision, lut, request, sensed_mbps, overhead_bytes);
+            // Never quieter than Algorithm 1: where its caution finds no tier but the sensed
+            // bandwidth does, the smallest tier still goes (a stream a little below F_I beats none).
+            if matches!(decision, Decision::NoFeasibleTier { .. }) {
+                if let Decision::Insight { .. } = choose(lut, request, sensed_mbps, overhead_bytes)
+                {
+                    let throughput = Request {
+                        goal: MissionGoal::Throughput,
+                        ..*request
+                    };
+                    decision = choose(lut, &throughput, sensed_mbps, overhead_bytes);
+                }
+            }
+        }
         let tier = match &decision {
             Decision::Insight { tier, .. } => Some(tier.clone()),
             _ => None,
@@ -75,6 +189,48 @@ impl Schedule {
             decision,
             tier,
             changed,
+        }
+    }
+
+    /// A step up to a larger tier than the current one stands only if that tier is also chosen
+    /// on [`UP_MARGIN`] less bandwidth; otherwise the current tier stays while it is feasible.
+    fn hold_back(
+        &self,
+        decision: Decision,
+        lut: &Lut,
+        request: &Request,
+        sensed_mbps: Option<f64>,
+        overhead_bytes: f64,
+    ) -> Decision {
+        let (Decision::Insight { tier: up, .. }, Some(current)) = (&decision, &self.tier) else {
+            return decision;
+        };
+        let size = |name: &str| lut.tier(name).map(|t| t.payload_bytes_mean);
+        let larger = matches!((size(up), size(current)), (Some(u), Some(c)) if u > c);
+        if !larger || sensed_mbps.is_none() {
+            return decision;
+        }
+        let careful = self
+            .planning_mbps(sensed_mbps)
+            .map(|b| b * (1.0 - UP_MARGIN));
+        let with_margin = choose(lut, request, careful, overhead_bytes);
+        if matches!(&with_margin, Decision::Insight { tier, .. } if tier == up) {
+            return decision;
+        }
+        // Not sure enough to step up: keep the current tier if it is still feasible.
+        let planning = self.planning_mbps(sensed_mbps).unwrap_or(0.0);
+        match lut.tier(current) {
+            Some(t)
+                if request.min_fidelity.is_none_or(|q| t.avg_iou >= q)
+                    && avery_lut::max_rate_pps(planning, t.payload_bytes_mean + overhead_bytes)
+                        >= request.min_rate_pps =>
+            {
+                Decision::Insight {
+                    tier: current.clone(),
+                    pps: avery_lut::max_rate_pps(planning, t.payload_bytes_mean + overhead_bytes),
+                }
+            }
+            _ => with_margin,
         }
     }
 
@@ -102,6 +258,7 @@ impl Schedule {
         insight_running: bool,
         sensed_mbps: Option<f64>,
     ) {
+        self.context_bytes = bytes;
         self.next_context_s = at + self.context_interval_s(bytes, insight_running, sensed_mbps);
     }
 
@@ -231,6 +388,75 @@ mod tests {
                 .as_deref(),
             Some("high_accuracy")
         );
+    }
+
+    #[test]
+    fn the_robust_controller_discounts_an_estimate_that_overshot_and_steps_up_with_a_margin() {
+        let lut = Lut::paper_lisa7b();
+        let mut alg1 = Schedule::new(0.0);
+        let mut robust = Schedule::new(0.0).with_controller(Controller::Robust);
+        assert_eq!(robust.controller(), Controller::Robust);
+        // Both at 16 Mbps pick High Accuracy; the link then delivers only 8.
+        for s in [&mut alg1, &mut robust] {
+            assert_eq!(
+                s.decide(&lut, &request(), Some(16.0), 0.0).tier.as_deref(),
+                Some("high_accuracy")
+            );
+            s.observe(8.0);
+        }
+        // The estimate still says 14: Algorithm 1 trusts it, the robust one plans with 7.
+        assert_eq!(alg1.planning_mbps(Some(14.0)), Some(14.0));
+        assert!((robust.planning_mbps(Some(14.0)).unwrap() - 7.0).abs() < 1e-9);
+        assert_eq!(
+            alg1.decide(&lut, &request(), Some(14.0), 0.0)
+                .tier
+                .as_deref(),
+            Some("high_accuracy")
+        );
+        assert_eq!(
+            robust
+                .decide(&lut, &request(), Some(14.0), 0.0)
+                .tier
+                .as_deref(),
+            Some("balanced")
+        );
+        // Good sends wash the error out (ROBUST_ERRORS of them)...
+        for _ in 0..ROBUST_ERRORS {
+            robust.observe(14.0);
+        }
+        assert_eq!(robust.planning_mbps(Some(14.0)), Some(14.0));
+        // ...but a step up needs UP_MARGIN to spare: 12 Mbps makes High Accuracy feasible
+        // (it needs 11.68) for Algorithm 1, not for a step up from Balanced.
+        assert_eq!(
+            robust
+                .decide(&lut, &request(), Some(12.0), 0.0)
+                .tier
+                .as_deref(),
+            Some("balanced")
+        );
+        assert_eq!(
+            robust
+                .decide(&lut, &request(), Some(14.0), 0.0)
+                .tier
+                .as_deref(),
+            Some("high_accuracy")
+        );
+        // Staying put needs no margin.
+        assert_eq!(
+            robust
+                .decide(&lut, &request(), Some(12.0), 0.0)
+                .tier
+                .as_deref(),
+            Some("high_accuracy")
+        );
+        // Algorithm 1 is untouched by what it observed.
+        let mut fresh = Schedule::new(0.0);
+        for b in [16.0, 12.0, 9.0, 12.0] {
+            assert_eq!(
+                alg1.decide(&lut, &request(), Some(b), 0.0),
+                fresh.decide(&lut, &request(), Some(b), 0.0)
+            );
+        }
     }
 
     /// A fake clock: Context every half second alone, thinned to a tenth of the bandwidth

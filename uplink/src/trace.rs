@@ -135,6 +135,37 @@ impl Trace {
         Self::from_per_second(&samples)
     }
 
+    /// A built-in trace in the same 8–20 Mbps envelope with abrupt regime changes, like the
+    /// shared 20-minute trace's: a level held for about 45 s (exponentially distributed), then a
+    /// jump to a fresh uniform level, with a little AR(1) jitter on top. Seeded; for judging
+    /// controllers on traces nobody tuned them to.
+    pub fn regimes(seed: u64, duration_s: u32) -> Self {
+        let mut state = seed ^ 0xD1B5_4A32_D192_ED03;
+        let mut next = || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut level = 8.0 + 12.0 * next();
+        let mut left = -45.0 * (1.0 - next()).ln();
+        let mut jitter = 0.0f64;
+        let samples: Vec<f64> = (0..duration_s.max(1))
+            .map(|_| {
+                left -= 1.0;
+                if left <= 0.0 {
+                    level = 8.0 + 12.0 * next();
+                    left = -45.0 * (1.0 - next()).ln();
+                }
+                jitter = 0.7 * jitter + (next() - 0.5) * 0.8;
+                let b = (level + jitter).clamp(8.0, 20.0);
+                (b * 1000.0).round() / 1000.0
+            })
+            .collect();
+        Self::from_per_second(&samples)
+    }
+
     /// How long the trace lasts: the last sample is held for one sample period.
     pub fn duration_s(&self) -> f64 {
         self.end
