@@ -112,15 +112,7 @@ impl Trace {
     /// A built-in trace in the paper's 8–20 Mbps envelope: a seeded, smooth random walk at
     /// one sample per second (for the demo when no trace file is given).
     pub fn envelope(seed: u64, duration_s: u32) -> Self {
-        let mut state = seed ^ 0x9E37_79B9_7F4A_7C15;
-        let mut next = || {
-            // splitmix64: deterministic on every platform.
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = uniform(seed ^ 0x9E37_79B9_7F4A_7C15);
         let (mut b, mut v) = (14.0f64, 0.0f64);
         let samples: Vec<f64> = (0..duration_s.max(1))
             .map(|_| {
@@ -140,14 +132,7 @@ impl Trace {
     /// jump to a fresh uniform level, with a little AR(1) jitter on top. Seeded; for judging
     /// controllers on traces nobody tuned them to.
     pub fn regimes(seed: u64, duration_s: u32) -> Self {
-        let mut state = seed ^ 0xD1B5_4A32_D192_ED03;
-        let mut next = || {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = uniform(seed ^ 0xD1B5_4A32_D192_ED03);
         let mut level = 8.0 + 12.0 * next();
         let mut left = -45.0 * (1.0 - next()).ln();
         let mut jitter = 0.0f64;
@@ -185,5 +170,15 @@ impl Trace {
             .saturating_sub(1);
         let end = self.samples.get(i + 1).map_or(f64::INFINITY, |s| s.0);
         (self.samples[i].1, end)
+    }
+}
+/// Uniform draws in [0, 1) from splitmix64: deterministic on every platform.
+fn uniform(mut state: u64) -> impl FnMut() -> f64 {
+    move || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
     }
 }
