@@ -12,6 +12,7 @@ mod intent;
 mod lab;
 mod lut;
 mod mesh;
+mod metrics;
 mod report;
 mod soak;
 mod train;

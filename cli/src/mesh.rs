@@ -237,6 +237,8 @@ pub struct AgentArgs {
     /// Insight packets per second at most (the link and the controller usually bind first).
     #[arg(long, default_value_t = 10.0)]
     max_insight_pps: f64,
+    #[command(flatten)]
+    metrics: crate::metrics::MetricsArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -255,6 +257,8 @@ pub struct WorkerArgs {
     mesh: MeshArgs,
     #[command(flatten)]
     model: ModelArgs,
+    #[command(flatten)]
+    metrics: crate::metrics::MetricsArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -450,6 +454,7 @@ fn source(s: &str, seed: u64, first: u64) -> FrameSource {
 
 /// Runs `avery agent`.
 pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
+    args.metrics.check()?;
     let model = args.model.load()?;
     let lut = args.uplink.lut(&model.config().name)?;
     let link = args.uplink.link(&lut, args.seed)?;
@@ -463,7 +468,9 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     cfg.max_insight_pps = args.max_insight_pps;
     print_scales(&cfg);
     let handle = avery_agent::spawn(cfg, args.mesh.config(&args.id)?, model, lut)?;
+    let metrics = args.metrics.serve(handle.metrics())?;
     wait(args.duration)?;
+    drop(metrics);
     handle.stop();
     Ok(())
 }
@@ -477,6 +484,7 @@ fn print_scales(cfg: &AgentConfig) {
 
 /// Runs `avery worker`.
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
+    args.metrics.check()?;
     let model = args.model.load()?;
     let id = args.id;
     let config = avery_worker::WorkerConfig {
@@ -485,7 +493,9 @@ pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     };
     let handle = avery_worker::spawn_with(config, args.mesh.config(&id)?, model)?;
     println!("worker {id} up");
+    let metrics = args.metrics.serve(handle.metrics())?;
     wait(args.duration)?;
+    drop(metrics);
     handle.stop();
     Ok(())
 }

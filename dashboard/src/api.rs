@@ -74,6 +74,7 @@ pub(crate) struct App {
     pub dash: Arc<Dashboard>,
     pub security: Arc<Security>,
     pub guard: Arc<Guard>,
+    pub metrics: Arc<avery_metrics::Exposition>,
 }
 
 impl FromRef<App> for Arc<Dashboard> {
@@ -88,6 +89,7 @@ pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
     // The intent model trains when first used (well under a second): now, off the request path.
     std::thread::spawn(avery_intent::shipped_model);
     let app = App {
+        metrics: crate::metrics::exposition(&dash),
         dash,
         security,
         guard: Arc::new(Guard::new()),
@@ -107,6 +109,15 @@ pub fn router(dash: Arc<Dashboard>, security: Arc<Security>) -> Router {
         .route("/api/answers/{id}/overlay.png", get(overlay_png))
         .route("/api/answers/{id}/preview.jpg", get(preview_jpg))
         .route("/api/events", get(events))
+        .route(
+            "/metrics",
+            get(|State(app): State<App>| async move {
+                (
+                    [(header::CONTENT_TYPE, avery_metrics::CONTENT_TYPE)],
+                    app.metrics.render(),
+                )
+            }),
+        )
         .route(
             "/api/openapi.json",
             get(|| async {

@@ -807,7 +807,7 @@ impl<S: Send + Sync> FromRequestParts<S> for ClientIp {
 }
 
 /// In front of every route: the `Host` check (421), then, for `/api/*` but login and the
-/// OpenAPI document, the session (401); the handlers find the user as an [`Operator`].
+/// OpenAPI document, and for `/metrics`, the session (401); the handlers find the user as an [`Operator`].
 pub(crate) async fn guard(State(app): State<App>, mut req: Request, next: Next) -> Response {
     let host = req
         .headers()
@@ -826,7 +826,8 @@ pub(crate) async fn guard(State(app): State<App>, mut req: Request, next: Next) 
         return ApiError::new(StatusCode::MISDIRECTED_REQUEST, msg).into_response();
     }
     let path = req.uri().path();
-    if path.starts_with("/api/") && !PUBLIC.contains(&path) {
+    let guarded = (path.starts_with("/api/") && !PUBLIC.contains(&path)) || path == "/metrics";
+    if guarded {
         match app.guard.authenticate(req.headers()) {
             Some(op) => {
                 req.extensions_mut().insert(op);

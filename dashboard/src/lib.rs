@@ -10,6 +10,7 @@
 mod api;
 pub mod auth;
 pub mod client;
+mod metrics;
 mod page;
 pub mod state;
 pub mod store;

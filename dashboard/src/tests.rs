@@ -919,3 +919,34 @@ mod users_file {
         assert_eq!(users.verify("alice", "password"), Some(Role::Viewer));
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_are_prometheus_text_behind_the_login() {
+    let (_dash, app) = app(security()).await;
+    let (status, _, _) = send(&app, request("GET", "/metrics", None, None)).await;
+    assert_eq!(status, StatusCode::UNAUTHORIZED, "no login, no metrics");
+    let token = login(&app, VICTOR).await;
+    let r = app
+        .clone()
+        .oneshot(request("GET", "/metrics", Some(&token), None))
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert!(r.headers()[header::CONTENT_TYPE]
+        .to_str()
+        .unwrap()
+        .starts_with("application/openmetrics-text"));
+    let body = axum::body::to_bytes(r.into_body(), 1 << 20).await.unwrap();
+    let text = String::from_utf8(body.to_vec()).unwrap();
+    let scrape = prometheus_parse::Scrape::parse(text.lines().map(|l| Ok(l.to_string()))).unwrap();
+    let names: Vec<&str> = scrape.samples.iter().map(|s| s.metric.as_str()).collect();
+    for expected in [
+        "avery_dashboard_malformed_messages_total",
+        "avery_dashboard_duplicate_answers_total",
+        "avery_dashboard_uavs_online",
+        "avery_dashboard_workers_online",
+        "avery_dashboard_store_commits_total",
+    ] {
+        assert!(names.contains(&expected), "{expected} missing from {text}");
+    }
+}

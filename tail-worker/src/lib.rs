@@ -63,6 +63,45 @@ pub struct WorkerStats {
     pub expired: AtomicU64,
     /// Packets waiting.
     pub queue_depth: AtomicUsize,
+    /// Seconds spent finishing one packet (decode, the model's tail, the answer).
+    pub server_seconds: avery_metrics::SecondsHistogram,
+}
+
+/// The worker's Prometheus metrics, `avery_worker_*`, read from `stats` when scraped.
+pub fn metrics(stats: &Arc<WorkerStats>) -> Arc<avery_metrics::Exposition> {
+    let mut m = avery_metrics::Metrics::new("worker");
+    let s = stats.clone();
+    m.counter("packets_answered", "Packets answered.", move || {
+        s.processed.load(Ordering::Relaxed)
+    });
+    let s = stats.clone();
+    m.counter(
+        "packets_refused",
+        "Packets refused: malformed, the wrong shape or on the wrong key.",
+        move || s.malformed.load(Ordering::Relaxed),
+    );
+    let s = stats.clone();
+    m.counter(
+        "busy_refusals",
+        "Packets refused with a Busy reply because the queue was full.",
+        move || s.busy_refusals.load(Ordering::Relaxed),
+    );
+    let s = stats.clone();
+    m.counter(
+        "packets_expired",
+        "Packets dropped unanswered past their deadline (the drone re-sent them).",
+        move || s.expired.load(Ordering::Relaxed),
+    );
+    let s = stats.clone();
+    m.gauge("queue_depth", "Packets waiting.", move || {
+        s.queue_depth.load(Ordering::SeqCst) as f64
+    });
+    m.seconds(
+        "packet",
+        "Time to finish one packet: decode, the model's tail, the answer.",
+        &stats.server_seconds.0,
+    );
+    m.build()
 }
 
 /// A worker's settings.
@@ -98,6 +137,11 @@ impl WorkerHandle {
     /// The worker id.
     pub fn id(&self) -> &str {
         &self.id
+    }
+
+    /// Its Prometheus metrics, read from its counters when scraped.
+    pub fn metrics(&self) -> Arc<avery_metrics::Exposition> {
+        metrics(&self.stats)
     }
 
     /// Its counters.
@@ -339,6 +383,7 @@ fn serve(
             Err(e) => refuse(stats, logs, &received.key, received.bytes, &e.to_string()),
         }
         let spent = started.elapsed();
+        stats.server_seconds.0.observe(spent.as_secs_f64());
         busy += spent;
         if recent_ms.len() == 64 {
             recent_ms.pop_front();

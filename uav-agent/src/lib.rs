@@ -17,10 +17,10 @@ mod camera;
 mod dispatch;
 pub mod sim;
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -171,6 +171,96 @@ pub struct AgentStats {
     pub busy_replies: AtomicU64,
     /// Events dropped because the control thread fell behind.
     pub events_dropped: AtomicU64,
+    /// Bytes through the link (both streams).
+    pub bytes_sent: AtomicU64,
+    /// Insight packets through the link, by tier.
+    pub insight_by_tier: Mutex<BTreeMap<String, u64>>,
+    /// Packets sent and not yet answered, plus those waiting for a worker.
+    pub unanswered: AtomicU64,
+    /// Seconds from a packet leaving the link to its accepted answer.
+    pub answer_latency: avery_metrics::SecondsHistogram,
+}
+
+/// The drone's Prometheus metrics, `avery_agent_*`, read from `stats` when scraped.
+pub fn metrics(stats: &Arc<AgentStats>) -> Arc<avery_metrics::Exposition> {
+    let mut m = avery_metrics::Metrics::new("agent");
+    type Field = fn(&AgentStats) -> &AtomicU64;
+    let counters: [(&str, &str, Field); 14] = [
+        ("frames", "Frames captured.", |s| &s.frames),
+        (
+            "context_packets",
+            "Context packets through the link.",
+            |s| &s.context_sent,
+        ),
+        (
+            "insight_packets",
+            "Insight packets through the link.",
+            |s| &s.insight_sent,
+        ),
+        ("bytes_sent", "Bytes through the link, both streams.", |s| {
+            &s.bytes_sent
+        }),
+        ("intents", "Intents accepted.", |s| &s.intents),
+        ("intents_refused", "Messages on intent keys refused.", |s| {
+            &s.intents_refused
+        }),
+        (
+            "intents_replayed",
+            "Standing intents received from a dashboard.",
+            |s| &s.intents_replayed,
+        ),
+        ("answers", "Answers accepted (one per packet).", |s| {
+            &s.answers
+        }),
+        (
+            "duplicate_answers",
+            "Answers to packets answered already.",
+            |s| &s.duplicate_answers,
+        ),
+        (
+            "refused_answers",
+            "Answers refused: not from a worker the packet was sent to, or malformed.",
+            |s| &s.refused_answers,
+        ),
+        ("tier_switches", "Insight tier changes.", |s| {
+            &s.tier_switches
+        }),
+        ("redispatched", "Packets handed to another worker.", |s| {
+            &s.redispatched
+        }),
+        ("deadlines_missed", "Deadlines workers missed.", |s| {
+            &s.deadlines_missed
+        }),
+        ("busy_replies", "Busy replies from workers.", |s| {
+            &s.busy_replies
+        }),
+    ];
+    for (name, help, field) in counters {
+        let s = stats.clone();
+        m.counter(name, help, move || field(&s).load(Ordering::Relaxed));
+    }
+    let s = stats.clone();
+    m.counters(
+        "insight_packets_by_tier",
+        "Insight packets through the link, by tier.",
+        "tier",
+        move || {
+            let by_tier = s.insight_by_tier.lock().expect("stats lock");
+            by_tier.iter().map(|(t, n)| (t.clone(), *n)).collect()
+        },
+    );
+    let s = stats.clone();
+    m.gauge(
+        "unanswered_packets",
+        "Packets sent and not yet answered, plus those waiting for a worker.",
+        move || s.unanswered.load(Ordering::Relaxed) as f64,
+    );
+    m.seconds(
+        "answer_latency",
+        "From a packet leaving the link to its accepted answer.",
+        &stats.answer_latency.0,
+    );
+    m.build()
 }
 
 /// A running agent.
@@ -186,6 +276,11 @@ impl AgentHandle {
     /// The drone id.
     pub fn id(&self) -> &str {
         &self.id
+    }
+
+    /// Its Prometheus metrics, read from its counters when scraped.
+    pub fn metrics(&self) -> Arc<avery_metrics::Exposition> {
+        metrics(&self.stats)
     }
 
     /// Its counters.
@@ -667,6 +762,7 @@ impl Control {
                         stats.answers.fetch_add(1, Ordering::Relaxed);
                         if let Some(sent) = self.sent_at.remove(&packet_id) {
                             let took = (self.now() - sent).max(0.0);
+                            stats.answer_latency.0.observe(took);
                             self.latency_s =
                                 Some(self.latency_s.map_or(took, |l| 0.8 * l + 0.2 * took));
                         }
@@ -719,9 +815,18 @@ impl Control {
                     self.dispatcher.sent(packet_id, &worker, deadline_s);
                     self.sent_at.insert(packet_id, s.done_s);
                 }
+                stats
+                    .bytes_sent
+                    .fetch_add(s.bytes as u64, Ordering::Relaxed);
                 match s.kind {
                     Kind::Context => stats.context_sent.fetch_add(1, Ordering::Relaxed),
-                    Kind::Insight => stats.insight_sent.fetch_add(1, Ordering::Relaxed),
+                    Kind::Insight => {
+                        if let Some(tier) = &self.tier {
+                            let mut by_tier = stats.insight_by_tier.lock().expect("stats lock");
+                            *by_tier.entry(tier.clone()).or_default() += 1;
+                        }
+                        stats.insight_sent.fetch_add(1, Ordering::Relaxed)
+                    }
                 };
             }
         }
@@ -909,6 +1014,9 @@ impl Control {
         stats
             .redispatched
             .store(self.dispatcher.redispatched, Ordering::Relaxed);
+        stats
+            .unanswered
+            .store(self.dispatcher.unanswered() as u64, Ordering::Relaxed);
         stats
             .deadlines_missed
             .store(self.dispatcher.deadlines_missed, Ordering::Relaxed);
