@@ -253,6 +253,10 @@ pub struct WorkerArgs {
     /// Packets waiting at most; past it a packet gets a busy reply and the drone sends it elsewhere.
     #[arg(long, default_value_t = 32)]
     queue: usize,
+    /// Compute threads of the model (candle's matrix products and rayon's pool; default: one per
+    /// core). One lets two workers share two cores without fighting over them.
+    #[arg(long)]
+    threads: Option<usize>,
     #[command(flatten)]
     mesh: MeshArgs,
     #[command(flatten)]
@@ -482,9 +486,27 @@ fn print_scales(cfg: &AgentConfig) {
     );
 }
 
+/// Holds the model's compute to `threads` (before anything computes): candle sizes its matrix
+/// products by `RAYON_NUM_THREADS` and its other kernels run on rayon's global pool. Returns the
+/// number in force.
+fn compute_threads(threads: Option<usize>) -> anyhow::Result<usize> {
+    let Some(n) = threads else {
+        return Ok(rayon::current_num_threads());
+    };
+    anyhow::ensure!(n >= 1, "--threads must be at least 1");
+    // Read by candle on every matrix product; set before any thread of ours starts.
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| anyhow::anyhow!("--threads {n}: {e}"))?;
+    Ok(n)
+}
+
 /// Runs `avery worker`.
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     args.metrics.check()?;
+    let threads = compute_threads(args.threads)?;
     let model = args.model.load()?;
     let id = args.id;
     let config = avery_worker::WorkerConfig {
@@ -492,7 +514,7 @@ pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
         ..avery_worker::WorkerConfig::new(&id)
     };
     let handle = avery_worker::spawn_with(config, args.mesh.config(&id)?, model)?;
-    println!("worker {id} up");
+    println!("worker {id} up (compute threads: {threads})");
     let metrics = args.metrics.serve(handle.metrics())?;
     wait(args.duration)?;
     drop(metrics);

@@ -42,8 +42,11 @@ fn every_process_serves_prometheus_metrics_that_move_with_the_work() {
         format!("127.0.0.1:{}", port()).parse().unwrap(),
         format!("127.0.0.1:{}", port()).parse().unwrap(),
     );
-    lab.worker("worker-1", &["--metrics", &worker_at.to_string()])
-        .unwrap();
+    lab.worker(
+        "worker-1",
+        &["--metrics", &worker_at.to_string(), "--threads", "1"],
+    )
+    .unwrap();
     lab.agent(
         "uav-1",
         "north",
@@ -108,6 +111,11 @@ fn every_process_serves_prometheus_metrics_that_move_with_the_work() {
     assert!(by_tier >= 1, "no Insight packet counted by tier");
 
     let worker = metrics_of(worker_at).expect("the worker's /metrics");
+    assert!(
+        lab.log_tail("worker-1", 20).contains("compute threads: 1"),
+        "--threads 1 is not what the worker says it runs\n{}",
+        lab.log_tail("worker-1", 20)
+    );
     assert!(sample(&worker, "avery_worker_packets_answered_total").unwrap() >= 3.0);
     assert!(sample(&worker, "avery_worker_queue_depth").is_some());
 
