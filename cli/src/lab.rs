@@ -532,6 +532,27 @@ pub fn post_intent(dash: &DashboardAt, body: &serde_json::Value) -> anyhow::Resu
     Ok(v["id"].as_str().unwrap_or_default().to_string())
 }
 
+/// Waits (at most `timeout`) until the dashboard knows some drone: before that an intent cannot
+/// name the fleet's drones. The error carries `uav`'s log.
+pub fn wait_for_a_drone(
+    lab: &Lab,
+    dash: &DashboardAt,
+    uav: &str,
+    timeout: Duration,
+) -> anyhow::Result<()> {
+    let deadline = Instant::now() + timeout;
+    while get(dash, "/api/fleet")
+        .map(|f| f["uavs"].as_array().is_none_or(|u| u.is_empty()))
+        .unwrap_or(true)
+    {
+        if Instant::now() >= deadline {
+            bail!("{uav} never came online\n{}", lab.log_tail(uav, 20));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    Ok(())
+}
+
 /// `GET path` on the lab's dashboard, as JSON.
 pub fn get(dash: &DashboardAt, path: &str) -> anyhow::Result<serde_json::Value> {
     let r = avery_dashboard::client::get_auth(dash.addr, path, &dash.token)?;

@@ -7,7 +7,7 @@
 #[path = "../src/lab.rs"]
 mod lab;
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use lab::{Lab, Totals};
 
@@ -64,18 +64,7 @@ fn nothing_is_lost_to_late_joins_hangs_kills_and_restarts() {
     let rate = ["--max-insight-pps", "4"];
     lab.agent("uav-1", "north", &rate).unwrap();
     // The dashboard knows uav-1 (its token) before an intent can name the fleet's drones.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while lab::get(&dash, "/api/fleet")
-        .map(|f| f["uavs"].as_array().is_none_or(|u| u.is_empty()))
-        .unwrap_or(true)
-    {
-        assert!(
-            Instant::now() < deadline,
-            "uav-1 never came online\n{}",
-            lab.log_tail("uav-1", 20)
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    lab::wait_for_a_drone(&lab, &dash, "uav-1", Duration::from_secs(60)).unwrap();
     let intent = lab::post_intent(&dash, &serde_json::json!({"target": "fleet", "prompt": INSIGHT, "level": "insight", "min_rate_pps": 0.5})).unwrap();
     assert!(
         lab.wait_log(Duration::from_secs(60), |l| l.answers_after("uav-1", 0.0)

@@ -53,18 +53,8 @@ fn every_process_serves_prometheus_metrics_that_move_with_the_work() {
         &["--max-insight-pps", "4", "--metrics", &agent_at.to_string()],
     )
     .unwrap();
+    lab::wait_for_a_drone(&lab, &dash, "uav-1", Duration::from_secs(60)).unwrap();
     let deadline = Instant::now() + Duration::from_secs(60);
-    while lab::get(&dash, "/api/fleet")
-        .map(|f| f["uavs"].as_array().is_none_or(|u| u.is_empty()))
-        .unwrap_or(true)
-    {
-        assert!(
-            Instant::now() < deadline,
-            "uav-1 never came online\n{}",
-            lab.log_tail("uav-1", 20)
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
     lab::post_intent(
         &dash,
         &serde_json::json!({"target": "uav:uav-1", "prompt": "Highlight the people on the red roof", "level": "insight", "min_rate_pps": 0.5}),

@@ -70,28 +70,29 @@ pub struct WorkerStats {
 /// The worker's Prometheus metrics, `avery_worker_*`, read from `stats` when scraped.
 pub fn metrics(stats: &Arc<WorkerStats>) -> Arc<avery_metrics::Exposition> {
     let mut m = avery_metrics::Metrics::new("worker");
-    let s = stats.clone();
-    m.counter("packets_answered", "Packets answered.", move || {
-        s.processed.load(Ordering::Relaxed)
-    });
-    let s = stats.clone();
-    m.counter(
-        "packets_refused",
-        "Packets refused: malformed, the wrong shape or on the wrong key.",
-        move || s.malformed.load(Ordering::Relaxed),
-    );
-    let s = stats.clone();
-    m.counter(
-        "busy_refusals",
-        "Packets refused with a Busy reply because the queue was full.",
-        move || s.busy_refusals.load(Ordering::Relaxed),
-    );
-    let s = stats.clone();
-    m.counter(
-        "packets_expired",
-        "Packets dropped unanswered past their deadline (the drone re-sent them).",
-        move || s.expired.load(Ordering::Relaxed),
-    );
+    type Field = fn(&WorkerStats) -> &AtomicU64;
+    let counters: [(&str, &str, Field); 4] = [
+        ("packets_answered", "Packets answered.", |s| &s.processed),
+        (
+            "packets_refused",
+            "Packets refused: malformed, the wrong shape or on the wrong key.",
+            |s| &s.malformed,
+        ),
+        (
+            "busy_refusals",
+            "Packets refused with a Busy reply because the queue was full.",
+            |s| &s.busy_refusals,
+        ),
+        (
+            "packets_expired",
+            "Packets dropped unanswered past their deadline (the drone re-sent them).",
+            |s| &s.expired,
+        ),
+    ];
+    for (name, help, field) in counters {
+        let s = stats.clone();
+        m.counter(name, help, move || field(&s).load(Ordering::Relaxed));
+    }
     let s = stats.clone();
     m.gauge("queue_depth", "Packets waiting.", move || {
         s.queue_depth.load(Ordering::SeqCst) as f64
