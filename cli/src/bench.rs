@@ -14,6 +14,29 @@ use serde::Serialize;
 /// Subcommands of `avery bench`.
 #[derive(Subcommand)]
 pub enum BenchCommand {
+    /// A fleet in this process: N drones running the real agent code (frames from a shared pool
+    /// encoded once), W workers, an embedded router and the dashboard, over mutual TLS: fan-out of
+    /// a fleet intent, Insight answers per second, answer latency, worker busy shares.
+    Fleet {
+        /// Drones.
+        #[arg(long, default_value_t = 100)]
+        uavs: usize,
+        /// Workers.
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
+        /// Seconds of the Insight window.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// Compute threads of every model call (each worker's and each drone's).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        /// Frames in the shared pool.
+        #[arg(long, default_value_t = 16)]
+        pool: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// The robust controller against Algorithm 1 (`avery controller replay --controller`), with
     /// estimated bandwidth, on the given traces and on seeded regime traces, for the paper's LUT
     /// and the model's own: F_I window violations, held share, Average IoU, packets/s.
@@ -223,6 +246,14 @@ fn bench_config(name: &str, repeats: usize, device: &Device) -> anyhow::Result<S
 /// Runs a bench subcommand.
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
+        BenchCommand::Fleet {
+            uavs,
+            workers,
+            seconds,
+            threads,
+            pool,
+            json,
+        } => crate::bench_fleet::run(uavs, workers, seconds, threads, pool, json),
         BenchCommand::Controllers {
             trace,
             generated,

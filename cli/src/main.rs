@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_controllers;
+mod bench_fleet;
 mod controller;
 mod data;
 mod eval;

@@ -65,6 +65,8 @@ pub struct WorkerStats {
     pub queue_depth: AtomicUsize,
     /// Seconds spent finishing one packet (decode, the model's tail, the answer).
     pub server_seconds: avery_metrics::SecondsHistogram,
+    /// Time spent finishing packets, ns (its busy share over a window).
+    pub busy_ns: AtomicU64,
 }
 
 /// The worker's Prometheus metrics, `avery_worker_*`, read from `stats` when scraped.
@@ -385,6 +387,9 @@ fn serve(
         }
         let spent = started.elapsed();
         stats.server_seconds.0.observe(spent.as_secs_f64());
+        stats
+            .busy_ns
+            .fetch_add(spent.as_nanos() as u64, Ordering::Relaxed);
         busy += spent;
         if recent_ms.len() == 64 {
             recent_ms.pop_front();

@@ -1,6 +1,10 @@
 //! Where frames come from: flood-synth scenes, or a folder of PNG/JPEG files, in a loop.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use avery_model::{AveryModel, ContextFeatures, QuantizedLatent};
 
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 use image::RgbImage;
@@ -21,6 +25,101 @@ pub enum FrameSource {
     },
     /// PNG/JPEG files of a folder, in name order, looped.
     Folder(PathBuf),
+    /// A pool of frames rendered once, whose edge results are computed once and shared by the
+    /// drones of one process (a fleet benchmark: 100 drones fit on 2 cores while each still runs
+    /// its controller, packets, link and mesh for real).
+    Pool(Arc<EdgePool>),
+}
+
+/// Frames rendered once and their edge results (Context features, each tier's latent), each
+/// computed on first use and then reused by every drone that shares the pool.
+pub struct EdgePool {
+    frames: Vec<RgbImage>,
+    context: Mutex<HashMap<usize, ContextFeatures>>,
+    latents: Mutex<HashMap<(usize, String), QuantizedLatent>>,
+}
+
+impl std::fmt::Debug for EdgePool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EdgePool")
+            .field("frames", &self.frames.len())
+            .finish_non_exhaustive()
+    }
+}
+
+/// Pools are equal only to themselves.
+impl PartialEq for EdgePool {
+    fn eq(&self, other: &Self) -> bool {
+        std::ptr::eq(self, other)
+    }
+}
+
+impl EdgePool {
+    /// `n` (at least 1) flood-synth scenes of `split` from `seed`, `size`×`size`.
+    pub fn synthetic(split: Split, seed: u64, n: usize, size: u32) -> Self {
+        let config = SceneConfig {
+            width: size,
+            height: size,
+        };
+        Self {
+            frames: (0..n.max(1) as u64)
+                .map(|i| Scene::generate(scene_seed(split, seed, i), &config).image)
+                .collect(),
+            context: Mutex::default(),
+            latents: Mutex::default(),
+        }
+    }
+
+    /// Frames in the pool.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Whether the pool has no frame (never: it has at least one).
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    fn slot(&self, frame_id: u64) -> usize {
+        (frame_id % self.frames.len() as u64) as usize
+    }
+
+    /// The Context features of frame `frame_id`, computed once.
+    pub fn context_features(
+        &self,
+        model: &AveryModel,
+        frame_id: u64,
+    ) -> avery_model::Result<ContextFeatures> {
+        let slot = self.slot(frame_id);
+        if let Some(f) = self.context.lock().expect("pool lock").get(&slot) {
+            return Ok(f.clone());
+        }
+        let f = model.context_features(&self.frames[slot])?;
+        self.context
+            .lock()
+            .expect("pool lock")
+            .insert(slot, f.clone());
+        Ok(f)
+    }
+
+    /// Tier `tier`'s latent of frame `frame_id`, computed once.
+    pub fn insight_head(
+        &self,
+        model: &AveryModel,
+        frame_id: u64,
+        tier: &str,
+    ) -> avery_model::Result<QuantizedLatent> {
+        let key = (self.slot(frame_id), tier.to_string());
+        if let Some(l) = self.latents.lock().expect("pool lock").get(&key) {
+            return Ok(l.clone());
+        }
+        let l = model.insight_head(&self.frames[key.0], tier)?;
+        self.latents
+            .lock()
+            .expect("pool lock")
+            .insert(key, l.clone());
+        Ok(l)
+    }
 }
 
 /// Produces frames at the model's input size.
@@ -36,7 +135,7 @@ impl Camera {
     pub fn new(source: FrameSource, size: u32) -> Result<Self, Error> {
         let files = match &source {
             FrameSource::Folder(dir) => list_images(dir)?,
-            FrameSource::Synthetic { .. } => Vec::new(),
+            FrameSource::Synthetic { .. } | FrameSource::Pool(_) => Vec::new(),
         };
         Ok(Self {
             source,
@@ -61,6 +160,7 @@ impl Camera {
                 )
                 .image
             }
+            FrameSource::Pool(pool) => pool.frames[pool.slot(id)].clone(),
             FrameSource::Folder(_) => {
                 let path = &self.files[(id % self.files.len() as u64) as usize];
                 let img = image::open(path)
@@ -174,5 +274,43 @@ mod tests {
         let p = preview_jpeg(&frame, 64, 8 << 10).unwrap();
         assert!(p.len() <= 8 << 10 && image::load_from_memory(&p).unwrap().width() == 64);
         assert!(preview_jpeg(&frame, 64, 10).is_none());
+    }
+}
+
+#[cfg(test)]
+mod pool_tests {
+    use super::*;
+
+    #[test]
+    fn a_pool_cycles_its_frames_and_computes_each_edge_result_once() {
+        let model = AveryModel::new(
+            &avery_model::ModelConfig::avery_tiny(),
+            avery_model::weights::SeededVarMap::new(0).builder(&candle_core::Device::Cpu),
+        )
+        .unwrap();
+        let size = model.config().image.img_size as u32;
+        let pool = Arc::new(EdgePool::synthetic(Split::Val, 0, 2, size));
+        assert_eq!(pool.len(), 2);
+        let mut camera = Camera::new(FrameSource::Pool(pool.clone()), size).unwrap();
+        let frames: Vec<RgbImage> = (0..4).map(|_| camera.capture().unwrap().1).collect();
+        assert_eq!(frames[0], frames[2]);
+        assert_ne!(frames[0], frames[1]);
+        let direct = model.context_features(&frames[1]).unwrap();
+        let pooled = pool.context_features(&model, 3).unwrap();
+        let again = pool.context_features(&model, 1).unwrap();
+        let bits = |f: &ContextFeatures| f.tokens.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(
+            bits(&pooled),
+            bits(&direct),
+            "frame 3 is the pool's frame 1"
+        );
+        assert_eq!(bits(&again), bits(&direct));
+        assert_eq!(pool.context.lock().unwrap().len(), 1, "computed once");
+        let tier = &model.config().tiers[0].name;
+        assert_eq!(
+            pool.insight_head(&model, 0, tier).unwrap(),
+            model.insight_head(&frames[0], tier).unwrap()
+        );
+        assert_eq!(pool.latents.lock().unwrap().len(), 1);
     }
 }

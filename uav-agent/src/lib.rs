@@ -31,7 +31,7 @@ use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::{BandwidthMode, Controller, Estimator, Link, Request, Schedule, Trace};
 
-pub use camera::{preview_jpeg, Camera, FrameSource};
+pub use camera::{preview_jpeg, Camera, EdgePool, FrameSource};
 pub use dispatch::{Answered, Assignment, Dispatcher, Job};
 
 /// Why a message on an intent key was refused.
@@ -179,7 +179,14 @@ pub struct AgentStats {
     pub unanswered: AtomicU64,
     /// Seconds from a packet leaving the link to its accepted answer.
     pub answer_latency: avery_metrics::SecondsHistogram,
+    /// The last [`RECENT_LATENCIES`] of those, seconds (for exact percentiles).
+    pub recent_latencies: Mutex<VecDeque<f64>>,
+    /// When the last intent was accepted, ms since the epoch (0: none yet).
+    pub last_intent_ms: AtomicU64,
 }
+
+/// Answer latencies an agent keeps for percentiles.
+pub const RECENT_LATENCIES: usize = 4096;
 
 /// The drone's Prometheus metrics, `avery_agent_*`, read from `stats` when scraped.
 pub fn metrics(stats: &Arc<AgentStats>) -> Arc<avery_metrics::Exposition> {
@@ -763,6 +770,11 @@ impl Control {
                         if let Some(sent) = self.sent_at.remove(&packet_id) {
                             let took = (self.now() - sent).max(0.0);
                             stats.answer_latency.0.observe(took);
+                            let mut recent = stats.recent_latencies.lock().expect("stats lock");
+                            if recent.len() == RECENT_LATENCIES {
+                                recent.pop_front();
+                            }
+                            recent.push_back(took);
                             self.latency_s =
                                 Some(self.latency_s.map_or(took, |l| 0.8 * l + 0.2 * took));
                         }
@@ -843,6 +855,9 @@ impl Control {
         }
         self.seen_intents.push_back(i.id.clone());
         stats.intents.fetch_add(1, Ordering::Relaxed);
+        stats
+            .last_intent_ms
+            .store(avery_mesh::now_ms(), Ordering::Relaxed);
         if replayed {
             stats.intents_replayed.fetch_add(1, Ordering::Relaxed);
         }
@@ -991,6 +1006,31 @@ impl Control {
             .decision
     }
 
+    /// The Context features of a frame: from the shared pool when the frames come from one.
+    fn context_features(
+        &self,
+        frame_id: u64,
+        frame: &image::RgbImage,
+    ) -> avery_model::Result<avery_model::ContextFeatures> {
+        match &self.cfg.source {
+            FrameSource::Pool(pool) => pool.context_features(&self.model, frame_id),
+            _ => self.model.context_features(frame),
+        }
+    }
+
+    /// Tier `tier`'s latent of a frame: from the shared pool when the frames come from one.
+    fn insight_head(
+        &self,
+        frame_id: u64,
+        frame: &image::RgbImage,
+        tier: &str,
+    ) -> avery_model::Result<avery_model::QuantizedLatent> {
+        match &self.cfg.source {
+            FrameSource::Pool(pool) => pool.insight_head(&self.model, frame_id, tier),
+            _ => self.model.insight_head(frame, tier),
+        }
+    }
+
     fn step(
         &mut self,
         session: &Mesh,
@@ -1080,7 +1120,7 @@ impl Control {
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
-            let features = self.model.context_features(&frame).map_err(model_err)?;
+            let features = self.context_features(frame_id, &frame).map_err(model_err)?;
             let mut packet = avery_packets::context_packet(
                 &self.cfg.id,
                 frame_id,
@@ -1110,7 +1150,7 @@ impl Control {
             let (frame_id, frame) = self.camera.capture()?;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
-            let features = self.model.context_features(&frame).map_err(model_err)?;
+            let features = self.context_features(frame_id, &frame).map_err(model_err)?;
             let mut packet = avery_packets::context_packet(
                 &self.cfg.id,
                 frame_id,
@@ -1159,8 +1199,10 @@ impl Control {
                 let (frame_id, frame) = self.camera.capture()?;
                 stats.frames.fetch_add(1, Ordering::Relaxed);
                 let started = Instant::now();
-                let features = self.model.context_features(&frame).map_err(model_err)?;
-                let latent = self.model.insight_head(&frame, &tier).map_err(model_err)?;
+                let features = self.context_features(frame_id, &frame).map_err(model_err)?;
+                let latent = self
+                    .insight_head(frame_id, &frame, &tier)
+                    .map_err(model_err)?;
                 let edge = ms(started);
                 let mut packet = avery_packets::insight_packet(
                     &self.model,

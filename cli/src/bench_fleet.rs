@@ -1,0 +1,322 @@
+//! `avery bench fleet`: N drones running the real agent code (controller, packets, link, mesh)
+//! and W workers in this process, an embedded router, and the dashboard on loopback, all over
+//! mutual TLS with access control for this fleet. The drones share one pool of frames whose edge
+//! results are computed once (`FrameSource::Pool`), so 100 of them fit on 2 cores; the output
+//! says so. Measures how long a fleet intent takes from the dashboard's POST to each drone, and,
+//! with every drone streaming Insight, answers per second, answer latency (link time excluded)
+//! and each worker's busy share. Not a test: it prints what it measured.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use avery_agent::{AgentConfig, EdgePool, FrameSource, LinkConfig};
+use avery_dashboard::auth::{Security, Users};
+use avery_mesh::acl::{Fleet, UavEntry};
+use avery_mesh::local::LocalPki;
+use avery_uplink::Trace;
+use serde::Serialize;
+
+#[derive(Serialize)]
+struct Millis {
+    p50: f64,
+    p99: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    max: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct Report {
+    uavs: usize,
+    workers: usize,
+    fanout_ms: Millis,
+    answers_per_s: f64,
+    e2e_ms: Millis,
+    worker_busy: Vec<f64>,
+    /// The router runs inside this process: its CPU cannot be told from the drones'.
+    router_cpu_s: Option<f64>,
+    process_cpu_s: f64,
+    compute_threads: usize,
+    frame_pool: usize,
+    fanout_rounds: usize,
+    seconds: f64,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn millis(mut v: Vec<f64>, with_max: bool) -> Millis {
+    v.sort_by(f64::total_cmp);
+    Millis {
+        p50: percentile(&v, 0.5),
+        p99: percentile(&v, 0.99),
+        max: with_max.then(|| v.last().copied().unwrap_or(f64::NAN)),
+    }
+}
+
+/// CPU seconds this process has used (user + system), from `/proc/self/stat`.
+fn process_cpu_s() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the command (which may hold spaces) start after the last ')'.
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    // utime and stime are fields 14 and 15 (1-based), i.e. 11 and 12 after the ')'; 100 ticks/s.
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Runs the benchmark and prints it.
+pub fn run(
+    uavs: usize,
+    workers: usize,
+    seconds: f64,
+    threads: usize,
+    pool_frames: usize,
+    json: bool,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        uavs >= 1 && workers >= 1,
+        "--uavs and --workers must be at least 1"
+    );
+    anyhow::ensure!(
+        seconds.is_finite() && seconds >= 1.0,
+        "--seconds must be at least 1"
+    );
+    anyhow::ensure!(threads >= 1, "--threads must be at least 1");
+    // Every model call of this process (drones and workers) on `threads` compute threads each.
+    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build_global();
+    let groups = ["north", "south"];
+    let fleet = Fleet {
+        uavs: (0..uavs)
+            .map(|i| UavEntry {
+                id: format!("uav-{}", i + 1),
+                group: groups[i % 2].into(),
+            })
+            .collect(),
+        workers: (0..workers).map(|i| format!("worker-{}", i + 1)).collect(),
+        dashboards: vec!["dashboard".into()],
+        ..Fleet::default()
+    };
+    let pki = LocalPki::new(fleet.clone()).context("making a throwaway PKI")?;
+    let port = avery_mesh::free_loopback_port()?;
+    let endpoint = pki.transport("router")?.loopback(port);
+    let _router = avery_mesh::Router::start(pki.router_config(&endpoint)?)
+        .with_context(|| format!("starting the embedded router on {endpoint}"))?;
+    let client = |id: &str| {
+        pki.client_config(id, &endpoint)
+            .map_err(anyhow::Error::from)
+    };
+
+    let model = Arc::new(
+        avery_model::AveryModel::load_named("avery-tiny", &[], false, &candle_core::Device::Cpu)?.0,
+    );
+    let lut = avery_lut::Lut::load(&avery_lut::Lut::default_path(&model.config().name))?;
+    let worker_handles = fleet
+        .workers
+        .iter()
+        .map(|id| Ok(avery_worker::spawn(id, client(id)?, model.clone())?))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    let (users, password) = Users::generated_operator("operator");
+    let http: std::net::SocketAddr = "127.0.0.1:0".parse().expect("an address");
+    let security = Security::new(users, http).with_intent_rate(6000, 1000);
+    let store = avery_dashboard::Store::temporary(avery_dashboard::Retention::default())?;
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let dash_config = client("dashboard")?;
+    let dash = rt.block_on(async move {
+        let session = avery_mesh::Mesh::open(dash_config)?;
+        let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
+        tokio::spawn(avery_dashboard::serve(
+            dash.clone(),
+            security,
+            http,
+            Some(tx),
+            std::future::pending::<()>(),
+        ));
+        anyhow::Ok(dash)
+    })?;
+    let addr = rt.block_on(rx).context("the dashboard did not start")?;
+    let token = avery_dashboard::client::login(addr, "operator", &password)?;
+
+    let size = model.config().image.img_size as u32;
+    let pool = Arc::new(EdgePool::synthetic(
+        flood_synth::Split::Val,
+        0,
+        pool_frames,
+        size,
+    ));
+    // No link limit: a constant 200 Mbps trace at scale 1.
+    let trace = Trace::from_per_second(&[200.0; 3600]);
+    let mut agents = Vec::with_capacity(uavs);
+    for uav in &fleet.uavs {
+        let link = LinkConfig {
+            trace: trace.clone(),
+            time_scale: 1.0,
+            bandwidth_scale: 1.0,
+        };
+        let mut cfg = AgentConfig::new(&uav.id, &uav.group, FrameSource::Pool(pool.clone()), link);
+        cfg.context_pps = 0.2;
+        cfg.preview_px = 0;
+        agents.push(avery_agent::spawn(
+            cfg,
+            client(&uav.id)?,
+            model.clone(),
+            lut.clone(),
+        )?);
+    }
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let online = dash.with_state(|s| s.uavs.values().filter(|u| u.online).count());
+        if online == uavs {
+            break;
+        }
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "only {online} of {uavs} drones came online in 120 s"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+
+    // Fan-out: fleet-wide Context intents, from the POST to each drone accepting it.
+    let rounds = 10;
+    let mut fanout = Vec::with_capacity(rounds * uavs);
+    for round in 0..rounds {
+        let before: Vec<u64> = agents
+            .iter()
+            .map(|a| a.stats().intents.load(Ordering::Relaxed))
+            .collect();
+        let posted_ms = avery_mesh::now_ms();
+        let body = serde_json::json!({"target": "fleet", "prompt": format!("How many people are on the roofs? ({round})"), "level": "context"});
+        let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
+        anyhow::ensure!(
+            r.status == 200,
+            "POST /api/intents: {} {}",
+            r.status,
+            r.json()
+        );
+        let until = Instant::now() + Duration::from_secs(30);
+        for (a, b) in agents.iter().zip(&before) {
+            while a.stats().intents.load(Ordering::Relaxed) <= *b {
+                anyhow::ensure!(
+                    Instant::now() < until,
+                    "{} never got round {round}'s intent",
+                    a.id()
+                );
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            let at = a.stats().last_intent_ms.load(Ordering::Relaxed);
+            fanout.push(at.saturating_sub(posted_ms) as f64);
+        }
+    }
+
+    // Throughput: every drone streams Insight for `seconds`.
+    let body = serde_json::json!({"target": "fleet", "prompt": "Highlight the people on the red roof", "level": "insight", "min_rate_pps": 0.5});
+    let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
+    anyhow::ensure!(
+        r.status == 200,
+        "POST /api/intents: {} {}",
+        r.status,
+        r.json()
+    );
+    // A warm-up second, then the window.
+    std::thread::sleep(Duration::from_secs(2));
+    let answers = |agents: &[avery_agent::AgentHandle]| -> u64 {
+        agents
+            .iter()
+            .map(|a| a.stats().answers.load(Ordering::Relaxed))
+            .sum()
+    };
+    let busy = |w: &[avery_worker::WorkerHandle]| -> Vec<u64> {
+        w.iter()
+            .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
+            .collect()
+    };
+    for a in &agents {
+        a.stats()
+            .recent_latencies
+            .lock()
+            .expect("stats lock")
+            .clear();
+    }
+    let (a0, b0, cpu0, t0) = (
+        answers(&agents),
+        busy(&worker_handles),
+        process_cpu_s(),
+        Instant::now(),
+    );
+    std::thread::sleep(Duration::from_secs_f64(seconds));
+    let (a1, b1, cpu1, elapsed) = (
+        answers(&agents),
+        busy(&worker_handles),
+        process_cpu_s(),
+        t0.elapsed().as_secs_f64(),
+    );
+    let e2e: Vec<f64> = agents
+        .iter()
+        .flat_map(|a| {
+            a.stats()
+                .recent_latencies
+                .lock()
+                .expect("stats lock")
+                .iter()
+                .map(|s| s * 1e3)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let report = Report {
+        uavs,
+        workers,
+        fanout_ms: millis(fanout, true),
+        answers_per_s: (a1 - a0) as f64 / elapsed,
+        e2e_ms: millis(e2e, false),
+        worker_busy: b0
+            .iter()
+            .zip(&b1)
+            .map(|(x, y)| ((y - x) as f64 / 1e9 / elapsed).min(1.0))
+            .collect(),
+        router_cpu_s: None,
+        process_cpu_s: cpu1 - cpu0,
+        compute_threads: threads,
+        frame_pool: pool.len(),
+        fanout_rounds: rounds,
+        seconds: elapsed,
+    };
+    for a in agents {
+        a.stop();
+    }
+    for w in worker_handles {
+        w.stop();
+    }
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{} drones (real agent code; frames from a pool of {} encoded once and shared), {} workers, {} compute thread(s) each, embedded router, dashboard on loopback, mutual TLS",
+            report.uavs, report.frame_pool, report.workers, report.compute_threads
+        );
+        println!(
+            "fan-out of a fleet intent over {} rounds: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (goal: p99 <= 50 ms at 100 drones)",
+            rounds,
+            report.fanout_ms.p50,
+            report.fanout_ms.p99,
+            report.fanout_ms.max.unwrap_or(f64::NAN)
+        );
+        println!(
+            "Insight answers: {:.1}/s over {:.0} s; answer latency (link excluded) p50 {:.0} ms, p99 {:.0} ms; worker busy {:?}; process CPU {:.1} s (the router's is inside it)",
+            report.answers_per_s, report.seconds, report.e2e_ms.p50, report.e2e_ms.p99, report.worker_busy, report.process_cpu_s
+        );
+    }
+    Ok(())
+}
