@@ -59,6 +59,21 @@ fn millis(mut v: Vec<f64>, with_max: bool) -> Millis {
     }
 }
 
+fn post_intent(
+    addr: std::net::SocketAddr,
+    token: &str,
+    body: &serde_json::Value,
+) -> anyhow::Result<()> {
+    let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", body, token)?;
+    anyhow::ensure!(
+        r.status == 200,
+        "POST /api/intents: {} {}",
+        r.status,
+        r.json()
+    );
+    Ok(())
+}
+
 /// CPU seconds this process has used (user + system), from `/proc/self/stat`.
 fn process_cpu_s() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
@@ -199,13 +214,7 @@ pub fn run(
             .collect();
         let posted_ms = avery_mesh::now_ms();
         let body = serde_json::json!({"target": "fleet", "prompt": format!("How many people are on the roofs? ({round})"), "level": "context"});
-        let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
-        anyhow::ensure!(
-            r.status == 200,
-            "POST /api/intents: {} {}",
-            r.status,
-            r.json()
-        );
+        post_intent(addr, &token, &body)?;
         let until = Instant::now() + Duration::from_secs(30);
         for (a, b) in agents.iter().zip(&before) {
             while a.stats().intents.load(Ordering::Relaxed) <= *b {
@@ -223,13 +232,7 @@ pub fn run(
 
     // Throughput: every drone streams Insight for `seconds`.
     let body = serde_json::json!({"target": "fleet", "prompt": "Highlight the people on the red roof", "level": "insight", "min_rate_pps": 0.5});
-    let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", &body, &token)?;
-    anyhow::ensure!(
-        r.status == 200,
-        "POST /api/intents: {} {}",
-        r.status,
-        r.json()
-    );
+    post_intent(addr, &token, &body)?;
     // A warm-up second, then the window.
     std::thread::sleep(Duration::from_secs(2));
     let answers = |agents: &[avery_agent::AgentHandle]| -> u64 {
