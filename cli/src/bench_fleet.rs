@@ -102,12 +102,8 @@ pub fn run(
         seconds.is_finite() && seconds >= 1.0,
         "--seconds must be at least 1"
     );
-    anyhow::ensure!(threads >= 1, "--threads must be at least 1");
     // Every model call of this process (drones and workers) on `threads` compute threads each.
-    std::env::set_var("RAYON_NUM_THREADS", threads.to_string());
-    let _ = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build_global();
+    let threads = crate::mesh::compute_threads(Some(threads))?;
     let groups = ["north", "south"];
     let fleet = Fleet {
         uavs: (0..uavs)

@@ -489,7 +489,7 @@ fn print_scales(cfg: &AgentConfig) {
 /// Holds the model's compute to `threads` (before anything computes): candle sizes its matrix
 /// products by `RAYON_NUM_THREADS` and its other kernels run on rayon's global pool. Returns the
 /// number in force.
-fn compute_threads(threads: Option<usize>) -> anyhow::Result<usize> {
+pub(crate) fn compute_threads(threads: Option<usize>) -> anyhow::Result<usize> {
     let Some(n) = threads else {
         return Ok(rayon::current_num_threads());
     };

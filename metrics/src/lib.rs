@@ -13,6 +13,7 @@
 //! so the agent and the worker can keep histograms in it.
 
 use std::fmt;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use prometheus_client::collector::Collector;
@@ -59,6 +60,9 @@ pub fn count_histogram() -> Histogram {
         1.0, 2.0, 8,
     ))
 }
+
+/// A row of [`Metrics::atomic_counters`]: name, help, and the counter it reads.
+pub type AtomicCounter<S> = (&'static str, &'static str, fn(&S) -> &AtomicU64);
 
 type Read<T> = Box<dyn Fn() -> T + Send + Sync>;
 type ReadLabelled<T> = Box<dyn Fn() -> Vec<(String, T)> + Send + Sync>;
@@ -179,6 +183,19 @@ impl Metrics {
         self.push(name, help, None, Value::Counter(Box::new(read)))
     }
 
+    /// One counter per row of `table` (name, help, the atomic it reads in `stats`).
+    pub fn atomic_counters<S: Send + Sync + 'static>(
+        &mut self,
+        stats: &Arc<S>,
+        table: &[AtomicCounter<S>],
+    ) -> &mut Self {
+        for &(name, help, field) in table {
+            let s = stats.clone();
+            self.counter(name, help, move || field(&s).load(Ordering::Relaxed));
+        }
+        self
+    }
+
     /// Counters of one family by `label` (`read` gives each label value's count).
     pub fn counters(
         &mut self,
@@ -267,7 +284,6 @@ pub fn check_listen(addr: std::net::SocketAddr, insecure: bool) -> Result<(), St
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::atomic::{AtomicU64, Ordering};
 
     fn parse(text: &str) -> prometheus_parse::Scrape {
         let lines = text.lines().map(|l| Ok(l.to_string()));

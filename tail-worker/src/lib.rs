@@ -72,8 +72,7 @@ pub struct WorkerStats {
 /// The worker's Prometheus metrics, `avery_worker_*`, read from `stats` when scraped.
 pub fn metrics(stats: &Arc<WorkerStats>) -> Arc<avery_metrics::Exposition> {
     let mut m = avery_metrics::Metrics::new("worker");
-    type Field = fn(&WorkerStats) -> &AtomicU64;
-    let counters: [(&str, &str, Field); 4] = [
+    let counters: [avery_metrics::AtomicCounter<WorkerStats>; 4] = [
         ("packets_answered", "Packets answered.", |s| &s.processed),
         (
             "packets_refused",
@@ -91,10 +90,7 @@ pub fn metrics(stats: &Arc<WorkerStats>) -> Arc<avery_metrics::Exposition> {
             |s| &s.expired,
         ),
     ];
-    for (name, help, field) in counters {
-        let s = stats.clone();
-        m.counter(name, help, move || field(&s).load(Ordering::Relaxed));
-    }
+    m.atomic_counters(stats, &counters);
     let s = stats.clone();
     m.gauge("queue_depth", "Packets waiting.", move || {
         s.queue_depth.load(Ordering::SeqCst) as f64

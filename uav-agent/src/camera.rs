@@ -91,15 +91,9 @@ impl EdgePool {
         frame_id: u64,
     ) -> avery_model::Result<ContextFeatures> {
         let slot = self.slot(frame_id);
-        if let Some(f) = self.context.lock().expect("pool lock").get(&slot) {
-            return Ok(f.clone());
-        }
-        let f = model.context_features(&self.frames[slot])?;
-        self.context
-            .lock()
-            .expect("pool lock")
-            .insert(slot, f.clone());
-        Ok(f)
+        cached(&self.context, slot, || {
+            model.context_features(&self.frames[slot])
+        })
     }
 
     /// Tier `tier`'s latent of frame `frame_id`, computed once.
@@ -109,17 +103,26 @@ impl EdgePool {
         frame_id: u64,
         tier: &str,
     ) -> avery_model::Result<QuantizedLatent> {
-        let key = (self.slot(frame_id), tier.to_string());
-        if let Some(l) = self.latents.lock().expect("pool lock").get(&key) {
-            return Ok(l.clone());
-        }
-        let l = model.insight_head(&self.frames[key.0], tier)?;
-        self.latents
-            .lock()
-            .expect("pool lock")
-            .insert(key, l.clone());
-        Ok(l)
+        let slot = self.slot(frame_id);
+        cached(&self.latents, (slot, tier.to_string()), || {
+            model.insight_head(&self.frames[slot], tier)
+        })
     }
+}
+
+/// `map[key]`, computed by `compute` the first time (outside the lock: drones sharing a pool
+/// never wait on each other's model calls; two that race compute the same value).
+fn cached<K: std::hash::Hash + Eq, V: Clone>(
+    map: &Mutex<HashMap<K, V>>,
+    key: K,
+    compute: impl FnOnce() -> avery_model::Result<V>,
+) -> avery_model::Result<V> {
+    if let Some(v) = map.lock().expect("pool lock").get(&key) {
+        return Ok(v.clone());
+    }
+    let v = compute()?;
+    map.lock().expect("pool lock").insert(key, v.clone());
+    Ok(v)
 }
 
 /// Produces frames at the model's input size.

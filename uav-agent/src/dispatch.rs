@@ -334,11 +334,7 @@ impl Dispatcher {
             .is_some_and(|s| s.left_at_s.is_some())
         {
             // Its worker's token went and nobody else is up: it waits for a worker.
-            if let Some(p) = self.pending.get_mut(&packet_id) {
-                p.worker = None;
-                p.deadline_s = None;
-            }
-            self.waiting.push_front(packet_id);
+            self.send_to_waiting_line(packet_id);
             return None;
         }
         if retry_at <= now {
@@ -387,14 +383,19 @@ impl Dispatcher {
             .collect();
         // Oldest first, ahead of anything that was already waiting.
         for &f in orphans.iter().rev() {
-            if let Some(p) = self.pending.get_mut(&f) {
-                p.worker = None;
-                p.deadline_s = None;
-            }
-            self.waiting.push_front(f);
+            self.send_to_waiting_line(f);
             self.redispatched += 1;
         }
         self.assign_waiting(now)
+    }
+
+    /// `packet_id` is held by no worker: first in the waiting line.
+    fn send_to_waiting_line(&mut self, packet_id: u64) {
+        if let Some(p) = self.pending.get_mut(&packet_id) {
+            p.worker = None;
+            p.deadline_s = None;
+        }
+        self.waiting.push_front(packet_id);
     }
 
     fn assign_waiting(&mut self, now: f64) -> Vec<Assignment> {

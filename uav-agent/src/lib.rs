@@ -191,8 +191,7 @@ pub const RECENT_LATENCIES: usize = 4096;
 /// The drone's Prometheus metrics, `avery_agent_*`, read from `stats` when scraped.
 pub fn metrics(stats: &Arc<AgentStats>) -> Arc<avery_metrics::Exposition> {
     let mut m = avery_metrics::Metrics::new("agent");
-    type Field = fn(&AgentStats) -> &AtomicU64;
-    let counters: [(&str, &str, Field); 14] = [
+    let counters: [avery_metrics::AtomicCounter<AgentStats>; 14] = [
         ("frames", "Frames captured.", |s| &s.frames),
         (
             "context_packets",
@@ -242,10 +241,7 @@ pub fn metrics(stats: &Arc<AgentStats>) -> Arc<avery_metrics::Exposition> {
             &s.busy_replies
         }),
     ];
-    for (name, help, field) in counters {
-        let s = stats.clone();
-        m.counter(name, help, move || field(&s).load(Ordering::Relaxed));
-    }
+    m.atomic_counters(stats, &counters);
     let s = stats.clone();
     m.counters(
         "insight_packets_by_tier",
