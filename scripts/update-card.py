@@ -16,11 +16,13 @@ usage: scripts/update-card.py RUN_DIR SLICE_JSON "COMMAND" VERSION [FULL_EVAL_JS
 
 The previous card's evaluation moves to `history`, so earlier runs stay on record.
 
-   or: scripts/update-card.py --re-evaluate SLICE_JSON FULL_JSON "NOTE"
+   or: scripts/update-card.py --re-evaluate SLICE_JSON FULL_JSON "NOTE" [--tiers-may-move]
   The same weights measured again after a change outside them (the wire's coding of the latent, say):
   every accuracy must equal the card's, and only the evaluation's other numbers (the latent bytes)
   and the verification slice are replaced, in the JSON and in the README's table; NOTE says why, in
-  the card's `re_evaluations`. No history entry: the run is the same.
+  the card's `re_evaluations`. No history entry: the run is the same. With --tiers-may-move (a
+  change to what a tier's packet carries, such as its CLIP features) the tiers' accuracies may
+  move, and their values before are kept in the note; everything else must still be equal.
 
 A run from a finished model (`avery train --from WEIGHTS`) must start from the weights of a run in
 the previous card's chain (its first command's `--out` folder or a later one's); the card then
@@ -64,6 +66,7 @@ def accuracies(e):
 
 if sys.argv[1:2] == ["--re-evaluate"]:
     slice_path, full_path, note = sys.argv[2:5]
+    tiers_may_move = sys.argv[5:6] == ["--tiers-may-move"]
     card_path = "model/weights/avery-tiny.card.json"
     card = json.load(open(card_path))
     sl, full = json.load(open(slice_path)), json.load(open(full_path))
@@ -71,9 +74,12 @@ if sys.argv[1:2] == ["--re-evaluate"]:
         assert old["scenes"] == new["scenes"], f"the {what} covers {new['scenes']} scenes, the card's {old['scenes']}"
         a, b = accuracies(old), accuracies(new)
         assert a.keys() == b.keys(), f"the {what} has other fields than the card's"
-        moved = [k for k in a if abs(a[k] - b[k]) > 1e-9]
+        moved = [k for k in a if abs(a[k] - b[k]) > 1e-9 and not (tiers_may_move and k.startswith(".tiers["))]
         assert not moved, f"the {what}'s accuracies moved (other weights?): {moved[:5]}"
-    card.setdefault("re_evaluations", []).append({"note": note, "latent_bytes_mean_before": [t["latent_bytes_mean"] for t in card["eval"]["tiers"]]})
+    entry = {"note": note, "latent_bytes_mean_before": [t["latent_bytes_mean"] for t in card["eval"]["tiers"]]}
+    if tiers_may_move:
+        entry["tiers_avg_iou_before"] = [t["scores"]["avg_iou"] for t in card["eval"]["tiers"]]
+    card.setdefault("re_evaluations", []).append(entry)
     card["eval"], card["verify_slice"] = full, sl
     json.dump(card, open(card_path, "w"), indent=2)
     readme = open("model/weights/README.md").read()
@@ -398,8 +404,10 @@ Command ({total_seconds / 60:.1f} min on this 2-core machine{(' (' + rep['cpu'] 
 |---|---|---|---|---|---|---|
 """ + "\n".join(rows) + f"""
 
-Everything is scored as a worker receives it: the Context features through the wire's 8-bit codes,
-each tier's latent at its own levels; answered as a worker answers, a sector summary as the counts the
+Everything is scored as a worker receives it: the Context features through the wire's 8-bit codes
+(an Insight packet's at its tier's grid: whole for high_accuracy, CLIP patch tokens averaged in 2x2
+blocks for balanced and 4x4 for high_throughput, `TierConfig::context_pool`), each tier's latent at
+its own levels; answered as a worker answers, a sector summary as the counts the
 reasoner gives when asked about each of its four subjects (`AveryModel::context_answers`). Context answer accuracy (key facts): {e['answer_accuracy']:.4f}. Intent (Context vs Insight) accuracy: {e['intent_accuracy']:.4f}.
 """ + breakdown(e) + earlier_reproductions(history) + f"""
 ## Earlier runs (from the previous cards; each scored on its own card's slice)

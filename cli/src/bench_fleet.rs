@@ -10,11 +10,8 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use avery_agent::{AgentConfig, EdgePool, FrameSource, LinkConfig};
-use avery_dashboard::auth::{Security, Users};
 use avery_mesh::acl::{Fleet, UavEntry};
-use avery_mesh::local::LocalPki;
 use avery_uplink::Trace;
 use serde::Serialize;
 
@@ -59,21 +56,6 @@ fn millis(mut v: Vec<f64>, with_max: bool) -> Millis {
     }
 }
 
-fn post_intent(
-    addr: std::net::SocketAddr,
-    token: &str,
-    body: &serde_json::Value,
-) -> anyhow::Result<()> {
-    let r = avery_dashboard::client::post_json_auth(addr, "/api/intents", body, token)?;
-    anyhow::ensure!(
-        r.status == 200,
-        "POST /api/intents: {} {}",
-        r.status,
-        r.json()
-    );
-    Ok(())
-}
-
 /// CPU seconds this process has used (user + system), from `/proc/self/stat`.
 fn process_cpu_s() -> f64 {
     let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
@@ -116,50 +98,11 @@ pub fn run(
         dashboards: vec!["dashboard".into()],
         ..Fleet::default()
     };
-    let pki = LocalPki::new(fleet.clone()).context("making a throwaway PKI")?;
-    let port = avery_mesh::free_loopback_port()?;
-    let endpoint = pki.transport("router")?.loopback(port);
-    let _router = avery_mesh::Router::start(pki.router_config(&endpoint)?)
-        .with_context(|| format!("starting the embedded router on {endpoint}"))?;
-    let client = |id: &str| {
-        pki.client_config(id, &endpoint)
-            .map_err(anyhow::Error::from)
-    };
-
     let model = Arc::new(
         avery_model::AveryModel::load_named("avery-tiny", &[], false, &candle_core::Device::Cpu)?.0,
     );
     let lut = avery_lut::Lut::load(&avery_lut::Lut::default_path(&model.config().name))?;
-    let worker_handles = fleet
-        .workers
-        .iter()
-        .map(|id| Ok(avery_worker::spawn(id, client(id)?, model.clone())?))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()?;
-    let (users, password) = Users::generated_operator("operator");
-    let http: std::net::SocketAddr = "127.0.0.1:0".parse().expect("an address");
-    let security = Security::new(users, http).with_intent_rate(6000, 1000);
-    let store = avery_dashboard::Store::temporary(avery_dashboard::Retention::default())?;
-    let (tx, rx) = tokio::sync::oneshot::channel();
-    let dash_config = client("dashboard")?;
-    let dash = rt.block_on(async move {
-        let session = avery_mesh::Mesh::open(dash_config)?;
-        let dash = avery_dashboard::Dashboard::start(session, "dashboard", store).await?;
-        tokio::spawn(avery_dashboard::serve(
-            dash.clone(),
-            security,
-            http,
-            Some(tx),
-            std::future::pending::<()>(),
-        ));
-        anyhow::Ok(dash)
-    })?;
-    let addr = rt.block_on(rx).context("the dashboard did not start")?;
-    let token = avery_dashboard::client::login(addr, "operator", &password)?;
+    let mut mesh = crate::harness::LocalMesh::start(&fleet, model.clone())?;
 
     let size = model.config().image.img_size as u32;
     let pool = Arc::new(EdgePool::synthetic(
@@ -182,23 +125,12 @@ pub fn run(
         cfg.preview_px = 0;
         agents.push(avery_agent::spawn(
             cfg,
-            client(&uav.id)?,
+            mesh.client(&uav.id)?,
             model.clone(),
             lut.clone(),
         )?);
     }
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let online = dash.with_state(|s| s.uavs.values().filter(|u| u.online).count());
-        if online == uavs {
-            break;
-        }
-        anyhow::ensure!(
-            Instant::now() < deadline,
-            "only {online} of {uavs} drones came online in 120 s"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    mesh.wait_online(uavs, Duration::from_secs(120))?;
 
     // Fan-out: fleet-wide Context intents, from the POST to each drone accepting it.
     let rounds = 10;
@@ -210,7 +142,7 @@ pub fn run(
             .collect();
         let posted_ms = avery_mesh::now_ms();
         let body = serde_json::json!({"target": "fleet", "prompt": format!("How many people are on the roofs? ({round})"), "level": "context"});
-        post_intent(addr, &token, &body)?;
+        mesh.post_intent(&body)?;
         let until = Instant::now() + Duration::from_secs(30);
         for (a, b) in agents.iter().zip(&before) {
             while a.stats().intents.load(Ordering::Relaxed) <= *b {
@@ -228,7 +160,7 @@ pub fn run(
 
     // Throughput: every drone streams Insight for `seconds`.
     let body = serde_json::json!({"target": "fleet", "prompt": "Highlight the people on the red roof", "level": "insight", "min_rate_pps": 0.5});
-    post_intent(addr, &token, &body)?;
+    mesh.post_intent(&body)?;
     // A warm-up second, then the window.
     std::thread::sleep(Duration::from_secs(2));
     let answers = |agents: &[avery_agent::AgentHandle]| -> u64 {
@@ -251,14 +183,14 @@ pub fn run(
     }
     let (a0, b0, cpu0, t0) = (
         answers(&agents),
-        busy(&worker_handles),
+        busy(&mesh.workers),
         process_cpu_s(),
         Instant::now(),
     );
     std::thread::sleep(Duration::from_secs_f64(seconds));
     let (a1, b1, cpu1, elapsed) = (
         answers(&agents),
-        busy(&worker_handles),
+        busy(&mesh.workers),
         process_cpu_s(),
         t0.elapsed().as_secs_f64(),
     );
@@ -295,7 +227,7 @@ pub fn run(
     for a in agents {
         a.stop();
     }
-    for w in worker_handles {
+    for w in std::mem::take(&mut mesh.workers) {
         w.stop();
     }
     if json {

@@ -60,6 +60,8 @@ pub enum ControllerFlag {
     Alg1,
     /// Algorithm 1 on a discounted estimate, with a margin to step up.
     Robust,
+    /// The LUT's first tier whatever the bandwidth (a static baseline: pass a one-tier LUT).
+    Static,
 }
 
 impl From<ControllerFlag> for Controller {
@@ -67,6 +69,7 @@ impl From<ControllerFlag> for Controller {
         match c {
             ControllerFlag::Alg1 => Controller::Alg1,
             ControllerFlag::Robust => Controller::Robust,
+            ControllerFlag::Static => Controller::Static,
         }
     }
 }

@@ -7,6 +7,8 @@ mod bench_fleet;
 mod controller;
 mod data;
 mod eval;
+mod experiment;
+mod harness;
 mod infer;
 mod intent;
 #[allow(dead_code)] // shared with cli/tests/faults.rs, which uses the rest
@@ -14,6 +16,7 @@ mod lab;
 mod lut;
 mod mesh;
 mod metrics;
+mod netns;
 mod report;
 mod soak;
 mod train;
@@ -90,6 +93,11 @@ enum Command {
         #[command(subcommand)]
         command: report::ReportCommand,
     },
+    /// Experiments on the live mesh (the paper's dynamic evaluation).
+    Experiment {
+        #[command(subcommand)]
+        command: experiment::ExperimentCommand,
+    },
     /// Benchmarks (ratios measured in one run; not tests).
     Bench {
         #[command(subcommand)]
@@ -140,6 +148,7 @@ fn main() -> std::process::ExitCode {
         Command::Lut { command } => lut::run(command),
         Command::Bench { command } => bench::run(command),
         Command::Report { command } => report::run(command),
+        Command::Experiment { command } => experiment::run(command),
         Command::Demo(args) => mesh::demo(args),
         Command::Agent(args) => mesh::agent(args),
         Command::Worker(args) => mesh::worker(args),

@@ -237,11 +237,47 @@ pub struct AgentArgs {
     /// Insight packets per second at most (the link and the controller usually bind first).
     #[arg(long, default_value_t = 10.0)]
     max_insight_pps: f64,
+    /// The uplink: the trace-driven link model, or a real interface (`--uplink-dev`) that
+    /// something else shapes, such as `avery experiment dynamic --link kernel`'s tbf.
+    #[arg(long, value_enum, default_value = "model")]
+    link: LinkKind,
+    /// With `--link kernel`: the interface the drone's packets leave by (its transmit counter
+    /// tells when a packet has gone; the estimator measures it).
+    #[arg(long)]
+    uplink_dev: Option<String>,
+    /// When the trace's time 0 is, ms since the Unix epoch (drones started apart play one
+    /// trace in step; default: when the agent starts).
+    #[arg(long)]
+    trace_start_unix_ms: Option<u64>,
+    /// Seconds between telemetry messages.
+    #[arg(long, default_value_t = 1.0)]
+    telemetry_interval: f64,
     #[command(flatten)]
     metrics: crate::metrics::MetricsArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
+}
+
+/// Which link a drone's uplink is.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkKind {
+    /// The agent's trace-driven link model (a token bucket in the drone's process).
+    Model,
+    /// A real interface shaped by the kernel (`tbf` on a veth in the drone's network namespace).
+    Kernel,
+}
+
+/// The `Instant` of `unix_ms` (ms since the Unix epoch) on this process's clock.
+fn instant_of_unix_ms(unix_ms: u64) -> Instant {
+    let (now, now_ms) = (Instant::now(), avery_mesh::now_ms());
+    if unix_ms >= now_ms {
+        now + Duration::from_millis(unix_ms - now_ms)
+    } else {
+        now.checked_sub(Duration::from_millis(now_ms - unix_ms))
+            .unwrap_or(now)
+    }
 }
 
 /// Flags of `avery worker`.
@@ -470,6 +506,22 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
     );
     args.uplink.apply(&mut cfg);
     cfg.max_insight_pps = args.max_insight_pps;
+    cfg.trace_starts_at = args.trace_start_unix_ms.map(instant_of_unix_ms);
+    anyhow::ensure!(
+        args.telemetry_interval.is_finite() && args.telemetry_interval > 0.0,
+        "--telemetry-interval must be > 0 seconds"
+    );
+    cfg.telemetry_interval_s = args.telemetry_interval;
+    cfg.uplink_device = match (args.link, args.uplink_dev) {
+        (LinkKind::Kernel, Some(dev)) => Some(dev),
+        (LinkKind::Kernel, None) => {
+            anyhow::bail!(
+                "--link kernel needs --uplink-dev DEV, the interface the packets leave by"
+            )
+        }
+        (LinkKind::Model, Some(_)) => anyhow::bail!("--uplink-dev is for --link kernel"),
+        (LinkKind::Model, None) => None,
+    };
     print_scales(&cfg);
     let handle = avery_agent::spawn(cfg, args.mesh.config(&args.id)?, model, lut)?;
     let metrics = args.metrics.serve(handle.metrics())?;

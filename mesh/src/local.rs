@@ -21,7 +21,13 @@ pub const LOCAL_ROUTER: &str = "router";
 
 impl LocalPki {
     /// Makes the CA and issues every identity of `fleet` (plus a router `router` if it has none).
-    pub fn new(mut fleet: Fleet) -> Result<Self, Error> {
+    pub fn new(fleet: Fleet) -> Result<Self, Error> {
+        Self::with_router_names(fleet, &[])
+    }
+
+    /// The same, the routers' certificates also naming `names` (IP addresses or DNS names they
+    /// are reached at besides loopback: a veth's address, say).
+    pub fn with_router_names(mut fleet: Fleet, names: &[String]) -> Result<Self, Error> {
         if fleet.routers.is_empty() {
             fleet.routers.push(RouterEntry::named(LOCAL_ROUTER));
         }
@@ -33,7 +39,13 @@ impl LocalPki {
         let requests: Vec<Request> = fleet
             .identities()
             .into_iter()
-            .map(|(role, id)| Request::new(role, &id))
+            .map(|(role, id)| {
+                let mut r = Request::new(role, &id);
+                if role == Role::Router {
+                    r.sans.extend(names.iter().cloned());
+                }
+                r
+            })
             .collect();
         let pki = Pki::init(dir.path(), &requests)?;
         Ok(Self { dir, pki, fleet })

@@ -257,10 +257,21 @@ pub struct TierConfig {
     /// use [`QuantStep::PerChannel`].
     #[serde(default)]
     pub step: QuantStep,
+    /// The CLIP features an Insight packet of this tier carries: patch tokens averaged in
+    /// `context_pool x context_pool` blocks of the encoder's grid (the class token and the
+    /// pooled embedding always travel whole; the server repeats each block back). 1 sends the
+    /// whole grid; the side must divide the grid's. Configurations written before the field
+    /// use 1.
+    #[serde(default = "whole_grid")]
+    pub context_pool: u16,
 }
 
 fn full_levels() -> u16 {
     256
+}
+
+fn whole_grid() -> u16 {
+    1
 }
 
 /// How a tier's quantizer spaces each channel's codes.
@@ -324,6 +335,7 @@ pub fn paper_tiers() -> Vec<TierConfig> {
         ratio,
         levels: 256,
         step: QuantStep::PerChannel,
+        context_pool: 1,
     })
     .collect()
 }
@@ -364,13 +376,17 @@ impl ModelConfig {
             split_block: 1,
             // More channels at fewer levels, each tier at the fewest levels within about a point
             // of its best (train/EXPERIMENTS.md, "Levels per tier" and "Levels at the knee"),
-            // one step for all of a frame's channels ("One step for every channel").
+            // one step for all of a frame's channels ("One step for every channel"). The CLIP
+            // tokens cost the reasoner under 0.3 points averaged 4x4 but are most of a packet
+            // ("What an Insight packet carries"): the lower tiers send them pooled, so the tiers
+            // trade bytes as the paper's do.
             tiers: paper_tiers()
                 .into_iter()
-                .zip([24, 24, 64])
-                .map(|(t, levels)| TierConfig {
+                .zip([(24, 1), (24, 2), (64, 4)])
+                .map(|(t, (levels, context_pool))| TierConfig {
                     levels,
                     step: QuantStep::Shared,
+                    context_pool,
                     ..t
                 })
                 .collect(),

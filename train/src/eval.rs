@@ -48,10 +48,17 @@ pub struct TierScores {
     /// How the channels' steps were chosen.
     #[serde(default)]
     pub step: QuantStep,
+    /// Pool side of the CLIP patch grid its packets carry (`TierConfig::context_pool`).
+    #[serde(default = "whole_grid")]
+    pub context_pool: u16,
     /// Mean bytes of the quantized latent as the packet carries it (the `QP` layout range-coded).
     pub latent_bytes_mean: f64,
     /// Largest.
     pub latent_bytes_max: usize,
+}
+
+fn whole_grid() -> u16 {
+    1
 }
 
 /// Everything measured on a validation slice.
@@ -145,17 +152,19 @@ fn score_scene(
     tiers: &[avery_model::TierConfig],
 ) -> avery_model::Result<SceneScores> {
     let k = model.config().split_block;
+    let packet_err = |e: avery_packets::Error| avery_model::Error::Config(e.to_string());
     // Scored as a worker gets them: through the wire's 8-bit feature codes.
-    let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?)
-        .map_err(|e| avery_model::Error::Config(e.to_string()))?;
+    let features = model.context_features(&scene.image)?;
+    let ctx = avery_packets::features_as_sent(model, &features).map_err(packet_err)?;
     let requests = scene.insight_requests();
     let questions = scene.context_questions();
-    let repeat = |n: usize| -> avery_model::Result<ContextFeatures> {
+    let repeat_of = |ctx: &ContextFeatures, n: usize| -> avery_model::Result<ContextFeatures> {
         Ok(ContextFeatures {
             pooled: repeat_rows(&ctx.pooled, n)?,
             tokens: repeat_rows(&ctx.tokens, n)?,
         })
     };
+    let repeat = |n: usize| repeat_of(&ctx, n);
     let mut out = SceneScores {
         answers: vec![],
         intent_ok: 0,
@@ -195,6 +204,16 @@ fn score_scene(
         out.full.push((r.query.subject.index(), overlap(&m, r)?));
     }
     for t in tiers {
+        // An Insight packet carries the tier's features (`TierConfig::context_pool`).
+        let seg = if t.context_pool == 1 {
+            reasoned.seg_embedding.clone()
+        } else {
+            let sent = avery_packets::tier_features_as_sent(model, &features, &t.name)
+                .map_err(packet_err)?;
+            model
+                .reason(&prompts, &repeat_of(&sent, prompts.len())?)?
+                .seg_embedding
+        };
         let bottleneck = model.bottleneck(&t.name)?;
         let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
         let sent = avery_protocol::InsightPacket::compress_latent(&latent.to_bytes())
@@ -203,7 +222,7 @@ fn score_scene(
         let embedding = model.insight_tail(&latent, &t.name)?;
         let overlaps = requests
             .iter()
-            .zip(masks(model, &embedding, &reasoned.seg_embedding)?)
+            .zip(masks(model, &embedding, &seg)?)
             .map(|(r, m)| overlap(&m, r))
             .collect::<avery_model::Result<_>>()?;
         out.tiers.push((overlaps, sent));
@@ -290,6 +309,7 @@ pub fn evaluate(
                 ratio: t.ratio,
                 levels: t.levels,
                 step: t.step,
+                context_pool: t.context_pool,
                 scores: (&m).into(),
                 latent_bytes_mean: bytes as f64 / latents.max(1) as f64,
                 latent_bytes_max: max,

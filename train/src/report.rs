@@ -297,13 +297,14 @@ pub fn equal_bytes_baseline(
         let prompts: Vec<&str> = requests.iter().map(|r| r.prompt.as_str()).collect();
         // The tiers' features travel in the packet (8-bit codes); the JPEG's are computed on the
         // server from the decoded frame.
-        let ctx = avery_packets::features_as_sent(model, &model.context_features(&scene.image)?)
-            .map_err(err)?;
-        let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
+        let features = model.context_features(&scene.image)?;
         let act = model
             .image_encoder()
             .head(&model.insight_pixels(&scene.image)?, k)?;
         for (t, a) in cfg.tiers.iter().zip(acc.iter_mut()) {
+            let ctx =
+                avery_packets::tier_features_as_sent(model, &features, &t.name).map_err(err)?;
+            let out = model.reason(&prompts, &repeat_features(&ctx, prompts.len())?)?;
             let bottleneck = model.bottleneck(&t.name)?;
             let latent = bottleneck.quantize(&bottleneck.encode(&act)?)?;
             // The budget is what the protocol sends: the `QP` bytes range-coded (JPEG is

@@ -15,6 +15,7 @@
 
 mod camera;
 mod dispatch;
+pub mod interface;
 pub mod sim;
 
 use std::collections::{BTreeMap, VecDeque};
@@ -118,6 +119,15 @@ pub struct AgentConfig {
     pub max_in_flight: usize,
     /// Which controller picks the Insight tier (Algorithm 1 unless told).
     pub controller: Controller,
+    /// When the trace's time 0 is (default: when the agent starts), so that drones started
+    /// one after another play one trace in step; before it the trace's first rate holds.
+    pub trace_starts_at: Option<Instant>,
+    /// Seconds between telemetry messages.
+    pub telemetry_interval_s: f64,
+    /// A real uplink (`--link kernel`): the interface whose transmit counter says when a packet
+    /// has left. Packets then go out at once (the link model only sets their deadlines and the
+    /// telemetry's `link_mbps`) and the estimator measures the interface.
+    pub uplink_device: Option<String>,
 }
 
 impl AgentConfig {
@@ -136,6 +146,9 @@ impl AgentConfig {
             estimator_max_age_s: 3.0,
             max_in_flight: 4,
             controller: Controller::Alg1,
+            trace_starts_at: None,
+            telemetry_interval_s: 1.0,
+            uplink_device: None,
         }
     }
 }
@@ -337,7 +350,9 @@ enum Kind {
 struct Sent {
     kind: Kind,
     bytes: usize,
-    seconds: f64,
+    /// What the estimator learns: bytes over seconds the link was busy with them (none when
+    /// the send could not be timed, a one-frame packet on a real link).
+    sample: Option<(usize, f64)>,
     done_s: f64,
     /// An addressed packet: its id, worker and deadline (agent seconds).
     work: Option<(u64, String, f64)>,
@@ -386,10 +401,12 @@ pub fn spawn(
     if !(config.context_pps.is_finite()
         && config.context_pps > 0.0
         && config.max_insight_pps.is_finite()
-        && config.max_insight_pps > 0.0)
+        && config.max_insight_pps > 0.0
+        && config.telemetry_interval_s.is_finite()
+        && config.telemetry_interval_s > 0.0)
     {
         return Err(Error::Config(
-            "context and Insight rates must be positive".into(),
+            "context and Insight rates and the telemetry interval must be positive".into(),
         ));
     }
     let link = Link::new(
@@ -474,7 +491,17 @@ pub fn spawn(
     let id = config.id.clone();
     let (out_tx, out_rx) = std::sync::mpsc::sync_channel::<Outgoing>(8);
     let queued = Arc::new(AtomicUsize::new(0));
+    let device = config
+        .uplink_device
+        .as_deref()
+        .map(interface::TxCounter::open)
+        .transpose()?;
     let clock = Instant::now();
+    let link = match config.trace_starts_at {
+        Some(at) if at >= clock => link.starting_at((at - clock).as_secs_f64()),
+        Some(at) => link.starting_at(-(clock - at).as_secs_f64()),
+        None => link,
+    };
     let uplink = {
         let (session, stop, queued, events, link, id) = (
             session.clone(),
@@ -486,7 +513,11 @@ pub fn spawn(
         );
         std::thread::Builder::new()
             .name(format!("uplink-{id}"))
-            .spawn(move || uplink_loop(&session, link, clock, out_rx, &events, &queued, &stop, &id))
+            .spawn(move || {
+                uplink_loop(
+                    &session, link, device, clock, out_rx, &events, &queued, &stop, &id,
+                )
+            })
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
     let control = {
@@ -535,6 +566,7 @@ fn kind_name(m: &Message) -> &'static str {
 fn uplink_loop(
     session: &Mesh,
     mut link: Link,
+    device: Option<interface::TxCounter>,
     clock: Instant,
     rx: Receiver<Outgoing>,
     events: &Inbox<Event>,
@@ -571,9 +603,15 @@ fn uplink_loop(
             }
         };
         let (start, done) = link.send(bytes.len(), now);
-        // The deadline counts from when the packet leaves the link (the link model knows when).
+        // The deadline counts from when the packet leaves the link: the model knows when; a real
+        // link's packet is still under way, so it gets the model's time twice, plus a second.
+        let leaves_s = if device.is_none() {
+            done
+        } else {
+            done + (done - now) + 1.0
+        };
         let work = work.map(|(mut m, packet_id, worker, budget_s)| {
-            let deadline_s = done + budget_s;
+            let deadline_s = leaves_s + budget_s;
             set_deadline(
                 &mut m,
                 avery_mesh::now_ms()
@@ -584,25 +622,46 @@ fn uplink_loop(
             }
             (packet_id, worker, deadline_s)
         });
-        // Hold the packet for as long as the radio would take to carry it.
-        while clock.elapsed().as_secs_f64() < done {
-            if stop.load(Ordering::Relaxed) {
-                return;
-            }
-            let left = done - clock.elapsed().as_secs_f64();
-            std::thread::sleep(Duration::from_secs_f64(left.clamp(0.0, 0.05)));
-        }
         let len = bytes.len();
-        // A plain put, not a declared publisher per work key: with declared publishers a loaded
-        // machine answered packets twice (ARCHITECTURE.md, "The mesh wall").
-        if let Err(e) = session.put(&out.key, bytes, out.stream) {
-            tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
-        }
+        let put = |bytes: Vec<u8>| {
+            // A plain put, not a declared publisher per work key: with declared publishers a
+            // loaded machine answered packets twice (ARCHITECTURE.md, "The mesh wall").
+            if let Err(e) = session.put(&out.key, bytes, out.stream) {
+                tracing::warn!(uav = %id, "publishing on {}: {e}", out.key);
+            }
+        };
+        let (sent_bytes, done, sample) = match &device {
+            // The model: hold the packet for as long as the radio would take to carry it.
+            None => {
+                while clock.elapsed().as_secs_f64() < done {
+                    if stop.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    let left = done - clock.elapsed().as_secs_f64();
+                    std::thread::sleep(Duration::from_secs_f64(left.clamp(0.0, 0.05)));
+                }
+                put(bytes);
+                (len, done, Some((len, done - start)))
+            }
+            // A real link: out at once, sent when the interface has carried as much.
+            Some(counter) => {
+                let before = counter.read().unwrap_or(0);
+                let start = clock.elapsed().as_secs_f64();
+                put(bytes);
+                let c = counter.wait_for(before, len as u64, || stop.load(Ordering::Relaxed));
+                tracing::debug!(uav = %id, len, carried = c.bytes, seconds = c.seconds, sustained = ?c.sustained, "sent on {}", counter.device());
+                (
+                    c.bytes as usize,
+                    start + c.seconds,
+                    c.sustained.map(|(b, s)| (b as usize, s)),
+                )
+            }
+        };
         queued.fetch_sub(1, Ordering::SeqCst);
         events.offer(Event::Sent(Sent {
             kind: out.kind,
-            bytes: len,
-            seconds: done - start,
+            bytes: sent_bytes,
+            sample,
             done_s: done,
             work,
         }));
@@ -813,10 +872,11 @@ impl Control {
                 self.dispatcher.worker_left(&w, self.now());
             }
             Event::Sent(s) => {
-                self.estimator.record_at(s.bytes, s.seconds, s.done_s);
-                if s.seconds > 0.0 {
-                    self.schedule
-                        .observe(s.bytes as f64 * 8.0 / s.seconds / 1e6);
+                if let Some((bytes, seconds)) = s.sample {
+                    self.estimator.record_at(bytes, seconds, s.done_s);
+                    if seconds > 0.0 {
+                        self.schedule.observe(bytes as f64 * 8.0 / seconds / 1e6);
+                    }
                 }
                 self.delivered.push_back((s.done_s, s.kind));
                 if let Some((packet_id, worker, deadline_s)) = s.work {
@@ -1246,7 +1306,7 @@ impl Control {
         }
 
         if now >= self.next_telemetry_s {
-            self.next_telemetry_s = now + 1.0;
+            self.next_telemetry_s = now + self.cfg.telemetry_interval_s;
             let t = self.telemetry(now, queued, stats);
             match avery_protocol::encode(&Message::Telemetry(t)) {
                 Ok(bytes) => {

@@ -12,6 +12,8 @@ pub struct Link {
     bandwidth_scale: f64,
     busy_until: f64,
     repeat: bool,
+    /// Wall time at which trace time 0 is reached (before it, the trace's first rate holds).
+    start_s: f64,
 }
 
 impl Link {
@@ -33,7 +35,22 @@ impl Link {
             bandwidth_scale,
             busy_until: 0.0,
             repeat: false,
+            start_s: 0.0,
         })
+    }
+
+    /// The trace starts at wall time `start_s` instead of 0 (negative: it is already that far
+    /// in), so drones started at different moments can play one trace in step.
+    pub fn starting_at(mut self, start_s: f64) -> Self {
+        if start_s.is_finite() {
+            self.start_s = start_s;
+        }
+        self
+    }
+
+    /// Trace time at wall time `t`.
+    fn trace_time(&self, t: f64) -> f64 {
+        (t - self.start_s).max(0.0) * self.time_scale
     }
 
     /// Plays the trace again from the start when it ends (a drone flies longer than its trace).
@@ -67,7 +84,7 @@ impl Link {
 
     /// Rate at wall time `t`, Mbps (already scaled): what an oracle would read.
     pub fn rate_mbps(&self, t: f64) -> f64 {
-        self.trace.at(self.fold(t * self.time_scale).0) * self.bandwidth_scale
+        self.trace.at(self.fold(self.trace_time(t)).0) * self.bandwidth_scale
     }
 
     /// How long the trace lasts in wall time.
@@ -80,30 +97,42 @@ impl Link {
     /// only makes the trace's segments shorter.
     pub fn send(&mut self, bytes: usize, now: f64) -> (f64, f64) {
         let start = now.max(self.busy_until);
-        let mut bits = bytes as f64 * 8.0;
-        let mut t = start;
-        while bits > 0.0 {
-            let (mbps, end_trace) = self.segment(t * self.time_scale);
-            let end = end_trace / self.time_scale;
-            let rate = mbps * self.bandwidth_scale * 1e6;
-            if rate <= 0.0 {
-                if end.is_infinite() {
-                    t = f64::INFINITY;
-                    break;
-                }
-                t = end;
-                continue;
+        let done = self.carry(bytes as f64 * 8.0, start);
+        self.busy_until = done;
+        (start, done)
+    }
+
+    /// When `bits` sent from wall time `start` are through. Walks the trace in trace time, so
+    /// each segment's end is exactly where the next one starts (in wall time the round trip
+    /// through the time scale and the start could stall on a segment's edge).
+    fn carry(&self, mut bits: f64, start: f64) -> f64 {
+        let wall = |tau: f64| tau / self.time_scale + self.start_s;
+        // Before the trace starts, its first rate holds.
+        if start < self.start_s {
+            let rate = self.trace.at(0.0) * self.bandwidth_scale * 1e6;
+            let can = rate * (self.start_s - start);
+            if rate > 0.0 && can >= bits {
+                return start + bits / rate;
             }
-            let can = rate * (end - t);
-            if can >= bits {
-                t += bits / rate;
+            bits -= can.max(0.0);
+        }
+        let mut tau = self.trace_time(start);
+        while bits > 0.0 {
+            let (mbps, end) = self.segment(tau);
+            if end.is_infinite() && mbps <= 0.0 {
+                return f64::INFINITY;
+            }
+            let rate = mbps * self.bandwidth_scale * 1e6;
+            let can = rate * (end - tau) / self.time_scale;
+            if rate > 0.0 && can >= bits {
+                tau += bits / rate * self.time_scale;
                 break;
             }
-            bits -= can;
-            t = end;
+            bits -= can.max(0.0);
+            // A segment always ends after where it was looked up; the nudge only guards that.
+            tau = if end > tau { end } else { tau + 1e-9 };
         }
-        self.busy_until = t;
-        (start, t)
+        wall(tau)
     }
 
     /// When the link is next free (wall time).
@@ -159,6 +188,36 @@ mod tests {
         assert!((d - 2.0).abs() < 1e-9, "{d}");
         let (_, d) = l.send(1_000_000, 2.0); // 8 Mbps again
         assert!((d - 3.0).abs() < 1e-9, "{d}");
+    }
+
+    #[test]
+    fn a_link_started_later_holds_the_first_rate_until_then() {
+        // Trace time 0 at wall time 2: 8 Mbps until wall 3, then 16.
+        let mut l = Link::new(Trace::from_per_second(&[8.0, 16.0]), 1.0, 1.0)
+            .unwrap()
+            .starting_at(2.0);
+        assert_eq!(l.rate_mbps(0.5), 8.0);
+        assert_eq!(l.rate_mbps(2.5), 8.0);
+        assert_eq!(l.rate_mbps(3.5), 16.0);
+        // 2 MB from wall 1: 2 s at 8 Mbps (to wall 3), then the rest at 16 Mbps by wall 3.5.
+        let (_, d) = l.send(3_000_000, 1.0);
+        assert!((d - 3.5).abs() < 1e-9, "{d}");
+        // A start in the past: the trace is already 1 s in.
+        let l = Link::new(Trace::from_per_second(&[8.0, 16.0]), 1.0, 1.0)
+            .unwrap()
+            .starting_at(-1.0);
+        assert_eq!(l.rate_mbps(0.5), 16.0);
+    }
+
+    #[test]
+    fn a_shifted_fast_trace_crosses_every_segment_edge() {
+        // Segment edges at wall 0.3 + k/7 are not exact in binary; the send must not stall on one.
+        let mut l = Link::new(Trace::from_per_second(&[8.0; 100]), 7.0, 1.0)
+            .unwrap()
+            .repeating()
+            .starting_at(0.3);
+        let (_, d) = l.send(100_000_000, 0.0); // 800 Mbit at 8 Mbps
+        assert!((d - 100.0).abs() < 1e-6, "{d}");
     }
 
     #[test]

@@ -37,6 +37,9 @@ pub enum Controller {
     /// spare, so a drop costs one late packet instead of several and an estimate at a tier's
     /// edge does not flap.
     Robust,
+    /// The LUT's first tier whatever the bandwidth: the paper's static baselines (give the
+    /// drone a LUT of that one tier). Not adaptive: its stream slows with the link instead.
+    Static,
 }
 
 impl Controller {
@@ -45,6 +48,7 @@ impl Controller {
         match self {
             Controller::Alg1 => "alg1",
             Controller::Robust => "robust",
+            Controller::Static => "static",
         }
     }
 }
@@ -132,7 +136,7 @@ impl Schedule {
     pub fn planning_mbps(&self, sensed_mbps: Option<f64>) -> Option<f64> {
         let b = sensed_mbps?;
         Some(match self.controller {
-            Controller::Alg1 => b,
+            Controller::Alg1 | Controller::Static => b,
             Controller::Robust => {
                 let interval = self.context_interval_s(self.context_bytes, true, Some(b));
                 let context_share = if self.context_pps > 0.0 && b > 0.0 {
@@ -156,6 +160,38 @@ impl Schedule {
         overhead_bytes: f64,
     ) -> Step {
         self.predicted_mbps = sensed_mbps;
+        let decision = match (self.controller, lut.tiers.first()) {
+            (Controller::Static, Some(first)) => Decision::Insight {
+                tier: first.name.clone(),
+                pps: sensed_mbps.map_or(0.0, |b| {
+                    avery_lut::max_rate_pps(b, first.payload_bytes_mean + overhead_bytes)
+                }),
+            },
+            _ => self.adapt(lut, request, sensed_mbps, overhead_bytes),
+        };
+        let tier = match &decision {
+            Decision::Insight { tier, .. } => Some(tier.clone()),
+            _ => None,
+        };
+        let changed = self.decided && tier != self.tier;
+        self.switches += u64::from(changed);
+        self.decided = true;
+        self.tier = tier.clone();
+        Step {
+            decision,
+            tier,
+            changed,
+        }
+    }
+
+    /// Algorithm 1's choice, or the robust controller's.
+    fn adapt(
+        &self,
+        lut: &Lut,
+        request: &Request,
+        sensed_mbps: Option<f64>,
+        overhead_bytes: f64,
+    ) -> Decision {
         let mut decision = choose(
             lut,
             request,
@@ -177,19 +213,7 @@ impl Schedule {
                 }
             }
         }
-        let tier = match &decision {
-            Decision::Insight { tier, .. } => Some(tier.clone()),
-            _ => None,
-        };
-        let changed = self.decided && tier != self.tier;
-        self.switches += u64::from(changed);
-        self.decided = true;
-        self.tier = tier.clone();
-        Step {
-            decision,
-            tier,
-            changed,
-        }
+        decision
     }
 
     /// A step up to a larger tier than the current one stands only if that tier is also chosen
@@ -369,6 +393,24 @@ mod tests {
         let none = s.decide(&lut, &request(), Some(0.5), 0.0);
         assert!(none.tier.is_none() && none.changed, "{none:?}");
         assert!(matches!(none.decision, Decision::NoFeasibleTier { .. }));
+    }
+
+    #[test]
+    fn a_static_controller_keeps_its_one_tier_whatever_the_bandwidth() {
+        let mut lut = Lut::paper_lisa7b();
+        lut.tiers.retain(|t| t.name == "balanced");
+        let mut s = Schedule::new(2.0).with_controller(Controller::Static);
+        for b in [None, Some(0.5), Some(9.0), Some(30.0)] {
+            let step = s.decide(&lut, &request(), b, 0.0);
+            assert_eq!(step.tier.as_deref(), Some("balanced"), "{b:?}");
+            // Its rate is what the link gives that tier, below F_I or not.
+            let Decision::Insight { pps, .. } = step.decision else {
+                panic!("{step:?}")
+            };
+            let want = b.map_or(0.0, |b| avery_lut::max_rate_pps(b, 1_350_000.0));
+            assert!((pps - want).abs() < 1e-9, "{pps} {want}");
+        }
+        assert_eq!(s.switches(), 0);
     }
 
     #[test]

@@ -151,6 +151,38 @@ impl Trace {
         Self::from_per_second(&samples)
     }
 
+    /// The samples, `(t_s, mbps)`, each held until the next (the last until [`Trace::duration_s`]).
+    pub fn samples(&self) -> &[(f64, f64)] {
+        &self.samples
+    }
+
+    /// The trace as the CSV [`Trace::load`] reads (its end is the last sample plus one second
+    /// when it was longer than that: a CSV has no end of its own).
+    pub fn to_csv(&self) -> String {
+        let mut out = String::from("t_s,bandwidth_mbps\n");
+        for (t, mbps) in &self.samples {
+            out.push_str(&format!("{t},{mbps}\n"));
+        }
+        out
+    }
+
+    /// The first `seconds` of the trace (all of it when it is shorter).
+    pub fn truncated(&self, seconds: f64) -> Self {
+        if !(seconds.is_finite() && seconds > 0.0 && seconds < self.end) {
+            return self.clone();
+        }
+        let samples: Vec<(f64, f64)> = self
+            .samples
+            .iter()
+            .copied()
+            .filter(|&(t, _)| t < seconds)
+            .collect();
+        Self {
+            samples,
+            end: seconds,
+        }
+    }
+
     /// How long the trace lasts: the last sample is held for one sample period.
     pub fn duration_s(&self) -> f64 {
         self.end
@@ -180,5 +212,22 @@ fn uniform(mut state: u64) -> impl FnMut() -> f64 {
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_truncated_trace_keeps_its_first_seconds() {
+        let t = Trace::from_per_second(&[8.0, 12.0, 16.0, 20.0]);
+        let head = t.truncated(2.5);
+        assert_eq!(head.duration_s(), 2.5);
+        assert_eq!(head.at(2.2), 16.0);
+        assert_eq!(head.at(1.0), 12.0);
+        // Longer than the trace, or nonsense: the whole trace.
+        assert_eq!(t.truncated(10.0), t);
+        assert_eq!(t.truncated(f64::NAN), t);
     }
 }

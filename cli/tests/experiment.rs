@@ -1,0 +1,229 @@
+//! `avery experiment dynamic` end to end on a short trace: the live mesh in one process, one
+//! drone per configuration, every answered mask scored. What a slow link must do to each
+//! configuration is checked from the outside, on the files it writes.
+
+use std::process::Command;
+
+#[test]
+fn a_short_dynamic_experiment_scores_every_configuration_and_writes_its_figure() {
+    let dir = tempfile::tempdir().unwrap();
+    // 12 trace seconds at 16 Mbps (paper units: High Accuracy feasible), then 28 at 6
+    // (High Accuracy is not; the smaller tiers are), at 4 trace seconds per wall second.
+    let trace = dir.path().join("trace.csv");
+    let mut csv = String::from("t_s,bandwidth_mbps\n");
+    for t in 0..40 {
+        csv.push_str(&format!("{t},{}\n", if t < 12 { 16.0 } else { 6.0 }));
+    }
+    std::fs::write(&trace, csv).unwrap();
+    let out = dir.path().join("run");
+    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
+        .args(["experiment", "dynamic", "--trace"])
+        .arg(&trace)
+        .args([
+            "--time-scale",
+            "4",
+            "--fi-window",
+            "3",
+            "--frames",
+            "40",
+            "--json",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["duration_s"], 40.0);
+    let configs = report["configs"].as_array().unwrap();
+    let names: Vec<&str> = configs
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["adaptive", "high_accuracy", "balanced", "high_throughput"]
+    );
+    let by = |name: &str| configs.iter().find(|c| c["name"] == name).unwrap();
+    for c in configs {
+        for field in [
+            "avg_iou",
+            "giou",
+            "ciou",
+            "pps",
+            "packets",
+            "window_violations",
+            "feasible_seconds",
+            "tier_seconds",
+        ] {
+            assert!(!c[field].is_null(), "{} has no {field}", c["name"]);
+        }
+        assert!(c["packets"].as_u64().unwrap() > 0, "{c}");
+        let iou = c["avg_iou"].as_f64().unwrap();
+        assert!(iou > 0.3 && iou <= 1.0, "{c}");
+    }
+    // Static tiers stay in their tier; the smaller one sends more often.
+    assert!(
+        by("high_accuracy")["tier_seconds"]["high_accuracy"]
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    assert!(by("high_accuracy")["tier_seconds"]
+        .get("balanced")
+        .is_none());
+    assert!(
+        by("high_throughput")["pps"].as_f64().unwrap()
+            > by("high_accuracy")["pps"].as_f64().unwrap()
+    );
+    // When the link drops below High Accuracy's need, the adaptive drone steps down.
+    let adaptive = &by("adaptive")["tier_seconds"];
+    assert!(
+        adaptive["high_accuracy"].as_f64().unwrap_or(0.0) > 0.0,
+        "{adaptive}"
+    );
+    assert!(
+        adaptive["balanced"].as_f64().unwrap_or(0.0)
+            + adaptive["high_throughput"].as_f64().unwrap_or(0.0)
+            > 0.0,
+        "{adaptive}"
+    );
+    for f in [
+        "report.json",
+        "timeline.csv",
+        "answers.csv",
+        "dynamic.svg",
+        "tradeoff.svg",
+    ] {
+        let bytes = std::fs::read(out.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(bytes.len() > 100, "{f} is nearly empty");
+    }
+    let plots = report["plots"].as_array().unwrap();
+    assert_eq!(plots.len(), 2);
+    let svg = std::fs::read_to_string(out.join("dynamic.svg")).unwrap();
+    for panel in ["(a)", "(b)", "(c)", "(d)"] {
+        assert!(svg.contains(panel), "the figure has no panel {panel}");
+    }
+    // Every scored answer is in answers.csv, one line each.
+    let answers = std::fs::read_to_string(out.join("answers.csv")).unwrap();
+    let scored: u64 = configs
+        .iter()
+        .map(|c| c["packets"].as_u64().unwrap() - c["unscored"].as_u64().unwrap())
+        .sum();
+    assert_eq!(answers.lines().count() as u64 - 1, scored);
+}
+
+#[test]
+fn bad_experiment_flags_are_refused_with_a_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_avery"))
+            .args(["experiment", "dynamic", "--out"])
+            .arg(dir.path().join("x"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{args:?} was accepted");
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    assert!(run(&["--trace", "/nonexistent.csv"]).contains("trace"));
+    let trace = dir.path().join("t.csv");
+    std::fs::write(&trace, "t_s,bandwidth_mbps\n0,10\n").unwrap();
+    let t = trace.to_str().unwrap();
+    assert!(run(&["--trace", t, "--time-scale", "0"]).contains("--time-scale"));
+    assert!(run(&["--trace", t, "--min-rate=0"]).contains("--min-rate"));
+}
+
+/// Root (CI's machines are) may make network namespaces; elsewhere set
+/// `AVERY_SKIP_KERNEL_TESTS=1` to leave this test out on purpose.
+fn may_make_namespaces() -> bool {
+    let root = std::fs::read_to_string("/proc/self/status")
+        .unwrap_or_default()
+        .lines()
+        .find_map(|l| l.strip_prefix("Uid:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        == Some("0");
+    if !root && std::env::var_os("AVERY_SKIP_KERNEL_TESTS").is_some() {
+        eprintln!("not root and AVERY_SKIP_KERNEL_TESTS is set: the kernel link test is skipped");
+        return false;
+    }
+    assert!(
+        root,
+        "the kernel link test needs root (or AVERY_SKIP_KERNEL_TESTS=1 to skip it)"
+    );
+    true
+}
+
+#[test]
+fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
+    if !may_make_namespaces() {
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    // Three trace minutes: 16 Mbps (paper units), 6, then 16 again, at 12 trace s per wall s.
+    let trace = dir.path().join("trace.csv");
+    let mut csv = String::from("t_s,bandwidth_mbps\n");
+    for t in 0..180 {
+        let mbps = if (60..120).contains(&t) { 6.0 } else { 16.0 };
+        csv.push_str(&format!("{t},{}\n", mbps + 0.2 * (t % 3) as f64));
+    }
+    std::fs::write(&trace, csv).unwrap();
+    let out = dir.path().join("run");
+    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
+        .args(["experiment", "dynamic", "--link", "kernel", "--trace"])
+        .arg(&trace)
+        .args(["--time-scale", "12", "--fi-window", "3", "--json", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(report["link"], "kernel");
+    // The kernel's qdiscs held the rates the trace set, read back once a wall second.
+    let q = &report["qdisc"];
+    assert!(q["samples"].as_u64().unwrap() >= 4 * 12, "{q}");
+    assert!(q["max_relative_error"].as_f64().unwrap() < 0.01, "{q}");
+    let scale = report["bandwidth_scale"].as_f64().unwrap();
+    let (lo, hi) = (
+        q["set_bps"][0].as_f64().unwrap(),
+        q["set_bps"][1].as_f64().unwrap(),
+    );
+    assert!((lo / (6.0e6 * scale) - 1.0).abs() < 0.05, "{q}");
+    assert!((hi / (16.4e6 * scale) - 1.0).abs() < 0.05, "{q}");
+    let qdisc = std::fs::read_to_string(out.join("qdisc.csv")).unwrap();
+    assert!(qdisc.lines().count() > 1);
+    let configs = report["configs"].as_array().unwrap();
+    for c in configs {
+        assert!(c["packets"].as_u64().unwrap() > 0, "{c}");
+        // The drones' estimates, from their own sends through the shaped veth, follow the link.
+        let ratio = c["estimate_over_link"].as_f64().unwrap();
+        assert!((0.6..1.6).contains(&ratio), "{c}");
+    }
+    // The adaptive drone left High Accuracy while the link was at 6 Mbps.
+    let adaptive = &configs.iter().find(|c| c["name"] == "adaptive").unwrap()["tier_seconds"];
+    assert!(
+        adaptive["high_accuracy"].as_f64().unwrap_or(0.0) > 0.0,
+        "{adaptive}"
+    );
+    assert!(
+        adaptive["balanced"].as_f64().unwrap_or(0.0) > 0.0,
+        "{adaptive}"
+    );
+    // Nothing of the run is left behind.
+    let left = Command::new("ip").args(["netns", "list"]).output().unwrap();
+    let pid_tag = "av";
+    let ours: Vec<String> = String::from_utf8_lossy(&left.stdout)
+        .lines()
+        .filter(|l| l.starts_with(pid_tag))
+        .map(str::to_string)
+        .collect();
+    assert!(ours.is_empty(), "namespaces left: {ours:?}");
+}
