@@ -2,7 +2,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use avery_lut::{Lut, MissionGoal};
 use avery_uplink::{replay, BandwidthMode, Controller, ReplayConfig, Trace};
 use clap::{Subcommand, ValueEnum};
@@ -114,13 +113,7 @@ pub fn run(command: ControllerCommand) -> anyhow::Result<()> {
         Some(p) => Lut::load(&p)?,
         None => Lut::paper_lisa7b(),
     };
-    let bandwidth_scale = if bandwidth_scale == "auto" {
-        lut.paper_bandwidth_scale()
-    } else {
-        bandwidth_scale.parse::<f64>().with_context(|| {
-            format!("--bandwidth-scale {bandwidth_scale:?} is not a number or `auto`")
-        })?
-    };
+    let bandwidth_scale = crate::mesh::bandwidth_scale(&bandwidth_scale, &lut)?;
     if let Some(q) = min_fidelity {
         anyhow::ensure!(
             (0.0..=1.0).contains(&q),

@@ -31,6 +31,7 @@ use serde::Serialize;
 use crate::controller::{Bandwidth, ControllerFlag, Goal};
 use crate::mesh::LinkKind;
 use crate::netns::DroneLink;
+use crate::plot;
 
 /// Subcommands of `avery experiment`.
 #[derive(Subcommand)]
@@ -233,20 +234,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
         avery_model::AveryModel::load_named("avery-tiny", &[], false, &candle_core::Device::Cpu)?.0,
     );
     let lut = Lut::load(&Lut::default_path(&model.config().name))?;
-    let bandwidth_scale = if args.bandwidth_scale == "auto" {
-        lut.paper_bandwidth_scale()
-    } else {
-        args.bandwidth_scale.parse::<f64>().with_context(|| {
-            format!(
-                "--bandwidth-scale {:?} is not a number or `auto`",
-                args.bandwidth_scale
-            )
-        })?
-    };
-    anyhow::ensure!(
-        bandwidth_scale.is_finite() && bandwidth_scale > 0.0,
-        "--bandwidth-scale must be > 0"
-    );
+    let bandwidth_scale = crate::mesh::bandwidth_scale(&args.bandwidth_scale, &lut)?;
     let configs = configurations(&args.controllers, &lut);
 
     let fleet = Fleet {
@@ -955,10 +943,6 @@ fn write_answers(out: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
     Ok(path)
 }
 
-fn plot_err(e: impl std::fmt::Display) -> anyhow::Error {
-    anyhow::anyhow!("plot: {e}")
-}
-
 const COLOURS: [RGBColor; 6] = [
     RGBColor(198, 40, 40),
     RGBColor(10, 88, 202),
@@ -972,7 +956,7 @@ const COLOURS: [RGBColor; 6] = [
 /// IoU and (d) Insight packets per second of every configuration over trailing windows.
 fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result<PathBuf> {
     let root = SVGBackend::new(path, (900, 1100)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
+    root.fill(&WHITE).map_err(plot::err)?;
     let panels = root.split_evenly((4, 1));
     let x_end = run.wall_s * run.time_scale;
     let seconds = run.seconds();
@@ -1000,33 +984,28 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .x_label_area_size(30)
         .y_label_area_size(50)
         .build_cartesian_2d(0.0..x_end, 0.0..top)
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     chart
         .configure_mesh()
         .y_desc("Mbps (paper)")
         .draw()
-        .map_err(plot_err)?;
-    chart
-        .draw_series(LineSeries::new(paper, BLACK.stroke_width(2)))
-        .map_err(plot_err)?
-        .label("trace")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK.stroke_width(2)));
+        .map_err(plot::err)?;
+    plot::line(&mut chart, paper, BLACK, 2, "trace")?;
     for (i, c) in configs
         .iter()
         .enumerate()
         .filter(|(_, c)| c.report.name.starts_with("adaptive"))
     {
         let colour = COLOURS[i % COLOURS.len()];
-        chart
-            .draw_series(LineSeries::new(
-                c.telemetry
-                    .iter()
-                    .map(|(t, _, e)| (to_trace(*t), e / run.bandwidth_scale)),
-                colour.stroke_width(1),
-            ))
-            .map_err(plot_err)?
-            .label(format!("{} estimate", c.report.name))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], colour));
+        plot::line(
+            &mut chart,
+            c.telemetry
+                .iter()
+                .map(|(t, _, e)| (to_trace(*t), e / run.bandwidth_scale)),
+            colour,
+            1,
+            format!("{} estimate", c.report.name),
+        )?;
     }
     for t in &run.lut.tiers {
         let need =
@@ -1037,15 +1016,10 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
                     [(0.0, need), (x_end, need)],
                     RGBColor(160, 160, 160).stroke_width(1),
                 ))
-                .map_err(plot_err)?;
+                .map_err(plot::err)?;
         }
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(plot_err)?;
+    plot::legend(&mut chart)?;
 
     // (b) tier over time: 0 none, then the LUT's tiers from the smallest.
     let mut tiers: Vec<&avery_lut::TierRow> = run.lut.tiers.iter().collect();
@@ -1064,7 +1038,7 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .x_label_area_size(30)
         .y_label_area_size(110)
         .build_cartesian_2d(0.0..x_end, -0.5..names.len() as f64 - 0.5)
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     chart
         .configure_mesh()
         .y_labels(names.len())
@@ -1077,7 +1051,7 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
             }
         })
         .draw()
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     for (i, c) in configs
         .iter()
         .enumerate()
@@ -1092,20 +1066,9 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
             }
             steps.push((to_trace(*t), y));
         }
-        chart
-            .draw_series(LineSeries::new(steps, colour.stroke_width(2)))
-            .map_err(plot_err)?
-            .label(c.report.name.clone())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
-            });
+        plot::line(&mut chart, steps, colour, 2, c.report.name.clone())?;
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(plot_err)?;
+    plot::legend(&mut chart)?;
 
     // (c) Average IoU over a trailing window; (d) packets per second over the F_I window.
     let trailing_iou = |c: &ConfigRun, t: f64| -> Option<f64> {
@@ -1141,28 +1104,23 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .x_label_area_size(30)
         .y_label_area_size(50)
         .build_cartesian_2d(0.0..x_end, (lo - 0.02).max(0.0)..(hi + 0.02).min(1.0))
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     chart
         .configure_mesh()
         .y_desc("Average IoU")
         .draw()
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     for (i, (c, series)) in configs.iter().zip(iou_series).enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
-        chart
-            .draw_series(LineSeries::new(series, colour.stroke_width(2)))
-            .map_err(plot_err)?
-            .label(format!("{} ({:.4})", c.report.name, c.report.avg_iou))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
-            });
+        plot::line(
+            &mut chart,
+            series,
+            colour,
+            2,
+            format!("{} ({:.4})", c.report.name, c.report.avg_iou),
+        )?;
     }
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(plot_err)?;
+    plot::legend(&mut chart)?;
 
     let w = run.fi_window;
     let pps_series: Vec<Vec<(f64, f64)>> = configs
@@ -1191,22 +1149,22 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .x_label_area_size(40)
         .y_label_area_size(50)
         .build_cartesian_2d(0.0..x_end, 0.0..top)
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     chart
         .configure_mesh()
         .x_desc("trace time, s")
         .y_desc("packets/s")
         .draw()
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     for (i, (c, series)) in configs.iter().zip(pps_series).enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
-        chart
-            .draw_series(LineSeries::new(series, colour.stroke_width(2)))
-            .map_err(plot_err)?
-            .label(format!("{} ({:.2}/s)", c.report.name, c.report.pps))
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
-            });
+        plot::line(
+            &mut chart,
+            series,
+            colour,
+            2,
+            format!("{} ({:.2}/s)", c.report.name, c.report.pps),
+        )?;
     }
     chart
         .draw_series(DashedLineSeries::new(
@@ -1215,21 +1173,16 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
             4,
             BLACK.stroke_width(1),
         ))
-        .map_err(plot_err)?;
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(plot_err)?;
-    root.present().map_err(plot_err)?;
+        .map_err(plot::err)?;
+    plot::legend(&mut chart)?;
+    root.present().map_err(plot::err)?;
     Ok(path.to_path_buf())
 }
 
 /// Average IoU against packets per second, one point per configuration.
 fn plot_tradeoff(path: &Path, configs: &[ConfigRun]) -> anyhow::Result<PathBuf> {
     let root = SVGBackend::new(path, (720, 460)).into_drawing_area();
-    root.fill(&WHITE).map_err(plot_err)?;
+    root.fill(&WHITE).map_err(plot::err)?;
     let pts: Vec<(f64, f64)> = configs
         .iter()
         .map(|c| (c.report.pps, c.report.avg_iou))
@@ -1246,13 +1199,13 @@ fn plot_tradeoff(path: &Path, configs: &[ConfigRun]) -> anyhow::Result<PathBuf> 
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..x_top, (lo - 0.02).max(0.0)..(hi + 0.02).min(1.0))
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     chart
         .configure_mesh()
         .x_desc("Insight answers per second")
         .y_desc("Average IoU")
         .draw()
-        .map_err(plot_err)?;
+        .map_err(plot::err)?;
     for (i, c) in configs.iter().enumerate() {
         let colour = COLOURS[i % COLOURS.len()];
         let p = (c.report.pps, c.report.avg_iou);
@@ -1266,9 +1219,9 @@ fn plot_tradeoff(path: &Path, configs: &[ConfigRun]) -> anyhow::Result<PathBuf> 
                 )
                 .into_dyn(),
             ])
-            .map_err(plot_err)?;
+            .map_err(plot::err)?;
     }
-    root.present().map_err(plot_err)?;
+    root.present().map_err(plot::err)?;
     Ok(path.to_path_buf())
 }
 

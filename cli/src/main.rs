@@ -17,6 +17,7 @@ mod lut;
 mod mesh;
 mod metrics;
 mod netns;
+mod plot;
 mod report;
 mod soak;
 mod train;

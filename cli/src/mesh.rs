@@ -158,23 +158,10 @@ impl UplinkArgs {
             Some(p) => Trace::load(p)?,
             None => Trace::envelope(seed, 1200),
         };
-        let bandwidth_scale = if self.bandwidth_scale == "auto" {
-            lut.paper_bandwidth_scale()
-        } else {
-            self.bandwidth_scale.parse::<f64>().with_context(|| {
-                format!(
-                    "--bandwidth-scale {:?} is not a number or `auto`",
-                    self.bandwidth_scale
-                )
-            })?
-        };
+        let bandwidth_scale = bandwidth_scale(&self.bandwidth_scale, lut)?;
         anyhow::ensure!(
             self.time_scale.is_finite() && self.time_scale > 0.0,
             "--time-scale must be > 0"
-        );
-        anyhow::ensure!(
-            bandwidth_scale.is_finite() && bandwidth_scale > 0.0,
-            "--bandwidth-scale must be > 0"
         );
         Ok(LinkConfig {
             trace,
@@ -267,6 +254,22 @@ pub enum LinkKind {
     Model,
     /// A real interface shaped by the kernel (`tbf` on a veth in the drone's network namespace).
     Kernel,
+}
+
+/// `--bandwidth-scale`: a positive number, or `auto` (the LUT's largest tier where LISA-7B's
+/// 2.92 MB is, [`Lut::paper_bandwidth_scale`]).
+pub(crate) fn bandwidth_scale(arg: &str, lut: &Lut) -> anyhow::Result<f64> {
+    let scale = if arg == "auto" {
+        lut.paper_bandwidth_scale()
+    } else {
+        arg.parse::<f64>()
+            .with_context(|| format!("--bandwidth-scale {arg:?} is not a number or `auto`"))?
+    };
+    anyhow::ensure!(
+        scale.is_finite() && scale > 0.0,
+        "--bandwidth-scale must be > 0"
+    );
+    Ok(scale)
 }
 
 /// The `Instant` of `unix_ms` (ms since the Unix epoch) on this process's clock.

@@ -9,6 +9,8 @@ use candle_core::Device;
 use clap::Subcommand;
 use plotters::prelude::*;
 
+use crate::plot::err as plot_err;
+
 /// Subcommands of `avery report`.
 #[derive(Subcommand)]
 pub enum ReportCommand {
@@ -164,10 +166,6 @@ fn write(path: &Path, text: &str) -> anyhow::Result<()> {
     std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
-fn plot_err(e: impl std::fmt::Display) -> anyhow::Error {
-    anyhow::anyhow!("plot: {e}")
-}
-
 fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow::Result<()> {
     let root = SVGBackend::new(path, (720, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
@@ -227,12 +225,7 @@ fn plot_equal_bytes(path: &Path, rows: &[avery_train::EqualBytesRow]) -> anyhow:
         .map_err(plot_err)?
         .label("raw JPEG, unsplit image encoder")
         .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], grey.filled()));
-    chart
-        .configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE)
-        .draw()
-        .map_err(plot_err)?;
+    crate::plot::legend(&mut chart)?;
     root.present().map_err(plot_err)?;
     Ok(())
 }

@@ -2,7 +2,26 @@
 //! drone per configuration, every answered mask scored. What a slow link must do to each
 //! configuration is checked from the outside, on the files it writes.
 
+use std::path::Path;
 use std::process::Command;
+
+/// `avery experiment dynamic --trace TRACE --out OUT --json ARGS...`, which must succeed: its JSON.
+fn experiment(trace: &Path, out: &Path, args: &[&str]) -> serde_json::Value {
+    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
+        .args(["experiment", "dynamic", "--json", "--trace"])
+        .arg(trace)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    serde_json::from_slice(&run.stdout).unwrap()
+}
 
 #[test]
 fn a_short_dynamic_experiment_scores_every_configuration_and_writes_its_figure() {
@@ -16,28 +35,11 @@ fn a_short_dynamic_experiment_scores_every_configuration_and_writes_its_figure()
     }
     std::fs::write(&trace, csv).unwrap();
     let out = dir.path().join("run");
-    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
-        .args(["experiment", "dynamic", "--trace"])
-        .arg(&trace)
-        .args([
-            "--time-scale",
-            "4",
-            "--fi-window",
-            "3",
-            "--frames",
-            "40",
-            "--json",
-            "--out",
-        ])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
+    let report = experiment(
+        &trace,
+        &out,
+        &["--time-scale", "4", "--fi-window", "3", "--frames", "40"],
     );
-    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     assert_eq!(report["duration_s"], 40.0);
     let configs = report["configs"].as_array().unwrap();
     let names: Vec<&str> = configs
@@ -173,19 +175,11 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
     }
     std::fs::write(&trace, csv).unwrap();
     let out = dir.path().join("run");
-    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
-        .args(["experiment", "dynamic", "--link", "kernel", "--trace"])
-        .arg(&trace)
-        .args(["--time-scale", "12", "--fi-window", "3", "--json", "--out"])
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
+    let report = experiment(
+        &trace,
+        &out,
+        &["--link", "kernel", "--time-scale", "12", "--fi-window", "3"],
     );
-    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     assert_eq!(report["link"], "kernel");
     // The kernel's qdiscs held the rates the trace set, read back once a wall second.
     let q = &report["qdisc"];
