@@ -188,6 +188,8 @@ pub struct QdiscCheck {
     max_relative_error: f64,
     /// Rates the trace asked for over the run, bits per second (lowest, highest).
     set_bps: (u64, u64),
+    /// The drones' network namespaces (removed when the run ends).
+    namespaces: Vec<String>,
 }
 
 impl LinkKind {
@@ -256,12 +258,13 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
     let mut links = Vec::new();
     if args.link == LinkKind::Kernel {
         let tag = std::process::id() % 100_000;
-        let net = 100 + (std::process::id() % 100) as u8;
+        let net = crate::netns::free_net()?;
         for i in 0..configs.len() {
             links.push(DroneLink::create(tag, net, i as u8, first_rate_bps)?);
         }
     }
     let hosts: Vec<String> = links.iter().map(|l| l.host_ip.clone()).collect();
+    let namespaces: Vec<String> = links.iter().map(|l| l.ns.clone()).collect();
     let mut mesh = crate::harness::LocalMesh::start_on(&fleet, model.clone(), &hosts)?;
 
     // The harness watches as a second dashboard: answers and telemetry, stamped on arrival.
@@ -347,52 +350,28 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
             for (c, link) in configs.iter().zip(&links) {
                 let lut_file = args.out.join(format!("lut-{}.json", c.name));
                 c.lut.save(&lut_file)?;
-                let log = std::fs::File::create(logs.join(format!("{}.log", c.uav)))?;
-                let prefix = link.exec_prefix();
-                let child = std::process::Command::new(&prefix[0])
-                    .args(&prefix[1..])
-                    .arg(std::env::current_exe()?)
-                    .args(["agent", "--id", &c.uav, "--group", "experiment", "--pki"])
-                    .arg(mesh.pki_dir())
-                    .args(["--router", &format!("tls/{}:{}", link.host_ip, mesh.port())])
-                    .args(["--source", "synthetic", "--seed", "0", "--trace"])
-                    .arg(&trace_file)
-                    .args(["--time-scale", &args.time_scale.to_string()])
-                    .args(["--bandwidth-scale", &bandwidth_scale.to_string()])
-                    .args([
-                        "--bandwidth",
-                        match args.bandwidth {
-                            Bandwidth::Oracle => "oracle",
-                            Bandwidth::Estimated => "estimated",
-                        },
-                    ])
-                    .arg("--lut")
-                    .arg(&lut_file)
-                    .args(["--controller", c.controller.name()])
-                    .args(["--context-pps", &args.context_pps.to_string()])
-                    .args([
-                        "--preview-px",
-                        "0",
-                        "--link",
-                        "kernel",
-                        "--uplink-dev",
-                        &link.device,
-                    ])
-                    .args(["--trace-start-unix-ms", &epoch_unix_ms.to_string()])
-                    .args(["--telemetry-interval", &KERNEL_TELEMETRY_S.to_string()])
-                    .args([
-                        "--duration",
-                        &(warm_up_s + wall_s + DRAIN_S + 2.0).to_string(),
-                    ])
-                    .env(
-                        "RUST_LOG",
-                        std::env::var("AVERY_DRONE_LOG").unwrap_or_else(|_| "warn".into()),
-                    )
-                    .stdin(std::process::Stdio::null())
-                    .stdout(log.try_clone()?)
-                    .stderr(log)
-                    .spawn()
-                    .with_context(|| format!("starting {} in {}", c.uav, link.ns))?;
+                let child = link.spawn_agent(&crate::netns::AgentProcess {
+                    id: &c.uav,
+                    group: "experiment",
+                    pki: mesh.pki_dir(),
+                    router_port: mesh.port(),
+                    seed: 0,
+                    trace: &trace_file,
+                    time_scale: args.time_scale,
+                    bandwidth_scale,
+                    bandwidth: match args.bandwidth {
+                        Bandwidth::Oracle => "oracle",
+                        Bandwidth::Estimated => "estimated",
+                    },
+                    lut: &lut_file,
+                    controller: c.controller.name(),
+                    context_pps: args.context_pps,
+                    preview_px: 0,
+                    trace_start_unix_ms: epoch_unix_ms,
+                    telemetry_s: KERNEL_TELEMETRY_S,
+                    duration_s: Some(warm_up_s + wall_s + DRAIN_S + 2.0),
+                    log: &logs.join(format!("{}.log", c.uav)),
+                })?;
                 children.push(Child(child));
             }
             Drones::Processes(children)
@@ -446,41 +425,30 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
         args.time_scale,
         args.link.name()
     ));
-    // The kernel's qdiscs follow the trace (each change at its wall time), and are read back
-    // once a wall second.
-    let changes: Vec<(f64, u64)> = trace
-        .samples()
-        .iter()
-        .map(|&(t, mbps)| (t / args.time_scale, (mbps * bandwidth_scale * 1e6) as u64))
-        .collect();
-    let (mut next_change, mut next_check) = (0usize, 0.0f64);
-    let mut qdisc_samples = Vec::new();
+    // The kernel's qdiscs follow the trace and are read back once a wall second.
+    let shaper = (!links.is_empty()).then(|| {
+        crate::netns::Shaper::start(
+            std::mem::take(&mut links),
+            &trace,
+            args.time_scale,
+            bandwidth_scale,
+            epoch,
+            false,
+        )
+    });
     let end = epoch + Duration::from_secs_f64(wall_s);
     while Instant::now() < end {
-        let t = (Instant::now() - epoch).as_secs_f64();
-        while next_change < changes.len() && changes[next_change].0 <= t {
-            for link in &mut links {
-                link.set_rate(changes[next_change].1)?;
-            }
-            next_change += 1;
-        }
-        if !links.is_empty() && t >= next_check {
-            next_check += 1.0;
-            let expected = changes[next_change.saturating_sub(1)].1;
-            for link in &links {
-                qdisc_samples.push((t, expected.max(1000), link.kernel_rate_bps()?));
-            }
-        }
-        bar.set_position(t as u64);
-        let wait = changes
-            .get(next_change)
-            .map_or(0.25, |c| (c.0 - t).clamp(0.001, 0.25));
-        std::thread::sleep(Duration::from_secs_f64(wait));
+        bar.set_position((Instant::now() - epoch).as_secs());
+        std::thread::sleep(Duration::from_millis(250));
     }
     let sent_at_end = drones.sent_at(Instant::now());
     std::thread::sleep(Duration::from_secs_f64(DRAIN_S));
     bar.finish_and_clear();
     drop(watches);
+    let (links, qdisc_samples) = match shaper {
+        Some(s) => s.stop()?,
+        None => (Vec::new(), Vec::new()),
+    };
     drones.stop();
     for w in std::mem::take(&mut mesh.workers) {
         w.stop();
@@ -577,6 +545,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
                 qdisc_samples.iter().map(|s| s.1).min().unwrap_or(0),
                 qdisc_samples.iter().map(|s| s.1).max().unwrap_or(0),
             ),
+            namespaces,
         }),
         files: vec![],
     };

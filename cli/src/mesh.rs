@@ -14,7 +14,7 @@ use avery_mesh::acl::{Fleet, SimulatorEntry, UavEntry};
 use avery_mesh::local::LocalPki;
 use avery_mesh::Transport;
 use avery_model::AveryModel;
-use avery_uplink::{BandwidthMode, Trace};
+use avery_uplink::{BandwidthMode, Controller, Trace};
 use clap::{Args, ValueEnum};
 
 /// How a process proves who it is: mutual TLS with an identity of a PKI folder, or (only
@@ -424,6 +424,10 @@ pub struct DemoArgs {
     /// Plain TCP with no authentication and no access control, instead of a throwaway CA (warns).
     #[arg(long)]
     insecure: bool,
+    /// The drones' uplinks: the link model in this process, or (root) each drone an `avery
+    /// agent` process in its own network namespace behind a veth that tbf shapes to its trace.
+    #[arg(long, value_enum, default_value = "model")]
+    link: LinkKind,
     #[command(flatten)]
     login: LoginArgs,
     #[command(flatten)]
@@ -492,6 +496,107 @@ fn source(s: &str, seed: u64, first: u64) -> FrameSource {
         }
     } else {
         FrameSource::Folder(PathBuf::from(s))
+    }
+}
+
+/// The demo's drones as `avery agent` processes, each in its network namespace behind its
+/// shaped veth (`--link kernel`), with what they need on disk.
+struct KernelDrones {
+    children: Vec<std::process::Child>,
+    shapers: Vec<crate::netns::Shaper>,
+    _files: tempfile::TempDir,
+}
+
+fn kernel_drones(
+    args: &DemoArgs,
+    fleet: &Fleet,
+    links: Vec<(crate::netns::DroneLink, LinkConfig)>,
+    pki: &LocalPki,
+    port: u16,
+    lut: &Lut,
+) -> anyhow::Result<KernelDrones> {
+    let files = tempfile::Builder::new().prefix("avery-demo-").tempdir()?;
+    let lut_file = files.path().join("lut.json");
+    lut.save(&lut_file)?;
+    let epoch = Instant::now();
+    let epoch_unix_ms = avery_mesh::now_ms();
+    let mut drones = KernelDrones {
+        children: Vec::new(),
+        shapers: Vec::new(),
+        _files: files,
+    };
+    for ((link, cfg), uav) in links.into_iter().zip(&fleet.uavs) {
+        let trace_file = drones._files.path().join(format!("{}-trace.csv", uav.id));
+        std::fs::write(&trace_file, cfg.trace.to_csv())?;
+        let log = drones._files.path().join(format!("{}.log", uav.id));
+        let child = link.spawn_agent(&crate::netns::AgentProcess {
+            id: &uav.id,
+            group: &uav.group,
+            pki: pki.dir(),
+            router_port: port,
+            seed: drones.children.len() as u64,
+            trace: &trace_file,
+            time_scale: cfg.time_scale,
+            bandwidth_scale: cfg.bandwidth_scale,
+            bandwidth: match args.uplink.bandwidth {
+                Bandwidth::Oracle => "oracle",
+                Bandwidth::Estimated => "estimated",
+            },
+            lut: &lut_file,
+            controller: Controller::from(args.uplink.controller).name(),
+            context_pps: args.uplink.context_pps,
+            preview_px: args.uplink.preview_px,
+            trace_start_unix_ms: epoch_unix_ms,
+            telemetry_s: 1.0,
+            duration_s: args.duration,
+            log: &log,
+        })?;
+        println!(
+            "{}: its own network namespace {}, uplink {} shaped by tbf to its trace ({:.1}-{:.1} kbit/s; paper {:.1}-{:.1} Mbps); log {}",
+            uav.id,
+            link.ns,
+            link.device,
+            cfg.trace.samples().iter().map(|s| s.1).fold(f64::INFINITY, f64::min) * cfg.bandwidth_scale * 1e3,
+            cfg.trace.samples().iter().map(|s| s.1).fold(0.0, f64::max) * cfg.bandwidth_scale * 1e3,
+            cfg.trace.samples().iter().map(|s| s.1).fold(f64::INFINITY, f64::min),
+            cfg.trace.samples().iter().map(|s| s.1).fold(0.0, f64::max),
+            log.display()
+        );
+        drones.children.push(child);
+        drones.shapers.push(crate::netns::Shaper::start(
+            vec![link],
+            &cfg.trace,
+            cfg.time_scale,
+            cfg.bandwidth_scale,
+            epoch,
+            true,
+        ));
+    }
+    Ok(drones)
+}
+
+impl KernelDrones {
+    /// Stops the drones, then their shaping and namespaces.
+    fn stop(mut self) -> anyhow::Result<()> {
+        self.kill();
+        for s in std::mem::take(&mut self.shapers) {
+            drop(s.stop()?);
+        }
+        Ok(())
+    }
+
+    fn kill(&mut self) {
+        for c in &mut self.children {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Dropped on an error: the drones die before their namespaces go (the shapers' own drop).
+impl Drop for KernelDrones {
+    fn drop(&mut self) {
+        self.kill();
     }
 }
 
@@ -660,12 +765,36 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         },
         ..Fleet::default()
     };
+    // Kernel links exist before the router, which listens on their host ends too.
+    let model = args.model.load()?;
+    let lut = args.uplink.lut(&model.config().name)?;
+    let mut links = Vec::new();
+    if args.link == LinkKind::Kernel {
+        anyhow::ensure!(
+            !args.insecure,
+            "--link kernel reaches the router beyond loopback, so only over mutual TLS: drop --insecure"
+        );
+        crate::netns::check_kernel_link()?;
+        let (tag, net) = (std::process::id() % 100_000, crate::netns::free_net()?);
+        for i in 0..fleet.uavs.len() {
+            let link = args.uplink.link(&lut, i as u64)?;
+            let first_bps = (link.trace.at(0.0) * link.bandwidth_scale * 1e6) as u64;
+            links.push((
+                crate::netns::DroneLink::create(tag, net, i as u8, first_bps)?,
+                link,
+            ));
+        }
+    }
+    let hosts: Vec<String> = links.iter().map(|(l, _)| l.host_ip.clone()).collect();
     // A throwaway CA and every identity, removed when the demo ends.
     let local = if args.insecure {
         warn_insecure();
         None
     } else {
-        Some(LocalPki::new(fleet.clone()).context("making the demo's throwaway PKI")?)
+        Some(
+            LocalPki::with_router_names(fleet.clone(), &hosts)
+                .context("making the demo's throwaway PKI")?,
+        )
     };
     let transport = |id: &str| -> anyhow::Result<Transport> {
         Ok(match &local {
@@ -674,10 +803,16 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         })
     };
     let endpoint = transport("router")?.loopback(port);
-    let router_config = match &local {
+    let mut router_config = match &local {
         Some(l) => l.router_config(&endpoint)?,
         None => avery_mesh::router_config(&endpoint, &Transport::InsecureTcp, None)?,
     };
+    if !hosts.is_empty() {
+        let endpoints: Vec<String> = std::iter::once(endpoint.clone())
+            .chain(hosts.iter().map(|h| format!("tls/{h}:{port}")))
+            .collect();
+        router_config.set("listen/endpoints", &serde_json::to_string(&endpoints)?)?;
+    }
     let router = avery_mesh::Router::start(router_config)
         .with_context(|| format!("starting the embedded router on {endpoint}"))?;
     match &local {
@@ -694,14 +829,23 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             .map_err(anyhow::Error::from)
     };
 
-    let model = args.model.load()?;
-    let lut = args.uplink.lut(&model.config().name)?;
     let mut workers = Vec::new();
     for id in &fleet.workers {
         workers.push(avery_worker::spawn(id, client(id)?, model.clone())?);
     }
     let mut agents = Vec::new();
-    for (i, uav) in fleet.uavs.iter().enumerate() {
+    let kernel = match &local {
+        Some(pki) if !links.is_empty() => Some(kernel_drones(
+            &args,
+            &fleet,
+            std::mem::take(&mut links),
+            pki,
+            port,
+            &lut,
+        )?),
+        _ => None,
+    };
+    for (i, uav) in fleet.uavs.iter().enumerate().filter(|_| kernel.is_none()) {
         let link = args.uplink.link(&lut, i as u64)?;
         let mut cfg = AgentConfig::new(
             &uav.id,
@@ -861,6 +1005,9 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
     println!("stopping");
     for a in agents {
         a.stop();
+    }
+    if let Some(k) = kernel {
+        k.stop()?;
     }
     for w in workers {
         w.stop();

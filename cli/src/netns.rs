@@ -5,9 +5,14 @@
 //! process per change). Needs root; everything made is removed on drop.
 
 use std::io::Write;
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
+use avery_uplink::Trace;
 
 /// The veths' MTU. A shaper lets one frame out at once after an idle moment; small frames keep
 /// that burst small next to a packet, so the drone's timing of its sends shows the rate.
@@ -80,6 +85,25 @@ fn shape(rate_bps: u64) -> Vec<String> {
         LATENCY.into(),
     ]
     .to_vec()
+}
+
+/// A `10.NET.0.0/16` no interface here uses yet, for one run's veths (tried from a point the
+/// process id picks, so two runs at once rarely even look at the same one).
+pub fn free_net() -> anyhow::Result<u8> {
+    let out = Command::new("ip")
+        .args(["-o", "-4", "addr", "show"])
+        .output()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let used: Vec<u8> = text
+        .split_whitespace()
+        .filter_map(|w| w.strip_prefix("10."))
+        .filter_map(|w| w.split('.').next()?.parse().ok())
+        .collect();
+    let start = (std::process::id() % 150) as u8;
+    (0..150u8)
+        .map(|i| 100 + (start + i) % 150)
+        .find(|n| !used.contains(n))
+        .context("every 10.100-249.0.0/16 is in use here")
 }
 
 /// One drone's namespace and shaped veth.
@@ -191,11 +215,6 @@ impl DroneLink {
             .map(|bytes_per_s| bytes_per_s * 8)
             .context("no tbf qdisc on the drone's uplink")
     }
-
-    /// `ip netns exec NS`: the prefix that runs a command inside the namespace.
-    pub fn exec_prefix(&self) -> [String; 4] {
-        ["ip".into(), "netns".into(), "exec".into(), self.ns.clone()]
-    }
 }
 
 impl Drop for DroneLink {
@@ -206,5 +225,172 @@ impl Drop for DroneLink {
         }
         // Deleting the namespace deletes the veth pair with it.
         let _ = run(&["ip", "netns", "del", &self.ns]);
+    }
+}
+
+/// How an `avery agent` process is started inside a drone's namespace (`--link kernel`).
+pub struct AgentProcess<'a> {
+    /// Drone id and group.
+    pub id: &'a str,
+    pub group: &'a str,
+    /// The PKI folder and the router's port (on the veth's host address).
+    pub pki: &'a Path,
+    pub router_port: u16,
+    /// Seed of its synthetic scenes (frame `i` is val scene `i` of that seed).
+    pub seed: u64,
+    /// The trace file and how it plays (the agent's link model sets deadlines and telemetry).
+    pub trace: &'a Path,
+    pub time_scale: f64,
+    pub bandwidth_scale: f64,
+    /// `oracle` or `estimated`.
+    pub bandwidth: &'a str,
+    pub lut: &'a Path,
+    /// `alg1`, `robust` or `static`.
+    pub controller: &'a str,
+    pub context_pps: f64,
+    pub preview_px: u32,
+    /// When the trace's time 0 is, ms since the Unix epoch.
+    pub trace_start_unix_ms: u64,
+    pub telemetry_s: f64,
+    /// Stop after this many seconds (none: until killed).
+    pub duration_s: Option<f64>,
+    /// Its stdout and stderr.
+    pub log: &'a Path,
+}
+
+impl DroneLink {
+    /// Starts `avery agent` (this executable) in the namespace, its uplink this veth.
+    pub fn spawn_agent(&self, p: &AgentProcess) -> anyhow::Result<Child> {
+        let log = std::fs::File::create(p.log)
+            .with_context(|| format!("creating {}", p.log.display()))?;
+        let mut command = Command::new("ip");
+        command
+            .args(["netns", "exec", &self.ns])
+            .arg(std::env::current_exe()?)
+            .args(["agent", "--id", p.id, "--group", p.group, "--pki"])
+            .arg(p.pki)
+            .args([
+                "--router",
+                &format!("tls/{}:{}", self.host_ip, p.router_port),
+            ])
+            .args([
+                "--source",
+                "synthetic",
+                "--seed",
+                &p.seed.to_string(),
+                "--trace",
+            ])
+            .arg(p.trace)
+            .args(["--time-scale", &p.time_scale.to_string()])
+            .args(["--bandwidth-scale", &p.bandwidth_scale.to_string()])
+            .args(["--bandwidth", p.bandwidth, "--lut"])
+            .arg(p.lut)
+            .args(["--controller", p.controller])
+            .args(["--context-pps", &p.context_pps.to_string()])
+            .args(["--preview-px", &p.preview_px.to_string()])
+            .args(["--link", "kernel", "--uplink-dev", &self.device])
+            .args(["--trace-start-unix-ms", &p.trace_start_unix_ms.to_string()])
+            .args(["--telemetry-interval", &p.telemetry_s.to_string()]);
+        if let Some(d) = p.duration_s {
+            command.args(["--duration", &d.to_string()]);
+        }
+        command
+            .env(
+                "RUST_LOG",
+                std::env::var("AVERY_DRONE_LOG").unwrap_or_else(|_| "warn".into()),
+            )
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("starting {} in {}", p.id, self.ns))
+    }
+}
+
+/// One reading of a drone's qdisc: wall seconds from trace time 0, the rate set, the kernel's.
+pub type QdiscReading = (f64, u64, u64);
+
+/// A thread that holds every drone's qdisc at the trace's rate (changed at each sample's wall
+/// time; looped when `repeat`) and reads the kernel's back once a wall second.
+pub struct Shaper {
+    stop: Arc<AtomicBool>,
+    thread: Option<ShaperThread>,
+}
+
+type ShaperThread = std::thread::JoinHandle<anyhow::Result<(Vec<DroneLink>, Vec<QdiscReading>)>>;
+
+impl Shaper {
+    /// Starts shaping `links` to `trace` played `time_scale` times faster, its rates times
+    /// `bandwidth_scale`, trace time 0 at `epoch` (the first rate holds before it).
+    pub fn start(
+        mut links: Vec<DroneLink>,
+        trace: &Trace,
+        time_scale: f64,
+        bandwidth_scale: f64,
+        epoch: Instant,
+        repeat: bool,
+    ) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (trace, flag) = (trace.clone(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let mut readings = Vec::new();
+            let mut next_reading = 0.0;
+            let period = trace.duration_s();
+            while !flag.load(Ordering::Relaxed) {
+                let now = Instant::now();
+                let wall = if now >= epoch {
+                    (now - epoch).as_secs_f64()
+                } else {
+                    -(epoch - now).as_secs_f64()
+                };
+                let mut tau = wall.max(0.0) * time_scale;
+                if repeat && period > 0.0 {
+                    tau %= period;
+                }
+                let rate = (trace.at(tau) * bandwidth_scale * 1e6) as u64;
+                for link in &mut links {
+                    link.set_rate(rate)?;
+                }
+                if wall >= next_reading {
+                    next_reading = wall.floor() + 1.0;
+                    for link in &links {
+                        readings.push((wall, rate.max(1000), link.kernel_rate_bps()?));
+                    }
+                }
+                // Wake at the next sample (or soon, to stop promptly).
+                let next = trace
+                    .samples()
+                    .iter()
+                    .map(|s| s.0)
+                    .find(|&t| t > tau)
+                    .map_or(0.25, |t| ((t - tau) / time_scale).clamp(0.001, 0.25));
+                std::thread::sleep(Duration::from_secs_f64(next));
+            }
+            Ok((links, readings))
+        });
+        Self {
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    /// Stops shaping; the links (still up) and the readings.
+    pub fn stop(mut self) -> anyhow::Result<(Vec<DroneLink>, Vec<QdiscReading>)> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread
+            .take()
+            .expect("a running shaper has its thread")
+            .join()
+            .map_err(|_| anyhow::anyhow!("the shaper thread panicked"))?
+    }
+}
+
+/// A shaper dropped unstopped (an error on the way) still takes its namespaces down.
+impl Drop for Shaper {
+    fn drop(&mut self) {
+        if let Some(t) = self.thread.take() {
+            self.stop.store(true, Ordering::Relaxed);
+            let _ = t.join();
+        }
     }
 }

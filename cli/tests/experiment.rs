@@ -211,13 +211,78 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
         adaptive["balanced"].as_f64().unwrap_or(0.0) > 0.0,
         "{adaptive}"
     );
-    // Nothing of the run is left behind.
+    // One log per drone process, and none of their namespaces is left behind.
+    let logs = std::fs::read_dir(out.join("logs")).unwrap().count();
+    assert_eq!(logs, configs.len());
+    let names = q["namespaces"].as_array().unwrap();
+    assert_eq!(names.len(), configs.len());
     let left = Command::new("ip").args(["netns", "list"]).output().unwrap();
-    let pid_tag = "av";
-    let ours: Vec<String> = String::from_utf8_lossy(&left.stdout)
+    let left = String::from_utf8_lossy(&left.stdout);
+    for ns in names {
+        let ns = ns.as_str().unwrap();
+        assert!(
+            !left
+                .lines()
+                .any(|l| l.split_whitespace().next() == Some(ns)),
+            "{ns} is left"
+        );
+    }
+}
+
+#[test]
+fn the_demo_runs_its_drones_behind_kernel_shaped_links() {
+    if !may_make_namespaces() {
+        return;
+    }
+    let run = Command::new(env!("CARGO_BIN_EXE_avery"))
+        .args([
+            "demo",
+            "--link",
+            "kernel",
+            "--duration",
+            "25",
+            "--router-port",
+            "0",
+        ])
+        .args(["--http", "127.0.0.1:0", "--time-scale", "10"])
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{out}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let namespaces: Vec<&str> = out
         .lines()
-        .filter(|l| l.starts_with(pid_tag))
-        .map(str::to_string)
+        .filter(|l| l.contains("its own network namespace"))
         .collect();
-    assert!(ours.is_empty(), "namespaces left: {ours:?}");
+    assert_eq!(namespaces.len(), 3, "{out}");
+    // Real answers came back through the shaped veths, masks among them.
+    let done = out
+        .lines()
+        .find_map(|l| l.strip_prefix("done: "))
+        .unwrap_or_else(|| panic!("{out}"));
+    let answers: u64 = done.split_whitespace().next().unwrap().parse().unwrap();
+    assert!(answers > 0, "{out}");
+    assert!(
+        out.lines()
+            .any(|l| l.starts_with("answer") && l.contains("mask")),
+        "{out}"
+    );
+    // Its namespaces went with it.
+    for line in namespaces {
+        let ns = line
+            .split("namespace ")
+            .nth(1)
+            .unwrap()
+            .split(',')
+            .next()
+            .unwrap();
+        let left = Command::new("ip").args(["netns", "list"]).output().unwrap();
+        assert!(
+            !String::from_utf8_lossy(&left.stdout).contains(ns),
+            "{ns} is left"
+        );
+    }
 }
