@@ -608,15 +608,12 @@ enum Drones {
     Processes(Vec<Child>),
 }
 
-/// A drone process, killed if it outlives the experiment.
+/// A drone process, stopped (then killed) if it outlives the experiment.
 struct Child(std::process::Child);
 
 impl Drop for Child {
     fn drop(&mut self) {
-        if self.0.try_wait().ok().flatten().is_none() {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
+        crate::netns::stop_process(&mut self.0, Duration::from_secs(5));
     }
 }
 

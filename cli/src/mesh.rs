@@ -587,8 +587,7 @@ impl KernelDrones {
 
     fn kill(&mut self) {
         for c in &mut self.children {
-            let _ = c.kill();
-            let _ = c.wait();
+            crate::netns::stop_process(c, Duration::from_secs(5));
         }
     }
 }

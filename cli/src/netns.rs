@@ -307,6 +307,26 @@ impl DroneLink {
     }
 }
 
+/// Asks a drone process to stop (SIGINT: it closes its Zenoh session, so the router is not
+/// left waiting on a dead link) and kills it if it has not within `grace`.
+pub fn stop_process(child: &mut Child, grace: Duration) {
+    if child.try_wait().ok().flatten().is_some() {
+        return;
+    }
+    let _ = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status();
+    let until = Instant::now() + grace;
+    while Instant::now() < until {
+        if child.try_wait().ok().flatten().is_some() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
 /// One reading of a drone's qdisc: wall seconds from trace time 0, the rate set, the kernel's.
 pub type QdiscReading = (f64, u64, u64);
 
