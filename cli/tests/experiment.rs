@@ -166,11 +166,12 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    // Three trace minutes: 16 Mbps (paper units), 6, then 16 again, at 12 trace s per wall s.
+    // Four trace minutes: one at 16 Mbps (paper units), two at 6, one at 16 again, at 10 trace s
+    // per wall s: High Accuracy's packet takes about 4 s at 6, so the drone has time to see it.
     let trace = dir.path().join("trace.csv");
     let mut csv = String::from("t_s,bandwidth_mbps\n");
-    for t in 0..180 {
-        let mbps = if (60..120).contains(&t) { 6.0 } else { 16.0 };
+    for t in 0..240 {
+        let mbps = if (60..180).contains(&t) { 6.0 } else { 16.0 };
         csv.push_str(&format!("{t},{}\n", mbps + 0.2 * (t % 3) as f64));
     }
     std::fs::write(&trace, csv).unwrap();
@@ -178,12 +179,12 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
     let report = experiment(
         &trace,
         &out,
-        &["--link", "kernel", "--time-scale", "12", "--fi-window", "3"],
+        &["--link", "kernel", "--time-scale", "10", "--fi-window", "3"],
     );
     assert_eq!(report["link"], "kernel");
     // The kernel's qdiscs held the rates the trace set, read back once a wall second.
     let q = &report["qdisc"];
-    assert!(q["samples"].as_u64().unwrap() >= 4 * 12, "{q}");
+    assert!(q["samples"].as_u64().unwrap() >= 4 * 20, "{q}");
     assert!(q["max_relative_error"].as_f64().unwrap() < 0.01, "{q}");
     let scale = report["bandwidth_scale"].as_f64().unwrap();
     let (lo, hi) = (
