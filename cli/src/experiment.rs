@@ -473,6 +473,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
             LinkKind::Model => TELEMETRY_S,
             LinkKind::Kernel => KERNEL_TELEMETRY_S,
         },
+        image_size: size,
     };
     let mut truth = GroundTruth::default();
     let mut scored = Vec::new();
@@ -675,6 +676,8 @@ struct Run<'a> {
     scene_of: u64,
     /// Seconds between a drone's telemetry messages.
     telemetry_s: f64,
+    /// Side of the model's frames (the ground truth's masks are built at it).
+    image_size: u32,
 }
 
 /// One scored answer.
@@ -725,7 +728,6 @@ impl Run<'_> {
         truth: &mut GroundTruth,
         sent: Option<u64>,
     ) -> anyhow::Result<ConfigRun> {
-        let size = 128u32;
         let n = self.seconds();
         let in_window = |t: f64| t >= 0.0 && t < self.wall_s;
         let mut meter = SegmentationMeter::new();
@@ -740,7 +742,7 @@ impl Run<'_> {
                     mask,
                 } if uav == &c.uav && in_window(*t) => {
                     delivered[(*t as usize).min(n - 1)] += 1;
-                    let request = truth.of((*frame_id % self.scene_of) as usize, size);
+                    let request = truth.of((*frame_id % self.scene_of) as usize, self.image_size);
                     match mask
                         .as_deref()
                         .map(|m| Overlap::of(m, &request.target, Some(&request.ignore)))
