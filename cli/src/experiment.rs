@@ -938,21 +938,18 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         })
         .collect();
     let top = paper.iter().map(|p| p.1).fold(1.0, f64::max) * 1.2;
-    let mut chart = ChartBuilder::on(&panels[0])
-        .caption(
-            format!(
-                "(a) Uplink bandwidth (paper Mbps; the link runs at x{:.5}: {:.1}-{:.1} kbps)",
-                run.bandwidth_scale,
-                paper.iter().map(|p| p.1).fold(f64::INFINITY, f64::min) * run.bandwidth_scale * 1e3,
-                paper.iter().map(|p| p.1).fold(0.0, f64::max) * run.bandwidth_scale * 1e3
-            ),
-            ("sans-serif", 16),
-        )
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..x_end, 0.0..top)
-        .map_err(plot::err)?;
+    let mut chart = plot::panel(
+        &panels[0],
+        format!(
+            "(a) Uplink bandwidth (paper Mbps; the link runs at x{:.5}: {:.1}-{:.1} kbps)",
+            run.bandwidth_scale,
+            paper.iter().map(|p| p.1).fold(f64::INFINITY, f64::min) * run.bandwidth_scale * 1e3,
+            paper.iter().map(|p| p.1).fold(0.0, f64::max) * run.bandwidth_scale * 1e3
+        ),
+        0.0..x_end,
+        0.0..top,
+        50,
+    )?;
     chart
         .configure_mesh()
         .y_desc("Mbps (paper)")
@@ -1000,13 +997,13 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
     let names: Vec<String> = std::iter::once("none".to_string())
         .chain(tiers.iter().map(|t| t.name.clone()))
         .collect();
-    let mut chart = ChartBuilder::on(&panels[1])
-        .caption("(b) Tier of the adaptive drone(s)", ("sans-serif", 16))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(110)
-        .build_cartesian_2d(0.0..x_end, -0.5..names.len() as f64 - 0.5)
-        .map_err(plot::err)?;
+    let mut chart = plot::panel(
+        &panels[1],
+        "(b) Tier of the adaptive drone(s)",
+        0.0..x_end,
+        -0.5..names.len() as f64 - 0.5,
+        110,
+    )?;
     chart
         .configure_mesh()
         .y_labels(names.len())
@@ -1063,16 +1060,13 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .collect();
     let lo = iou_series.iter().flatten().map(|p| p.1).fold(1.0, f64::min);
     let hi = iou_series.iter().flatten().map(|p| p.1).fold(0.0, f64::max);
-    let mut chart = ChartBuilder::on(&panels[2])
-        .caption(
-            format!("(c) Average IoU over the last {ACCURACY_WINDOW_S:.0} s (wall) of answers"),
-            ("sans-serif", 16),
-        )
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..x_end, (lo - 0.02).max(0.0)..(hi + 0.02).min(1.0))
-        .map_err(plot::err)?;
+    let mut chart = plot::panel(
+        &panels[2],
+        format!("(c) Average IoU over the last {ACCURACY_WINDOW_S:.0} s (wall) of answers"),
+        0.0..x_end,
+        (lo - 0.02).max(0.0)..(hi + 0.02).min(1.0),
+        50,
+    )?;
     chart
         .configure_mesh()
         .y_desc("Average IoU")
@@ -1108,16 +1102,13 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .map(|p| p.1)
         .fold(run.min_rate, f64::max)
         * 1.2;
-    let mut chart = ChartBuilder::on(&panels[3])
-        .caption(
-            format!("(d) Insight answers per second over the last {w} s (wall); F_I dashed"),
-            ("sans-serif", 16),
-        )
-        .margin(10)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0.0..x_end, 0.0..top)
-        .map_err(plot::err)?;
+    let mut chart = plot::panel(
+        &panels[3],
+        format!("(d) Insight answers per second over the last {w} s (wall); F_I dashed"),
+        0.0..x_end,
+        0.0..top,
+        50,
+    )?;
     chart
         .configure_mesh()
         .x_desc("trace time, s")

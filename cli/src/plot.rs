@@ -39,3 +39,21 @@ pub fn legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>) -> anyhow::Result<()> {
         .draw()
         .map_err(err)
 }
+
+/// One panel of a stacked figure on `area`: its caption, plain f64 axes, `y_labels_px` for the
+/// y axis's labels.
+pub fn panel<'a, 'b: 'a>(
+    area: &'a DrawingArea<SVGBackend<'b>, plotters::coord::Shift>,
+    caption: impl AsRef<str>,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+    y_labels_px: u32,
+) -> anyhow::Result<Chart<'a, 'b>> {
+    ChartBuilder::on(area)
+        .caption(caption, ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(y_labels_px)
+        .build_cartesian_2d(x, y)
+        .map_err(err)
+}
