@@ -267,7 +267,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
     let namespaces: Vec<String> = links.iter().map(|l| l.ns.clone()).collect();
     let mut mesh = crate::harness::LocalMesh::start_on(&fleet, model.clone(), &hosts)?;
 
-    // The harness watches as a second dashboard: answers and telemetry, stamped on arrival.
+    // The harness watches as a second dashboard: answers stamped on arrival, telemetry when sent.
     let warm_up_s = match args.link {
         LinkKind::Model => WARM_UP_S,
         // Separate processes load the model and join first.
@@ -297,12 +297,19 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
                     frame_id: a.frame_id,
                     tier: a.tier,
                 },
-                Ok(Message::Telemetry(t)) => Seen::Telemetry {
-                    intent: t.intent_id.is_some(),
-                    uav: t.uav,
-                    tier: t.tier.filter(|_| !t.no_feasible_tier),
-                    estimate_mbps: t.bandwidth_mbps as f64,
-                },
+                Ok(Message::Telemetry(t)) => {
+                    // Stamped when the drone sent it (same host, same clock): on a busy real
+                    // link telemetry can wait seconds behind Insight packets.
+                    let sent = (t.at_ms as f64 - epoch_unix_ms as f64) / 1e3;
+                    let item = Seen::Telemetry {
+                        intent: t.intent_id.is_some(),
+                        uav: t.uav,
+                        tier: t.tier.filter(|_| !t.no_feasible_tier),
+                        estimate_mbps: t.bandwidth_mbps as f64,
+                    };
+                    seen.lock().expect("harness lock").push((sent, item));
+                    return;
+                }
                 _ => return,
             };
             seen.lock().expect("harness lock").push((at(), item));
@@ -346,7 +353,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
             write(&trace_file, &trace.to_csv())?;
             let logs = args.out.join("logs");
             std::fs::create_dir_all(&logs)?;
-            let mut children = Vec::new();
+            let mut children = Children::default();
             for (c, link) in configs.iter().zip(&links) {
                 let lut_file = args.out.join(format!("lut-{}.json", c.name));
                 c.lut.save(&lut_file)?;
@@ -372,7 +379,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
                     duration_s: Some(warm_up_s + wall_s + DRAIN_S + 2.0),
                     log: &logs.join(format!("{}.log", c.uav)),
                 })?;
-                children.push(Child(child));
+                children.0.push(child);
             }
             Drones::Processes(children)
         }
@@ -606,15 +613,16 @@ fn configurations(controllers: &[ControllerFlag], lut: &Lut) -> Vec<Config> {
 /// its network namespace.
 enum Drones {
     InProcess(Vec<avery_agent::AgentHandle>),
-    Processes(Vec<Child>),
+    Processes(Children),
 }
 
-/// A drone process, stopped (then killed) if it outlives the experiment.
-struct Child(std::process::Child);
+/// Drone processes, stopped together (then killed) if they outlive the experiment.
+#[derive(Default)]
+struct Children(Vec<std::process::Child>);
 
-impl Drop for Child {
+impl Drop for Children {
     fn drop(&mut self) {
-        crate::netns::stop_process(&mut self.0, Duration::from_secs(5));
+        crate::netns::stop_processes(&mut self.0, Duration::from_secs(5));
     }
 }
 
@@ -629,7 +637,7 @@ impl Drones {
                 .iter()
                 .map(|a| Some(a.stats().insight_sent.load(Ordering::Relaxed)))
                 .collect(),
-            Drones::Processes(children) => children.iter().map(|_| None).collect(),
+            Drones::Processes(children) => children.0.iter().map(|_| None).collect(),
         }
     }
 
@@ -769,6 +777,8 @@ impl Run<'_> {
                 _ => {}
             }
         }
+        // Telemetry carries its send time, and arrives in any order after a busy link.
+        telemetry.sort_by(|a, b| a.0.total_cmp(&b.0));
         let feasible: Vec<bool> = (0..n).map(|s| self.feasible(s)).collect();
         let check = avery_uplink::rate::trailing_window(
             &delivered,

@@ -225,7 +225,7 @@ pub struct AgentArgs {
     #[arg(long, default_value_t = 10.0)]
     max_insight_pps: f64,
     /// The uplink: the trace-driven link model, or a real interface (`--uplink-dev`) that
-    /// something else shapes, such as `avery experiment dynamic --link kernel`'s tbf.
+    /// something else shapes, such as `avery experiment dynamic --link kernel`'s HTB class.
     #[arg(long, value_enum, default_value = "model")]
     link: LinkKind,
     /// With `--link kernel`: the interface the drone's packets leave by (its transmit counter
@@ -252,7 +252,7 @@ pub struct AgentArgs {
 pub enum LinkKind {
     /// The agent's trace-driven link model (a token bucket in the drone's process).
     Model,
-    /// A real interface shaped by the kernel (`tbf` on a veth in the drone's network namespace).
+    /// A real interface shaped by the kernel (an HTB class on a veth in the drone's network namespace).
     Kernel,
 }
 
@@ -425,7 +425,7 @@ pub struct DemoArgs {
     #[arg(long)]
     insecure: bool,
     /// The drones' uplinks: the link model in this process, or (root) each drone an `avery
-    /// agent` process in its own network namespace behind a veth that tbf shapes to its trace.
+    /// agent` process in its own network namespace behind a veth that HTB shapes to its trace.
     #[arg(long, value_enum, default_value = "model")]
     link: LinkKind,
     #[command(flatten)]
@@ -552,7 +552,7 @@ fn kernel_drones(
             log: &log,
         })?;
         println!(
-            "{}: its own network namespace {}, uplink {} shaped by tbf to its trace ({:.1}-{:.1} kbit/s; paper {:.1}-{:.1} Mbps); log {}",
+            "{}: its own network namespace {}, uplink {} shaped by HTB to its trace ({:.1}-{:.1} kbit/s; paper {:.1}-{:.1} Mbps); log {}",
             uav.id,
             link.ns,
             link.device,
@@ -576,19 +576,19 @@ fn kernel_drones(
 }
 
 impl KernelDrones {
-    /// Stops the drones, then their shaping and namespaces.
+    /// Stops the shaping (the links open up), then the drones, then their namespaces.
     fn stop(mut self) -> anyhow::Result<()> {
-        self.kill();
+        let mut links = Vec::new();
         for s in std::mem::take(&mut self.shapers) {
-            drop(s.stop()?);
+            links.extend(s.stop()?.0);
         }
+        self.kill();
+        drop(links);
         Ok(())
     }
 
     fn kill(&mut self) {
-        for c in &mut self.children {
-            crate::netns::stop_process(c, Duration::from_secs(5));
-        }
+        crate::netns::stop_processes(&mut self.children, Duration::from_secs(5));
     }
 }
 

@@ -1,5 +1,5 @@
 //! Real shaped links for `--link kernel`: each drone in its own network namespace, joined to
-//! the router's (this process's) by a veth pair, its egress shaped by a `tbf` qdisc whose rate
+//! the router's (this process's) by a veth pair, its egress shaped by an HTB class whose rate
 //! the harness changes as the trace does. Built with iproute2's `ip` and `tc` (tc's one batch
 //! process per namespace takes each change as a line, so following a fast trace costs no
 //! process per change). Needs root; everything made is removed on drop.
@@ -17,14 +17,9 @@ use avery_uplink::Trace;
 /// The veths' MTU. A shaper lets one frame out at once after an idle moment; small frames keep
 /// that burst small next to a packet, so the drone's timing of its sends shows the rate.
 const MTU: u32 = 576;
-/// `tbf`'s bucket: a little over one frame, so a frame is never refused whole.
+/// The HTB class's bucket (`burst` and `cburst`): a little over one frame, so a frame is never
+/// held back whole, and an idle moment saves up no more than one.
 const BURST_BYTES: u32 = 640;
-/// The bucket drains at most this much faster than the rate (tbf's `peakrate`, with a bucket of
-/// one frame): a radio does not send a bucket's worth at line rate after an idle moment, and an
-/// estimator timing single packets would read such a burst as a faster link.
-const PEAK_OVER_RATE: f64 = 1.05;
-/// `tbf`'s queue, in time at the current rate: long enough for TCP to keep it busy.
-const LATENCY: &str = "2s";
 
 /// Whether this process may make namespaces (effective uid 0), and the tools are there.
 pub fn check_kernel_link() -> anyhow::Result<()> {
@@ -35,7 +30,7 @@ pub fn check_kernel_link() -> anyhow::Result<()> {
         .and_then(|l| l.split_whitespace().nth(1))
         .unwrap_or("");
     if euid != "0" {
-        bail!("--link kernel makes network namespaces, veth pairs and tbf qdiscs: it needs root (run as root, or use --link model)");
+        bail!("--link kernel makes network namespaces, veth pairs and HTB classes: it needs root (run as root, or use --link model)");
     }
     for tool in ["ip", "tc"] {
         let ok = Command::new(tool)
@@ -67,24 +62,36 @@ fn run(args: &[&str]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The qdisc's words after `root`: tbf at `rate_bps` (at least 1 kbit/s).
+/// The drone's uplink class's words after `classid 1:1`: HTB at `rate_bps` (at least 1 kbit/s),
+/// never borrowing above it.
+///
+/// HTB, not tbf: `tc qdisc change` on a tbf refills its bucket, and the trace changes the rate
+/// ten times a wall second at the experiment's time scale, which let a backlogged flow through at
+/// 1.4x a 13 kbit/s setting. `tc class change` on HTB keeps the class's tokens.
 fn shape(rate_bps: u64) -> Vec<String> {
-    let rate = rate_bps.max(1000);
-    let peak = (rate as f64 * PEAK_OVER_RATE).ceil() as u64;
+    let rate = format!("{}bit", rate_bps.max(1000));
+    let burst = BURST_BYTES.to_string();
+    // The class has no siblings to share with; a quantum of a frame or more keeps HTB quiet.
     [
-        "tbf".to_string(),
-        "rate".into(),
-        format!("{rate}bit"),
-        "burst".into(),
-        BURST_BYTES.to_string(),
-        "peakrate".into(),
-        format!("{peak}bit"),
-        "mtu".into(),
-        BURST_BYTES.to_string(),
-        "latency".into(),
-        LATENCY.into(),
+        "htb", "rate", &rate, "ceil", &rate, "burst", &burst, "cburst", &burst, "quantum", "1500",
     ]
+    .map(String::from)
     .to_vec()
+}
+
+/// `tc class show`'s rate (`13416bit`, `20Kbit`, `1234Mbit`: tc's units are powers of 1000) in
+/// bits per second.
+fn parse_tc_rate(word: &str) -> Option<u64> {
+    let digits = word.find(|c: char| !c.is_ascii_digit())?;
+    let (number, unit) = word.split_at(digits);
+    let scale = match unit {
+        "bit" => 1,
+        "Kbit" => 1_000,
+        "Mbit" => 1_000_000,
+        "Gbit" => 1_000_000_000,
+        _ => return None,
+    };
+    number.parse::<u64>().ok()?.checked_mul(scale)
 }
 
 /// A `10.NET.0.0/16` no interface here uses yet, for one run's veths (tried from a point the
@@ -164,8 +171,17 @@ impl DroneLink {
         ])?;
         run(&["ip", "-n", &ns, "link", "set", &device, "up"])?;
         run(&["ip", "-n", &ns, "link", "set", "lo", "up"])?;
+        // One frame per socket buffer, so the class's tokens are spent a frame at a time (a
+        // segmentation-offload buffer of many frames would leave in one go).
+        run(&["ip", "-n", &ns, "link", "set", &device, "gso_max_segs", "1"])?;
+        run(&[
+            "tc", "-n", &ns, "qdisc", "add", "dev", &device, "root", "handle", "1:", "htb",
+            "default", "1",
+        ])?;
         let shaped = shape(rate_bps);
-        let mut add = vec!["tc", "-n", &ns, "qdisc", "add", "dev", &device, "root"];
+        let mut add = vec![
+            "tc", "-n", &ns, "class", "add", "dev", &device, "parent", "1:", "classid", "1:1",
+        ];
         add.extend(shaped.iter().map(String::as_str));
         run(&add)?;
         link.shaper = Some(
@@ -180,13 +196,13 @@ impl DroneLink {
         Ok(link)
     }
 
-    /// Sets the uplink's rate (bits per second; at least 1 kbit/s, tbf's floor here).
+    /// Sets the uplink's rate (bits per second; at least 1 kbit/s, the floor here).
     pub fn set_rate(&mut self, rate_bps: u64) -> anyhow::Result<()> {
         if rate_bps == self.rate_bps {
             return Ok(());
         }
         let line = format!(
-            "qdisc change dev {} root {}\n",
+            "class change dev {} parent 1: classid 1:1 {}\n",
             self.device,
             shape(rate_bps).join(" ")
         );
@@ -201,19 +217,19 @@ impl DroneLink {
         Ok(())
     }
 
-    /// The rate the kernel's qdisc holds now, bits per second (`tc -j qdisc show`).
+    /// The rate the kernel's uplink class holds now, bits per second (`tc class show`; this
+    /// iproute2 has no JSON for HTB classes).
     pub fn kernel_rate_bps(&self) -> anyhow::Result<u64> {
         let out = Command::new("tc")
-            .args(["-j", "-n", &self.ns, "qdisc", "show", "dev", &self.device])
+            .args(["-n", &self.ns, "class", "show", "dev", &self.device])
             .output()?;
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).with_context(|| {
-            format!("tc -j qdisc show: {}", String::from_utf8_lossy(&out.stdout))
-        })?;
-        v.as_array()
-            .and_then(|q| q.iter().find(|q| q["kind"] == "tbf"))
-            .and_then(|q| q["options"]["rate"].as_u64())
-            .map(|bytes_per_s| bytes_per_s * 8)
-            .context("no tbf qdisc on the drone's uplink")
+        let text = String::from_utf8_lossy(&out.stdout);
+        let words: Vec<&str> = text.split_whitespace().collect();
+        words
+            .windows(2)
+            .find(|w| w[0] == "rate")
+            .and_then(|w| parse_tc_rate(w[1]))
+            .with_context(|| format!("no HTB class rate on the drone's uplink: {text:?}"))
     }
 }
 
@@ -307,25 +323,29 @@ impl DroneLink {
     }
 }
 
-/// Asks a drone process to stop (SIGINT: it closes its Zenoh session, so the router is not
-/// left waiting on a dead link) and kills it if it has not within `grace`.
-pub fn stop_process(child: &mut Child, grace: Duration) {
-    if child.try_wait().ok().flatten().is_some() {
-        return;
+/// Asks drone processes to stop (SIGINT: each closes its Zenoh session, so the router is not
+/// left waiting on a dead link), all at once, and kills those still running after `grace`.
+pub fn stop_processes<'a>(children: impl IntoIterator<Item = &'a mut Child>, grace: Duration) {
+    let mut running: Vec<&mut Child> = children.into_iter().collect();
+    running.retain_mut(|c| c.try_wait().ok().flatten().is_none());
+    for c in &running {
+        let _ = Command::new("kill")
+            .args(["-INT", &c.id().to_string()])
+            .status();
     }
-    let _ = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status();
     let until = Instant::now() + grace;
-    while Instant::now() < until {
-        if child.try_wait().ok().flatten().is_some() {
-            return;
-        }
+    while !running.is_empty() && Instant::now() < until {
+        running.retain_mut(|c| c.try_wait().ok().flatten().is_none());
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = child.kill();
-    let _ = child.wait();
+    for c in running {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
 }
+
+/// A link's rate once its shaper stops.
+const OPEN_BPS: u64 = 1_000_000_000;
 
 /// One reading of a drone's qdisc: wall seconds from trace time 0, the rate set, the kernel's.
 pub type QdiscReading = (f64, u64, u64);
@@ -386,6 +406,11 @@ impl Shaper {
                     .map_or(0.25, |t| ((t - tau) / time_scale).clamp(0.001, 0.25));
                 std::thread::sleep(Duration::from_secs_f64(next));
             }
+            // The run is over: what the drones still send (their goodbyes, a backlog) leaves
+            // at once, so they close their sessions before their namespaces go.
+            for link in &mut links {
+                link.set_rate(OPEN_BPS)?;
+            }
             Ok((links, readings))
         });
         Self {
@@ -394,7 +419,7 @@ impl Shaper {
         }
     }
 
-    /// Stops shaping; the links (still up) and the readings.
+    /// Stops shaping and opens the links up; the links (still up) and the readings.
     pub fn stop(mut self) -> anyhow::Result<(Vec<DroneLink>, Vec<QdiscReading>)> {
         self.stop.store(true, Ordering::Relaxed);
         self.thread
@@ -412,5 +437,30 @@ impl Drop for Shaper {
             self.stop.store(true, Ordering::Relaxed);
             let _ = t.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tc_rates_read_back_in_bits_per_second() {
+        assert_eq!(parse_tc_rate("13416bit"), Some(13_416));
+        assert_eq!(parse_tc_rate("20Kbit"), Some(20_000));
+        assert_eq!(parse_tc_rate("1234Mbit"), Some(1_234_000_000));
+        assert_eq!(parse_tc_rate("2Gbit"), Some(2_000_000_000));
+        assert_eq!(parse_tc_rate("20KiB"), None);
+        assert_eq!(parse_tc_rate("bit"), None);
+        assert_eq!(parse_tc_rate("12"), None);
+    }
+
+    #[test]
+    fn the_class_never_borrows_above_its_rate() {
+        let words = shape(13_418);
+        let at = |k: &str| &words[words.iter().position(|w| w == k).unwrap() + 1];
+        assert_eq!(at("rate"), "13418bit");
+        assert_eq!(at("ceil"), "13418bit");
+        assert_eq!(shape(10)[2], "1000bit");
     }
 }

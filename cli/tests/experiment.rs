@@ -198,9 +198,11 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
     let configs = report["configs"].as_array().unwrap();
     for c in configs {
         assert!(c["packets"].as_u64().unwrap() > 0, "{c}");
-        // The drones' estimates, from their own sends through the shaped veth, follow the link.
+        // The drones' estimates, from their own sends through the shaped veth, follow the link,
+        // and the link gives no more than it is set to (tbf, refilled on each of the trace's
+        // changes, gave 1.4x at 13 kbit/s).
         let ratio = c["estimate_over_link"].as_f64().unwrap();
-        assert!((0.6..1.6).contains(&ratio), "{c}");
+        assert!((0.7..1.2).contains(&ratio), "{c}");
     }
     // The adaptive drone left High Accuracy while the link was at 6 Mbps.
     let adaptive = &configs.iter().find(|c| c["name"] == "adaptive").unwrap()["tier_seconds"];

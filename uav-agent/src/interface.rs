@@ -1,8 +1,12 @@
 //! A real uplink: the kernel's transmit counter of the drone's network interface. With a real
 //! link (a radio, or a veth the kernel shapes), a packet is put at once and counts as sent when
-//! the interface has carried as many bytes; what else left meanwhile (telemetry, keepalives,
-//! TCP and TLS framing) is part of what the link carried, so the estimator sees the rate the link
-//! really gave.
+//! the interface has carried as many bytes and the kernel's TCP send queues hold nothing more to
+//! send; what else left meanwhile (telemetry, keepalives, TCP and TLS framing) is part of what
+//! the link carried, so the estimator sees the rate the link really gave.
+//!
+//! Why the send queues too: the framing makes the counter reach the packet's size before its
+//! last bytes leave, so counting on the counter alone hands the link the next packet early, and
+//! a backlog grows behind every packet until deadlines pass.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -52,13 +56,22 @@ impl TxCounter {
             .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{e}")))
     }
 
-    /// Waits until the interface has carried `bytes` more than `before`, polling every
-    /// millisecond or two. Gives up after [`MAX_WAIT_S`] or when `stop` says so (then returns
-    /// what it has).
-    pub fn wait_for(&self, before: u64, bytes: u64, stop: impl Fn() -> bool) -> Carried {
+    /// Waits until the interface has carried `bytes` more than `before` and `unsent` (what the
+    /// sockets still hold; see [`tcp_unsent_bytes`]) says nothing is left, polling every
+    /// millisecond or two. Gives up after [`MAX_WAIT_S`], when the counter has stood still for
+    /// [`STALL_S`] with the bytes carried (whatever is queued is not leaving here), or when
+    /// `stop` says so (then returns what it has).
+    pub fn wait_for(
+        &self,
+        before: u64,
+        bytes: u64,
+        unsent: impl Fn() -> Option<u64>,
+        stop: impl Fn() -> bool,
+    ) -> Carried {
         let started = Instant::now();
         let until = started + Duration::from_secs_f64(MAX_WAIT_S);
         let mut first: Option<(u64, Instant)> = None;
+        let mut last_move = (0u64, started);
         loop {
             let now = self.read().unwrap_or(before);
             let at = Instant::now();
@@ -66,11 +79,17 @@ impl TxCounter {
             if carried > 0 && first.is_none() {
                 first = Some((carried, at));
             }
-            if carried >= bytes || at >= until || stop() {
-                // What left after the first reading: a shaper lets the first frame out at once
-                // after an idle moment (its bucket is full), so only the rest shows the rate.
+            if carried != last_move.0 {
+                last_move = (carried, at);
+            }
+            let done = carried >= bytes
+                && (unsent().is_none_or(|q| q == 0) || (at - last_move.1).as_secs_f64() >= STALL_S);
+            if done || at >= until || stop() {
+                // What left after the first reading, up to the last byte seen: a shaper lets the
+                // first frame out at once after an idle moment (its bucket is full), so only the
+                // rest shows the rate; the wait for the last acknowledgement is not the link's.
                 let sustained = first.and_then(|(b0, t0)| {
-                    let (b, s) = (carried - b0, (at - t0).as_secs_f64());
+                    let (b, s) = (last_move.0 - b0, (last_move.1 - t0).as_secs_f64());
                     (b >= MIN_SAMPLE_BYTES && s > 0.0).then_some((b, s))
                 });
                 return Carried {
@@ -82,6 +101,45 @@ impl TxCounter {
             std::thread::sleep(Duration::from_micros(1500));
         }
     }
+}
+
+/// Seconds the transmit counter may stand still, with a packet's bytes carried and the send
+/// queues not empty, before the packet counts as sent anyway.
+pub const STALL_S: f64 = 1.0;
+
+/// Bytes this network namespace's established TCP connections to other hosts have written
+/// and not yet had acknowledged (`tx_queue` in `/proc/net/tcp` and `tcp6`; loopback
+/// connections never use the uplink). `None` when the tables cannot be read.
+pub fn tcp_unsent_bytes() -> Option<u64> {
+    let mut total = None;
+    for table in ["/proc/net/tcp", "/proc/net/tcp6"] {
+        if let Ok(text) = std::fs::read_to_string(table) {
+            *total.get_or_insert(0) += unsent_in(&text);
+        }
+    }
+    total
+}
+
+/// The sum of `tx_queue` over a `/proc/net/tcp{,6}` table's established rows whose remote
+/// address is not loopback.
+fn unsent_in(table: &str) -> u64 {
+    table
+        .lines()
+        .skip(1)
+        .filter_map(|line| {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let (remote, state, queues) = (f.get(2)?, f.get(3)?, f.get(4)?);
+            let host = remote.split(':').next()?;
+            // 127.0.0.0/8 is stored little-endian (`0100007F`); ::1 and ::ffff:127.x as 32 digits.
+            let loopback = (host.len() == 8 && host.ends_with("7F"))
+                || host == "00000000000000000000000001000000"
+                || (host.len() == 32
+                    && host.starts_with("0000000000000000FFFF0000")
+                    && host.ends_with("7F"));
+            let tx = u64::from_str_radix(queues.split(':').next()?, 16).ok()?;
+            (*state == "01" && !loopback).then_some(tx)
+        })
+        .sum()
 }
 
 /// Bytes below which what followed a packet's first frame is too little to time.
@@ -111,7 +169,27 @@ mod tests {
         let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
         let to = socket.local_addr().unwrap();
         socket.send_to(&[7u8; 1000], to).unwrap();
-        assert!(lo.wait_for(before, 1000, || false).bytes >= 1000);
+        assert!(lo.wait_for(before, 1000, || Some(0), || false).bytes >= 1000);
+    }
+
+    #[test]
+    fn unsent_bytes_count_established_remote_connections_only() {
+        let table = "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid  timeout inode
+   0: 0100000A:9C40 0101640A:1D17 01 00000A00:00000000 01:00000014 00000000     0        0 1 1 0
+   1: 0100007F:1F90 0100007F:A2B4 01 00000100:00000000 00:00000000 00000000     0        0 2 1 0
+   2: 00000000:1D17 00000000:0000 0A 00000000:00000000 00:00000000 00000000     0        0 3 1 0
+   3: 0100000A:9C41 0101640A:1D17 08 00000200:00000000 00:00000000 00000000     0        0 4 1 0
+   4: 0100000A:9C42 0201640A:1D17 01 00000010:00000000 00:00000000 00000000     0        0 5 1 0
+";
+        // Rows 0 and 4: established, to 10.100.1.1 and .2; row 1 is loopback, 2 listens, 3 closes.
+        assert_eq!(unsent_in(table), 0xA00 + 0x10);
+        let v6 = "  sl  local_address                         remote_address                        st tx_queue rx_queue
+   0: 00000000000000000000000001000000:1F90 00000000000000000000000001000000:A2B4 01 00000100:00000000
+   1: 0000000000000000FFFF00000100007F:1F90 0000000000000000FFFF00000100007F:A2B5 01 00000100:00000000
+   2: 0000000000000000FFFF00000201640A:1F90 0000000000000000FFFF00000101640A:1D17 01 00000005:00000000
+";
+        assert_eq!(unsent_in(v6), 5);
+        assert!(tcp_unsent_bytes().is_some());
     }
 
     #[test]

@@ -648,7 +648,9 @@ fn uplink_loop(
                 let before = counter.read().unwrap_or(0);
                 let start = clock.elapsed().as_secs_f64();
                 put(bytes);
-                let c = counter.wait_for(before, len as u64, || stop.load(Ordering::Relaxed));
+                let c = counter.wait_for(before, len as u64, interface::tcp_unsent_bytes, || {
+                    stop.load(Ordering::Relaxed)
+                });
                 tracing::debug!(uav = %id, len, carried = c.bytes, seconds = c.seconds, sustained = ?c.sustained, "sent on {}", counter.device());
                 (
                     c.bytes as usize,
