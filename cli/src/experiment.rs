@@ -137,6 +137,10 @@ enum Seen {
 pub struct ConfigReport {
     name: String,
     avg_iou: f64,
+    /// The mean of the LUT's Average IoU for the tier of each scored answer: what the tiers
+    /// chosen are worth, without the luck of which scenes the drone happened to see (about
+    /// 1.5-2 points either way at 70 answers).
+    tier_iou: Option<f64>,
     giou: f64,
     ciou: f64,
     pps: f64,
@@ -797,6 +801,16 @@ impl Run<'_> {
             report: ConfigReport {
                 name: c.name.clone(),
                 avg_iou: meter.average_iou(),
+                tier_iou: {
+                    let of = |a: &Scored| {
+                        a.tier
+                            .as_deref()
+                            .and_then(|t| self.lut.tier(t))
+                            .map(|t| t.avg_iou)
+                    };
+                    let known: Vec<f64> = answers.iter().filter_map(of).collect();
+                    (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64)
+                },
                 giou: meter.giou(),
                 ciou: meter.ciou(),
                 pps: packets as f64 / self.wall_s,
@@ -1214,13 +1228,14 @@ fn print_table(r: &Report) {
             ))
     );
     println!(
-        "config\tavg_iou\tgiou\tciou\tpps\tpackets\twindow_violations/feasible_s\ttier_seconds"
+        "config\tavg_iou\ttier_iou\tgiou\tciou\tpps\tpackets\twindow_violations/feasible_s\ttier_seconds"
     );
     for c in &r.configs {
         println!(
-            "{}\t{:.4}\t{:.4}\t{:.4}\t{:.2}\t{}\t{}/{}\t{}",
+            "{}\t{:.4}\t{}\t{:.4}\t{:.4}\t{:.2}\t{}\t{}/{}\t{}",
             c.name,
             c.avg_iou,
+            c.tier_iou.map_or("-".into(), |v| format!("{v:.4}")),
             c.giou,
             c.ciou,
             c.pps,

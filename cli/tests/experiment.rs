@@ -82,6 +82,22 @@ fn a_short_dynamic_experiment_scores_every_configuration_and_writes_its_figure()
         by("high_throughput")["pps"].as_f64().unwrap()
             > by("high_accuracy")["pps"].as_f64().unwrap()
     );
+    // A static drone's answers are worth its tier's LUT accuracy, the smaller tier's less.
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../lut/avery-tiny.json");
+    let lut: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shipped).unwrap()).unwrap();
+    for tier in lut["tiers"].as_array().unwrap() {
+        let name = tier["name"].as_str().unwrap();
+        let want = tier["avg_iou"].as_f64().unwrap();
+        let got = by(name)["tier_iou"].as_f64().unwrap();
+        assert!((got - want).abs() < 1e-9, "{name}: {got} {want}");
+    }
+    let adaptive_iou = by("adaptive")["tier_iou"].as_f64().unwrap();
+    assert!(
+        adaptive_iou <= by("high_accuracy")["tier_iou"].as_f64().unwrap() + 1e-9
+            && adaptive_iou >= by("high_throughput")["tier_iou"].as_f64().unwrap() - 1e-9,
+        "{adaptive_iou}"
+    );
     // When the link drops below High Accuracy's need, the adaptive drone steps down.
     let adaptive = &by("adaptive")["tier_seconds"];
     assert!(

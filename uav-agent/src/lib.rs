@@ -881,6 +881,9 @@ impl Control {
                     }
                 }
                 self.delivered.push_back((s.done_s, s.kind));
+                if s.kind == Kind::Insight {
+                    self.schedule.delivered(s.done_s);
+                }
                 if let Some((packet_id, worker, deadline_s)) = s.work {
                     self.dispatcher.sent(packet_id, &worker, deadline_s);
                     self.sent_at.insert(packet_id, s.done_s);
@@ -1059,8 +1062,10 @@ impl Control {
             min_fidelity: intent.min_fidelity.map(f64::from),
         };
         let sensed = self.sensed_mbps(now);
+        // The next Insight packet leaves once its frame is encoded.
+        let start = now + self.edge_median_ms() / 1e3;
         self.schedule
-            .decide(&self.lut, &request, sensed, self.overhead_bytes)
+            .decide_at(&self.lut, &request, sensed, self.overhead_bytes, start)
             .decision
     }
 
@@ -1352,6 +1357,13 @@ impl Control {
             .flatten()
     }
 
+    /// The median of the recent edge compute times, ms (0 before the first).
+    fn edge_median_ms(&self) -> f64 {
+        let mut v: Vec<f32> = self.edge_ms.iter().copied().collect();
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).map_or(0.0, |&m| m as f64)
+    }
+
     fn note_edge(&mut self, ms: f32) {
         if self.edge_ms.len() == 32 {
             self.edge_ms.pop_front();
@@ -1370,8 +1382,6 @@ impl Control {
         let window = PPS_WINDOW_S.min(now).max(1.0);
         let pps =
             (self.delivered.iter().filter(|(_, k)| *k == kind).count() as f64 / window) as f32;
-        let mut edge: Vec<f32> = self.edge_ms.iter().copied().collect();
-        edge.sort_by(f32::total_cmp);
         let needed = match &self.decision {
             Some(Decision::NoFeasibleTier { needed_mbps, .. }) => needed_mbps.map(|m| m as f32),
             _ => None,
@@ -1389,7 +1399,7 @@ impl Control {
             tier: self.tier.clone(),
             no_feasible_tier: matches!(self.decision, Some(Decision::NoFeasibleTier { .. })),
             pps,
-            edge_ms: edge.get(edge.len() / 2).copied().unwrap_or(0.0),
+            edge_ms: self.edge_median_ms() as f32,
             queue_depth: queued.load(Ordering::SeqCst) as u32,
             intent_id: self.insight.as_ref().map(|a| a.intent.id.clone()),
             link_mbps: Some(self.oracle.rate_mbps(now) as f32),

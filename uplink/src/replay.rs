@@ -111,7 +111,9 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
     // Simulate in trace seconds; the time scale only changes wall-clock duration.
     let mut link = Link::new(trace.clone(), 1.0, cfg.bandwidth_scale)?;
     let mut estimator = Estimator::new(cfg.estimator_window);
-    let mut schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
+    let mut schedule = Schedule::new(cfg.context_pps)
+        .with_controller(cfg.controller)
+        .with_window(cfg.fi_window_s as f64);
     let request = Request {
         goal: cfg.goal,
         min_rate_pps: cfg.min_rate_pps,
@@ -136,7 +138,8 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
             BandwidthMode::Oracle => Some(bandwidth),
             BandwidthMode::Estimated => estimator.estimate_mbps(),
         };
-        let tier = schedule.decide(lut, &request, sensed, 0.0).tier;
+        let start = t0.max(link.busy_until());
+        let tier = schedule.decide_at(lut, &request, sensed, 0.0, start).tier;
         // Send back to back within this second: Insight packets of the tier, interleaved with
         // the Context stream.
         let row = tier.as_ref().and_then(|n| lut.tier(n));
@@ -157,6 +160,7 @@ pub fn replay(trace: &Trace, lut: &Lut, cfg: &ReplayConfig) -> Result<ReplayRepo
                     let (st, done) = link.send(r.payload_bytes_mean as usize, now);
                     estimator.record(r.payload_bytes_mean as usize, done - st);
                     schedule.observe(r.payload_bytes_mean * 8.0 / (done - st) / 1e6);
+                    schedule.delivered(done);
                     if done.is_finite() && (done as usize) < delivered.len() {
                         delivered[done as usize] += 1;
                         packets += 1;

@@ -35,7 +35,9 @@ pub enum Controller {
     /// what the link delivered (RobustMPC's `1 / (1 + max error)` over the last
     /// [`ROBUST_ERRORS`] sends); and stepping up to a larger tier only with [`UP_MARGIN`] to
     /// spare, so a drop costs one late packet instead of several and an estimate at a tier's
-    /// edge does not flap.
+    /// edge does not flap. With the accuracy goal it then spends window credit
+    /// ([`Schedule::decide_at`]): a more accurate tier whenever the trailing windows, F_I's
+    /// measure, can afford its slower packet.
     Robust,
     /// The LUT's first tier whatever the bandwidth: the paper's static baselines (give the
     /// drone a LUT of that one tier). Not adaptive: its stream slows with the link instead.
@@ -56,6 +58,16 @@ impl Controller {
 /// Sends whose estimate errors the robust controller remembers.
 pub const ROBUST_ERRORS: usize = 5;
 
+/// Insight deliveries the schedule remembers for its window credit.
+const MAX_DELIVERIES: usize = 512;
+
+/// Packets the window credit keeps in hand beyond `F_I` times the window: the estimate errs,
+/// and the windows are judged on whole seconds.
+const CREDIT_SLACK: f64 = 1.0;
+
+/// Packets the window credit looks ahead at most.
+const MAX_LOOKAHEAD: usize = 1000;
+
 /// A larger tier than the current one must stay feasible on this much less bandwidth.
 pub const UP_MARGIN: f64 = 0.15;
 
@@ -74,6 +86,13 @@ pub struct Schedule {
     errors: VecDeque<f64>,
     /// Size of the last standing Context packet, bytes (its share of the link).
     context_bytes: f64,
+    /// When recent Insight packets were (or will be) delivered, seconds on the caller's clock:
+    /// the robust controller's window credit.
+    deliveries: VecDeque<f64>,
+    /// The trailing window `F_I` is judged over, seconds.
+    window_s: f64,
+    /// When the next Insight packet can start (the decision's `start_s`), if the caller said.
+    start_s: Option<f64>,
 }
 
 /// One decision: the controller's output and whether it changed the tier.
@@ -101,6 +120,29 @@ impl Schedule {
             predicted_mbps: None,
             errors: VecDeque::new(),
             context_bytes: 0.0,
+            deliveries: VecDeque::new(),
+            window_s: crate::rate::DEFAULT_WINDOW_S as f64,
+            start_s: None,
+        }
+    }
+
+    /// Judges `F_I` over trailing windows of `seconds` (the robust controller's window credit).
+    pub fn with_window(mut self, seconds: f64) -> Self {
+        self.window_s = seconds;
+        self
+    }
+
+    /// An Insight packet was (or, on a simulated link, will be) delivered at `at`.
+    pub fn delivered(&mut self, at: f64) {
+        if !at.is_finite() {
+            return;
+        }
+        self.deliveries.push_back(at);
+        let keep_from = at - 2.0 * self.window_s;
+        while self.deliveries.len() > MAX_DELIVERIES
+            || self.deliveries.front().is_some_and(|&t| t < keep_from)
+        {
+            self.deliveries.pop_front();
         }
     }
 
@@ -148,6 +190,22 @@ impl Schedule {
                 b * (1.0 - context_share) / (1.0 + overshoot)
             }
         })
+    }
+
+    /// [`Schedule::decide`] for a packet that can start at `start_s` (the caller's clock, the
+    /// one [`Schedule::delivered`] uses): the robust controller may then spend window credit.
+    pub fn decide_at(
+        &mut self,
+        lut: &Lut,
+        request: &Request,
+        sensed_mbps: Option<f64>,
+        overhead_bytes: f64,
+        start_s: f64,
+    ) -> Step {
+        self.start_s = Some(start_s);
+        let step = self.decide(lut, request, sensed_mbps, overhead_bytes);
+        self.start_s = None;
+        step
     }
 
     /// Chooses the tier for `request` at the sensed bandwidth. Each tier's size is raised by
@@ -200,6 +258,7 @@ impl Schedule {
         );
         if self.controller == Controller::Robust {
             decision = self.hold_back(decision, lut, request, sensed_mbps, overhead_bytes);
+            decision = self.spend_credit(decision, lut, request, sensed_mbps, overhead_bytes);
             // Never quieter than Algorithm 1: where its caution finds no tier but the sensed
             // bandwidth does, the smallest tier still goes (a stream a little below F_I beats none).
             if matches!(decision, Decision::NoFeasibleTier { .. }) {
@@ -256,6 +315,93 @@ impl Schedule {
             }
             _ => with_margin,
         }
+    }
+
+    /// With the accuracy goal, a more accurate tier than `decision`'s when the trailing windows
+    /// can afford it: F_I is judged over windows, so packets delivered early (a good minute)
+    /// pay for a slower, better one now, as long as every window, this packet's and those of
+    /// the smallest tier's packets after it, still counts `F_I` times its length.
+    fn spend_credit(
+        &self,
+        decision: Decision,
+        lut: &Lut,
+        request: &Request,
+        sensed_mbps: Option<f64>,
+        overhead_bytes: f64,
+    ) -> Decision {
+        let (Some(start), MissionGoal::Accuracy) = (self.start_s, request.goal) else {
+            return decision;
+        };
+        let Some(b) = self.planning_mbps(sensed_mbps).filter(|b| *b > 0.0) else {
+            return decision;
+        };
+        if request.min_rate_pps <= 0.0 || self.window_s <= 0.0 {
+            return decision;
+        }
+        let floor = match &decision {
+            Decision::Insight { tier, .. } => lut.tier(tier).map_or(f64::INFINITY, |t| t.avg_iou),
+            _ => f64::NEG_INFINITY,
+        };
+        let seconds = |bytes: f64| (bytes + overhead_bytes) * 8.0 / (b * 1e6);
+        let Some(smallest) = lut
+            .tiers
+            .iter()
+            .map(|t| t.payload_bytes_mean)
+            .min_by(f64::total_cmp)
+        else {
+            return decision;
+        };
+        let mut better: Vec<_> = lut
+            .tiers
+            .iter()
+            .filter(|t| t.avg_iou > floor && request.min_fidelity.is_none_or(|q| t.avg_iou >= q))
+            .collect();
+        better.sort_by(|x, y| y.avg_iou.total_cmp(&x.avg_iou));
+        let need = request.min_rate_pps * self.window_s + CREDIT_SLACK;
+        better
+            .into_iter()
+            .find(|t| {
+                self.windows_hold(
+                    start,
+                    seconds(t.payload_bytes_mean),
+                    seconds(smallest),
+                    need,
+                )
+            })
+            .map_or(decision, |t| Decision::Insight {
+                tier: t.name.clone(),
+                pps: avery_lut::max_rate_pps(b, t.payload_bytes_mean + overhead_bytes),
+            })
+    }
+
+    /// Whether a packet taking `took` seconds from `start`, then the smallest tier's (`each`
+    /// seconds) back to back, leaves at least `need` deliveries in every trailing window until
+    /// the window holds only those new packets.
+    fn windows_hold(&self, start: f64, took: f64, each: f64, need: f64) -> bool {
+        let w = self.window_s;
+        // The smallest tier alone must hold F_I, or there is no credit to spend.
+        if !(each > 0.0 && took.is_finite()) || w / each < need {
+            return false;
+        }
+        let first = start + took;
+        for j in 0..MAX_LOOKAHEAD {
+            // Just before the j-th new packet lands.
+            let at = first + j as f64 * each;
+            let from = at - w;
+            let old = self
+                .deliveries
+                .iter()
+                .filter(|&&t| t > from && t < at)
+                .count();
+            let new = (0..j).filter(|&i| first + i as f64 * each > from).count();
+            if ((old + new) as f64) < need {
+                return false;
+            }
+            if from >= first {
+                return true;
+            }
+        }
+        true
     }
 
     /// Forgets the tier (the Insight intent ended): the next decision is not a switch.
@@ -411,6 +557,43 @@ mod tests {
             assert!((pps - want).abs() < 1e-9, "{pps} {want}");
         }
         assert_eq!(s.switches(), 0);
+    }
+
+    #[test]
+    fn the_robust_controller_spends_window_credit_on_a_more_accurate_tier() {
+        let lut = Lut::paper_lisa7b();
+        let ha = lut.tier("high_accuracy").unwrap().payload_bytes_mean;
+        // High Accuracy takes 2.2 s a packet: 0.45 pps, below F_I = 0.5.
+        let b = ha * 8.0 / 2.2 / 1e6;
+        let tier = |controller, deliveries: &[f64]| {
+            let mut s = Schedule::new(0.0)
+                .with_controller(controller)
+                .with_window(10.0);
+            for &t in deliveries {
+                s.delivered(t);
+            }
+            s.decide_at(&lut, &request(), Some(b), 0.0, 8.0)
+                .tier
+                .unwrap()
+        };
+        let busy: Vec<f64> = (1..=8).map(f64::from).collect();
+        // Eight packets in the last 8 s: one slower, better packet keeps every window at 5.
+        assert_eq!(tier(Controller::Robust, &busy), "high_accuracy");
+        // Algorithm 1 judges the rate alone.
+        assert_eq!(tier(Controller::Alg1, &busy), "balanced");
+        // No credit: five packets in the window, and one leaves it before a slow packet lands.
+        assert_eq!(
+            tier(Controller::Robust, &[0.0, 2.0, 4.0, 6.0, 8.0]),
+            "balanced"
+        );
+        assert_eq!(tier(Controller::Robust, &[]), "balanced");
+        // Without the time (plain `decide`) there is no credit either.
+        let mut s = Schedule::new(0.0).with_controller(Controller::Robust);
+        busy.iter().for_each(|&t| s.delivered(t));
+        assert_eq!(
+            s.decide(&lut, &request(), Some(b), 0.0).tier.as_deref(),
+            Some("balanced")
+        );
     }
 
     #[test]
