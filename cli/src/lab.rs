@@ -145,6 +145,8 @@ impl TapLog {
 struct Proc {
     child: Child,
     args: Vec<String>,
+    /// The network namespace it runs in (`ip netns exec`), if not this process's.
+    ns: Option<String>,
     started_s: f64,
 }
 
@@ -157,6 +159,7 @@ pub struct Lab {
     pub endpoint: String,
     procs: BTreeMap<String, Proc>,
     tap: Option<(avery_mesh::Mesh, Vec<avery_mesh::Declared>)>,
+    tap_id: String,
     log: Arc<Mutex<TapLog>>,
 }
 
@@ -194,6 +197,7 @@ impl Lab {
             endpoint: format!("tls/127.0.0.1:{port}"),
             procs: BTreeMap::new(),
             tap: None,
+            tap_id: TAP.into(),
             log: Arc::new(Mutex::new(TapLog::default())),
         })
     }
@@ -214,6 +218,17 @@ impl Lab {
 
     /// Starts process `name` as `avery ARGS...` (stdout and stderr to `logs/NAME.log`).
     pub fn spawn(&mut self, name: &str, args: &[String]) -> anyhow::Result<()> {
+        self.spawn_in(None, name, args)
+    }
+
+    /// The same, inside network namespace `ns` (`ip netns exec`, which runs the binary itself:
+    /// the child's pid is the process's).
+    pub fn spawn_in(
+        &mut self,
+        ns: Option<&str>,
+        name: &str,
+        args: &[String],
+    ) -> anyhow::Result<()> {
         if let Some(p) = self.procs.get_mut(name) {
             if p.child.try_wait()?.is_none() {
                 bail!("{name} is running already");
@@ -223,7 +238,15 @@ impl Lab {
             .create(true)
             .append(true)
             .open(self.dir.path().join("logs").join(format!("{name}.log")))?;
-        let child = Command::new(&self.bin)
+        let mut command = match ns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(&self.bin);
+                c
+            }
+            None => Command::new(&self.bin),
+        };
+        let child = command
             .args(args)
             .env(
                 "RUST_LOG",
@@ -240,6 +263,7 @@ impl Lab {
             Proc {
                 child,
                 args: args.to_vec(),
+                ns: ns.map(String::from),
                 started_s,
             },
         );
@@ -248,12 +272,104 @@ impl Lab {
 
     /// Starts `name` again with the arguments it last ran with.
     pub fn restart(&mut self, name: &str) -> anyhow::Result<()> {
-        let args = self
+        let (args, ns) = self
             .procs
             .get(name)
-            .map(|p| p.args.clone())
+            .map(|p| (p.args.clone(), p.ns.clone()))
             .with_context(|| format!("{name} never ran"))?;
-        self.spawn(name, &args)
+        self.spawn_in(ns.as_deref(), name, &args)
+    }
+
+    /// Gives router `id` a certificate for the addresses clients dial (`sans`, besides
+    /// localhost and 127.0.0.1): the lab's PKI is made with the default names.
+    pub fn reissue_router(&self, id: &str, sans: &[&str]) -> anyhow::Result<()> {
+        for ext in ["pem", "key"] {
+            let _ = std::fs::remove_file(self.pki().join(format!("{id}.{ext}")));
+        }
+        let mut c = Command::new(&self.bin);
+        c.args(["pki", "issue", "--dir"])
+            .arg(self.pki())
+            .args(["--role", "router", "--id", id]);
+        for san in ["localhost", "127.0.0.1"].iter().chain(sans) {
+            c.args(["--san", san]);
+        }
+        let out = c.output()?;
+        if !out.status.success() {
+            bail!(
+                "avery pki issue {id}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        Ok(())
+    }
+
+    /// Starts router `id` from the shipped `config` (a file of `router-config/`) in namespace
+    /// `ns`, listening on `listen` and connecting to `connect` instead of the file's placeholders.
+    pub fn router_from(
+        &mut self,
+        ns: Option<&str>,
+        config: &str,
+        id: &str,
+        listen: &[String],
+        connect: &[String],
+    ) -> anyhow::Result<()> {
+        let mut args = vec![
+            "router".to_string(),
+            "--config".into(),
+            avery_mesh::router_config_dir()
+                .join(config)
+                .display()
+                .to_string(),
+            "--id".into(),
+            id.into(),
+            "--pki".into(),
+            self.pki().display().to_string(),
+        ];
+        for l in listen {
+            args.extend(["--listen".into(), l.clone()]);
+        }
+        for c in connect {
+            args.extend(["--connect".into(), c.clone()]);
+        }
+        self.spawn_in(ns, id, &args)
+    }
+
+    /// Starts drone `id` of `group` in namespace `ns`, dialling `routers` (in order), with an
+    /// unshaped link as [`Lab::agent`]'s.
+    pub fn agent_via(
+        &mut self,
+        ns: Option<&str>,
+        id: &str,
+        group: &str,
+        routers: &[String],
+        extra: &[&str],
+    ) -> anyhow::Result<()> {
+        let trace = self.fast_link()?;
+        let mut args = vec!["agent".to_string(), "--pki".into()];
+        args.push(self.pki().display().to_string());
+        for r in routers {
+            args.extend(["--router".into(), r.clone()]);
+        }
+        args.extend(["--id".into(), id.into(), "--group".into(), group.into()]);
+        args.extend(["--trace".into(), trace.display().to_string()]);
+        args.extend(["--bandwidth-scale".into(), "1".into()]);
+        args.extend(extra.iter().map(|s| s.to_string()));
+        self.spawn_in(ns, id, &args)
+    }
+
+    /// The endpoint the lab's own processes and its wiretap dial (default: a free loopback
+    /// port), and the identity the wiretap uses (default: `cloud`).
+    pub fn set_endpoint(&mut self, endpoint: &str, tap_id: &str) {
+        self.endpoint = endpoint.into();
+        self.tap_id = tap_id.into();
+    }
+
+    fn fast_link(&self) -> anyhow::Result<PathBuf> {
+        let trace = self.dir.path().join("fast-link.csv");
+        if !trace.exists() {
+            std::fs::write(&trace, "t_s,bandwidth_mbps\n0,200\n3600,200\n")?;
+        }
+        Ok(trace)
     }
 
     fn mesh_args(&self, id: &str) -> Vec<String> {
@@ -290,10 +406,7 @@ impl Lab {
     /// Starts drone `id` of `group`: an unshaped link (a constant 200 Mbps trace), so the
     /// drone streams as fast as its frames come, plus `extra` flags.
     pub fn agent(&mut self, id: &str, group: &str, extra: &[&str]) -> anyhow::Result<()> {
-        let trace = self.dir.path().join("fast-link.csv");
-        if !trace.exists() {
-            std::fs::write(&trace, "t_s,bandwidth_mbps\n0,200\n3600,200\n")?;
-        }
+        let trace = self.fast_link()?;
         let mut args = vec!["agent".to_string()];
         args.extend(self.mesh_args(id));
         args.extend([
@@ -361,7 +474,8 @@ impl Lab {
             .is_some_and(|p| matches!(p.child.try_wait(), Ok(None)))
     }
 
-    fn pid(&self, name: &str) -> anyhow::Result<u32> {
+    /// The process id of `name`.
+    pub fn pid(&self, name: &str) -> anyhow::Result<u32> {
         Ok(self
             .procs
             .get(name)
@@ -427,7 +541,7 @@ impl Lab {
 
     /// Opens the wiretap: every addressed packet and every answer, by packet id.
     pub fn tap(&mut self) -> anyhow::Result<()> {
-        let transport = avery_mesh::Transport::from_pki(&self.pki(), TAP)?;
+        let transport = avery_mesh::Transport::from_pki(&self.pki(), &self.tap_id)?;
         let mut config =
             avery_mesh::client_config(std::slice::from_ref(&self.endpoint), &transport)?;
         // Back on a restarted router before the processes it watches (they back off to 2 s),

@@ -187,9 +187,13 @@ pub struct RouterArgs {
     /// A router configuration from router-config/ (default: embedded-loopback.json5).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Listen on this endpoint instead of the file's.
+    /// Listen on this endpoint instead of the file's (repeat for several).
     #[arg(long)]
-    listen: Option<String>,
+    listen: Vec<String>,
+    /// Connect to this router instead of the file's `connect` endpoints (repeat for several):
+    /// a ground-station router's upstream.
+    #[arg(long)]
+    connect: Vec<String>,
     /// This router's identity in --pki (its certificate's common name).
     #[arg(long, default_value = "router")]
     id: String,
@@ -470,10 +474,15 @@ pub fn router(args: RouterArgs) -> anyhow::Result<()> {
         .config
         .unwrap_or_else(|| avery_mesh::router_config_dir().join("embedded-loopback.json5"));
     let mut config = avery_mesh::load_config(&path)?;
-    if let Some(l) = &args.listen {
+    if !args.listen.is_empty() {
         config
-            .set("listen/endpoints", &serde_json::to_string(&[l])?)
-            .map_err(|e| anyhow::anyhow!("--listen {l}: {e}"))?;
+            .set("listen/endpoints", &serde_json::to_string(&args.listen)?)
+            .map_err(|e| anyhow::anyhow!("--listen {:?}: {e}", args.listen))?;
+    }
+    if !args.connect.is_empty() {
+        config
+            .set("connect/endpoints", &serde_json::to_string(&args.connect)?)
+            .map_err(|e| anyhow::anyhow!("--connect {:?}: {e}", args.connect))?;
     }
     args.trust
         .transport(&args.id)?
