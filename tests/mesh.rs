@@ -998,3 +998,68 @@ fn the_dashboard_needs_a_login_and_a_flood_of_intents_reaches_the_drones_at_the_
     agent.stop();
     rt.shutdown_background();
 }
+
+#[test]
+fn a_batching_worker_answers_several_drones_once_each_in_batches() {
+    let _s = serial();
+    init_logs();
+    let mesh = Mesh::start();
+    let obs = Observer::new(&mesh);
+    // A long wait so that the drones' packets, which arrive apart, still meet in one batch.
+    let config = avery_worker::WorkerConfig {
+        max_batch: 4,
+        batch_wait: Duration::from_millis(300),
+        ..avery_worker::WorkerConfig::new("w-1")
+    };
+    let worker = avery_worker::spawn_with(config, mesh.client_as("w-1"), model()).unwrap();
+    let mut agents = Vec::new();
+    for id in ["uav-a", "uav-n1", "uav-n2"] {
+        let mut cfg = drone(id, "north", 200.0);
+        cfg.max_insight_pps = 4.0;
+        agents.push(avery_agent::spawn(cfg.clone(), mesh.client_as(id), model(), lut()).unwrap());
+    }
+    assert!(alive(&obs, "avery/v1/alive/**", 4));
+    publish(
+        &obs,
+        &intent("b-1", Target::Fleet, "Highlight the boats", Level::Insight),
+    );
+    let answered = |uav: &str| obs.answers().iter().filter(|a| a.uav == uav).count();
+    assert!(
+        wait_until(T, || ["uav-a", "uav-n1", "uav-n2"]
+            .iter()
+            .all(|u| answered(u) >= 3)),
+        "answers per drone: {:?}",
+        ["uav-a", "uav-n1", "uav-n2"].map(answered)
+    );
+    for a in agents {
+        a.stop();
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    let stats = worker.stats();
+    let (calls, packets) = (
+        stats.calls.load(std::sync::atomic::Ordering::Relaxed),
+        stats
+            .call_packets
+            .load(std::sync::atomic::Ordering::Relaxed),
+    );
+    assert!(
+        packets > calls,
+        "no batch of more than one packet: {packets} packets in {calls} calls"
+    );
+    // Every answer is a mask, and no packet is answered twice.
+    let answers = obs.answers();
+    let mut ids: Vec<&str> = answers.iter().map(|a| a.id.as_str()).collect();
+    ids.sort_unstable();
+    let n = ids.len();
+    ids.dedup();
+    assert_eq!(ids.len(), n, "an answer came twice");
+    assert!(answers
+        .iter()
+        .all(|a| matches!(a.body, AnswerBody::Mask { .. })));
+    // The batch sizes are in the worker's metrics.
+    assert!(worker
+        .metrics()
+        .render()
+        .contains("avery_worker_batch_size_count"));
+    worker.stop();
+}

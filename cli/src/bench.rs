@@ -33,6 +33,12 @@ pub enum BenchCommand {
         /// Frames in the shared pool.
         #[arg(long, default_value_t = 16)]
         pool: usize,
+        /// Each worker's largest batch of Insight packets (`avery worker --batch`).
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// How long a batch waits for more packets, ms (`avery worker --batch-wait-ms`).
+        #[arg(long, default_value_t = 5.0)]
+        batch_wait_ms: f64,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -94,6 +100,22 @@ pub enum BenchCommand {
         /// Timed repeats per side.
         #[arg(long, default_value_t = 21)]
         repeats: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+    /// A worker finishing real Insight packets in batches of 1, 2, 4, ... against one at a time
+    /// (`avery worker --batch`): time per packet, medians of interleaved repeats.
+    WorkerBatch {
+        /// Packets (frames), each batch size finishes them all.
+        #[arg(long, default_value_t = 16)]
+        packets: usize,
+        /// Timed repeats per batch size.
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// Compute threads of the model.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -252,8 +274,18 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             seconds,
             threads,
             pool,
+            batch,
+            batch_wait_ms,
             json,
-        } => crate::bench_fleet::run(uavs, workers, seconds, threads, pool, json),
+        } => crate::bench_fleet::run(
+            uavs,
+            workers,
+            seconds,
+            threads,
+            pool,
+            (batch, batch_wait_ms),
+            json,
+        ),
         BenchCommand::Controllers {
             trace,
             generated,
@@ -276,6 +308,12 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             json,
         } => crate::soak::run(minutes, max_insight_pps, json),
         BenchCommand::TrainOps { repeats, json } => bench_train_ops(repeats, json),
+        BenchCommand::WorkerBatch {
+            packets,
+            repeats,
+            threads,
+            json,
+        } => crate::bench_batch::run(packets, repeats, threads, json),
         BenchCommand::TrainStep {
             shards,
             repeats,

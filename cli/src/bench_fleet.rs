@@ -38,6 +38,10 @@ struct Report {
     frame_pool: usize,
     fanout_rounds: usize,
     seconds: f64,
+    /// Each worker's largest batch, its wait, and the mean batch it made in the window.
+    batch: usize,
+    batch_wait_ms: f64,
+    mean_batch: f64,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -74,8 +78,10 @@ pub fn run(
     seconds: f64,
     threads: usize,
     pool_frames: usize,
+    (batch, batch_wait_ms): (usize, f64),
     json: bool,
 ) -> anyhow::Result<()> {
+    crate::mesh::batching("worker", batch, batch_wait_ms)?;
     anyhow::ensure!(
         uavs >= 1 && workers >= 1,
         "--uavs and --workers must be at least 1"
@@ -102,7 +108,9 @@ pub fn run(
         avery_model::AveryModel::load_named("avery-tiny", &[], false, &candle_core::Device::Cpu)?.0,
     );
     let lut = avery_lut::Lut::load(&avery_lut::Lut::default_path(&model.config().name))?;
-    let mut mesh = crate::harness::LocalMesh::start(&fleet, model.clone())?;
+    let mut mesh = crate::harness::LocalMesh::start_with(&fleet, model.clone(), &[], |id| {
+        crate::mesh::batching(id, batch, batch_wait_ms).expect("checked above")
+    })?;
 
     let size = model.config().image.img_size as u32;
     let pool = Arc::new(EdgePool::synthetic(
@@ -174,6 +182,14 @@ pub fn run(
             .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
             .collect()
     };
+    let calls = |w: &[avery_worker::WorkerHandle]| -> (u64, u64) {
+        w.iter().fold((0, 0), |(c, p), w| {
+            (
+                c + w.stats().calls.load(Ordering::Relaxed),
+                p + w.stats().call_packets.load(Ordering::Relaxed),
+            )
+        })
+    };
     for a in &agents {
         a.stats()
             .recent_latencies
@@ -181,17 +197,19 @@ pub fn run(
             .expect("stats lock")
             .clear();
     }
-    let (a0, b0, cpu0, t0) = (
+    let (a0, b0, cpu0, c0, t0) = (
         answers(&agents),
         busy(&mesh.workers),
         process_cpu_s(),
+        calls(&mesh.workers),
         Instant::now(),
     );
     std::thread::sleep(Duration::from_secs_f64(seconds));
-    let (a1, b1, cpu1, elapsed) = (
+    let (a1, b1, cpu1, c1, elapsed) = (
         answers(&agents),
         busy(&mesh.workers),
         process_cpu_s(),
+        calls(&mesh.workers),
         t0.elapsed().as_secs_f64(),
     );
     let e2e: Vec<f64> = agents
@@ -223,6 +241,9 @@ pub fn run(
         frame_pool: pool.len(),
         fanout_rounds: rounds,
         seconds: elapsed,
+        batch,
+        batch_wait_ms,
+        mean_batch: (c1.1 - c0.1) as f64 / (c1.0 - c0.0).max(1) as f64,
     };
     for a in agents {
         a.stop();
@@ -247,6 +268,10 @@ pub fn run(
         println!(
             "Insight answers: {:.1}/s over {:.0} s; answer latency (link excluded) p50 {:.0} ms, p99 {:.0} ms; worker busy {:?}; process CPU {:.1} s (the router's is inside it)",
             report.answers_per_s, report.seconds, report.e2e_ms.p50, report.e2e_ms.p99, report.worker_busy, report.process_cpu_s
+        );
+        println!(
+            "worker batches: up to {} waiting {} ms; mean batch {:.2}",
+            report.batch, report.batch_wait_ms, report.mean_batch
         );
     }
     Ok(())

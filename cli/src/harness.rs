@@ -26,17 +26,23 @@ pub struct LocalMesh {
 }
 
 impl LocalMesh {
-    /// Starts the router, `fleet.workers` on `model` and the dashboard `fleet.dashboards[0]`.
-    pub fn start(fleet: &Fleet, model: Arc<avery_model::AveryModel>) -> anyhow::Result<Self> {
-        Self::start_on(fleet, model, &[])
-    }
-
-    /// The same, the router also listening (on the same port) at `hosts`, addresses of this
-    /// machine that drones elsewhere reach it by (its certificate names them).
+    /// Starts the router, `fleet.workers` on `model` and the dashboard `fleet.dashboards[0]`,
+    /// the router also listening (on the same port) at `hosts`, addresses of this machine that
+    /// drones elsewhere reach it by (its certificate names them).
     pub fn start_on(
         fleet: &Fleet,
         model: Arc<avery_model::AveryModel>,
         hosts: &[String],
+    ) -> anyhow::Result<Self> {
+        Self::start_with(fleet, model, hosts, avery_worker::WorkerConfig::new)
+    }
+
+    /// The same, each worker with the settings `worker` gives for its id.
+    pub fn start_with(
+        fleet: &Fleet,
+        model: Arc<avery_model::AveryModel>,
+        hosts: &[String],
+        worker: impl Fn(&str) -> avery_worker::WorkerConfig,
     ) -> anyhow::Result<Self> {
         let pki =
             LocalPki::with_router_names(fleet.clone(), hosts).context("making a throwaway PKI")?;
@@ -56,7 +62,13 @@ impl LocalMesh {
         let workers = fleet
             .workers
             .iter()
-            .map(|id| Ok(avery_worker::spawn(id, client(id)?, model.clone())?))
+            .map(|id| {
+                Ok(avery_worker::spawn_with(
+                    worker(id),
+                    client(id)?,
+                    model.clone(),
+                )?)
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
 
         let rt = tokio::runtime::Builder::new_multi_thread()

@@ -2,6 +2,7 @@
 //! done by the library crates.
 
 mod bench;
+mod bench_batch;
 mod bench_controllers;
 mod bench_fleet;
 mod controller;

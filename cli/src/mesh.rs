@@ -300,6 +300,12 @@ pub struct WorkerArgs {
     /// core). One lets two workers share two cores without fighting over them.
     #[arg(long)]
     threads: Option<usize>,
+    /// Insight packets finished together at most, from different drones (1: one at a time).
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// How long a batch waits for more packets once its first is in hand, ms.
+    #[arg(long, default_value_t = 5.0)]
+    batch_wait_ms: f64,
     #[command(flatten)]
     mesh: MeshArgs,
     #[command(flatten)]
@@ -671,6 +677,29 @@ pub(crate) fn compute_threads(threads: Option<usize>) -> anyhow::Result<usize> {
     Ok(n)
 }
 
+/// Worker `id`'s settings with batches of up to `batch` waiting `wait_ms` (checked here, so a
+/// bad flag is refused before anything starts).
+pub(crate) fn batching(
+    id: &str,
+    batch: usize,
+    wait_ms: f64,
+) -> anyhow::Result<avery_worker::WorkerConfig> {
+    anyhow::ensure!(
+        (1..=avery_worker::MAX_BATCH).contains(&batch),
+        "--batch {batch}: a batch holds 1 to {} packets",
+        avery_worker::MAX_BATCH
+    );
+    anyhow::ensure!(
+        wait_ms.is_finite() && (0.0..=1000.0).contains(&wait_ms),
+        "--batch-wait-ms {wait_ms}: 0 to 1000"
+    );
+    Ok(avery_worker::WorkerConfig {
+        max_batch: batch,
+        batch_wait: Duration::from_secs_f64(wait_ms / 1e3),
+        ..avery_worker::WorkerConfig::new(id)
+    })
+}
+
 /// Runs `avery worker`.
 pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     args.metrics.check()?;
@@ -679,10 +708,13 @@ pub fn worker(args: WorkerArgs) -> anyhow::Result<()> {
     let id = args.id;
     let config = avery_worker::WorkerConfig {
         queue: args.queue,
-        ..avery_worker::WorkerConfig::new(&id)
+        ..batching(&id, args.batch, args.batch_wait_ms)?
     };
     let handle = avery_worker::spawn_with(config, args.mesh.config(&id)?, model)?;
-    println!("worker {id} up (compute threads: {threads})");
+    println!(
+        "worker {id} up (compute threads: {threads}, batches of up to {} waiting {} ms)",
+        args.batch, args.batch_wait_ms
+    );
     let metrics = args.metrics.serve(handle.metrics())?;
     wait(args.duration)?;
     drop(metrics);
@@ -1036,4 +1068,26 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batch_flags_out_of_range_are_refused_before_anything_starts() {
+        let ok = batching("worker-1", 8, 5.0).unwrap();
+        assert_eq!((ok.max_batch, ok.batch_wait), (8, Duration::from_millis(5)));
+        assert_eq!(batching("worker-1", 1, 0.0).unwrap().max_batch, 1);
+        for (batch, wait) in [
+            (0, 5.0),
+            (avery_worker::MAX_BATCH + 1, 5.0),
+            (4, -1.0),
+            (4, f64::NAN),
+            (4, 2000.0),
+        ] {
+            let e = batching("worker-1", batch, wait).unwrap_err().to_string();
+            assert!(e.starts_with("--batch"), "{batch} {wait}: {e}");
+        }
+    }
 }

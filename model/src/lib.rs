@@ -35,7 +35,9 @@ pub use config::{
 pub use conv::{Conv2d, ConvGeometry};
 pub use decoder::{refine_masks, refine_masks_by_convolution, MaskDecoder, PixelUpscale};
 pub use error::{Error, Result};
-pub use model::{describe_mask, summary_count_prompts, AveryModel, MaskPrediction, TextAnswer};
+pub use model::{
+    describe_mask, summary_count_prompts, AveryModel, InsightItem, MaskPrediction, TextAnswer,
+};
 pub use nn::{add_rows, gelu, gelu_recomputing, layer_norm, resize_bilinear};
 pub use preprocess::{clip_pixels, sam_pixels};
 pub use reasoner::{

@@ -43,6 +43,19 @@ pub struct MaskPrediction {
     pub predicted_iou: f32,
 }
 
+/// One Insight packet's server-side inputs, for [`AveryModel::finish_insight_batch`].
+#[derive(Debug, Clone, Copy)]
+pub struct InsightItem<'a> {
+    /// The packet's latent.
+    pub latent: &'a QuantizedLatent,
+    /// Its tier.
+    pub tier: &'a str,
+    /// The operator's request.
+    pub prompt: &'a str,
+    /// The frame's CLIP features (`[1, ...]`).
+    pub context: &'a ContextFeatures,
+}
+
 /// A text answer with the structure it was rendered from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TextAnswer {
@@ -282,16 +295,29 @@ impl AveryModel {
     /// Insight stream, server side: dequantize, bottleneck decoder, rest of the encoder.
     /// Returns the `[1, out_chans, g, g]` image embedding.
     pub fn insight_tail(&self, latent: &QuantizedLatent, tier: &str) -> Result<Tensor> {
+        self.insight_tail_batch(&[latent], tier)
+    }
+
+    /// [`AveryModel::insight_tail`] on several frames' latents of one tier at once (a batching
+    /// worker's): `[B, out_chans, g, g]`, row `i` from `latents[i]`.
+    pub fn insight_tail_batch(&self, latents: &[&QuantizedLatent], tier: &str) -> Result<Tensor> {
         let bottleneck = self.bottleneck(tier)?;
         let (g, _, _) = self.image_encoder.activation_shape();
-        if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
-            return Err(Error::BadShape {
-                what: "insight latent",
-                expected: format!("{}x{g}x{g}", bottleneck.channels()),
-                got: format!("{}x{}x{}", latent.channels, latent.height, latent.width),
-            });
+        let mut planes = Vec::with_capacity(latents.len());
+        for latent in latents {
+            if latent.channels != bottleneck.channels() || latent.height != g || latent.width != g {
+                return Err(Error::BadShape {
+                    what: "insight latent",
+                    expected: format!("{}x{g}x{g}", bottleneck.channels()),
+                    got: format!("{}x{}x{}", latent.channels, latent.height, latent.width),
+                });
+            }
+            planes.push(latent.dequantize(&self.device)?);
         }
-        let act = bottleneck.decode(&latent.dequantize(&self.device)?)?;
+        if planes.is_empty() {
+            return Err(Error::Config("no latent to finish".into()));
+        }
+        let act = bottleneck.decode(&Tensor::cat(&planes, 0)?)?;
         self.tier_tail(&act, tier)
     }
 
@@ -425,38 +451,131 @@ impl AveryModel {
         context: &ContextFeatures,
         image_embedding: &Tensor,
     ) -> Result<(MaskPrediction, TextAnswer)> {
-        let out = self.reason(&[prompt], context)?;
-        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?
+        self.segment_batch(&[prompt], context, image_embedding)?
             .pop()
-            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))?;
+            .ok_or_else(|| Error::Config("reasoner returned no rows".into()))
+    }
+
+    /// The server half of the split on several Insight packets at once (a batching worker's):
+    /// each item's latent finished with its tier's tail (one batch per tier), then one reasoner
+    /// and decoder batch over all. Answer `i` is item `i`'s; an item the tail refuses fails
+    /// alone, one the batch as a whole fails on fails with it.
+    pub fn finish_insight_batch(
+        &self,
+        items: &[InsightItem<'_>],
+    ) -> Vec<Result<(MaskPrediction, TextAnswer)>> {
+        let mut embedding: Vec<Option<Result<Tensor>>> = (0..items.len()).map(|_| None).collect();
+        let mut tiers: Vec<&str> = items.iter().map(|it| it.tier).collect();
+        tiers.sort_unstable();
+        tiers.dedup();
+        for tier in tiers {
+            let rows: Vec<usize> = (0..items.len())
+                .filter(|&i| items[i].tier == tier)
+                .collect();
+            // On a CPU the encoder's tail runs slower batched (15.8 ms a frame alone, 24.2 in
+            // eights, one thread: train/EXPERIMENTS.md, "Batching workers"); only the reasoner
+            // and the decoder gain there.
+            if self.device.is_cpu() {
+                for &i in &rows {
+                    embedding[i] = Some(self.insight_tail(items[i].latent, tier));
+                }
+                continue;
+            }
+            let latents: Vec<&QuantizedLatent> = rows.iter().map(|&i| items[i].latent).collect();
+            match self.insight_tail_batch(&latents, tier) {
+                Ok(e) => {
+                    for (j, &i) in rows.iter().enumerate() {
+                        embedding[i] = Some(e.narrow(0, j, 1).map_err(Error::from));
+                    }
+                }
+                // One bad latent must not cost the others their answers: each alone.
+                Err(_) => {
+                    for &i in &rows {
+                        embedding[i] = Some(self.insight_tail(items[i].latent, tier));
+                    }
+                }
+            }
+        }
+        let mut out: Vec<Option<Result<(MaskPrediction, TextAnswer)>>> =
+            (0..items.len()).map(|_| None).collect();
+        let mut ready = Vec::new();
+        for (i, e) in embedding.into_iter().enumerate() {
+            match e.expect("every item has a tier") {
+                Ok(e) => ready.push((i, e)),
+                Err(err) => out[i] = Some(Err(err)),
+            }
+        }
+        if !ready.is_empty() {
+            let batch = || -> Result<Vec<(MaskPrediction, TextAnswer)>> {
+                let cat = |f: &dyn Fn(usize) -> Tensor| -> Result<Tensor> {
+                    let parts: Vec<Tensor> = ready.iter().map(|(i, _)| f(*i)).collect();
+                    Ok(Tensor::cat(&parts, 0)?)
+                };
+                let context = ContextFeatures {
+                    pooled: cat(&|i| items[i].context.pooled.clone())?,
+                    tokens: cat(&|i| items[i].context.tokens.clone())?,
+                };
+                let parts: Vec<&Tensor> = ready.iter().map(|(_, e)| e).collect();
+                let embedding = Tensor::cat(&parts, 0)?;
+                let prompts: Vec<&str> = ready.iter().map(|(i, _)| items[*i].prompt).collect();
+                self.segment_batch(&prompts, &context, &embedding)
+            };
+            match batch() {
+                Ok(rows) => {
+                    for ((i, _), row) in ready.iter().zip(rows) {
+                        out[*i] = Some(Ok(row));
+                    }
+                }
+                Err(e) => {
+                    for (i, _) in &ready {
+                        out[*i] = Some(Err(Error::Config(format!("the batch failed: {e}"))));
+                    }
+                }
+            }
+        }
+        out.into_iter()
+            .map(|r| r.unwrap_or_else(|| Err(Error::Config("no answer for the item".into()))))
+            .collect()
+    }
+
+    /// [`AveryModel::segment`] on a batch: row `i` of `context` and `image_embedding` is
+    /// `prompts[i]`'s frame.
+    pub fn segment_batch(
+        &self,
+        prompts: &[&str],
+        context: &ContextFeatures,
+        image_embedding: &Tensor,
+    ) -> Result<Vec<(MaskPrediction, TextAnswer)>> {
+        let out = self.reason(prompts, context)?;
+        let decoded = decode_answers(&self.reasoner.layout(), &out.answer_logits)?;
         let (logits, iou) = self.mask_logits(image_embedding, &out.seg_embedding)?;
         let s = self.config.image.img_size;
-        let mask = logits
-            .i(0)?
-            .gt(0.0)?
-            .to_dtype(DType::U8)?
-            .flatten_all()?
-            .to_vec1::<u8>()?;
-        let predicted_iou = iou.i(0)?.to_dtype(DType::F32)?.to_scalar::<f32>()?;
-        let text = describe_mask(
-            &decoded
-                .answer
-                .query
-                .subject
-                .phrase(true, decoded.answer.query.roof_colour),
-            &mask,
-            s,
-            s,
-        );
-        Ok((
-            MaskPrediction {
-                width: s,
-                height: s,
-                mask,
-                predicted_iou,
-            },
-            TextAnswer { text, decoded },
-        ))
+        let masks = logits.gt(0.0)?.to_dtype(DType::U8)?;
+        let ious = iou.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut answers = Vec::with_capacity(decoded.len());
+        for (i, decoded) in decoded.into_iter().enumerate() {
+            let mask = masks.i(i)?.flatten_all()?.to_vec1::<u8>()?;
+            let text = describe_mask(
+                &decoded
+                    .answer
+                    .query
+                    .subject
+                    .phrase(true, decoded.answer.query.roof_colour),
+                &mask,
+                s,
+                s,
+            );
+            answers.push((
+                MaskPrediction {
+                    width: s,
+                    height: s,
+                    mask,
+                    predicted_iou: ious.get(i).copied().unwrap_or(0.0),
+                },
+                TextAnswer { text, decoded },
+            ));
+        }
+        Ok(answers)
     }
 }
 

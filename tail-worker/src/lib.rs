@@ -67,6 +67,12 @@ pub struct WorkerStats {
     pub server_seconds: avery_metrics::SecondsHistogram,
     /// Time spent finishing packets, ns (its busy share over a window).
     pub busy_ns: AtomicU64,
+    /// Insight packets finished together, per batch.
+    pub batch_sizes: avery_metrics::CountHistogram,
+    /// Model calls (a batch, or one packet).
+    pub calls: AtomicU64,
+    /// Packets finished in those calls (over `calls`: the mean batch).
+    pub call_packets: AtomicU64,
 }
 
 /// The worker's Prometheus metrics, `avery_worker_*`, read from `stats` when scraped.
@@ -100,6 +106,11 @@ pub fn metrics(stats: &Arc<WorkerStats>) -> Arc<avery_metrics::Exposition> {
         "Time to finish one packet: decode, the model's tail, the answer.",
         &stats.server_seconds.0,
     );
+    m.histogram(
+        "batch_size",
+        "Insight packets finished together in one batch.",
+        &stats.batch_sizes.0,
+    );
     m.build()
 }
 
@@ -110,6 +121,10 @@ pub struct WorkerConfig {
     pub id: String,
     /// Packets waiting at most; past it a packet is refused with a [`Busy`] reply.
     pub queue: usize,
+    /// Insight packets finished together at most (1: one at a time).
+    pub max_batch: usize,
+    /// How long a batch waits for more packets once its first is in hand.
+    pub batch_wait: Duration,
 }
 
 impl WorkerConfig {
@@ -119,6 +134,8 @@ impl WorkerConfig {
         Self {
             id: id.to_string(),
             queue: 32,
+            max_batch: 1,
+            batch_wait: Duration::from_millis(5),
         }
     }
 }
@@ -160,6 +177,9 @@ impl WorkerHandle {
     }
 }
 
+/// The largest batch a worker may be told to make.
+pub const MAX_BATCH: usize = 64;
+
 /// A decoded packet waiting for the model.
 struct Received {
     key: String,
@@ -188,6 +208,18 @@ pub fn spawn_with(
         return Err(Error::Config(
             "the queue must hold at least one packet".into(),
         ));
+    }
+    if config.max_batch == 0 || config.max_batch > MAX_BATCH {
+        return Err(Error::Config(format!(
+            "a batch holds 1 to {MAX_BATCH} packets, not {}",
+            config.max_batch
+        )));
+    }
+    if config.batch_wait > Duration::from_secs(1) {
+        return Err(Error::Config(format!(
+            "a batch waits at most 1 s for its packets, not {:?}",
+            config.batch_wait
+        )));
     }
     let session = avery_mesh::open(zenoh_config)?;
     let stats = Arc::new(WorkerStats::default());
@@ -234,6 +266,7 @@ pub fn spawn_with(
     }
     // The token goes last: a drone that sees it can already reach the subscriptions above.
     let token = session.declare_alive(&keys::alive_worker(id))?;
+    let batching = (config.max_batch, config.batch_wait);
     let thread = {
         let (session, stop, stats, id) =
             (session.clone(), stop.clone(), stats.clone(), id.to_string());
@@ -241,11 +274,11 @@ pub fn spawn_with(
             .name(format!("worker-{id}"))
             .spawn(move || {
                 let _keep = (subscribers, token);
-                serve(&session, &id, &model, &rx, &stats, &logs, &stop);
+                serve(&session, &id, &model, &rx, &stats, &logs, &stop, &batching);
             })
             .map_err(|e| Error::Config(format!("cannot start a thread: {e}")))?
     };
-    tracing::info!(worker = %id, queue = config.queue, "worker up");
+    tracing::info!(worker = %id, queue = config.queue, max_batch = config.max_batch, batch_wait = ?config.batch_wait, "worker up");
     Ok(WorkerHandle {
         id: id.to_string(),
         stop,
@@ -297,6 +330,7 @@ fn deadline_of(m: &Message) -> Option<u64> {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn serve(
     session: &Mesh,
     id: &str,
@@ -305,11 +339,14 @@ fn serve(
     stats: &WorkerStats,
     logs: &Logs,
     stop: &AtomicBool,
+    &(max_batch, batch_wait): &(usize, Duration),
 ) {
     let mut next_status = Instant::now();
     let mut busy = Duration::ZERO;
     let mut window_start = Instant::now();
     let mut recent_ms: VecDeque<f32> = VecDeque::new();
+    // Context packets that came while a batch was being gathered: next, in order.
+    let mut held: VecDeque<Received> = VecDeque::new();
     // The status goes out once a second on one key: one publisher for all of them.
     let status_publisher = session.publisher(&keys::worker_status(id), Stream::Telemetry);
     if let Err(e) = &status_publisher {
@@ -320,6 +357,41 @@ fn serve(
         if let Some(held) = logs.expired.admit() {
             tracing::warn!(worker = %id, expired = n, "dropped a packet on {key} {when} its deadline: the drone has re-sent it ({held} more since the last line)");
         }
+    };
+    // Past its deadline the drone has handed the packet to another worker: answering it
+    // too would only make a duplicate (a worker that was stopped, or fell far behind).
+    let live = |r: &Received| {
+        let past = deadline_of(&r.message).is_some_and(|d| avery_mesh::now_ms() > d);
+        if past {
+            expired(&r.key, "past");
+        }
+        !past
+    };
+    let take = |timeout: Duration| -> Result<Received, RecvTimeoutError> {
+        let r = rx.recv_timeout(timeout)?;
+        stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
+        Ok(r)
+    };
+    let publish = |key: &str,
+                   bytes: usize,
+                   deadline: Option<u64>,
+                   result: Result<Answer, PacketError>| match result {
+        Ok(_) if deadline.is_some_and(|d| avery_mesh::now_ms() > d) => {
+            expired(key, "finished after")
+        }
+        Ok(answer) => {
+            let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
+            match avery_protocol::encode(&Message::Answer(answer)) {
+                Ok(bytes) => match session.put(&key, bytes, Stream::Answer) {
+                    Ok(()) => {
+                        stats.processed.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::error!(worker = %id, "publishing the answer on {key}: {e}"),
+                },
+                Err(e) => tracing::error!(worker = %id, "encoding the answer: {e}"),
+            }
+        }
+        Err(e) => refuse(stats, logs, key, bytes, &e.to_string()),
     };
     while !stop.load(Ordering::Relaxed) {
         if Instant::now() >= next_status {
@@ -347,50 +419,63 @@ fn serve(
             window_start = Instant::now();
             busy = Duration::ZERO;
         }
-        let received = match rx.recv_timeout(Duration::from_millis(50)) {
+        let received = match held
+            .pop_front()
+            .map(Ok)
+            .unwrap_or_else(|| take(Duration::from_millis(50)))
+        {
             Ok(r) => r,
             Err(RecvTimeoutError::Timeout) => continue,
             Err(RecvTimeoutError::Disconnected) => break,
         };
-        stats.queue_depth.fetch_sub(1, Ordering::SeqCst);
-        // Past its deadline the drone has handed the packet to another worker: answering it
-        // too would only make a duplicate (a worker that was stopped, or fell far behind).
-        let deadline = deadline_of(&received.message);
-        if deadline.is_some_and(|d| avery_mesh::now_ms() > d) {
-            expired(&received.key, "past");
+        if !live(&received) {
             continue;
         }
-        let started = Instant::now();
-        match answer_message(model, id, &received.key, received.message) {
-            Ok(_) if deadline.is_some_and(|d| avery_mesh::now_ms() > d) => {
-                expired(&received.key, "finished after")
-            }
-            Ok(answer) => {
-                let key = keys::answer(&answer.uav, &answer.intent_id, &answer.worker);
-                match avery_protocol::encode(&Message::Answer(answer)) {
-                    Ok(bytes) => match session.put(&key, bytes, Stream::Answer) {
-                        Ok(()) => {
-                            stats.processed.fetch_add(1, Ordering::Relaxed);
-                        }
-                        Err(e) => {
-                            tracing::error!(worker = %id, "publishing the answer on {key}: {e}")
-                        }
-                    },
-                    Err(e) => tracing::error!(worker = %id, "encoding the answer: {e}"),
+        // An Insight packet gathers the Insight packets waiting, or coming within the batch's
+        // wait, up to the batch's size; a Context packet met meanwhile waits its turn.
+        let mut batch = vec![received];
+        if max_batch > 1 && matches!(batch[0].message, Message::Insight(_)) {
+            let until = Instant::now() + batch_wait;
+            while batch.len() < max_batch {
+                let Ok(r) = take(until.saturating_duration_since(Instant::now())) else {
+                    break;
+                };
+                if !live(&r) {
+                    continue;
+                }
+                match r.message {
+                    Message::Insight(_) => batch.push(r),
+                    _ => held.push_back(r),
                 }
             }
-            Err(e) => refuse(stats, logs, &received.key, received.bytes, &e.to_string()),
+        }
+        let started = Instant::now();
+        let n = batch.len();
+        stats.calls.fetch_add(1, Ordering::Relaxed);
+        stats.call_packets.fetch_add(n as u64, Ordering::Relaxed);
+        if n == 1 {
+            let r = batch.pop().expect("one packet");
+            let deadline = deadline_of(&r.message);
+            let result = answer_message(model, id, &r.key, r.message);
+            publish(&r.key, r.bytes, deadline, result);
+        } else {
+            for (r, result) in batch.iter().zip(answer_insight_batch(model, id, &batch)) {
+                publish(&r.key, r.bytes, deadline_of(&r.message), result);
+            }
         }
         let spent = started.elapsed();
-        stats.server_seconds.0.observe(spent.as_secs_f64());
+        stats.batch_sizes.0.observe(n as f64);
+        for _ in 0..n {
+            stats.server_seconds.0.observe(spent.as_secs_f64());
+            if recent_ms.len() == 64 {
+                recent_ms.pop_front();
+            }
+            recent_ms.push_back(spent.as_secs_f32() * 1e3);
+        }
         stats
             .busy_ns
             .fetch_add(spent.as_nanos() as u64, Ordering::Relaxed);
         busy += spent;
-        if recent_ms.len() == 64 {
-            recent_ms.pop_front();
-        }
-        recent_ms.push_back(spent.as_secs_f32() * 1e3);
     }
     tracing::info!(worker = %id, "worker stopped");
 }
@@ -487,6 +572,110 @@ pub fn answer_message(
         preview_jpeg: preview,
         packet_id,
     })
+}
+
+/// [`answer`] on several work packets, Insight ones finished in one batch as a batching worker
+/// does (`WorkerConfig::max_batch`); answer `i` is `items[i]`'s (key, bytes), and a packet
+/// that fails fails alone.
+pub fn answer_batch(
+    model: &AveryModel,
+    worker: &str,
+    items: &[(&str, &[u8])],
+) -> Vec<Result<Answer, PacketError>> {
+    let mut out: Vec<Option<Result<Answer, PacketError>>> = Vec::with_capacity(items.len());
+    let mut insight = Vec::new();
+    let mut slots = Vec::new();
+    for (i, (key, bytes)) in items.iter().enumerate() {
+        match avery_protocol::decode(bytes) {
+            Ok(message @ Message::Insight(_)) => {
+                insight.push(Received {
+                    key: key.to_string(),
+                    bytes: bytes.len(),
+                    message,
+                });
+                slots.push(i);
+                out.push(None);
+            }
+            Ok(message) => out.push(Some(answer_message(model, worker, key, message))),
+            Err(e) => out.push(Some(Err(e.into()))),
+        }
+    }
+    for (i, a) in slots
+        .into_iter()
+        .zip(answer_insight_batch(model, worker, &insight))
+    {
+        out[i] = Some(a);
+    }
+    out.into_iter()
+        .map(|a| a.expect("every item answered"))
+        .collect()
+}
+
+/// [`answer_message`] on Insight packets finished in one batch
+/// ([`AveryModel::finish_insight_batch`]): answer `i` is `batch[i]`'s, and a packet that fails
+/// fails alone. Each answer's `server_ms` is the batch's.
+fn answer_insight_batch(
+    model: &AveryModel,
+    worker: &str,
+    batch: &[Received],
+) -> Vec<Result<Answer, PacketError>> {
+    let started = Instant::now();
+    let prepared: Vec<Result<_, PacketError>> = batch
+        .iter()
+        .map(|r| {
+            let Message::Insight(p) = &r.message else {
+                return Err(PacketError::Unexpected(
+                    "a batch holds Insight packets".into(),
+                ));
+            };
+            check_sender(&keys::uav_of(&r.key), &p.uav)?;
+            let latent = avery_packets::latent_from_packet(model, p)?;
+            let features = avery_packets::features_from_wire(model, &p.features, model.device())?;
+            Ok((p, latent, features))
+        })
+        .collect();
+    let ready: Vec<usize> = (0..batch.len()).filter(|&i| prepared[i].is_ok()).collect();
+    let items: Vec<avery_model::InsightItem> = ready
+        .iter()
+        .map(|&i| {
+            let (p, latent, features) = prepared[i].as_ref().expect("ready");
+            avery_model::InsightItem {
+                latent,
+                tier: &p.tier,
+                prompt: &p.prompt,
+                context: features,
+            }
+        })
+        .collect();
+    let mut finished = model.finish_insight_batch(&items).into_iter();
+    let mut answers = Vec::with_capacity(batch.len());
+    for r in prepared {
+        let answer = r.and_then(|(p, _, _)| {
+            let (mask, reply) = finished
+                .next()
+                .ok_or_else(|| PacketError::Unexpected("the batch lost a packet".into()))??;
+            let mask = MaskRle::encode(mask.width as u32, mask.height as u32, &mask.mask)?;
+            Ok(Answer {
+                id: answer_id(&p.uav, &p.intent_id, p.packet_id),
+                uav: p.uav.clone(),
+                intent_id: p.intent_id.clone(),
+                frame_id: p.frame_id,
+                worker: worker.to_string(),
+                tier: Some(p.tier.clone()),
+                body: AnswerBody::Mask {
+                    text: reply.text,
+                    mask,
+                },
+                captured_at_ms: p.captured_at_ms,
+                answered_at_ms: avery_mesh::now_ms(),
+                server_ms: started.elapsed().as_secs_f32() * 1e3,
+                preview_jpeg: p.preview_jpeg.clone(),
+                packet_id: p.packet_id,
+            })
+        });
+        answers.push(answer);
+    }
+    answers
 }
 
 fn check_sender(key_uav: &Option<String>, packet_uav: &str) -> Result<(), PacketError> {
