@@ -2,6 +2,9 @@
 //! drone per configuration, every answered mask scored. What a slow link must do to each
 //! configuration is checked from the outside, on the files it writes.
 
+#[path = "support/namespaces.rs"]
+mod support;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -156,29 +159,9 @@ fn bad_experiment_flags_are_refused_with_a_reason() {
     assert!(run(&["--trace", t, "--min-rate=0"]).contains("--min-rate"));
 }
 
-/// Root (CI's machines are) may make network namespaces; elsewhere set
-/// `AVERY_SKIP_KERNEL_TESTS=1` to leave this test out on purpose.
-fn may_make_namespaces() -> bool {
-    let root = std::fs::read_to_string("/proc/self/status")
-        .unwrap_or_default()
-        .lines()
-        .find_map(|l| l.strip_prefix("Uid:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        == Some("0");
-    if !root && std::env::var_os("AVERY_SKIP_KERNEL_TESTS").is_some() {
-        eprintln!("not root and AVERY_SKIP_KERNEL_TESTS is set: the kernel link test is skipped");
-        return false;
-    }
-    assert!(
-        root,
-        "the kernel link test needs root (or AVERY_SKIP_KERNEL_TESTS=1 to skip it)"
-    );
-    true
-}
-
 #[test]
 fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
-    if !may_make_namespaces() {
+    if !support::may_make_namespaces("the kernel link test") {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
@@ -250,7 +233,7 @@ fn on_a_kernel_link_the_qdisc_follows_the_trace_and_the_estimator_tracks_it() {
 
 #[test]
 fn the_demo_runs_its_drones_behind_kernel_shaped_links() {
-    if !may_make_namespaces() {
+    if !support::may_make_namespaces("the kernel-link demo test") {
         return;
     }
     let run = Command::new(env!("CARGO_BIN_EXE_avery"))

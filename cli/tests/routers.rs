@@ -10,6 +10,8 @@
 #[allow(dead_code)]
 #[path = "../src/lab.rs"]
 mod lab;
+#[path = "support/namespaces.rs"]
+mod support;
 
 use std::process::Command;
 use std::time::Duration;
@@ -19,24 +21,6 @@ use lab::Lab;
 const INSIGHT: &str = "Highlight the people on the red roof";
 /// The ground-station routers' port, inside their namespaces.
 const GS_PORT: u16 = 7448;
-
-fn may_make_namespaces() -> bool {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let root = status
-        .lines()
-        .find_map(|l| l.strip_prefix("Uid:"))
-        .and_then(|l| l.split_whitespace().nth(1))
-        == Some("0");
-    if !root && std::env::var_os("AVERY_SKIP_KERNEL_TESTS").is_some() {
-        eprintln!("not root and AVERY_SKIP_KERNEL_TESTS is set: the multi-router test is skipped");
-        return false;
-    }
-    assert!(
-        root,
-        "the multi-router test needs root (or AVERY_SKIP_KERNEL_TESTS=1 to skip it)"
-    );
-    true
-}
 
 fn ip(args: &[&str]) {
     let out = Command::new("ip").args(args).output().unwrap();
@@ -170,7 +154,7 @@ fn peers(ns: &str, pid: u32) -> Vec<String> {
 
 #[test]
 fn a_fleet_intent_crosses_three_routers_and_a_drone_fails_over_to_the_other_ground_station() {
-    if !may_make_namespaces() {
+    if !support::may_make_namespaces("the multi-router test") {
         return;
     }
     // Declared first, dropped last: the lab's processes stop before their namespaces go.
