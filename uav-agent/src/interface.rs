@@ -58,9 +58,10 @@ impl TxCounter {
 
     /// Waits until the interface has carried `bytes` more than `before` and `unsent` (what the
     /// sockets still hold; see [`tcp_unsent_bytes`]) says nothing is left, polling every
-    /// millisecond or two. Gives up after [`MAX_WAIT_S`], when the counter has stood still for
-    /// [`STALL_S`] with the bytes carried (whatever is queued is not leaving here), or when
-    /// `stop` says so (then returns what it has).
+    /// millisecond or two. With the bytes carried it waits for the queues at most as long again
+    /// as they took, and not once the counter has stood still for [`STALL_S`] (whatever is
+    /// queued is not leaving here). Gives up after [`MAX_WAIT_S`] or when `stop` says so (then
+    /// returns what it has).
     pub fn wait_for(
         &self,
         before: u64,
@@ -72,6 +73,7 @@ impl TxCounter {
         let until = started + Duration::from_secs_f64(MAX_WAIT_S);
         let mut first: Option<(u64, Instant)> = None;
         let mut last_move = (0u64, started);
+        let mut reached: Option<Instant> = None;
         loop {
             let now = self.read().unwrap_or(before);
             let at = Instant::now();
@@ -82,8 +84,17 @@ impl TxCounter {
             if carried != last_move.0 {
                 last_move = (carried, at);
             }
-            let done = carried >= bytes
-                && (unsent().is_none_or(|q| q == 0) || (at - last_move.1).as_secs_f64() >= STALL_S);
+            if carried >= bytes && reached.is_none() {
+                reached = Some(at);
+            }
+            // The queues drained; or they stand still (not leaving here); or the wait for them
+            // has lasted as long as the packet's own bytes took (another flow keeps them full:
+            // a packet's tail is a fraction of it).
+            let done = reached.is_some_and(|r| {
+                unsent().is_none_or(|q| q == 0)
+                    || (at - last_move.1).as_secs_f64() >= STALL_S
+                    || at - r >= r - started
+            });
             if done || at >= until || stop() {
                 // What left after the first reading, up to the last byte seen: a shaper lets the
                 // first frame out at once after an idle moment (its bucket is full), so only the
@@ -190,6 +201,34 @@ mod tests {
 ";
         assert_eq!(unsent_in(v6), 5);
         assert!(tcp_unsent_bytes().is_some());
+    }
+
+    #[test]
+    fn queues_another_flow_keeps_full_do_not_hold_a_packet_for_long() {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let lo = TxCounter::open("lo").unwrap();
+        let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let to = socket.local_addr().unwrap();
+        // Another flow keeps loopback's counter moving (no stall) and "the queues" never drain:
+        // the wait ends about as long after the packet's bytes as they took.
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let flow = {
+            let (socket, stop) = (socket.try_clone().unwrap(), stop.clone());
+            std::thread::spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let _ = socket.send_to(&[1u8; 100], to);
+                    std::thread::sleep(std::time::Duration::from_millis(2));
+                }
+            })
+        };
+        let before = lo.read().unwrap();
+        let t = std::time::Instant::now();
+        let c = lo.wait_for(before, 20_000, || Some(1), || false);
+        let took = t.elapsed().as_secs_f64();
+        stop.store(true, Ordering::Relaxed);
+        flow.join().unwrap();
+        assert!(c.bytes >= 20_000);
+        assert!(took < 10.0, "held {took} s by a queue that never drains");
     }
 
     #[test]
