@@ -1096,16 +1096,9 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .y_desc("Average IoU")
         .draw()
         .map_err(plot::err)?;
-    for (i, (c, series)) in configs.iter().zip(iou_series).enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
-        plot::line(
-            &mut chart,
-            series,
-            colour,
-            2,
-            format!("{} ({:.4})", c.report.name, c.report.avg_iou),
-        )?;
-    }
+    config_lines(&mut chart, configs, iou_series, |r| {
+        format!("{} ({:.4})", r.name, r.avg_iou)
+    })?;
     plot::legend(&mut chart)?;
 
     let w = run.fi_window;
@@ -1139,16 +1132,9 @@ fn plot_dynamic(path: &Path, run: &Run, configs: &[ConfigRun]) -> anyhow::Result
         .y_desc("packets/s")
         .draw()
         .map_err(plot::err)?;
-    for (i, (c, series)) in configs.iter().zip(pps_series).enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
-        plot::line(
-            &mut chart,
-            series,
-            colour,
-            2,
-            format!("{} ({:.2}/s)", c.report.name, c.report.pps),
-        )?;
-    }
+    config_lines(&mut chart, configs, pps_series, |r| {
+        format!("{} ({:.2}/s)", r.name, r.pps)
+    })?;
     chart
         .draw_series(DashedLineSeries::new(
             [(0.0, run.min_rate), (x_end, run.min_rate)],
@@ -1259,4 +1245,23 @@ fn print_table(r: &Report) {
         );
     }
     println!("plots: {}", r.plots.join(", "));
+}
+
+/// One line per configuration, in its colour, labelled by `label`.
+fn config_lines<'a, 'b: 'a>(
+    chart: &mut plot::Chart<'a, 'b>,
+    configs: &[ConfigRun],
+    series: Vec<Vec<(f64, f64)>>,
+    label: impl Fn(&ConfigReport) -> String,
+) -> anyhow::Result<()> {
+    for (i, (c, points)) in configs.iter().zip(series).enumerate() {
+        plot::line(
+            chart,
+            points,
+            COLOURS[i % COLOURS.len()],
+            2,
+            label(&c.report),
+        )?;
+    }
+    Ok(())
 }
