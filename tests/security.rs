@@ -225,6 +225,7 @@ fn forged_answer(uav: &str, intent: &str, frame_id: u64, worker: &str) -> Vec<u8
         server_ms: 0.0,
         preview_jpeg: None,
         packet_id: frame_id,
+        position: None,
     }))
     .unwrap()
 }

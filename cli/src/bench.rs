@@ -414,7 +414,7 @@ fn bench_dashboard(uavs: usize, hz: f64, seconds: f64, json: bool) -> anyhow::Re
         anyhow::Ok(rx.await?)
     })?;
     let token = avery_dashboard::client::login(addr, "bench", &password)?;
-    let sim = avery_agent::sim::spawn_fleet(uavs, "sim", hz, client("sim")?)?;
+    let sim = avery_agent::sim::spawn_fleet(uavs, "sim", hz, None, client("sim")?)?;
     std::thread::sleep(std::time::Duration::from_secs(1)); // warm-up: tokens and first samples
     let started = Instant::now();
     let mut per_second: Vec<u64> = vec![0; seconds.ceil() as usize + 1];

@@ -2,7 +2,8 @@
 //! and W workers in this process, an embedded router, and the dashboard on loopback, all over
 //! mutual TLS with access control for this fleet. The drones share one pool of frames whose edge
 //! results are computed once (`FrameSource::Pool`), so 100 of them fit on 2 cores; the output
-//! says so. Measures how long a fleet intent takes from the dashboard's POST to each drone, and,
+//! says so. Measures how long a fleet intent takes from the dashboard's POST to each drone (its
+//! session receiving it, and its control thread applying it), and,
 //! with every drone streaming Insight, answers per second, answer latency (link time excluded)
 //! and each worker's busy share. Not a test: it prints what it measured.
 
@@ -27,7 +28,10 @@ struct Millis {
 struct Report {
     uavs: usize,
     workers: usize,
+    /// From the POST to each drone's mesh session receiving the intent.
     fanout_ms: Millis,
+    /// From the POST to each drone's control thread applying it (it waits for the frame in hand).
+    fanout_applied_ms: Millis,
     answers_per_s: f64,
     e2e_ms: Millis,
     worker_busy: Vec<f64>,
@@ -140,20 +144,30 @@ pub fn run(
     }
     mesh.wait_online(uavs, Duration::from_secs(120))?;
 
-    // Fan-out: fleet-wide Context intents, from the POST to each drone accepting it.
+    // Fan-out: fleet-wide Context intents, from the POST to each drone's session receiving it
+    // (and to its control thread applying it).
     let rounds = 10;
     let mut fanout = Vec::with_capacity(rounds * uavs);
+    let mut applied = Vec::with_capacity(rounds * uavs);
     for round in 0..rounds {
-        let before: Vec<u64> = agents
+        let before: Vec<(u64, u64)> = agents
             .iter()
-            .map(|a| a.stats().intents.load(Ordering::Relaxed))
+            .map(|a| {
+                (
+                    a.stats().intents_received.load(Ordering::Acquire),
+                    a.stats().intents.load(Ordering::Relaxed),
+                )
+            })
             .collect();
         let posted_ms = avery_mesh::now_ms();
         let body = serde_json::json!({"target": "fleet", "prompt": format!("How many people are on the roofs? ({round})"), "level": "context"});
         mesh.post_intent(&body)?;
         let until = Instant::now() + Duration::from_secs(30);
-        for (a, b) in agents.iter().zip(&before) {
-            while a.stats().intents.load(Ordering::Relaxed) <= *b {
+        for (a, (received, accepted)) in agents.iter().zip(&before) {
+            let s = a.stats();
+            while s.intents_received.load(Ordering::Acquire) <= *received
+                || s.intents.load(Ordering::Relaxed) <= *accepted
+            {
                 anyhow::ensure!(
                     Instant::now() < until,
                     "{} never got round {round}'s intent",
@@ -161,8 +175,10 @@ pub fn run(
                 );
                 std::thread::sleep(Duration::from_millis(1));
             }
-            let at = a.stats().last_intent_ms.load(Ordering::Relaxed);
+            let at = s.last_intent_received_ms.load(Ordering::Relaxed);
             fanout.push(at.saturating_sub(posted_ms) as f64);
+            let at = s.last_intent_ms.load(Ordering::Relaxed);
+            applied.push(at.saturating_sub(posted_ms) as f64);
         }
     }
 
@@ -228,6 +244,7 @@ pub fn run(
         uavs,
         workers,
         fanout_ms: millis(fanout, true),
+        fanout_applied_ms: millis(applied, true),
         answers_per_s: (a1 - a0) as f64 / elapsed,
         e2e_ms: millis(e2e, false),
         worker_busy: b0
@@ -259,11 +276,13 @@ pub fn run(
             report.uavs, report.frame_pool, report.workers, report.compute_threads
         );
         println!(
-            "fan-out of a fleet intent over {} rounds: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (goal: p99 <= 50 ms at 100 drones)",
+            "fan-out of a fleet intent over {} rounds, POST to each drone's session: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (goal: p99 <= 50 ms at 100 drones); to its control thread applying it: p50 {:.1} ms, p99 {:.1} ms",
             rounds,
             report.fanout_ms.p50,
             report.fanout_ms.p99,
-            report.fanout_ms.max.unwrap_or(f64::NAN)
+            report.fanout_ms.max.unwrap_or(f64::NAN),
+            report.fanout_applied_ms.p50,
+            report.fanout_applied_ms.p99,
         );
         println!(
             "Insight answers: {:.1}/s over {:.0} s; answer latency (link excluded) p50 {:.0} ms, p99 {:.0} ms; worker busy {:?}; process CPU {:.1} s (the router's is inside it)",

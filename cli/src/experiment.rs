@@ -358,7 +358,7 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
             let logs = args.out.join("logs");
             std::fs::create_dir_all(&logs)?;
             let mut children = Children::default();
-            for (c, link) in configs.iter().zip(&links) {
+            for (i, (c, link)) in configs.iter().zip(&links).enumerate() {
                 let lut_file = args.out.join(format!("lut-{}.json", c.name));
                 c.lut.save(&lut_file)?;
                 let child = link.spawn_agent(&crate::netns::AgentProcess {
@@ -380,6 +380,8 @@ fn dynamic(args: DynamicArgs) -> anyhow::Result<()> {
                     preview_px: 0,
                     trace_start_unix_ms: epoch_unix_ms,
                     telemetry_s: KERNEL_TELEMETRY_S,
+                    survey_cell: (i, configs.len()),
+                    survey_area: (crate::flight::DEFAULT_CENTRE, 2000.0),
                     duration_s: Some(warm_up_s + wall_s + DRAIN_S + 2.0),
                     log: &logs.join(format!("{}.log", c.uav)),
                 })?;

@@ -9,6 +9,7 @@ mod controller;
 mod data;
 mod eval;
 mod experiment;
+mod flight;
 mod harness;
 mod infer;
 mod intent;

@@ -244,6 +244,8 @@ pub struct AgentArgs {
     #[arg(long, default_value_t = 1.0)]
     telemetry_interval: f64,
     #[command(flatten)]
+    flight: crate::flight::FlightArgs,
+    #[command(flatten)]
     metrics: crate::metrics::MetricsArgs,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
@@ -431,6 +433,13 @@ pub struct DemoArgs {
     /// Telemetry rate of each simulated drone, Hz.
     #[arg(long, default_value_t = 1.0)]
     sim_hz: f64,
+    /// Centre of the area the fleet surveys (each drone, simulated ones too, flies one cell of
+    /// it), `LAT,LON`.
+    #[arg(long, default_value = crate::flight::DEFAULT_CENTRE, value_name = "LAT,LON")]
+    survey_centre: String,
+    /// Side of that square area, metres.
+    #[arg(long, default_value_t = 2000.0)]
+    survey_side_m: f64,
     /// Plain TCP with no authentication and no access control, instead of a throwaway CA (warns).
     #[arg(long)]
     insecure: bool,
@@ -540,7 +549,9 @@ fn kernel_drones(
         shapers: Vec::new(),
         _files: files,
     };
-    for ((link, cfg), uav) in links.into_iter().zip(&fleet.uavs) {
+    let cells = fleet.uavs.len() + args.sim_uavs;
+    let (real_cells, _) = crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs);
+    for (i, ((link, cfg), uav)) in links.into_iter().zip(&fleet.uavs).enumerate() {
         let trace_file = drones._files.path().join(format!("{}-trace.csv", uav.id));
         std::fs::write(&trace_file, cfg.trace.to_csv())?;
         let log = drones._files.path().join(format!("{}.log", uav.id));
@@ -563,6 +574,8 @@ fn kernel_drones(
             preview_px: args.uplink.preview_px,
             trace_start_unix_ms: epoch_unix_ms,
             telemetry_s: 1.0,
+            survey_cell: (real_cells[i], cells),
+            survey_area: (&args.survey_centre, args.survey_side_m),
             duration_s: args.duration,
             log: &log,
         })?;
@@ -634,6 +647,7 @@ pub fn agent(args: AgentArgs) -> anyhow::Result<()> {
         "--telemetry-interval must be > 0 seconds"
     );
     cfg.telemetry_interval_s = args.telemetry_interval;
+    cfg.flight = args.flight.plan(&args.id)?;
     cfg.uplink_device = match (args.link, args.uplink_dev) {
         (LinkKind::Kernel, Some(dev)) => Some(dev),
         (LinkKind::Kernel, None) => {
@@ -898,6 +912,12 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             link,
         );
         args.uplink.apply(&mut cfg);
+        cfg.flight = crate::flight::survey_plan(
+            &args.survey_centre,
+            args.survey_side_m,
+            crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs).0[i],
+            fleet.uavs.len() + args.sim_uavs,
+        )?;
         if i == 0 {
             print_scales(&cfg);
         }
@@ -919,10 +939,16 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             "{} simulated telemetry-only drones at {} Hz",
             args.sim_uavs, args.sim_hz
         );
+        let area = avery_flight::SurveyArea::parse(&args.survey_centre, args.survey_side_m)?;
         Some(avery_agent::sim::spawn_fleet(
             args.sim_uavs,
             "sim",
             args.sim_hz,
+            Some((
+                area,
+                crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs).1,
+                fleet.uavs.len() + args.sim_uavs,
+            )),
             client("sim")?,
         )?)
     } else {

@@ -268,6 +268,10 @@ pub struct AgentProcess<'a> {
     /// When the trace's time 0 is, ms since the Unix epoch.
     pub trace_start_unix_ms: u64,
     pub telemetry_s: f64,
+    /// Its survey cell and the fleet's number of cells, of the square of side `.1` metres
+    /// around `.0` (`LAT,LON`).
+    pub survey_cell: (usize, usize),
+    pub survey_area: (&'a str, f64),
     /// Stop after this many seconds (none: until killed).
     pub duration_s: Option<f64>,
     /// Its stdout and stderr.
@@ -306,7 +310,11 @@ impl DroneLink {
             .args(["--preview-px", &p.preview_px.to_string()])
             .args(["--link", "kernel", "--uplink-dev", &self.device])
             .args(["--trace-start-unix-ms", &p.trace_start_unix_ms.to_string()])
-            .args(["--telemetry-interval", &p.telemetry_s.to_string()]);
+            .args(["--telemetry-interval", &p.telemetry_s.to_string()])
+            .args(["--survey-cell", &p.survey_cell.0.to_string()])
+            .args(["--survey-cells", &p.survey_cell.1.to_string()])
+            .args(["--survey-centre", p.survey_area.0])
+            .args(["--survey-side-m", &p.survey_area.1.to_string()]);
         if let Some(d) = p.duration_s {
             command.args(["--duration", &d.to_string()]);
         }

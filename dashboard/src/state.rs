@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashSet, VecDeque};
 
 use crate::auth::Role;
 use crate::store::{Retention, Snapshot};
-use avery_protocol::{Answer, AnswerBody, Busy, Intent, Level, Telemetry, WorkerStatus};
+use avery_protocol::{Answer, AnswerBody, Busy, GeoPoint, Intent, Level, Telemetry, WorkerStatus};
 use serde::Serialize;
 use serde_json::{json, Value};
 
@@ -18,6 +18,8 @@ pub const MAX_INTENTS: usize = 500;
 pub const MAX_AUDIT: usize = 10_000;
 /// Telemetry samples kept per drone (the timeline).
 pub const HISTORY: usize = 600;
+/// Positions kept per drone for the map's trail (a minute at the usual 1 Hz).
+pub const TRAIL: usize = 60;
 
 /// One drone as the API shows it.
 #[derive(Debug, Clone, Serialize)]
@@ -57,6 +59,16 @@ pub struct UavView {
     pub busy_replies: u64,
     /// Last telemetry, ms since the epoch.
     pub last_telemetry_ms: Option<u64>,
+    /// Where it is (its last telemetry's position, if it had one).
+    pub position: Option<GeoPoint>,
+    /// Heading, degrees from true north.
+    pub heading_deg: Option<f32>,
+    /// Battery left, percent.
+    pub battery_percent: Option<f32>,
+    /// Battery voltage, volts.
+    pub battery_v: Option<f32>,
+    /// Its last [`TRAIL`] positions, oldest first, as `[lat, lon]`.
+    pub trail: VecDeque<[f64; 2]>,
     /// The newest answer to this drone.
     pub last_answer: Option<Value>,
     #[serde(skip)]
@@ -83,16 +95,22 @@ impl UavView {
             refused: 0,
             busy_replies: 0,
             last_telemetry_ms: None,
+            position: None,
+            heading_deg: None,
+            battery_percent: None,
+            battery_v: None,
+            trail: VecDeque::new(),
             last_answer: None,
             history: VecDeque::new(),
         }
     }
 
-    /// The timeline: `{t_ms, bandwidth_mbps, link_mbps, tier, pps}` per telemetry sample.
+    /// The timeline: `{t_ms, bandwidth_mbps, link_mbps, tier, pps, stream, position,
+    /// battery_percent}` per telemetry sample.
     pub fn history(&self) -> Vec<Value> {
         self.history
             .iter()
-            .map(|t| json!({"t_ms": t.at_ms, "bandwidth_mbps": t.bandwidth_mbps, "link_mbps": t.link_mbps, "tier": t.tier, "pps": t.pps, "stream": level(t.stream)}))
+            .map(|t| json!({"t_ms": t.at_ms, "bandwidth_mbps": t.bandwidth_mbps, "link_mbps": t.link_mbps, "tier": t.tier, "pps": t.pps, "stream": level(t.stream), "position": t.position, "battery_percent": t.battery_percent}))
             .collect()
     }
 }
@@ -178,6 +196,7 @@ impl StoredAnswer {
             "latency_ms": a.answered_at_ms.saturating_sub(a.captured_at_ms),
             "frame_id": a.frame_id, "worker": a.worker, "tier": a.tier, "server_ms": a.server_ms,
             "mask_width": mask_width, "mask_height": mask_height, "mask_pixels": mask_pixels,
+            "position": a.position,
         })
     }
 }
@@ -409,10 +428,24 @@ impl FleetState {
         u.refused = t.refused;
         u.busy_replies = t.busy_replies;
         u.last_telemetry_ms = Some(t.at_ms);
+        u.position = t.position;
+        u.heading_deg = t.heading_deg;
+        u.battery_percent = t.battery_percent;
+        u.battery_v = t.battery_v;
+        if let Some(p) = t.position {
+            let point = [p.lat_deg, p.lon_deg];
+            if u.trail.back() != Some(&point) {
+                if u.trail.len() == TRAIL {
+                    u.trail.pop_front();
+                }
+                u.trail.push_back(point);
+            }
+        }
         let data = json!({
             "uav": t.uav, "group": t.group, "stream": level(t.stream), "tier": t.tier, "bandwidth_mbps": t.bandwidth_mbps,
             "link_mbps": t.link_mbps, "pps": t.pps, "edge_ms": t.edge_ms, "queue_depth": t.queue_depth,
-            "no_feasible_tier": t.no_feasible_tier, "t_ms": t.at_ms,
+            "no_feasible_tier": t.no_feasible_tier, "t_ms": t.at_ms, "position": t.position,
+            "heading_deg": t.heading_deg, "battery_percent": t.battery_percent, "battery_v": t.battery_v,
         });
         if u.history.len() == HISTORY {
             u.history.pop_front();

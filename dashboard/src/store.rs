@@ -19,7 +19,7 @@ use std::sync::{Arc, Mutex, RwLock};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use avery_protocol::{Answer, Intent, Message};
+use avery_protocol::{Answer, Intent};
 use redb::{
     Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition, TableHandle,
 };
@@ -794,11 +794,9 @@ impl Drop for Store {
     }
 }
 
+/// A stored answer, of this version or the one before positions (an upgrade keeps them).
 fn decode_answer(bytes: &[u8]) -> Option<Answer> {
-    match avery_protocol::decode(bytes) {
-        Ok(Message::Answer(a)) => Some(a),
-        _ => None,
-    }
+    avery_protocol::decode_stored_answer(bytes).ok()
 }
 
 /// Checks the format (or stamps a new file) and makes every table.

@@ -47,6 +47,10 @@ fn telemetry(uav: &str, group: &str) -> Vec<u8> {
         redispatched: 0,
         refused: 0,
         busy_replies: 0,
+        position: None,
+        heading_deg: None,
+        battery_percent: None,
+        battery_v: None,
     };
     avery_protocol::encode(&Message::Telemetry(t)).unwrap()
 }
@@ -89,6 +93,7 @@ fn answer(uav: &str, worker: &str, packet_id: u64) -> Answer {
         server_ms: 12.5 + packet_id as f32 / 3.0,
         preview_jpeg: (packet_id.is_multiple_of(2)).then(jpeg),
         packet_id,
+        position: None,
     }
 }
 

@@ -765,6 +765,7 @@ fn answer(worker: &str, id: &str) -> Vec<u8> {
         answered_at_ms: 2,
         server_ms: 3.0,
         preview_jpeg: None,
+        position: None,
     };
     avery_protocol::encode(&Message::Answer(a)).unwrap()
 }
@@ -949,4 +950,84 @@ async fn metrics_are_prometheus_text_behind_the_login() {
     ] {
         assert!(names.contains(&expected), "{expected} missing from {text}");
     }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn positions_reach_the_fleet_its_trails_the_events_and_the_answers() {
+    use avery_protocol::{GeoPoint, Level, Telemetry};
+    let dash = dashboard().await;
+    let mut events = dash.subscribe();
+    let at = |k: usize| GeoPoint {
+        lat_deg: 29.76 + k as f64 * 1e-4,
+        lon_deg: -95.37,
+        alt_m: 60.0,
+    };
+    let sample = |k: usize| Telemetry {
+        uav: "uav-1".into(),
+        group: "north".into(),
+        at_ms: 1_000 + k as u64,
+        bandwidth_mbps: 1.0,
+        stream: Level::Context,
+        tier: None,
+        no_feasible_tier: false,
+        pps: 1.0,
+        edge_ms: 5.0,
+        queue_depth: 0,
+        intent_id: None,
+        link_mbps: None,
+        needed_mbps: None,
+        workers: 1,
+        unanswered: 0,
+        redispatched: 0,
+        refused: 0,
+        busy_replies: 0,
+        // The same place twice in a row (a hover) adds one trail point.
+        position: Some(at(k / 2)),
+        heading_deg: Some(90.0),
+        battery_percent: Some(80.0 - k as f32 * 0.1),
+        battery_v: Some(15.9),
+    };
+    let samples = 2 * (crate::state::TRAIL + 10);
+    for k in 0..samples {
+        dash.ingest(
+            &keys::telemetry("uav-1"),
+            &avery_protocol::encode(&Message::Telemetry(sample(k))).unwrap(),
+        );
+    }
+    let e = events.try_recv().unwrap();
+    assert_eq!(
+        (e.kind, e.data["position"]["lat_deg"].as_f64()),
+        ("telemetry", Some(29.76))
+    );
+    assert_eq!(e.data["heading_deg"], 90.0);
+    let u = dash.with_state(|s| serde_json::to_value(&s.uavs["uav-1"]).unwrap());
+    let last = samples - 1;
+    assert_eq!(
+        u["position"]["lat_deg"].as_f64(),
+        Some(at(last / 2).lat_deg)
+    );
+    assert!((u["battery_percent"].as_f64().unwrap() - (80.0 - last as f64 * 0.1)).abs() < 1e-3);
+    let trail = u["trail"].as_array().unwrap();
+    assert_eq!(trail.len(), crate::state::TRAIL, "bounded");
+    assert_eq!(
+        trail.last().unwrap()[0].as_f64(),
+        Some(at(last / 2).lat_deg),
+        "newest last"
+    );
+    assert_eq!(
+        trail[0][0].as_f64(),
+        Some(at(last / 2 + 1 - crate::state::TRAIL).lat_deg)
+    );
+    // An answer carries where its frame was taken.
+    let mut a = avery_protocol::decode(&answer("w-1", "a9")).unwrap();
+    if let Message::Answer(x) = &mut a {
+        x.position = Some(at(3));
+    }
+    dash.ingest(
+        &keys::answer("uav-1", "i1", "w-1"),
+        &avery_protocol::encode(&a).unwrap(),
+    );
+    let json = dash.with_state(|s| s.answers.back().unwrap().to_json());
+    assert_eq!(json["position"]["lat_deg"].as_f64(), Some(at(3).lat_deg));
+    assert_eq!(json["position"]["alt_m"].as_f64(), Some(60.0));
 }

@@ -1,6 +1,7 @@
 // Headless Chromium against a running `avery demo`: load the page, see the API refuse it before
 // login, log in through the page's form, type a prompt, send it to the fleet, and see the text
-// answer and the mask appear; then measure render time under the load of the demo's simulated
+// answer and the mask appear, see the fleet fly on the map with the answers pinned and select a
+// drone by clicking it there; then measure render time under the load of the demo's simulated
 // drones, and log out. Screenshots and a JSON report go to $UI_OUT.
 //
 //   AVERY_USER=operator AVERY_PASSWORD=... node ui.test.mjs http://127.0.0.1:PORT
@@ -65,6 +66,35 @@ try {
   await page.waitForSelector(`.answer.mask[data-intent="${maskIntent}"] img`, { timeout: 90000 });
   await page.waitForFunction((id) => { const img = document.querySelector(`.answer.mask[data-intent="${id}"] img`); return img && img.complete && img.naturalWidth > 0; }, maskIntent, { timeout: 30000 });
 
+  // The map: every drone placed (they fly their survey cells), answers pinned where their
+  // frames were taken, and a click on a drone selects it on the whole page.
+  await page.waitForFunction((n) => window.__avery?.map?.drones.length >= n, 3 + sims, { timeout: 30000 });
+  await page.waitForFunction(() => window.__avery.map.pins.length > 0, null, { timeout: 30000 });
+  const where = () => page.evaluate(() => window.__avery.map.drones.find((d) => d.id === "uav-1"));
+  const cardCount = await page.evaluate(() => document.querySelectorAll(".card").length);
+  const pos0 = await page.evaluate(() => fetch("/api/fleet").then((r) => r.json()).then((f) => f.uavs.find((u) => u.id === "uav-1").position));
+  await page.waitForTimeout(2500);
+  const pos1 = await page.evaluate(() => fetch("/api/fleet").then((r) => r.json()).then((f) => f.uavs.find((u) => u.id === "uav-1").position));
+  if (!pos0 || !pos1) fail("uav-1 reports no position");
+  if (pos0.lat_deg === pos1.lat_deg && pos0.lon_deg === pos1.lon_deg) fail("uav-1 did not move in 2.5 s");
+  const box = await page.locator("#map-canvas").boundingBox();
+  // The drones move (and the view may refit) between reading a marker's place and the click.
+  let picked = false;
+  for (let attempt = 0; attempt < 3 && !picked; attempt++) {
+    const target = await page.evaluate(() => window.__avery.map.drones.find((d) => d.id === "uav-2"));
+    if (!target) fail("uav-2 is not on the map");
+    await page.mouse.click(box.x + target.x, box.y + target.y);
+    picked = await page.waitForFunction(() => document.querySelector("#card-uav-2").classList.contains("selected") && document.querySelector("#timeline-uav").textContent === "uav-2", null, { timeout: 2000 }).then(() => true, () => false);
+  }
+  if (!picked) fail("clicking uav-2 on the map did not select it");
+  const marked = await page.evaluate(() => [...document.querySelectorAll(".answer")].map((a) => [a.dataset.uav, a.classList.contains("mine")]));
+  if (marked.some(([uav, mine]) => mine !== (uav === "uav-2"))) fail("the feed does not mark uav-2's answers (and only those): " + JSON.stringify(marked.slice(0, 6)));
+  if ((await page.$$(".card.selected")).length !== 1) fail("more than one card selected");
+  if (!(await where())) fail("uav-1 left the map");
+  await page.locator("#map").screenshot({ path: `${out}/04-map.png` });
+  const mapReport = await page.evaluate(() => ({ drones: window.__avery.map.drones.length, pins: window.__avery.map.pins.length, grid_m: window.__avery.map.grid_m }));
+  console.log("map: " + JSON.stringify({ ...mapReport, cards: cardCount }));
+
   // The one-click override: a context-looking prompt sent as insight.
   await page.fill("#prompt", "Is the bridge still standing?");
   await page.waitForFunction(() => document.querySelector("#detected").textContent.startsWith("context"), null, { timeout: 5000 });
@@ -91,7 +121,7 @@ try {
   const secs = (Date.now() - start) / 1000;
   const sorted = [...m.renderMs].sort((a, b) => a - b);
   const q = (p) => sorted.length ? sorted[Math.min(sorted.length - 1, Math.floor(p * sorted.length))] : null;
-  const report = { url, load_ms: loadMs, cards: m.cards, simulated_uavs: sims, sse_events_per_s: m.events / secs, renders_per_s: m.renders / secs, render_ms_median: q(0.5), render_ms_p95: q(0.95), render_ms_max: sorted.at(-1) ?? null, page_errors: errors };
+  const report = { url, load_ms: loadMs, cards: m.cards, simulated_uavs: sims, map: mapReport, sse_events_per_s: m.events / secs, renders_per_s: m.renders / secs, render_ms_median: q(0.5), render_ms_p95: q(0.95), render_ms_max: sorted.at(-1) ?? null, page_errors: errors };
   await page.screenshot({ path: `${out}/02-answers.png` });
   await page.locator(`.answer.mask[data-intent="${maskIntent}"]`).first().screenshot({ path: `${out}/03-mask-answer.png` });
   writeFileSync(`${out}/report.json`, JSON.stringify(report, null, 2));

@@ -180,6 +180,8 @@ pub fn insight_packet(
         // The agent numbers its packets and sets the deadline when it addresses one.
         packet_id: 0,
         deadline_ms: None,
+        // The agent stamps where the frame was taken.
+        position: None,
     })
 }
 
@@ -204,6 +206,8 @@ pub fn context_packet(
         // The agent numbers its packets and sets the deadline when it addresses one.
         packet_id: 0,
         deadline_ms: None,
+        // The agent stamps where the frame was taken.
+        position: None,
     })
 }
 

@@ -3,15 +3,16 @@
 use serde::{Deserialize, Serialize};
 
 use crate::messages::{
-    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, InsightPacket, Intent, Telemetry,
-    WorkerStatus,
+    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, GeoPoint, InsightPacket, Intent,
+    Telemetry, WorkerStatus,
 };
+use crate::tensor::MaskRle;
 use crate::{keys, Error};
 
 /// Version of the envelope and of every message layout in it (4: the Insight latent range-coded
 /// under a context model, `crate::latent`; 3 sent it zstd-compressed; 5 added the operator; 6
-/// packet ids, deadlines, [`Busy`] and refusal counters).
-pub const VERSION: u16 = 6;
+/// packet ids, deadlines, [`Busy`] and refusal counters; 7 positions, heading and battery).
+pub const VERSION: u16 = 7;
 
 /// Anything that travels on the mesh.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,6 +77,95 @@ pub fn decode(bytes: &[u8]) -> Result<Message, Error> {
     Ok(envelope.message)
 }
 
+/// Decodes an answer as a store keeps it: the current envelope, or a version-6 answer (from
+/// before positions) read as one with no position, so an upgrade loses no stored answers.
+pub fn decode_stored_answer(bytes: &[u8]) -> Result<Answer, Error> {
+    if bytes.len() > crate::MAX_MESSAGE_BYTES {
+        return Err(Error::TooLarge {
+            what: "message",
+            limit: crate::MAX_MESSAGE_BYTES,
+        });
+    }
+    let (version, rest) =
+        postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
+    let message = match version {
+        VERSION => decode(bytes)?,
+        6 => {
+            // Postcard writes an enum's variant as its index; 3 is `Message::Answer`.
+            let (variant, rest) =
+                postcard::take_from_bytes::<u32>(rest).map_err(|e| Error::Decode(e.to_string()))?;
+            if variant != 3 {
+                return Err(Error::Content(format!(
+                    "a version-6 message of variant {variant}, not an answer"
+                )));
+            }
+            let old: AnswerV6 =
+                postcard::from_bytes(rest).map_err(|e| Error::Decode(e.to_string()))?;
+            let message = Message::Answer(old.into());
+            validate(&message)?;
+            message
+        }
+        got => {
+            return Err(Error::Version {
+                got,
+                expected: VERSION,
+            })
+        }
+    };
+    match message {
+        Message::Answer(a) => Ok(a),
+        _ => Err(Error::Content(
+            "a stored message that is not an answer".into(),
+        )),
+    }
+}
+
+/// [`Answer`] as version 6 laid it out.
+#[derive(Deserialize)]
+struct AnswerV6 {
+    id: String,
+    uav: String,
+    intent_id: String,
+    frame_id: u64,
+    worker: String,
+    tier: Option<String>,
+    body: AnswerBodyV6,
+    captured_at_ms: u64,
+    answered_at_ms: u64,
+    server_ms: f32,
+    preview_jpeg: Option<Vec<u8>>,
+    packet_id: u64,
+}
+
+#[derive(Deserialize)]
+enum AnswerBodyV6 {
+    Text(String),
+    Mask { text: String, mask: MaskRle },
+}
+
+impl From<AnswerV6> for Answer {
+    fn from(a: AnswerV6) -> Self {
+        Answer {
+            id: a.id,
+            uav: a.uav,
+            intent_id: a.intent_id,
+            frame_id: a.frame_id,
+            worker: a.worker,
+            tier: a.tier,
+            body: match a.body {
+                AnswerBodyV6::Text(t) => AnswerBody::Text(t),
+                AnswerBodyV6::Mask { text, mask } => AnswerBody::Mask { text, mask },
+            },
+            captured_at_ms: a.captured_at_ms,
+            answered_at_ms: a.answered_at_ms,
+            server_ms: a.server_ms,
+            preview_jpeg: a.preview_jpeg,
+            packet_id: a.packet_id,
+            position: None,
+        }
+    }
+}
+
 /// Decompresses a zstd frame that must hold exactly `expected` bytes (never more is allocated).
 pub fn decompress_exact(frame: &[u8], expected: usize) -> Result<Vec<u8>, Error> {
     let out =
@@ -127,6 +217,32 @@ fn check_text(what: &'static str, s: &str) -> Result<(), Error> {
     Ok(())
 }
 
+fn check_position(p: &Option<GeoPoint>) -> Result<(), Error> {
+    let Some(p) = p else { return Ok(()) };
+    if !(p.lat_deg.is_finite() && (-90.0..=90.0).contains(&p.lat_deg)) {
+        return Err(Error::Content(format!(
+            "latitude {} must be in [-90, 90]",
+            p.lat_deg
+        )));
+    }
+    if !(p.lon_deg.is_finite() && (-180.0..=180.0).contains(&p.lon_deg)) {
+        return Err(Error::Content(format!(
+            "longitude {} must be in [-180, 180]",
+            p.lon_deg
+        )));
+    }
+    check_range("alt_m", Some(p.alt_m), -1.0e5, 1.0e5)
+}
+
+fn check_range(what: &str, v: Option<f32>, lo: f32, hi: f32) -> Result<(), Error> {
+    match v {
+        Some(x) if !(x.is_finite() && (lo..=hi).contains(&x)) => Err(Error::Content(format!(
+            "{what} {x} must be in [{lo}, {hi}]"
+        ))),
+        _ => Ok(()),
+    }
+}
+
 fn validate(m: &Message) -> Result<(), Error> {
     match m {
         Message::Intent(i) => {
@@ -168,6 +284,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             }
             check_features(&c.features)?;
             check_preview(&c.preview_jpeg)?;
+            check_position(&c.position)?;
         }
         Message::Insight(p) => {
             keys::check_id("uav", &p.uav)?;
@@ -176,6 +293,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             check_text("prompt", &p.prompt)?;
             check_features(&p.features)?;
             check_preview(&p.preview_jpeg)?;
+            check_position(&p.position)?;
             if p.latent_coded.is_empty() {
                 return Err(Error::Content("empty latent".into()));
             }
@@ -186,6 +304,7 @@ fn validate(m: &Message) -> Result<(), Error> {
             keys::check_id("intent", &a.intent_id)?;
             keys::check_id("worker", &a.worker)?;
             check_preview(&a.preview_jpeg)?;
+            check_position(&a.position)?;
             match &a.body {
                 AnswerBody::Text(t) => check_text("answer text", t)?,
                 AnswerBody::Mask { text, mask } => {
@@ -197,6 +316,10 @@ fn validate(m: &Message) -> Result<(), Error> {
         Message::Telemetry(t) => {
             keys::check_id("uav", &t.uav)?;
             keys::check_id("group", &t.group)?;
+            check_position(&t.position)?;
+            check_range("heading_deg", t.heading_deg, 0.0, 360.0)?;
+            check_range("battery_percent", t.battery_percent, 0.0, 100.0)?;
+            check_range("battery_v", t.battery_v, 0.0, 1000.0)?;
         }
         Message::WorkerStatus(w) => keys::check_id("worker", &w.worker)?,
         Message::Busy(b) => {

@@ -11,12 +11,13 @@ mod messages;
 mod tensor;
 
 pub use codec::{
-    answer_mask, decode, decompress_bounded, decompress_exact, encode, Message, VERSION,
+    answer_mask, decode, decode_stored_answer, decompress_bounded, decompress_exact, encode,
+    Message, VERSION,
 };
 pub use keys::Target;
 pub use messages::{
-    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, Goal, InsightPacket, Intent, Level,
-    Telemetry, WorkerStatus,
+    Answer, AnswerBody, Busy, ContextFeatures, ContextPacket, GeoPoint, Goal, InsightPacket,
+    Intent, Level, Telemetry, WorkerStatus,
 };
 pub use tensor::{F16Tensor, MaskRle, Q8Rows};
 

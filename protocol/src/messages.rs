@@ -49,6 +49,17 @@ pub struct Intent {
     pub operator: String,
 }
 
+/// A point on the Earth (WGS 84), as an autopilot reports it (version 7).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GeoPoint {
+    /// Latitude, degrees north, in `[-90, 90]`.
+    pub lat_deg: f64,
+    /// Longitude, degrees east, in `[-180, 180]`.
+    pub lon_deg: f64,
+    /// Altitude above the take-off point, metres (MAVLink's `relative_alt`).
+    pub alt_m: f32,
+}
+
 /// CLIP-style features of one frame, one byte per value (per-row 8-bit codes).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ContextFeatures {
@@ -83,6 +94,8 @@ pub struct ContextPacket {
     /// Addressed packets: answer before this (ms since the Unix epoch) or not at all; past it
     /// the drone has handed the packet to another worker (version 6).
     pub deadline_ms: Option<u64>,
+    /// Where the drone was when it captured the frame, if it knows (version 7).
+    pub position: Option<GeoPoint>,
 }
 
 /// Insight stream: compressed split activation plus CLIP features.
@@ -114,6 +127,8 @@ pub struct InsightPacket {
     pub packet_id: u64,
     /// Answer before this (ms since the Unix epoch) or not at all (version 6).
     pub deadline_ms: Option<u64>,
+    /// Where the drone was when it captured the frame, if it knows (version 7).
+    pub position: Option<GeoPoint>,
 }
 
 /// What an answer carries.
@@ -157,6 +172,8 @@ pub struct Answer {
     pub preview_jpeg: Option<Vec<u8>>,
     /// The packet answered ([`ContextPacket::packet_id`], version 6).
     pub packet_id: u64,
+    /// Where the answered frame was captured, passed on from the packet (version 7).
+    pub position: Option<GeoPoint>,
 }
 
 /// A worker's "not now" for one packet, on the packet's answer key: its queue is full, so the
@@ -215,6 +232,14 @@ pub struct Telemetry {
     pub refused: u64,
     /// Busy replies from workers since start (version 6).
     pub busy_replies: u64,
+    /// Where the drone is (version 7; None without a fix).
+    pub position: Option<GeoPoint>,
+    /// Heading, degrees clockwise from true north, in `[0, 360)` (version 7).
+    pub heading_deg: Option<f32>,
+    /// Battery left, percent (version 7; None when the autopilot does not know).
+    pub battery_percent: Option<f32>,
+    /// Battery voltage, volts (version 7).
+    pub battery_v: Option<f32>,
 }
 
 /// A tail worker's load, about once a second.

@@ -77,6 +77,11 @@ fn insight() -> InsightPacket {
         edge_ms: 3.5,
         packet_id: 7,
         deadline_ms: None,
+        position: Some(GeoPoint {
+            lat_deg: -33.9,
+            lon_deg: 151.2,
+            alt_m: 80.0,
+        }),
     }
 }
 
@@ -92,6 +97,7 @@ fn context() -> ContextPacket {
         edge_ms: 1.0,
         packet_id: 1,
         deadline_ms: Some(9),
+        position: None,
     }
 }
 
@@ -118,6 +124,11 @@ fn every_message_round_trips() {
             server_ms: 12.0,
             preview_jpeg: Some(vec![1, 2, 3]),
             packet_id: 7,
+            position: Some(GeoPoint {
+                lat_deg: 29.7604,
+                lon_deg: -95.3698,
+                alt_m: 61.5,
+            }),
         }),
         Message::Telemetry(Telemetry {
             uav: "uav-1".into(),
@@ -138,6 +149,14 @@ fn every_message_round_trips() {
             redispatched: 0,
             refused: 3,
             busy_replies: 1,
+            position: Some(GeoPoint {
+                lat_deg: 29.7604,
+                lon_deg: -95.3698,
+                alt_m: 61.5,
+            }),
+            heading_deg: Some(271.0),
+            battery_percent: Some(57.0),
+            battery_v: Some(15.7),
         }),
         Message::Busy(Busy {
             uav: "uav-1".into(),
@@ -179,6 +198,7 @@ fn every_message_round_trips() {
             server_ms: 0.0,
             preview_jpeg: None,
             packet_id: 0,
+            position: None,
         }))
         .unwrap(),
     )
@@ -366,19 +386,160 @@ fn garbage_truncation_and_wrong_versions_are_typed_errors() {
     }
     // Every earlier version is refused by number: version 2's latent bytes were channel-major,
     // version 3's zstd-compressed, version 4's intents had no operator, version 5's packets no
-    // packet id or deadline.
-    assert_eq!(VERSION, 6);
-    for old in [1u8, 2, 3, 4, 5] {
+    // packet id or deadline, version 6's no positions.
+    assert_eq!(VERSION, 7);
+    for old in [1u8, 2, 3, 4, 5, 6] {
         let mut earlier = good.clone();
         earlier[0] = old;
         assert!(
-            matches!(decode(&earlier), Err(Error::Version { got, expected: 6 }) if got == old as u16)
+            matches!(decode(&earlier), Err(Error::Version { got, expected: 7 }) if got == old as u16)
         );
     }
     assert!(matches!(
         decode(&vec![0u8; MAX_MESSAGE_BYTES + 1]),
         Err(Error::TooLarge { .. })
     ));
+}
+
+fn stored_answer(position: Option<GeoPoint>) -> Answer {
+    Answer {
+        id: "a-9".into(),
+        uav: "uav-2".into(),
+        intent_id: "i-3".into(),
+        frame_id: 11,
+        worker: "w-2".into(),
+        tier: None,
+        body: AnswerBody::Text("Two people on the red roof.".into()),
+        captured_at_ms: 1_700_000_000_000,
+        answered_at_ms: 1_700_000_000_420,
+        server_ms: 31.5,
+        preview_jpeg: Some(vec![0xff, 0xd8, 0xff]),
+        packet_id: 1_700_000_000_000_000_001,
+        position,
+    }
+}
+
+#[test]
+fn a_store_reads_its_answers_of_version_6_and_7() {
+    let here = GeoPoint {
+        lat_deg: 29.7604,
+        lon_deg: -95.3698,
+        alt_m: 61.5,
+    };
+    let now = encode(&Message::Answer(stored_answer(Some(here)))).unwrap();
+    assert_eq!(
+        decode_stored_answer(&now).unwrap(),
+        stored_answer(Some(here))
+    );
+    // Version 6 laid an answer out as version 7 does, less the position at its end: the
+    // same bytes with the old version number and without the final `None` tag.
+    let without = encode(&Message::Answer(stored_answer(None))).unwrap();
+    assert_eq!((without[0], *without.last().unwrap()), (7, 0));
+    let mut v6 = without[..without.len() - 1].to_vec();
+    v6[0] = 6;
+    assert!(
+        matches!(decode(&v6), Err(Error::Version { got: 6, .. })),
+        "the wire stays strict"
+    );
+    assert_eq!(decode_stored_answer(&v6).unwrap(), stored_answer(None));
+    // Not an answer, too old, or damaged: an error, never a wrong answer.
+    let mut v6_intent = encode(&Message::Intent(intent())).unwrap();
+    v6_intent[0] = 6;
+    assert!(decode_stored_answer(&v6_intent).is_err());
+    assert!(decode_stored_answer(&encode(&Message::Intent(intent())).unwrap()).is_err());
+    let mut v5 = v6.clone();
+    v5[0] = 5;
+    assert!(matches!(
+        decode_stored_answer(&v5),
+        Err(Error::Version { got: 5, .. })
+    ));
+    for n in 0..v6.len() {
+        assert!(decode_stored_answer(&v6[..n]).is_err(), "prefix {n} read");
+    }
+}
+
+#[test]
+fn positions_off_the_globe_are_refused() {
+    let bad = [
+        (91.0, 0.0, 0.0),
+        (-90.5, 0.0, 0.0),
+        (0.0, 180.5, 0.0),
+        (f64::NAN, 0.0, 0.0),
+        (0.0, f64::INFINITY, 0.0),
+        (0.0, 0.0, f32::NAN),
+        (0.0, 0.0, 2.0e5),
+    ];
+    for (lat, lon, alt) in bad {
+        let p = GeoPoint {
+            lat_deg: lat,
+            lon_deg: lon,
+            alt_m: alt,
+        };
+        let insight = InsightPacket {
+            position: Some(p),
+            ..insight()
+        };
+        let e = decode(&encode(&Message::Insight(insight)).unwrap()).unwrap_err();
+        assert!(matches!(e, Error::Content(_)), "{lat},{lon},{alt}: {e}");
+        let answer = stored_answer(Some(p));
+        assert!(decode(&encode(&Message::Answer(answer)).unwrap()).is_err());
+    }
+    let mut t = match decode(&encode(&Message::Telemetry(telemetry())).unwrap()).unwrap() {
+        Message::Telemetry(t) => t,
+        _ => unreachable!(),
+    };
+    for (heading, battery, volts) in [
+        (360.5, 50.0, 15.0),
+        (90.0, 101.0, 15.0),
+        (90.0, 50.0, -1.0),
+        (f32::NAN, 50.0, 15.0),
+    ] {
+        t.heading_deg = Some(heading);
+        t.battery_percent = Some(battery);
+        t.battery_v = Some(volts);
+        let e = decode(&encode(&Message::Telemetry(t.clone())).unwrap()).unwrap_err();
+        assert!(
+            matches!(e, Error::Content(_)),
+            "{heading} {battery} {volts}: {e}"
+        );
+    }
+    // The edges themselves are on the globe.
+    t.position = Some(GeoPoint {
+        lat_deg: -90.0,
+        lon_deg: 180.0,
+        alt_m: -10.0,
+    });
+    t.heading_deg = Some(0.0);
+    t.battery_percent = Some(100.0);
+    t.battery_v = None;
+    assert!(decode(&encode(&Message::Telemetry(t)).unwrap()).is_ok());
+}
+
+fn telemetry() -> Telemetry {
+    Telemetry {
+        uav: "uav-1".into(),
+        group: "north".into(),
+        at_ms: 3,
+        bandwidth_mbps: 12.5,
+        stream: Level::Context,
+        tier: None,
+        no_feasible_tier: false,
+        pps: 0.7,
+        edge_ms: 9.0,
+        queue_depth: 1,
+        intent_id: None,
+        link_mbps: None,
+        needed_mbps: None,
+        workers: 2,
+        unanswered: 1,
+        redispatched: 0,
+        refused: 0,
+        busy_replies: 0,
+        position: None,
+        heading_deg: None,
+        battery_percent: None,
+        battery_v: None,
+    }
 }
 
 #[test]

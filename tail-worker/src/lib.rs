@@ -517,47 +517,50 @@ pub fn answer_message(
 ) -> Result<Answer, PacketError> {
     let started = Instant::now();
     let key_uav = keys::uav_of(key);
-    let (uav, intent_id, frame_id, packet_id, tier, captured_at_ms, body, preview) = match message {
-        Message::Context(p) => {
-            check_sender(&key_uav, &p.uav)?;
-            let body = context_answer(model, &p)?;
-            let intent = p.intent_id.clone().ok_or_else(|| {
-                PacketError::Unexpected(
-                    "a Context packet with no question was addressed to a worker".into(),
+    let (uav, intent_id, frame_id, packet_id, tier, captured_at_ms, body, preview, position) =
+        match message {
+            Message::Context(p) => {
+                check_sender(&key_uav, &p.uav)?;
+                let body = context_answer(model, &p)?;
+                let intent = p.intent_id.clone().ok_or_else(|| {
+                    PacketError::Unexpected(
+                        "a Context packet with no question was addressed to a worker".into(),
+                    )
+                })?;
+                (
+                    p.uav,
+                    intent,
+                    p.frame_id,
+                    p.packet_id,
+                    None,
+                    p.captured_at_ms,
+                    body,
+                    p.preview_jpeg,
+                    p.position,
                 )
-            })?;
-            (
-                p.uav,
-                intent,
-                p.frame_id,
-                p.packet_id,
-                None,
-                p.captured_at_ms,
-                body,
-                p.preview_jpeg,
-            )
-        }
-        Message::Insight(p) => {
-            check_sender(&key_uav, &p.uav)?;
-            let body = insight_answer(model, &p)?;
-            (
-                p.uav,
-                p.intent_id,
-                p.frame_id,
-                p.packet_id,
-                Some(p.tier),
-                p.captured_at_ms,
-                body,
-                p.preview_jpeg,
-            )
-        }
-        other => {
-            return Err(PacketError::Unexpected(format!(
-                "a {} message on a work key",
-                message_kind(&other)
-            )))
-        }
-    };
+            }
+            Message::Insight(p) => {
+                check_sender(&key_uav, &p.uav)?;
+                let body = insight_answer(model, &p)?;
+                (
+                    p.uav,
+                    p.intent_id,
+                    p.frame_id,
+                    p.packet_id,
+                    Some(p.tier),
+                    p.captured_at_ms,
+                    body,
+                    p.preview_jpeg,
+                    p.position,
+                )
+            }
+            other => {
+                return Err(PacketError::Unexpected(format!(
+                    "a {} message on a work key",
+                    message_kind(&other)
+                )))
+            }
+        };
     Ok(Answer {
         id: answer_id(&uav, &intent_id, packet_id),
         uav,
@@ -571,6 +574,7 @@ pub fn answer_message(
         server_ms: started.elapsed().as_secs_f32() * 1e3,
         preview_jpeg: preview,
         packet_id,
+        position,
     })
 }
 
@@ -671,6 +675,7 @@ fn answer_insight_batch(
                 server_ms: started.elapsed().as_secs_f32() * 1e3,
                 preview_jpeg: p.preview_jpeg.clone(),
                 packet_id: p.packet_id,
+                position: p.position,
             })
         });
         answers.push(answer);

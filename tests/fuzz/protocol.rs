@@ -6,8 +6,9 @@
 
 use avery_protocol::{
     decode, decompress_bounded, decompress_exact, encode, keys, Answer, AnswerBody, Busy,
-    ContextFeatures, ContextPacket, Error, F16Tensor, Goal, InsightPacket, Intent, Level, MaskRle,
-    Message, Q8Rows, Target, Telemetry, WorkerStatus, MAX_LATENT_BYTES, MAX_TENSOR_ELEMENTS,
+    ContextFeatures, ContextPacket, Error, F16Tensor, GeoPoint, Goal, InsightPacket, Intent, Level,
+    MaskRle, Message, Q8Rows, Target, Telemetry, WorkerStatus, MAX_LATENT_BYTES,
+    MAX_TENSOR_ELEMENTS,
 };
 
 use crate::engine::{hex, mutate, run, Rng, Tally};
@@ -215,6 +216,7 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
                 edge_ms: 12.5,
                 packet_id: rng.next_u64(),
                 deadline_ms: question.then_some(1_700_000_002_000),
+                position: point(rng),
             }));
         }
     }
@@ -236,6 +238,7 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
             edge_ms: 20.0,
             packet_id: rng.next_u64(),
             deadline_ms: rng.one_in(2).then_some(1_700_000_001_000),
+            position: point(rng),
         }));
     }
     for (w, h) in [(128, 128), (16, 9), (1, 1), (0, 0)] {
@@ -261,6 +264,7 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
                 server_ms: 40.0,
                 preview_jpeg: preview(rng),
                 packet_id: rng.next_u64(),
+                position: point(rng),
             }));
         }
     }
@@ -284,6 +288,10 @@ pub fn seed_messages(rng: &mut Rng) -> Vec<Message> {
             redispatched: 7,
             refused: 3,
             busy_replies: 1,
+            position: point(rng),
+            heading_deg: Some(271.5),
+            battery_percent: Some(64.0),
+            battery_v: Some(15.8),
         }));
     }
     out.push(Message::WorkerStatus(WorkerStatus {
@@ -377,6 +385,38 @@ fn wild_f32(rng: &mut Rng) -> f32 {
         1e-45,
         random,
     ])
+}
+
+/// Where a valid message says its drone is.
+fn point(rng: &mut Rng) -> Option<GeoPoint> {
+    (!rng.one_in(4)).then(|| GeoPoint {
+        lat_deg: 29.76 + rng.f32_in(-0.01, 0.01) as f64,
+        lon_deg: -95.37 + rng.f32_in(-0.01, 0.01) as f64,
+        alt_m: rng.f32_in(0.0, 120.0),
+    })
+}
+
+/// Coordinates at, past and far from the edges of the globe.
+fn wild_point(rng: &mut Rng) -> GeoPoint {
+    let degrees = |r: &mut Rng| {
+        let random = r.f32_in(-400.0, 400.0) as f64;
+        *r.pick(&[
+            0.0,
+            90.0,
+            -90.0,
+            90.000_001,
+            180.0,
+            -180.000_001,
+            f64::NAN,
+            f64::INFINITY,
+            random,
+        ])
+    };
+    GeoPoint {
+        lat_deg: degrees(rng),
+        lon_deg: degrees(rng),
+        alt_m: wild_f32(rng),
+    }
 }
 
 fn wild_option<T>(rng: &mut Rng, f: impl FnOnce(&mut Rng) -> T) -> Option<T> {
@@ -570,6 +610,7 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             edge_ms: wild_f32(rng),
             packet_id: wild_u64(rng),
             deadline_ms: wild_option(rng, wild_u64),
+            position: wild_option(rng, wild_point),
         }),
         2 => Message::Insight(InsightPacket {
             uav: id(rng),
@@ -588,6 +629,7 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             edge_ms: wild_f32(rng),
             packet_id: wild_u64(rng),
             deadline_ms: wild_option(rng, wild_u64),
+            position: wild_option(rng, wild_point),
         }),
         3 => Message::Answer(Answer {
             id: id(rng),
@@ -612,6 +654,7 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
                 r.bytes(n)
             }),
             packet_id: wild_u64(rng),
+            position: wild_option(rng, wild_point),
         }),
         4 => Message::Telemetry(Telemetry {
             uav: id(rng),
@@ -636,6 +679,10 @@ pub fn wild_message(rng: &mut Rng, latents: &[(Vec<u8>, usize)]) -> Message {
             redispatched: wild_u64(rng),
             refused: wild_u64(rng),
             busy_replies: wild_u64(rng),
+            position: wild_option(rng, wild_point),
+            heading_deg: wild_option(rng, wild_f32),
+            battery_percent: wild_option(rng, wild_f32),
+            battery_v: wild_option(rng, wild_f32),
         }),
         5 => Message::WorkerStatus(WorkerStatus {
             worker: id(rng),

@@ -75,6 +75,8 @@ pub fn test_fleet() -> Fleet {
             uav("uav-1", "north"),
             uav("uav-2", "north"),
             uav("uav-3", "south"),
+            uav("uav-s", "north"),
+            uav("uav-m", "north"),
         ],
         workers: ["w-1", "w-2", "w-3"].map(String::from).to_vec(),
         dashboards: vec!["dashboard".into(), OBSERVER.into()],

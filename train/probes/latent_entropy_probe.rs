@@ -172,6 +172,7 @@ fn insight_stub() -> avery_protocol::InsightPacket {
         edge_ms: 0.0,
         packet_id: 0,
         deadline_ms: None,
+        position: None,
     }
 }
 

@@ -25,6 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use avery_flight::{Flight, FlightPlan, Pose};
 use avery_lut::{Decision, Lut, MissionGoal};
 use avery_mesh::{Inbox, LogLimit, Stream};
 use avery_mesh::{Mesh, Presence};
@@ -32,6 +33,8 @@ use avery_model::AveryModel;
 use avery_protocol::{keys, Goal, Intent, Level, Message, Target, Telemetry};
 use avery_uplink::{BandwidthMode, Controller, Estimator, Link, Request, Schedule, Trace};
 
+/// Where a drone is (the settings of [`AgentConfig::flight`]).
+pub use avery_flight as flight;
 pub use camera::{preview_jpeg, Camera, EdgePool, FrameSource};
 pub use dispatch::{Answered, Assignment, Dispatcher, Job};
 
@@ -128,6 +131,8 @@ pub struct AgentConfig {
     /// has left. Packets then go out at once (the link model only sets their deadlines and the
     /// telemetry's `link_mbps`) and the estimator measures the interface.
     pub uplink_device: Option<String>,
+    /// Where the drone is: stamped on telemetry and on every frame sent (none unless told).
+    pub flight: FlightPlan,
 }
 
 impl AgentConfig {
@@ -149,6 +154,7 @@ impl AgentConfig {
             trace_starts_at: None,
             telemetry_interval_s: 1.0,
             uplink_device: None,
+            flight: FlightPlan::Unknown,
         }
     }
 }
@@ -196,6 +202,11 @@ pub struct AgentStats {
     pub recent_latencies: Mutex<VecDeque<f64>>,
     /// When the last intent was accepted, ms since the epoch (0: none yet).
     pub last_intent_ms: AtomicU64,
+    /// Intents for this drone that its session received (live ones, before the control thread
+    /// applies them; a repeat counts again).
+    pub intents_received: AtomicU64,
+    /// When the last of those arrived, ms since the epoch (0: none yet); set before the count.
+    pub last_intent_received_ms: AtomicU64,
 }
 
 /// Answer latencies an agent keeps for percentiles.
@@ -417,6 +428,10 @@ pub fn spawn(
     .map_err(|e| Error::Config(e.to_string()))?
     .repeating();
     let camera = Camera::new(config.source.clone(), model.config().image.img_size as u32)?;
+    let flight = config
+        .flight
+        .start()
+        .map_err(|e| Error::Config(e.to_string()))?;
 
     let session = avery_mesh::open(zenoh_config)?;
     let stats = Arc::new(AgentStats::default());
@@ -437,6 +452,9 @@ pub fn spawn(
         let sub = session.subscribe(&key, move |sample| {
             match accept_intent(sample.payload(), &me, &group) {
                 Ok(i) => {
+                    st.last_intent_received_ms
+                        .store(avery_mesh::now_ms(), Ordering::Relaxed);
+                    st.intents_received.fetch_add(1, Ordering::Release);
                     ev.offer(Event::Intent(Box::new(i), false));
                 }
                 Err(e) => {
@@ -523,7 +541,15 @@ pub fn spawn(
     let control = {
         let (session, stop, stats) = (session.clone(), stop.clone(), stats.clone());
         let dropped = events.dropped();
-        let mut ctl = Control::new(config, model, lut, link, camera, clock, events.clone());
+        let mut ctl = Control::new(
+            config,
+            model,
+            lut,
+            link,
+            Sensors { camera, flight },
+            clock,
+            events.clone(),
+        );
         std::thread::Builder::new()
             .name(format!("agent-{}", ctl.cfg.id))
             .spawn(move || {
@@ -693,6 +719,12 @@ struct ActiveInsight {
     until_s: Option<f64>,
 }
 
+/// What the control thread reads the world through: the camera, and where the drone is.
+struct Sensors {
+    camera: Camera,
+    flight: Flight,
+}
+
 /// The control thread's state.
 struct Control {
     cfg: AgentConfig,
@@ -700,6 +732,7 @@ struct Control {
     lut: Lut,
     oracle: Link,
     camera: Camera,
+    flight: Flight,
     clock: Instant,
     estimator: Estimator,
     dispatcher: Dispatcher,
@@ -740,10 +773,11 @@ impl Control {
         model: Arc<AveryModel>,
         lut: Lut,
         oracle: Link,
-        camera: Camera,
+        sensors: Sensors,
         clock: Instant,
         events: Inbox<Event>,
     ) -> Self {
+        let Sensors { camera, flight } = sensors;
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
         let schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
         Self {
@@ -752,6 +786,7 @@ impl Control {
             lut,
             oracle,
             camera,
+            flight,
             clock,
             estimator,
             dispatcher: Dispatcher::new(16),
@@ -778,6 +813,11 @@ impl Control {
 
     fn now(&self) -> f64 {
         self.clock.elapsed().as_secs_f64()
+    }
+
+    /// Where the drone is now.
+    fn pose(&self) -> Pose {
+        self.flight.pose(self.now())
     }
 
     fn run(
@@ -1181,6 +1221,7 @@ impl Control {
         {
             let q = self.questions.pop_front().expect("checked");
             let (frame_id, frame) = self.camera.capture()?;
+            let position = self.pose().position;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
             let features = self.context_features(frame_id, &frame).map_err(model_err)?;
@@ -1193,6 +1234,7 @@ impl Control {
                 0.0,
             )
             .map_err(model_err)?;
+            packet.position = position;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             self.note_edge(packet.edge_ms);
@@ -1211,6 +1253,7 @@ impl Control {
         // The standing Context stream, thinned to a tenth of the bandwidth while Insight runs.
         if self.schedule.context_due(now) && queued.load(Ordering::SeqCst) < 2 {
             let (frame_id, frame) = self.camera.capture()?;
+            let position = self.pose().position;
             stats.frames.fetch_add(1, Ordering::Relaxed);
             let started = Instant::now();
             let features = self.context_features(frame_id, &frame).map_err(model_err)?;
@@ -1223,6 +1266,7 @@ impl Control {
                 0.0,
             )
             .map_err(model_err)?;
+            packet.position = position;
             packet.edge_ms = ms(started);
             packet.preview_jpeg = self.preview(&frame);
             packet.packet_id = self.packet_id();
@@ -1260,6 +1304,7 @@ impl Control {
             if ready {
                 let (tier, intent) = (tier.clone(), active.intent.clone());
                 let (frame_id, frame) = self.camera.capture()?;
+                let position = self.pose().position;
                 stats.frames.fetch_add(1, Ordering::Relaxed);
                 let started = Instant::now();
                 let features = self.context_features(frame_id, &frame).map_err(model_err)?;
@@ -1281,6 +1326,7 @@ impl Control {
                 )
                 .map_err(model_err)?;
                 packet.preview_jpeg = self.preview(&frame);
+                packet.position = position;
                 packet.packet_id = self.packet_id();
                 // Its size with a deadline set, as it will travel.
                 packet.deadline_ms = Some(avery_mesh::now_ms());
@@ -1386,6 +1432,7 @@ impl Control {
             Some(Decision::NoFeasibleTier { needed_mbps, .. }) => needed_mbps.map(|m| m as f32),
             _ => None,
         };
+        let pose = self.flight.pose(now);
         Telemetry {
             uav: self.cfg.id.clone(),
             group: self.cfg.group.clone(),
@@ -1410,6 +1457,10 @@ impl Control {
             refused: stats.intents_refused.load(Ordering::Relaxed)
                 + stats.refused_answers.load(Ordering::Relaxed),
             busy_replies: self.dispatcher.busy_replies,
+            position: pose.position,
+            heading_deg: pose.heading_deg,
+            battery_percent: pose.battery_percent,
+            battery_v: pose.battery_v,
         }
     }
 }

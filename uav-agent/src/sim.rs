@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use avery_flight::{Survey, SurveyArea};
 use avery_lut::{decide, Decision, Inputs, Lut, MissionGoal};
 use avery_mesh::Mesh;
 use avery_mesh::Stream;
@@ -33,11 +34,13 @@ impl SimFleet {
 }
 
 /// Starts `n` drones `{prefix}-{i}` in groups `sim-{i % 5}`, each publishing telemetry `hz`
-/// times a second through one session.
+/// times a second through one session. With `survey: (area, cells, count)`, drone `i` flies
+/// cell `cells[i]` of `count` cells of the area (the others are the real drones').
 pub fn spawn_fleet(
     n: usize,
     prefix: &str,
     hz: f64,
+    survey: Option<(SurveyArea, Vec<usize>, usize)>,
     zenoh_config: avery_mesh::Config,
 ) -> Result<SimFleet, Error> {
     if !(hz.is_finite() && hz > 0.0 && hz <= 100.0) {
@@ -49,6 +52,20 @@ pub fn spawn_fleet(
     for id in &ids {
         keys::check_id("uav", id).map_err(|e| Error::Config(e.to_string()))?;
     }
+    let flights = match survey {
+        Some((area, cells, count)) if cells.len() == n => cells
+            .iter()
+            .map(|&c| Survey::new(area, c, count).map(Some))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| Error::Config(e.to_string()))?,
+        Some((_, cells, _)) => {
+            return Err(Error::Config(format!(
+                "{} survey cells for {n} simulated drones",
+                cells.len()
+            )))
+        }
+        None => vec![None; n],
+    };
     let session = avery_mesh::open(zenoh_config)?;
     let mut tokens = Vec::new();
     for id in &ids {
@@ -91,6 +108,7 @@ pub fn spawn_fleet(
                             (Decision::NoFeasibleTier { .. }, true) => (None, 1.0, true),
                             _ => (None, 1.0, false),
                         };
+                        let pose = flights[i].as_ref().map(|s| s.pose(t)).unwrap_or_default();
                         let tele = Telemetry {
                             uav: id.clone(),
                             group: format!("sim-{}", i % 5),
@@ -114,6 +132,10 @@ pub fn spawn_fleet(
                             redispatched: 0,
                             refused: 0,
                             busy_replies: 0,
+                            position: pose.position,
+                            heading_deg: pose.heading_deg,
+                            battery_percent: pose.battery_percent,
+                            battery_v: pose.battery_v,
                         };
                         if let Ok(bytes) = avery_protocol::encode(&Message::Telemetry(tele)) {
                             if session
