@@ -48,6 +48,9 @@ struct Report {
     mean_batch: f64,
 }
 
+/// The fan-out rounds start this far apart.
+const ROUND_GAP: Duration = Duration::from_secs(1);
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -149,6 +152,7 @@ pub fn run(
     let rounds = 10;
     let mut fanout = Vec::with_capacity(rounds * uavs);
     let mut applied = Vec::with_capacity(rounds * uavs);
+    let mut round_started = Instant::now();
     for round in 0..rounds {
         let before: Vec<(u64, u64)> = agents
             .iter()
@@ -159,6 +163,12 @@ pub fn run(
                 )
             })
             .collect();
+        // A round a second: each round's question is a packet from every drone, and a round
+        // posted into the last one's queue would time the queue, not the fan-out.
+        if round > 0 {
+            std::thread::sleep(ROUND_GAP.saturating_sub(round_started.elapsed()));
+        }
+        round_started = Instant::now();
         let posted_ms = avery_mesh::now_ms();
         let body = serde_json::json!({"target": "fleet", "prompt": format!("How many people are on the roofs? ({round})"), "level": "context"});
         mesh.post_intent(&body)?;
@@ -170,8 +180,12 @@ pub fn run(
             {
                 anyhow::ensure!(
                     Instant::now() < until,
-                    "{} never got round {round}'s intent",
-                    a.id()
+                    "{} never got round {round}'s intent (its session received {} intents, {} before the round; it applied {}, {} before)",
+                    a.id(),
+                    s.intents_received.load(Ordering::Acquire),
+                    received,
+                    s.intents.load(Ordering::Relaxed),
+                    accepted
                 );
                 std::thread::sleep(Duration::from_millis(1));
             }
@@ -180,6 +194,17 @@ pub fn run(
             let at = s.last_intent_ms.load(Ordering::Relaxed);
             applied.push(at.saturating_sub(posted_ms) as f64);
         }
+    }
+
+    // The rounds' questions are a packet from every drone each: let the workers finish them,
+    // so the throughput window counts the Insight stream, not the questions' backlog.
+    let drained = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < drained
+        && agents
+            .iter()
+            .any(|a| a.stats().unanswered.load(Ordering::Relaxed) > 0)
+    {
+        std::thread::sleep(Duration::from_millis(100));
     }
 
     // Throughput: every drone streams Insight for `seconds`.
@@ -262,12 +287,7 @@ pub fn run(
         batch_wait_ms,
         mean_batch: (c1.1 - c0.1) as f64 / (c1.0 - c0.0).max(1) as f64,
     };
-    for a in agents {
-        a.stop();
-    }
-    for w in std::mem::take(&mut mesh.workers) {
-        w.stop();
-    }
+    // The report first: it is what the run was for, whatever the teardown does.
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
@@ -292,6 +312,12 @@ pub fn run(
             "worker batches: up to {} waiting {} ms; mean batch {:.2}",
             report.batch, report.batch_wait_ms, report.mean_batch
         );
+    }
+    for a in agents {
+        a.stop();
+    }
+    for w in std::mem::take(&mut mesh.workers) {
+        w.stop();
     }
     Ok(())
 }
