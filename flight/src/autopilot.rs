@@ -286,14 +286,7 @@ fn open(endpoint: &Endpoint, bound: &mut Bound, stop: &AtomicBool) -> Result<Opt
                 Bound::Udp(s) => s,
                 _ => UdpSocket::bind(a).map_err(|e| e.to_string())?,
             };
-            socket
-                .set_read_timeout(Some(POLL))
-                .map_err(|e| e.to_string())?;
-            Box::new(
-                UdpConfig::from_socket(socket, UdpMode::Udpin)
-                    .and_then(|c| c.connect::<MavMessage>())
-                    .map_err(|e| e.to_string())?,
-            )
+            udp_link(socket, UdpMode::Udpin)?
         }
         Endpoint::UdpOut(a) => {
             let any: SocketAddr = if a.is_ipv4() {
@@ -303,14 +296,7 @@ fn open(endpoint: &Endpoint, bound: &mut Bound, stop: &AtomicBool) -> Result<Opt
             };
             let socket = UdpSocket::bind(any).map_err(|e| e.to_string())?;
             socket.connect(a).map_err(|e| e.to_string())?;
-            socket
-                .set_read_timeout(Some(POLL))
-                .map_err(|e| e.to_string())?;
-            Box::new(
-                UdpConfig::from_socket(socket, UdpMode::Udpout)
-                    .and_then(|c| c.connect::<MavMessage>())
-                    .map_err(|e| e.to_string())?,
-            )
+            udp_link(socket, UdpMode::Udpout)?
         }
         Endpoint::TcpIn(a) => {
             let listener = match bound {
@@ -344,6 +330,17 @@ fn open(endpoint: &Endpoint, bound: &mut Bound, stop: &AtomicBool) -> Result<Opt
         )?,
     };
     Ok(Some(link))
+}
+
+fn udp_link(socket: UdpSocket, mode: UdpMode) -> Result<Link, String> {
+    socket
+        .set_read_timeout(Some(POLL))
+        .map_err(|e| e.to_string())?;
+    Ok(Box::new(
+        UdpConfig::from_socket(socket, mode)
+            .and_then(|c| c.connect::<MavMessage>())
+            .map_err(|e| e.to_string())?,
+    ))
 }
 
 fn tcp_link(stream: TcpStream) -> Result<Link, String> {

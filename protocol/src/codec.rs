@@ -57,12 +57,7 @@ pub fn encode(message: &Message) -> Result<Vec<u8>, Error> {
 
 /// Decodes and validates a message: size cap first, then version, then layout, then content.
 pub fn decode(bytes: &[u8]) -> Result<Message, Error> {
-    if bytes.len() > crate::MAX_MESSAGE_BYTES {
-        return Err(Error::TooLarge {
-            what: "message",
-            limit: crate::MAX_MESSAGE_BYTES,
-        });
-    }
+    check_size(bytes)?;
     let (version, _) =
         postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
     if version != VERSION {
@@ -80,12 +75,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, Error> {
 /// Decodes an answer as a store keeps it: the current envelope, or a version-6 answer (from
 /// before positions) read as one with no position, so an upgrade loses no stored answers.
 pub fn decode_stored_answer(bytes: &[u8]) -> Result<Answer, Error> {
-    if bytes.len() > crate::MAX_MESSAGE_BYTES {
-        return Err(Error::TooLarge {
-            what: "message",
-            limit: crate::MAX_MESSAGE_BYTES,
-        });
-    }
+    check_size(bytes)?;
     let (version, rest) =
         postcard::take_from_bytes::<u16>(bytes).map_err(|e| Error::Decode(e.to_string()))?;
     let message = match version {
@@ -118,6 +108,16 @@ pub fn decode_stored_answer(bytes: &[u8]) -> Result<Answer, Error> {
             "a stored message that is not an answer".into(),
         )),
     }
+}
+
+fn check_size(bytes: &[u8]) -> Result<(), Error> {
+    if bytes.len() > crate::MAX_MESSAGE_BYTES {
+        return Err(Error::TooLarge {
+            what: "message",
+            limit: crate::MAX_MESSAGE_BYTES,
+        });
+    }
+    Ok(())
 }
 
 /// [`Answer`] as version 6 laid it out.
