@@ -899,6 +899,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         )?),
         _ => None,
     };
+    let (real_cells, sim_cells) = crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs);
     for (i, uav) in fleet.uavs.iter().enumerate().filter(|_| kernel.is_none()) {
         let link = args.uplink.link(&lut, i as u64)?;
         let mut cfg = AgentConfig::new(
@@ -915,7 +916,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
         cfg.flight = crate::flight::survey_plan(
             &args.survey_centre,
             args.survey_side_m,
-            crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs).0[i],
+            real_cells[i],
             fleet.uavs.len() + args.sim_uavs,
         )?;
         if i == 0 {
@@ -944,11 +945,7 @@ pub fn demo(args: DemoArgs) -> anyhow::Result<()> {
             args.sim_uavs,
             "sim",
             args.sim_hz,
-            Some((
-                area,
-                crate::flight::fleet_cells(fleet.uavs.len(), args.sim_uavs).1,
-                fleet.uavs.len() + args.sim_uavs,
-            )),
+            Some((area, sim_cells, fleet.uavs.len() + args.sim_uavs)),
             client("sim")?,
         )?)
     } else {

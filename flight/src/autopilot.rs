@@ -298,18 +298,10 @@ fn open(endpoint: &Endpoint, bound: &mut Bound, stop: &AtomicBool) -> Result<Opt
             socket.connect(a).map_err(|e| e.to_string())?;
             udp_link(socket, UdpMode::Udpout)?
         }
-        Endpoint::TcpIn(a) => {
-            let listener = match bound {
-                Bound::Tcp(l) => l,
-                _ => {
-                    let l = TcpListener::bind(a).map_err(|e| e.to_string())?;
-                    l.set_nonblocking(true).map_err(|e| e.to_string())?;
-                    *bound = Bound::Tcp(l);
-                    match bound {
-                        Bound::Tcp(l) => l,
-                        _ => unreachable!("just set"),
-                    }
-                }
+        Endpoint::TcpIn(_) => {
+            // Bound at start and kept: each reconnection accepts on the same listener.
+            let Bound::Tcp(listener) = bound else {
+                return Err("the TCP listener is gone".into());
             };
             let stream = loop {
                 if stop.load(Ordering::Relaxed) {
