@@ -33,11 +33,18 @@ struct Report {
     /// From the POST to each drone's control thread applying it (it waits for the frame in hand).
     fanout_applied_ms: Millis,
     answers_per_s: f64,
+    /// Answers per CPU-second of the workers' compute threads: how the workers scale apart
+    /// from what the rest of the fleet takes from the same cores.
+    answers_per_worker_cpu_s: f64,
     e2e_ms: Millis,
     worker_busy: Vec<f64>,
     /// The router runs inside this process: its CPU cannot be told from the drones'.
     router_cpu_s: Option<f64>,
     process_cpu_s: f64,
+    /// The same CPU over the window by thread: each worker's compute thread, Zenoh's runtime
+    /// (the router and every session share it), the drones' control and uplink threads, and
+    /// the rest (the dashboard, the bench).
+    cpu_s_by_thread: ThreadCpu,
     compute_threads: usize,
     frame_pool: usize,
     fanout_rounds: usize,
@@ -46,6 +53,61 @@ struct Report {
     batch: usize,
     batch_wait_ms: f64,
     mean_batch: f64,
+    /// Counts over the window that say where the workers' time went.
+    window: Window,
+}
+
+/// Counts over the throughput window, summed over the drones or the workers.
+#[derive(Serialize, Default, Clone, Copy)]
+struct Window {
+    insight_sent: u64,
+    context_sent: u64,
+    answers: u64,
+    duplicate_answers: u64,
+    redispatched: u64,
+    deadlines_missed: u64,
+    busy_replies: u64,
+    worker_answered: u64,
+    worker_expired: u64,
+    worker_busy_refusals: u64,
+}
+
+impl Window {
+    fn read(agents: &[avery_agent::AgentHandle], workers: &[avery_worker::WorkerHandle]) -> Self {
+        let mut w = Window::default();
+        for a in agents {
+            let s = a.stats();
+            w.insight_sent += s.insight_sent.load(Ordering::Relaxed);
+            w.context_sent += s.context_sent.load(Ordering::Relaxed);
+            w.answers += s.answers.load(Ordering::Relaxed);
+            w.duplicate_answers += s.duplicate_answers.load(Ordering::Relaxed);
+            w.redispatched += s.redispatched.load(Ordering::Relaxed);
+            w.deadlines_missed += s.deadlines_missed.load(Ordering::Relaxed);
+            w.busy_replies += s.busy_replies.load(Ordering::Relaxed);
+        }
+        for k in workers {
+            let s = k.stats();
+            w.worker_answered += s.processed.load(Ordering::Relaxed);
+            w.worker_expired += s.expired.load(Ordering::Relaxed);
+            w.worker_busy_refusals += s.busy_refusals.load(Ordering::Relaxed);
+        }
+        w
+    }
+
+    fn since(self, o: Self) -> Self {
+        Window {
+            insight_sent: self.insight_sent - o.insight_sent,
+            context_sent: self.context_sent - o.context_sent,
+            answers: self.answers - o.answers,
+            duplicate_answers: self.duplicate_answers - o.duplicate_answers,
+            redispatched: self.redispatched - o.redispatched,
+            deadlines_missed: self.deadlines_missed - o.deadlines_missed,
+            busy_replies: self.busy_replies - o.busy_replies,
+            worker_answered: self.worker_answered - o.worker_answered,
+            worker_expired: self.worker_expired - o.worker_expired,
+            worker_busy_refusals: self.worker_busy_refusals - o.worker_busy_refusals,
+        }
+    }
 }
 
 /// The fan-out rounds start this far apart.
@@ -67,15 +129,73 @@ fn millis(mut v: Vec<f64>, with_max: bool) -> Millis {
     }
 }
 
-/// CPU seconds this process has used (user + system), from `/proc/self/stat`.
-fn process_cpu_s() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+/// CPU seconds (user + system) in a `/proc/.../stat` line.
+fn stat_cpu_s(stat: &str) -> f64 {
     // Fields after the command (which may hold spaces) start after the last ')'.
     let rest = stat.rsplit(')').next().unwrap_or("");
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
     // utime and stime are fields 14 and 15 (1-based), i.e. 11 and 12 after the ')'; 100 ticks/s.
     (ticks(11) + ticks(12)) / 100.0
+}
+
+/// CPU seconds this process has used.
+fn process_cpu_s() -> f64 {
+    stat_cpu_s(&std::fs::read_to_string("/proc/self/stat").unwrap_or_default())
+}
+
+/// CPU seconds by kind of thread (threads that ended are not counted).
+#[derive(Serialize, Default, Clone)]
+struct ThreadCpu {
+    workers: Vec<f64>,
+    zenoh: f64,
+    drones: f64,
+    other: f64,
+}
+
+impl ThreadCpu {
+    /// From `/proc/self/task`, `workers` in order (their threads are named `worker-<id>`).
+    fn read(workers: &[String]) -> Self {
+        let mut t = ThreadCpu {
+            workers: vec![0.0; workers.len()],
+            ..ThreadCpu::default()
+        };
+        let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+            return t;
+        };
+        for task in tasks.flatten() {
+            let read = |f: &str| std::fs::read_to_string(task.path().join(f)).unwrap_or_default();
+            let (name, cpu) = (read("comm"), stat_cpu_s(&read("stat")));
+            let name = name.trim();
+            if let Some(i) = workers.iter().position(|w| name == format!("worker-{w}")) {
+                t.workers[i] += cpu;
+            } else if ["rx-", "tx-", "net-", "acc-", "app-"]
+                .iter()
+                .any(|p| name.starts_with(p))
+            {
+                t.zenoh += cpu;
+            } else if name.starts_with("agent-") || name.starts_with("uplink-") {
+                t.drones += cpu;
+            } else {
+                t.other += cpu;
+            }
+        }
+        t
+    }
+
+    fn since(&self, o: &Self) -> Self {
+        ThreadCpu {
+            workers: self
+                .workers
+                .iter()
+                .zip(&o.workers)
+                .map(|(a, b)| a - b)
+                .collect(),
+            zenoh: self.zenoh - o.zenoh,
+            drones: self.drones - o.drones,
+            other: self.other - o.other,
+        }
+    }
 }
 
 /// Runs the benchmark and prints it.
@@ -238,7 +358,9 @@ pub fn run(
             .expect("stats lock")
             .clear();
     }
-    let (a0, b0, cpu0, c0, t0) = (
+    let threads0 = ThreadCpu::read(&fleet.workers);
+    let (w0, a0, b0, cpu0, c0, t0) = (
+        Window::read(&agents, &mesh.workers),
         answers(&agents),
         busy(&mesh.workers),
         process_cpu_s(),
@@ -246,7 +368,9 @@ pub fn run(
         Instant::now(),
     );
     std::thread::sleep(Duration::from_secs_f64(seconds));
-    let (a1, b1, cpu1, c1, elapsed) = (
+    let threads1 = ThreadCpu::read(&fleet.workers);
+    let (w1, a1, b1, cpu1, c1, elapsed) = (
+        Window::read(&agents, &mesh.workers),
         answers(&agents),
         busy(&mesh.workers),
         process_cpu_s(),
@@ -265,12 +389,15 @@ pub fn run(
                 .collect::<Vec<_>>()
         })
         .collect();
+    let cpu_by_thread = threads1.since(&threads0);
     let report = Report {
         uavs,
         workers,
         fanout_ms: millis(fanout, true),
         fanout_applied_ms: millis(applied, true),
         answers_per_s: (a1 - a0) as f64 / elapsed,
+        answers_per_worker_cpu_s: (a1 - a0) as f64
+            / cpu_by_thread.workers.iter().sum::<f64>().max(1e-9),
         e2e_ms: millis(e2e, false),
         worker_busy: b0
             .iter()
@@ -279,6 +406,7 @@ pub fn run(
             .collect(),
         router_cpu_s: None,
         process_cpu_s: cpu1 - cpu0,
+        cpu_s_by_thread: cpu_by_thread,
         compute_threads: threads,
         frame_pool: pool.len(),
         fanout_rounds: rounds,
@@ -286,6 +414,7 @@ pub fn run(
         batch,
         batch_wait_ms,
         mean_batch: (c1.1 - c0.1) as f64 / (c1.0 - c0.0).max(1) as f64,
+        window: w1.since(w0),
     };
     // The report first: it is what the run was for, whatever the teardown does.
     if json {
@@ -312,6 +441,12 @@ pub fn run(
             "worker batches: up to {} waiting {} ms; mean batch {:.2}",
             report.batch, report.batch_wait_ms, report.mean_batch
         );
+        let by = &report.cpu_s_by_thread;
+        println!(
+            "CPU by thread over the window (s): workers {:.1?}, Zenoh runtime (router and sessions) {:.1}, drones {:.1}, other {:.1}; {:.1} answers per worker CPU-second",
+            by.workers, by.zenoh, by.drones, by.other, report.answers_per_worker_cpu_s
+        );
+        println!("window counts: {}", serde_json::to_string(&report.window)?);
     }
     for a in agents {
         a.stop();

@@ -32,9 +32,6 @@ const RECENT: usize = 256;
 /// another worker is in good standing).
 const SUSPECT_S: f64 = 2.0;
 
-/// A packet refused as busy by every worker is offered again after this long.
-const BUSY_RETRY_S: f64 = 0.25;
-
 /// A worker whose token goes keeps its packets this long. While the clients reconnect after a
 /// router restart a token can go and come back within milliseconds with its worker still
 /// holding its packets: handing them over at once made two workers answer one packet. A worker
@@ -67,6 +64,8 @@ struct Pending {
     worker: Option<String>,
     /// Past this (agent seconds) the packet goes to another worker; `None` until sent.
     deadline_s: Option<f64>,
+    /// Refused as busy and kept back: `deadline_s` is when to offer it again, not a deadline.
+    held: bool,
 }
 
 #[derive(Debug, Default)]
@@ -121,6 +120,17 @@ impl Dispatcher {
     /// Jobs sent and not answered, plus those waiting for a worker.
     pub fn unanswered(&self) -> usize {
         self.pending.len()
+    }
+
+    /// The next time [`Dispatcher::expire`] has something to do: a deadline, the end of a
+    /// hold, or a gone worker's grace.
+    pub fn next_due_s(&self) -> Option<f64> {
+        let deadlines = self.pending.values().filter_map(|p| p.deadline_s);
+        let graces = self
+            .workers
+            .values()
+            .filter_map(|s| s.left_at_s.map(|t| t + LEFT_GRACE_S));
+        deadlines.chain(graces).min_by(f64::total_cmp)
     }
 
     /// Jobs currently held by workers.
@@ -181,6 +191,7 @@ impl Dispatcher {
         if let Some(p) = self.pending.get_mut(&packet_id) {
             p.worker = Some(worker.clone());
             p.deadline_s = None;
+            p.held = false;
         }
         let to = self.addressed.entry(packet_id).or_default();
         if !to.contains(&worker) {
@@ -198,6 +209,7 @@ impl Dispatcher {
                 job,
                 worker: None,
                 deadline_s: None,
+                held: false,
             },
         );
         match self.choose(now, None) {
@@ -268,8 +280,14 @@ impl Dispatcher {
     }
 
     /// `worker` has no room for `packet_id`: another worker gets it now, or, when every worker
-    /// is busy, the packet is offered again shortly.
-    pub fn busy(&mut self, packet_id: u64, worker: &str, now: f64) -> Option<Assignment> {
+    /// is busy, the packet is offered again `retry_s` later.
+    pub fn busy(
+        &mut self,
+        packet_id: u64,
+        worker: &str,
+        now: f64,
+        retry_s: f64,
+    ) -> Option<Assignment> {
         let holds = self
             .pending
             .get(&packet_id)
@@ -281,7 +299,18 @@ impl Dispatcher {
         if let Some(s) = self.workers.get_mut(worker) {
             s.suspect_until_s = now + SUSPECT_S / 4.0;
         }
-        self.move_job(packet_id, worker, now, now + BUSY_RETRY_S)
+        // At once only to a worker in good standing: one that was just busy too would send it
+        // back as fast, and two full workers played a packet between them (10,000 busy replies
+        // in 10 s at 100 drones).
+        let other_good = self
+            .workers
+            .iter()
+            .any(|(w, s)| w != worker && s.left_at_s.is_none() && s.suspect_until_s <= now);
+        if !other_good {
+            self.release(worker);
+            return self.keep_until(packet_id, worker, now, now + retry_s);
+        }
+        self.move_job(packet_id, worker, now, now + retry_s)
     }
 
     /// Packets whose deadline has passed at `now`, and those of workers gone for
@@ -298,16 +327,19 @@ impl Dispatcher {
         for w in gone {
             out.extend(self.hand_over(&w, now));
         }
-        let late: Vec<(u64, String)> = self
+        let late: Vec<(u64, String, bool)> = self
             .pending
             .iter()
             .filter(|(_, p)| p.deadline_s.is_some_and(|d| d <= now))
-            .filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w)))
+            .filter_map(|(&f, p)| p.worker.clone().map(|w| (f, w, p.held)))
             .collect();
-        for (packet_id, worker) in late {
-            self.deadlines_missed += 1;
-            if let Some(s) = self.workers.get_mut(&worker) {
-                s.suspect_until_s = now + SUSPECT_S;
+        for (packet_id, worker, held) in late {
+            // A packet held back after a busy reply is only due again; the rest missed.
+            if !held {
+                self.deadlines_missed += 1;
+                if let Some(s) = self.workers.get_mut(&worker) {
+                    s.suspect_until_s = now + SUSPECT_S;
+                }
             }
             out.extend(self.move_job(packet_id, &worker, now, now));
         }
@@ -337,16 +369,28 @@ impl Dispatcher {
             self.send_to_waiting_line(packet_id);
             return None;
         }
+        self.keep_until(packet_id, from, now, retry_at)
+    }
+
+    /// `packet_id` (released from `from`) goes to `from` again at `retry_at`: now, or held
+    /// with it until then.
+    fn keep_until(
+        &mut self,
+        packet_id: u64,
+        from: &str,
+        now: f64,
+        retry_at: f64,
+    ) -> Option<Assignment> {
         if retry_at <= now {
             let w = self.choose(now, None)?;
             return Some(self.assign(packet_id, w));
         }
-        // Nobody else: keep it with `from` and look again at `retry_at`.
         if let Some(s) = self.workers.get_mut(from) {
             s.outstanding += 1;
         }
         if let Some(p) = self.pending.get_mut(&packet_id) {
             p.deadline_s = Some(retry_at);
+            p.held = true;
         }
         None
     }
@@ -394,6 +438,7 @@ impl Dispatcher {
         if let Some(p) = self.pending.get_mut(&packet_id) {
             p.worker = None;
             p.deadline_s = None;
+            p.held = false;
         }
         self.waiting.push_front(packet_id);
     }
@@ -654,35 +699,38 @@ mod tests {
     }
 
     #[test]
-    fn busy_hands_over_at_once_or_retries_shortly() {
+    fn busy_hands_over_at_once_or_retries_after_the_hold() {
         let mut d = Dispatcher::new(4);
         d.worker_joined("a", 0.0);
         d.worker_joined("b", 0.0);
         let first = d.submit(job(1), 0.0).unwrap();
         let other = if first.worker == "a" { "b" } else { "a" };
         assert_eq!(
-            d.busy(1, other, 0.0),
+            d.busy(1, other, 0.0, 0.25),
             None,
             "a busy reply from a worker that does not hold the packet is ignored"
         );
         assert_eq!(
-            d.busy(1, &first.worker, 0.0),
+            d.busy(1, &first.worker, 0.0, 0.25),
             Some(Assignment {
                 packet_id: 1,
                 worker: other.to_string()
             })
         );
-        // Now both say busy: it stays put and is offered again after a short wait.
+        // Now both say busy: it stays put and is offered again after the hold, not played
+        // back to the first, which was just busy too.
+        assert_eq!(d.busy(1, other, 0.1, 0.25), None);
+        assert!(d.expire(0.3).is_empty(), "held until 0.35");
+        assert_eq!(d.deadlines_missed, 0, "a hold is not a missed deadline");
+        let again = d.expire(0.35);
+        assert_eq!(again.len(), 1, "offered again after the hold: {again:?}");
         assert_eq!(
-            d.busy(1, other, 0.1),
-            Some(Assignment {
-                packet_id: 1,
-                worker: first.worker.clone()
-            }),
-            "the first one's short suspicion is not over, but it is the only other"
+            again[0].worker, first.worker,
+            "to the other worker than the one that held it"
         );
+        // Once the first one's suspicion is over, a busy reply hands over at once again.
         assert_eq!(
-            d.busy(1, &first.worker, 0.2),
+            d.busy(1, &first.worker, 1.0, 0.25),
             Some(Assignment {
                 packet_id: 1,
                 worker: other.to_string()
@@ -691,10 +739,14 @@ mod tests {
         let mut d = Dispatcher::new(4);
         d.worker_joined("a", 0.0);
         d.submit(job(1), 0.0).unwrap();
-        assert_eq!(d.busy(1, "a", 0.0), None, "the only worker is busy: wait");
-        assert!(d.expire(0.1).is_empty());
         assert_eq!(
-            d.expire(0.3),
+            d.busy(1, "a", 0.0, 0.8),
+            None,
+            "the only worker is busy: wait"
+        );
+        assert!(d.expire(0.5).is_empty(), "not before the hold it was given");
+        assert_eq!(
+            d.expire(0.8),
             vec![Assignment {
                 packet_id: 1,
                 worker: "a".into()
@@ -702,6 +754,7 @@ mod tests {
             "offered again"
         );
         assert_eq!(d.busy_replies, 1);
+        assert_eq!(d.deadlines_missed, 0, "a hold is not a missed deadline");
         assert_eq!(d.unanswered(), 1, "nothing is dropped");
     }
 }

@@ -14,6 +14,7 @@
 //! one a worker misses goes to another worker.
 
 mod camera;
+mod congestion;
 mod dispatch;
 pub mod interface;
 pub mod sim;
@@ -339,6 +340,7 @@ enum Event {
     Busy {
         packet_id: u64,
         worker: String,
+        queue_depth: u32,
     },
     /// A dashboard's token appeared: ask it for the standing intents.
     DashboardUp(String),
@@ -387,6 +389,15 @@ struct Outgoing {
     stream: Stream,
     kind: Kind,
 }
+
+/// The control thread looks at its timers at least this often, seconds.
+const MAX_IDLE_S: f64 = 0.05;
+
+/// The longest a worker is given for a packet, seconds.
+const MAX_BUDGET_S: f64 = 10.0;
+
+/// A packet refused as busy is offered again no sooner than this.
+const BUSY_RETRY_S: f64 = 0.25;
 
 /// The deadline the worker sees is this much earlier than the one the drone acts on, so an
 /// answer published just in time is not raced by a re-sent copy.
@@ -483,6 +494,7 @@ pub fn spawn(
                 ev.offer(Event::Busy {
                     packet_id: b.packet_id,
                     worker: w,
+                    queue_depth: b.queue_depth,
                 })
             }
             _ => ev.offer(Event::BadAnswer(sample.key().to_string())),
@@ -762,6 +774,8 @@ struct Control {
     sent_at: std::collections::BTreeMap<u64, f64>,
     /// Smoothed time from a packet leaving the link to its answer, seconds.
     latency_s: Option<f64>,
+    /// How many Insight packets the workers may hold, and the hold after a busy reply.
+    window: congestion::Window,
 }
 
 /// An intent seen this recently is not applied twice.
@@ -778,6 +792,7 @@ impl Control {
         events: Inbox<Event>,
     ) -> Self {
         let Sensors { camera, flight } = sensors;
+        let cfg_max_in_flight = cfg.max_in_flight;
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
         let schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
         Self {
@@ -808,6 +823,7 @@ impl Control {
             seen_intents: VecDeque::new(),
             sent_at: Default::default(),
             latency_s: None,
+            window: congestion::Window::new(cfg_max_in_flight),
         }
     }
 
@@ -831,7 +847,8 @@ impl Control {
     ) {
         tracing::info!(uav = %self.cfg.id, group = %self.cfg.group, "agent up");
         while !stop.load(Ordering::Relaxed) {
-            match events.recv_timeout(Duration::from_millis(10)) {
+            let sleep = self.until_due(queued.load(Ordering::SeqCst));
+            match events.recv_timeout(sleep) {
                 Ok(ev) => {
                     self.handle(ev, session, out, queued, stats);
                     while let Ok(ev) = events.try_recv() {
@@ -849,6 +866,40 @@ impl Control {
         tracing::info!(uav = %self.cfg.id, "agent stopped");
     }
 
+    /// How long the control thread may wait for an event: until its next timer (a frame it
+    /// may take, telemetry, a packet's deadline or hold, the end of the Insight intent), at
+    /// most [`MAX_IDLE_S`]. Its events (answers, sends, intents, workers) wake it sooner, so
+    /// a timer whose frame is blocked (by the link or the window) is left out: the event that
+    /// unblocks it wakes the thread. 100 drones polling every 10 ms cost the fleet bench a
+    /// third of a core.
+    fn until_due(&self, queued: usize) -> Duration {
+        let now = self.now();
+        let unanswered = self.dispatcher.unanswered();
+        let mut due = now + MAX_IDLE_S;
+        let mut consider = |t: f64| due = due.min(t);
+        if !self.questions.is_empty() && queued < 2 && unanswered < QUESTIONS_IN_FLIGHT {
+            consider(now);
+        }
+        if queued < 2 {
+            if let Some(t) = self.schedule.next_context_s() {
+                consider(t);
+            }
+        }
+        if let (Some(Decision::Insight { .. }), Some(active)) = (&self.decision, &self.insight) {
+            if queued == 0 && unanswered < self.window.size() {
+                consider(self.next_insight_s.max(self.window.hold_until_s()));
+            }
+            if let Some(until) = active.until_s {
+                consider(until);
+            }
+        }
+        consider(self.next_telemetry_s);
+        if let Some(t) = self.dispatcher.next_due_s() {
+            consider(t);
+        }
+        Duration::from_secs_f64((due - now).clamp(0.001, MAX_IDLE_S))
+    }
+
     fn handle(
         &mut self,
         ev: Event,
@@ -864,6 +915,7 @@ impl Control {
                 match self.dispatcher.answered(packet_id, &worker) {
                     Answered::Accepted => {
                         stats.answers.fetch_add(1, Ordering::Relaxed);
+                        self.window.answered();
                         if let Some(sent) = self.sent_at.remove(&packet_id) {
                             let took = (self.now() - sent).max(0.0);
                             stats.answer_latency.0.observe(took);
@@ -887,8 +939,22 @@ impl Control {
                     }
                 }
             }
-            Event::Busy { packet_id, worker } => {
-                let moved = self.dispatcher.busy(packet_id, &worker, self.now());
+            Event::Busy {
+                packet_id,
+                worker,
+                queue_depth,
+            } => {
+                // Its queue drains in about `queue_depth` tail times: come back then (later
+                // for each busy reply since the last answer), and take no new frame meanwhile.
+                let now = self.now();
+                let hold_s = self.window.busy_hold(congestion::busy_hold_s(
+                    queue_depth,
+                    self.tail_s(true),
+                    packet_id,
+                    BUSY_RETRY_S,
+                ));
+                self.window.congested(now, hold_s, self.rtt_s());
+                let moved = self.dispatcher.busy(packet_id, &worker, now, hold_s);
                 tracing::debug!(uav = %self.cfg.id, %worker, packet_id, to = ?moved.as_ref().map(|a| &a.worker), "worker busy");
                 self.resend(moved.into_iter().collect(), out, queued);
             }
@@ -1027,7 +1093,17 @@ impl Control {
     /// answers took, or (before any) the tier's profiled tail time for each packet ahead of it
     /// at that worker, plus the network's share; never less than half a second.
     fn budget_s(&self, job: &Job, worker: &str) -> f64 {
-        let tail_s = if job.insight {
+        let ahead = self.dispatcher.outstanding(worker).max(1) as f64;
+        let expected = self
+            .latency_s
+            .unwrap_or(0.0)
+            .max(self.tail_s(job.insight) * ahead);
+        (0.25 + 2.0 * expected).clamp(0.5, MAX_BUDGET_S)
+    }
+
+    /// A worker's time for one packet: the slowest profiled tier's tail for Insight.
+    fn tail_s(&self, insight: bool) -> f64 {
+        if insight {
             self.lut
                 .tiers
                 .iter()
@@ -1036,10 +1112,12 @@ impl Control {
                 / 1e3
         } else {
             0.05
-        };
-        let ahead = self.dispatcher.outstanding(worker).max(1) as f64;
-        let expected = self.latency_s.unwrap_or(0.0).max(tail_s * ahead);
-        (0.25 + 2.0 * expected).clamp(0.5, 10.0)
+        }
+    }
+
+    /// The round trip the congestion window counts in: the smoothed answer latency.
+    fn rtt_s(&self) -> f64 {
+        self.latency_s.unwrap_or(0.5)
     }
 
     fn resend(&mut self, moves: Vec<Assignment>, out: &SyncSender<Outgoing>, queued: &AtomicUsize) {
@@ -1149,7 +1227,15 @@ impl Control {
         {
             self.delivered.pop_front();
         }
+        let missed = self.dispatcher.deadlines_missed;
         let late = self.dispatcher.expire(now);
+        if self.dispatcher.deadlines_missed > missed {
+            // The worker's line is longer than the budget said: give the next ones twice as
+            // long (the estimate comes back down as answers return) and send less.
+            self.latency_s =
+                Some((2.0 * self.latency_s.unwrap_or(self.tail_s(true))).min(MAX_BUDGET_S / 2.0));
+            self.window.congested(now, 0.0, self.rtt_s());
+        }
         if !late.is_empty() {
             tracing::debug!(uav = %self.cfg.id, packets = late.len(), "deadline missed: handed over");
             self.resend(late, out, queued);
@@ -1300,7 +1386,7 @@ impl Control {
             // the camera waits rather than line up packets the dispatcher would have to drop.
             let ready = now >= self.next_insight_s
                 && queued.load(Ordering::SeqCst) == 0
-                && self.dispatcher.unanswered() < self.cfg.max_in_flight;
+                && self.window.allows(self.dispatcher.unanswered(), now);
             if ready {
                 let (tier, intent) = (tier.clone(), active.intent.clone());
                 let (frame_id, frame) = self.camera.capture()?;
