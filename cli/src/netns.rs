@@ -233,6 +233,23 @@ impl DroneLink {
     }
 }
 
+/// The rate `link`'s class holds, read until it is within 1 % of `rate_bps` or 0.2 s have
+/// passed: the `tc -batch` process applies a change a moment after it is written, and on a
+/// loaded machine a reading taken at once (CI, with the demo's namespaces beside it) still
+/// showed the previous trace second's rate.
+fn settled_rate_bps(link: &DroneLink, rate_bps: u64) -> anyhow::Result<u64> {
+    let want = rate_bps.max(1000) as f64;
+    let mut got = link.kernel_rate_bps()?;
+    for _ in 0..10 {
+        if (got as f64 / want - 1.0).abs() < 0.01 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        got = link.kernel_rate_bps()?;
+    }
+    Ok(got)
+}
+
 impl Drop for DroneLink {
     fn drop(&mut self) {
         if let Some(mut c) = self.shaper.take() {
@@ -402,7 +419,7 @@ impl Shaper {
                 if wall >= next_reading {
                     next_reading = wall.floor() + 1.0;
                     for link in &links {
-                        readings.push((wall, rate.max(1000), link.kernel_rate_bps()?));
+                        readings.push((wall, rate.max(1000), settled_rate_bps(link, rate)?));
                     }
                 }
                 // Wake at the next sample (or soon, to stop promptly).
