@@ -33,6 +33,11 @@ pub enum BenchCommand {
         /// Frames in the shared pool.
         #[arg(long, default_value_t = 16)]
         pool: usize,
+        /// Niceness of the drones' and the workers' threads (0 to 19; 0: as the rest). The
+        /// router and Zenoh's runtime stay at 0: in a deployment the router has a host of its
+        /// own, and here 100 drones' threads that wake at once queued it behind them.
+        #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(i32).range(0..=19))]
+        nice: i32,
         /// Each worker's largest batch of Insight packets (`avery worker --batch`).
         #[arg(long, default_value_t = 1)]
         batch: usize,
@@ -274,6 +279,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             seconds,
             threads,
             pool,
+            nice,
             batch,
             batch_wait_ms,
             json,
@@ -281,7 +287,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             uavs,
             workers,
             seconds,
-            threads,
+            (threads, nice),
             pool,
             (batch, batch_wait_ms),
             json,

@@ -46,6 +46,9 @@ struct Report {
     /// the rest (the dashboard, the bench).
     cpu_s_by_thread: ThreadCpu,
     compute_threads: usize,
+    /// The niceness the drones' and workers' threads ran at, and how many threads that was.
+    nice: i32,
+    reniced_threads: usize,
     frame_pool: usize,
     fanout_rounds: usize,
     seconds: f64,
@@ -144,6 +147,39 @@ fn process_cpu_s() -> f64 {
     stat_cpu_s(&std::fs::read_to_string("/proc/self/stat").unwrap_or_default())
 }
 
+/// Lowers the drones' threads (`agent-*`, `uplink-*`) and the workers' compute threads to
+/// niceness `nice` with `renice` (a thread is a task of its own to the scheduler); the number
+/// lowered. 0 leaves them.
+fn renice_fleet(workers: &[String], nice: i32) -> anyhow::Result<usize> {
+    if nice == 0 {
+        return Ok(0);
+    }
+    let mut tids = Vec::new();
+    for task in std::fs::read_dir("/proc/self/task")?.flatten() {
+        let name = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        let name = name.trim();
+        let fleet = name.starts_with("agent-")
+            || name.starts_with("uplink-")
+            || workers.iter().any(|w| name == format!("worker-{w}"));
+        if fleet {
+            tids.push(task.file_name().to_string_lossy().into_owned());
+        }
+    }
+    let out = std::process::Command::new("renice")
+        .args(["-n", &nice.to_string(), "-p"])
+        .args(&tids)
+        .output()
+        .map_err(|e| {
+            anyhow::anyhow!("running renice (util-linux): {e}; --nice 0 runs without it")
+        })?;
+    anyhow::ensure!(
+        out.status.success(),
+        "renice -n {nice}: {}",
+        String::from_utf8_lossy(&out.stderr).trim()
+    );
+    Ok(tids.len())
+}
+
 /// CPU seconds by kind of thread (threads that ended are not counted).
 #[derive(Serialize, Default, Clone)]
 struct ThreadCpu {
@@ -203,7 +239,7 @@ pub fn run(
     uavs: usize,
     workers: usize,
     seconds: f64,
-    threads: usize,
+    (threads, nice): (usize, i32),
     pool_frames: usize,
     (batch, batch_wait_ms): (usize, f64),
     json: bool,
@@ -266,6 +302,7 @@ pub fn run(
         )?);
     }
     mesh.wait_online(uavs, Duration::from_secs(120))?;
+    let reniced = renice_fleet(&fleet.workers, nice)?;
 
     // Fan-out: fleet-wide Context intents, from the POST to each drone's session receiving it
     // (and to its control thread applying it).
@@ -408,6 +445,8 @@ pub fn run(
         process_cpu_s: cpu1 - cpu0,
         cpu_s_by_thread: cpu_by_thread,
         compute_threads: threads,
+        nice,
+        reniced_threads: reniced,
         frame_pool: pool.len(),
         fanout_rounds: rounds,
         seconds: elapsed,
@@ -421,8 +460,8 @@ pub fn run(
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{} drones (real agent code; frames from a pool of {} encoded once and shared), {} workers, {} compute thread(s) each, embedded router, dashboard on loopback, mutual TLS",
-            report.uavs, report.frame_pool, report.workers, report.compute_threads
+            "{} drones (real agent code; frames from a pool of {} encoded once and shared), {} workers, {} compute thread(s) each, embedded router, dashboard on loopback, mutual TLS; the drones' and workers' {} threads at nice {} (the router and Zenoh's runtime at 0)",
+            report.uavs, report.frame_pool, report.workers, report.compute_threads, report.reniced_threads, report.nice
         );
         println!(
             "fan-out of a fleet intent over {} rounds, POST to each drone's session: p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (goal: p99 <= 50 ms at 100 drones); to its control thread applying it: p50 {:.1} ms, p99 {:.1} ms",
