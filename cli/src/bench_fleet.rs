@@ -157,11 +157,10 @@ fn renice_fleet(workers: &[String], nice: i32) -> anyhow::Result<usize> {
     let mut tids = Vec::new();
     for task in std::fs::read_dir("/proc/self/task")?.flatten() {
         let name = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
-        let name = name.trim();
-        let fleet = name.starts_with("agent-")
-            || name.starts_with("uplink-")
-            || workers.iter().any(|w| name == format!("worker-{w}"));
-        if fleet {
+        if matches!(
+            ThreadKind::of(name.trim(), workers),
+            ThreadKind::Drone | ThreadKind::Worker(_)
+        ) {
             tids.push(task.file_name().to_string_lossy().into_owned());
         }
     }
@@ -178,6 +177,34 @@ fn renice_fleet(workers: &[String], nice: i32) -> anyhow::Result<usize> {
         String::from_utf8_lossy(&out.stderr).trim()
     );
     Ok(tids.len())
+}
+
+/// What a thread of this process is, by its name.
+enum ThreadKind {
+    /// A drone's control (`agent-*`) or uplink (`uplink-*`) thread.
+    Drone,
+    /// Worker `i`'s compute thread (`worker-<id>`, as the worker names it).
+    Worker(usize),
+    /// Zenoh's runtime: the router and every session.
+    Zenoh,
+    Other,
+}
+
+impl ThreadKind {
+    fn of(name: &str, workers: &[String]) -> Self {
+        if let Some(i) = workers.iter().position(|w| name == format!("worker-{w}")) {
+            ThreadKind::Worker(i)
+        } else if name.starts_with("agent-") || name.starts_with("uplink-") {
+            ThreadKind::Drone
+        } else if ["rx-", "tx-", "net-", "acc-", "app-"]
+            .iter()
+            .any(|p| name.starts_with(p))
+        {
+            ThreadKind::Zenoh
+        } else {
+            ThreadKind::Other
+        }
+    }
 }
 
 /// CPU seconds by kind of thread (threads that ended are not counted).
@@ -202,18 +229,11 @@ impl ThreadCpu {
         for task in tasks.flatten() {
             let read = |f: &str| std::fs::read_to_string(task.path().join(f)).unwrap_or_default();
             let (name, cpu) = (read("comm"), stat_cpu_s(&read("stat")));
-            let name = name.trim();
-            if let Some(i) = workers.iter().position(|w| name == format!("worker-{w}")) {
-                t.workers[i] += cpu;
-            } else if ["rx-", "tx-", "net-", "acc-", "app-"]
-                .iter()
-                .any(|p| name.starts_with(p))
-            {
-                t.zenoh += cpu;
-            } else if name.starts_with("agent-") || name.starts_with("uplink-") {
-                t.drones += cpu;
-            } else {
-                t.other += cpu;
+            match ThreadKind::of(name.trim(), workers) {
+                ThreadKind::Worker(i) => t.workers[i] += cpu,
+                ThreadKind::Drone => t.drones += cpu,
+                ThreadKind::Zenoh => t.zenoh += cpu,
+                ThreadKind::Other => t.other += cpu,
             }
         }
         t

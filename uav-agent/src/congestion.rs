@@ -55,14 +55,17 @@ impl Window {
         hold
     }
 
-    /// When the hold after a busy reply ends (agent seconds; in the past when none holds).
-    pub fn hold_until_s(&self) -> f64 {
-        self.hold_until_s
+    /// When a new frame may go while `unanswered` packets are out: at the end of the hold
+    /// after a busy reply (in the past when none holds), or never while the window is full
+    /// (an answer reopens it).
+    pub fn free_at(&self, unanswered: usize) -> Option<f64> {
+        (unanswered < self.size()).then_some(self.hold_until_s)
     }
 
-    /// Whether a new frame may go while `unanswered` packets are out.
-    pub fn allows(&self, unanswered: usize, now: f64) -> bool {
-        now >= self.hold_until_s && unanswered < self.size()
+    /// Whether a new frame may go now (what the tests ask; the agent wants the time).
+    #[cfg(test)]
+    fn allows(&self, unanswered: usize, now: f64) -> bool {
+        self.free_at(unanswered).is_some_and(|t| now >= t)
     }
 
     /// An answer came: one more packet per window's worth of answers.

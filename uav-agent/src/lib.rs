@@ -792,7 +792,7 @@ impl Control {
         events: Inbox<Event>,
     ) -> Self {
         let Sensors { camera, flight } = sensors;
-        let cfg_max_in_flight = cfg.max_in_flight;
+        let window = congestion::Window::new(cfg.max_in_flight);
         let estimator = Estimator::new(cfg.estimator_window).with_max_age(cfg.estimator_max_age_s);
         let schedule = Schedule::new(cfg.context_pps).with_controller(cfg.controller);
         Self {
@@ -823,7 +823,7 @@ impl Control {
             seen_intents: VecDeque::new(),
             sent_at: Default::default(),
             latency_s: None,
-            window: congestion::Window::new(cfg_max_in_flight),
+            window,
         }
     }
 
@@ -874,10 +874,9 @@ impl Control {
     /// third of a core.
     fn until_due(&self, queued: usize) -> Duration {
         let now = self.now();
-        let unanswered = self.dispatcher.unanswered();
         let mut due = now + MAX_IDLE_S;
         let mut consider = |t: f64| due = due.min(t);
-        if !self.questions.is_empty() && queued < 2 && unanswered < QUESTIONS_IN_FLIGHT {
+        if self.question_may_go(queued) {
             consider(now);
         }
         if queued < 2 {
@@ -886,8 +885,8 @@ impl Control {
             }
         }
         if let (Some(Decision::Insight { .. }), Some(active)) = (&self.decision, &self.insight) {
-            if queued == 0 && unanswered < self.window.size() {
-                consider(self.next_insight_s.max(self.window.hold_until_s()));
+            if let Some(t) = self.insight_free_at(queued) {
+                consider(t);
             }
             if let Some(until) = active.until_s {
                 consider(until);
@@ -898,6 +897,24 @@ impl Control {
             consider(t);
         }
         Duration::from_secs_f64((due - now).clamp(0.001, MAX_IDLE_S))
+    }
+
+    /// Whether a waiting question may go out (with `queued` packets on the link).
+    fn question_may_go(&self, queued: usize) -> bool {
+        !self.questions.is_empty()
+            && queued < 2
+            && self.dispatcher.unanswered() < QUESTIONS_IN_FLIGHT
+    }
+
+    /// When the next Insight frame may go (with `queued` packets on the link): one frame at a
+    /// time on the link, within the window, after its hold and the frame interval; `None`
+    /// while the link or the window is full (a send or an answer reopens it).
+    fn insight_free_at(&self, queued: usize) -> Option<f64> {
+        if queued > 0 {
+            return None;
+        }
+        let hold = self.window.free_at(self.dispatcher.unanswered())?;
+        Some(self.next_insight_s.max(hold))
     }
 
     fn handle(
@@ -1301,10 +1318,7 @@ impl Control {
         self.decision = decision;
 
         // A question rides on the next Context frame, addressed to a worker.
-        if !self.questions.is_empty()
-            && queued.load(Ordering::SeqCst) < 2
-            && self.dispatcher.unanswered() < QUESTIONS_IN_FLIGHT
-        {
+        if self.question_may_go(queued.load(Ordering::SeqCst)) {
             let q = self.questions.pop_front().expect("checked");
             let (frame_id, frame) = self.camera.capture()?;
             let position = self.pose().position;
@@ -1384,9 +1398,9 @@ impl Control {
         {
             // Unanswered, not just in flight: while no worker is reachable (a router restart)
             // the camera waits rather than line up packets the dispatcher would have to drop.
-            let ready = now >= self.next_insight_s
-                && queued.load(Ordering::SeqCst) == 0
-                && self.window.allows(self.dispatcher.unanswered(), now);
+            let ready = self
+                .insight_free_at(queued.load(Ordering::SeqCst))
+                .is_some_and(|t| now >= t);
             if ready {
                 let (tier, intent) = (tier.clone(), active.intent.clone());
                 let (frame_id, frame) = self.camera.capture()?;
