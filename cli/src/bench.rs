@@ -44,6 +44,13 @@ pub enum BenchCommand {
         /// How long a batch waits for more packets, ms (`avery worker --batch-wait-ms`).
         #[arg(long, default_value_t = 5.0)]
         batch_wait_ms: f64,
+        /// With two or more workers, then this many rounds of one worker against all of them
+        /// in alternating windows (0: none): the ratio measured within one run.
+        #[arg(long, default_value_t = 3)]
+        scaling_rounds: usize,
+        /// Seconds of each of those windows.
+        #[arg(long, default_value_t = 8.0)]
+        scaling_seconds: f64,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -282,14 +289,22 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             nice,
             batch,
             batch_wait_ms,
+            scaling_rounds,
+            scaling_seconds,
             json,
         } => crate::bench_fleet::run(
-            uavs,
-            workers,
-            seconds,
-            (threads, nice),
-            pool,
-            (batch, batch_wait_ms),
+            crate::bench_fleet::Options {
+                uavs,
+                workers,
+                seconds,
+                threads,
+                nice,
+                pool_frames: pool,
+                batch,
+                batch_wait_ms,
+                scaling_rounds,
+                scaling_seconds,
+            },
             json,
         ),
         BenchCommand::Controllers {

@@ -58,7 +58,36 @@ struct Report {
     mean_batch: f64,
     /// Counts over the window that say where the workers' time went.
     window: Window,
+    /// With two or more workers: the same fleet with one worker and with all of them, in
+    /// alternating windows of this one run (absent with one worker or `--scaling-rounds 0`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    scaling: Option<Scaling>,
 }
+
+/// One worker against all of them, measured in alternating windows of one run, so that the
+/// machine's own drift (a shared, noisy host) falls on both sides of each ratio.
+#[derive(Serialize)]
+struct Scaling {
+    rounds: usize,
+    /// Each window's length, after [`SETTLE`] for the drones to find the workers' new count.
+    seconds: f64,
+    one_worker_answers_per_s: Vec<f64>,
+    all_workers_answers_per_s: Vec<f64>,
+    /// Each round's all-workers window over the one-worker window before it.
+    ratios: Vec<f64>,
+    ratio_median: f64,
+    /// The mean of the all-workers windows over that of the one-worker windows.
+    ratio_of_means: f64,
+    /// The running workers' mean busy share: one worker's windows, then all workers'.
+    worker_busy: [f64; 2],
+    /// Answers per CPU-second of the running workers' compute threads, the same two ways.
+    answers_per_worker_cpu_s: [f64; 2],
+}
+
+/// How long the drones get to settle after workers stop or start: a stopped worker's packets
+/// go to another after the dispatcher's grace (1 s) or their deadline, and the drones' windows
+/// grow back within a few answers.
+const SETTLE: Duration = Duration::from_secs(3);
 
 /// Counts over the throughput window, summed over the drones or the workers.
 #[derive(Serialize, Default, Clone, Copy)]
@@ -254,16 +283,105 @@ impl ThreadCpu {
     }
 }
 
+/// `rounds` times: stops every worker but the first, settles, counts answers over `seconds`;
+/// starts them again (`spawn`, then `renice` over all the workers' ids), settles, counts again.
+fn measure_scaling(
+    running: &mut Vec<avery_worker::WorkerHandle>,
+    ids: &[String],
+    (rounds, seconds): (usize, f64),
+    answers: impl Fn() -> u64,
+    spawn: impl Fn(&str) -> anyhow::Result<avery_worker::WorkerHandle>,
+    renice: impl Fn(&[String]) -> anyhow::Result<()>,
+) -> anyhow::Result<Scaling> {
+    // Answers/s, and the running workers' mean busy share and compute CPU-seconds.
+    let window = |running: &[avery_worker::WorkerHandle]| {
+        std::thread::sleep(SETTLE);
+        let busy = || -> u64 {
+            running
+                .iter()
+                .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
+                .sum()
+        };
+        let (a0, b0, c0, t0) = (answers(), busy(), ThreadCpu::read(ids), Instant::now());
+        std::thread::sleep(Duration::from_secs_f64(seconds));
+        let elapsed = t0.elapsed().as_secs_f64();
+        let cpu: f64 = ThreadCpu::read(ids).since(&c0).workers.iter().sum();
+        (
+            (answers() - a0) as f64 / elapsed,
+            (busy() - b0) as f64 / 1e9 / elapsed / running.len() as f64,
+            cpu,
+        )
+    };
+    let (mut one, mut all) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        for w in running.split_off(1) {
+            w.stop();
+        }
+        one.push(window(running));
+        for id in &ids[1..] {
+            running.push(spawn(id)?);
+        }
+        renice(ids)?;
+        all.push(window(running));
+    }
+    let ratios: Vec<f64> = all
+        .iter()
+        .zip(&one)
+        .map(|(a, o)| a.0 / o.0.max(1e-9))
+        .collect();
+    let mut sorted = ratios.clone();
+    sorted.sort_by(f64::total_cmp);
+    let side = |w: &[(f64, f64, f64)]| {
+        let answers: Vec<f64> = w.iter().map(|x| x.0).collect();
+        let mean = answers.iter().sum::<f64>() / w.len() as f64;
+        let busy = w.iter().map(|x| x.1).sum::<f64>() / w.len() as f64;
+        let per_cpu =
+            answers.iter().sum::<f64>() * seconds / w.iter().map(|x| x.2).sum::<f64>().max(1e-9);
+        (answers, mean, busy.min(1.0), per_cpu)
+    };
+    let (one, one_mean, one_busy, one_per_cpu) = side(&one);
+    let (all, all_mean, all_busy, all_per_cpu) = side(&all);
+    Ok(Scaling {
+        rounds,
+        seconds,
+        one_worker_answers_per_s: one,
+        all_workers_answers_per_s: all,
+        ratio_median: percentile(&sorted, 0.5),
+        ratios,
+        ratio_of_means: all_mean / one_mean.max(1e-9),
+        worker_busy: [one_busy, all_busy],
+        answers_per_worker_cpu_s: [one_per_cpu, all_per_cpu],
+    })
+}
+
+/// What `avery bench fleet` runs (its flags).
+pub struct Options {
+    pub uavs: usize,
+    pub workers: usize,
+    pub seconds: f64,
+    pub threads: usize,
+    pub nice: i32,
+    pub pool_frames: usize,
+    pub batch: usize,
+    pub batch_wait_ms: f64,
+    pub scaling_rounds: usize,
+    pub scaling_seconds: f64,
+}
+
 /// Runs the benchmark and prints it.
-pub fn run(
-    uavs: usize,
-    workers: usize,
-    seconds: f64,
-    (threads, nice): (usize, i32),
-    pool_frames: usize,
-    (batch, batch_wait_ms): (usize, f64),
-    json: bool,
-) -> anyhow::Result<()> {
+pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
+    let Options {
+        uavs,
+        workers,
+        seconds,
+        threads,
+        nice,
+        pool_frames,
+        batch,
+        batch_wait_ms,
+        scaling_rounds,
+        scaling_seconds,
+    } = options;
     crate::mesh::batching("worker", batch, batch_wait_ms)?;
     anyhow::ensure!(
         uavs >= 1 && workers >= 1,
@@ -272,6 +390,10 @@ pub fn run(
     anyhow::ensure!(
         seconds.is_finite() && seconds >= 1.0,
         "--seconds must be at least 1"
+    );
+    anyhow::ensure!(
+        scaling_seconds.is_finite() && scaling_seconds >= 1.0,
+        "--scaling-seconds must be at least 1"
     );
     // Every model call of this process (drones and workers) on `threads` compute threads each.
     let threads = crate::mesh::compute_threads(Some(threads))?;
@@ -447,6 +569,34 @@ pub fn run(
         })
         .collect();
     let cpu_by_thread = threads1.since(&threads0);
+    let scaling = if workers >= 2 && scaling_rounds > 0 {
+        // Client settings first: the workers leave `mesh` while they stop and start.
+        let clients = fleet
+            .workers
+            .iter()
+            .map(|id| Ok((id.clone(), mesh.client(id)?)))
+            .collect::<anyhow::Result<std::collections::HashMap<_, _>>>()?;
+        let spawn = |id: &str| -> anyhow::Result<avery_worker::WorkerHandle> {
+            Ok(avery_worker::spawn_with(
+                crate::mesh::batching(id, batch, batch_wait_ms)?,
+                clients[id].clone(),
+                model.clone(),
+            )?)
+        };
+        let mut running = std::mem::take(&mut mesh.workers);
+        let measured = measure_scaling(
+            &mut running,
+            &fleet.workers,
+            (scaling_rounds, scaling_seconds),
+            || answers(&agents),
+            spawn,
+            |ids| renice_fleet(ids, nice).map(drop),
+        );
+        mesh.workers = running;
+        Some(measured?)
+    } else {
+        None
+    };
     let report = Report {
         uavs,
         workers,
@@ -474,6 +624,7 @@ pub fn run(
         batch_wait_ms,
         mean_batch: (c1.1 - c0.1) as f64 / (c1.0 - c0.0).max(1) as f64,
         window: w1.since(w0),
+        scaling,
     };
     // The report first: it is what the run was for, whatever the teardown does.
     if json {
@@ -506,6 +657,20 @@ pub fn run(
             by.workers, by.zenoh, by.drones, by.other, report.answers_per_worker_cpu_s
         );
         println!("window counts: {}", serde_json::to_string(&report.window)?);
+        if let Some(sc) = &report.scaling {
+            println!(
+                "{} workers against 1 in alternating {:.0} s windows of this run: answers/s {:.1?} against {:.1?}; ratios {:.2?}, median {:.2}, of the means {:.2} (goal: at least 1.8 for two); busy {:.2?}; answers per worker CPU-second {:.1?}",
+                report.workers,
+                sc.seconds,
+                sc.all_workers_answers_per_s,
+                sc.one_worker_answers_per_s,
+                sc.ratios,
+                sc.ratio_median,
+                sc.ratio_of_means,
+                sc.worker_busy,
+                sc.answers_per_worker_cpu_s,
+            );
+        }
     }
     for a in agents {
         a.stop();

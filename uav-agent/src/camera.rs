@@ -4,7 +4,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use avery_model::{AveryModel, ContextFeatures, QuantizedLatent};
+use avery_model::{AveryModel, ContextFeatures};
+use avery_protocol::InsightPacket;
 
 use flood_synth::{scene_seed, Scene, SceneConfig, Split};
 use image::RgbImage;
@@ -31,12 +32,13 @@ pub enum FrameSource {
     Pool(Arc<EdgePool>),
 }
 
-/// Frames rendered once and their edge results (Context features, each tier's latent), each
-/// computed on first use and then reused by every drone that shares the pool.
+/// Frames rendered once and their edge results (Context features, each tier's Insight packet
+/// with its latent entropy-coded), each computed on first use and then reused by every drone
+/// that shares the pool.
 pub struct EdgePool {
     frames: Vec<RgbImage>,
     context: Mutex<HashMap<usize, ContextFeatures>>,
-    latents: Mutex<HashMap<(usize, String), QuantizedLatent>>,
+    insight: Mutex<HashMap<(usize, String), InsightPacket>>,
 }
 
 impl std::fmt::Debug for EdgePool {
@@ -66,7 +68,7 @@ impl EdgePool {
                 .map(|i| Scene::generate(scene_seed(split, seed, i), &config).image)
                 .collect(),
             context: Mutex::default(),
-            latents: Mutex::default(),
+            insight: Mutex::default(),
         }
     }
 
@@ -96,27 +98,33 @@ impl EdgePool {
         })
     }
 
-    /// Tier `tier`'s latent of frame `frame_id`, computed once.
-    pub fn insight_head(
+    /// Tier `tier`'s Insight packet of frame `frame_id` as the edge makes it (the latent
+    /// entropy-coded, the features pooled for the tier; no drone, frame id, intent or times yet), computed
+    /// once: coding it again for every drone was a quarter of the drones' CPU in a 100-drone
+    /// bench.
+    pub fn insight_packet(
         &self,
         model: &AveryModel,
         frame_id: u64,
         tier: &str,
-    ) -> avery_model::Result<QuantizedLatent> {
+    ) -> Result<InsightPacket, avery_packets::Error> {
         let slot = self.slot(frame_id);
-        cached(&self.latents, (slot, tier.to_string()), || {
-            model.insight_head(&self.frames[slot], tier)
+        cached(&self.insight, (slot, tier.to_string()), || {
+            let frame = &self.frames[slot];
+            let features = model.context_features(frame)?;
+            let latent = model.insight_head(frame, tier)?;
+            avery_packets::insight_packet(model, "", 0, 0, "", "", tier, &latent, &features, 0.0)
         })
     }
 }
 
 /// `map[key]`, computed by `compute` the first time (outside the lock: drones sharing a pool
 /// never wait on each other's model calls; two that race compute the same value).
-fn cached<K: std::hash::Hash + Eq, V: Clone>(
+fn cached<K: std::hash::Hash + Eq, V: Clone, E>(
     map: &Mutex<HashMap<K, V>>,
     key: K,
-    compute: impl FnOnce() -> avery_model::Result<V>,
-) -> avery_model::Result<V> {
+    compute: impl FnOnce() -> Result<V, E>,
+) -> Result<V, E> {
     if let Some(v) = map.lock().expect("pool lock").get(&key) {
         return Ok(v.clone());
     }
@@ -310,10 +318,21 @@ mod pool_tests {
         assert_eq!(bits(&again), bits(&direct));
         assert_eq!(pool.context.lock().unwrap().len(), 1, "computed once");
         let tier = &model.config().tiers[0].name;
-        assert_eq!(
-            pool.insight_head(&model, 0, tier).unwrap(),
-            model.insight_head(&frames[0], tier).unwrap()
-        );
-        assert_eq!(pool.latents.lock().unwrap().len(), 1);
+        let direct = avery_packets::insight_packet(
+            &model,
+            "",
+            0,
+            0,
+            "",
+            "",
+            tier,
+            &model.insight_head(&frames[0], tier).unwrap(),
+            &model.context_features(&frames[0]).unwrap(),
+            0.0,
+        )
+        .unwrap();
+        assert_eq!(pool.insight_packet(&model, 2, tier).unwrap(), direct);
+        assert_eq!(pool.insight_packet(&model, 0, tier).unwrap(), direct);
+        assert_eq!(pool.insight.lock().unwrap().len(), 1, "coded once");
     }
 }

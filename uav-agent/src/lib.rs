@@ -1216,17 +1216,42 @@ impl Control {
         }
     }
 
-    /// Tier `tier`'s latent of a frame: from the shared pool when the frames come from one.
-    fn insight_head(
+    /// Tier `tier`'s Insight packet of a frame for `intent`, the edge time in it: the frame's
+    /// coded packet from the shared pool when the frames come from one.
+    fn insight_packet(
         &self,
         frame_id: u64,
         frame: &image::RgbImage,
         tier: &str,
-    ) -> avery_model::Result<avery_model::QuantizedLatent> {
-        match &self.cfg.source {
-            FrameSource::Pool(pool) => pool.insight_head(&self.model, frame_id, tier),
-            _ => self.model.insight_head(frame, tier),
-        }
+        intent: &Intent,
+    ) -> Result<avery_protocol::InsightPacket, avery_packets::Error> {
+        let started = Instant::now();
+        let mut packet = match &self.cfg.source {
+            FrameSource::Pool(pool) => pool.insight_packet(&self.model, frame_id, tier)?,
+            _ => {
+                let features = self.model.context_features(frame)?;
+                let latent = self.model.insight_head(frame, tier)?;
+                avery_packets::insight_packet(
+                    &self.model,
+                    "",
+                    0,
+                    0,
+                    "",
+                    "",
+                    tier,
+                    &latent,
+                    &features,
+                    0.0,
+                )?
+            }
+        };
+        packet.uav = self.cfg.id.clone();
+        packet.frame_id = frame_id;
+        packet.captured_at_ms = avery_mesh::now_ms();
+        packet.intent_id = intent.id.clone();
+        packet.prompt = intent.prompt.clone();
+        packet.edge_ms = ms(started);
+        Ok(packet)
     }
 
     fn step(
@@ -1406,25 +1431,10 @@ impl Control {
                 let (frame_id, frame) = self.camera.capture()?;
                 let position = self.pose().position;
                 stats.frames.fetch_add(1, Ordering::Relaxed);
-                let started = Instant::now();
-                let features = self.context_features(frame_id, &frame).map_err(model_err)?;
-                let latent = self
-                    .insight_head(frame_id, &frame, &tier)
+                let mut packet = self
+                    .insight_packet(frame_id, &frame, &tier, &intent)
                     .map_err(model_err)?;
-                let edge = ms(started);
-                let mut packet = avery_packets::insight_packet(
-                    &self.model,
-                    &self.cfg.id,
-                    frame_id,
-                    avery_mesh::now_ms(),
-                    &intent.id,
-                    &intent.prompt,
-                    &tier,
-                    &latent,
-                    &features,
-                    edge,
-                )
-                .map_err(model_err)?;
+                let edge = packet.edge_ms;
                 packet.preview_jpeg = self.preview(&frame);
                 packet.position = position;
                 packet.packet_id = self.packet_id();
