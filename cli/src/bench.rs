@@ -48,9 +48,12 @@ pub enum BenchCommand {
         /// in alternating windows (0: none): the ratio measured within one run.
         #[arg(long, default_value_t = 3)]
         scaling_rounds: usize,
-        /// Seconds of each of those windows.
+        /// With `--batch` above 1, then this many rounds of batch 1 against it, the same way.
+        #[arg(long, default_value_t = 3)]
+        batch_rounds: usize,
+        /// Seconds of each of those windows (after 3 s for the drones to settle).
         #[arg(long, default_value_t = 8.0)]
-        scaling_seconds: f64,
+        compare_seconds: f64,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -290,7 +293,8 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
             batch,
             batch_wait_ms,
             scaling_rounds,
-            scaling_seconds,
+            batch_rounds,
+            compare_seconds,
             json,
         } => crate::bench_fleet::run(
             crate::bench_fleet::Options {
@@ -303,7 +307,8 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
                 batch,
                 batch_wait_ms,
                 scaling_rounds,
-                scaling_seconds,
+                batch_rounds,
+                compare_seconds,
             },
             json,
         ),

@@ -58,30 +58,39 @@ struct Report {
     mean_batch: f64,
     /// Counts over the window that say where the workers' time went.
     window: Window,
-    /// With two or more workers: the same fleet with one worker and with all of them, in
-    /// alternating windows of this one run (absent with one worker or `--scaling-rounds 0`).
+    /// With two or more workers: one worker against all of them, in alternating windows of
+    /// this run (absent with one worker or `--scaling-rounds 0`).
     #[serde(skip_serializing_if = "Option::is_none")]
-    scaling: Option<Scaling>,
+    scaling: Option<Comparison>,
+    /// With `--batch` above 1: every worker at batch 1 against `--batch`, the same way (absent
+    /// at batch 1 or `--batch-rounds 0`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    batching: Option<Comparison>,
 }
 
-/// One worker against all of them, measured in alternating windows of one run, so that the
-/// machine's own drift (a shared, noisy host) falls on both sides of each ratio.
+/// Two setups of the workers measured in alternating windows of one run, so that the
+/// machine's own drift (a shared, noisy host) falls on both sides of each ratio: one worker
+/// against all of them (`scaling`), batch 1 against `--batch` (`batching`).
 #[derive(Serialize)]
-struct Scaling {
+struct Comparison {
+    /// What each side is: the baseline, then the setup measured against it.
+    sides: [String; 2],
     rounds: usize,
-    /// Each window's length, after [`SETTLE`] for the drones to find the workers' new count.
+    /// Each window's length, after [`SETTLE`] for the drones to find the workers' new setup.
     seconds: f64,
-    one_worker_answers_per_s: Vec<f64>,
-    all_workers_answers_per_s: Vec<f64>,
-    /// Each round's all-workers window over the one-worker window before it.
+    /// Each side's windows.
+    answers_per_s: [Vec<f64>; 2],
+    /// Each round's second window over the first.
     ratios: Vec<f64>,
     ratio_median: f64,
-    /// The mean of the all-workers windows over that of the one-worker windows.
+    /// The mean of the second side's windows over that of the first's.
     ratio_of_means: f64,
-    /// The running workers' mean busy share: one worker's windows, then all workers'.
+    /// The running workers' mean busy share, each side.
     worker_busy: [f64; 2],
-    /// Answers per CPU-second of the running workers' compute threads, the same two ways.
+    /// Answers per CPU-second of the running workers' compute threads, each side.
     answers_per_worker_cpu_s: [f64; 2],
+    /// Packets per worker call (a batch), each side.
+    mean_batch: [f64; 2],
 }
 
 /// How long the drones get to settle after workers stop or start: a stopped worker's packets
@@ -283,74 +292,82 @@ impl ThreadCpu {
     }
 }
 
-/// `rounds` times: stops every worker but the first, settles, counts answers over `seconds`;
-/// starts them again (`spawn`, then `renice` over all the workers' ids), settles, counts again.
-fn measure_scaling(
+/// `rounds` times: `to_first` sets the workers up as the baseline, settle, count over
+/// `seconds`; `to_second` sets them up as the other side, settle, count again.
+fn alternate(
+    sides: [&str; 2],
     running: &mut Vec<avery_worker::WorkerHandle>,
     ids: &[String],
     (rounds, seconds): (usize, f64),
     answers: impl Fn() -> u64,
-    spawn: impl Fn(&str) -> anyhow::Result<avery_worker::WorkerHandle>,
-    renice: impl Fn(&[String]) -> anyhow::Result<()>,
-) -> anyhow::Result<Scaling> {
-    // Answers/s, and the running workers' mean busy share and compute CPU-seconds.
+    mut to_first: impl FnMut(&mut Vec<avery_worker::WorkerHandle>) -> anyhow::Result<()>,
+    mut to_second: impl FnMut(&mut Vec<avery_worker::WorkerHandle>) -> anyhow::Result<()>,
+) -> anyhow::Result<Comparison> {
+    struct Counted {
+        answers_per_s: f64,
+        busy: f64,
+        worker_cpu_s: f64,
+        calls: u64,
+        packets: u64,
+    }
     let window = |running: &[avery_worker::WorkerHandle]| {
         std::thread::sleep(SETTLE);
-        let busy = || -> u64 {
-            running
-                .iter()
-                .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
-                .sum()
+        let read = |f: fn(&avery_worker::WorkerStats) -> u64| -> u64 {
+            running.iter().map(|w| f(w.stats())).sum()
         };
-        let (a0, b0, c0, t0) = (answers(), busy(), ThreadCpu::read(ids), Instant::now());
+        let busy = |s: &avery_worker::WorkerStats| s.busy_ns.load(Ordering::Relaxed);
+        let calls = |s: &avery_worker::WorkerStats| s.calls.load(Ordering::Relaxed);
+        let packets = |s: &avery_worker::WorkerStats| s.call_packets.load(Ordering::Relaxed);
+        let (a0, b0, c0, p0) = (answers(), read(busy), read(calls), read(packets));
+        let (cpu0, t0) = (ThreadCpu::read(ids), Instant::now());
         std::thread::sleep(Duration::from_secs_f64(seconds));
         let elapsed = t0.elapsed().as_secs_f64();
-        let cpu: f64 = ThreadCpu::read(ids).since(&c0).workers.iter().sum();
-        (
-            (answers() - a0) as f64 / elapsed,
-            (busy() - b0) as f64 / 1e9 / elapsed / running.len() as f64,
-            cpu,
-        )
+        Counted {
+            answers_per_s: (answers() - a0) as f64 / elapsed,
+            busy: (read(busy) - b0) as f64 / 1e9 / elapsed / running.len() as f64,
+            worker_cpu_s: ThreadCpu::read(ids).since(&cpu0).workers.iter().sum(),
+            calls: read(calls) - c0,
+            packets: read(packets) - p0,
+        }
     };
-    let (mut one, mut all) = (Vec::new(), Vec::new());
+    let (mut first, mut second) = (Vec::new(), Vec::new());
     for _ in 0..rounds {
-        for w in running.split_off(1) {
-            w.stop();
-        }
-        one.push(window(running));
-        for id in &ids[1..] {
-            running.push(spawn(id)?);
-        }
-        renice(ids)?;
-        all.push(window(running));
+        to_first(running)?;
+        first.push(window(running));
+        to_second(running)?;
+        second.push(window(running));
     }
-    let ratios: Vec<f64> = all
+    let ratios: Vec<f64> = second
         .iter()
-        .zip(&one)
-        .map(|(a, o)| a.0 / o.0.max(1e-9))
+        .zip(&first)
+        .map(|(b, a)| b.answers_per_s / a.answers_per_s.max(1e-9))
         .collect();
     let mut sorted = ratios.clone();
     sorted.sort_by(f64::total_cmp);
-    let side = |w: &[(f64, f64, f64)]| {
-        let answers: Vec<f64> = w.iter().map(|x| x.0).collect();
-        let mean = answers.iter().sum::<f64>() / w.len() as f64;
-        let busy = w.iter().map(|x| x.1).sum::<f64>() / w.len() as f64;
-        let per_cpu =
-            answers.iter().sum::<f64>() * seconds / w.iter().map(|x| x.2).sum::<f64>().max(1e-9);
-        (answers, mean, busy.min(1.0), per_cpu)
+    let mean = |w: &[Counted]| w.iter().map(|x| x.answers_per_s).sum::<f64>() / w.len() as f64;
+    let busy = |w: &[Counted]| (w.iter().map(|x| x.busy).sum::<f64>() / w.len() as f64).min(1.0);
+    let per_cpu = |w: &[Counted]| {
+        w.iter().map(|x| x.answers_per_s * seconds).sum::<f64>()
+            / w.iter().map(|x| x.worker_cpu_s).sum::<f64>().max(1e-9)
     };
-    let (one, one_mean, one_busy, one_per_cpu) = side(&one);
-    let (all, all_mean, all_busy, all_per_cpu) = side(&all);
-    Ok(Scaling {
+    let mean_batch = |w: &[Counted]| {
+        w.iter().map(|x| x.packets).sum::<u64>() as f64
+            / w.iter().map(|x| x.calls).sum::<u64>().max(1) as f64
+    };
+    Ok(Comparison {
+        sides: sides.map(String::from),
         rounds,
         seconds,
-        one_worker_answers_per_s: one,
-        all_workers_answers_per_s: all,
         ratio_median: percentile(&sorted, 0.5),
         ratios,
-        ratio_of_means: all_mean / one_mean.max(1e-9),
-        worker_busy: [one_busy, all_busy],
-        answers_per_worker_cpu_s: [one_per_cpu, all_per_cpu],
+        ratio_of_means: mean(&second) / mean(&first).max(1e-9),
+        worker_busy: [busy(&first), busy(&second)],
+        answers_per_worker_cpu_s: [per_cpu(&first), per_cpu(&second)],
+        mean_batch: [mean_batch(&first), mean_batch(&second)],
+        answers_per_s: [
+            first.iter().map(|x| x.answers_per_s).collect(),
+            second.iter().map(|x| x.answers_per_s).collect(),
+        ],
     })
 }
 
@@ -365,7 +382,8 @@ pub struct Options {
     pub batch: usize,
     pub batch_wait_ms: f64,
     pub scaling_rounds: usize,
-    pub scaling_seconds: f64,
+    pub batch_rounds: usize,
+    pub compare_seconds: f64,
 }
 
 /// Runs the benchmark and prints it.
@@ -380,7 +398,8 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
         batch,
         batch_wait_ms,
         scaling_rounds,
-        scaling_seconds,
+        batch_rounds,
+        compare_seconds,
     } = options;
     crate::mesh::batching("worker", batch, batch_wait_ms)?;
     anyhow::ensure!(
@@ -392,8 +411,8 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
         "--seconds must be at least 1"
     );
     anyhow::ensure!(
-        scaling_seconds.is_finite() && scaling_seconds >= 1.0,
-        "--scaling-seconds must be at least 1"
+        compare_seconds.is_finite() && compare_seconds >= 1.0,
+        "--compare-seconds must be at least 1"
     );
     // Every model call of this process (drones and workers) on `threads` compute threads each.
     let threads = crate::mesh::compute_threads(Some(threads))?;
@@ -569,34 +588,64 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
         })
         .collect();
     let cpu_by_thread = threads1.since(&threads0);
-    let scaling = if workers >= 2 && scaling_rounds > 0 {
-        // Client settings first: the workers leave `mesh` while they stop and start.
-        let clients = fleet
-            .workers
-            .iter()
-            .map(|id| Ok((id.clone(), mesh.client(id)?)))
-            .collect::<anyhow::Result<std::collections::HashMap<_, _>>>()?;
-        let spawn = |id: &str| -> anyhow::Result<avery_worker::WorkerHandle> {
-            Ok(avery_worker::spawn_with(
-                crate::mesh::batching(id, batch, batch_wait_ms)?,
-                clients[id].clone(),
-                model.clone(),
-            )?)
-        };
-        let mut running = std::mem::take(&mut mesh.workers);
-        let measured = measure_scaling(
+    // Client settings first: the workers leave `mesh` while they stop and start.
+    let clients = fleet
+        .workers
+        .iter()
+        .map(|id| Ok((id.clone(), mesh.client(id)?)))
+        .collect::<anyhow::Result<std::collections::HashMap<_, _>>>()?;
+    let spawn = |id: &str, batch: usize| -> anyhow::Result<avery_worker::WorkerHandle> {
+        Ok(avery_worker::spawn_with(
+            crate::mesh::batching(id, batch, batch_wait_ms)?,
+            clients[id].clone(),
+            model.clone(),
+        )?)
+    };
+    // Stops the workers from `keep` on and starts `ids[keep..]` at `batch`.
+    let restart = |running: &mut Vec<avery_worker::WorkerHandle>, keep: usize, batch: usize| {
+        for w in running.split_off(keep) {
+            w.stop();
+        }
+        for id in &fleet.workers[keep..] {
+            running.push(spawn(id, batch)?);
+        }
+        renice_fleet(&fleet.workers, nice).map(drop)
+    };
+    let mut running = std::mem::take(&mut mesh.workers);
+    let scaling = (workers >= 2 && scaling_rounds > 0)
+        .then(|| {
+            let sides = ["1 worker".to_string(), format!("{workers} workers")];
+            alternate(
+                [&sides[0], &sides[1]],
+                &mut running,
+                &fleet.workers,
+                (scaling_rounds, compare_seconds),
+                || answers(&agents),
+                |r| {
+                    for w in r.split_off(1) {
+                        w.stop();
+                    }
+                    Ok(())
+                },
+                |r| restart(r, 1, batch),
+            )
+        })
+        .transpose();
+    let batching = match scaling {
+        Ok(_) if batch > 1 && batch_rounds > 0 => Some(alternate(
+            ["batch 1", &format!("batch {batch}")],
             &mut running,
             &fleet.workers,
-            (scaling_rounds, scaling_seconds),
+            (batch_rounds, compare_seconds),
             || answers(&agents),
-            spawn,
-            |ids| renice_fleet(ids, nice).map(drop),
-        );
-        mesh.workers = running;
-        Some(measured?)
-    } else {
-        None
+            |r| restart(r, 0, 1),
+            |r| restart(r, 0, batch),
+        ))
+        .transpose(),
+        _ => Ok(None),
     };
+    mesh.workers = running;
+    let (scaling, batching) = (scaling?, batching?);
     let report = Report {
         uavs,
         workers,
@@ -625,6 +674,7 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
         mean_batch: (c1.1 - c0.1) as f64 / (c1.0 - c0.0).max(1) as f64,
         window: w1.since(w0),
         scaling,
+        batching,
     };
     // The report first: it is what the run was for, whatever the teardown does.
     if json {
@@ -657,18 +707,21 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
             by.workers, by.zenoh, by.drones, by.other, report.answers_per_worker_cpu_s
         );
         println!("window counts: {}", serde_json::to_string(&report.window)?);
-        if let Some(sc) = &report.scaling {
+        for (what, c) in [("scaling", &report.scaling), ("batching", &report.batching)] {
+            let Some(c) = c else { continue };
             println!(
-                "{} workers against 1 in alternating {:.0} s windows of this run: answers/s {:.1?} against {:.1?}; ratios {:.2?}, median {:.2}, of the means {:.2} (goal: at least 1.8 for two); busy {:.2?}; answers per worker CPU-second {:.1?}",
-                report.workers,
-                sc.seconds,
-                sc.all_workers_answers_per_s,
-                sc.one_worker_answers_per_s,
-                sc.ratios,
-                sc.ratio_median,
-                sc.ratio_of_means,
-                sc.worker_busy,
-                sc.answers_per_worker_cpu_s,
+                "{what}: {} against {} in alternating {:.0} s windows of this run: answers/s {:.1?} against {:.1?}; ratios {:.2?}, median {:.2}, of the means {:.2}; busy {:.2?}; answers per worker CPU-second {:.1?}; mean batch {:.2?}",
+                c.sides[1],
+                c.sides[0],
+                c.seconds,
+                c.answers_per_s[1],
+                c.answers_per_s[0],
+                c.ratios,
+                c.ratio_median,
+                c.ratio_of_means,
+                c.worker_busy,
+                c.answers_per_worker_cpu_s,
+                c.mean_batch,
             );
         }
     }
