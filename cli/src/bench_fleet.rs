@@ -292,6 +292,31 @@ impl ThreadCpu {
     }
 }
 
+/// Each worker's busy nanoseconds so far.
+fn busy_ns(workers: &[avery_worker::WorkerHandle]) -> Vec<u64> {
+    workers
+        .iter()
+        .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
+        .collect()
+}
+
+/// The workers' model calls and the packets in them so far.
+fn calls(workers: &[avery_worker::WorkerHandle]) -> (u64, u64) {
+    workers.iter().fold((0, 0), |(c, p), w| {
+        (
+            c + w.stats().calls.load(Ordering::Relaxed),
+            p + w.stats().call_packets.load(Ordering::Relaxed),
+        )
+    })
+}
+
+/// Stops the workers from index `keep` on.
+fn stop_from(running: &mut Vec<avery_worker::WorkerHandle>, keep: usize) {
+    for w in running.split_off(keep) {
+        w.stop();
+    }
+}
+
 /// `rounds` times: `to_first` sets the workers up as the baseline, settle, count over
 /// `seconds`; `to_second` sets them up as the other side, settle, count again.
 fn alternate(
@@ -312,22 +337,18 @@ fn alternate(
     }
     let window = |running: &[avery_worker::WorkerHandle]| {
         std::thread::sleep(SETTLE);
-        let read = |f: fn(&avery_worker::WorkerStats) -> u64| -> u64 {
-            running.iter().map(|w| f(w.stats())).sum()
-        };
-        let busy = |s: &avery_worker::WorkerStats| s.busy_ns.load(Ordering::Relaxed);
-        let calls = |s: &avery_worker::WorkerStats| s.calls.load(Ordering::Relaxed);
-        let packets = |s: &avery_worker::WorkerStats| s.call_packets.load(Ordering::Relaxed);
-        let (a0, b0, c0, p0) = (answers(), read(busy), read(calls), read(packets));
+        let busy = || busy_ns(running).iter().sum::<u64>();
+        let (a0, b0, (c0, p0)) = (answers(), busy(), calls(running));
         let (cpu0, t0) = (ThreadCpu::read(ids), Instant::now());
         std::thread::sleep(Duration::from_secs_f64(seconds));
         let elapsed = t0.elapsed().as_secs_f64();
+        let (c1, p1) = calls(running);
         Counted {
             answers_per_s: (answers() - a0) as f64 / elapsed,
-            busy: (read(busy) - b0) as f64 / 1e9 / elapsed / running.len() as f64,
+            busy: (busy() - b0) as f64 / 1e9 / elapsed / running.len() as f64,
             worker_cpu_s: ThreadCpu::read(ids).since(&cpu0).workers.iter().sum(),
-            calls: read(calls) - c0,
-            packets: read(packets) - p0,
+            calls: c1 - c0,
+            packets: p1 - p0,
         }
     };
     let (mut first, mut second) = (Vec::new(), Vec::new());
@@ -536,19 +557,6 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
             .map(|a| a.stats().answers.load(Ordering::Relaxed))
             .sum()
     };
-    let busy = |w: &[avery_worker::WorkerHandle]| -> Vec<u64> {
-        w.iter()
-            .map(|w| w.stats().busy_ns.load(Ordering::Relaxed))
-            .collect()
-    };
-    let calls = |w: &[avery_worker::WorkerHandle]| -> (u64, u64) {
-        w.iter().fold((0, 0), |(c, p), w| {
-            (
-                c + w.stats().calls.load(Ordering::Relaxed),
-                p + w.stats().call_packets.load(Ordering::Relaxed),
-            )
-        })
-    };
     for a in &agents {
         a.stats()
             .recent_latencies
@@ -560,7 +568,7 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
     let (w0, a0, b0, cpu0, c0, t0) = (
         Window::read(&agents, &mesh.workers),
         answers(&agents),
-        busy(&mesh.workers),
+        busy_ns(&mesh.workers),
         process_cpu_s(),
         calls(&mesh.workers),
         Instant::now(),
@@ -570,7 +578,7 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
     let (w1, a1, b1, cpu1, c1, elapsed) = (
         Window::read(&agents, &mesh.workers),
         answers(&agents),
-        busy(&mesh.workers),
+        busy_ns(&mesh.workers),
         process_cpu_s(),
         calls(&mesh.workers),
         t0.elapsed().as_secs_f64(),
@@ -603,9 +611,7 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
     };
     // Stops the workers from `keep` on and starts `ids[keep..]` at `batch`.
     let restart = |running: &mut Vec<avery_worker::WorkerHandle>, keep: usize, batch: usize| {
-        for w in running.split_off(keep) {
-            w.stop();
-        }
+        stop_from(running, keep);
         for id in &fleet.workers[keep..] {
             running.push(spawn(id, batch)?);
         }
@@ -622,9 +628,7 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
                 (scaling_rounds, compare_seconds),
                 || answers(&agents),
                 |r| {
-                    for w in r.split_off(1) {
-                        w.stop();
-                    }
+                    stop_from(r, 1);
                     Ok(())
                 },
                 |r| restart(r, 1, batch),
@@ -728,8 +732,6 @@ pub fn run(options: Options, json: bool) -> anyhow::Result<()> {
     for a in agents {
         a.stop();
     }
-    for w in std::mem::take(&mut mesh.workers) {
-        w.stop();
-    }
+    stop_from(&mut mesh.workers, 0);
     Ok(())
 }
